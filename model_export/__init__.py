@@ -1,0 +1,1 @@
+"""ViTaPEs model definition, synthetic data, training, evaluation and export (torch lives here)."""

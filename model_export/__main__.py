@@ -1,0 +1,89 @@
+"""`python -m model_export {synth,train,export,references,evaluate}`: see each verb's --help."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from model_export.synth import generate
+
+    stats = generate(Path(args.out), n=args.n, seed=args.seed, sensor=args.sensor,
+                     contacts=args.contacts, test_fraction=args.test_fraction, workers=args.workers)
+    print(json.dumps(stats))
+    return 0
+
+
+def add_synth(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("synth", help="generate a synthetic visuotactile data set (Touch-and-Go layout)")
+    p.add_argument("--out", required=True, help="folder to write")
+    p.add_argument("--n", type=int, required=True, help="number of visual/tactile pairs")
+    p.add_argument("--seed", type=int, default=0, help="seeds instances and contacts; same seed, same files")
+    p.add_argument("--sensor", choices=["gelsight", "gelsight_mini"], default="gelsight")
+    p.add_argument("--contacts", type=int, default=8, help="touches per object instance")
+    p.add_argument("--test-fraction", type=float, default=0.2, help="share of instances in test.txt")
+    p.add_argument("--workers", type=int, default=2, help="processes")
+    p.set_defaults(func=cmd_synth)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from model_export.config import preset
+    from model_export.train import TrainOptions, train
+
+    overrides = {k: v for k, v in {"img_size": args.img_size, "modalities": args.modalities,
+                                   "local_pe": args.local_pe, "global_pe": args.global_pe,
+                                   "stem": args.stem}.items() if v is not None}
+    cfg = preset(args.preset, **overrides)
+    opts = TrainOptions(data=Path(args.data), out=Path(args.out), mode=args.mode.replace("-", "_"),
+                        steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                        weight_decay=args.weight_decay, warmup_steps=args.warmup_steps, seed=args.seed,
+                        bf16=not args.no_bf16, threads=args.threads, max_minutes=args.max_minutes,
+                        init=Path(args.init) if args.init else None)
+    final = train(cfg, opts)
+    print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
+    return 0
+
+
+def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("train", help="train ViTaPEs (supervised, MAE pretraining, or linear probe)")
+    p.add_argument("--data", required=True, help="Touch-and-Go style folder (train.txt, ...)")
+    p.add_argument("--out", required=True, help="run folder: checkpoints last.* and final.*; resumes")
+    p.add_argument("--mode", choices=["supervised", "mae", "linear-probe"], default="supervised")
+    p.add_argument("--preset", default="supervised",
+                   help="minimal | moderate | balanced | extended | supervised | tiny")
+    p.add_argument("--img-size", type=int, help="override the preset's image size")
+    p.add_argument("--modalities", choices=["both", "visual", "tactile"])
+    p.add_argument("--local-pe", choices=["learned", "sinusoidal", "none"])
+    p.add_argument("--global-pe", choices=["learned", "sinusoidal", "none"])
+    p.add_argument("--stem", choices=["nonlinear", "linear", "none", "pe_after"])
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--weight-decay", type=float, default=0.1)
+    p.add_argument("--warmup-steps", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--max-minutes", type=float, default=0.0, help="stop (and save) after this long")
+    p.add_argument("--no-bf16", action="store_true", help="train in fp32 instead of bf16 autocast")
+    p.add_argument("--init", help="checkpoint to initialise the encoder from (linear probe)")
+    p.set_defaults(func=cmd_train)
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    parser = argparse.ArgumentParser(prog="python -m model_export", description=__doc__)
+    sub = parser.add_subparsers(dest="verb", required=True)
+    for add in VERBS:
+        add(sub)
+    args = parser.parse_args(argv)
+    return int(args.func(args))
+
+
+VERBS = [add_synth, add_train]
+
+if __name__ == "__main__":
+    sys.exit(main())

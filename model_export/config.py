@@ -1,0 +1,126 @@
+"""ViTaPEs hyper-parameters: one frozen dataclass, named presets as tiny factories."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+PEKind = Literal["learned", "sinusoidal", "none"]
+StemKind = Literal["nonlinear", "linear", "none", "pe_after"]
+Modalities = Literal["both", "visual", "tactile"]
+
+DEFAULT_HEADS: tuple[tuple[str, int], ...] = (("category", 20), ("hardness", 2), ("texture", 2))
+
+
+@dataclass(frozen=True)
+class ViTaPEsConfig:
+    """Architecture of a ViTaPEs encoder plus its linear task heads.
+
+    local_pe: per-modality PE added to the patch tokens (before the stem g, unless stem="pe_after").
+    global_pe: PE of shape (1+N, D) added to the joint sequence after g.
+    stem: g = Linear(D, stem_hidden) -> LeakyReLU -> Linear(stem_hidden, D) ("nonlinear"); a single
+      Linear(D, D) ("linear"); no stem ("none"); or nonlinear g with the local PEs added after it
+      ("pe_after", the paper's ablation).
+    modalities: "both" is ViTaPEs; "visual" / "tactile" drop the other stream (single-modality
+      ablations; the ONNX model still takes both inputs and ignores the unused one).
+    """
+
+    preset: str = "supervised"
+    img_size: int = 224
+    patch_size: int = 16
+    visual_channels: int = 3
+    tactile_channels: int = 3
+    embed_dim: int = 384
+    depth: int = 6
+    num_heads: int = 6
+    mlp_ratio: float = 4.0
+    stem_hidden: int = 768
+    leaky_slope: float = 0.01
+    local_pe: PEKind = "learned"
+    global_pe: PEKind = "learned"
+    stem: StemKind = "nonlinear"
+    modalities: Modalities = "both"
+    dropout: float = 0.0
+    heads: tuple[tuple[str, int], ...] = field(default=DEFAULT_HEADS)
+
+    def __post_init__(self) -> None:
+        if self.img_size % self.patch_size:
+            raise ValueError(f"img_size {self.img_size} is not a multiple of patch_size {self.patch_size}")
+        if self.embed_dim % self.num_heads:
+            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
+        if self.tactile_channels not in (3, 6):
+            raise ValueError("tactile_channels must be 3 (one sensor) or 6 (two stacked GelSight images)")
+        if self.local_pe not in ("learned", "sinusoidal", "none"):
+            raise ValueError(f"unknown local_pe {self.local_pe!r}")
+        if self.global_pe not in ("learned", "sinusoidal", "none"):
+            raise ValueError(f"unknown global_pe {self.global_pe!r}")
+        if self.stem not in ("nonlinear", "linear", "none", "pe_after"):
+            raise ValueError(f"unknown stem {self.stem!r}")
+        if self.modalities not in ("both", "visual", "tactile"):
+            raise ValueError(f"unknown modalities {self.modalities!r}")
+        if self.depth < 1 or not self.heads:
+            raise ValueError("depth must be >= 1 and at least one head is needed")
+
+    @property
+    def patches_per_modality(self) -> int:
+        return (self.img_size // self.patch_size) ** 2
+
+    @property
+    def num_tokens(self) -> int:
+        """Sequence length with CLS: 1 + Nv + Nt (393 at 224/16 with both streams)."""
+        streams = 2 if self.modalities == "both" else 1
+        return 1 + streams * self.patches_per_modality
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["heads"] = [list(h) for h in self.heads]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ViTaPEsConfig:
+        d = dict(d)
+        if "heads" in d:
+            d["heads"] = tuple((str(n), int(k)) for n, k in d["heads"])
+        return cls(**d)
+
+    def replace(self, **changes: Any) -> ViTaPEsConfig:
+        return dataclasses.replace(self, **changes)
+
+
+# The paper's scaling table (Appendix, "Effect of encoder scale"), plus its supervised setting.
+def minimal(**kw: Any) -> ViTaPEsConfig:
+    return ViTaPEsConfig(preset="minimal", embed_dim=384, depth=3, num_heads=3, **kw)
+
+
+def moderate(**kw: Any) -> ViTaPEsConfig:
+    return ViTaPEsConfig(preset="moderate", embed_dim=384, depth=6, num_heads=6, **kw)
+
+
+def balanced(**kw: Any) -> ViTaPEsConfig:
+    return ViTaPEsConfig(preset="balanced", embed_dim=384, depth=12, num_heads=12, **kw)
+
+
+def extended(**kw: Any) -> ViTaPEsConfig:
+    return ViTaPEsConfig(preset="extended", embed_dim=768, depth=12, num_heads=12, **kw)
+
+
+def supervised(**kw: Any) -> ViTaPEsConfig:
+    return ViTaPEsConfig(preset="supervised", embed_dim=384, depth=6, num_heads=6, **kw)
+
+
+def tiny(**kw: Any) -> ViTaPEsConfig:
+    """For tests and CI smoke runs only: seconds, not hours."""
+    base: dict[str, Any] = {"img_size": 32, "patch_size": 8, "embed_dim": 32, "depth": 2, "num_heads": 2,
+                            "stem_hidden": 64}
+    base.update(kw)
+    return ViTaPEsConfig(preset="tiny", **base)
+
+
+PRESETS = {f.__name__: f for f in (minimal, moderate, balanced, extended, supervised, tiny)}
+
+
+def preset(name: str, **kw: Any) -> ViTaPEsConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name](**kw)

@@ -1,0 +1,213 @@
+"""ViTaPEs: visuotactile ViT with modality-specific local PEs, a token-wise stem g and a global PE.
+
+    X_v = P_v(V) + PE_v,  X_t = P_t(T) + PE_t                  (B, N, D) each, N = (img/patch)^2
+    X   = [CLS; X_v; X_t]                                      (B, 1+2N, D)
+    X   = g(X) + PE_global,  g = Linear(D,768) -> LeakyReLU -> Linear(768,D), token-wise
+    Z   = LayerNorm(Encoder_L(X));  embedding = Z[:, 0];  logits_k = Head_k(embedding)
+
+Written for export: no data-dependent control flow in forward, attention spelled out as
+qkv -> matmul -> softmax -> matmul (the pattern ONNX Runtime's transformer fuser recognises).
+Switched-off ablation parts are nn.Identity or zero buffers, never an `if` on tensor values.
+"""
+
+from __future__ import annotations
+
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model_export.config import PEKind, ViTaPEsConfig
+
+
+def sincos_2d(grid: int, dim: int) -> torch.Tensor:
+    """Fixed 2-D sine-cosine PE (MAE style) for a grid x grid patch layout -> (grid*grid, dim)."""
+    if dim % 4:
+        raise ValueError("sinusoidal 2-D PE needs embed_dim divisible by 4")
+    ys, xs = torch.meshgrid(torch.arange(grid, dtype=torch.float32),
+                            torch.arange(grid, dtype=torch.float32), indexing="ij")
+    return torch.cat([sincos_1d(ys.flatten(), dim // 2), sincos_1d(xs.flatten(), dim // 2)], dim=1)
+
+
+def sincos_1d(positions: torch.Tensor, dim: int) -> torch.Tensor:
+    """Transformer sine-cosine PE of the given positions -> (len(positions), dim)."""
+    freqs = 1.0 / (10000 ** (torch.arange(dim // 2, dtype=torch.float32) / (dim // 2)))
+    angles = positions[:, None] * freqs[None, :]
+    return torch.cat([angles.sin(), angles.cos()], dim=1)
+
+
+class PositionalEncoding(nn.Module):
+    """Adds a (1, n, dim) table: learned parameter, fixed sinusoid buffer, or zeros (switched off)."""
+
+    def __init__(self, kind: PEKind, n: int, dim: int, sinusoid: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.kind = kind
+        if kind == "learned":
+            self.table = nn.Parameter(torch.zeros(1, n, dim))
+            nn.init.trunc_normal_(self.table, std=0.02)
+        else:
+            fixed = sinusoid if kind == "sinusoidal" else torch.zeros(n, dim)
+            assert fixed is not None
+            self.register_buffer("table", fixed.reshape(1, n, dim).clone(), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.table
+
+
+class PatchEmbed(nn.Module):
+    """(B, C, H, W) -> (B, N, D): non-overlapping patches, one linear map (as a strided conv)."""
+
+    def __init__(self, channels: int, patch: int, dim: int) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(channels, dim, kernel_size=patch, stride=patch)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+def make_stem(cfg: ViTaPEsConfig) -> nn.Module:
+    """The token-wise projection g applied to the joint sequence."""
+    if cfg.stem in ("nonlinear", "pe_after"):
+        return nn.Sequential(nn.Linear(cfg.embed_dim, cfg.stem_hidden),
+                             nn.LeakyReLU(cfg.leaky_slope),
+                             nn.Linear(cfg.stem_hidden, cfg.embed_dim))
+    if cfg.stem == "linear":
+        return nn.Linear(cfg.embed_dim, cfg.embed_dim)
+    return nn.Identity()
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.scale = (dim // heads) ** -0.5
+        self.qkv = nn.Linear(dim, dim * 3)
+        self.proj = nn.Linear(dim, dim)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, N, D = x.shape
+        qkv = self.qkv(x).reshape(B, N, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv[0], qkv[1], qkv[2]  # (B, h, N, D/h) each
+        attn = (q @ k.transpose(-2, -1)) * self.scale  # (B, h, N, N)
+        attn = self.drop(attn.softmax(dim=-1))
+        out = (attn @ v).transpose(1, 2).reshape(B, N, D)
+        return self.drop(self.proj(out))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + MHSA(LN(x)), then x + MLP(LN(x)) with GELU."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float) -> None:
+        super().__init__()
+        hidden = int(dim * mlp_ratio)
+        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.attn = Attention(dim, heads, dropout)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout),
+                                 nn.Linear(hidden, dim), nn.Dropout(dropout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
+class ViTaPEs(nn.Module):
+    def __init__(self, cfg: ViTaPEsConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        D, n, grid = cfg.embed_dim, cfg.patches_per_modality, cfg.img_size // cfg.patch_size
+        local_sin = sincos_2d(grid, D) if cfg.local_pe == "sinusoidal" else None
+        self.patch_visual = PatchEmbed(cfg.visual_channels, cfg.patch_size, D)
+        self.patch_tactile = PatchEmbed(cfg.tactile_channels, cfg.patch_size, D)
+        self.pe_visual = PositionalEncoding(cfg.local_pe, n, D, local_sin)
+        self.pe_tactile = PositionalEncoding(cfg.local_pe, n, D, local_sin)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, D))
+        self.stem = make_stem(cfg)
+        global_sin = (sincos_1d(torch.arange(cfg.num_tokens, dtype=torch.float32), D)
+                      if cfg.global_pe == "sinusoidal" else None)
+        self.pe_global = PositionalEncoding(cfg.global_pe, cfg.num_tokens, D, global_sin)
+        self.blocks = nn.Sequential(*[Block(D, cfg.num_heads, cfg.mlp_ratio, cfg.dropout)
+                                      for _ in range(cfg.depth)])
+        self.norm = nn.LayerNorm(D, eps=1e-6)
+        self.heads = nn.ModuleDict({name: nn.Linear(D, k) for name, k in cfg.heads})
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        nn.init.trunc_normal_(self.cls_token, std=0.02)
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02)
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.Conv2d):
+                w = m.weight.data
+                nn.init.xavier_uniform_(w.view(w.shape[0], -1))
+                nn.init.zeros_(m.bias)
+
+    # -- stages ---------------------------------------------------------------------------------
+    def _local(self, pe: PositionalEncoding, x: torch.Tensor) -> torch.Tensor:
+        # With stem="pe_after" the local PEs are added in fuse(), after g.
+        return x if self.cfg.stem == "pe_after" else pe(x)
+
+    def embed_visual(self, visual: torch.Tensor) -> torch.Tensor:
+        """(B, Cv, H, W) -> (B, Nv, D) patch tokens, local visual PE added."""
+        return self._local(self.pe_visual, self.patch_visual(visual))
+
+    def embed_tactile(self, tactile: torch.Tensor) -> torch.Tensor:
+        """(B, Ct, H, W) -> (B, Nt, D) patch tokens, local tactile PE added."""
+        return self._local(self.pe_tactile, self.patch_tactile(tactile))
+
+    def fuse(self, xv: torch.Tensor, xt: torch.Tensor) -> torch.Tensor:
+        """Token-axis concat, CLS prepended, stem g token-wise, global PE -> (B, 1+N, D)."""
+        streams = {"both": [xv, xt], "visual": [xv], "tactile": [xt]}[self.cfg.modalities]
+        cls = self.cls_token.expand(xv.shape[0], -1, -1)  # (B, 1, D)
+        x = self.stem(torch.cat([cls, *streams], dim=1))  # (B, 1+N, D)
+        if self.cfg.stem == "pe_after":
+            zero_cls = torch.zeros_like(x[:, :1])
+            local = {"both": [self.pe_visual.table, self.pe_tactile.table],
+                     "visual": [self.pe_visual.table], "tactile": [self.pe_tactile.table]}
+            x = x + torch.cat([zero_cls, *(t.expand(x.shape[0], -1, -1)
+                                           for t in local[self.cfg.modalities])], dim=1)
+        return self.pe_global(x)
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, T, D) -> (B, T, D) through the pre-norm encoder and the final LayerNorm."""
+        return self.norm(self.blocks(x))
+
+    def forward_features(self, visual: torch.Tensor, tactile: torch.Tensor) -> torch.Tensor:
+        """-> (B, D) CLS embedding (not normalised)."""
+        x = self.fuse(self.embed_visual(visual), self.embed_tactile(tactile))
+        return self.encode(x)[:, 0]
+
+    def head(self, embedding: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {name: layer(embedding) for name, layer in self.heads.items()}
+
+    def forward(self, visual: torch.Tensor, tactile: torch.Tensor) -> dict[str, torch.Tensor]:
+        emb = self.forward_features(visual, tactile)
+        return {"embedding": emb, **self.head(emb)}
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def encoder_parameters(model: ViTaPEs) -> int:
+    """Parameters of the encoder alone (everything but the task heads)."""
+    return count_parameters(model) - count_parameters(model.heads)
+
+
+def flops_per_pair(cfg: ViTaPEsConfig) -> float:
+    """Approximate forward FLOPs (2 x MACs) of one pair: patch embeds, stem, encoder."""
+    D, T, n = cfg.embed_dim, cfg.num_tokens, cfg.patches_per_modality
+    patch = 2 * n * D * (cfg.patch_size ** 2) * (cfg.visual_channels + cfg.tactile_channels)
+    stem = 2 * T * D * cfg.stem_hidden * 2 if cfg.stem != "none" else 0
+    per_block = T * (4 * D * D + 2 * D * int(D * cfg.mlp_ratio)) + 2 * T * T * D
+    return float(patch + stem + 2 * cfg.depth * per_block)
+
+
+def l2_normalise(x: torch.Tensor) -> torch.Tensor:
+    return F.normalize(x, dim=-1)
+
+
+__all__ = ["ViTaPEs", "count_parameters", "encoder_parameters", "flops_per_pair", "l2_normalise",
+           "sincos_1d", "sincos_2d"]

@@ -1,0 +1,349 @@
+"""Synthetic visuotactile materials written in the Touch-and-Go layout.
+
+Visual: a camera view of a material surface (albedo pattern, height-derived shading under a random
+light, random scale/rotation/perspective, blur, noise). Tactile: the Taxim optical model shaded with
+the real GelSight calibration that the `taxim` package ships: the surface, on a curved object, is
+pressed into the gel; the gel's deformation is smoothed, its gradients binned by magnitude and
+direction, the per-bin polynomials give the colour change, which is added to the sensor's real
+no-contact frame; then markers displaced by the deformation, and sensor noise.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from model_export.materials import CATEGORIES, FEELS, LOOKS, hardness_of, texture_of
+
+logger = logging.getLogger(__name__)
+
+VISUAL_HW = (240, 320)  # the camera frame written to video_frame/
+WORK_DIV = 2  # tactile physics runs at half the sensor resolution, colour is upsampled
+SENSORS = ("gelsight", "gelsight_mini")
+
+
+# -- calibration ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SensorCalib:
+    background: np.ndarray  # (H, W, 3) float32 on [0, 1], channel order as stored (BGR)
+    poly: np.ndarray  # (3, 125, 125, 6) colour polynomials per (magnitude, direction) bin, on [0, 1]
+    pixmm: float  # mm per full-resolution pixel
+    features: np.ndarray  # (h, w, 6) [x^2, y^2, xy, x, y, 1] at work resolution, full-res coords
+
+
+@cache
+def load_calib(sensor: str) -> SensorCalib:
+    if sensor not in SENSORS:
+        raise ValueError(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSORS)}")
+    root = resources.files("taxim") / "calib" / sensor
+    with resources.as_file(root) as folder:
+        data = np.load(folder / "dataPack.npz")
+        poly = np.load(folder / "polycalib.npz")
+        params = json.loads((folder / "params.json").read_text())
+        background = data["f0"].astype(np.float32) / 255.0
+        coeffs = np.stack([poly["grad_r"], poly["grad_g"], poly["grad_b"]]).astype(np.float32) / 255.0
+    H, W = background.shape[:2]
+    h, w = H // WORK_DIV, W // WORK_DIV
+    yy, xx = np.meshgrid(np.arange(h, dtype=np.float32) * WORK_DIV,
+                         np.arange(w, dtype=np.float32) * WORK_DIV, indexing="ij")
+    features = np.stack([xx * xx, yy * yy, xx * yy, xx, yy, np.ones_like(xx)], axis=-1)
+    return SensorCalib(background, coeffs, float(params["sensor"]["pixmm"]), features)
+
+
+def real_frames(sensor: str) -> np.ndarray:
+    """The genuine sensor frames taxim ships: (K, 480, 640, 3) uint8, no-contact frame first."""
+    root = resources.files("taxim") / "calib" / sensor / "dataPack.npz"
+    with resources.as_file(root) as path:
+        data = np.load(path)
+        return np.concatenate([data["f0"][None], data["imgs"]])
+
+
+# -- procedural fields ------------------------------------------------------------------------
+def smooth_noise(rng: np.random.Generator, hw: tuple[int, int], period: float) -> np.ndarray:
+    """Band-limited noise, unit std, features about `period` pixels wide."""
+    h, w = hw
+    gh, gw = max(2, int(h / max(period, 1.0) * 2) + 2), max(2, int(w / max(period, 1.0) * 2) + 2)
+    field = cv2.resize(rng.standard_normal((gh, gw)).astype(np.float32), (w, h),
+                       interpolation=cv2.INTER_CUBIC)
+    return (field - field.mean()) / (field.std() + 1e-6)
+
+
+def rotated_coords(hw: tuple[int, int], angle: float) -> tuple[np.ndarray, np.ndarray]:
+    h, w = hw
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    c, s = math.cos(angle), math.sin(angle)
+    return xx * c + yy * s, -xx * s + yy * c
+
+
+def pattern_field(kind: str, rng: np.random.Generator, hw: tuple[int, int], period: float) -> np.ndarray:
+    """A height-like field (about unit amplitude) of the given kind; `period` in pixels."""
+    angle = rng.uniform(0, math.pi)
+    u, v = rotated_coords(hw, angle)
+    k = 2 * math.pi / period
+    if kind in ("flat",):
+        return np.zeros(hw, np.float32)
+    if kind in ("orange", "grain", "speckle", "fibre", "solid", "glossy"):
+        return smooth_noise(rng, hw, period)
+    if kind in ("bumps", "pebbles", "blotch", "cells"):
+        n = smooth_noise(rng, hw, period)
+        return (np.abs(n) if kind == "cells" else np.maximum(n, 0) ** 1.5) - 0.5
+    if kind in ("ridges", "grain_lines", "blades", "brushed"):
+        warp = smooth_noise(rng, hw, period * 8) * (1.5 if kind != "brushed" else 0.3)
+        if kind == "brushed":
+            return smooth_noise(rng, hw, period) * 0.3 + np.sin(k * v * 0.2 + warp).astype(np.float32) * 0.2
+        return np.sin(k * u + warp).astype(np.float32)
+    if kind == "bark":
+        warp = smooth_noise(rng, hw, period * 4) * 2.5
+        return (np.abs(np.sin(k * u + warp)) * 2 - 1).astype(np.float32)
+    if kind == "weave":
+        return (np.sin(k * u) * np.sin(k * v)).astype(np.float32) * 1.5
+    if kind == "hatch":
+        return (np.maximum(np.sin(k * u), np.sin(k * v))).astype(np.float32)
+    if kind == "checker":
+        return np.sign(np.sin(k * u) * np.sin(k * v)).astype(np.float32) * 0.5
+    if kind in ("bricks", "tiles"):
+        return mortar(u, v, period, staggered=kind == "bricks")
+    raise ValueError(f"unknown pattern {kind!r}")
+
+
+def mortar(u: np.ndarray, v: np.ndarray, period: float, staggered: bool) -> np.ndarray:
+    """Raised blocks (1) separated by recessed joints (-1): bricks are 2:1 and staggered."""
+    row = np.floor(v / (period * (0.5 if staggered else 1.0)))
+    shift = (row % 2) * 0.5 * period if staggered else 0.0
+    fu = ((u + shift) % period) / period
+    fv = (v % (period * (0.5 if staggered else 1.0))) / (period * (0.5 if staggered else 1.0))
+    joint = np.minimum(np.minimum(fu, 1 - fu), np.minimum(fv, 1 - fv)) < 0.06
+    return np.where(joint, -1.0, 1.0).astype(np.float32)
+
+
+# -- instances and contacts -------------------------------------------------------------------
+@dataclass(frozen=True)
+class Instance:
+    """One physical object: a material with its own colour, scale and shape."""
+
+    material: int
+    key: str  # folder name, YYYYMMDD_HHMMSS, unique per (seed, instance)
+    seed: int
+    rgb: tuple[float, float, float]
+    look_scale: float
+    feel_scale: float
+    amp_scale: float
+    radius_mm: float  # curvature of the object where it touches the gel
+
+
+def make_instance(material: int, key: str, seed: int) -> Instance:
+    rng = np.random.default_rng(seed)
+    look = LOOKS[CATEGORIES[material][1]]
+    hard = FEELS[CATEGORIES[material][2]].hard
+    rgb = np.asarray(look.rgb)
+    if look.hue_jitter >= 0.5:  # any colour: plastics, fabrics
+        rgb = rng.uniform(0.1, 0.9, 3)
+    else:
+        rgb = np.clip(rgb + rng.normal(0, look.hue_jitter, 3), 0.02, 0.98)
+    radius = rng.uniform(6, 14) if hard else rng.uniform(14, 30)
+    return Instance(material, key, seed, tuple(float(c) for c in rgb), float(rng.uniform(0.75, 1.35)),
+                    float(rng.uniform(0.8, 1.25)), float(rng.uniform(0.75, 1.3)), float(radius))
+
+
+def render_visual(inst: Instance, rng: np.random.Generator) -> np.ndarray:
+    """A camera view of the instance's surface -> (240, 320, 3) uint8 BGR (for cv2.imwrite)."""
+    look = LOOKS[CATEGORIES[inst.material][1]]
+    side = 384
+    scale = inst.look_scale * rng.uniform(0.8, 1.25)
+    height = pattern_field(look.pattern, rng, (side, side), look.period_px * scale)
+    detail = smooth_noise(rng, (side, side), 3.0)
+    albedo = np.asarray(inst.rgb, np.float32)[None, None] * (
+        1 + look.contrast * (0.6 * height + 0.15 * detail))[..., None]
+    gy, gx = np.gradient(cv2.GaussianBlur(height, (0, 0), 1.0) * look.relief * 4)
+    light = rng.normal(size=3) * np.array([1, 1, 0.3]) + np.array([0, 0, 1.5])
+    light /= np.linalg.norm(light)
+    shade = (-gx * light[0] - gy * light[1] + light[2]) / np.sqrt(gx**2 + gy**2 + 1)
+    img = albedo * (0.35 + 0.75 * np.clip(shade, 0, 1.5))[..., None] * rng.uniform(0.7, 1.2)
+    if look.pattern == "glossy":  # a broad specular highlight
+        cy, cx = rng.uniform(0.2, 0.8, 2) * side
+        yy, xx = np.mgrid[0:side, 0:side]
+        img += 0.35 * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * (side * 0.15) ** 2))[..., None]
+    img = camera_warp(np.clip(img, 0, 1), rng)
+    img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.5))
+    img += rng.standard_normal(img.shape, dtype=np.float32) * rng.uniform(0.005, 0.03)
+    return (np.clip(img, 0, 1)[..., ::-1] * 255 + 0.5).astype(np.uint8)
+
+
+def camera_warp(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Random rotation, zoom and perspective tilt of a square texture into the camera frame."""
+    side = img.shape[0]
+    h, w = VISUAL_HW
+    margin = side * 0.12
+    jitter = rng.uniform(-margin, margin, (4, 2)).astype(np.float32)
+    inner = np.float32([[margin, margin], [side - margin, margin],
+                        [side - margin, side - margin], [margin, side - margin]]) + jitter * 0.8
+    angle = rng.uniform(0, 2 * math.pi)
+    centre = np.float32([side / 2, side / 2])
+    rot = np.float32([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    inner = (inner - centre) @ rot.T * 0.7 + centre
+    dst = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    M = cv2.getPerspectiveTransform(inner.astype(np.float32), dst)
+    return cv2.warpPerspective(img, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def gel_deformation(inst: Instance, rng: np.random.Generator, calib: SensorCalib) -> np.ndarray:
+    """Gel indentation in mm at work resolution: the object's surface pressed into the gel."""
+    feel = FEELS[CATEGORIES[inst.material][2]]
+    H, W = calib.background.shape[:2]
+    h, w = H // WORK_DIV, W // WORK_DIV
+    pix = calib.pixmm * WORK_DIV  # mm per work pixel
+    period_px = feel.period_mm * inst.feel_scale / pix
+    # A soft object yields: its texture flattens and it spreads over a larger area at shallower depth.
+    compliance = 1.0 if feel.hard else 0.55
+    amp = feel.amp_mm * inst.amp_scale * compliance * rng.uniform(0.85, 1.15)
+    texture = pattern_field(feel.pattern, rng, (h, w), period_px) * amp
+    cy, cx = rng.uniform(0.3, 0.7) * h, rng.uniform(0.3, 0.7) * w
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r2 = ((yy - cy) ** 2 + (xx - cx) ** 2) * pix * pix
+    radius = inst.radius_mm * rng.uniform(0.85, 1.15)
+    surface = -r2 / (2 * radius) + texture  # mm, towards the gel is positive
+    depth = rng.uniform(0.5, 1.1) if feel.hard else rng.uniform(0.25, 0.6)
+    pressed = np.maximum(surface - (surface.max() - depth), 0).astype(np.float32)
+    # The elastomer cannot follow sharp relief: smooth as the gel's pyramid does (coarse to fine).
+    sigma = 1.2 if feel.hard else 2.0
+    return cv2.GaussianBlur(pressed, (0, 0), sigma)
+
+
+def shade_tactile(deform_mm: np.ndarray, calib: SensorCalib) -> np.ndarray:
+    """Taxim's polynomial shading: gel indentation (mm, work res) -> colour change (h, w, 3)."""
+    z = deform_mm / (calib.pixmm * WORK_DIV)  # in work pixels, so gradients are slopes
+    gy, gx = np.gradient(z)
+    mag = np.arctan(np.hypot(gx, gy))
+    direction = np.arctan2(gy, gx)
+    bins = calib.poly.shape[1]
+    i_mag = np.clip((mag / (0.5 * math.pi / (bins - 1))).astype(np.int32), 0, bins - 1)
+    i_dir = np.clip(((direction + math.pi) / (2 * math.pi / (bins - 1))).astype(np.int32), 0, bins - 1)
+    coeffs = calib.poly[:, i_mag, i_dir]  # (3, h, w, 6)
+    delta = np.einsum("chwk,hwk->hwc", coeffs, calib.features, optimize=True)
+    # Pixels without contact keep the real background exactly.
+    return np.where((deform_mm > 1e-4)[..., None], delta, 0.0).astype(np.float32)
+
+
+def draw_markers(img: np.ndarray, deform_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Dark marker dots on a regular grid, shifted by the deformation (shear of the gel)."""
+    H, W = img.shape[:2]
+    gy, gx = np.gradient(cv2.GaussianBlur(deform_mm, (0, 0), 6.0))
+    step = rng.uniform(38, 44)
+    mask = np.zeros((H, W), np.float32)
+    for y in np.arange(step / 2, H, step):
+        for x in np.arange(step / 2, W, step):
+            wy, wx = min(int(y) // WORK_DIV, gy.shape[0] - 1), min(int(x) // WORK_DIV, gy.shape[1] - 1)
+            dx, dy = gx[wy, wx] * 600, gy[wy, wx] * 600
+            cv2.circle(mask, (int(x + dx), int(y + dy)), 4, 1.0, -1, lineType=cv2.LINE_AA)
+    mask = cv2.GaussianBlur(mask, (0, 0), 1.0)
+    return img * (1 - 0.55 * mask[..., None])
+
+
+def render_tactile(inst: Instance, rng: np.random.Generator, sensor: str) -> np.ndarray:
+    """A GelSight frame of one contact -> (480, 640, 3) uint8, channel order as the sensor's files."""
+    calib = load_calib(sensor)
+    deform = gel_deformation(inst, rng, calib)
+    delta = shade_tactile(deform, calib)
+    H, W = calib.background.shape[:2]
+    img = calib.background + cv2.resize(delta, (W, H), interpolation=cv2.INTER_LINEAR)
+    img = draw_markers(img, deform, rng)
+    img = img * rng.uniform(0.95, 1.05) + rng.standard_normal(img.shape, dtype=np.float32) * 0.008
+    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+# -- the data set on disk ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class Sample:
+    instance: Instance
+    contact: int  # index of the touch on this instance
+    frame: str  # 10-digit frame id
+
+    @property
+    def rel_path(self) -> str:
+        return f"{self.instance.key}/{self.frame}.jpg"
+
+
+def instance_key(seed: int, index: int) -> str:
+    """A Touch-and-Go-style recording folder name, unique per (seed, index)."""
+    stamp = dt.datetime(2022, 6, 1) + dt.timedelta(days=seed % 3000, seconds=index * 37)
+    return stamp.strftime("%Y%m%d_%H%M%S")
+
+
+def plan_samples(n: int, seed: int, contacts: int) -> list[Sample]:
+    """n pairs over all 20 materials, `contacts` touches per instance, instances round-robin."""
+    samples = []
+    n_instances = math.ceil(n / contacts)
+    for i in range(n_instances):
+        material = i % len(CATEGORIES)
+        inst = make_instance(material, instance_key(seed, i), seed * 1_000_003 + i)
+        for c in range(contacts):
+            if len(samples) == n:
+                break
+            samples.append(Sample(inst, c, f"{seed % 1000:03d}{i:04d}{c:03d}"))
+    return samples
+
+
+def render_sample(sample: Sample, sensor: str) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng([sample.instance.seed, sample.contact])
+    visual = render_visual(sample.instance, rng)
+    tactile = render_tactile(sample.instance, rng, sensor)
+    return visual, tactile
+
+
+def _write_sample(args: tuple[Sample, str, str]) -> None:
+    sample, sensor, out = args
+    visual, tactile = render_sample(sample, sensor)
+    root = Path(out) / sample.instance.key
+    cv2.imwrite(str(root / "video_frame" / f"{sample.frame}.jpg"), visual, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    cv2.imwrite(str(root / "gelsight_frame" / f"{sample.frame}.jpg"), tactile, [cv2.IMWRITE_JPEG_QUALITY, 92])
+
+
+def write_split_files(out: Path, samples: list[Sample], test_fraction: float, seed: int) -> None:
+    """train/test split by instance (no object appears in both), plus rough labels and class names."""
+    keys = sorted({s.instance.key for s in samples})
+    rng = np.random.default_rng(seed + 17)
+    test_keys = set(rng.choice(keys, size=int(round(len(keys) * test_fraction)), replace=False).tolist()) \
+        if test_fraction > 0 else set()
+    for split in ("train", "test"):
+        chosen = [s for s in samples if (s.instance.key in test_keys) == (split == "test")]
+        (out / f"{split}.txt").write_text("".join(f"{s.rel_path},{s.instance.material}\n" for s in chosen))
+        (out / f"{split}_rough.txt").write_text(
+            "".join(f"{s.rel_path},{texture_of(s.instance.material)}\n" for s in chosen))
+    (out / "category_reference.txt").write_text(
+        "".join(f"{name}: {i}\n" for i, (name, _, _) in enumerate(CATEGORIES)))
+
+
+def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: int = 8,
+             test_fraction: float = 0.2, workers: int = 2, progress: bool = True) -> dict[str, float]:
+    """Write n pairs under `out` in the Touch-and-Go layout; returns timing figures."""
+    import time
+
+    from tqdm import tqdm
+
+    load_calib(sensor)  # fail fast on a bad sensor name
+    samples = plan_samples(n, seed, contacts)
+    for key in {s.instance.key for s in samples}:
+        (out / key / "video_frame").mkdir(parents=True, exist_ok=True)
+        (out / key / "gelsight_frame").mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    jobs = [(s, sensor, str(out)) for s in samples]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for _ in tqdm(pool.map(_write_sample, jobs, chunksize=8), total=len(jobs), disable=not progress,
+                      desc=f"synth {sensor}", unit="pair"):
+            pass
+    elapsed = time.perf_counter() - start
+    write_split_files(out, samples, test_fraction, seed)
+    meta = {"n": n, "seed": seed, "sensor": sensor, "contacts": contacts, "test_fraction": test_fraction,
+            "generator": "model_export.synth", "hardness": [hardness_of(i) for i in range(len(CATEGORIES))]}
+    (out / "synth.json").write_text(json.dumps(meta, indent=2))
+    return {"pairs": n, "seconds": elapsed, "pairs_per_s": n / elapsed}

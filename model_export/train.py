@@ -1,0 +1,234 @@
+"""Training: supervised multi-task (category, hardness, texture), MAE pretraining, linear probe.
+
+Recipe after the paper (AdamW, weight decay 0.1, cosine schedule with linear warm-up, augmentations
+drawn independently for the two streams), bf16 autocast on CPU (oneDNN uses AMX), safetensors
+checkpoints with a JSON sidecar, resumable from the last checkpoint in the run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from model_export.config import ViTaPEsConfig
+from model_export.data.tag import labels_of, load_pairs, read_category_names, read_split
+from model_export.model import ViTaPEs
+from service.preprocess import InputSpec, normalise_batch
+
+logger = logging.getLogger(__name__)
+
+VISUAL_SPEC = InputSpec((224, 224), (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
+# Tactile statistics used by a public reimplementation on Touch-and-Go (see PAPER.md).
+TACTILE_SPEC = InputSpec((224, 224), (0.518, 0.503, 0.515), (0.139, 0.113, 0.135))
+HEAD_WEIGHTS = {"category": 1.0, "hardness": 0.5, "texture": 0.5}
+
+
+@dataclass
+class TrainOptions:
+    data: Path
+    out: Path
+    mode: str = "supervised"  # supervised | mae | linear_probe
+    steps: int = 1000
+    batch_size: int = 32
+    lr: float = 1e-4
+    weight_decay: float = 0.1
+    warmup_steps: int = 100
+    seed: int = 0
+    bf16: bool = True
+    threads: int = 2
+    max_minutes: float = 0.0  # 0 = no wall-clock limit
+    save_every: int = 200
+    init: Path | None = None  # encoder weights to start from (linear probe, fine-tuning)
+    progress: bool = True
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def specs_for(cfg: ViTaPEsConfig) -> tuple[InputSpec, InputSpec]:
+    size = (cfg.img_size, cfg.img_size)
+    return (InputSpec(size, VISUAL_SPEC.mean, VISUAL_SPEC.std),
+            InputSpec(size, TACTILE_SPEC.mean, TACTILE_SPEC.std))
+
+
+def lr_at(step: int, opts: TrainOptions) -> float:
+    """Linear warm-up, then cosine decay to 1% of the peak."""
+    if step < opts.warmup_steps:
+        return opts.lr * (step + 1) / opts.warmup_steps
+    progress = (step - opts.warmup_steps) / max(1, opts.steps - opts.warmup_steps)
+    return opts.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+def augment(x: torch.Tensor, gen: torch.Generator, strength: float = 1.0) -> torch.Tensor:
+    """Random resized crop, flip, small rotation, brightness/contrast: (B, C, H, W) -> same.
+
+    Parameters are drawn per sample; called once per stream, so the two streams get independent draws.
+    """
+    B = x.shape[0]
+    u = torch.rand(B, 6, generator=gen)
+    scale = 1.0 - 0.3 * strength * u[:, 0]  # crop 70-100% of the side
+    angle = (u[:, 1] - 0.5) * 0.5 * strength  # +-0.25 rad
+    flip = torch.where(u[:, 2] < 0.5, -1.0, 1.0)
+    tx, ty = (u[:, 3] - 0.5) * (1 - scale) * 2, (u[:, 4] - 0.5) * (1 - scale) * 2
+    cos, sin = torch.cos(angle) * scale, torch.sin(angle) * scale
+    theta = torch.stack([torch.stack([cos * flip, -sin, tx], 1), torch.stack([sin * flip, cos, ty], 1)], 1)
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    gain = 1 + (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength
+    bias = (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength
+    return x * gain + bias
+
+
+class PairBatches:
+    """Shuffled mini-batches of normalised tensors from uint8 arrays held in memory."""
+
+    def __init__(self, visual: np.ndarray, tactile: np.ndarray, labels: dict[str, np.ndarray],
+                 specs: tuple[InputSpec, InputSpec], batch_size: int, seed: int) -> None:
+        self.visual, self.tactile, self.labels = visual, tactile, labels
+        self.specs, self.batch_size = specs, batch_size
+        self.rng = np.random.default_rng(seed)
+        self.order = np.empty(0, np.int64)
+
+    def next(self) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        if len(self.order) < self.batch_size:
+            self.order = np.concatenate([self.order, self.rng.permutation(len(self.visual))])
+        idx, self.order = self.order[: self.batch_size], self.order[self.batch_size:]
+        v = torch.from_numpy(normalise_batch(self.visual[idx], self.specs[0]))
+        t = torch.from_numpy(normalise_batch(self.tactile[idx], self.specs[1]))
+        return v, t, {k: torch.from_numpy(a[idx]) for k, a in self.labels.items()}
+
+
+# -- checkpoints ------------------------------------------------------------------------------
+def save_checkpoint(path: Path, model: nn.Module, meta: dict[str, Any],
+                    optimizer: torch.optim.Optimizer | None = None) -> None:
+    """`<path>.safetensors` (weights) + `<path>.json` (config, labels, step) [+ `<path>.optim.pt`]."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(path.with_suffix(".safetensors")))
+    path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
+    if optimizer is not None:
+        torch.save(optimizer.state_dict(), path.with_suffix(".optim.pt"))
+
+
+def load_checkpoint(path: Path) -> tuple[ViTaPEs, dict[str, Any]]:
+    """A supervised checkpoint (`.safetensors` + `.json`) -> model in eval mode and its metadata."""
+    path = path.with_suffix("")
+    meta = json.loads(path.with_suffix(".json").read_text())
+    model = ViTaPEs(ViTaPEsConfig.from_dict(meta["config"]))
+    state = load_file(str(path.with_suffix(".safetensors")))
+    model_state = {k[len("encoder."):] if k.startswith("encoder.") else k: v for k, v in state.items()}
+    missing, unexpected = model.load_state_dict(model_state, strict=False)
+    if unexpected or [m for m in missing if not m.startswith("heads.")]:
+        raise ValueError(f"{path}: checkpoint does not match its config (missing {missing[:3]}, "
+                         f"unexpected {unexpected[:3]})")
+    return model.eval(), meta
+
+
+# -- the loop ---------------------------------------------------------------------------------
+def supervised_loss(model: ViTaPEs, v: torch.Tensor, t: torch.Tensor,
+                    y: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    out = model(v, t)
+    losses = {name: F.cross_entropy(out[name].float(), y[name]) for name in model.heads}
+    total = sum(HEAD_WEIGHTS.get(n, 1.0) * loss for n, loss in losses.items())
+    acc = (out["category"].argmax(-1) == y["category"]).float().mean().item() if "category" in out else 0.0
+    assert isinstance(total, torch.Tensor)
+    return total, {"loss": total.item(), "acc": acc}
+
+
+def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
+    """Run (or resume) training; returns the path of the final checkpoint (without suffix)."""
+    from tqdm import tqdm
+
+    from model_export import mae
+
+    torch.set_num_threads(opts.threads)
+    torch.manual_seed(opts.seed)
+    items = read_split(opts.data, "train")
+    specs = specs_for(cfg)
+    visual, tactile = load_pairs(opts.data, items, specs[0].size, progress=opts.progress)
+    batches = PairBatches(visual, tactile, labels_of(items), specs, opts.batch_size, opts.seed)
+    module: nn.Module
+    if opts.mode == "mae":
+        module = mae.MaskedAutoencoder(cfg, **opts.extra)
+    else:
+        module = ViTaPEs(cfg)
+        if opts.init is not None:
+            encoder, _ = load_checkpoint(opts.init)
+            module.load_state_dict({k: v for k, v in encoder.state_dict().items()
+                                    if not k.startswith("heads.")}, strict=False)
+    params = trainable_parameters(module, opts.mode)
+    optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay, betas=(0.9, 0.95))
+    meta = {"config": cfg.to_dict(), "mode": opts.mode, "data": str(opts.data),
+            "labels": {"category": read_category_names(opts.data), "hardness": ["hard", "soft"],
+                       "texture": ["smooth", "rough"]},
+            "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__},
+            "options": {k: str(v) for k, v in opts.__dict__.items()}}
+    start_step, elapsed_before = resume(opts.out / "last", module, optimizer)
+    gen = torch.Generator().manual_seed(opts.seed + start_step)
+    module.train()
+    t0 = time.perf_counter()
+    bar = tqdm(range(start_step, opts.steps), initial=start_step, total=opts.steps, desc=opts.mode,
+               unit="step", disable=not opts.progress)
+    step = start_step
+    for step in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, opts)
+        v, t, y = batches.next()
+        v, t = augment(v, gen), augment(t, gen, strength=0.5)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=opts.bf16):
+            if opts.mode == "mae":
+                loss = module(v, t)
+                stats = {"loss": loss.item()}
+            else:
+                loss, stats = supervised_loss(module, v, t, y)  # type: ignore[arg-type]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        elapsed = elapsed_before + time.perf_counter() - t0
+        bar.set_postfix(loss=f"{stats['loss']:.3f}", acc=f"{stats.get('acc', 0):.2f}",
+                        pairs_s=f"{(step + 1 - start_step) * opts.batch_size / (time.perf_counter() - t0):.1f}")
+        if (step + 1) % 20 == 0:
+            logger.info("step %d loss %.4f acc %.3f lr %.2e elapsed %.0fs", step + 1, stats["loss"],
+                        stats.get("acc", 0.0), lr_at(step, opts), elapsed)
+        out_of_time = opts.max_minutes > 0 and elapsed > opts.max_minutes * 60
+        if (step + 1) % opts.save_every == 0 or step + 1 == opts.steps or out_of_time:
+            save_checkpoint(opts.out / "last", module, {**meta, "step": step + 1, "elapsed_s": elapsed},
+                            optimizer)
+        if out_of_time:
+            logger.warning("wall-clock budget of %.0f min reached at step %d", opts.max_minutes, step + 1)
+            break
+    final = opts.out / "final"
+    save_checkpoint(final, module, {**meta, "step": step + 1,
+                                    "elapsed_s": elapsed_before + time.perf_counter() - t0})
+    return final
+
+
+def trainable_parameters(module: nn.Module, mode: str) -> list[nn.Parameter]:
+    """Linear probe: only the heads learn; the encoder is frozen."""
+    if mode == "linear_probe":
+        assert isinstance(module, ViTaPEs)
+        for name, p in module.named_parameters():
+            p.requires_grad = name.startswith("heads.")
+    return [p for p in module.parameters() if p.requires_grad]
+
+
+def resume(last: Path, module: nn.Module, optimizer: torch.optim.Optimizer) -> tuple[int, float]:
+    """Load `last` if it exists: returns (step to continue from, seconds already spent)."""
+    if not last.with_suffix(".safetensors").exists():
+        return 0, 0.0
+    module.load_state_dict(load_file(str(last.with_suffix(".safetensors"))))
+    if last.with_suffix(".optim.pt").exists():
+        optimizer.load_state_dict(torch.load(last.with_suffix(".optim.pt"), weights_only=True))
+    meta = json.loads(last.with_suffix(".json").read_text())
+    logger.info("resuming from %s at step %d", last, meta["step"])
+    return int(meta["step"]), float(meta.get("elapsed_s", 0.0))

@@ -1,0 +1,1 @@
+"""ViTaPEs inference service: ONNX Runtime behind FastAPI with dynamic batching. Never imports torch."""

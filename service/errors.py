@@ -1,0 +1,75 @@
+"""Domain exceptions. They know nothing of HTTP; service/http_errors.py maps them to status codes."""
+
+from __future__ import annotations
+
+
+class ServiceError(Exception):
+    """Base class: `code` is a stable machine-readable string, the message says what to fix."""
+
+    code = "error"
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+
+class BadImage(ServiceError):
+    code = "bad_image"
+
+
+class UnsupportedImage(ServiceError):
+    code = "unsupported_image"
+
+
+class ImageTooLarge(ServiceError):
+    code = "image_too_large"
+
+
+class TooManyPairs(ServiceError):
+    code = "too_many_pairs"
+
+
+class BadTensor(ServiceError):
+    code = "bad_tensor"
+
+
+class QueueFull(ServiceError):
+    code = "queue_full"
+
+    def __init__(self, message: str, retry_after_s: float = 1.0) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
+class DeadlineExceeded(ServiceError):
+    code = "deadline_exceeded"
+
+
+class NotReady(ServiceError):
+    code = "not_ready"
+
+
+class EngineFailed(ServiceError):
+    code = "engine_failed"
+
+
+class UnknownReference(ServiceError):
+    code = "unknown_reference"
+
+
+class UnknownModel(ServiceError):
+    code = "unknown_model"
+
+
+class Unauthorized(ServiceError):
+    code = "unauthorized"
+
+
+class Forbidden(ServiceError):
+    code = "forbidden"
+
+
+class BundleError(ServiceError):
+    """A model bundle is malformed: the message names the file and the field."""
+
+    code = "bad_bundle"

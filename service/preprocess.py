@@ -1,0 +1,187 @@
+"""Image decoding and preprocessing: the one implementation shared by training and serving.
+
+Pipeline: bytes -> sniff format -> read the declared size from the header (limits are enforced
+before any full decode, so a decompression bomb costs nothing) -> cv2 decode -> 8-bit RGB ->
+resize (cv2.INTER_AREA) -> float32 CHW scaled to [0, 1] and normalised by the manifest's mean/std.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from service.errors import BadImage, ImageTooLarge, UnsupportedImage
+
+SUPPORTED_FORMATS = ("jpeg", "png", "webp", "bmp")
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """How one modality is preprocessed, as the bundle manifest says."""
+
+    size: tuple[int, int]  # (height, width) fed to the model
+    mean: tuple[float, float, float]  # per RGB channel, on [0, 1]-scaled pixels
+    std: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ImageLimits:
+    max_bytes: int = 10 * 1024 * 1024
+    max_pixels: int = 40_000_000
+
+
+def sniff_format(data: bytes) -> str:
+    """Name the container format from its magic bytes; refuse what cv2 should not be asked to parse."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "webp"
+    if data[:2] == b"BM":
+        return "bmp"
+    if data[:6] in (b"GIF87a", b"GIF89a"):
+        raise UnsupportedImage("GIF images are not supported; send JPEG, PNG, WebP or BMP")
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        raise UnsupportedImage("TIFF images are not supported; send JPEG, PNG, WebP or BMP")
+    head = data[:256].lstrip().lower()
+    if head.startswith((b"<?xml", b"<svg")):
+        raise UnsupportedImage("SVG images are not supported; send JPEG, PNG, WebP or BMP")
+    raise BadImage("the bytes are not an image: expected JPEG, PNG, WebP or BMP")
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    if len(data) < 24 or data[12:16] != b"IHDR":
+        raise BadImage("truncated PNG: no IHDR header")
+    width, height = struct.unpack(">II", data[16:24])
+    return width, height
+
+
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            raise BadImage("corrupt JPEG: bad marker before the frame header")
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            pos += 2
+            continue
+        (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
+        if marker in _JPEG_SOF:
+            if pos + 9 > len(data):
+                break
+            height, width = struct.unpack(">HH", data[pos + 5 : pos + 9])
+            return width, height
+        pos += 2 + length
+    raise BadImage("truncated JPEG: no frame header")
+
+
+def _webp_size(data: bytes) -> tuple[int, int]:
+    chunk = data[12:16]
+    if chunk == b"VP8X" and len(data) >= 30:
+        width = 1 + int.from_bytes(data[24:27], "little")
+        height = 1 + int.from_bytes(data[27:30], "little")
+        return width, height
+    if chunk == b"VP8 " and len(data) >= 30:
+        width, height = struct.unpack("<HH", data[26:30])
+        return width & 0x3FFF, height & 0x3FFF
+    if chunk == b"VP8L" and len(data) >= 25:
+        bits = int.from_bytes(data[21:25], "little")
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    raise BadImage("truncated or unknown WebP header")
+
+
+def _bmp_size(data: bytes) -> tuple[int, int]:
+    if len(data) < 26:
+        raise BadImage("truncated BMP header")
+    width, height = struct.unpack("<ii", data[18:26])
+    return abs(width), abs(height)
+
+
+_SIZE_READERS = {"jpeg": _jpeg_size, "png": _png_size, "webp": _webp_size, "bmp": _bmp_size}
+
+
+def declared_size(data: bytes, fmt: str) -> tuple[int, int]:
+    """(width, height) as the file's header declares them, read without decoding pixels."""
+    return _SIZE_READERS[fmt](data)
+
+
+def _to_rgb8(img: np.ndarray) -> np.ndarray:
+    """Any cv2 decode (grey, BGR, BGRA; 8 or 16 bit) -> (H, W, 3) uint8 RGB."""
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)  # keep the top 8 bits: exact for 8-bit-in-16 files
+    elif img.dtype != np.uint8:
+        raise UnsupportedImage(f"unsupported pixel type {img.dtype}; send 8- or 16-bit images")
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    channels = img.shape[2]
+    if channels == 1:
+        return cv2.cvtColor(img[:, :, 0], cv2.COLOR_GRAY2RGB)
+    if channels == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)  # alpha dropped: sensors have no transparency
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_image(data: bytes, limits: ImageLimits | None = None) -> np.ndarray:
+    """Encoded bytes -> (H, W, 3) uint8 RGB. Raises BadImage, UnsupportedImage or ImageTooLarge."""
+    limits = limits or ImageLimits()
+    if not data:
+        raise BadImage("the image is empty (0 bytes)")
+    if len(data) > limits.max_bytes:
+        raise ImageTooLarge(f"image is {len(data)} bytes; the limit is {limits.max_bytes} bytes")
+    fmt = sniff_format(data)
+    width, height = declared_size(data, fmt)
+    if width <= 0 or height <= 0:
+        raise BadImage(f"{fmt} header declares an empty image ({width}x{height})")
+    if width * height > limits.max_pixels:
+        raise ImageTooLarge(
+            f"{fmt} declares {width}x{height} = {width * height} pixels; "
+            f"the limit is {limits.max_pixels} pixels"
+        )
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise BadImage(f"could not decode the {fmt} image: the file is corrupt or truncated")
+    if _looks_truncated(data, fmt):
+        raise BadImage("truncated JPEG: the end-of-image marker is missing")
+    return _to_rgb8(img)
+
+
+def _looks_truncated(data: bytes, fmt: str) -> bool:
+    # libjpeg pads a cut-off stream with grey and reports success; the missing EOI marker is the tell.
+    return fmt == "jpeg" and b"\xff\xd9" not in data[-16:]
+
+
+def resize_rgb(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 -> (size[0], size[1], 3) uint8 with cv2.INTER_AREA (the manifest's resize)."""
+    height, width = size
+    if img.shape[:2] == (height, width):
+        return img
+    return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def normalise(img: np.ndarray, spec: InputSpec) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (3, H, W) float32: x / 255, then (x - mean) / std per channel."""
+    x = img.astype(np.float32) * np.float32(1.0 / 255.0)
+    x = (x - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def preprocess_image(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:
+    """Encoded bytes -> model-ready (3, H, W) float32 tensor."""
+    return normalise(resize_rgb(decode_image(data, limits), spec.size), spec)
+
+
+def normalise_batch(imgs: np.ndarray, spec: InputSpec) -> np.ndarray:
+    """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) float32; the batched form of `normalise`."""
+    x = imgs.astype(np.float32) * np.float32(1.0 / 255.0)
+    x = (x - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)
+    return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
