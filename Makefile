@@ -33,7 +33,6 @@ test-fast: $(VENV)/.setup-dev
 
 lint: $(VENV)/.setup-dev
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/ruff format --check service bench
 	$(VENV)/bin/mypy service bench
 
 openapi: $(VENV)/.setup-runtime

@@ -73,6 +73,61 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.set_defaults(func=cmd_train)
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from model_export.export import export_bundle
+    from model_export.train import load_checkpoint
+
+    model, meta = load_checkpoint(Path(args.checkpoint))
+    out = Path(args.out)
+    metrics = json.loads(Path(args.metrics).read_text()).get("manifest_metrics", {}) if args.metrics else {}
+    card = Path(args.card).read_text() if args.card else None
+    _, report = export_bundle(model, meta, out, name=args.name or out.name, version=args.version,
+                              references_data=Path(args.references_data) if args.references_data else None,
+                              references_split=args.references_split, per_class=args.per_class,
+                              metrics=metrics, card=card)
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def add_export(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("export", help="export a checkpoint to a verified ONNX model bundle")
+    p.add_argument("--checkpoint", required=True, help="final.safetensors (its .json sidecar beside it)")
+    p.add_argument("--out", required=True, help="bundle folder, e.g. models/NAME")
+    p.add_argument("--name", help="bundle name (default: the folder name)")
+    p.add_argument("--version", default="1.0.0")
+    p.add_argument("--references-data", help="labelled Touch-and-Go style folder for references.npz")
+    p.add_argument("--references-split", default="test")
+    p.add_argument("--per-class", type=int, default=4, help="references per category")
+    p.add_argument("--metrics", help="evaluate --json output; its manifest_metrics go into the manifest")
+    p.add_argument("--card", help="MODEL_CARD.md to include")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_references(args: argparse.Namespace) -> int:
+    from model_export.export import write_manifest, write_references
+    from model_export.references import build_references
+    from service.bundle import load_bundle
+
+    folder = Path(args.bundle)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    emb, ids, labels = build_references(folder / "model.onnx", manifest, Path(args.data), args.split,
+                                        args.per_class)
+    write_references(folder / "references.npz", emb, ids, labels)
+    write_manifest(folder, manifest)
+    load_bundle(folder)
+    print(json.dumps({"bundle": str(folder), "references": len(ids)}))
+    return 0
+
+
+def add_references(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("references", help="rebuild a bundle's references.npz from a labelled folder")
+    p.add_argument("--bundle", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--per-class", type=int, default=4)
+    p.set_defaults(func=cmd_references)
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     parser = argparse.ArgumentParser(prog="python -m model_export", description=__doc__)
@@ -83,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-VERBS = [add_synth, add_train]
+VERBS = [add_synth, add_train, add_export, add_references]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -12,7 +12,6 @@ Switched-off ablation parts are nn.Identity or zero buffers, never an `if` on te
 
 from __future__ import annotations
 
-
 import torch
 import torch.nn.functional as F
 from torch import nn

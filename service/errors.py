@@ -25,6 +25,14 @@ class ImageTooLarge(ServiceError):
     code = "image_too_large"
 
 
+class PayloadTooLarge(ServiceError):
+    code = "payload_too_large"
+
+
+class UnsupportedMediaType(ServiceError):
+    code = "unsupported_media_type"
+
+
 class TooManyPairs(ServiceError):
     code = "too_many_pairs"
 

@@ -1,0 +1,156 @@
+"""Export a trained ViTaPEs checkpoint to a verified ONNX model bundle (DESIGN §4).
+
+Steps: torch -> model.onnx (opset 17, dynamic batch, one self-contained file) -> onnx.checker (full
+check) -> parity against torch at batch 1, 3 and 8 (max abs difference <= 1e-4) -> references.npz
+from a labelled set, embedded with the exported ONNX model itself -> manifest.json with sha256 sums
+-> MODEL_CARD.md -> service.bundle.load_bundle() as the final gate.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from model_export.model import ViTaPEs
+from service.bundle import FORMAT, MANIFEST, Bundle, load_bundle, sha256_of
+
+logger = logging.getLogger(__name__)
+
+OPSET = 17
+PARITY_TOLERANCE = 1e-4
+PARITY_BATCHES = (1, 3, 8)
+
+
+class _OnnxWrapper(torch.nn.Module):
+    """Positional outputs in a fixed order: embedding, then one logits tensor per head."""
+
+    def __init__(self, model: ViTaPEs) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, visual: torch.Tensor, tactile: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.model(visual, tactile)
+        return (out["embedding"], *(out[name] for name in self.model.heads))
+
+
+def output_names(model: ViTaPEs) -> list[str]:
+    return ["embedding", *(f"{name}_logits" for name in model.heads)]
+
+
+def export_onnx(model: ViTaPEs, path: Path) -> float:
+    """Write a self-contained model.onnx with a dynamic batch axis; returns seconds taken."""
+    cfg = model.cfg
+    start = time.perf_counter()
+    model = model.eval()
+    s = cfg.img_size
+    example = (torch.randn(2, cfg.visual_channels, s, s), torch.randn(2, cfg.tactile_channels, s, s))
+    names = output_names(model)
+    dynamic = {n: {0: "batch"} for n in ["visual", "tactile", *names]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad():
+        torch.onnx.export(_OnnxWrapper(model), example, str(path), input_names=["visual", "tactile"],
+                          output_names=names, dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
+    proto = onnx.load(str(path))
+    onnx.checker.check_model(proto, full_check=True)
+    if any(t.data_location == onnx.TensorProto.EXTERNAL for t in proto.graph.initializer):
+        raise RuntimeError(f"{path}: export wrote external data; the bundle needs one self-contained file")
+    return time.perf_counter() - start
+
+
+def parity(model: ViTaPEs, onnx_path: Path, batches: tuple[int, ...] = PARITY_BATCHES,
+           seed: int = 0) -> dict[str, float]:
+    """Max abs difference between torch and ONNX Runtime per output, over the given batch sizes."""
+    cfg = model.cfg.replace()
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    gen = torch.Generator().manual_seed(seed)
+    worst: dict[str, float] = {}
+    for b in batches:
+        v = torch.randn(b, cfg.visual_channels, cfg.img_size, cfg.img_size, generator=gen)
+        t = torch.randn(b, cfg.tactile_channels, cfg.img_size, cfg.img_size, generator=gen)
+        with torch.no_grad():
+            ref = _OnnxWrapper(model.eval())(v, t)
+        got = session.run(None, {"visual": v.numpy(), "tactile": t.numpy()})
+        for name, r, g in zip(output_names(model), ref, got, strict=True):
+            worst[name] = max(worst.get(name, 0.0), float(np.abs(r.numpy() - g).max()))
+    return worst
+
+
+def check_parity(diffs: dict[str, float]) -> None:
+    bad = {k: v for k, v in diffs.items() if v > PARITY_TOLERANCE}
+    if bad:
+        raise RuntimeError(f"ONNX Runtime differs from torch by more than {PARITY_TOLERANCE}: {bad}")
+
+
+def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
+                 metrics: dict[str, float]) -> dict[str, Any]:
+    cfg = model.cfg
+    labels = meta["labels"]
+    inputs = {m: {"onnx_name": m, "size": list(meta["inputs"][m]["size"]),
+                  "mean": list(meta["inputs"][m]["mean"]), "std": list(meta["inputs"][m]["std"])}
+              for m in ("visual", "tactile")}
+    return {
+        "format": FORMAT, "name": name, "version": version,
+        "architecture": {"preset": cfg.preset, "img_size": cfg.img_size, "patch_size": cfg.patch_size,
+                         "embed_dim": cfg.embed_dim, "depth": cfg.depth, "num_heads": cfg.num_heads,
+                         "stem_hidden": cfg.stem_hidden, "cls_token": True, "local_pe": cfg.local_pe,
+                         "global_pe": cfg.global_pe, "stem": cfg.stem, "modalities": cfg.modalities,
+                         "tactile_channels": cfg.tactile_channels},
+        "inputs": inputs,
+        "preprocess": {"color": "RGB", "scale": "1/255", "resize": "cv2.INTER_AREA"},
+        "outputs": {"embedding": {"onnx_name": "embedding", "dim": cfg.embed_dim},
+                    "heads": [{"name": h, "onnx_name": f"{h}_logits", "labels": list(labels[h])}
+                              for h, _ in cfg.heads]},
+        "files": {},
+        "training": {"data": meta.get("data", "unknown"), "metrics": metrics,
+                     "steps": meta.get("step"), "train_seconds": round(float(meta.get("elapsed_s", 0)), 1)},
+    }
+
+
+def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    """Fill in the sha256 sums of the bundle's files and write manifest.json."""
+    manifest["files"] = {n: {"sha256": sha256_of(folder / n)} for n in ("model.onnx", "references.npz")}
+    (folder / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def write_references(path: Path, embeddings: np.ndarray, ids: list[str], labels: list[str]) -> None:
+    emb = embeddings.astype(np.float32)
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)
+    np.savez(path, embeddings=emb, ids=np.array(ids, dtype=str), labels=np.array(labels, dtype=str))
+
+
+def export_bundle(model: ViTaPEs, meta: dict[str, Any], out: Path, name: str, version: str,
+                  references_data: Path | None = None, references_split: str = "test",
+                  per_class: int = 4, metrics: dict[str, float] | None = None,
+                  card: str | None = None) -> tuple[Bundle, dict[str, Any]]:
+    """Export, check, and write a complete bundle to `out`; returns the loaded bundle and a report."""
+    from model_export.references import build_references
+
+    out.mkdir(parents=True, exist_ok=True)
+    seconds = export_onnx(model, out / "model.onnx")
+    diffs = parity(model, out / "model.onnx")
+    check_parity(diffs)
+    logger.info("exported %s in %.1fs; parity %s", out / "model.onnx", seconds, diffs)
+    manifest = manifest_for(model, meta, name, version, metrics or {})
+    if references_data is not None:
+        emb, ids, labels = build_references(out / "model.onnx", manifest, references_data,
+                                            references_split, per_class)
+    else:
+        emb, ids, labels = np.zeros((0, model.cfg.embed_dim), np.float32), [], []
+    write_references(out / "references.npz", emb, ids, labels)
+    if card is not None:
+        (out / "MODEL_CARD.md").write_text(card)
+    elif not (out / "MODEL_CARD.md").exists():
+        (out / "MODEL_CARD.md").write_text(f"# {name} {version}\n\nExported from a checkpoint; "
+                                           "no evaluation recorded yet.\n")
+    write_manifest(out, manifest)
+    bundle = load_bundle(out)
+    return bundle, {"export_seconds": round(seconds, 2), "parity_max_abs": diffs,
+                    "onnx_bytes": (out / "model.onnx").stat().st_size, "references": len(ids)}

@@ -1,0 +1,331 @@
+"""The FastAPI application: create_app(settings) with a lifespan that loads, verifies and warms up
+the model bundle before the service reports ready. Routes only parse, submit and shape responses.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import logging
+import time
+from collections.abc import AsyncIterator
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi import FastAPI, Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST
+from pydantic import BaseModel, ValidationError
+from starlette.datastructures import UploadFile
+
+from service import http_errors, kserve
+from service.batcher import BatchResult, DynamicBatcher
+from service.bundle import load_bundle
+from service.dispatch import ClientGone, request_timeout_s, submit
+from service.engine import OnnxEngine, resolve_providers
+from service.errors import (
+    Forbidden,
+    ImageTooLarge,
+    PayloadTooLarge,
+    TooManyPairs,
+    Unauthorized,
+    UnsupportedMediaType,
+)
+from service.gallery import Gallery
+from service.metrics import Metrics
+from service.middleware import RequestGuard
+from service.pipeline import Preprocessor, RawPair, b64_image, postprocess
+from service.preprocess import ImageLimits
+from service.schemas import (
+    EmbedRequest,
+    EmbedResponse,
+    Health,
+    PredictRequest,
+    PredictResponse,
+    ReferencesAdd,
+    ReferencesAdded,
+    ReferencesList,
+)
+from service.settings import Settings
+from service.state import AppState, Loaded
+from service.variants import model_file_for
+
+logger = logging.getLogger(__name__)
+
+# -- lifespan ---------------------------------------------------------------------------------------
+def _load(settings: Settings) -> tuple[Loaded, dict[int, float]]:
+    bundle = load_bundle(settings.model_dir)
+    model_path = model_file_for(bundle, settings.variant, settings.data_dir)
+    engine = OnnxEngine(bundle, model_path, resolve_providers(settings.providers),
+                        settings.intra_op_threads, settings.variant)
+    warm = engine.warm_up(sorted({1, settings.max_batch_size})) if settings.warmup else {}
+    gallery = Gallery(bundle.references, settings.data_dir, bundle.name)
+    limits = ImageLimits(settings.max_image_bytes, settings.max_image_pixels)
+    batcher = DynamicBatcher(engine.infer, max_batch_size=settings.max_batch_size,
+                             max_delay_ms=settings.max_delay_ms, max_queue_pairs=settings.max_queue_pairs,
+                             workers=settings.engine_workers)
+    return Loaded(bundle, engine, batcher, gallery, Preprocessor(bundle, limits)), warm
+
+
+@contextlib.asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    state: AppState = app.state.vitapes
+    cv2.setNumThreads(1)  # decoding runs in its own small pool; cv2's threads would oversubscribe
+    loaded, warm = await asyncio.to_thread(_load, state.settings)
+    loaded.batcher._on_batch = state.metrics.observe_batch
+    await loaded.batcher.start()
+    state.loaded, state.warmup_ms, state.ready = loaded, warm, True
+    logger.info("ready: %s %s, warm-up %s ms", loaded.bundle.name, loaded.bundle.manifest.version,
+                {k: round(v, 1) for k, v in warm.items()})
+    try:
+        yield
+    finally:
+        state.ready = False
+        await loaded.batcher.stop(state.settings.drain_s)
+        loaded.preprocessor.close()
+
+
+# -- request parsing --------------------------------------------------------------------------------
+def content_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+def validate_json(model: type[BaseModel], body: bytes) -> Any:
+    try:
+        return model.model_validate_json(body)
+    except ValidationError as exc:
+        raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
+
+
+async def _form_file(form: Any, name: str, limit: int) -> bytes:
+    item = form.get(name)
+    if not isinstance(item, UploadFile):
+        raise RequestValidationError([{"loc": ("body", name), "msg": "Field required (a file part)",
+                                       "type": "missing"}])
+    data = await item.read(limit + 1)
+    if len(data) > limit:
+        raise ImageTooLarge(f"pairs[0].{name}: image is over the limit of {limit} bytes")
+    return data
+
+
+async def read_pairs(request: Request, settings: Settings, model: type[BaseModel]
+                     ) -> tuple[list[RawPair], Any]:
+    """JSON with base64 images, or multipart with files `visual` and `tactile` (one pair)."""
+    ctype = content_type(request)
+    limit = settings.max_image_bytes
+    if ctype == "application/json":
+        req = validate_json(model, await request.body())
+        if len(req.pairs) > settings.max_pairs_per_request:
+            raise TooManyPairs(f"{len(req.pairs)} pairs in one request; the limit is "
+                               f"{settings.max_pairs_per_request}")
+        pairs = [RawPair(b64_image(p.visual, f"pairs[{i}].visual", limit),
+                         b64_image(p.tactile, f"pairs[{i}].tactile", limit)) for i, p in enumerate(req.pairs)]
+        return pairs, req
+    if ctype == "multipart/form-data":
+        async with request.form(max_files=2, max_fields=8) as form:
+            pair = RawPair(await _form_file(form, "visual", limit), await _form_file(form, "tactile", limit))
+            fields = {k: v for k, v in form.items() if isinstance(v, str)}
+        options = {k: fields[k] for k in ("top_k", "matches", "include_embedding") if k in fields}
+        placeholder = {"pairs": [{"visual": "", "tactile": ""}]}
+        if model is PredictRequest:
+            placeholder.update(options)
+        try:
+            req = model.model_validate(placeholder)
+        except ValidationError as exc:
+            raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
+        return [pair], req
+    raise UnsupportedMediaType(f"content type {ctype or '(none)'!r} is not supported; send "
+                               "application/json or multipart/form-data")
+
+
+def timing(result: BatchResult, started: float) -> dict[str, Any]:
+    return {"queue_ms": round(result.queue_ms, 3), "inference_ms": round(result.inference_ms, 3),
+            "total_ms": round((time.monotonic() - started) * 1000, 3), "batch_size": result.batch_size}
+
+
+def check_key(request: Request, settings: Settings) -> None:
+    if settings.api_key is None:
+        return
+    header = request.headers.get("authorization", "")
+    scheme, _, token = header.partition(" ")
+    if scheme.lower() != "bearer" or not token:
+        raise Unauthorized("this endpoint needs 'Authorization: Bearer <VITAPES_API_KEY>'")
+    if not hmac.compare_digest(token.encode(), settings.api_key.get_secret_value().encode()):
+        raise Forbidden("the API key is wrong")
+
+
+# -- the application --------------------------------------------------------------------------------
+def _body_schema(*models: type[BaseModel], multipart: bool) -> dict[str, Any]:
+    content: dict[str, Any] = {"application/json": {"schema": {"$ref": f"#/components/schemas/{models[0].__name__}"}}}
+    if multipart:
+        props: dict[str, Any] = {"visual": {"type": "string", "format": "binary"},
+                                 "tactile": {"type": "string", "format": "binary"}}
+        if models[0] is PredictRequest:
+            props.update({"top_k": {"type": "integer", "default": 3}, "matches": {"type": "integer", "default": 5},
+                          "include_embedding": {"type": "boolean", "default": False}})
+        content["multipart/form-data"] = {"schema": {"type": "object", "required": ["visual", "tactile"],
+                                                     "properties": props}}
+    return {"requestBody": {"required": True, "content": content}}
+
+
+def create_app(settings: Settings) -> FastAPI:
+    app = FastAPI(title="ViTaPEs visuotactile inference", version="1.0.0", lifespan=lifespan,
+                  description="Embeddings, class predictions and zero-shot matches for visual + "
+                              "tactile image pairs, with dynamic batching and measured throughput.")
+    state = AppState(settings, Metrics(settings.max_batch_size))
+    app.state.vitapes = state
+    http_errors.install(app)
+    app.add_exception_handler(ClientGone, _client_gone_handler)
+    app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes, metrics=state.metrics)
+    err = http_errors.ERROR_RESPONSES
+
+    async def run_model(request: Request, model: type[BaseModel], endpoint: str
+                        ) -> tuple[Loaded, Any, BatchResult, float, int]:
+        started = time.monotonic()
+        loaded = state.require()
+        pairs, req = await read_pairs(request, settings, model)
+        tensors = await loaded.preprocessor.tensors(pairs)
+        result = await submit(request, loaded.batcher, tensors, request_timeout_s(request, settings))
+        return loaded, req, result, started, len(pairs)
+
+    @app.post("/predict", response_model=PredictResponse, responses=err, tags=["inference"],
+              openapi_extra=_body_schema(PredictRequest, multipart=True))
+    async def predict(request: Request) -> Any:
+        """Class predictions per head, nearest references, and optionally the embedding."""
+        loaded, req, result, started, n = await run_model(request, PredictRequest, "/predict")
+        results = postprocess(loaded.bundle, loaded.gallery, result.outputs, req.top_k, req.matches,
+                              req.include_embedding)
+        t = timing(result, started)
+        state.metrics.observe_served("/predict", n, t["total_ms"])
+        return {"model": _model_ref(loaded), "results": results, "timing": t}
+
+    @app.post("/embed", response_model=EmbedResponse, responses=err, tags=["inference"],
+              openapi_extra=_body_schema(EmbedRequest, multipart=True))
+    async def embed(request: Request) -> Any:
+        """L2-normalised embeddings of the pairs."""
+        loaded, _, result, started, n = await run_model(request, EmbedRequest, "/embed")
+        emb = result.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name]
+        emb = emb / np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)
+        t = timing(result, started)
+        state.metrics.observe_served("/embed", n, t["total_ms"])
+        return {"model": _model_ref(loaded), "dim": int(emb.shape[1]), "embeddings": emb.tolist(), "timing": t}
+
+    @app.get("/references", response_model=ReferencesList, tags=["references"])
+    async def list_references() -> Any:
+        """The zero-shot gallery: bundled references and those registered at run time."""
+        loaded = state.require()
+        items = loaded.gallery.items()
+        return {"model": _model_ref(loaded), "count": len(items), "items": items}
+
+    @app.post("/references", response_model=ReferencesAdded, status_code=201, responses=err,
+              tags=["references"], openapi_extra=_body_schema(ReferencesAdd, multipart=False))
+    async def add_references(request: Request) -> Any:
+        """Register labelled pairs (persisted under VITAPES_DATA_DIR); needs the API key if set."""
+        check_key(request, settings)
+        loaded = state.require()
+        if content_type(request) != "application/json":
+            raise UnsupportedMediaType("POST /references takes application/json")
+        req = validate_json(ReferencesAdd, await request.body())
+        limit = settings.max_image_bytes
+        pairs = [RawPair(b64_image(it.visual, f"items[{i}].visual", limit),
+                         b64_image(it.tactile, f"items[{i}].tactile", limit)) for i, it in enumerate(req.items)]
+        timeout = request_timeout_s(request, settings)
+        embeddings = []
+        step = settings.max_batch_size
+        for start in range(0, len(pairs), step):
+            tensors = await loaded.preprocessor.tensors(pairs[start:start + step])
+            result = await submit(request, loaded.batcher, tensors, timeout)
+            embeddings.append(result.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
+        emb = np.concatenate(embeddings)
+        emb = emb / np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)
+        await asyncio.to_thread(loaded.gallery.add, [it.id for it in req.items],
+                                [it.label for it in req.items], emb)
+        return {"added": [it.id for it in req.items], "count": len(loaded.gallery)}
+
+    @app.delete("/references/{ref_id:path}", status_code=204, responses=err, tags=["references"])
+    async def delete_reference(ref_id: str, request: Request) -> Response:
+        """Remove a run-time reference; needs the API key if set."""
+        check_key(request, settings)
+        loaded = state.require()
+        await asyncio.to_thread(loaded.gallery.delete, ref_id)
+        return Response(status_code=204)
+
+    @app.get("/health/live", response_model=Health, tags=["health"])
+    async def live() -> Any:
+        """The process is up (it may still be loading)."""
+        return {"status": "live"}
+
+    @app.get("/health/ready", response_model=Health, responses={503: err[503]}, tags=["health"])
+    async def ready() -> Any:
+        """200 once the model is loaded and warmed up; 503 before that and while draining."""
+        state.require()
+        return {"status": "ready"}
+
+    @app.get("/stats", tags=["observability"])
+    async def stats() -> dict[str, Any]:
+        """Measured throughput (pairs/s, requests/s over 10 s, 60 s, since start), batch sizes,
+        latency percentiles (queue, inference, end to end) and engine info."""
+        loaded = state.loaded
+        engine = loaded.engine.info() if loaded else {}
+        if loaded:
+            engine.update({"max_batch_size": settings.max_batch_size, "max_delay_ms": settings.max_delay_ms,
+                           "workers": settings.engine_workers, "warmup_ms": state.warmup_ms,
+                           "cancelled_requests": loaded.batcher.cancelled,
+                           "expired_requests": loaded.batcher.expired})
+        q = loaded.batcher if loaded else None
+        snap = state.metrics.snapshot(q.queued_pairs if q else 0, q.queued_requests if q else 0, engine)
+        return {"ready": state.ready and not state.draining, **snap}
+
+    @app.get("/metrics", tags=["observability"], response_class=Response,
+             responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}})
+    async def metrics() -> Response:
+        """Prometheus text exposition."""
+        q = state.loaded.batcher.queued_pairs if state.loaded else 0
+        return Response(state.metrics.prometheus(q), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/model", tags=["model"], responses={503: err[503]})
+    async def model_info() -> dict[str, Any]:
+        """The bundle manifest's public part, plus the engine and batching in use."""
+        loaded = state.require()
+        return {**loaded.bundle.public_info(), "engine": loaded.engine.info(),
+                "references": len(loaded.gallery)}
+
+    app.include_router(kserve.router(state))
+    _attach_openapi(app)
+    return app
+
+
+def _model_ref(loaded: Loaded) -> dict[str, str]:
+    return {"name": loaded.bundle.name, "version": loaded.bundle.manifest.version}
+
+
+def _attach_openapi(app: FastAPI) -> None:
+    """Request bodies parsed by hand (JSON or multipart) still get their schemas in components."""
+    extra = (PredictRequest, EmbedRequest, ReferencesAdd, kserve.InferRequest)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        spec = get_openapi(title=app.title, version=app.version, description=app.description,
+                           routes=app.routes)
+        schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+        for model in extra:
+            full = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in full.pop("$defs", {}).items():
+                schemas.setdefault(name, sub)
+            schemas[model.__name__] = full
+        app.openapi_schema = spec
+        return spec
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+async def _client_gone_handler(_: Request, __: Exception) -> Response:
+    return JSONResponse({"error": {"code": "client_closed", "message": "client disconnected"}}, status_code=499)
+
+
+__all__ = ["create_app", "ClientGone", "PayloadTooLarge"]  # PayloadTooLarge: raised by middleware

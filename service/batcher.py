@@ -1,0 +1,277 @@
+"""Dynamic batching over an injected `infer(inputs) -> outputs` callable (Triton-like semantics).
+
+Knows asyncio and numpy only: no HTTP, no ONNX Runtime.
+- Requests enter a queue bounded in pairs; a request's pairs stay together in one batch.
+- A batch is dispatched when the queue holds max_batch_size pairs, when the oldest request has
+  waited max_delay_ms, or at once when the engine is idle and that request is alone in the queue.
+- Each request has a deadline: one that expires while queued is dropped before compute
+  (DeadlineExceeded). A request whose caller goes away (cancellation) leaves the queue at once.
+- The output-count invariant is checked: every output must have one row per input pair, else every
+  request in the batch fails with EngineFailed; so does an exception from infer. The loop goes on.
+- infer runs in a thread pool (ONNX Runtime releases the GIL), `workers` batches at a time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.errors import DeadlineExceeded, EngineFailed, NotReady, QueueFull
+
+logger = logging.getLogger(__name__)
+
+Arrays = Mapping[str, np.ndarray]
+InferFn = Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class BatchStats:
+    """What one dispatched batch reports to observers (metrics)."""
+
+    batch_size: int  # pairs
+    requests: int
+    queue_ms: tuple[float, ...]  # per request
+    inference_ms: float
+    ok: bool
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    outputs: dict[str, np.ndarray]  # this request's rows only
+    queue_ms: float
+    inference_ms: float
+    batch_size: int
+
+
+@dataclass(eq=False)
+class _Pending:
+    inputs: Arrays
+    pairs: int
+    deadline: float  # time.monotonic()
+    enqueued: float = field(default_factory=time.monotonic)
+    future: asyncio.Future[BatchResult] = field(default_factory=lambda: asyncio.get_running_loop().create_future())
+    dispatched: bool = False
+
+
+class DynamicBatcher:
+    def __init__(self, infer: InferFn, *, max_batch_size: int = 8, max_delay_ms: float = 5.0,
+                 max_queue_pairs: int = 64, workers: int = 1,
+                 on_batch: Callable[[BatchStats], None] | None = None) -> None:
+        if max_batch_size < 1:
+            raise ValueError("max_batch_size must be >= 1")
+        if max_delay_ms < 0:
+            raise ValueError("max_delay_ms must be >= 0")
+        if max_queue_pairs < max_batch_size:
+            raise ValueError("max_queue_pairs must be >= max_batch_size")
+        if workers < 1:
+            raise ValueError("workers must be >= 1")
+        self._infer = infer
+        self.max_batch_size = max_batch_size
+        self.max_delay_s = max_delay_ms / 1000.0
+        self.max_queue_pairs = max_queue_pairs
+        self.workers = workers
+        self._on_batch = on_batch
+        self._queue: deque[_Pending] = deque()
+        self._queued_pairs = 0
+        self._in_flight = 0
+        self._wakeup = asyncio.Event()
+        self._executor: ThreadPoolExecutor | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._accepting = False
+        self.cancelled = 0  # requests dropped because their caller went away
+        self.expired = 0  # requests dropped because their deadline passed
+
+    # -- life cycle -------------------------------------------------------------------------------
+    async def start(self) -> None:
+        self._executor = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="infer")
+        self._accepting = True
+        self._tasks = [asyncio.create_task(self._worker(i), name=f"batcher-{i}")
+                       for i in range(self.workers)]
+
+    async def stop(self, drain_s: float = 10.0) -> None:
+        """Refuse new work, let queued and in-flight work finish within drain_s, then stop."""
+        self._accepting = False
+        end = time.monotonic() + drain_s
+        while (self._queue or self._in_flight) and time.monotonic() < end:
+            await asyncio.sleep(0.01)
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        while self._queue:
+            self._fail(self._queue.popleft(), NotReady("the service is shutting down"))
+        self._queued_pairs = 0
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+
+    @property
+    def queued_pairs(self) -> int:
+        return self._queued_pairs
+
+    @property
+    def queued_requests(self) -> int:
+        return len(self._queue)
+
+    @property
+    def in_flight(self) -> int:
+        return self._in_flight
+
+    @property
+    def accepting(self) -> bool:
+        return self._accepting
+
+    # -- submitting -------------------------------------------------------------------------------
+    async def submit(self, inputs: Arrays, timeout_s: float) -> BatchResult:
+        """Queue one request (arrays with a leading pair axis) and wait for its rows of the outputs."""
+        if not self._accepting:
+            raise NotReady("the service is not accepting work (starting up or shutting down)")
+        pairs = _pair_count(inputs)
+        if self._queued_pairs + pairs > self.max_queue_pairs:
+            raise QueueFull(f"the queue holds {self._queued_pairs} of {self.max_queue_pairs} pairs; "
+                            "retry shortly", retry_after_s=max(1.0, self.max_delay_s * 4))
+        pending = _Pending(inputs, pairs, time.monotonic() + timeout_s)
+        self._queue.append(pending)
+        self._queued_pairs += pairs
+        self._wakeup.set()
+        try:
+            return await asyncio.wait_for(asyncio.shield(pending.future), timeout=max(0.0, timeout_s))
+        except TimeoutError:
+            if pending.dispatched:  # already computing: its answer is moments away
+                return await pending.future
+            if self._drop(pending, None):
+                self.expired += 1
+            raise _expired(timeout_s) from None
+        except asyncio.CancelledError:
+            if not pending.dispatched:
+                self._drop(pending, None)
+                self.cancelled += 1
+            raise
+
+    def _drop(self, pending: _Pending, exc: Exception | None) -> bool:
+        """Take a request out of the queue and fail its future with exc (None: cancel it).
+
+        Returns False when it had already left the queue (dispatched or dropped before)."""
+        try:
+            self._queue.remove(pending)
+        except ValueError:
+            return False
+        self._queued_pairs -= pending.pairs
+        if exc is not None:
+            self._fail(pending, exc)
+        elif not pending.future.done():
+            pending.future.cancel()
+        return True
+
+    # -- the loop ---------------------------------------------------------------------------------
+    async def _worker(self, index: int) -> None:
+        while True:
+            batch = await self._next_batch()
+            self._in_flight += 1
+            try:
+                await self._run(batch)
+            except Exception:  # never let one batch kill the loop
+                logger.exception("batcher worker %d: unexpected error", index)
+            finally:
+                self._in_flight -= 1
+                self._wakeup.set()
+
+    async def _next_batch(self) -> list[_Pending]:
+        while True:
+            self._expire_queued()
+            wait = self._dispatch_wait()
+            if wait is not None and wait <= 0:
+                return self._take()
+            self._wakeup.clear()
+            try:
+                await asyncio.wait_for(self._wakeup.wait(), timeout=wait)
+            except TimeoutError:
+                pass
+
+    def _dispatch_wait(self) -> float | None:
+        """Seconds until the queue head should be dispatched; <= 0 now; None: queue is empty."""
+        if not self._queue:
+            return None
+        if self._queued_pairs >= self.max_batch_size:
+            return 0.0
+        if self._in_flight == 0 and len(self._queue) == 1:
+            return 0.0  # the engine is idle and the request is alone: waiting only adds latency
+        return self._queue[0].enqueued + self.max_delay_s - time.monotonic()
+
+    def _expire_queued(self) -> None:
+        now = time.monotonic()
+        for pending in [p for p in self._queue if p.deadline <= now]:
+            if self._drop(pending, _expired(pending.deadline - pending.enqueued)):
+                self.expired += 1
+
+    def _take(self) -> list[_Pending]:
+        batch: list[_Pending] = []
+        pairs = 0
+        while self._queue and (not batch or pairs + self._queue[0].pairs <= self.max_batch_size):
+            pending = self._queue.popleft()
+            self._queued_pairs -= pending.pairs
+            pending.dispatched = True
+            batch.append(pending)
+            pairs += pending.pairs
+        return batch
+
+    async def _run(self, batch: list[_Pending]) -> None:
+        started = time.monotonic()
+        queue_ms = tuple((started - p.enqueued) * 1000 for p in batch)
+        total = sum(p.pairs for p in batch)
+        names = list(batch[0].inputs)
+        inputs = {n: np.concatenate([np.asarray(p.inputs[n]) for p in batch]) for n in names}
+        loop = asyncio.get_running_loop()
+        try:
+            outputs = await loop.run_in_executor(self._executor, self._infer, inputs)
+            _check_rows(outputs, total)
+        except Exception as exc:
+            logger.exception("inference failed for a batch of %d pairs", total)
+            err = exc if isinstance(exc, EngineFailed) else EngineFailed(f"inference failed: {type(exc).__name__}")
+            for p in batch:
+                self._fail(p, err)
+            self._report(BatchStats(total, len(batch), queue_ms, (time.monotonic() - started) * 1000, False))
+            return
+        inference_ms = (time.monotonic() - started) * 1000
+        offset = 0
+        for p, q_ms in zip(batch, queue_ms, strict=True):
+            rows = {k: v[offset:offset + p.pairs] for k, v in outputs.items()}
+            offset += p.pairs
+            if not p.future.done():
+                p.future.set_result(BatchResult(rows, q_ms, inference_ms, total))
+        self._report(BatchStats(total, len(batch), queue_ms, inference_ms, True))
+
+    def _report(self, stats: BatchStats) -> None:
+        if self._on_batch is not None:
+            try:
+                self._on_batch(stats)
+            except Exception:
+                logger.exception("on_batch observer failed")
+
+    @staticmethod
+    def _fail(pending: _Pending, exc: Exception) -> None:
+        if not pending.future.done():
+            pending.future.set_exception(exc)
+
+
+def _expired(timeout_s: float) -> DeadlineExceeded:
+    return DeadlineExceeded(f"the request's deadline of {timeout_s * 1000:.0f} ms passed while it "
+                            "was queued; it was not computed")
+
+
+def _pair_count(inputs: Arrays) -> int:
+    counts = {len(v) for v in inputs.values()}
+    if len(counts) != 1 or 0 in counts:
+        raise ValueError(f"every input needs the same non-zero number of rows, got {sorted(counts)}")
+    return counts.pop()
+
+
+def _check_rows(outputs: Mapping[str, np.ndarray], expected: int) -> None:
+    wrong = {k: len(v) for k, v in outputs.items() if len(v) != expected}
+    if wrong or not outputs:
+        raise EngineFailed(f"the engine returned {wrong or 'no outputs'} rows for a batch of {expected} pairs")

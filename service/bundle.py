@@ -1,0 +1,241 @@
+"""The model bundle (format "vitapes-bundle/1"): load, verify, and describe it.
+
+A bundle folder holds manifest.json, model.onnx, references.npz and MODEL_CARD.md. Loading checks
+the manifest's schema, the sha256 sum of every listed file, the ONNX graph's input and output names
+and shapes against the manifest, and the reference gallery's arrays. Any mismatch raises BundleError
+with a message naming the file and the field. The exporter and the service both call this.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import onnx
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from service.errors import BundleError
+from service.preprocess import InputSpec
+
+logger = logging.getLogger(__name__)
+
+FORMAT = "vitapes-bundle/1"
+MANIFEST = "manifest.json"
+REQUIRED_FILES = ("model.onnx", "references.npz")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+
+class ArchitectureSpec(_Strict):
+    preset: str
+    img_size: int = Field(gt=0)
+    patch_size: int = Field(gt=0)
+    embed_dim: int = Field(gt=0)
+    depth: int = Field(gt=0)
+    num_heads: int = Field(gt=0)
+    stem_hidden: int = Field(ge=0)
+    cls_token: bool
+
+
+class InputEntry(_Strict):
+    onnx_name: str
+    size: tuple[int, int]
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+
+
+class Inputs(_Strict):
+    visual: InputEntry
+    tactile: InputEntry
+
+
+class Preprocess(_Strict):
+    color: Literal["RGB"]
+    scale: Literal["1/255"]
+    resize: Literal["cv2.INTER_AREA"]
+
+
+class EmbeddingOutput(_Strict):
+    onnx_name: str
+    dim: int = Field(gt=0)
+
+
+class HeadOutput(_Strict):
+    name: str
+    onnx_name: str
+    labels: list[str] = Field(min_length=1)
+
+
+class Outputs(_Strict):
+    embedding: EmbeddingOutput
+    heads: list[HeadOutput] = Field(min_length=1)
+
+
+class FileEntry(_Strict):
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
+class Training(_Strict):
+    data: str
+    metrics: dict[str, float]
+
+
+class Manifest(_Strict):
+    format: Literal["vitapes-bundle/1"]
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9._-]+$")
+    version: str = Field(min_length=1)
+    architecture: ArchitectureSpec
+    inputs: Inputs
+    preprocess: Preprocess
+    outputs: Outputs
+    files: dict[str, FileEntry]
+    training: Training
+
+
+@dataclass(frozen=True)
+class References:
+    embeddings: np.ndarray  # (R, D) float32, rows L2-normalised
+    ids: np.ndarray  # (R,) str
+    labels: np.ndarray  # (R,) str
+
+
+@dataclass(frozen=True)
+class Bundle:
+    path: Path
+    manifest: Manifest
+    references: References
+
+    @property
+    def name(self) -> str:
+        return self.manifest.name
+
+    @property
+    def model_path(self) -> Path:
+        return self.path / "model.onnx"
+
+    @property
+    def visual_spec(self) -> InputSpec:
+        return _spec(self.manifest.inputs.visual)
+
+    @property
+    def tactile_spec(self) -> InputSpec:
+        return _spec(self.manifest.inputs.tactile)
+
+    @property
+    def embedding_dim(self) -> int:
+        return self.manifest.outputs.embedding.dim
+
+    def public_info(self) -> dict[str, Any]:
+        """What GET /model shows: everything but file sums."""
+        info = self.manifest.model_dump(mode="json")
+        info.pop("files", None)
+        return info
+
+
+def _spec(entry: InputEntry) -> InputSpec:
+    return InputSpec(tuple(entry.size), tuple(entry.mean), tuple(entry.std))  # type: ignore[arg-type]
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def read_manifest(folder: Path) -> Manifest:
+    path = folder / MANIFEST
+    if not path.is_file():
+        raise BundleError(f"{path}: not found (is {folder} a model bundle?)")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{path}: not valid JSON ({exc})") from exc
+    try:
+        return Manifest.model_validate(raw)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first["loc"]) or "(root)"
+        raise BundleError(f"{path}: field '{field}': {first['msg']}") from exc
+
+
+def verify_files(folder: Path, manifest: Manifest) -> None:
+    for required in REQUIRED_FILES:
+        if required not in manifest.files:
+            raise BundleError(f"{folder / MANIFEST}: field 'files.{required}' is missing")
+    for name, entry in manifest.files.items():
+        path = folder / name
+        if not path.is_file():
+            raise BundleError(f"{path}: listed in manifest.json 'files' but not found")
+        actual = sha256_of(path)
+        if actual != entry.sha256:
+            raise BundleError(f"{path}: sha256 {actual} does not match manifest.json "
+                              f"'files.{name}.sha256' {entry.sha256}")
+
+
+def _dims(value_info: onnx.ValueInfoProto) -> list[int | str]:
+    shape = value_info.type.tensor_type.shape
+    return [d.dim_value if d.HasField("dim_value") else (d.dim_param or "?") for d in shape.dim]
+
+
+def verify_onnx(path: Path, manifest: Manifest) -> None:
+    """Input/output names and shapes of the graph against the manifest (no session is built)."""
+    model = onnx.load(str(path), load_external_data=False)
+    inputs = {i.name: _dims(i) for i in model.graph.input}
+    outputs = {o.name: _dims(o) for o in model.graph.output}
+    for modality in ("visual", "tactile"):
+        entry: InputEntry = getattr(manifest.inputs, modality)
+        if entry.onnx_name not in inputs:
+            raise BundleError(f"{path}: has no input '{entry.onnx_name}' "
+                              f"(manifest.json 'inputs.{modality}.onnx_name'); inputs are {sorted(inputs)}")
+        dims = inputs[entry.onnx_name]
+        if len(dims) != 4 or dims[2:] != list(entry.size) or isinstance(dims[0], int):
+            raise BundleError(f"{path}: input '{entry.onnx_name}' has shape {dims}; manifest.json "
+                              f"'inputs.{modality}.size' wants [batch, C, {entry.size[0]}, {entry.size[1]}]"
+                              " with a dynamic batch")
+    wanted = [(manifest.outputs.embedding.onnx_name, manifest.outputs.embedding.dim, "outputs.embedding")]
+    wanted += [(h.onnx_name, len(h.labels), f"outputs.heads[{h.name}]") for h in manifest.outputs.heads]
+    for name, width, field in wanted:
+        if name not in outputs:
+            raise BundleError(f"{path}: has no output '{name}' (manifest.json '{field}.onnx_name')")
+        if len(outputs[name]) != 2 or outputs[name][1] != width:
+            raise BundleError(f"{path}: output '{name}' has shape {outputs[name]}; manifest.json "
+                              f"'{field}' implies [batch, {width}]")
+
+
+def load_references(path: Path, dim: int) -> References:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in ("embeddings", "ids", "labels") if k in data}
+    except ValueError as exc:
+        raise BundleError(f"{path}: must load with numpy allow_pickle=False ({exc})") from exc
+    for key in ("embeddings", "ids", "labels"):
+        if key not in arrays:
+            raise BundleError(f"{path}: array '{key}' is missing")
+    emb = arrays["embeddings"]
+    if emb.dtype != np.float32 or emb.ndim != 2 or emb.shape[1] != dim:
+        raise BundleError(f"{path}: 'embeddings' is {emb.dtype} {emb.shape}; want float32 [R, {dim}]")
+    if len(arrays["ids"]) != len(emb) or len(arrays["labels"]) != len(emb):
+        raise BundleError(f"{path}: 'ids' and 'labels' must have one entry per embedding row")
+    if len(emb) and not np.allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-3):
+        raise BundleError(f"{path}: 'embeddings' rows must be L2-normalised")
+    return References(emb, arrays["ids"].astype(str), arrays["labels"].astype(str))
+
+
+def load_bundle(folder: str | Path) -> Bundle:
+    """Read and verify a bundle; raises BundleError naming the file and field at fault."""
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    verify_files(folder, manifest)
+    verify_onnx(folder / "model.onnx", manifest)
+    refs = load_references(folder / "references.npz", manifest.outputs.embedding.dim)
+    logger.info("bundle %s %s verified (%d references)", manifest.name, manifest.version, len(refs.ids))
+    return Bundle(folder, manifest, refs)

@@ -1,0 +1,56 @@
+"""Handing a parsed request to the batcher: its deadline, and withdrawal when the client leaves."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+
+import numpy as np
+from fastapi import Request
+from fastapi.exceptions import RequestValidationError
+
+from service.batcher import BatchResult, DynamicBatcher
+from service.settings import Settings
+
+TIMEOUT_HEADER = "x-request-timeout-ms"
+
+
+class ClientGone(Exception):
+    """The client disconnected before its request was dispatched; nobody reads the answer."""
+
+
+def request_timeout_s(request: Request, settings: Settings) -> float:
+    default = settings.request_timeout_ms
+    raw = request.headers.get(TIMEOUT_HEADER)
+    if raw is None:
+        return default / 1000
+    try:
+        value = float(raw)
+    except ValueError:
+        value = -1
+    if not value > 0:
+        raise RequestValidationError([{"loc": ("header", "X-Request-Timeout-Ms"),
+                                       "msg": "must be a positive number of milliseconds", "type": "value_error"}])
+    return min(value, default) / 1000
+
+
+async def _wait_disconnect(request: Request) -> None:
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":
+            return
+
+
+async def submit(request: Request, batcher: DynamicBatcher, tensors: dict[str, np.ndarray],
+                 timeout_s: float) -> BatchResult:
+    """Submit to the batcher; if the client disconnects first, withdraw the request."""
+    job = asyncio.ensure_future(batcher.submit(tensors, timeout_s))
+    watcher = asyncio.ensure_future(_wait_disconnect(request))
+    done, _ = await asyncio.wait({job, watcher}, return_when=asyncio.FIRST_COMPLETED)
+    if job in done:
+        watcher.cancel()
+        return job.result()
+    job.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await job
+    raise ClientGone

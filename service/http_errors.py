@@ -1,0 +1,102 @@
+"""The one place where errors become HTTP responses: {"error": {"code", "message"}}.
+
+Domain exceptions map to their status; FastAPI's validation errors become 422 with a readable
+message; anything unexpected is logged with its traceback and answered with a generic 500.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service import errors
+from service.gallery import ReferenceConflict
+from service.schemas import ErrorResponse
+
+logger = logging.getLogger(__name__)
+
+STATUS: dict[type[errors.ServiceError], int] = {
+    errors.BadImage: 400,
+    errors.BadTensor: 400,
+    errors.UnsupportedImage: 400,
+    errors.ImageTooLarge: 413,
+    errors.TooManyPairs: 413,
+    errors.PayloadTooLarge: 413,
+    errors.UnsupportedMediaType: 415,
+    errors.Unauthorized: 401,
+    errors.Forbidden: 403,
+    errors.UnknownReference: 404,
+    errors.UnknownModel: 404,
+    ReferenceConflict: 409,
+    errors.QueueFull: 503,
+    errors.NotReady: 503,
+    errors.DeadlineExceeded: 504,
+    errors.EngineFailed: 500,
+}
+
+# Shown in openapi.json for every route that can fail.
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorResponse, "description": text}
+    for code, text in {
+        400: "undecodable or unsupported image, or bad tensor", 401: "missing API key",
+        403: "wrong API key", 404: "unknown reference or model", 409: "reference id conflict",
+        413: "body, image or pair count over the limit", 415: "wrong content type",
+        422: "request does not match the schema", 503: "queue full (Retry-After) or not ready",
+        504: "deadline passed before the request was computed",
+    }.items()
+}
+
+
+def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+
+
+def _service_error(_: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, errors.ServiceError)
+    status = next((s for cls, s in STATUS.items() if isinstance(exc, cls)), 500)
+    headers = None
+    if isinstance(exc, errors.QueueFull):
+        headers = {"Retry-After": str(max(1, round(exc.retry_after_s)))}
+    elif isinstance(exc, errors.NotReady):
+        headers = {"Retry-After": "1"}
+    elif isinstance(exc, errors.Unauthorized):
+        headers = {"WWW-Authenticate": "Bearer"}
+    if status >= 500 and not isinstance(exc, errors.QueueFull | errors.NotReady | errors.DeadlineExceeded):
+        logger.error("%s: %s", exc.code, exc.message)
+    return error_response(status, exc.code, exc.message, headers)
+
+
+def _validation_error(_: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    parts = []
+    for err in exc.errors()[:5]:
+        loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
+        parts.append(f"{loc}: {err.get('msg', 'invalid')}")
+    return error_response(422, "invalid_request", "; ".join(parts) or "the request is invalid")
+
+
+def _http_error(_: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    codes = {404: "not_found", 405: "method_not_allowed"}
+    message = exc.detail if isinstance(exc.detail, str) else "request failed"
+    if exc.status_code == 404 and message == "Not Found":
+        message = "no such endpoint; see /docs or openapi.json"
+    return error_response(exc.status_code, codes.get(exc.status_code, "http_error"), message,
+                          dict(exc.headers) if exc.headers else None)
+
+
+def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    logger.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    return error_response(500, "internal", "internal error; the server log has the details")
+
+
+def install(app: FastAPI) -> None:
+    app.add_exception_handler(errors.ServiceError, _service_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(Exception, _unexpected)

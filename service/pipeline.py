@@ -1,0 +1,96 @@
+"""Request pipeline steps between HTTP and the batcher: decode -> validate -> preprocess, and
+postprocess (softmax, top-k labels, gallery matches). Images are decoded off the event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import binascii
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from service.bundle import Bundle
+from service.errors import BadImage, ImageTooLarge, ServiceError
+from service.gallery import Gallery
+from service.preprocess import ImageLimits, preprocess_image
+
+
+@dataclass(frozen=True)
+class RawPair:
+    visual: bytes
+    tactile: bytes
+
+
+def b64_image(text: str, where: str, max_bytes: int) -> bytes:
+    """base64 (optionally a data: URL) -> bytes; the size limit is checked before decoding."""
+    if text.startswith("data:"):
+        _, _, text = text.partition(",")
+    if len(text) * 3 // 4 > max_bytes + 3:
+        raise ImageTooLarge(f"{where}: image is about {len(text) * 3 // 4} bytes; the limit is {max_bytes}")
+    try:
+        return base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError):
+        raise BadImage(f"{where}: not valid base64") from None
+
+
+class Preprocessor:
+    """Decodes and preprocesses image pairs in a thread pool; errors name the pair and modality."""
+
+    def __init__(self, bundle: Bundle, limits: ImageLimits, threads: int = 2) -> None:
+        self.visual_spec, self.tactile_spec = bundle.visual_spec, bundle.tactile_spec
+        self.limits = limits
+        self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="decode")
+
+    def _one(self, data: bytes, modality: str, index: int) -> np.ndarray:
+        spec = self.visual_spec if modality == "visual" else self.tactile_spec
+        try:
+            return preprocess_image(data, spec, self.limits)
+        except ServiceError as exc:
+            raise type(exc)(f"pairs[{index}].{modality}: {exc.message}") from None
+        except Exception as exc:  # cv2 can raise on pathological files: still the client's input
+            raise BadImage(f"pairs[{index}].{modality}: could not decode the image ({type(exc).__name__})") from None
+
+    async def tensors(self, pairs: list[RawPair]) -> dict[str, np.ndarray]:
+        """-> {"visual": (B, 3, H, W), "tactile": (B, 3, H, W)} float32."""
+        loop = asyncio.get_running_loop()
+        jobs = [loop.run_in_executor(self.pool, self._one, getattr(p, m), m, i)
+                for i, p in enumerate(pairs) for m in ("visual", "tactile")]
+        arrays = await asyncio.gather(*jobs)
+        return {"visual": np.stack(arrays[0::2]), "tactile": np.stack(arrays[1::2])}
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=False, cancel_futures=True)
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    z = logits - logits.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def l2_normalise(x: np.ndarray) -> np.ndarray:
+    return x / np.linalg.norm(x, axis=-1, keepdims=True).clip(min=1e-12)
+
+
+def postprocess(bundle: Bundle, gallery: Gallery, outputs: dict[str, np.ndarray], top_k: int,
+                matches: int, include_embedding: bool) -> list[dict[str, Any]]:
+    """Engine outputs of one request -> per-pair predictions, matches, and the embedding."""
+    m = bundle.manifest
+    emb = l2_normalise(outputs[m.outputs.embedding.onnx_name])
+    found = gallery.search(emb, matches)
+    results: list[dict[str, Any]] = [{"predictions": {}, "matches": [], "embedding": None} for _ in emb]
+    for head in m.outputs.heads:
+        probs = softmax(outputs[head.onnx_name])
+        order = np.argsort(-probs, axis=1)[:, :top_k]
+        for b, row in enumerate(order):
+            results[b]["predictions"][head.name] = [
+                {"label": head.labels[j], "score": round(float(probs[b, j]), 6)} for j in row]
+    for b, res in enumerate(results):
+        res["matches"] = [{"id": x.id, "label": x.label, "similarity": round(x.similarity, 6)} for x in found[b]]
+        if include_embedding:
+            res["embedding"] = emb[b].astype(float).tolist()
+    return results

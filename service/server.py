@@ -1,0 +1,78 @@
+"""Running the app under uvicorn with a graceful drain on SIGTERM.
+
+On the first SIGTERM/SIGINT readiness goes 503 and new work is refused at once; queued and in-flight
+requests finish (at most VITAPES_DRAIN_S); then uvicorn closes and the process exits 0.
+A second signal stops at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import sys
+import time
+from types import FrameType
+
+import uvicorn
+
+from service.app import create_app
+from service.settings import Settings
+from service.state import AppState
+
+logger = logging.getLogger(__name__)
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        entry = {"ts": round(record.created, 3), "level": record.levelname.lower(), "logger": record.name,
+                 "message": record.getMessage()}
+        if record.exc_info:
+            entry["exc"] = self.formatException(record.exc_info)
+        return json.dumps(entry)
+
+
+def configure_logging(settings: Settings) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    if settings.log_format == "json":
+        handler.setFormatter(JsonFormatter())
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(settings.log_level.upper())
+
+
+class DrainingServer(uvicorn.Server):
+    def __init__(self, config: uvicorn.Config, state: AppState) -> None:
+        super().__init__(config)
+        self.state = state
+        self._drain_task: asyncio.Task[None] | None = None
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        if self._drain_task is not None or self.state.loaded is None:
+            super().handle_exit(sig, frame)  # second signal, or nothing to drain: stop now
+            return
+        logger.info("signal %d: draining (readiness 503, refusing new work)", sig)
+        self.state.draining = True
+        loop = asyncio.get_event_loop()
+        self._drain_task = loop.create_task(self._drain())
+
+    async def _drain(self) -> None:
+        loaded = self.state.loaded
+        assert loaded is not None
+        end = time.monotonic() + self.state.settings.drain_s
+        await loaded.batcher.stop(max(0.0, end - time.monotonic()))
+        await asyncio.sleep(0.05)  # let finished requests write their responses
+        logger.info("drained; shutting down")
+        self.should_exit = True  # not handle_exit: uvicorn would re-raise the signal (exit 143)
+
+
+def serve(settings: Settings) -> int:
+    configure_logging(settings)
+    app = create_app(settings)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None,
+                            timeout_graceful_shutdown=max(1, int(settings.drain_s)), access_log=False)
+    server = DrainingServer(config, app.state.vitapes)
+    server.run()
+    return 0 if server.started else 1

@@ -1,0 +1,55 @@
+"""Service settings: environment variables with the VITAPES_ prefix (pydantic-settings).
+
+Built by the caller and passed to create_app(); nothing reads the environment at import time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_MODEL_NAME = "vitapes-tag-synth"
+DEFAULT_MODEL_DIR = REPO_ROOT / "models" / DEFAULT_MODEL_NAME
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="VITAPES_", extra="ignore")
+
+    model_dir: Path = Field(DEFAULT_MODEL_DIR, description="model bundle folder to serve")
+    host: str = Field("127.0.0.1", description="address to bind")
+    port: int = Field(8000, ge=0, le=65535, description="port to bind")
+    max_batch_size: int = Field(8, ge=1, description="pairs per engine call at most")
+    max_delay_ms: float = Field(5.0, ge=0, description="longest a queued request waits for others")
+    max_queue_pairs: int = Field(64, ge=1, description="pairs waiting at most; beyond: 503")
+    request_timeout_ms: float = Field(10_000, gt=0, description="default deadline per request")
+    max_pairs_per_request: int = Field(8, ge=1, description="pairs in one request at most; beyond: 413")
+    max_image_bytes: int = Field(10 * 1024 * 1024, ge=1, description="encoded bytes per image")
+    max_image_pixels: int = Field(40_000_000, ge=1, description="declared width x height per image")
+    max_body_bytes: int = Field(64 * 1024 * 1024, ge=1, description="request body bytes at most")
+    providers: str = Field("auto", description="ONNX Runtime execution providers, comma-separated, "
+                           "or 'auto' (CUDA when installed, else CPU)")
+    intra_op_threads: int = Field(0, ge=0, description="ONNX Runtime threads per session; 0 = all cores")
+    engine_workers: int = Field(1, ge=1, description="batches computed concurrently")
+    variant: Literal["fp32", "int8"] = Field("fp32", description="model precision; int8 is derived "
+                                              "from model.onnx at start-up and cached in data_dir")
+    data_dir: Path = Field(Path("var"), description="run-time references and derived model variants")
+    api_key: SecretStr | None = Field(None, description="bearer key required for reference mutations")
+    drain_s: float = Field(10.0, ge=0, description="on SIGTERM, time allowed to finish queued work")
+    warmup: bool = Field(True, description="run the engine at batch 1 and max batch before ready")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    log_format: Literal["text", "json"] = "text"
+
+    @model_validator(mode="after")
+    def _limits_agree(self) -> Settings:
+        if self.max_pairs_per_request > self.max_batch_size:
+            raise ValueError("max_pairs_per_request must be <= max_batch_size (a request's pairs "
+                             "stay together in one batch)")
+        if self.max_queue_pairs < self.max_batch_size:
+            raise ValueError("max_queue_pairs must be >= max_batch_size")
+        if self.max_delay_ms >= self.request_timeout_ms:
+            raise ValueError("max_delay_ms must be shorter than request_timeout_ms")
+        return self

@@ -1,0 +1,41 @@
+"""What the running service holds once the lifespan has loaded the model."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from service.batcher import DynamicBatcher
+from service.bundle import Bundle
+from service.engine import OnnxEngine
+from service.errors import NotReady
+from service.gallery import Gallery
+from service.metrics import Metrics
+from service.pipeline import Preprocessor
+from service.settings import Settings
+
+
+@dataclass
+class Loaded:
+    bundle: Bundle
+    engine: OnnxEngine
+    batcher: DynamicBatcher
+    gallery: Gallery
+    preprocessor: Preprocessor
+
+
+@dataclass
+class AppState:
+    settings: Settings
+    metrics: Metrics
+    loaded: Loaded | None = None
+    ready: bool = False
+    draining: bool = False
+    warmup_ms: dict[int, float] = field(default_factory=dict)
+
+    def require(self) -> Loaded:
+        """The loaded model, or NotReady (503) while starting or draining."""
+        if self.draining:
+            raise NotReady("the service is draining for shutdown; retry on another replica")
+        if not self.ready or self.loaded is None:
+            raise NotReady("the model is still loading; retry shortly")
+        return self.loaded
