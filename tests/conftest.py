@@ -1,0 +1,62 @@
+"""Session fixtures: a small synthetic data set, a tiny exported bundle, genuine GelSight frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.settings import DEFAULT_MODEL_DIR
+from tests.helpers import encode
+
+
+@pytest.fixture(scope="session")
+def synth_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from model_export.synth import generate
+
+    out = tmp_path_factory.mktemp("synth")
+    generate(out, n=80, seed=123, contacts=2, test_fraction=0.5, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tmp_path_factory: pytest.TempPathFactory, synth_dir: Path) -> Path:
+    """A randomly initialised tiny ViTaPEs exported through the real exporter (not committed)."""
+    import torch
+
+    from model_export.config import tiny
+    from model_export.export import export_bundle
+    from model_export.model import ViTaPEs
+    from model_export.train import specs_for
+
+    torch.manual_seed(0)
+    model = ViTaPEs(tiny())
+    specs = specs_for(model.cfg)
+    meta = {"labels": {"category": [f"class{i}" for i in range(20)], "hardness": ["hard", "soft"],
+                       "texture": ["smooth", "rough"]},
+            "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__}, "data": "random init"}
+    out = tmp_path_factory.mktemp("bundles") / "tiny-test"
+    export_bundle(model, meta, out, name="tiny-test", version="0.0.1", references_data=synth_dir, per_class=1)
+    return out
+
+
+@pytest.fixture(scope="session")
+def shipped_bundle() -> Path:
+    assert (DEFAULT_MODEL_DIR / "manifest.json").exists(), f"the shipped default bundle {DEFAULT_MODEL_DIR} is missing"
+    return DEFAULT_MODEL_DIR
+
+
+@pytest.fixture(scope="session")
+def gelsight_frames() -> np.ndarray:
+    """Genuine GelSight frames shipped by the taxim package: (K, 480, 640, 3) uint8."""
+    from model_export.synth import real_frames
+
+    return real_frames("gelsight")
+
+
+@pytest.fixture(scope="session")
+def real_pair(synth_dir: Path, gelsight_frames: np.ndarray) -> tuple[bytes, bytes]:
+    """A synthetic camera JPEG and a genuine GelSight press frame as PNG."""
+    visual = next(synth_dir.glob("*/video_frame/*.jpg")).read_bytes()
+    return visual, encode(gelsight_frames[3], ".png")

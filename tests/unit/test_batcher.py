@@ -1,0 +1,219 @@
+"""The dynamic batcher with a fake infer: size, delay, ordering, errors, invariant, deadlines, cancellation."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from service.batcher import BatchStats, DynamicBatcher
+from service.errors import DeadlineExceeded, EngineFailed, NotReady, QueueFull
+
+
+class FakeEngine:
+    """Doubles its input; records every batch; optional delay and failure modes."""
+
+    def __init__(self, delay_s: float = 0.0) -> None:
+        self.delay_s = delay_s
+        self.batches: list[list[float]] = []
+        self.fail = False
+        self.wrong_rows = False
+        self.gate: threading.Event | None = None
+
+    def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if self.gate is not None:
+            self.gate.wait(5)
+        time.sleep(self.delay_s)
+        x = inputs["x"]
+        self.batches.append(x[:, 0].tolist())
+        if self.fail:
+            raise RuntimeError("boom")
+        out = x * 2
+        return {"y": out[:-1] if self.wrong_rows else out}
+
+
+def req(*values: float) -> dict[str, np.ndarray]:
+    return {"x": np.array([[v] for v in values], np.float32)}
+
+
+async def make(engine: FakeEngine, **kw: float) -> DynamicBatcher:
+    b = DynamicBatcher(engine, **kw)  # type: ignore[arg-type]
+    await b.start()
+    return b
+
+
+def test_construction_limits_are_validated() -> None:
+    e = FakeEngine()
+    with pytest.raises(ValueError, match="max_batch_size"):
+        DynamicBatcher(e, max_batch_size=0)
+    with pytest.raises(ValueError, match="max_queue_pairs"):
+        DynamicBatcher(e, max_batch_size=8, max_queue_pairs=4)
+    with pytest.raises(ValueError, match="max_delay_ms"):
+        DynamicBatcher(e, max_delay_ms=-1)
+
+
+async def test_single_request_on_idle_engine_dispatches_at_once() -> None:
+    e = FakeEngine()
+    b = await make(e, max_batch_size=8, max_delay_ms=500)
+    start = time.monotonic()
+    res = await b.submit(req(1.0), 5)
+    assert time.monotonic() - start < 0.25  # did not wait for max_delay
+    assert res.outputs["y"].tolist() == [[2.0]] and res.batch_size == 1
+    await b.stop()
+
+
+async def test_concurrent_requests_are_batched_up_to_max_size_in_order() -> None:
+    e = FakeEngine(delay_s=0.05)
+    b = await make(e, max_batch_size=4, max_delay_ms=20)
+    results = await asyncio.gather(*(b.submit(req(float(i)), 5) for i in range(10)))
+    assert [r.outputs["y"][0, 0] for r in results] == [2.0 * i for i in range(10)]
+    assert max(len(x) for x in e.batches) == 4
+    assert all(len(x) <= 4 for x in e.batches)
+    assert sum(len(x) for x in e.batches) == 10
+    flat = [v for batch in e.batches for v in batch]
+    assert flat == sorted(flat)  # FIFO
+    await b.stop()
+
+
+async def test_a_requests_pairs_stay_together() -> None:
+    e = FakeEngine(delay_s=0.02)
+    b = await make(e, max_batch_size=4, max_delay_ms=20)
+    results = await asyncio.gather(b.submit(req(1, 2, 3), 5), b.submit(req(4, 5), 5), b.submit(req(6), 5))
+    assert results[0].outputs["y"][:, 0].tolist() == [2, 4, 6]
+    assert results[1].outputs["y"][:, 0].tolist() == [8, 10]
+    for batch in e.batches:  # never split: 1,2,3 together; 4,5 together
+        assert (1 in batch) == (3 in batch) and (4 in batch) == (5 in batch)
+    await b.stop()
+
+
+async def test_max_delay_bounds_the_wait_for_a_partial_batch() -> None:
+    e = FakeEngine()
+    gate = threading.Event()
+    e.gate = gate
+    b = await make(e, max_batch_size=8, max_delay_ms=100, workers=2)
+    first = asyncio.ensure_future(b.submit(req(0), 5))  # occupies worker 1 (engine not idle)
+    await asyncio.sleep(0.05)
+    start = time.monotonic()
+    second = asyncio.ensure_future(b.submit(req(1), 5))
+    third = asyncio.ensure_future(b.submit(req(2), 5))
+    await asyncio.sleep(0.02)
+    gate.set()
+    await asyncio.gather(first, second, third)
+    waited = time.monotonic() - start
+    assert 0.08 <= waited < 1.0  # second and third waited about max_delay, then went together
+    assert [1.0, 2.0] in e.batches
+    await b.stop()
+
+
+async def test_full_batch_dispatches_without_waiting_for_the_delay() -> None:
+    e = FakeEngine()
+    gate = threading.Event()
+    e.gate = gate
+    b = await make(e, max_batch_size=2, max_delay_ms=2000, workers=2)
+    blocker = asyncio.ensure_future(b.submit(req(9), 5))
+    await asyncio.sleep(0.05)
+    gate.set()
+    start = time.monotonic()
+    await asyncio.gather(b.submit(req(1), 5), b.submit(req(2), 5))
+    assert time.monotonic() - start < 1.0
+    await blocker
+    await b.stop()
+
+
+async def test_engine_error_fails_every_request_in_the_batch_and_the_loop_goes_on() -> None:
+    e = FakeEngine(delay_s=0.02)
+    b = await make(e, max_batch_size=8, max_delay_ms=10)
+    e.fail = True
+    results = await asyncio.gather(*(b.submit(req(i), 5) for i in range(3)), return_exceptions=True)
+    assert all(isinstance(r, EngineFailed) for r in results)
+    e.fail = False
+    assert (await b.submit(req(4), 5)).outputs["y"][0, 0] == 8
+    await b.stop()
+
+
+async def test_output_count_invariant() -> None:
+    e = FakeEngine()
+    e.wrong_rows = True
+    stats: list[BatchStats] = []
+    b = await make(e, max_batch_size=8, max_delay_ms=10)
+    b._on_batch = stats.append
+    with pytest.raises(EngineFailed, match="rows"):
+        await b.submit(req(1, 2), 5)
+    assert stats and not stats[-1].ok
+    e.wrong_rows = False
+    assert (await b.submit(req(3), 5)).outputs["y"].shape == (1, 1)
+    await b.stop()
+
+
+async def test_queue_bound_in_pairs() -> None:
+    e = FakeEngine()
+    e.gate = threading.Event()
+    b = await make(e, max_batch_size=2, max_delay_ms=1, max_queue_pairs=4)
+    running = asyncio.ensure_future(b.submit(req(0, 0), 5))  # dispatched, blocks the engine
+    await asyncio.sleep(0.05)
+    queued = [asyncio.ensure_future(b.submit(req(1, 1), 5)), asyncio.ensure_future(b.submit(req(2, 2), 5))]
+    await asyncio.sleep(0.01)
+    assert b.queued_pairs == 4
+    with pytest.raises(QueueFull) as info:
+        await b.submit(req(3), 5)
+    assert info.value.retry_after_s >= 1
+    e.gate.set()
+    await asyncio.gather(running, *queued)
+    await b.stop()
+
+
+async def test_deadline_expired_in_queue_is_not_computed() -> None:
+    e = FakeEngine()
+    e.gate = threading.Event()
+    b = await make(e, max_batch_size=1, max_delay_ms=1)
+    running = asyncio.ensure_future(b.submit(req(0), 5))
+    await asyncio.sleep(0.05)
+    start = time.monotonic()
+    with pytest.raises(DeadlineExceeded):
+        await b.submit(req(7), 0.1)
+    assert time.monotonic() - start < 1.0  # answered at its deadline, not when the engine frees up
+    e.gate.set()
+    await running
+    await asyncio.sleep(0.05)
+    assert all(7.0 not in batch for batch in e.batches)
+    assert b.expired == 1 and b.queued_pairs == 0
+    await b.stop()
+
+
+async def test_cancelled_request_leaves_the_queue_and_is_never_computed() -> None:
+    e = FakeEngine()
+    e.gate = threading.Event()
+    b = await make(e, max_batch_size=1, max_delay_ms=1)
+    running = asyncio.ensure_future(b.submit(req(0), 5))
+    await asyncio.sleep(0.05)
+    doomed = asyncio.ensure_future(b.submit(req(5), 5))
+    kept = asyncio.ensure_future(b.submit(req(6), 5))
+    await asyncio.sleep(0.02)
+    doomed.cancel()  # what a client disconnect does
+    await asyncio.sleep(0.02)
+    assert b.queued_pairs == 1 and b.cancelled == 1
+    e.gate.set()
+    await asyncio.gather(running, kept)
+    assert all(5.0 not in batch for batch in e.batches)
+    await b.stop()
+
+
+async def test_stop_drains_queued_work_then_refuses() -> None:
+    e = FakeEngine(delay_s=0.05)
+    b = await make(e, max_batch_size=1, max_delay_ms=1)
+    jobs = [asyncio.ensure_future(b.submit(req(i), 5)) for i in range(3)]
+    await asyncio.sleep(0.01)
+    await b.stop(drain_s=5)
+    assert [j.result().outputs["y"][0, 0] for j in jobs] == [0, 2, 4]
+    with pytest.raises(NotReady):
+        await b.submit(req(1), 5)
+
+
+async def test_mismatched_input_rows_are_refused() -> None:
+    b = await make(FakeEngine())
+    with pytest.raises(ValueError, match="same non-zero number"):
+        await b.submit({"x": np.zeros((2, 1)), "z": np.zeros((3, 1))}, 5)
+    await b.stop()

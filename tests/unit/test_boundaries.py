@@ -1,0 +1,43 @@
+"""Architecture rules: the service never imports torch or model_export; openapi.json does not drift."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_service_never_imports_torch_or_model_export() -> None:
+    code = ("import sys, service.app, service.server, service.__main__; "
+            "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('torch.', 'model_export'))]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stdout + result.stderr
+    for path in (ROOT / "service").rglob("*.py"):
+        text = path.read_text()
+        assert "import torch" not in text and "from torch" not in text, path
+        assert "model_export" not in text.replace("model_export ->", ""), path
+
+
+def test_openapi_json_is_generated_from_the_app() -> None:
+    from service.openapi_dump import render
+
+    committed = (ROOT / "openapi.json").read_text()
+    assert json.loads(committed) == json.loads(render()), "openapi.json drifted: run `make openapi`"
+
+
+def test_openapi_documents_every_endpoint_and_both_content_types() -> None:
+    spec = json.loads((ROOT / "openapi.json").read_text())
+    paths = spec["paths"]
+    for path in ("/predict", "/embed", "/references", "/references/{ref_id}", "/health/live", "/health/ready",
+                 "/stats", "/metrics", "/model", "/v2", "/v2/health/live", "/v2/health/ready", "/v2/models/{name}",
+                 "/v2/models/{name}/ready", "/v2/models/{name}/infer"):
+        assert path in paths, path
+    body = paths["/predict"]["post"]["requestBody"]["content"]
+    assert {"application/json", "multipart/form-data"} <= set(body)
+    responses = paths["/predict"]["post"]["responses"]
+    assert {"200", "400", "413", "415", "422", "503", "504"} <= set(responses)
+    assert "ErrorResponse" in spec["components"]["schemas"] and "PredictRequest" in spec["components"]["schemas"]

@@ -1,0 +1,89 @@
+"""The reference gallery: search, mutations, persistence, and crash safety of its writes."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.bundle import References
+from service.errors import UnknownReference
+from service.gallery import Gallery, ReferenceConflict
+
+
+def unit(v: list[float]) -> np.ndarray:
+    a = np.asarray(v, np.float32)
+    return a / np.linalg.norm(a)
+
+
+@pytest.fixture
+def bundled() -> References:
+    return References(np.stack([unit([1, 0, 0]), unit([0, 1, 0])]), np.array(["a", "b"]), np.array(["A", "B"]))
+
+
+def test_search_ranks_by_cosine(bundled: References, tmp_path: Path) -> None:
+    g = Gallery(bundled, tmp_path, "m")
+    found = g.search(np.stack([unit([0.9, 0.1, 0]), unit([0, 0, 1])]), 2)
+    assert [m.id for m in found[0]] == ["a", "b"] and found[0][0].similarity > found[0][1].similarity
+    assert g.search(np.stack([unit([1, 0, 0])]), 0) == [[]]
+
+
+def test_runtime_references_persist_across_restarts(bundled: References, tmp_path: Path) -> None:
+    g = Gallery(bundled, tmp_path, "m")
+    g.add(["c"], ["C"], np.stack([unit([0, 0, 1])]))
+    assert [i["source"] for i in g.items()] == ["bundled", "bundled", "runtime"]
+    again = Gallery(bundled, tmp_path, "m")
+    assert [m.id for m in again.search(np.stack([unit([0, 0, 1])]), 1)[0]] == ["c"]
+    again.delete("c")
+    assert len(Gallery(bundled, tmp_path, "m")) == 2
+
+
+def test_mutation_errors(bundled: References, tmp_path: Path) -> None:
+    g = Gallery(bundled, tmp_path, "m")
+    with pytest.raises(ReferenceConflict, match="bundled"):
+        g.add(["a"], ["A"], np.stack([unit([1, 1, 0])]))
+    with pytest.raises(ReferenceConflict, match="bundle"):
+        g.delete("a")
+    with pytest.raises(UnknownReference, match="zzz"):
+        g.delete("zzz")
+
+
+WRITER = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from pathlib import Path
+    from service.bundle import References
+    from service.gallery import Gallery
+    refs = References(np.eye(1, 64, dtype=np.float32), np.array(["seed"]), np.array(["S"]))
+    g = Gallery(refs, Path(sys.argv[1]), "m")
+    big = np.random.default_rng(0).standard_normal((20000, 64)).astype(np.float32)
+    big /= np.linalg.norm(big, axis=1, keepdims=True)
+    i = 0
+    print("ready", flush=True)
+    while True:  # rewrite the store over and over until killed
+        g.add([f"r{i}"], ["L"], big[i % 20000:i % 20000 + 1]); i += 1
+        if i == 1:
+            g.add([f"pad{j}" for j in range(20000)], ["P"] * 20000, big)
+""")
+
+
+def test_kill_9_during_writes_leaves_a_loadable_gallery(tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)], cwd=root, stdout=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == b"ready"
+    store = tmp_path / "m" / "references.npz"
+    deadline = time.monotonic() + 30
+    while not store.exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.4)  # now it is in the middle of (large) rewrites
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    refs = References(np.eye(1, 64, dtype=np.float32), np.array(["seed"]), np.array(["S"]))
+    g = Gallery(refs, tmp_path, "m")  # loads whatever the last complete write left
+    assert len(g) >= 2  # a torn write would have left an unreadable store and only the seed

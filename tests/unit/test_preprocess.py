@@ -1,0 +1,122 @@
+"""Decoding and preprocessing: formats, bit depths, channels, limits, hostile files."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import cv2
+import numpy as np
+import pytest
+
+from service.errors import BadImage, ImageTooLarge, UnsupportedImage
+from service.preprocess import (ImageLimits, InputSpec, decode_image, declared_size, normalise, normalise_batch,
+                                preprocess_image, sniff_format)
+from tests.helpers import encode
+
+SPEC = InputSpec((224, 224), (0.5, 0.4, 0.3), (0.2, 0.25, 0.3))
+
+
+@pytest.fixture(scope="module")
+def rgb() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return (rng.random((48, 64, 3)) * 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("ext", [".jpg", ".png", ".webp", ".bmp"])
+def test_supported_formats_decode_to_rgb(rgb: np.ndarray, ext: str) -> None:
+    data = encode(rgb[:, :, ::-1], ext)  # cv2 writes BGR
+    out = decode_image(data)
+    assert out.shape == (48, 64, 3) and out.dtype == np.uint8
+    assert declared_size(data, sniff_format(data)) == (64, 48)
+    if ext in (".png", ".bmp"):  # lossless: exact RGB back
+        np.testing.assert_array_equal(out, rgb)
+
+
+def test_webp_lossless_and_lossy_headers(rgb: np.ndarray) -> None:
+    lossless = encode(rgb, ".webp", IMWRITE_WEBP_QUALITY=101)
+    assert declared_size(lossless, "webp") == (64, 48)
+    assert decode_image(lossless).shape == (48, 64, 3)
+
+
+def test_sixteen_bit_grey_and_alpha(rgb: np.ndarray) -> None:
+    deep = (rgb.astype(np.uint16) * 257)[:, :, ::-1]
+    np.testing.assert_array_equal(decode_image(encode(deep, ".png")), rgb)
+    grey = rgb[:, :, 0]
+    out = decode_image(encode(grey, ".png"))
+    assert out.shape == (48, 64, 3) and (out[:, :, 0] == grey).all() and (out[:, :, 2] == grey).all()
+    bgra = np.dstack([rgb[:, :, ::-1], np.full((48, 64), 128, np.uint8)])
+    np.testing.assert_array_equal(decode_image(encode(bgra, ".png")), rgb)
+
+
+def test_genuine_gelsight_frame_round_trip(gelsight_frames: np.ndarray) -> None:
+    frame = gelsight_frames[5]  # stored BGR, as the sensor's files are
+    out = decode_image(encode(frame, ".png"))
+    np.testing.assert_array_equal(out, frame[:, :, ::-1])
+    x = preprocess_image(encode(frame, ".jpg"), SPEC)
+    assert x.shape == (3, 224, 224) and x.dtype == np.float32 and np.isfinite(x).all()
+
+
+def test_normalise_matches_the_manifest_formula(rgb: np.ndarray) -> None:
+    x = normalise(rgb, SPEC)
+    expect = (rgb[:, :, 1].astype(np.float32) / 255 - 0.4) / 0.25
+    np.testing.assert_allclose(x[1], expect, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(normalise_batch(rgb[None], SPEC)[0], x)
+
+
+def test_empty_and_garbage_bytes() -> None:
+    with pytest.raises(BadImage, match="empty"):
+        decode_image(b"")
+    with pytest.raises(BadImage, match="not an image"):
+        decode_image(b"hello, this is text")
+
+
+def test_truncated_jpeg(rgb: np.ndarray) -> None:
+    data = encode(rgb, ".jpg")
+    with pytest.raises(BadImage, match="truncated"):
+        decode_image(data[: len(data) // 2])
+    with pytest.raises(BadImage):
+        decode_image(data[:40])
+
+
+@pytest.mark.parametrize(("data", "name"), [
+    (b"GIF89a\x01\x00\x01\x00\x00\x00\x00;", "GIF"),
+    (b"II*\x00\x08\x00\x00\x00" + b"\x00" * 16, "TIFF"),
+    (b'<?xml version="1.0"?><svg xmlns="http://www.w3.org/2000/svg"/>', "SVG"),
+    (b'<svg width="10" height="10"></svg>', "SVG"),
+])
+def test_unsupported_formats_are_named(data: bytes, name: str) -> None:
+    with pytest.raises(UnsupportedImage, match=name):
+        decode_image(data)
+
+
+def test_byte_limit(rgb: np.ndarray) -> None:
+    data = encode(rgb, ".png")
+    with pytest.raises(ImageTooLarge, match="bytes"):
+        decode_image(data, ImageLimits(max_bytes=len(data) - 1))
+
+
+def png_bomb(width: int, height: int) -> bytes:
+    """A few-KB PNG whose header declares width x height grey pixels (all zeros, deflated)."""
+    def chunk(kind: bytes, payload: bytes) -> bytes:
+        return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    compressor = zlib.compressobj(9)
+    row = b"\x00" * (width + 1)
+    body = b"".join(compressor.compress(row) for _ in range(200)) + compressor.flush()
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b"")
+
+
+def test_decompression_bomb_is_refused_before_decoding() -> None:
+    bomb = png_bomb(30000, 30000)
+    assert len(bomb) < 64 * 1024
+    with pytest.raises(ImageTooLarge, match="30000x30000"):
+        decode_image(bomb)
+
+
+def test_jpeg_header_size_without_decoding(rgb: np.ndarray) -> None:
+    big = cv2.resize(rgb, (1000, 700))
+    data = encode(big, ".jpg")
+    assert declared_size(data, "jpeg") == (1000, 700)
+    with pytest.raises(ImageTooLarge, match="1000x700"):
+        decode_image(data, ImageLimits(max_pixels=500_000))

@@ -1,0 +1,110 @@
+"""The synthetic generator and the Touch-and-Go loader."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model_export.data.tag import labels_of, load_pairs, read_category_names, read_split
+from model_export.materials import CATEGORIES, FEELS, LOOKS, hardness_of, texture_of
+from model_export.synth import generate, plan_samples, render_sample
+
+
+def digest(folder: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*.jpg")) + sorted(folder.glob("*.txt")):
+        h.update(p.relative_to(folder).as_posix().encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_generator_is_deterministic_per_seed(tmp_path: Path) -> None:
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    generate(a, n=12, seed=7, contacts=3, workers=1, progress=False)
+    generate(b, n=12, seed=7, contacts=3, workers=2, progress=False)
+    generate(c, n=12, seed=8, contacts=3, workers=1, progress=False)
+    assert digest(a) == digest(b)
+    assert digest(a) != digest(c)
+
+
+def test_layout_is_touch_and_go(synth_dir: Path) -> None:
+    line = (synth_dir / "train.txt").read_text().splitlines()[0]
+    rel, label = line.split(",")
+    folder, frame = rel.split("/")
+    assert len(folder) == 15 and folder[8] == "_" and len(frame) == len("0000033833.jpg")
+    assert (synth_dir / folder / "video_frame" / frame).exists()
+    assert (synth_dir / folder / "gelsight_frame" / frame).exists()
+    assert 0 <= int(label) < 20
+    names = read_category_names(synth_dir)
+    assert names[0] == "Concrete" and len(names) == 20
+
+
+def test_frames_have_the_sensor_resolution(synth_dir: Path) -> None:
+    import cv2
+
+    rel = (synth_dir / "train.txt").read_text().split(",")[0]
+    folder, frame = rel.split("/")
+    tactile = cv2.imread(str(synth_dir / folder / "gelsight_frame" / frame))
+    assert tactile.shape == (480, 640, 3)
+
+
+def test_labels_are_consistent_with_materials() -> None:
+    assert len(CATEGORIES) == 20 and len({n for n, _, _ in CATEGORIES}) == 20
+    for i, (_, look, feel) in enumerate(CATEGORIES):
+        assert look in LOOKS and feel in FEELS
+        assert hardness_of(i) == (0 if FEELS[feel].hard else 1)
+    # Neither modality alone separates every class: some share a look, some share a feel.
+    looks = [look for _, look, _ in CATEGORIES]
+    feels = [feel for _, _, feel in CATEGORIES]
+    assert len(set(looks)) < 20 and len(set(feels)) < 20
+    assert len(set(zip(looks, feels, strict=True))) == 20  # but together they do
+    assert {texture_of(i) for i in range(20)} == {0, 1} and {hardness_of(i) for i in range(20)} == {0, 1}
+
+
+def test_hardness_sets_depth_and_contact_area() -> None:
+    from model_export.synth import gel_deformation, load_calib
+
+    calib = load_calib("gelsight")
+    stats: dict[int, list[tuple[float, float]]] = {0: [], 1: []}
+    for s in plan_samples(60, seed=3, contacts=1):
+        deform = gel_deformation(s.instance, np.random.default_rng([s.instance.seed, 0]), calib)
+        stats[hardness_of(s.instance.material)].append((float((deform > 1e-4).mean()), float(deform.max())))
+    hard, soft = np.array(stats[0]).mean(0), np.array(stats[1]).mean(0)
+    assert soft[0] > hard[0]  # a soft object spreads over a larger contact area ...
+    assert hard[1] > 1.5 * soft[1]  # ... while a hard one indents the gel deeper
+
+
+def test_loader_reads_split_and_labels(synth_dir: Path) -> None:
+    items = read_split(synth_dir, "train")
+    test_items = read_split(synth_dir, "test")
+    assert items and test_items
+    assert not {i.instance for i in items} & {i.instance for i in test_items}  # split by instance
+    labels = labels_of(items)
+    assert set(labels) == {"category", "hardness", "texture"}
+    for item in items:
+        assert item.hardness == hardness_of(item.category) and item.texture == texture_of(item.category)
+    v, t = load_pairs(synth_dir, items[:4], (64, 64), cache=False, progress=False)
+    assert v.shape == t.shape == (4, 64, 64, 3) and v.dtype == np.uint8
+
+
+def test_loader_on_a_hand_made_tree(tmp_path: Path, gelsight_frames: np.ndarray) -> None:
+    import cv2
+
+    for folder, frame in (("20220601_182052", "0000033833"), ("20220602_101010", "0000000007")):
+        for sub, img in (("video_frame", gelsight_frames[0]), ("gelsight_frame", gelsight_frames[1])):
+            (tmp_path / folder / sub).mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(tmp_path / folder / sub / f"{frame}.jpg"), img)
+    (tmp_path / "train.txt").write_text("20220601_182052/0000033833.jpg,3\n20220602_101010/0000000007.jpg,9\n")
+    (tmp_path / "train_rough.txt").write_text("20220601_182052/0000033833.jpg,1\n20220602_101010/0000000007.jpg,0\n")
+    items = read_split(tmp_path, "train")
+    assert [(i.category, i.texture, i.hardness) for i in items] == [(3, 1, hardness_of(3)), (9, 0, hardness_of(9))]
+    v, t = load_pairs(tmp_path, items, (224, 224), cache=False, progress=False)
+    assert v.shape == (2, 224, 224, 3)
+    (tmp_path / "train_rough.txt").write_text("20220601_182052/0000033833.jpg,1\n")
+    with pytest.raises(ValueError, match="lacks 1 paths"):
+        read_split(tmp_path, "train")
+    with pytest.raises(FileNotFoundError, match="Touch-and-Go"):
+        read_split(tmp_path, "val")
