@@ -128,6 +128,25 @@ def add_references(sub: argparse._SubParsersAction) -> None:  # type: ignore[typ
     p.set_defaults(func=cmd_references)
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from model_export.evaluate import evaluate, write_report
+
+    report = evaluate(Path(args.bundle), Path(args.data), Path(args.cross_data) if args.cross_data else None)
+    if args.json:
+        write_report(report, Path(args.json))
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def add_evaluate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("evaluate", help="top-1 per head, zero-shot, cross-sensor and tactile masking of a bundle")
+    p.add_argument("--bundle", required=True)
+    p.add_argument("--data", required=True, help="folder with test.txt (queries) and train.txt (references)")
+    p.add_argument("--cross-data", help="the same contacts rendered by another sensor")
+    p.add_argument("--json", help="write the report here")
+    p.set_defaults(func=cmd_evaluate)
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     parser = argparse.ArgumentParser(prog="python -m model_export", description=__doc__)
@@ -138,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-VERBS = [add_synth, add_train, add_export, add_references]
+VERBS = [add_synth, add_train, add_export, add_references, add_evaluate]
 
 if __name__ == "__main__":
     sys.exit(main())

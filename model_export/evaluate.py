@@ -1,0 +1,121 @@
+"""Evaluate an exported bundle with ONNX Runtime, on images preprocessed exactly as the service does.
+
+- top-1 per head on the data's test split;
+- zero-shot top-1: each test pair gets the label of its cosine-nearest reference, references being
+  the train split of the same folder (other unseen instances), same sensor and, with --cross-data,
+  queries from another sensor's rendering of the same contacts;
+- the tactile-masking curve: category top-1 with a fraction p of tactile patches blanked (set to the
+  channel mean, i.e. 0 after normalisation) at evaluation, p = 0, 0.2, ..., 1.0.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
+from service.bundle import Bundle, load_bundle
+from service.preprocess import normalise_batch
+
+logger = logging.getLogger(__name__)
+
+MASK_FRACTIONS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+
+
+class BundleRunner:
+    def __init__(self, bundle: Bundle, threads: int = 2) -> None:
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        self.bundle = bundle
+        self.session = ort.InferenceSession(str(bundle.model_path), sess_options=opts,
+                                            providers=["CPUExecutionProvider"])
+        m = bundle.manifest
+        self.names = [m.outputs.embedding.onnx_name, *(h.onnx_name for h in m.outputs.heads)]
+
+    def run(self, visual_u8: np.ndarray, tactile_u8: np.ndarray, mask_fraction: float = 0.0,
+            seed: int = 0, batch: int = 16) -> dict[str, np.ndarray]:
+        """uint8 (N, H, W, 3) pairs -> outputs by ONNX name (embedding L2-normalised)."""
+        rng = np.random.default_rng(seed)
+        outs: dict[str, list[np.ndarray]] = {n: [] for n in self.names}
+        for start in range(0, len(visual_u8), batch):
+            v = normalise_batch(visual_u8[start:start + batch], self.bundle.visual_spec)
+            t = normalise_batch(tactile_u8[start:start + batch], self.bundle.tactile_spec)
+            if mask_fraction > 0:
+                t = mask_patches(t, self.bundle.manifest.architecture.patch_size, mask_fraction, rng)
+            for name, value in zip(self.names, self.session.run(self.names, {"visual": v, "tactile": t}),
+                                   strict=True):
+                outs[name].append(value)
+        result = {k: np.concatenate(v) for k, v in outs.items()}
+        emb = result[self.names[0]]
+        result[self.names[0]] = emb / np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)
+        return result
+
+
+def mask_patches(x: np.ndarray, patch: int, fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """Blank a random `fraction` of the patch grid of each image in x (B, C, H, W)."""
+    B, _, H, W = x.shape
+    gh, gw = H // patch, W // patch
+    x = x.copy()
+    n = int(round(fraction * gh * gw))
+    for b in range(B):
+        for idx in rng.choice(gh * gw, size=n, replace=False):
+            r, c = divmod(int(idx), gw)
+            x[b, :, r * patch:(r + 1) * patch, c * patch:(c + 1) * patch] = 0.0
+    return x
+
+
+def top1(logits: np.ndarray, labels: np.ndarray) -> float:
+    return float((logits.argmax(1) == labels).mean())
+
+
+def zero_shot(queries: np.ndarray, q_labels: np.ndarray, refs: np.ndarray, r_labels: np.ndarray) -> float:
+    nearest = np.argmax(queries @ refs.T, axis=1)
+    return float((r_labels[nearest] == q_labels).mean())
+
+
+def _load(root: Path, split: str, size: tuple[int, int]) -> tuple[list[TagItem], np.ndarray, np.ndarray]:
+    items = read_split(root, split)
+    v, t = load_pairs(root, items, size)
+    return items, v, t
+
+
+def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None) -> dict[str, Any]:
+    bundle = load_bundle(bundle_dir)
+    runner = BundleRunner(bundle)
+    size = bundle.visual_spec.size
+    emb_name = bundle.manifest.outputs.embedding.onnx_name
+    heads = {h.name: h.onnx_name for h in bundle.manifest.outputs.heads}
+    items, v, t = _load(data, "test", size)
+    y = labels_of(items)
+    out = runner.run(v, t)
+    report: dict[str, Any] = {"bundle": str(bundle_dir), "data": str(data), "test_pairs": len(items)}
+    for head, onnx_name in heads.items():
+        report[f"{head}_top1"] = top1(out[onnx_name], y[head])
+    ref_items, rv, rt = _load(data, "train", size)
+    refs = runner.run(rv, rt)[emb_name]
+    r_labels = labels_of(ref_items)["category"]
+    report["zero_shot_references"] = len(ref_items)
+    report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], y["category"], refs, r_labels)
+    report["tactile_masking_category_top1"] = {
+        f"{p:.1f}": top1(runner.run(v, t, mask_fraction=p, seed=1)[heads["category"]], y["category"])
+        for p in MASK_FRACTIONS}
+    if cross_data is not None:
+        c_items, cv, ct = _load(cross_data, "test", size)
+        cy = labels_of(c_items)
+        c_out = runner.run(cv, ct)
+        report["cross_sensor_data"] = str(cross_data)
+        report["cross_sensor_category_top1"] = top1(c_out[heads["category"]], cy["category"])
+        report["zero_shot_top1_cross_sensor"] = zero_shot(c_out[emb_name], cy["category"], refs, r_labels)
+    report["manifest_metrics"] = {k: round(v, 4) for k, v in report.items()
+                                  if isinstance(v, float) and (k.endswith("top1") or "zero_shot" in k)}
+    return report
+
+
+def write_report(report: dict[str, Any], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2) + "\n")

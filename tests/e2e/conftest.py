@@ -1,0 +1,38 @@
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.helpers import ServerProcess
+
+
+@pytest.fixture
+def start_server(tmp_path: Path, shipped_bundle: Path) -> Iterator[Callable[..., ServerProcess]]:
+    """Start real `python -m service` processes (shipped bundle unless overridden); all stopped after."""
+    started: list[ServerProcess] = []
+
+    def start(wait: bool = True, **env: str) -> ServerProcess:
+        env = {"VITAPES_MODEL_DIR": str(shipped_bundle), "VITAPES_DATA_DIR": str(tmp_path / "var"),
+               "VITAPES_INTRA_OP_THREADS": "2", **env}
+        server = ServerProcess(env, tmp_path / f"server{len(started)}.log")
+        started.append(server)
+        if wait:
+            server.wait_ready()
+        return server
+
+    yield start
+    for server in started:
+        server.stop()
+
+
+@pytest.fixture(scope="module")
+def shared_server(tmp_path_factory: pytest.TempPathFactory, shipped_bundle: Path) -> Iterator[ServerProcess]:
+    """One server for the read-only e2e checks."""
+    tmp = tmp_path_factory.mktemp("e2e")
+    server = ServerProcess({"VITAPES_MODEL_DIR": str(shipped_bundle), "VITAPES_DATA_DIR": str(tmp / "var"),
+                            "VITAPES_MAX_DELAY_MS": "20"}, tmp / "server.log")
+    server.wait_ready()
+    yield server
+    server.stop()

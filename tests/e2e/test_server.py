@@ -1,0 +1,203 @@
+"""A real uvicorn process on 127.0.0.1 with the shipped bundle, over real HTTP, with real image files."""
+
+from __future__ import annotations
+
+import base64
+import json
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from tests.helpers import ROOT, ServerProcess, encode
+
+
+def b64(data: bytes) -> str:
+    return base64.b64encode(data).decode()
+
+
+def independent_preprocess(data: bytes, entry: dict) -> np.ndarray:  # type: ignore[type-arg]
+    """What a client who reads only manifest.json does; deliberately not service.preprocess."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    h, w = entry["size"]
+    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    img = (img - np.array(entry["mean"], np.float32)) / np.array(entry["std"], np.float32)
+    return img.transpose(2, 0, 1)[None]
+
+
+def softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max(axis=-1, keepdims=True))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+@pytest.fixture(scope="module")
+def pairs(synth_dir: Path, gelsight_frames: np.ndarray) -> list[tuple[bytes, bytes]]:
+    """Real files: generator JPEGs, and genuine GelSight frames as JPEG and PNG tactile inputs."""
+    visuals = sorted(synth_dir.glob("*/video_frame/*.jpg"))[:3]
+    tactile = sorted(synth_dir.glob("*/gelsight_frame/*.jpg"))[:1]
+    return [(visuals[0].read_bytes(), tactile[0].read_bytes()),
+            (visuals[1].read_bytes(), encode(gelsight_frames[7], ".png")),
+            (visuals[2].read_bytes(), encode(gelsight_frames[0], ".jpg"))]
+
+
+def test_predict_json_and_multipart_with_real_files(shared_server: ServerProcess,
+                                                    pairs: list[tuple[bytes, bytes]]) -> None:
+    body = {"pairs": [{"visual": b64(v), "tactile": b64(t)} for v, t in pairs], "matches": 3}
+    r = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60)
+    assert r.status_code == 200, r.text
+    results = r.json()["results"]
+    assert len(results) == 3 and all(len(x["matches"]) == 3 for x in results)
+    v, t = pairs[1]
+    files = {"visual": ("v.jpg", v, "image/jpeg"), "tactile": ("gelsight.png", t, "image/png")}
+    m = httpx.post(f"{shared_server.url}/predict", files=files, timeout=60)
+    assert m.status_code == 200, m.text
+    assert m.json()["results"][0]["predictions"] == results[1]["predictions"]
+
+
+def test_service_equals_onnxruntime_run_independently(shared_server: ServerProcess, shipped_bundle: Path,
+                                                      pairs: list[tuple[bytes, bytes]]) -> None:
+    manifest = json.loads((shipped_bundle / "manifest.json").read_text())
+    session = ort.InferenceSession(str(shipped_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
+    names = ["embedding", *(h["onnx_name"] for h in manifest["outputs"]["heads"])]
+    for v, t in pairs:
+        feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"]),
+                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"])}
+        ref = dict(zip(names, session.run(names, feeds), strict=True))
+        body = {"pairs": [{"visual": b64(v), "tactile": b64(t)}], "top_k": 100, "include_embedding": True}
+        got = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60).json()["results"][0]
+        emb = ref["embedding"][0] / np.linalg.norm(ref["embedding"][0])
+        np.testing.assert_allclose(got["embedding"], emb, atol=1e-4)
+        for head in manifest["outputs"]["heads"]:
+            probs = softmax(ref[head["onnx_name"]][0])
+            served = {p["label"]: p["score"] for p in got["predictions"][head["name"]]}
+            np.testing.assert_allclose([served[lab] for lab in head["labels"]], probs, atol=1e-4)
+        # and the raw logits through KServe v2 with the same preprocessed tensors
+        infer = {"inputs": [{"name": k, "shape": list(a.shape), "datatype": "FP32", "data": a.ravel().tolist()}
+                            for k, a in feeds.items()]}
+        out = httpx.post(f"{shared_server.url}/v2/models/{manifest['name']}/infer", json=infer, timeout=60).json()
+        by_name = {o["name"]: np.array(o["data"]).reshape(o["shape"]) for o in out["outputs"]}
+        for name in names:
+            np.testing.assert_allclose(by_name[name], ref[name], atol=1e-4)
+
+
+def test_tritonclient_matches_predict(shared_server: ServerProcess, shipped_bundle: Path,
+                                      pairs: list[tuple[bytes, bytes]]) -> None:
+    import tritonclient.http as tc
+
+    manifest = json.loads((shipped_bundle / "manifest.json").read_text())
+    name = manifest["name"]
+    client = tc.InferenceServerClient(url=shared_server.url.removeprefix("http://"))
+    assert client.is_server_live() and client.is_server_ready() and client.is_model_ready(name)
+    meta = client.get_model_metadata(name)
+    assert [i["name"] for i in meta["inputs"]] == ["visual", "tactile"]
+    v, t = pairs[0]
+    feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"]),
+             "tactile": independent_preprocess(t, manifest["inputs"]["tactile"])}
+    inputs = []
+    for key, arr in feeds.items():
+        inp = tc.InferInput(key, list(arr.shape), "FP32")
+        inp.set_data_from_numpy(arr, binary_data=True)
+        inputs.append(inp)
+    outputs = [tc.InferRequestedOutput("embedding", binary_data=True),
+               tc.InferRequestedOutput("category_logits", binary_data=False)]
+    result = client.infer(name, inputs, outputs=outputs)
+    emb = result.as_numpy("embedding")[0]
+    logits = result.as_numpy("category_logits")[0]
+    body = {"pairs": [{"visual": b64(v), "tactile": b64(t)}], "top_k": 20, "include_embedding": True}
+    pred = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60).json()["results"][0]
+    np.testing.assert_allclose(emb / np.linalg.norm(emb), pred["embedding"], atol=1e-4)
+    served = {p["label"]: p["score"] for p in pred["predictions"]["category"]}
+    labels = manifest["outputs"]["heads"][0]["labels"]
+    np.testing.assert_allclose(softmax(logits), [served[lab] for lab in labels], atol=1e-4)
+
+
+def _post_many(url: str, body: dict, n: int) -> list[int]:  # type: ignore[type-arg]
+    with ThreadPoolExecutor(n) as pool:
+        futures = [pool.submit(httpx.post, f"{url}/predict", json=body, timeout=120) for _ in range(n)]
+        return [f.result().status_code for f in futures]
+
+
+def _raw_request_then_hang_up(port: int, body: bytes, after_s: float) -> None:
+    with socket.create_connection(("127.0.0.1", port)) as s:
+        s.sendall(b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                  + f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
+        time.sleep(after_s)
+
+
+def test_client_that_disconnects_before_dispatch_is_not_computed(
+        start_server: Callable[..., ServerProcess], pairs: list[tuple[bytes, bytes]]) -> None:
+    server = start_server(VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8")
+    v, t = pairs[0]
+    eight = {"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}
+    blockers = threading.Thread(target=_post_many, args=(server.url, eight, 3))
+    blockers.start()
+    time.sleep(0.3)  # the engine is now busy for a while with 24 pairs
+    one = json.dumps({"pairs": [{"visual": b64(v), "tactile": b64(t)}]}).encode()
+    _raw_request_then_hang_up(server.port, one, after_s=0.3)
+    blockers.join(120)
+    time.sleep(0.3)
+    stats = httpx.get(f"{server.url}/stats").json()
+    assert stats["engine"]["cancelled_requests"] == 1
+    assert stats["totals"]["pairs"] == 24  # the hung-up request's pair was never computed
+
+
+def test_sigterm_drains_in_flight_work_and_exits_0(start_server: Callable[..., ServerProcess],
+                                                   pairs: list[tuple[bytes, bytes]]) -> None:
+    server = start_server(VITAPES_DRAIN_S="30", VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8")
+    v, t = pairs[0]
+    eight = {"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}
+    with ThreadPoolExecutor(4) as pool:
+        in_flight = [pool.submit(httpx.post, f"{server.url}/predict", json=eight, timeout=120) for _ in range(3)]
+        time.sleep(0.5)
+        server.proc.send_signal(signal.SIGTERM)
+        time.sleep(0.2)
+        ready = httpx.get(f"{server.url}/health/ready", timeout=5)
+        refused = httpx.post(f"{server.url}/predict", json={"pairs": eight["pairs"][:1]}, timeout=30)
+        codes = [f.result().status_code for f in in_flight]
+    assert ready.status_code == 503
+    assert refused.status_code == 503 and refused.json()["error"]["code"] == "not_ready"
+    assert codes == [200, 200, 200]  # nothing that was accepted is lost
+    assert server.proc.wait(40) == 0, server.log()
+
+
+def test_runtime_references_survive_a_restart(start_server: Callable[..., ServerProcess],
+                                              pairs: list[tuple[bytes, bytes]]) -> None:
+    v, t = pairs[2]
+    first = start_server(VITAPES_API_KEY="k")
+    item = {"id": "lab/bench-7", "label": "Rubber", "visual": b64(v), "tactile": b64(t)}
+    r = httpx.post(f"{first.url}/references", json={"items": [item]}, headers={"Authorization": "Bearer k"},
+                   timeout=60)
+    assert r.status_code == 201, r.text
+    assert first.stop() == 0
+    second = start_server(VITAPES_API_KEY="k")
+    ids = [i["id"] for i in httpx.get(f"{second.url}/references").json()["items"]]
+    assert "lab/bench-7" in ids
+    body = {"pairs": [{"visual": b64(v), "tactile": b64(t)}], "matches": 1}
+    assert httpx.post(f"{second.url}/predict", json=body, timeout=60).json()["results"][0]["matches"][0]["id"] == \
+        "lab/bench-7"
+
+
+def test_a_corrupted_bundle_is_refused_at_start(tmp_path: Path, shipped_bundle: Path) -> None:
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(shipped_bundle, bad)
+    with (bad / "references.npz").open("ab") as f:
+        f.write(b"x")
+    env = {"VITAPES_MODEL_DIR": str(bad), "VITAPES_PORT": "0", "PATH": "/usr/bin:/bin"}
+    result = subprocess.run([sys.executable, "-m", "service"], cwd=ROOT, env=env, capture_output=True, text=True,
+                            timeout=120, check=False)
+    assert result.returncode != 0
+    assert "references.npz: sha256" in result.stderr
