@@ -72,6 +72,15 @@ class ViTaPEsConfig:
         streams = 2 if self.modalities == "both" else 1
         return 1 + streams * self.patches_per_modality
 
+    def flops_per_pair(self) -> float:
+        """Approximate forward FLOPs (2 x multiply-adds) of one pair: patch embeddings, stem, encoder."""
+        D, T, n = self.embed_dim, self.num_tokens, self.patches_per_modality
+        patch = 2 * n * D * self.patch_size**2 * (self.visual_channels + self.tactile_channels)
+        stem = {"nonlinear": 4 * T * D * self.stem_hidden, "pe_after": 4 * T * D * self.stem_hidden,
+                "linear": 2 * T * D * D, "none": 0}[self.stem]
+        per_block = 2 * T * (4 * D * D + 2 * D * int(D * self.mlp_ratio)) + 4 * T * T * D
+        return float(patch + stem + self.depth * per_block)
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["heads"] = [list(h) for h in self.heads]

@@ -6,11 +6,13 @@
     Z   = LayerNorm(Encoder_L(X));  embedding = Z[:, 0];  logits_k = Head_k(embedding)
 
 Written for export: no data-dependent control flow in forward, attention spelled out as
-qkv -> matmul -> softmax -> matmul (the pattern ONNX Runtime's transformer fuser recognises).
+q, k, v -> matmul -> divide -> softmax -> matmul (the pattern ONNX Runtime's transformer fuser recognises).
 Switched-off ablation parts are nn.Identity or zero buffers, never an `if` on tensor values.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -76,20 +78,26 @@ def make_stem(cfg: ViTaPEsConfig) -> nn.Module:
 
 
 class Attention(nn.Module):
+    """Multi-head self-attention with separate q, k, v projections and the scale as a division:
+    the exact graph ONNX Runtime's transformer optimizer fuses into one Attention operator."""
+
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
         self.heads = heads
-        self.scale = (dim // heads) ** -0.5
-        self.qkv = nn.Linear(dim, dim * 3)
+        self.head_dim = dim // heads
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
         self.proj = nn.Linear(dim, dim)
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, N, D = x.shape
-        qkv = self.qkv(x).reshape(B, N, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]  # (B, h, N, D/h) each
-        attn = (q @ k.transpose(-2, -1)) * self.scale  # (B, h, N, N)
-        attn = self.drop(attn.softmax(dim=-1))
+        h, d = self.heads, self.head_dim
+        q = self.q(x).reshape(B, N, h, d).transpose(1, 2)  # (B, h, N, d)
+        k = self.k(x).reshape(B, N, h, d).permute(0, 2, 3, 1)  # (B, h, d, N)
+        v = self.v(x).reshape(B, N, h, d).transpose(1, 2)  # (B, h, N, d)
+        attn = self.drop(((q @ k) / math.sqrt(d)).softmax(dim=-1))  # (B, h, N, N)
         out = (attn @ v).transpose(1, 2).reshape(B, N, D)
         return self.drop(self.proj(out))
 
@@ -195,18 +203,8 @@ def encoder_parameters(model: ViTaPEs) -> int:
     return count_parameters(model) - count_parameters(model.heads)
 
 
-def flops_per_pair(cfg: ViTaPEsConfig) -> float:
-    """Approximate forward FLOPs (2 x MACs) of one pair: patch embeds, stem, encoder."""
-    D, T, n = cfg.embed_dim, cfg.num_tokens, cfg.patches_per_modality
-    patch = 2 * n * D * (cfg.patch_size ** 2) * (cfg.visual_channels + cfg.tactile_channels)
-    stem = 2 * T * D * cfg.stem_hidden * 2 if cfg.stem != "none" else 0
-    per_block = T * (4 * D * D + 2 * D * int(D * cfg.mlp_ratio)) + 2 * T * T * D
-    return float(patch + stem + 2 * cfg.depth * per_block)
-
-
 def l2_normalise(x: torch.Tensor) -> torch.Tensor:
     return F.normalize(x, dim=-1)
 
 
-__all__ = ["ViTaPEs", "count_parameters", "encoder_parameters", "flops_per_pair", "l2_normalise",
-           "sincos_1d", "sincos_2d"]
+__all__ = ["ViTaPEs", "count_parameters", "encoder_parameters", "l2_normalise", "sincos_1d", "sincos_2d"]

@@ -15,17 +15,25 @@ from service.bundle import Bundle
 logger = logging.getLogger(__name__)
 
 
+def derive_fused(src: Path, dst: Path, num_heads: int, hidden: int) -> dict[str, int]:
+    """fp32 graph with attention, LayerNorm and GELU fused; returns the fused-operator counts."""
+    from onnxruntime.transformers import optimizer
+
+    opt = optimizer.optimize_model(str(src), model_type="vit", num_heads=num_heads, hidden_size=hidden,
+                                   opt_level=1, use_gpu=False)
+    opt.save_model_to_file(str(dst))
+    return {k: int(v) for k, v in opt.get_fused_operator_statistics().items() if v}
+
+
 def derive_int8(src: Path, dst: Path, num_heads: int, hidden: int) -> None:
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
-    from onnxruntime.transformers import optimizer
 
     dst.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=dst.parent) as tmp:
         fused = Path(tmp) / "fused.onnx"
-        opt = optimizer.optimize_model(str(src), model_type="vit", num_heads=num_heads, hidden_size=hidden,
-                                       opt_level=1, use_gpu=False)
-        opt.save_model_to_file(str(fused))
+        stats = derive_fused(src, fused, num_heads, hidden)
+        logger.info("fused operators: %s", stats)
         staged = Path(tmp) / "int8.onnx"
         quantize_dynamic(str(fused), str(staged), weight_type=QuantType.QInt8, per_channel=False,
                          extra_options={"DefaultTensorType": onnx.TensorProto.FLOAT})

@@ -1,0 +1,41 @@
+# The ViTaPEs inference service: runtime only (FastAPI, ONNX Runtime, OpenCV; no torch).
+FROM debian:bookworm-slim
+
+# Where pip finds the CA bundle during the build (set only where a proxy needs it; empty elsewhere).
+ARG PIP_CERT=""
+
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends python3 python3-venv libgomp1 \
+ && rm -rf /var/lib/apt/lists/* \
+ && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin vitapes \
+ && mkdir -p /data && chown vitapes /data
+
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_NO_CACHE_DIR=1
+
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY service ./service
+RUN python3 -m venv /opt/venv \
+ && pip install ${PIP_CERT:+--cert "$PIP_CERT"} . \
+ && find /opt/venv -name "__pycache__" -prune -exec rm -rf {} +
+COPY models ./models
+
+# Settings come from the environment (see the README); these are the container's defaults.
+ENV VITAPES_HOST=0.0.0.0 \
+    VITAPES_PORT=8000 \
+    VITAPES_MODEL_DIR=/app/models/vitapes-tag-synth \
+    VITAPES_DATA_DIR=/data \
+    VITAPES_LOG_FORMAT=json \
+    VITAPES_DRAIN_S=20
+
+USER vitapes
+EXPOSE 8000
+VOLUME ["/data"]
+STOPSIGNAL SIGTERM
+HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
+  CMD ["python3", "-c", "import os, sys, urllib.request; port = os.environ.get('VITAPES_PORT', '8000'); sys.exit(0 if urllib.request.urlopen(f'http://127.0.0.1:{port}/health/ready', timeout=2).status == 200 else 1)"]
+CMD ["python3", "-m", "service"]

@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# Build the real image (podman/buildah, no Docker engine needed), run its own command, wait for
+# readiness, post a real image pair to /predict, check the answer, stop it with SIGTERM, clean up.
+# See ../shared/CONTAINER.md for why it runs this way on these machines.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+IMAGE=vitapes:container-test
+BASE=docker.io/library/debian:bookworm-slim
+PY=${PY:-.venv/bin/python}
+WORK=$(mktemp -d)
+CTR=""
+SERVER_PID=""
+started=$(date +%s)
+
+cleanup() {
+  if [ -n "$SERVER_PID" ] && kill -0 "$SERVER_PID" 2>/dev/null; then kill -KILL "$SERVER_PID" || true; fi
+  if [ -n "$CTR" ]; then buildah umount "$CTR" >/dev/null 2>&1 || true; buildah rm "$CTR" >/dev/null 2>&1 || true; fi
+  podman rmi -f "$IMAGE" >/dev/null 2>&1 || true
+  rm -rf "$WORK"
+}
+trap cleanup EXIT
+
+need_tools() {
+  command -v podman >/dev/null && command -v buildah >/dev/null && command -v debootstrap >/dev/null
+}
+if ! need_tools; then
+  echo "== installing podman, buildah, debootstrap"
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman buildah debootstrap >/dev/null
+fi
+
+if ! podman image exists "$BASE"; then
+  echo "== making the base image $BASE with debootstrap"
+  debootstrap --variant=minbase bookworm "$WORK/rootfs" http://deb.debian.org/debian >/dev/null
+  tar -C "$WORK/rootfs" -c . | podman import - "$BASE" >/dev/null
+  rm -rf "$WORK/rootfs"
+fi
+
+echo "== building $IMAGE"
+podman build --isolation=chroot --network=host \
+  --volume /etc/ssl/certs:/host-certs:ro --build-arg PIP_CERT=/host-certs/ca-certificates.crt \
+  -f docker/Dockerfile -t "$IMAGE" . >"$WORK/build.log" 2>&1 || { tail -40 "$WORK/build.log"; exit 1; }
+size=$(podman image inspect --format '{{.Size}}' "$IMAGE")
+echo "image size: $((size / 1024 / 1024)) MiB"
+
+# The image's own command, with its own environment and user, run by buildah under chroot.
+CMD=$(podman image inspect --format '{{join .Config.Cmd " "}}' "$IMAGE")
+PORT=$($PY -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])")
+CTR=$(buildah from "$IMAGE")
+MNT=$(buildah mount "$CTR")
+echo "== running '$CMD' on 127.0.0.1:$PORT"
+buildah run --isolation=chroot --network=host --user vitapes -e VITAPES_HOST=127.0.0.1 -e VITAPES_PORT="$PORT" \
+  "$CTR" -- sh -c "echo \$\$ > /tmp/server.pid; exec $CMD" >"$WORK/server.log" 2>&1 &
+RUNNER=$!
+
+for _ in $(seq 1 120); do
+  if curl -fsS "http://127.0.0.1:$PORT/health/ready" >/dev/null 2>&1; then break; fi
+  if ! kill -0 "$RUNNER" 2>/dev/null; then echo "the container exited:"; cat "$WORK/server.log"; exit 1; fi
+  sleep 1
+done
+curl -fsS "http://127.0.0.1:$PORT/health/ready" >/dev/null || { echo "not ready:"; tail -20 "$WORK/server.log"; exit 1; }
+SERVER_PID=$(cat "$MNT/tmp/server.pid")
+[ "$(stat -c %U "/proc/$SERVER_PID")" != root ] || { echo "the server runs as root"; exit 1; }
+
+echo "== posting a real image pair"
+$PY -m model_export synth --out "$WORK/pair" --n 1 --seed 5 --contacts 1 --test-fraction 0 --workers 1 >/dev/null 2>&1
+V=$(ls "$WORK"/pair/*/video_frame/*.jpg | head -1)
+T=$(ls "$WORK"/pair/*/gelsight_frame/*.jpg | head -1)
+curl -fsS -X POST "http://127.0.0.1:$PORT/predict" -F "visual=@$V" -F "tactile=@$T" -F matches=3 >"$WORK/answer.json"
+$PY - "$WORK/answer.json" <<'PY'
+import json, sys
+answer = json.load(open(sys.argv[1]))
+result = answer["results"][0]
+assert set(result["predictions"]) == {"category", "hardness", "texture"}, result
+assert len(result["predictions"]["category"]) == 3 and len(result["matches"]) == 3, result
+assert answer["timing"]["batch_size"] == 1
+print("answer:", result["predictions"]["category"][0], "| model", answer["model"])
+PY
+
+echo "== SIGTERM"
+kill -TERM "$SERVER_PID"
+for _ in $(seq 1 40); do kill -0 "$SERVER_PID" 2>/dev/null || break; sleep 0.5; done
+if kill -0 "$SERVER_PID" 2>/dev/null; then echo "did not stop on SIGTERM"; exit 1; fi
+wait "$RUNNER" && rc=0 || rc=$?
+[ "$rc" = 0 ] || { echo "exit code $rc after SIGTERM"; tail -20 "$WORK/server.log"; exit 1; }
+SERVER_PID=""
+echo "container test passed in $(( $(date +%s) - started )) s (image $((size / 1024 / 1024)) MiB)"

@@ -1,0 +1,39 @@
+"""A short sweep of the load-test script against a real server; the report's fields are checked."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from bench import loadtest
+from tests.helpers import ServerProcess
+
+
+def test_short_sweep_writes_a_complete_report(shared_server: ServerProcess, synth_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "load"
+    rc = loadtest.main(["--url", shared_server.url, "--concurrency", "1,4", "--rates", "4", "--duration", "2",
+                        "--warmup", "0.5", "--pause", "0", "--images", str(synth_dir), "--out", str(out), "--quiet"])
+    assert rc == 0
+    report = json.loads((out / "loadtest.json").read_text())
+    levels = report["levels"]
+    assert [(lv["mode"], lv["target"]) for lv in levels] == [("closed", 1.0), ("closed", 4.0), ("open", 4.0)]
+    for lv in levels:
+        assert lv["ok"] > 0 and lv["pairs_per_s"] > 0 and lv["requests_per_s"] > 0
+        assert 0 < lv["latency_ms"]["p50"] <= lv["latency_ms"]["p90"] <= lv["latency_ms"]["p95"] <= lv["latency_ms"]["p99"]
+        assert isinstance(lv["errors"], dict)
+        assert lv["server"]["inference_ms_p50"] > 0 and "latency" in lv["server"]["stats"]
+    assert report["model"]["name"]
+    rows = list(csv.DictReader((out / "loadtest.csv").open()))
+    assert len(rows) == 3 and float(rows[0]["pairs_per_s"]) > 0
+    png = (out / "loadtest.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_refuses_a_remote_target() -> None:
+    with pytest.raises(SystemExit):
+        loadtest.parse_args(["--url", "http://192.0.2.10:8000"])
+    assert loadtest.parse_args(["--url", "http://192.0.2.10:8000", "--allow-remote"]).allow_remote
+    assert loadtest.is_loopback("http://127.0.0.1:8000") and loadtest.is_loopback("http://localhost:1")
