@@ -78,9 +78,16 @@ def smooth_noise(rng: np.random.Generator, hw: tuple[int, int], period: float) -
     return (field - field.mean()) / (field.std() + 1e-6)
 
 
-def rotated_coords(hw: tuple[int, int], angle: float) -> tuple[np.ndarray, np.ndarray]:
-    h, w = hw
+@cache
+def pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """(yy, xx) float32 pixel coordinates, cached per shape (read-only)."""
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    yy.flags.writeable = xx.flags.writeable = False
+    return yy, xx
+
+
+def rotated_coords(hw: tuple[int, int], angle: float) -> tuple[np.ndarray, np.ndarray]:
+    yy, xx = pixel_grid(*hw)
     c, s = math.cos(angle), math.sin(angle)
     return xx * c + yy * s, -xx * s + yy * c
 
@@ -171,7 +178,7 @@ def render_visual(inst: Instance, rng: np.random.Generator) -> np.ndarray:
     img = albedo * (0.35 + 0.75 * np.clip(shade, 0, 1.5))[..., None] * rng.uniform(0.7, 1.2)
     if look.pattern == "glossy":  # a broad specular highlight
         cy, cx = rng.uniform(0.2, 0.8, 2) * side
-        yy, xx = np.mgrid[0:side, 0:side]
+        yy, xx = pixel_grid(side, side)
         img += 0.35 * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * (side * 0.15) ** 2))[..., None]
     img = camera_warp(np.clip(img, 0, 1), rng)
     img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.5))
@@ -208,7 +215,7 @@ def gel_deformation(inst: Instance, rng: np.random.Generator, calib: SensorCalib
     amp = feel.amp_mm * inst.amp_scale * compliance * rng.uniform(0.85, 1.15)
     texture = pattern_field(feel.pattern, rng, (h, w), period_px) * amp
     cy, cx = rng.uniform(0.3, 0.7) * h, rng.uniform(0.3, 0.7) * w
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    yy, xx = pixel_grid(h, w)
     r2 = ((yy - cy) ** 2 + (xx - cx) ** 2) * pix * pix
     radius = inst.radius_mm * rng.uniform(0.85, 1.15)
     surface = -r2 / (2 * radius) + texture  # mm, towards the gel is positive
@@ -220,23 +227,28 @@ def gel_deformation(inst: Instance, rng: np.random.Generator, calib: SensorCalib
 
 
 def shade_tactile(deform_mm: np.ndarray, calib: SensorCalib) -> np.ndarray:
-    """Taxim's polynomial shading: gel indentation (mm, work res) -> colour change (h, w, 3)."""
-    z = deform_mm / (calib.pixmm * WORK_DIV)  # in work pixels, so gradients are slopes
-    gy, gx = np.gradient(z)
+    """Taxim's polynomial shading: gel indentation (mm, work res) -> colour change (h, w, 3).
+
+    Only pixels in contact are shaded; the rest keep the real background exactly."""
+    delta = np.zeros((*deform_mm.shape, 3), np.float32)
+    contact = deform_mm > 1e-4
+    if not contact.any():
+        return delta
+    gy, gx = np.gradient(deform_mm / (calib.pixmm * WORK_DIV))  # in work pixels, so gradients are slopes
+    gx, gy = gx[contact], gy[contact]
+    bins = calib.poly.shape[1]
     mag = np.arctan(np.hypot(gx, gy))
     direction = np.arctan2(gy, gx)
-    bins = calib.poly.shape[1]
     i_mag = np.clip((mag / (0.5 * math.pi / (bins - 1))).astype(np.int32), 0, bins - 1)
     i_dir = np.clip(((direction + math.pi) / (2 * math.pi / (bins - 1))).astype(np.int32), 0, bins - 1)
-    coeffs = calib.poly[:, i_mag, i_dir]  # (3, h, w, 6)
-    delta = np.einsum("chwk,hwk->hwc", coeffs, calib.features, optimize=True)
-    # Pixels without contact keep the real background exactly.
-    return np.where((deform_mm > 1e-4)[..., None], delta, 0.0).astype(np.float32)
+    coeffs = calib.poly[:, i_mag, i_dir]  # (3, n, 6) polynomial per contact pixel and channel
+    delta[contact] = np.einsum("cnk,nk->nc", coeffs, calib.features[contact], optimize=True)
+    return delta
 
 
-def draw_markers(img: np.ndarray, deform_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Dark marker dots on a regular grid, shifted by the deformation (shear of the gel)."""
-    H, W = img.shape[:2]
+def marker_shading(shape: tuple[int, int], deform_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Multiplier (H, W) darkening marker dots on a regular grid, shifted by the gel's deformation."""
+    H, W = shape
     gy, gx = np.gradient(cv2.GaussianBlur(deform_mm, (0, 0), 6.0))
     step = rng.uniform(38, 44)
     mask = np.zeros((H, W), np.float32)
@@ -246,19 +258,28 @@ def draw_markers(img: np.ndarray, deform_mm: np.ndarray, rng: np.random.Generato
             dx, dy = gx[wy, wx] * 600, gy[wy, wx] * 600
             cv2.circle(mask, (int(x + dx), int(y + dy)), 4, 1.0, -1, lineType=cv2.LINE_AA)
     mask = cv2.GaussianBlur(mask, (0, 0), 1.0)
-    return img * (1 - 0.55 * mask[..., None])
+    mask *= -0.55
+    mask += 1.0
+    return mask
 
 
 def render_tactile(inst: Instance, rng: np.random.Generator, sensor: str) -> np.ndarray:
     """A GelSight frame of one contact -> (480, 640, 3) uint8, channel order as the sensor's files."""
     calib = load_calib(sensor)
     deform = gel_deformation(inst, rng, calib)
-    delta = shade_tactile(deform, calib)
     H, W = calib.background.shape[:2]
-    img = calib.background + cv2.resize(delta, (W, H), interpolation=cv2.INTER_LINEAR)
-    img = draw_markers(img, deform, rng)
-    img = img * rng.uniform(0.95, 1.05) + rng.standard_normal(img.shape, dtype=np.float32) * 0.008
-    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    img = cv2.resize(shade_tactile(deform, calib), (W, H), interpolation=cv2.INTER_LINEAR)
+    img += calib.background  # full-resolution work below is in place: these arrays are 3.7 MB each
+    img *= marker_shading((H, W), deform, rng)[..., None]
+    img *= rng.uniform(0.95, 1.05)
+    noise = np.empty_like(img)
+    cv2.setRNGSeed(int(rng.integers(2**31)))  # cv2's vectorised Gaussian, seeded from this sample's stream
+    cv2.randn(noise, 0.0, 0.008)
+    img += noise
+    img *= 255.0
+    img += 0.5
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)
 
 
 # -- the data set on disk ---------------------------------------------------------------------
@@ -337,7 +358,7 @@ def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: i
         (out / key / "gelsight_frame").mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     jobs = [(s, sensor, str(out)) for s in samples]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with ProcessPoolExecutor(max_workers=workers, initializer=cv2.setNumThreads, initargs=(1,)) as pool:
         for _ in tqdm(pool.map(_write_sample, jobs, chunksize=8), total=len(jobs), disable=not progress,
                       desc=f"synth {sensor}", unit="pair"):
             pass
