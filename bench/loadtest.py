@@ -90,7 +90,8 @@ class Progress:
         self.last = now
         elapsed = now - self.start
         ok = sum(1 for s in samples if s.status == 200)
-        sys.stderr.write(f"\r{self.label}: {min(elapsed, self.duration):5.1f}/{self.duration:.0f}s  requests {len(samples)}"
+        shown = min(elapsed, self.duration)
+        sys.stderr.write(f"\r{self.label}: {shown:5.1f}/{self.duration:.0f}s  requests {len(samples)}"
                          f"  ok {ok}  errors {len(samples) - ok}  {ok / max(elapsed, 1e-9):7.1f} req/s ")
         sys.stderr.flush()
         if force:
@@ -285,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
     paths = write_outputs(report, Path(args.out))
     for lv in report["levels"]:
         lat = lv["latency_ms"]
-        print(f"{lv['mode']:6} {lv['target']:>7g}  {lv['pairs_per_s']:8.2f} pairs/s  {lv['requests_per_s']:8.2f} req/s  "
+        print(f"{lv['mode']:6} {lv['target']:>7g}  {lv['pairs_per_s']:8.2f} pairs/s  "
+              f"{lv['requests_per_s']:8.2f} req/s  "
               f"p50 {lat['p50']:8.1f} ms  p99 {lat['p99']:8.1f} ms  errors {lv['errors'] or '-'}")
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0

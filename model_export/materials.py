@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class Look:
-    pattern: str  # speckle | solid | glossy | grain | brushed | bricks | tiles | blotch | weave | fibre | pebbles | blades | checker
+    pattern: str  # a pattern_field() kind: speckle, glossy, grain, brushed, bricks, tiles, weave, ...
     rgb: tuple[float, float, float]  # mean albedo on [0, 1]; a negative hue jitter means "any hue"
     hue_jitter: float  # per-instance colour jitter (0.5 = any colour)
     period_px: float  # pattern scale at the nominal camera distance

@@ -129,8 +129,8 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
         async with request.form(max_files=2, max_fields=8) as form:
             pair = RawPair(await _form_file(form, "visual", limit), await _form_file(form, "tactile", limit))
             fields = {k: v for k, v in form.items() if isinstance(v, str)}
-        options = {k: fields[k] for k in ("top_k", "matches", "include_embedding") if k in fields}
-        placeholder = {"pairs": [{"visual": "", "tactile": ""}]}
+        options: dict[str, Any] = {k: fields[k] for k in ("top_k", "matches", "include_embedding") if k in fields}
+        placeholder: dict[str, Any] = {"pairs": [{"visual": "", "tactile": ""}]}
         if model is PredictRequest:
             placeholder.update(options)
         try:
@@ -181,9 +181,20 @@ def create_app(settings: Settings) -> FastAPI:
     http_errors.install(app)
     app.add_exception_handler(ClientGone, _client_gone_handler)
     app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes, metrics=state.metrics)
-    err = http_errors.ERROR_RESPONSES
+    _inference_routes(app, state)
+    _reference_routes(app, state)
+    _ops_routes(app, state)
+    app.include_router(kserve.router(state))
+    _attach_openapi(app)
+    return app
 
-    async def run_model(request: Request, model: type[BaseModel], endpoint: str
+
+
+
+def _inference_routes(app: FastAPI, state: AppState) -> None:
+    settings, err = state.settings, http_errors.ERROR_RESPONSES
+
+    async def run_model(request: Request, model: type[BaseModel]
                         ) -> tuple[Loaded, Any, BatchResult, float, int]:
         started = time.monotonic()
         loaded = state.require()
@@ -196,7 +207,7 @@ def create_app(settings: Settings) -> FastAPI:
               openapi_extra=_body_schema(PredictRequest, multipart=True))
     async def predict(request: Request) -> Any:
         """Class predictions per head, nearest references, and optionally the embedding."""
-        loaded, req, result, started, n = await run_model(request, PredictRequest, "/predict")
+        loaded, req, result, started, n = await run_model(request, PredictRequest)
         results = postprocess(loaded.bundle, loaded.gallery, result.outputs, req.top_k, req.matches,
                               req.include_embedding)
         t = timing(result, started)
@@ -207,12 +218,16 @@ def create_app(settings: Settings) -> FastAPI:
               openapi_extra=_body_schema(EmbedRequest, multipart=True))
     async def embed(request: Request) -> Any:
         """L2-normalised embeddings of the pairs."""
-        loaded, _, result, started, n = await run_model(request, EmbedRequest, "/embed")
+        loaded, _, result, started, n = await run_model(request, EmbedRequest)
         emb = result.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name]
         emb = emb / np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)
         t = timing(result, started)
         state.metrics.observe_served("/embed", n, t["total_ms"])
         return {"model": _model_ref(loaded), "dim": int(emb.shape[1]), "embeddings": emb.tolist(), "timing": t}
+
+
+def _reference_routes(app: FastAPI, state: AppState) -> None:
+    settings, err = state.settings, http_errors.ERROR_RESPONSES
 
     @app.get("/references", response_model=ReferencesList, tags=["references"])
     async def list_references() -> Any:
@@ -254,6 +269,10 @@ def create_app(settings: Settings) -> FastAPI:
         await asyncio.to_thread(loaded.gallery.delete, ref_id)
         return Response(status_code=204)
 
+
+def _ops_routes(app: FastAPI, state: AppState) -> None:
+    settings, err = state.settings, http_errors.ERROR_RESPONSES
+
     @app.get("/health/live", response_model=Health, tags=["health"])
     async def live() -> Any:
         """The process is up (it may still be loading)."""
@@ -293,10 +312,6 @@ def create_app(settings: Settings) -> FastAPI:
         loaded = state.require()
         return {**loaded.bundle.public_info(), "engine": loaded.engine.info(),
                 "references": len(loaded.gallery)}
-
-    app.include_router(kserve.router(state))
-    _attach_openapi(app)
-    return app
 
 
 def _model_ref(loaded: Loaded) -> dict[str, str]:

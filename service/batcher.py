@@ -14,6 +14,7 @@ Knows asyncio and numpy only: no HTTP, no ONNX Runtime.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections import deque
@@ -188,10 +189,8 @@ class DynamicBatcher:
             if wait is not None and wait <= 0:
                 return self._take()
             self._wakeup.clear()
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._wakeup.wait(), timeout=wait)
-            except TimeoutError:
-                pass
 
     def _dispatch_wait(self) -> float | None:
         """Seconds until the queue head should be dispatched; <= 0 now; None: queue is empty."""

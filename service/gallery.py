@@ -13,6 +13,7 @@ import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -121,7 +122,7 @@ class Gallery:
                          labels=np.array(self._runtime_labels, dtype=str))
 
 
-def write_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
+def write_npz_atomic(path: Path, **arrays: Any) -> None:
     """Write to a temporary file in the same folder, fsync, then rename over `path`."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:

@@ -67,13 +67,15 @@ class Preprocessor:
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
-    z = logits - logits.max(axis=-1, keepdims=True)
-    e = np.exp(z)
-    return e / e.sum(axis=-1, keepdims=True)
+    e: np.ndarray = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    out: np.ndarray = e / e.sum(axis=-1, keepdims=True)
+    return out
 
 
 def l2_normalise(x: np.ndarray) -> np.ndarray:
-    return x / np.linalg.norm(x, axis=-1, keepdims=True).clip(min=1e-12)
+    norm: np.ndarray = np.linalg.norm(x, axis=-1, keepdims=True)
+    out: np.ndarray = x / norm.clip(min=1e-12)
+    return out
 
 
 def postprocess(bundle: Bundle, gallery: Gallery, outputs: dict[str, np.ndarray], top_k: int,

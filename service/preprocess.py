@@ -170,9 +170,8 @@ def resize_rgb(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def normalise(img: np.ndarray, spec: InputSpec) -> np.ndarray:
     """(H, W, 3) uint8 RGB -> (3, H, W) float32: x / 255, then (x - mean) / std per channel."""
-    x = img.astype(np.float32) * np.float32(1.0 / 255.0)
-    x = (x - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)
-    return np.ascontiguousarray(x.transpose(2, 0, 1))
+    out: np.ndarray = normalise_batch(img[None], spec)[0]
+    return out
 
 
 def preprocess_image(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:
@@ -182,6 +181,6 @@ def preprocess_image(data: bytes, spec: InputSpec, limits: ImageLimits | None = 
 
 def normalise_batch(imgs: np.ndarray, spec: InputSpec) -> np.ndarray:
     """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) float32; the batched form of `normalise`."""
-    x = imgs.astype(np.float32) * np.float32(1.0 / 255.0)
-    x = (x - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)
+    scaled: np.ndarray = imgs.astype(np.float32) * np.float32(1.0 / 255.0)
+    x: np.ndarray = (scaled - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)
     return np.ascontiguousarray(x.transpose(0, 3, 1, 2))

@@ -21,13 +21,18 @@ def test_short_sweep_writes_a_complete_report(shared_server: ServerProcess, synt
     levels = report["levels"]
     assert [(lv["mode"], lv["target"]) for lv in levels] == [("closed", 1.0), ("closed", 4.0), ("open", 4.0)]
     for lv in levels:
-        assert lv["ok"] > 0 and lv["pairs_per_s"] > 0 and lv["requests_per_s"] > 0
-        assert 0 < lv["latency_ms"]["p50"] <= lv["latency_ms"]["p90"] <= lv["latency_ms"]["p95"] <= lv["latency_ms"]["p99"]
+        assert lv["ok"] > 0
+        assert lv["pairs_per_s"] > 0
+        assert lv["requests_per_s"] > 0
+        lat = lv["latency_ms"]
+        assert 0 < lat["p50"] <= lat["p90"] <= lat["p95"] <= lat["p99"]
         assert isinstance(lv["errors"], dict)
-        assert lv["server"]["inference_ms_p50"] > 0 and "latency" in lv["server"]["stats"]
+        assert lv["server"]["inference_ms_p50"] > 0
+        assert "latency" in lv["server"]["stats"]
     assert report["model"]["name"]
     rows = list(csv.DictReader((out / "loadtest.csv").open()))
-    assert len(rows) == 3 and float(rows[0]["pairs_per_s"]) > 0
+    assert len(rows) == 3
+    assert float(rows[0]["pairs_per_s"]) > 0
     png = (out / "loadtest.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -36,4 +41,5 @@ def test_refuses_a_remote_target() -> None:
     with pytest.raises(SystemExit):
         loadtest.parse_args(["--url", "http://192.0.2.10:8000"])
     assert loadtest.parse_args(["--url", "http://192.0.2.10:8000", "--allow-remote"]).allow_remote
-    assert loadtest.is_loopback("http://127.0.0.1:8000") and loadtest.is_loopback("http://localhost:1")
+    assert loadtest.is_loopback("http://127.0.0.1:8000")
+    assert loadtest.is_loopback("http://localhost:1")

@@ -58,7 +58,8 @@ def test_predict_json_and_multipart_with_real_files(shared_server: ServerProcess
     r = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60)
     assert r.status_code == 200, r.text
     results = r.json()["results"]
-    assert len(results) == 3 and all(len(x["matches"]) == 3 for x in results)
+    assert len(results) == 3
+    assert all(len(x["matches"]) == 3 for x in results)
     v, t = pairs[1]
     files = {"visual": ("v.jpg", v, "image/jpeg"), "tactile": ("gelsight.png", t, "image/png")}
     m = httpx.post(f"{shared_server.url}/predict", files=files, timeout=60)
@@ -99,7 +100,9 @@ def test_tritonclient_matches_predict(shared_server: ServerProcess, shipped_bund
     manifest = json.loads((shipped_bundle / "manifest.json").read_text())
     name = manifest["name"]
     client = tc.InferenceServerClient(url=shared_server.url.removeprefix("http://"))
-    assert client.is_server_live() and client.is_server_ready() and client.is_model_ready(name)
+    assert client.is_server_live()
+    assert client.is_server_ready()
+    assert client.is_model_ready(name)
     meta = client.get_model_metadata(name)
     assert [i["name"] for i in meta["inputs"]] == ["visual", "tactile"]
     v, t = pairs[0]
@@ -167,7 +170,8 @@ def test_sigterm_drains_in_flight_work_and_exits_0(start_server: Callable[..., S
         refused = httpx.post(f"{server.url}/predict", json={"pairs": eight["pairs"][:1]}, timeout=30)
         codes = [f.result().status_code for f in in_flight]
     assert ready.status_code == 503
-    assert refused.status_code == 503 and refused.json()["error"]["code"] == "not_ready"
+    assert refused.status_code == 503
+    assert refused.json()["error"]["code"] == "not_ready"
     assert codes == [200, 200, 200]  # nothing that was accepted is lost
     assert server.proc.wait(40) == 0, server.log()
 

@@ -30,7 +30,8 @@ async def test_concurrent_requests_are_batched(settings_for: Callable[..., Setti
         assert max(sizes) > 1
         stats = (await client.get("/stats")).json()
         assert any(int(k) > 1 for k in stats["batches"]["histogram"])
-        assert stats["totals"]["pairs"] == 12 and stats["batches"]["mean_size"] > 1
+        assert stats["totals"]["pairs"] == 12
+        assert stats["batches"]["mean_size"] > 1
         assert stats["throughput"]["last_10s"]["pairs_per_s"] > 0
         assert stats["latency"]["end_to_end_ms"]["count"] == 12
 
@@ -44,12 +45,14 @@ async def test_predict_shape_and_options(settings_for: Callable[..., Settings], 
         assert body["model"] == {"name": "tiny-test", "version": "0.0.1"}
         res = body["results"][0]
         assert set(res["predictions"]) == {"category", "hardness", "texture"}
-        assert len(res["predictions"]["category"]) == 2 and len(res["matches"]) == 3
+        assert len(res["predictions"]["category"]) == 2
+        assert len(res["matches"]) == 3
         assert np.linalg.norm(res["embedding"]) == pytest.approx(1.0, abs=1e-5)
         assert body["results"][0]["embedding"] == body["results"][1]["embedding"]
         assert set(body["timing"]) == {"queue_ms", "inference_ms", "total_ms", "batch_size"}
         emb = (await client.post("/embed", json={"pairs": [pair_json]})).json()
-        assert emb["dim"] == 32 and np.allclose(emb["embeddings"][0], res["embedding"], atol=1e-5)
+        assert emb["dim"] == 32
+        assert np.allclose(emb["embeddings"][0], res["embedding"], atol=1e-5)
 
 
 async def test_multipart_equals_json(settings_for: Callable[..., Settings], real_pair: tuple[bytes, bytes],
@@ -71,7 +74,8 @@ async def _expect(client: Any, status: int, code: str, **request: Any) -> dict[s
     r = await client.request(request.pop("method", "POST"), request.pop("url", "/predict"), **request)
     assert r.status_code == status, r.text
     body = r.json()
-    assert body["error"]["code"] == code and body["error"]["message"]
+    assert body["error"]["code"] == code
+    assert body["error"]["message"]
     assert "Traceback" not in r.text
     return dict(r.headers)
 
@@ -128,7 +132,8 @@ async def test_queue_full_is_503_with_retry_after(settings_for: Callable[..., Se
         await asyncio.sleep(0.1)
         headers = await _expect(client, 503, "queue_full", json={"pairs": [pair_json]})
         assert int(headers["retry-after"]) >= 1
-        assert (await first).status_code == 200 and (await second).status_code == 200
+        assert (await first).status_code == 200
+        assert (await second).status_code == 200
 
 
 async def test_deadline_passed_is_504_and_not_computed(settings_for: Callable[..., Settings],
@@ -169,7 +174,9 @@ async def test_health_model_metrics(settings_for: Callable[..., Settings]) -> No
         assert (await client.get("/health/live")).json()["status"] == "live"
         assert (await client.get("/health/ready")).status_code == 200
         model = (await client.get("/model")).json()
-        assert model["name"] == "tiny-test" and "files" not in model and model["engine"]["variant"] == "fp32"
+        assert model["name"] == "tiny-test"
+        assert "files" not in model
+        assert model["engine"]["variant"] == "fp32"
         text = (await client.get("/metrics")).text
         for name in ("vitapes_requests_total", "vitapes_pairs_total", "vitapes_batch_size_pairs_bucket",
                      "vitapes_queue_seconds_bucket", "vitapes_inference_seconds_bucket", "vitapes_queue_depth_pairs"):

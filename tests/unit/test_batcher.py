@@ -61,7 +61,8 @@ async def test_single_request_on_idle_engine_dispatches_at_once() -> None:
     start = time.monotonic()
     res = await b.submit(req(1.0), 5)
     assert time.monotonic() - start < 0.25  # did not wait for max_delay
-    assert res.outputs["y"].tolist() == [[2.0]] and res.batch_size == 1
+    assert res.outputs["y"].tolist() == [[2.0]]
+    assert res.batch_size == 1
     await b.stop()
 
 
@@ -85,7 +86,8 @@ async def test_a_requests_pairs_stay_together() -> None:
     assert results[0].outputs["y"][:, 0].tolist() == [2, 4, 6]
     assert results[1].outputs["y"][:, 0].tolist() == [8, 10]
     for batch in e.batches:  # never split: 1,2,3 together; 4,5 together
-        assert (1 in batch) == (3 in batch) and (4 in batch) == (5 in batch)
+        assert (1 in batch) == (3 in batch)
+        assert (4 in batch) == (5 in batch)
     await b.stop()
 
 
@@ -142,7 +144,8 @@ async def test_output_count_invariant() -> None:
     b._on_batch = stats.append
     with pytest.raises(EngineFailed, match="rows"):
         await b.submit(req(1, 2), 5)
-    assert stats and not stats[-1].ok
+    assert stats
+    assert not stats[-1].ok
     e.wrong_rows = False
     assert (await b.submit(req(3), 5)).outputs["y"].shape == (1, 1)
     await b.stop()
@@ -179,7 +182,8 @@ async def test_deadline_expired_in_queue_is_not_computed() -> None:
     await running
     await asyncio.sleep(0.05)
     assert all(7.0 not in batch for batch in e.batches)
-    assert b.expired == 1 and b.queued_pairs == 0
+    assert b.expired == 1
+    assert b.queued_pairs == 0
     await b.stop()
 
 
@@ -194,7 +198,8 @@ async def test_cancelled_request_leaves_the_queue_and_is_never_computed() -> Non
     await asyncio.sleep(0.02)
     doomed.cancel()  # what a client disconnect does
     await asyncio.sleep(0.02)
-    assert b.queued_pairs == 1 and b.cancelled == 1
+    assert b.queued_pairs == 1
+    assert b.cancelled == 1
     e.gate.set()
     await asyncio.gather(running, kept)
     assert all(5.0 not in batch for batch in e.batches)

@@ -18,7 +18,8 @@ def test_service_never_imports_torch_or_model_export() -> None:
     assert result.returncode == 0, result.stdout + result.stderr
     for path in (ROOT / "service").rglob("*.py"):
         text = path.read_text()
-        assert "import torch" not in text and "from torch" not in text, path
+        assert "import torch" not in text, path
+        assert "from torch" not in text, path
         assert "model_export" not in text.replace("model_export ->", ""), path
 
 
@@ -40,4 +41,16 @@ def test_openapi_documents_every_endpoint_and_both_content_types() -> None:
     assert {"application/json", "multipart/form-data"} <= set(body)
     responses = paths["/predict"]["post"]["responses"]
     assert {"200", "400", "413", "415", "422", "503", "504"} <= set(responses)
-    assert "ErrorResponse" in spec["components"]["schemas"] and "PredictRequest" in spec["components"]["schemas"]
+    assert "ErrorResponse" in spec["components"]["schemas"]
+    assert "PredictRequest" in spec["components"]["schemas"]
+
+
+def test_readme_documents_every_setting_and_starts_with_the_two_commands() -> None:
+    from service.settings import Settings
+
+    readme = (ROOT / "README.md").read_text()
+    for name in Settings.model_fields:
+        assert f"`VITAPES_{name.upper()}`" in readme, name
+    first_block = readme.split("```")[1]
+    assert first_block.strip().splitlines()[0].startswith("make serve")
+    assert first_block.strip().splitlines()[1].startswith("make test")

@@ -34,7 +34,8 @@ def refresh_sums(folder: Path) -> None:
 
 def test_a_good_bundle_loads(tiny_bundle: Path) -> None:
     b = load_bundle(tiny_bundle)
-    assert b.name == "tiny-test" and b.embedding_dim == 32
+    assert b.name == "tiny-test"
+    assert b.embedding_dim == 32
     assert b.visual_spec.size == (32, 32)
     assert len(b.references.ids) == len(b.references.labels) == len(b.references.embeddings) > 0
     assert "files" not in b.public_info()
@@ -48,7 +49,8 @@ def test_missing_manifest(tmp_path: Path) -> None:
 def test_wrong_sha256_names_the_file(bundle_copy: Path) -> None:
     with (bundle_copy / "model.onnx").open("ab") as f:
         f.write(b"\0")
-    with pytest.raises(BundleError, match=r"model\.onnx: sha256 .* does not match manifest.json 'files.model.onnx.sha256'"):
+    wanted = r"model\.onnx: sha256 .* does not match manifest.json 'files.model.onnx.sha256'"
+    with pytest.raises(BundleError, match=wanted):
         load_bundle(bundle_copy)
 
 

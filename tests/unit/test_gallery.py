@@ -30,7 +30,8 @@ def bundled() -> References:
 def test_search_ranks_by_cosine(bundled: References, tmp_path: Path) -> None:
     g = Gallery(bundled, tmp_path, "m")
     found = g.search(np.stack([unit([0.9, 0.1, 0]), unit([0, 0, 1])]), 2)
-    assert [m.id for m in found[0]] == ["a", "b"] and found[0][0].similarity > found[0][1].similarity
+    assert [m.id for m in found[0]] == ["a", "b"]
+    assert found[0][0].similarity > found[0][1].similarity
     assert g.search(np.stack([unit([1, 0, 0])]), 0) == [[]]
 
 
@@ -76,7 +77,8 @@ WRITER = textwrap.dedent("""
 def test_kill_9_during_writes_leaves_a_loadable_gallery(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[2]
     proc = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)], cwd=root, stdout=subprocess.PIPE)
-    assert proc.stdout is not None and proc.stdout.readline().strip() == b"ready"
+    assert proc.stdout is not None
+    assert proc.stdout.readline().strip() == b"ready"
     store = tmp_path / "m" / "references.npz"
     deadline = time.monotonic() + 30
     while not store.exists() and time.monotonic() < deadline:

@@ -23,7 +23,9 @@ def test_every_preset_builds_and_runs(name: str) -> None:
     v = torch.randn(2, 3, cfg.img_size, cfg.img_size)
     out = model(v, torch.randn_like(v))
     assert out["embedding"].shape == (2, cfg.embed_dim)
-    assert out["category"].shape == (2, 20) and out["hardness"].shape == (2, 2) and out["texture"].shape == (2, 2)
+    assert out["category"].shape == (2, 20)
+    assert out["hardness"].shape == (2, 2)
+    assert out["texture"].shape == (2, 2)
 
 
 @pytest.mark.parametrize("name", ["minimal", "moderate", "balanced", "extended", "supervised"])
@@ -56,7 +58,9 @@ def test_stem_is_linear_leakyrelu_linear_token_wise() -> None:
     stem = model.stem
     assert isinstance(stem, nn.Sequential)
     assert [type(m) for m in stem] == [nn.Linear, nn.LeakyReLU, nn.Linear]
-    assert stem[0].in_features == 32 and stem[0].out_features == 64 and stem[2].out_features == 32
+    assert stem[0].in_features == 32
+    assert stem[0].out_features == 64
+    assert stem[2].out_features == 32
 
 
 def _capture(model: ViTaPEs) -> dict[str, torch.Tensor]:
@@ -136,7 +140,8 @@ def test_pe_kinds(kind: str) -> None:
     learned = isinstance(pe.table, nn.Parameter)
     assert learned == (kind == "learned")
     if kind == "none":
-        assert torch.count_nonzero(pe.table) == 0 and torch.count_nonzero(model.pe_global.table) == 0
+        assert torch.count_nonzero(pe.table) == 0
+        assert torch.count_nonzero(model.pe_global.table) == 0
     if kind == "sinusoidal":
         assert torch.count_nonzero(pe.table) > 0
 

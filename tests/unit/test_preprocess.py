@@ -10,8 +10,16 @@ import numpy as np
 import pytest
 
 from service.errors import BadImage, ImageTooLarge, UnsupportedImage
-from service.preprocess import (ImageLimits, InputSpec, decode_image, declared_size, normalise, normalise_batch,
-                                preprocess_image, sniff_format)
+from service.preprocess import (
+    ImageLimits,
+    InputSpec,
+    declared_size,
+    decode_image,
+    normalise,
+    normalise_batch,
+    preprocess_image,
+    sniff_format,
+)
 from tests.helpers import encode
 
 SPEC = InputSpec((224, 224), (0.5, 0.4, 0.3), (0.2, 0.25, 0.3))
@@ -27,7 +35,8 @@ def rgb() -> np.ndarray:
 def test_supported_formats_decode_to_rgb(rgb: np.ndarray, ext: str) -> None:
     data = encode(rgb[:, :, ::-1], ext)  # cv2 writes BGR
     out = decode_image(data)
-    assert out.shape == (48, 64, 3) and out.dtype == np.uint8
+    assert out.shape == (48, 64, 3)
+    assert out.dtype == np.uint8
     assert declared_size(data, sniff_format(data)) == (64, 48)
     if ext in (".png", ".bmp"):  # lossless: exact RGB back
         np.testing.assert_array_equal(out, rgb)
@@ -44,7 +53,9 @@ def test_sixteen_bit_grey_and_alpha(rgb: np.ndarray) -> None:
     np.testing.assert_array_equal(decode_image(encode(deep, ".png")), rgb)
     grey = rgb[:, :, 0]
     out = decode_image(encode(grey, ".png"))
-    assert out.shape == (48, 64, 3) and (out[:, :, 0] == grey).all() and (out[:, :, 2] == grey).all()
+    assert out.shape == (48, 64, 3)
+    assert (out[:, :, 0] == grey).all()
+    assert (out[:, :, 2] == grey).all()
     bgra = np.dstack([rgb[:, :, ::-1], np.full((48, 64), 128, np.uint8)])
     np.testing.assert_array_equal(decode_image(encode(bgra, ".png")), rgb)
 
@@ -54,7 +65,9 @@ def test_genuine_gelsight_frame_round_trip(gelsight_frames: np.ndarray) -> None:
     out = decode_image(encode(frame, ".png"))
     np.testing.assert_array_equal(out, frame[:, :, ::-1])
     x = preprocess_image(encode(frame, ".jpg"), SPEC)
-    assert x.shape == (3, 224, 224) and x.dtype == np.float32 and np.isfinite(x).all()
+    assert x.shape == (3, 224, 224)
+    assert x.dtype == np.float32
+    assert np.isfinite(x).all()
 
 
 def test_normalise_matches_the_manifest_formula(rgb: np.ndarray) -> None:

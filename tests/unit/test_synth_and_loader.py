@@ -10,7 +10,7 @@ import pytest
 
 from model_export.data.tag import labels_of, load_pairs, read_category_names, read_split
 from model_export.materials import CATEGORIES, FEELS, LOOKS, hardness_of, texture_of
-from model_export.synth import generate, plan_samples, render_sample
+from model_export.synth import generate, plan_samples
 
 
 def digest(folder: Path) -> str:
@@ -34,12 +34,15 @@ def test_layout_is_touch_and_go(synth_dir: Path) -> None:
     line = (synth_dir / "train.txt").read_text().splitlines()[0]
     rel, label = line.split(",")
     folder, frame = rel.split("/")
-    assert len(folder) == 15 and folder[8] == "_" and len(frame) == len("0000033833.jpg")
+    assert len(folder) == 15
+    assert folder[8] == "_"
+    assert len(frame) == len("0000033833.jpg")
     assert (synth_dir / folder / "video_frame" / frame).exists()
     assert (synth_dir / folder / "gelsight_frame" / frame).exists()
     assert 0 <= int(label) < 20
     names = read_category_names(synth_dir)
-    assert names[0] == "Concrete" and len(names) == 20
+    assert names[0] == "Concrete"
+    assert len(names) == 20
 
 
 def test_frames_have_the_sensor_resolution(synth_dir: Path) -> None:
@@ -52,16 +55,20 @@ def test_frames_have_the_sensor_resolution(synth_dir: Path) -> None:
 
 
 def test_labels_are_consistent_with_materials() -> None:
-    assert len(CATEGORIES) == 20 and len({n for n, _, _ in CATEGORIES}) == 20
+    assert len(CATEGORIES) == 20
+    assert len({n for n, _, _ in CATEGORIES}) == 20
     for i, (_, look, feel) in enumerate(CATEGORIES):
-        assert look in LOOKS and feel in FEELS
+        assert look in LOOKS
+        assert feel in FEELS
         assert hardness_of(i) == (0 if FEELS[feel].hard else 1)
     # Neither modality alone separates every class: some share a look, some share a feel.
     looks = [look for _, look, _ in CATEGORIES]
     feels = [feel for _, _, feel in CATEGORIES]
-    assert len(set(looks)) < 20 and len(set(feels)) < 20
+    assert len(set(looks)) < 20
+    assert len(set(feels)) < 20
     assert len(set(zip(looks, feels, strict=True))) == 20  # but together they do
-    assert {texture_of(i) for i in range(20)} == {0, 1} and {hardness_of(i) for i in range(20)} == {0, 1}
+    assert {texture_of(i) for i in range(20)} == {0, 1}
+    assert {hardness_of(i) for i in range(20)} == {0, 1}
 
 
 def test_hardness_sets_depth_and_contact_area() -> None:
@@ -80,14 +87,17 @@ def test_hardness_sets_depth_and_contact_area() -> None:
 def test_loader_reads_split_and_labels(synth_dir: Path) -> None:
     items = read_split(synth_dir, "train")
     test_items = read_split(synth_dir, "test")
-    assert items and test_items
+    assert items
+    assert test_items
     assert not {i.instance for i in items} & {i.instance for i in test_items}  # split by instance
     labels = labels_of(items)
     assert set(labels) == {"category", "hardness", "texture"}
     for item in items:
-        assert item.hardness == hardness_of(item.category) and item.texture == texture_of(item.category)
+        assert item.hardness == hardness_of(item.category)
+        assert item.texture == texture_of(item.category)
     v, t = load_pairs(synth_dir, items[:4], (64, 64), cache=False, progress=False)
-    assert v.shape == t.shape == (4, 64, 64, 3) and v.dtype == np.uint8
+    assert v.shape == t.shape == (4, 64, 64, 3)
+    assert v.dtype == np.uint8
 
 
 def test_loader_on_a_hand_made_tree(tmp_path: Path, gelsight_frames: np.ndarray) -> None:
