@@ -14,6 +14,7 @@ import datetime as dt
 import json
 import logging
 import math
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import cache
@@ -358,7 +359,10 @@ def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: i
         (out / key / "gelsight_frame").mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     jobs = [(s, sensor, str(out)) for s in samples]
-    with ProcessPoolExecutor(max_workers=workers, initializer=cv2.setNumThreads, initargs=(1,)) as pool:
+    # spawn, not fork: forking a parent whose torch/OpenMP threads are running can deadlock the child
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=cv2.setNumThreads,
+                             initargs=(1,)) as pool:
         for _ in tqdm(pool.map(_write_sample, jobs, chunksize=8), total=len(jobs), disable=not progress,
                       desc=f"synth {sensor}", unit="pair"):
             pass
