@@ -38,7 +38,13 @@ class _OnnxWrapper(torch.nn.Module):
 
     def forward(self, visual: torch.Tensor, tactile: torch.Tensor) -> tuple[torch.Tensor, ...]:
         out = self.model(visual, tactile)
-        return (out["embedding"], *(out[name] for name in self.model.heads))
+        emb = out["embedding"]
+        unused = {"visual": tactile, "tactile": visual}.get(self.model.cfg.modalities)
+        if unused is not None:
+            # A single-modality ablation ignores one input; the exporter would drop it from the graph.
+            # Touch it with a zero-weighted term so every bundle keeps the same two inputs.
+            emb = emb + 0.0 * unused.flatten(1)[:, :1]
+        return (emb, *(out[name] for name in self.model.heads))
 
 
 def output_names(model: ViTaPEs) -> list[str]:

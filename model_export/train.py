@@ -125,7 +125,9 @@ def load_checkpoint(path: Path) -> tuple[ViTaPEs, dict[str, Any]]:
     meta = json.loads(path.with_suffix(".json").read_text())
     model = ViTaPEs(ViTaPEsConfig.from_dict(meta["config"]))
     state = load_file(str(path.with_suffix(".safetensors")))
-    model_state = {k[len("encoder."):] if k.startswith("encoder.") else k: v for k, v in state.items()}
+    if meta.get("mode") == "mae":  # keep the encoder, drop the reconstruction decoder
+        state = {k[len("encoder."):]: v for k, v in state.items() if k.startswith("encoder.")}
+    model_state = state
     missing, unexpected = model.load_state_dict(model_state, strict=False)
     if unexpected or [m for m in missing if not m.startswith("heads.")]:
         raise ValueError(f"{path}: checkpoint does not match its config (missing {missing[:3]}, "

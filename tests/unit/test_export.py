@@ -51,3 +51,11 @@ def test_bundle_manifest_is_complete(tiny_bundle: Path) -> None:
     assert [h["name"] for h in m["outputs"]["heads"]] == ["category", "hardness", "texture"]
     assert set(m["files"]) == {"model.onnx", "references.npz"}
     assert (tiny_bundle / "MODEL_CARD.md").exists()
+
+
+def test_single_modality_bundle_keeps_both_inputs(tmp_path: Path) -> None:
+    model = ViTaPEs(tiny(modalities="tactile")).eval()
+    path = tmp_path / "model.onnx"
+    export_onnx(model, path)
+    assert [i.name for i in onnx.load(str(path)).graph.input] == ["visual", "tactile"]
+    assert max(parity(model, path, batches=(2,)).values()) <= PARITY_TOLERANCE

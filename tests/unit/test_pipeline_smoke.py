@@ -1,0 +1,53 @@
+"""The training pipeline end to end on a tiny config: train -> checkpoint -> resume -> export -> bundle -> evaluate."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from model_export.__main__ import main as cli
+from service.bundle import load_bundle
+
+
+@pytest.mark.slow
+def test_tiny_train_export_evaluate(synth_dir: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    common = ["--data", str(synth_dir), "--out", str(run), "--preset", "tiny", "--batch-size", "8",
+              "--warmup-steps", "2", "--threads", "1"]
+    assert cli(["train", *common, "--steps", "4"]) == 0
+    assert (run / "last.safetensors").exists()
+    assert (run / "final.safetensors").exists()
+    assert cli(["train", *common, "--steps", "6"]) == 0  # resumes from last.* at step 4
+    assert json.loads((run / "final.json").read_text())["step"] == 6
+    bundle_dir = tmp_path / "bundle"
+    assert cli(["export", "--checkpoint", str(run / "final.safetensors"), "--out", str(bundle_dir),
+                "--references-data", str(synth_dir), "--per-class", "1"]) == 0
+    bundle = load_bundle(bundle_dir)
+    assert bundle.manifest.architecture.preset == "tiny"
+    assert len(bundle.references.ids) > 0
+    report_path = tmp_path / "eval.json"
+    assert cli(["evaluate", "--bundle", str(bundle_dir), "--data", str(synth_dir), "--json", str(report_path)]) == 0
+    report = json.loads(report_path.read_text())
+    for key in ("category_top1", "hardness_top1", "texture_top1", "zero_shot_top1_same_sensor"):
+        assert 0.0 <= report[key] <= 1.0
+    assert list(report["tactile_masking_category_top1"]) == ["0.0", "0.2", "0.4", "0.6", "0.8", "1.0"]
+
+
+@pytest.mark.slow
+def test_mae_and_linear_probe_modes_run(synth_dir: Path, tmp_path: Path) -> None:
+    common = ["--data", str(synth_dir), "--preset", "tiny", "--batch-size", "8", "--warmup-steps", "1",
+              "--threads", "1", "--steps", "2"]
+    assert cli(["train", *common, "--out", str(tmp_path / "sup")]) == 0
+    assert cli(["train", *common, "--out", str(tmp_path / "mae"), "--mode", "mae"]) == 0
+    # the paper's SSL protocol: MAE-pretrained encoder, frozen, plus linear heads
+    assert cli(["train", *common, "--out", str(tmp_path / "probe"), "--mode", "linear-probe",
+                "--init", str(tmp_path / "mae" / "final.safetensors")]) == 0
+    from model_export.train import load_checkpoint
+
+    probe, _ = load_checkpoint(tmp_path / "probe" / "final")
+    mae, _ = load_checkpoint(tmp_path / "mae" / "final")
+    for name, tensor in mae.state_dict().items():  # the encoder did not move during the probe
+        if not name.startswith("heads."):
+            assert (probe.state_dict()[name] == tensor).all(), name
