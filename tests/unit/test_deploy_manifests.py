@@ -1,0 +1,47 @@
+"""docker/k8s manifests validate offline against the Kubernetes schemas; probes match the service."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import kubernetes_validate
+import pytest
+import yaml
+
+from tests.helpers import ROOT
+
+K8S = ROOT / "docker" / "k8s"
+
+
+def docs() -> list[tuple[Path, dict]]:  # type: ignore[type-arg]
+    return [(path, doc) for path in sorted(K8S.glob("*.yaml")) for doc in yaml.safe_load_all(path.read_text()) if doc]
+
+
+@pytest.mark.parametrize("kind", ["Deployment", "Service", "HorizontalPodAutoscaler"])
+def test_each_kind_is_present(kind: str) -> None:
+    assert kind in {d["kind"] for _, d in docs()}
+
+
+def test_manifests_validate_strictly() -> None:
+    version = kubernetes_validate.latest_version()
+    for path, doc in docs():
+        kubernetes_validate.validate(doc, version, strict=True)  # raises with the path to the bad field
+        assert doc["metadata"]["name"] == "vitapes", path
+
+
+def test_deployment_probes_and_grace_period() -> None:
+    deployment = next(d for _, d in docs() if d["kind"] == "Deployment")
+    pod = deployment["spec"]["template"]["spec"]
+    container = pod["containers"][0]
+    assert container["readinessProbe"]["httpGet"]["path"] == "/health/ready"
+    assert container["livenessProbe"]["httpGet"]["path"] == "/health/live"
+    assert container["resources"]["requests"]["cpu"]
+    drain = next(float(e["value"]) for e in container["env"] if e["name"] == "VITAPES_DRAIN_S")
+    assert pod["terminationGracePeriodSeconds"] > drain
+
+
+def test_invalid_manifest_is_caught() -> None:
+    bad = {"apiVersion": "apps/v1", "kind": "Deployment", "metadata": {"name": "x"},
+           "spec": {"replicas": "two", "selector": {}, "template": {}}}
+    with pytest.raises(kubernetes_validate.ValidationError):
+        kubernetes_validate.validate(bad, kubernetes_validate.latest_version(), strict=True)
