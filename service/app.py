@@ -30,7 +30,6 @@ from service.engine import OnnxEngine, resolve_providers
 from service.errors import (
     Forbidden,
     ImageTooLarge,
-    PayloadTooLarge,
     TooManyPairs,
     Unauthorized,
     UnsupportedMediaType,
@@ -57,7 +56,7 @@ from service.variants import model_file_for
 logger = logging.getLogger(__name__)
 
 # -- lifespan ---------------------------------------------------------------------------------------
-def _load(settings: Settings) -> tuple[Loaded, dict[int, float]]:
+def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float]]:
     bundle = load_bundle(settings.model_dir)
     model_path = model_file_for(bundle, settings.variant, settings.data_dir)
     engine = OnnxEngine(bundle, model_path, resolve_providers(settings.providers),
@@ -67,7 +66,7 @@ def _load(settings: Settings) -> tuple[Loaded, dict[int, float]]:
     limits = ImageLimits(settings.max_image_bytes, settings.max_image_pixels)
     batcher = DynamicBatcher(engine.infer, max_batch_size=settings.max_batch_size,
                              max_delay_ms=settings.max_delay_ms, max_queue_pairs=settings.max_queue_pairs,
-                             workers=settings.engine_workers)
+                             workers=settings.engine_workers, on_batch=metrics.observe_batch)
     return Loaded(bundle, engine, batcher, gallery, Preprocessor(bundle, limits)), warm
 
 
@@ -75,8 +74,7 @@ def _load(settings: Settings) -> tuple[Loaded, dict[int, float]]:
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     state: AppState = app.state.vitapes
     cv2.setNumThreads(1)  # decoding runs in its own small pool; cv2's threads would oversubscribe
-    loaded, warm = await asyncio.to_thread(_load, state.settings)
-    loaded.batcher._on_batch = state.metrics.observe_batch
+    loaded, warm = await asyncio.to_thread(_load, state.settings, state.metrics)
     await loaded.batcher.start()
     state.loaded, state.warmup_ms, state.ready = loaded, warm, True
     logger.info("ready: %s %s, warm-up %s ms", loaded.bundle.name, loaded.bundle.manifest.version,
@@ -94,11 +92,15 @@ def content_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
+def _body_errors(exc: ValidationError) -> RequestValidationError:
+    return RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()])
+
+
 def validate_json(model: type[BaseModel], body: bytes) -> Any:
     try:
         return model.model_validate_json(body)
     except ValidationError as exc:
-        raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
+        raise _body_errors(exc) from None
 
 
 async def _form_file(form: Any, name: str, limit: int) -> bytes:
@@ -136,7 +138,7 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
         try:
             req = model.model_validate(placeholder)
         except ValidationError as exc:
-            raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
+            raise _body_errors(exc) from None
         return [pair], req
     raise UnsupportedMediaType(f"content type {ctype or '(none)'!r} is not supported; send "
                                "application/json or multipart/form-data")
@@ -343,4 +345,3 @@ async def _client_gone_handler(_: Request, __: Exception) -> Response:
     return JSONResponse({"error": {"code": "client_closed", "message": "client disconnected"}}, status_code=499)
 
 
-__all__ = ["create_app", "ClientGone", "PayloadTooLarge"]  # PayloadTooLarge: raised by middleware
