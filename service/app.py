@@ -294,6 +294,8 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
         engine = loaded.engine.info() if loaded else {}
         if loaded:
             engine.update({"max_batch_size": settings.max_batch_size, "max_delay_ms": settings.max_delay_ms,
+                           "max_queue_pairs": settings.max_queue_pairs,
+                           "request_timeout_ms": settings.request_timeout_ms,
                            "workers": settings.engine_workers, "warmup_ms": state.warmup_ms,
                            "cancelled_requests": loaded.batcher.cancelled,
                            "expired_requests": loaded.batcher.expired})

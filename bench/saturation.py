@@ -1,0 +1,103 @@
+"""The service against its own engine, in one run: the README's three performance figures.
+
+1. service pairs/s at saturation (closed loop, high concurrency) / raw engine pairs/s at max batch;
+2. service p50 at concurrency 1 / raw engine latency at batch 1;
+3. behaviour at 4x saturation (open loop): p99 of accepted requests, share of 503s, other errors.
+Raw figures come from ONNX Runtime in this process, same model file (variant) and threads as the
+server, measured before and after the HTTP load (the mean of both is used).
+
+    python -m bench.saturation --url http://127.0.0.1:8000 --bundle models/vitapes-tag-synth --out out/saturation
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from bench import loadtest
+from bench.engine import ort_runner, real_inputs, time_interleaved
+from service.bundle import load_bundle
+from service.variants import model_file_for
+
+
+def raw_engine(bundle_dir: Path, variant: str, threads: int, images: Path, max_batch: int,
+               repeats: int) -> dict[str, float]:
+    bundle = load_bundle(bundle_dir)
+    with tempfile.TemporaryDirectory() as tmp:
+        runner = ort_runner(model_file_for(bundle, variant, Path(tmp)), bundle, threads)
+        v, t = real_inputs(bundle, images, max_batch)
+        times = time_interleaved({"raw": runner}, v, t, sorted({1, max_batch}), repeats)
+    b1, bmax = float(np.median(times[("raw", 1)])), float(np.median(times[("raw", max_batch)]))
+    return {"batch1_ms": b1 * 1000, "max_batch_pairs_per_s": max_batch / bmax, "max_batch": max_batch}
+
+
+def http_level(url: str, images: str, out: Path, extra: list[str]) -> dict[str, Any]:
+    args = loadtest.parse_args(["--url", url, "--images", images, "--out", str(out), "--quiet", *extra])
+    report = asyncio.run(loadtest.run(args))
+    loadtest.write_outputs(report, out)
+    level: dict[str, Any] = report["levels"][0]
+    return level
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.saturation", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--url", default="http://127.0.0.1:8000")
+    p.add_argument("--bundle", required=True, help="the bundle the server serves")
+    p.add_argument("--images", default="data/eval_gelsight")
+    p.add_argument("--threads", type=int, default=2, help="as the server's VITAPES_INTRA_OP_THREADS")
+    p.add_argument("--duration", type=float, default=15.0)
+    p.add_argument("--saturation-concurrency", type=int, default=32)
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--out", default="out/saturation")
+    args = p.parse_args(argv)
+    if not loadtest.is_loopback(args.url):
+        p.error("bench.saturation loads loopback servers only")
+    out = Path(args.out)
+    model = httpx.get(f"{args.url}/model", timeout=10).json()
+    stats = httpx.get(f"{args.url}/stats", timeout=10).json()
+    variant, max_batch = model["engine"]["variant"], int(stats["engine"]["max_batch_size"])
+    timeout_ms = float(stats["engine"]["request_timeout_ms"])
+
+    raw_before = raw_engine(Path(args.bundle), variant, args.threads, Path(args.images), max_batch, args.repeats)
+    c1 = http_level(args.url, args.images, out / "c1", ["--concurrency", "1", "--duration", str(args.duration)])
+    sat = http_level(args.url, args.images, out / "saturation",
+                     ["--concurrency", str(args.saturation_concurrency), "--duration", str(args.duration)])
+    overload_rate = 4 * sat["requests_per_s"]
+    over = http_level(args.url, args.images, out / "overload",
+                      ["--concurrency", "", "--rates", f"{overload_rate:.2f}", "--duration", str(args.duration),
+                       "--warmup", "0"])
+    raw_after = raw_engine(Path(args.bundle), variant, args.threads, Path(args.images), max_batch, args.repeats)
+
+    raw_pps = (raw_before["max_batch_pairs_per_s"] + raw_after["max_batch_pairs_per_s"]) / 2
+    raw_b1 = (raw_before["batch1_ms"] + raw_after["batch1_ms"]) / 2
+    non_503 = {k: v for k, v in over["errors"].items() if k != "503"}
+    report = {
+        "url": args.url, "variant": variant, "threads": args.threads, "max_batch": max_batch,
+        "raw": {"before": raw_before, "after": raw_after},
+        "saturation": {"service_pairs_per_s": sat["pairs_per_s"], "raw_pairs_per_s": round(raw_pps, 2),
+                       "ratio": round(sat["pairs_per_s"] / raw_pps, 3), "concurrency": args.saturation_concurrency,
+                       "p50_ms": sat["latency_ms"]["p50"], "p99_ms": sat["latency_ms"]["p99"]},
+        "concurrency_1": {"service_p50_ms": c1["latency_ms"]["p50"], "raw_batch1_ms": round(raw_b1, 2),
+                          "ratio": round(c1["latency_ms"]["p50"] / raw_b1, 3)},
+        "overload": {"offered_requests_per_s": round(overload_rate, 2), "accepted_p99_ms": over["latency_ms"]["p99"],
+                     "deadline_ms": timeout_ms, "share_503": over["errors"].get("503", 0) / max(1, over["requests"]),
+                     "other_errors": non_503, "accepted_pairs_per_s": over["pairs_per_s"],
+                     "requests": over["requests"]},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "saturation.json").write_text(json.dumps(report, indent=2) + "\n")
+    sys.stdout.write(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
