@@ -175,7 +175,9 @@ def summarise(level: Level) -> dict[str, Any]:
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     pairs = find_pairs(Path(args.images))
     bodies = predict_bodies(pairs, args.pairs_per_request)
-    limits = httpx.Limits(max_connections=max(64, max(args.concurrency or [1]) * 2), max_keepalive_connections=256)
+    # Enough connections that the client's own pool never queues requests (open loop: arrivals don't wait).
+    connections = max(64, 2 * max(args.concurrency or [1]), 512 if args.rates else 0)
+    limits = httpx.Limits(max_connections=connections, max_keepalive_connections=connections)
     timeout = httpx.Timeout(args.timeout)
     levels: list[Level] = []
     async with httpx.AsyncClient(base_url=args.url, limits=limits, timeout=timeout) as client:
@@ -281,6 +283,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request otherwise
     args = parse_args(argv)
     report = asyncio.run(run(args))
     paths = write_outputs(report, Path(args.out))

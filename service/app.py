@@ -144,6 +144,18 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
                                "application/json or multipart/form-data")
 
 
+async def compute(request: Request, loaded: Loaded, pairs: list[RawPair], deadline: float) -> BatchResult:
+    """Admit (or refuse with 503 before any decoding), decode off the loop, batch, infer.
+
+    `deadline` is time.monotonic() based and counts from the request's arrival."""
+    reservation = loaded.batcher.reserve(len(pairs))
+    try:
+        tensors = await loaded.preprocessor.tensors(pairs)
+        return await submit(request, loaded.batcher, tensors, deadline - time.monotonic(), reservation)
+    finally:
+        reservation.release()
+
+
 def timing(result: BatchResult, started: float) -> dict[str, Any]:
     return {"queue_ms": round(result.queue_ms, 3), "inference_ms": round(result.inference_ms, 3),
             "total_ms": round((time.monotonic() - started) * 1000, 3), "batch_size": result.batch_size}
@@ -201,8 +213,7 @@ def _inference_routes(app: FastAPI, state: AppState) -> None:
         started = time.monotonic()
         loaded = state.require()
         pairs, req = await read_pairs(request, settings, model)
-        tensors = await loaded.preprocessor.tensors(pairs)
-        result = await submit(request, loaded.batcher, tensors, request_timeout_s(request, settings))
+        result = await compute(request, loaded, pairs, started + request_timeout_s(request, settings))
         return loaded, req, result, started, len(pairs)
 
     @app.post("/predict", response_model=PredictResponse, responses=err, tags=["inference"],
@@ -250,12 +261,11 @@ def _reference_routes(app: FastAPI, state: AppState) -> None:
         limit = settings.max_image_bytes
         pairs = [RawPair(b64_image(it.visual, f"items[{i}].visual", limit),
                          b64_image(it.tactile, f"items[{i}].tactile", limit)) for i, it in enumerate(req.items)]
-        timeout = request_timeout_s(request, settings)
+        deadline = time.monotonic() + request_timeout_s(request, settings)
         embeddings = []
         step = settings.max_batch_size
         for start in range(0, len(pairs), step):
-            tensors = await loaded.preprocessor.tensors(pairs[start:start + step])
-            result = await submit(request, loaded.batcher, tensors, timeout)
+            result = await compute(request, loaded, pairs[start:start + step], deadline)
             embeddings.append(result.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
         emb = np.concatenate(embeddings)
         emb = emb / np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)

@@ -51,6 +51,19 @@ class BatchResult:
     batch_size: int
 
 
+class Reservation:
+    """Room for a request's pairs in the queue, taken when it arrives, before its images are decoded,
+    so an overloaded service sheds load (503) before spending CPU on work it could not queue."""
+
+    def __init__(self, batcher: DynamicBatcher, pairs: int) -> None:
+        self._batcher, self.pairs, self._held = batcher, pairs, True
+
+    def release(self) -> None:
+        if self._held:
+            self._held = False
+            self._batcher._reserved -= self.pairs
+
+
 @dataclass(eq=False)
 class _Pending:
     inputs: Arrays
@@ -81,6 +94,7 @@ class DynamicBatcher:
         self._on_batch = on_batch
         self._queue: deque[_Pending] = deque()
         self._queued_pairs = 0
+        self._reserved = 0  # pairs admitted by reserve() and not yet queued
         self._in_flight = 0
         self._wakeup = asyncio.Event()
         self._executor: ThreadPoolExecutor | None = None
@@ -120,6 +134,10 @@ class DynamicBatcher:
         return len(self._queue)
 
     @property
+    def reserved_pairs(self) -> int:
+        return self._reserved
+
+    @property
     def in_flight(self) -> int:
         return self._in_flight
 
@@ -128,14 +146,29 @@ class DynamicBatcher:
         return self._accepting
 
     # -- submitting -------------------------------------------------------------------------------
-    async def submit(self, inputs: Arrays, timeout_s: float) -> BatchResult:
-        """Queue one request (arrays with a leading pair axis) and wait for its rows of the outputs."""
+    def reserve(self, pairs: int) -> Reservation:
+        """Admit a request of `pairs` pairs or refuse it now (QueueFull, NotReady)."""
         if not self._accepting:
             raise NotReady("the service is not accepting work (starting up or shutting down)")
+        if self._queued_pairs + self._reserved + pairs > self.max_queue_pairs:
+            raise QueueFull(f"the queue holds {self._queued_pairs + self._reserved} of {self.max_queue_pairs} "
+                            "pairs; retry shortly", retry_after_s=max(1.0, self.max_delay_s * 4))
+        self._reserved += pairs
+        return Reservation(self, pairs)
+
+    async def submit(self, inputs: Arrays, timeout_s: float, reservation: Reservation | None = None) -> BatchResult:
+        """Queue one request (arrays with a leading pair axis) and wait for its rows of the outputs.
+
+        With a reservation from reserve() the room is already held; without one it is taken here."""
         pairs = _pair_count(inputs)
-        if self._queued_pairs + pairs > self.max_queue_pairs:
-            raise QueueFull(f"the queue holds {self._queued_pairs} of {self.max_queue_pairs} pairs; "
-                            "retry shortly", retry_after_s=max(1.0, self.max_delay_s * 4))
+        if reservation is None:
+            reservation = self.reserve(pairs)
+        reservation.release()  # the room passes to the queued request
+        if not self._accepting:
+            raise NotReady("the service is not accepting work (starting up or shutting down)")
+        if timeout_s <= 0:
+            self.expired += 1
+            raise _expired(0.0)
         pending = _Pending(inputs, pairs, time.monotonic() + timeout_s)
         self._queue.append(pending)
         self._queued_pairs += pairs

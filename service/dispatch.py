@@ -9,7 +9,7 @@ import numpy as np
 from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 
-from service.batcher import BatchResult, DynamicBatcher
+from service.batcher import BatchResult, DynamicBatcher, Reservation
 from service.settings import Settings
 
 TIMEOUT_HEADER = "x-request-timeout-ms"
@@ -42,9 +42,9 @@ async def _wait_disconnect(request: Request) -> None:
 
 
 async def submit(request: Request, batcher: DynamicBatcher, tensors: dict[str, np.ndarray],
-                 timeout_s: float) -> BatchResult:
+                 timeout_s: float, reservation: Reservation | None = None) -> BatchResult:
     """Submit to the batcher; if the client disconnects first, withdraw the request."""
-    job = asyncio.ensure_future(batcher.submit(tensors, timeout_s))
+    job = asyncio.ensure_future(batcher.submit(tensors, timeout_s, reservation))
     watcher = asyncio.ensure_future(_wait_disconnect(request))
     done, _ = await asyncio.wait({job, watcher}, return_when=asyncio.FIRST_COMPLETED)
     if job in done:

@@ -175,7 +175,8 @@ def router(state: AppState) -> APIRouter:
         loaded = model_for(name)
         req, arrays = parse_infer_body(await request.body(), request.headers.get(BINARY_HEADER))
         tensors = check_inputs(loaded, arrays, state.settings.max_pairs_per_request)
-        result = await submit(request, loaded.batcher, tensors, request_timeout_s(request, state.settings))
+        deadline = started + request_timeout_s(request, state.settings)
+        result = await submit(request, loaded.batcher, tensors, deadline - time.monotonic())
         state.metrics.observe_served("/v2/infer", len(tensors["visual"]), (time.monotonic() - started) * 1000)
         return encode_response(name, loaded.bundle.manifest.version, req, result.outputs)
 

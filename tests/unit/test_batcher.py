@@ -222,3 +222,31 @@ async def test_mismatched_input_rows_are_refused() -> None:
     with pytest.raises(ValueError, match="same non-zero number"):
         await b.submit({"x": np.zeros((2, 1)), "z": np.zeros((3, 1))}, 5)
     await b.stop()
+
+
+async def test_reservations_count_against_the_queue_bound_until_released() -> None:
+    e = FakeEngine()
+    e.gate = threading.Event()
+    b = await make(e, max_batch_size=2, max_delay_ms=1, max_queue_pairs=2)
+    held = b.reserve(2)  # a request whose images are still being decoded
+    assert b.reserved_pairs == 2
+    with pytest.raises(QueueFull):
+        b.reserve(1)
+    with pytest.raises(QueueFull):
+        await b.submit(req(1), 5)
+    job = asyncio.ensure_future(b.submit(req(1, 2), 5, held))  # its room passes to the queued request
+    await asyncio.sleep(0.02)
+    assert b.reserved_pairs == 0
+    held.release()  # releasing twice is harmless
+    assert b.reserved_pairs == 0
+    e.gate.set()
+    assert (await job).outputs["y"][:, 0].tolist() == [2, 4]
+    await b.stop()
+
+
+async def test_a_request_whose_deadline_passed_before_submit_is_refused() -> None:
+    b = await make(FakeEngine())
+    with pytest.raises(DeadlineExceeded):
+        await b.submit(req(1), 0.0)
+    assert b.queued_pairs == 0
+    await b.stop()
