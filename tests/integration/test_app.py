@@ -190,3 +190,16 @@ async def test_grey_and_16_bit_images_are_accepted(settings_for: Callable[..., S
     async with running_app(settings_for()) as (client, _):
         r = await client.post("/predict", json={"pairs": [{"visual": b64(grey), "tactile": b64(deep)}]})
         assert r.status_code == 200, r.text
+
+
+async def test_int8_variant_is_derived_cached_and_agrees(settings_for: Callable[..., Settings],
+                                                         pair_json: dict[str, str]) -> None:
+    body = {"pairs": [pair_json], "include_embedding": True}
+    async with running_app(settings_for()) as (client, _):
+        fp32 = (await client.post("/predict", json=body)).json()["results"][0]
+    async with running_app(settings_for(variant="int8")) as (client, state):
+        assert state.loaded.engine.model_path.name.endswith("-int8.onnx")
+        assert state.loaded.engine.model_path.exists()
+        int8 = (await client.post("/predict", json=body)).json()["results"][0]
+        assert (await client.get("/model")).json()["engine"]["variant"] == "int8"
+    assert float(np.dot(fp32["embedding"], int8["embedding"])) > 0.98
