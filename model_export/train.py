@@ -180,7 +180,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     t0 = time.perf_counter()
     bar = tqdm(range(start_step, opts.steps), initial=start_step, total=opts.steps, desc=opts.mode,
                unit="step", disable=not opts.progress)
-    step = start_step
+    done = start_step  # steps completed
     for step in bar:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, opts)
@@ -196,6 +196,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
         loss.backward()
         nn.utils.clip_grad_norm_(params, 1.0)
         optimizer.step()
+        done = step + 1
         elapsed = elapsed_before + time.perf_counter() - t0
         bar.set_postfix(loss=f"{stats['loss']:.3f}", acc=f"{stats.get('acc', 0):.2f}",
                         pairs_s=f"{(step + 1 - start_step) * opts.batch_size / (time.perf_counter() - t0):.1f}")
@@ -210,7 +211,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
             logger.warning("wall-clock budget of %.0f min reached at step %d", opts.max_minutes, step + 1)
             break
     final = opts.out / "final"
-    save_checkpoint(final, module, {**meta, "step": step + 1,
+    save_checkpoint(final, module, {**meta, "step": done,
                                     "elapsed_s": elapsed_before + time.perf_counter() - t0})
     return final
 
