@@ -39,7 +39,8 @@ openapi: $(VENV)/.setup-runtime
 	$(PY) -m service.openapi_dump openapi.json
 
 bench: $(VENV)/.setup-dev
-	$(PY) -m bench.engine --bundle models/vitapes-tag-synth --out out/bench
+	test -d data/bench || $(PY) -m model_export synth --out data/bench --n 64 --seed 7
+	$(PY) -m bench.engine --bundle models/vitapes-tag-synth --images data/bench --out out/bench
 
 container-test: $(VENV)/.setup-dev
 	bash docker/container_test.sh
