@@ -144,16 +144,16 @@ def test_client_that_disconnects_before_dispatch_is_not_computed(
     server = start_server(VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8")
     v, t = pairs[0]
     eight = {"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}
-    blockers = threading.Thread(target=_post_many, args=(server.url, eight, 3))
+    blockers = threading.Thread(target=_post_many, args=(server.url, eight, 4))
     blockers.start()
-    time.sleep(0.3)  # the engine is now busy for a while with 24 pairs
+    time.sleep(0.3)  # the engine is now busy for a while with 32 pairs, one 8-pair batch at a time
     one = json.dumps({"pairs": [{"visual": b64(v), "tactile": b64(t)}]}).encode()
     _raw_request_then_hang_up(server.port, one, after_s=0.3)
     blockers.join(120)
     time.sleep(0.3)
     stats = httpx.get(f"{server.url}/stats").json()
     assert stats["engine"]["cancelled_requests"] == 1
-    assert stats["totals"]["pairs"] == 24  # the hung-up request's pair was never computed
+    assert stats["totals"]["pairs"] == 32  # the hung-up request's pair was never computed
 
 
 def test_sigterm_drains_in_flight_work_and_exits_0(start_server: Callable[..., ServerProcess],
