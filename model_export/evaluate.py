@@ -20,6 +20,7 @@ import onnxruntime as ort
 
 from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
 from service.bundle import Bundle, load_bundle
+from service.pipeline import l2_normalise
 from service.preprocess import normalise_batch
 
 logger = logging.getLogger(__name__)
@@ -51,8 +52,7 @@ class BundleRunner:
                                    strict=True):
                 outs[name].append(value)
         result = {k: np.concatenate(v) for k, v in outs.items()}
-        emb = result[self.names[0]]
-        result[self.names[0]] = emb / np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)
+        result[self.names[0]] = l2_normalise(result[self.names[0]])
         return result
 
 

@@ -21,6 +21,7 @@ import torch
 
 from model_export.model import ViTaPEs
 from service.bundle import FORMAT, MANIFEST, Bundle, load_bundle, sha256_of
+from service.pipeline import l2_normalise
 
 logger = logging.getLogger(__name__)
 
@@ -74,7 +75,7 @@ def export_onnx(model: ViTaPEs, path: Path) -> float:
 def parity(model: ViTaPEs, onnx_path: Path, batches: tuple[int, ...] = PARITY_BATCHES,
            seed: int = 0) -> dict[str, float]:
     """Max abs difference between torch and ONNX Runtime per output, over the given batch sizes."""
-    cfg = model.cfg.replace()
+    cfg = model.cfg
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     gen = torch.Generator().manual_seed(seed)
     worst: dict[str, float] = {}
@@ -127,8 +128,7 @@ def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
 
 
 def write_references(path: Path, embeddings: np.ndarray, ids: list[str], labels: list[str]) -> None:
-    emb = embeddings.astype(np.float32)
-    emb /= np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)
+    emb = l2_normalise(embeddings.astype(np.float32))
     np.savez(path, embeddings=emb, ids=np.array(ids, dtype=str), labels=np.array(labels, dtype=str))
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from model_export.config import PEKind, ViTaPEsConfig
@@ -203,8 +202,4 @@ def encoder_parameters(model: ViTaPEs) -> int:
     return count_parameters(model) - count_parameters(model.heads)
 
 
-def l2_normalise(x: torch.Tensor) -> torch.Tensor:
-    return F.normalize(x, dim=-1)
-
-
-__all__ = ["ViTaPEs", "count_parameters", "encoder_parameters", "l2_normalise", "sincos_1d", "sincos_2d"]
+__all__ = ["ViTaPEs", "count_parameters", "encoder_parameters", "sincos_1d", "sincos_2d"]

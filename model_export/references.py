@@ -12,6 +12,7 @@ import numpy as np
 import onnxruntime as ort
 
 from model_export.data.tag import TagItem, read_category_names, read_split
+from service.pipeline import l2_normalise
 from service.preprocess import ImageLimits, InputSpec, preprocess_image
 
 _LIMITS = ImageLimits(max_bytes=64 * 1024 * 1024, max_pixels=100_000_000)
@@ -46,7 +47,7 @@ def embed_items(onnx_path: Path, manifest: dict[str, Any], root: Path, items: li
         (emb,) = session.run([manifest["outputs"]["embedding"]["onnx_name"]], {"visual": v, "tactile": t})
         out.append(emb)
     emb = np.concatenate(out) if out else np.zeros((0, manifest["outputs"]["embedding"]["dim"]), np.float32)
-    return (emb / np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)).astype(np.float32)
+    return l2_normalise(emb).astype(np.float32)
 
 
 def build_references(onnx_path: Path, manifest: dict[str, Any], root: Path, split: str,

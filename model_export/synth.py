@@ -100,12 +100,12 @@ def pattern_field(kind: str, rng: np.random.Generator, hw: tuple[int, int], peri
     k = 2 * math.pi / period
     if kind in ("flat",):
         return np.zeros(hw, np.float32)
-    if kind in ("orange", "grain", "speckle", "fibre", "solid", "glossy"):
+    if kind in ("orange", "grain", "speckle", "fibre", "glossy"):
         return smooth_noise(rng, hw, period)
     if kind in ("bumps", "pebbles", "blotch", "cells"):
         n = smooth_noise(rng, hw, period)
         return (np.abs(n) if kind == "cells" else np.maximum(n, 0) ** 1.5) - 0.5
-    if kind in ("ridges", "grain_lines", "blades", "brushed"):
+    if kind in ("ridges", "blades", "brushed"):
         warp = smooth_noise(rng, hw, period * 8) * (1.5 if kind != "brushed" else 0.3)
         if kind == "brushed":
             return smooth_noise(rng, hw, period) * 0.3 + np.sin(k * v * 0.2 + warp).astype(np.float32) * 0.2

@@ -37,7 +37,7 @@ from service.errors import (
 from service.gallery import Gallery
 from service.metrics import Metrics
 from service.middleware import RequestGuard
-from service.pipeline import Preprocessor, RawPair, b64_image, postprocess
+from service.pipeline import Preprocessor, RawPair, b64_image, l2_normalise, postprocess
 from service.preprocess import ImageLimits
 from service.schemas import (
     EmbedRequest,
@@ -233,7 +233,7 @@ def _inference_routes(app: FastAPI, state: AppState) -> None:
         """L2-normalised embeddings of the pairs."""
         loaded, _, result, started, n = await run_model(request, EmbedRequest)
         emb = result.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name]
-        emb = emb / np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)
+        emb = l2_normalise(emb)
         t = timing(result, started)
         state.metrics.observe_served("/embed", n, t["total_ms"])
         return {"model": _model_ref(loaded), "dim": int(emb.shape[1]), "embeddings": emb.tolist(), "timing": t}
@@ -268,7 +268,7 @@ def _reference_routes(app: FastAPI, state: AppState) -> None:
             result = await compute(request, loaded, pairs[start:start + step], deadline)
             embeddings.append(result.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
         emb = np.concatenate(embeddings)
-        emb = emb / np.linalg.norm(emb, axis=1, keepdims=True).clip(min=1e-12)
+        emb = l2_normalise(emb)
         await asyncio.to_thread(loaded.gallery.add, [it.id for it in req.items],
                                 [it.label for it in req.items], emb)
         return {"added": [it.id for it in req.items], "count": len(loaded.gallery)}
