@@ -1,13 +1,16 @@
 """Raw engine comparison on the same weights and threads, interleaved in one run.
 
-Rows: ONNX Runtime fp32 (the bundle's model.onnx), ONNX Runtime fused fp32 (transformer optimizer),
-ONNX Runtime int8 (optimizer + dynamic int8, what VITAPES_VARIANT=int8 serves), and, with
---checkpoint (the training checkpoint the bundle was exported from), PyTorch eager fp32 and PyTorch
-bf16 autocast. For each engine and batch size: pairs/s and p50 latency (median of interleaved
-repeats), achieved GFLOP/s against the model's FLOPs per pair, and on real image pairs the top-1
-agreement per head and the minimum embedding cosine against ONNX Runtime fp32.
+Rows, through the service's own engines (service.engines): ONNX Runtime fp32 and int8 (the bundle's
+QDQ model), OpenVINO fp32, bf16 and int8 (static shapes per batch size, as served), and with
+--checkpoint (the training checkpoint the bundle was exported from) PyTorch eager fp32 and bf16
+autocast; --torch-random times the same PyTorch architecture with random weights when no checkpoint
+is at hand (speed only: no agreement figures). --explore adds the variants tried for PERF notes:
+OpenVINO with dynamic shapes, OpenVINO THROUGHPUT with 2 streams (two batches in flight), ONNX
+Runtime with spinning threads. For each row and batch size: pairs/s and p50 latency (median of
+interleaved repeats), achieved GFLOP/s, and on real image pairs the top-1 agreement per head and the
+minimum embedding cosine against ONNX Runtime fp32.
 
-    python -m bench.engine --bundle models/vitapes-tag-synth --out out/bench [--checkpoint runs/default/final]
+    python -m bench.engine --bundle models/vitapes-tag-synth --out out/bench [--torch-random] [--explore]
 """
 
 from __future__ import annotations
@@ -15,44 +18,108 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import onnxruntime as ort
 
 from bench.payloads import find_pairs
 from service.bundle import Bundle, load_bundle
+from service.engines.base import Engine
+from service.engines.onnxruntime_engine import OnnxRuntimeEngine
+from service.engines.selection import openvino_installed
 from service.preprocess import preprocess_image
-from service.variants import derive_fused, derive_int8
 
 Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray]]
+CPU = ["CPUExecutionProvider"]
 
 
-def ort_runner(path: Path, bundle: Bundle, threads: int) -> Runner:
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
-    m = bundle.manifest
-    names = [m.outputs.embedding.onnx_name, *(h.onnx_name for h in m.outputs.heads)]
-
+def engine_runner(engine: Engine) -> Runner:
     def run(v: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
-        return dict(zip(names, session.run(names, {"visual": v, "tactile": t}), strict=True))
+        return engine.infer({"visual": v, "tactile": t})
 
     return run
 
 
-def torch_runners(checkpoint: Path, bundle: Bundle, threads: int) -> dict[str, Runner]:
+def concurrent_runner(engine: Engine, calls: int) -> Runner:
+    """`calls` batches at once from as many threads (what engine workers/streams do); the timing of one
+    call is that of all of them, so its pairs/s is `calls` times the batch over the time."""
+    pool = ThreadPoolExecutor(max_workers=calls)
+
+    def run(v: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
+        jobs = [pool.submit(engine.infer, {"visual": v, "tactile": t}) for _ in range(calls)]
+        return [j.result() for j in jobs][0]
+
+    return run
+
+
+def service_runners(bundle: Bundle, threads: int, max_batch: int, explore: bool) -> dict[str, Runner]:
+    int8 = bundle.file_for("int8") if "int8" in bundle.manifest.precisions else None
+    runners = {"onnxruntime fp32": engine_runner(OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", CPU, threads))}
+    if int8:
+        runners["onnxruntime int8"] = engine_runner(OnnxRuntimeEngine(bundle, int8, "int8", CPU, threads))
+    if explore:
+        spinning = OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", CPU, threads)
+        _allow_spinning(spinning, bundle, threads)
+        runners["onnxruntime fp32, spinning threads"] = engine_runner(spinning)
+    if openvino_installed():
+        from service.engines.openvino_engine import OpenVinoEngine
+
+        for precision in ("fp32", "bf16", "int8"):
+            path = int8 if precision == "int8" else bundle.model_path
+            if path is not None:
+                runners[f"openvino {precision}"] = engine_runner(
+                    OpenVinoEngine(bundle, path, precision, threads, max_batch))
+        if explore and int8:
+            runners["openvino int8, dynamic shapes"] = engine_runner(
+                OpenVinoEngine(bundle, int8, "int8", threads, max_batch, static_shapes=False))
+            runners["openvino int8, THROUGHPUT 2 streams, 2 batches in flight"] = concurrent_runner(
+                OpenVinoEngine(bundle, int8, "int8", threads, max_batch, streams=2), 2)
+    return runners
+
+
+def gpu_runners(bundle: Bundle) -> dict[str, Runner]:
+    """onnxruntime's CUDA provider (fp32) and TensorRT (fp32, fp16): what `auto` serves on a GPU."""
+    from service.engines.onnxruntime_engine import gpu_providers
+
+    have = gpu_providers()
+    if not have:
+        raise SystemExit("--gpu: this onnxruntime build has no CUDA/TensorRT provider (install onnxruntime-gpu)")
+    runners = {"onnxruntime fp32": engine_runner(OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", CPU, 0))}
+    if "CUDAExecutionProvider" in have:
+        runners["onnxruntime CUDA fp32"] = engine_runner(
+            OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CUDAExecutionProvider", *CPU]))
+    if "TensorrtExecutionProvider" in have:
+        for precision in ("fp32", "fp16"):
+            runners[f"onnxruntime TensorRT {precision}"] = engine_runner(
+                OnnxRuntimeEngine(bundle, bundle.model_path, precision, ["TensorrtExecutionProvider", *CPU]))
+    return runners
+
+
+def _allow_spinning(engine: OnnxRuntimeEngine, bundle: Bundle, threads: int) -> None:
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
+    engine.session = ort.InferenceSession(str(bundle.model_path), sess_options=opts, providers=CPU)
+
+
+def torch_runners(bundle: Bundle, threads: int, checkpoint: Path | None) -> dict[str, Runner]:
     import torch
 
-    from model_export.train import load_checkpoint
-
     torch.set_num_threads(threads)
-    model, _ = load_checkpoint(checkpoint)
+    if checkpoint is not None:
+        from model_export.train import load_checkpoint
+
+        model, _ = load_checkpoint(checkpoint)
+        tag = ""
+    else:
+        model, tag = _random_model(bundle), ", random weights"
+    model.eval()
     names = {"embedding": bundle.manifest.outputs.embedding.onnx_name,
              **{h.name: h.onnx_name for h in bundle.manifest.outputs.heads}}
 
@@ -63,7 +130,17 @@ def torch_runners(checkpoint: Path, bundle: Bundle, threads: int) -> dict[str, R
             return {names[k]: x.float().numpy() for k, x in out.items()}
         return run
 
-    return {"pytorch eager fp32": make(False), "pytorch bf16 autocast": make(True)}
+    return {f"pytorch eager fp32{tag}": make(False), f"pytorch bf16 autocast{tag}": make(True)}
+
+
+def _random_model(bundle: Bundle) -> Any:
+    from model_export.config import ViTaPEsConfig
+    from model_export.model import ViTaPEs
+
+    a = bundle.manifest.architecture
+    heads = tuple((h.name, len(h.labels)) for h in bundle.manifest.outputs.heads)
+    return ViTaPEs(ViTaPEsConfig(img_size=a.img_size, patch_size=a.patch_size, embed_dim=a.embed_dim, depth=a.depth,
+                                 num_heads=a.num_heads, stem_hidden=a.stem_hidden, heads=heads))
 
 
 def real_inputs(bundle: Bundle, images: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -100,35 +177,47 @@ def agreement(reference: dict[str, np.ndarray], other: dict[str, np.ndarray], em
     return out
 
 
-def run_all(runners: dict[str, Runner], bundle: Bundle, v: np.ndarray, t: np.ndarray,
-            batches: list[int], repeats: int) -> list[dict[str, Any]]:
+def _all_outputs(runner: Runner, v: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
+    outs = [runner(v[i:i + 8], t[i:i + 8]) for i in range(0, len(v), 8)]
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def flops_per_pair(bundle: Bundle) -> float:
     from model_export.config import ViTaPEsConfig
 
-    arch = bundle.manifest.architecture
-    flops = ViTaPEsConfig(img_size=arch.img_size, patch_size=arch.patch_size, embed_dim=arch.embed_dim,
-                          depth=arch.depth, num_heads=arch.num_heads, stem_hidden=arch.stem_hidden).flops_per_pair()
+    a = bundle.manifest.architecture
+    return ViTaPEsConfig(img_size=a.img_size, patch_size=a.patch_size, embed_dim=a.embed_dim, depth=a.depth,
+                         num_heads=a.num_heads, stem_hidden=a.stem_hidden).flops_per_pair()
+
+
+def run_all(runners: dict[str, Runner], bundle: Bundle, v: np.ndarray, t: np.ndarray,
+            batches: list[int], repeats: int, per_call: dict[str, int]) -> list[dict[str, Any]]:
+    flops = flops_per_pair(bundle)
     times = time_interleaved(runners, v, t, batches, repeats)
     emb = bundle.manifest.outputs.embedding.onnx_name
-    reference = {k: np.concatenate([runners["onnxruntime fp32"](v[i:i + 8], t[i:i + 8])[k]
-                                    for i in range(0, len(v), 8)]) for k in runners["onnxruntime fp32"](v[:1], t[:1])}
+    reference = _all_outputs(runners["onnxruntime fp32"], v, t)
     rows = []
     for name, runner in runners.items():
-        outs = [runner(v[i:i + 8], t[i:i + 8]) for i in range(0, len(v), 8)]
-        agree = agreement(reference, {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}, emb)
+        agree = {} if "random weights" in name else agreement(reference, _all_outputs(runner, v, t), emb)
         for b in batches:
             median = float(np.median(times[(name, b)]))
-            rows.append({"engine": name, "batch": b, "pairs_per_s": round(b / median, 2),
-                         "p50_ms": round(median * 1000, 2), "gflop_per_s": round(flops * b / median / 1e9, 1),
+            pairs = b * per_call.get(name, 1)
+            rows.append({"engine": name, "batch": b, "pairs_per_s": round(pairs / median, 2),
+                         "p50_ms": round(median * 1000, 2), "gflop_per_s": round(flops * pairs / median / 1e9, 1),
                          **agree})
+    base = {int(r["batch"]): float(r["pairs_per_s"]) for r in rows if r["engine"] == "onnxruntime fp32"}
+    for r in rows:
+        r["vs_onnxruntime_fp32"] = round(float(r["pairs_per_s"]) / base[int(r["batch"])], 2)
     return rows
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    lines = ["| engine | batch | pairs/s | p50 ms | GFLOP/s | category top-1 agreement | min embedding cosine |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| engine | batch | pairs/s | x ORT fp32 | p50 ms | GFLOP/s | category top-1 agreement "
+             "| min embedding cosine |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['engine']} | {r['batch']} | {r['pairs_per_s']} | {r['p50_ms']} | {r['gflop_per_s']} | "
-                     f"{r.get('category_logits_top1_agreement', '-')} | {r['min_embedding_cosine']} |")
+        lines.append(f"| {r['engine']} | {r['batch']} | {r['pairs_per_s']} | {r['vs_onnxruntime_fp32']} | "
+                     f"{r['p50_ms']} | {r['gflop_per_s']} | {r.get('category_logits_top1_agreement', '-')} | "
+                     f"{r.get('min_embedding_cosine', '-')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -138,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bundle", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--checkpoint", help="training checkpoint of the same weights, for the PyTorch rows")
+    p.add_argument("--torch-random", action="store_true", help="PyTorch rows with random weights (speed only)")
+    p.add_argument("--explore", action="store_true", help="also the variants tried for the PERF notes")
+    p.add_argument("--gpu", action="store_true", help="GPU rows (CUDA, TensorRT fp32/fp16) instead of the CPU ones")
     p.add_argument("--images", default="data/eval_gelsight", help="Touch-and-Go style folder of real pairs")
     p.add_argument("--batches", default="1,8", help="batch sizes; include the service's max batch")
     p.add_argument("--repeats", type=int, default=15)
@@ -147,21 +239,15 @@ def main(argv: list[str] | None = None) -> int:
     bundle = load_bundle(args.bundle)
     batches = sorted({int(b) for b in args.batches.split(",")})
     v, t = real_inputs(bundle, Path(args.images), max(args.pairs, max(batches)))
-    with tempfile.TemporaryDirectory() as tmp:
-        fused, int8 = Path(tmp) / "fused.onnx", Path(tmp) / "int8.onnx"
-        arch = bundle.manifest.architecture
-        derive_fused(bundle.model_path, fused, arch.num_heads, arch.embed_dim)
-        derive_int8(bundle.model_path, int8, arch.num_heads, arch.embed_dim)
-        runners: dict[str, Runner] = {"onnxruntime fp32": ort_runner(bundle.model_path, bundle, args.threads),
-                                      "onnxruntime fused fp32": ort_runner(fused, bundle, args.threads),
-                                      "onnxruntime int8": ort_runner(int8, bundle, args.threads)}
-        if args.checkpoint:
-            runners.update(torch_runners(Path(args.checkpoint), bundle, args.threads))
-        rows = run_all(runners, bundle, v, t, batches, args.repeats)
+    runners = gpu_runners(bundle) if args.gpu else service_runners(bundle, args.threads, max(batches), args.explore)
+    if args.checkpoint or args.torch_random:
+        runners.update(torch_runners(bundle, args.threads, Path(args.checkpoint) if args.checkpoint else None))
+    per_call = {name: 2 for name in runners if "2 batches in flight" in name}
+    rows = run_all(runners, bundle, v, t, batches, args.repeats, per_call)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = {"bundle": args.bundle, "threads": args.threads, "repeats": args.repeats, "rows": rows,
-              "onnxruntime": ort.__version__}
+              "gflop_per_pair": round(flops_per_pair(bundle) / 1e9, 2)}
     (out / "engine.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "engine.md").write_text(markdown(rows))
     sys.stdout.write(markdown(rows))

@@ -3,8 +3,9 @@
 1. service pairs/s at saturation (closed loop, high concurrency) / raw engine pairs/s at max batch;
 2. service p50 at concurrency 1 / raw engine latency at batch 1;
 3. behaviour at 4x saturation (open loop): p99 of accepted requests, share of 503s, other errors.
-Raw figures come from ONNX Runtime in this process, same model file (variant) and threads as the
-server, measured before and after the HTTP load (the mean of both is used).
+Raw figures come from the same engine as the server's (runtime, precision, model file, threads; read
+from its /model), built in this process by service.engines, measured before and after the HTTP load
+(the mean of both is used).
 
     python -m bench.saturation --url http://127.0.0.1:8000 --bundle models/vitapes-tag-synth --out out/saturation
 """
@@ -15,7 +16,6 @@ import argparse
 import asyncio
 import json
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -23,18 +23,21 @@ import httpx
 import numpy as np
 
 from bench import loadtest
-from bench.engine import ort_runner, real_inputs, time_interleaved
+from bench.engine import engine_runner, real_inputs, time_interleaved
 from service.bundle import load_bundle
-from service.variants import model_file_for
+from service.engines import open_engine
+from service.settings import Settings
 
 
-def raw_engine(bundle_dir: Path, variant: str, threads: int, images: Path, max_batch: int,
+def raw_engine(bundle_dir: Path, engine: dict[str, Any], threads: int, images: Path, max_batch: int,
                repeats: int) -> dict[str, float]:
     bundle = load_bundle(bundle_dir)
-    with tempfile.TemporaryDirectory() as tmp:
-        runner = ort_runner(model_file_for(bundle, variant, Path(tmp)), bundle, threads)
-        v, t = real_inputs(bundle, images, max_batch)
-        times = time_interleaved({"raw": runner}, v, t, sorted({1, max_batch}), repeats)
+    settings = Settings(model_dir=bundle_dir, runtime=engine["runtime"], precision=engine["precision"],
+                        intra_op_threads=threads, max_batch_size=max_batch, max_pairs_per_request=max_batch,
+                        max_queue_pairs=max(64, max_batch), engine_workers=int(engine.get("streams", 1)))
+    runner = engine_runner(open_engine(settings, bundle)[0])
+    v, t = real_inputs(bundle, images, max_batch)
+    times = time_interleaved({"raw": runner}, v, t, sorted({1, max_batch}), repeats)
     b1, bmax = float(np.median(times[("raw", 1)])), float(np.median(times[("raw", max_batch)]))
     return {"batch1_ms": b1 * 1000, "max_batch_pairs_per_s": max_batch / bmax, "max_batch": max_batch}
 
@@ -64,10 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     model = httpx.get(f"{args.url}/model", timeout=10).json()
     stats = httpx.get(f"{args.url}/stats", timeout=10).json()
-    variant, max_batch = model["engine"]["variant"], int(stats["engine"]["max_batch_size"])
+    engine, max_batch = model["engine"], int(stats["engine"]["max_batch_size"])
     timeout_ms = float(stats["engine"]["request_timeout_ms"])
 
-    raw_before = raw_engine(Path(args.bundle), variant, args.threads, Path(args.images), max_batch, args.repeats)
+    raw_before = raw_engine(Path(args.bundle), engine, args.threads, Path(args.images), max_batch, args.repeats)
     c1 = http_level(args.url, args.images, out / "c1", ["--concurrency", "1", "--duration", str(args.duration)])
     sat = http_level(args.url, args.images, out / "saturation",
                      ["--concurrency", str(args.saturation_concurrency), "--duration", str(args.duration)])
@@ -75,13 +78,14 @@ def main(argv: list[str] | None = None) -> int:
     over = http_level(args.url, args.images, out / "overload",
                       ["--concurrency", "", "--rates", f"{overload_rate:.2f}", "--duration", str(args.duration),
                        "--warmup", "0"])
-    raw_after = raw_engine(Path(args.bundle), variant, args.threads, Path(args.images), max_batch, args.repeats)
+    raw_after = raw_engine(Path(args.bundle), engine, args.threads, Path(args.images), max_batch, args.repeats)
 
     raw_pps = (raw_before["max_batch_pairs_per_s"] + raw_after["max_batch_pairs_per_s"]) / 2
     raw_b1 = (raw_before["batch1_ms"] + raw_after["batch1_ms"]) / 2
     non_503 = {k: v for k, v in over["errors"].items() if k != "503"}
     report = {
-        "url": args.url, "variant": variant, "threads": args.threads, "max_batch": max_batch,
+        "url": args.url, "engine": f"{engine['runtime']} {engine['precision']}", "threads": args.threads,
+        "max_batch": max_batch,
         "raw": {"before": raw_before, "after": raw_after},
         "saturation": {"service_pairs_per_s": sat["pairs_per_s"], "raw_pairs_per_s": round(raw_pps, 2),
                        "ratio": round(sat["pairs_per_s"] / raw_pps, 3), "concurrency": args.saturation_concurrency,

@@ -77,6 +77,14 @@ assert len(result["predictions"]["category"]) == 3 and len(result["matches"]) ==
 assert answer["timing"]["batch_size"] == 1
 print("answer:", result["predictions"]["category"][0], "| model", answer["model"])
 PY
+curl -fsS "http://127.0.0.1:$PORT/model" >"$WORK/model.json"
+$PY - "$WORK/model.json" <<'PY'
+import json, sys
+engine = json.load(open(sys.argv[1]))["engine"]
+# The image is runtime only (no torch): whatever auto picked must have loaded and be verified.
+assert engine["verified"] is True, engine
+print("engine:", engine["runtime"], engine["precision"], "|", engine["reason"])
+PY
 
 echo "== SIGTERM"
 kill -TERM "$SERVER_PID"

@@ -1,4 +1,4 @@
-"""`python -m model_export {synth,train,export,references,evaluate}`: see each verb's --help."""
+"""`python -m model_export {synth,train,export,quantize,references,evaluate}`: see each verb's --help."""
 
 from __future__ import annotations
 
@@ -85,8 +85,36 @@ def cmd_export(args: argparse.Namespace) -> int:
                               references_data=Path(args.references_data) if args.references_data else None,
                               references_split=args.references_split, per_class=args.per_class,
                               metrics=metrics, card=card)
+    if args.calib_data:
+        report["quantize"] = _quantize(out, args.calib_data, args.eval_data, args.method)
     print(json.dumps(report, indent=2))
     return 0
+
+
+def _quantize(bundle: Path, data: str, eval_data: str | None, method: str) -> dict[str, object]:
+    from model_export.quantize import quantize_bundle
+
+    return quantize_bundle(bundle, Path(data), Path(eval_data) if eval_data else None, method=method)
+
+
+def add_quantize_options(p: argparse.ArgumentParser, data_flag: str, required: bool) -> None:
+    p.add_argument(data_flag, required=required,
+                   help="Touch-and-Go style folder: its train split calibrates the int8 model")
+    p.add_argument("--eval-data", help="folder whose test split measures the accuracy gate (default: the "
+                   "calibration folder)")
+    p.add_argument("--method", choices=["nncf", "ort-static"], default="nncf")
+
+
+def cmd_quantize(args: argparse.Namespace) -> int:
+    print(json.dumps(_quantize(Path(args.bundle), args.data, args.eval_data, args.method), indent=2))
+    return 0
+
+
+def add_quantize(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("quantize", help="add a calibrated int8 model to a bundle and measure every precision")
+    p.add_argument("--bundle", required=True)
+    add_quantize_options(p, "--data", required=True)
+    p.set_defaults(func=cmd_quantize)
 
 
 def add_export(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -100,6 +128,7 @@ def add_export(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--per-class", type=int, default=4, help="references per category")
     p.add_argument("--metrics", help="evaluate --json output; its manifest_metrics go into the manifest")
     p.add_argument("--card", help="MODEL_CARD.md to include")
+    add_quantize_options(p, "--calib-data", required=False)
     p.set_defaults(func=cmd_export)
 
 
@@ -157,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-VERBS = [add_synth, add_train, add_export, add_references, add_evaluate]
+VERBS = [add_synth, add_train, add_export, add_quantize, add_references, add_evaluate]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,4 +1,5 @@
-"""Evaluate an exported bundle with ONNX Runtime, on images preprocessed exactly as the service does.
+"""Evaluate an exported bundle through the service's own engine (ONNX Runtime fp32 unless told
+otherwise), on images preprocessed exactly as the service does.
 
 - top-1 per head on the data's test split;
 - zero-shot top-1: each test pair gets the label of its cosine-nearest reference, references being
@@ -16,10 +17,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import onnxruntime as ort
 
 from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
 from service.bundle import Bundle, load_bundle
+from service.engines.base import Engine
+from service.engines.onnxruntime_engine import OnnxRuntimeEngine
 from service.pipeline import l2_normalise
 from service.preprocess import normalise_batch
 
@@ -29,14 +31,10 @@ MASK_FRACTIONS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 
 
 class BundleRunner:
-    def __init__(self, bundle: Bundle, threads: int = 2) -> None:
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
+    def __init__(self, bundle: Bundle, threads: int = 2, engine: Engine | None = None) -> None:
         self.bundle = bundle
-        self.session = ort.InferenceSession(str(bundle.model_path), sess_options=opts,
-                                            providers=["CPUExecutionProvider"])
-        m = bundle.manifest
-        self.names = [m.outputs.embedding.onnx_name, *(h.onnx_name for h in m.outputs.heads)]
+        self.engine = engine or OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads)
+        self.names = self.engine.output_names
 
     def run(self, visual_u8: np.ndarray, tactile_u8: np.ndarray, mask_fraction: float = 0.0,
             seed: int = 0, batch: int = 16) -> dict[str, np.ndarray]:
@@ -48,8 +46,7 @@ class BundleRunner:
             t = normalise_batch(tactile_u8[start:start + batch], self.bundle.tactile_spec)
             if mask_fraction > 0:
                 t = mask_patches(t, self.bundle.manifest.architecture.patch_size, mask_fraction, rng)
-            for name, value in zip(self.names, self.session.run(self.names, {"visual": v, "tactile": t}),
-                                   strict=True):
+            for name, value in self.engine.infer({"visual": v, "tactile": t}).items():
                 outs[name].append(value)
         result = {k: np.concatenate(v) for k, v in outs.items()}
         result[self.names[0]] = l2_normalise(result[self.names[0]])

@@ -122,8 +122,9 @@ def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
 
 
 def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
-    """Fill in the sha256 sums of the bundle's files and write manifest.json."""
-    manifest["files"] = {n: {"sha256": sha256_of(folder / n)} for n in ("model.onnx", "references.npz")}
+    """Fill in the sha256 sums of the bundle's files (precision models included) and write manifest.json."""
+    names = ["model.onnx", "references.npz", *(p["file"] for p in manifest.get("precisions", {}).values())]
+    manifest["files"] = {n: {"sha256": sha256_of(folder / n)} for n in dict.fromkeys(names)}
     (folder / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, ORJSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
@@ -26,7 +26,7 @@ from service import http_errors, kserve
 from service.batcher import BatchResult, DynamicBatcher
 from service.bundle import load_bundle
 from service.dispatch import ClientGone, request_timeout_s, submit
-from service.engine import OnnxEngine, resolve_providers
+from service.engines import open_engine
 from service.errors import (
     Forbidden,
     ImageTooLarge,
@@ -49,25 +49,23 @@ from service.schemas import (
     ReferencesAdded,
     ReferencesList,
 )
-from service.settings import Settings
+from service.settings import Settings, cores_available
 from service.state import AppState, Loaded
-from service.variants import model_file_for
 
 logger = logging.getLogger(__name__)
 
 # -- lifespan ---------------------------------------------------------------------------------------
 def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float]]:
     bundle = load_bundle(settings.model_dir)
-    model_path = model_file_for(bundle, settings.variant, settings.data_dir)
-    engine = OnnxEngine(bundle, model_path, resolve_providers(settings.providers),
-                        settings.intra_op_threads, settings.variant)
-    warm = engine.warm_up(sorted({1, settings.max_batch_size})) if settings.warmup else {}
+    engine, choice = open_engine(settings, bundle)
+    warm = engine.warm_up(list(range(1, settings.max_batch_size + 1))) if settings.warmup else {}
     gallery = Gallery(bundle.references, settings.data_dir, bundle.name)
     limits = ImageLimits(settings.max_image_bytes, settings.max_image_pixels)
     batcher = DynamicBatcher(engine.infer, max_batch_size=settings.max_batch_size,
                              max_delay_ms=settings.max_delay_ms, max_queue_pairs=settings.max_queue_pairs,
                              workers=settings.engine_workers, on_batch=metrics.observe_batch)
-    return Loaded(bundle, engine, batcher, gallery, Preprocessor(bundle, limits)), warm
+    decode_threads = settings.decode_threads or cores_available()
+    return Loaded(bundle, engine, choice, batcher, gallery, Preprocessor(bundle, limits, decode_threads)), warm
 
 
 @contextlib.asynccontextmanager
@@ -188,6 +186,7 @@ def _body_schema(*models: type[BaseModel], multipart: bool) -> dict[str, Any]:
 
 def create_app(settings: Settings) -> FastAPI:
     app = FastAPI(title="ViTaPEs visuotactile inference", version="1.0.0", lifespan=lifespan,
+                  default_response_class=ORJSONResponse,
                   description="Embeddings, class predictions and zero-shot matches for visual + "
                               "tactile image pairs, with dynamic batching and measured throughput.")
     state = AppState(settings, Metrics(settings.max_batch_size))
@@ -301,7 +300,7 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
         """Measured throughput (pairs/s, requests/s over 10 s, 60 s, since start), batch sizes,
         latency percentiles (queue, inference, end to end) and engine info."""
         loaded = state.loaded
-        engine = loaded.engine.info() if loaded else {}
+        engine = loaded.engine_info() if loaded else {}
         if loaded:
             engine.update({"max_batch_size": settings.max_batch_size, "max_delay_ms": settings.max_delay_ms,
                            "max_queue_pairs": settings.max_queue_pairs,
@@ -324,7 +323,7 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
     async def model_info() -> dict[str, Any]:
         """The bundle manifest's public part, plus the engine and batching in use."""
         loaded = state.require()
-        return {**loaded.bundle.public_info(), "engine": loaded.engine.info(),
+        return {**loaded.bundle.public_info(), "engine": loaded.engine_info(),
                 "references": len(loaded.gallery)}
 
 

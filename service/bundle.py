@@ -42,6 +42,7 @@ class ArchitectureSpec(_Strict):
     num_heads: int = Field(gt=0)
     stem_hidden: int = Field(ge=0)
     cls_token: bool
+    tactile_channels: int = Field(3, gt=0)
 
 
 class InputEntry(_Strict):
@@ -87,6 +88,51 @@ class Training(_Strict):
     metrics: dict[str, float]
 
 
+class Gate(_Strict):
+    """The accuracy gate a precision must meet, against ONNX Runtime fp32 on the evaluation pairs,
+    before `auto` may serve it. The primary head is the manifest's first (category by default)."""
+
+    min_top1_agreement: float = 0.99
+    min_cosine: float = 0.99
+    max_accuracy_drop: float = 0.005
+
+
+GATE = Gate()
+
+
+class PrecisionCheck(_Strict):
+    """One runtime at one precision, measured against ONNX Runtime fp32 on `pairs` evaluation pairs."""
+
+    runtime: Literal["onnxruntime", "openvino"]
+    pairs: int = Field(gt=0)
+    data: str
+    top1_agreement: dict[str, float]  # per head: share of pairs with the same top-1 label as fp32
+    min_cosine: float  # smallest cosine between this engine's embedding and fp32's
+    accuracy: dict[str, float]  # per head, top-1 against the labels
+    fp32_accuracy: dict[str, float]
+
+    def failures(self, gate: Gate = GATE) -> list[str]:
+        """What misses the gate (empty: passed), judged on the primary (first) head."""
+        head = next(iter(self.top1_agreement))
+        out = []
+        if self.top1_agreement[head] < gate.min_top1_agreement:
+            out.append(f"{head} top-1 agreement {self.top1_agreement[head]:.4f} < {gate.min_top1_agreement}")
+        if self.min_cosine < gate.min_cosine:
+            out.append(f"min embedding cosine {self.min_cosine:.4f} < {gate.min_cosine}")
+        drop = self.fp32_accuracy[head] - self.accuracy[head]
+        if drop > gate.max_accuracy_drop:
+            out.append(f"{head} accuracy {drop * 100:.2f} points below fp32 (> {gate.max_accuracy_drop * 100})")
+        return out
+
+
+class PrecisionEntry(_Strict):
+    """A precision the bundle offers: its model file (listed in `files`) and how it was checked."""
+
+    file: str
+    method: str
+    checks: list[PrecisionCheck] = []
+
+
 class Manifest(_Strict):
     format: Literal["vitapes-bundle/1"]
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9._-]+$")
@@ -97,6 +143,7 @@ class Manifest(_Strict):
     outputs: Outputs
     files: dict[str, FileEntry]
     training: Training
+    precisions: dict[str, PrecisionEntry] = {}
 
 
 @dataclass(frozen=True)
@@ -119,6 +166,22 @@ class Bundle:
     @property
     def model_path(self) -> Path:
         return self.path / "model.onnx"
+
+    def file_for(self, precision: str) -> Path:
+        """The model file for a precision: int8 has its own; bf16/fp16 are runtime modes of model.onnx."""
+        entry = self.manifest.precisions.get(precision)
+        return self.path / entry.file if entry else self.model_path
+
+    def check(self, runtime: str, precision: str) -> PrecisionCheck | None:
+        entry = self.manifest.precisions.get(precision)
+        return next((c for c in entry.checks if c.runtime == runtime), None) if entry else None
+
+    def verified(self, runtime: str, precision: str) -> bool:
+        """Measured and within the accuracy gate (ONNX Runtime fp32 is the reference itself)."""
+        if (runtime, precision) == ("onnxruntime", "fp32"):
+            return True
+        found = self.check(runtime, precision)
+        return found is not None and not found.failures()
 
     @property
     def visual_spec(self) -> InputSpec:
@@ -179,6 +242,10 @@ def verify_files(folder: Path, manifest: Manifest) -> None:
         if actual != entry.sha256:
             raise BundleError(f"{path}: sha256 {actual} does not match manifest.json "
                               f"'files.{name}.sha256' {entry.sha256}")
+    for precision, p in manifest.precisions.items():
+        if p.file not in manifest.files:
+            raise BundleError(f"{folder / MANIFEST}: 'precisions.{precision}.file' {p.file!r} is not listed "
+                              "in 'files' (every model file needs its sha256)")
 
 
 def _dims(value_info: onnx.ValueInfoProto) -> list[int | str]:
@@ -235,7 +302,8 @@ def load_bundle(folder: str | Path) -> Bundle:
     folder = Path(folder)
     manifest = read_manifest(folder)
     verify_files(folder, manifest)
-    verify_onnx(folder / "model.onnx", manifest)
+    for model_file in sorted({"model.onnx", *(p.file for p in manifest.precisions.values())}):
+        verify_onnx(folder / model_file, manifest)
     refs = load_references(folder / "references.npz", manifest.outputs.embedding.dim)
     logger.info("bundle %s %s verified (%d references)", manifest.name, manifest.version, len(refs.ids))
     return Bundle(folder, manifest, refs)

@@ -5,11 +5,16 @@ Built by the caller and passed to create_app(); nothing reads the environment at
 
 from __future__ import annotations
 
+import logging
+import os
+import warnings
 from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+logger = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MODEL_NAME = "vitapes-tag-synth"
@@ -30,18 +35,36 @@ class Settings(BaseSettings):
     max_image_bytes: int = Field(10 * 1024 * 1024, ge=1, description="encoded bytes per image")
     max_image_pixels: int = Field(40_000_000, ge=1, description="declared width x height per image")
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1, description="request body bytes at most")
+    runtime: Literal["auto", "onnxruntime", "openvino"] = Field(
+        "auto", description="inference runtime; auto: the fastest verified runtime/precision on this machine")
+    precision: Literal["auto", "fp32", "bf16", "int8", "fp16"] = Field(
+        "auto", description="model precision; int8 is the bundle's quantised model, bf16 an OpenVINO mode, "
+        "fp16 a TensorRT mode; auto: the fastest the bundle marks as verified")
+    variant: Literal["fp32", "int8"] | None = Field(
+        None, description="deprecated old name of VITAPES_PRECISION", deprecated=True)
     providers: str = Field("auto", description="ONNX Runtime execution providers, comma-separated, "
-                           "or 'auto' (CUDA when installed, else CPU)")
-    intra_op_threads: int = Field(0, ge=0, description="ONNX Runtime threads per session; 0 = all cores")
-    engine_workers: int = Field(1, ge=1, description="batches computed concurrently")
-    variant: Literal["fp32", "int8"] = Field("fp32", description="model precision; int8 is derived "
-                                              "from model.onnx at start-up and cached in data_dir")
-    data_dir: Path = Field(Path("var"), description="run-time references and derived model variants")
+                           "or 'auto' (TensorRT/CUDA when this build has them, else CPU)")
+    intra_op_threads: int = Field(0, ge=0, description="engine threads; 0 = the cores given to the process")
+    engine_workers: int = Field(1, ge=1, description="batches computed concurrently (OpenVINO: streams)")
+    decode_threads: int = Field(0, ge=0, description="image decoding threads; 0 = the cores given to the process")
+    data_dir: Path = Field(Path("var"), description="run-time references")
     api_key: SecretStr | None = Field(None, description="bearer key required for reference mutations")
     drain_s: float = Field(10.0, ge=0, description="on SIGTERM, time allowed to finish queued work")
     warmup: bool = Field(True, description="run the engine at batch 1 and max batch before ready")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = "text"
+
+    @model_validator(mode="after")
+    def _old_names(self) -> Settings:
+        variant = self.__dict__.get("variant")
+        if variant is not None:
+            warnings.warn("VITAPES_VARIANT is deprecated; use VITAPES_PRECISION", DeprecationWarning, stacklevel=2)
+            logger.warning("VITAPES_VARIANT is deprecated; use VITAPES_PRECISION (now %s)", variant)
+            if self.precision == "auto":
+                self.__dict__["precision"] = variant
+                if self.runtime == "auto":
+                    self.__dict__["runtime"] = "onnxruntime"  # what VARIANT used to mean
+        return self
 
     @model_validator(mode="after")
     def _limits_agree(self) -> Settings:
@@ -53,3 +76,11 @@ class Settings(BaseSettings):
         if self.max_delay_ms >= self.request_timeout_ms:
             raise ValueError("max_delay_ms must be shorter than request_timeout_ms")
         return self
+
+
+def cores_available() -> int:
+    """The cores this process may run on (its CPU affinity; a container's cpuset), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from service.batcher import DynamicBatcher
 from service.bundle import Bundle
-from service.engine import OnnxEngine
+from service.engines import Choice, Engine
 from service.errors import NotReady
 from service.gallery import Gallery
 from service.metrics import Metrics
@@ -17,10 +18,20 @@ from service.settings import Settings
 @dataclass
 class Loaded:
     bundle: Bundle
-    engine: OnnxEngine
+    engine: Engine
+    choice: Choice
     batcher: DynamicBatcher
     gallery: Gallery
     preprocessor: Preprocessor
+
+    def engine_info(self) -> dict[str, Any]:
+        """The engine in use and why it was chosen (for /model and /stats)."""
+        check = self.bundle.check(self.choice.runtime, self.choice.precision)
+        gate = None if check is None else {**check.model_dump(include={"top1_agreement", "min_cosine", "accuracy",
+                                                                        "fp32_accuracy", "pairs"}),
+                                           "failures": check.failures()}
+        return {**self.engine.info(), "verified": self.choice.verified, "reason": self.choice.reason,
+                "accuracy_gate": gate}
 
 
 @dataclass

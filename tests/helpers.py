@@ -34,13 +34,13 @@ def free_port() -> int:
 class ServerProcess:
     """`python -m service` as a real subprocess on a free 127.0.0.1 port."""
 
-    def __init__(self, env: dict[str, str], log: Path) -> None:
+    def __init__(self, env: dict[str, str], log: Path, python: str = sys.executable) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         full_env = {**os.environ, "VITAPES_HOST": "127.0.0.1", "VITAPES_PORT": str(self.port), **env}
         self.log_path = log
         self._log = log.open("wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=full_env,
+        self.proc = subprocess.Popen([python, "-m", "service"], cwd=ROOT, env=full_env,
                                      stdout=self._log, stderr=subprocess.STDOUT)
 
     def wait_ready(self, timeout: float = 90.0) -> None:

@@ -176,7 +176,10 @@ async def test_health_model_metrics(settings_for: Callable[..., Settings]) -> No
         model = (await client.get("/model")).json()
         assert model["name"] == "tiny-test"
         assert "files" not in model
-        assert model["engine"]["variant"] == "fp32"
+        engine = model["engine"]
+        assert (engine["runtime"], engine["precision"], engine["verified"]) == ("onnxruntime", "fp32", True)
+        assert "no int8 model" in engine["reason"]  # the tiny bundle has none: auto says why it fell back
+        assert (await client.get("/stats")).json()["engine"]["reason"] == engine["reason"]
         text = (await client.get("/metrics")).text
         for name in ("vitapes_requests_total", "vitapes_pairs_total", "vitapes_batch_size_pairs_bucket",
                      "vitapes_queue_seconds_bucket", "vitapes_inference_seconds_bucket", "vitapes_queue_depth_pairs"):
@@ -192,14 +195,3 @@ async def test_grey_and_16_bit_images_are_accepted(settings_for: Callable[..., S
         assert r.status_code == 200, r.text
 
 
-async def test_int8_variant_is_derived_cached_and_agrees(settings_for: Callable[..., Settings],
-                                                         pair_json: dict[str, str]) -> None:
-    body = {"pairs": [pair_json], "include_embedding": True}
-    async with running_app(settings_for()) as (client, _):
-        fp32 = (await client.post("/predict", json=body)).json()["results"][0]
-    async with running_app(settings_for(variant="int8")) as (client, state):
-        assert state.loaded.engine.model_path.name.endswith("-int8.onnx")
-        assert state.loaded.engine.model_path.exists()
-        int8 = (await client.post("/predict", json=body)).json()["results"][0]
-        assert (await client.get("/model")).json()["engine"]["variant"] == "int8"
-    assert float(np.dot(fp32["embedding"], int8["embedding"])) > 0.98

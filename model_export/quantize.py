@@ -1,0 +1,205 @@
+"""int8 models made where the data is, and the accuracy gate measured for every runtime/precision.
+
+`quantize_bundle` (the `quantize` verb; `export --calib-data` calls it too):
+1. calibration: real training-distribution pairs (the data's train split), preprocessed exactly as
+   the service does (service.preprocess);
+2. post-training static quantisation of model.onnx to a QDQ ONNX file that both runtimes read:
+   NNCF (default; transformer-aware: it keeps the softmax/LayerNorm/GELU inputs in float) or ONNX
+   Runtime's quantize_static (MatMuls only, u8 activations x s8 weights, the form MLAS runs on AMX);
+3. the gate: every runtime/precision this machine has (ONNX Runtime int8, OpenVINO fp32/bf16/int8)
+   runs the evaluation pairs (the test split) through the service's own engines and is compared with
+   ONNX Runtime fp32: top-1 agreement per head, minimum embedding cosine, accuracy per head;
+4. the int8 file goes into the bundle with its sha256, the checks into manifest.json `precisions`,
+   and the bundle is loaded again as the final gate. Nothing at serving time needs torch or data.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import time
+from collections import defaultdict
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+
+from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
+from service.bundle import MANIFEST, Bundle, PrecisionCheck, load_bundle, sha256_of
+from service.engines.base import Engine
+from service.preprocess import normalise_batch
+
+logger = logging.getLogger(__name__)
+
+INT8_FILE = "model.int8.onnx"
+METHODS = ("nncf", "ort-static")
+# Kept in float: the patch-embedding Convs (their input is the normalised image, whose calibrated
+# range clips the brightest and darkest pixels of unseen pairs) and the token-wise stem g (after the
+# LeakyReLU). Quantising them cost a minimum embedding cosine of 0.26 on the evaluation pairs; in
+# float the minimum is 0.9995, for about 5% of the model's FLOPs (measured: README, Performance).
+FLOAT_PATTERN = r".*(/patch_[a-z]+/|/stem/).*"
+
+
+def spread(items: list[TagItem], limit: int) -> list[TagItem]:
+    """Up to `limit` items taken round-robin over categories, so a calibration subset sees every class."""
+    by_class: dict[int, list[TagItem]] = defaultdict(list)
+    for item in items:
+        by_class[item.category].append(item)
+    queues = [by_class[c] for c in sorted(by_class)]
+    out: list[TagItem] = []
+    for rank in range(max(map(len, queues), default=0)):
+        out += [q[rank] for q in queues if rank < len(q)]
+    return out[:limit]
+
+
+def feeds_of(bundle: Bundle, data: Path, split: str, limit: int, batch: int = 8
+             ) -> tuple[list[dict[str, np.ndarray]], dict[str, np.ndarray]]:
+    """Preprocessed batches of a split (`limit` pairs spread over the categories) as
+    {graph input name: (B,C,H,W)}, and the labels per head."""
+    items = spread(read_split(data, split), limit)
+    if not items:
+        raise ValueError(f"{data}: split {split!r} has no pairs")
+    v, t = load_pairs(data, items, bundle.visual_spec.size)
+    names = bundle.manifest.inputs
+    feeds = [{names.visual.onnx_name: normalise_batch(v[i:i + batch], bundle.visual_spec),
+              names.tactile.onnx_name: normalise_batch(t[i:i + batch], bundle.tactile_spec)}
+             for i in range(0, len(items), batch)]
+    return feeds, labels_of(items)
+
+
+def _single_pairs(feeds: list[dict[str, np.ndarray]]) -> Iterator[dict[str, np.ndarray]]:
+    for batch in feeds:
+        n = len(next(iter(batch.values())))
+        for i in range(n):
+            yield {k: v[i:i + 1] for k, v in batch.items()}
+
+
+def quantize_nncf(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]) -> None:
+    import nncf
+
+    samples = list(_single_pairs(calib))
+    model = onnx.load(str(src))
+    quantized = nncf.quantize(model, nncf.Dataset(samples), model_type=nncf.ModelType.TRANSFORMER,
+                              subset_size=len(samples), ignored_scope=nncf.IgnoredScope(patterns=[FLOAT_PATTERN]))
+    onnx.save(quantized, str(dst))
+
+
+def quantize_ort_static(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]) -> None:
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    class Reader(CalibrationDataReader):  # type: ignore[misc]
+        def __init__(self) -> None:
+            self._it = _single_pairs(calib)
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            return next(self._it, None)
+
+    keep_float = [n.name for n in onnx.load(str(src), load_external_data=False).graph.node
+                  if re.fullmatch(FLOAT_PATTERN, n.name)]
+    quantize_static(str(src), str(dst), Reader(), quant_format=QuantFormat.QDQ, op_types_to_quantize=["MatMul"],
+                    nodes_to_exclude=keep_float, per_channel=True, activation_type=QuantType.QUInt8,
+                    weight_type=QuantType.QInt8)
+
+
+def run_engine(engine: Engine, feeds: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """All batches through one engine -> {onnx output name: (N, ...)}."""
+    names = {engine.input_names["visual"]: "visual", engine.input_names["tactile"]: "tactile"}
+    outs = [engine.infer({names[k]: v for k, v in batch.items()}) for batch in feeds]
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def compare(bundle: Bundle, reference: dict[str, np.ndarray], other: dict[str, np.ndarray],
+            labels: dict[str, np.ndarray], runtime: str, data: str) -> PrecisionCheck:
+    m = bundle.manifest
+    a, b = reference[m.outputs.embedding.onnx_name], other[m.outputs.embedding.onnx_name]
+    cos = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)).clip(min=1e-12)
+    agree, acc, ref_acc = {}, {}, {}
+    for h in m.outputs.heads:
+        ref_top, top = reference[h.onnx_name].argmax(1), other[h.onnx_name].argmax(1)
+        agree[h.name] = round(float((ref_top == top).mean()), 4)
+        if h.name in labels:
+            acc[h.name] = round(float((top == labels[h.name]).mean()), 4)
+            ref_acc[h.name] = round(float((ref_top == labels[h.name]).mean()), 4)
+    return PrecisionCheck(runtime=runtime, pairs=len(a), data=data, top1_agreement=agree,  # type: ignore[arg-type]
+                          min_cosine=round(float(cos.min()), 5), accuracy=acc, fp32_accuracy=ref_acc)
+
+
+def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> dict[tuple[str, str], Engine]:
+    """Every runtime/precision this machine can run for the bundle (ONNX Runtime fp32 first); one that
+    fails to build is logged and left out (so it is never marked verified)."""
+    from service.engines.onnxruntime_engine import OnnxRuntimeEngine
+    from service.engines.selection import openvino_installed
+
+    cpu = ["CPUExecutionProvider"]
+    wanted: dict[tuple[str, str], Any] = {
+        ("onnxruntime", "fp32"): lambda: OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", cpu, threads)}
+    if int8_path is not None:
+        wanted[("onnxruntime", "int8")] = lambda: OnnxRuntimeEngine(bundle, int8_path, "int8", cpu, threads)
+    if openvino_installed():
+        from service.engines.openvino_engine import OpenVinoEngine
+
+        for precision in ("fp32", "bf16"):
+            wanted[("openvino", precision)] = lambda p=precision: OpenVinoEngine(bundle, bundle.model_path, p, threads)
+        if int8_path is not None:
+            wanted[("openvino", "int8")] = lambda: OpenVinoEngine(bundle, int8_path, "int8", threads)
+    engines = {}
+    for key, build in wanted.items():
+        try:
+            engines[key] = build()
+        except Exception as exc:  # noqa: BLE001 - a runtime that cannot load the file is simply not verified
+            logger.warning("%s %s cannot run this model, left unverified: %s", *key, str(exc).splitlines()[0])
+    return engines
+
+
+def check_precisions(bundle: Bundle, int8_path: Path | None, eval_data: Path, limit: int,
+                     threads: int) -> dict[tuple[str, str], PrecisionCheck]:
+    feeds, labels = feeds_of(bundle, eval_data, "test", limit)
+    engines = engines_to_check(bundle, int8_path, threads)
+    reference = run_engine(engines.pop(("onnxruntime", "fp32")), feeds)
+    checks = {}
+    for (runtime, precision), engine in engines.items():
+        start = time.perf_counter()
+        checks[(runtime, precision)] = compare(bundle, reference, run_engine(engine, feeds), labels, runtime,
+                                               f"{eval_data} test split")
+        logger.info("%s %s: %s (%.1fs)", runtime, precision, checks[(runtime, precision)].failures() or "passes",
+                    time.perf_counter() - start)
+    return checks
+
+
+def quantize_bundle(bundle_dir: Path, data: Path, eval_data: Path | None = None, method: str = "nncf",
+                    calib_pairs: int = 300, eval_pairs: int = 500, threads: int = 0) -> dict[str, Any]:
+    """Write model.int8.onnx into the bundle and its gate results into manifest.json; returns a report."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}")
+    bundle = load_bundle(bundle_dir)
+    eval_data = eval_data or data
+    calib, _ = feeds_of(bundle, data, "train", calib_pairs)
+    staged = bundle_dir / f".{INT8_FILE}.tmp"
+    start = time.perf_counter()
+    (quantize_nncf if method == "nncf" else quantize_ort_static)(bundle.model_path, staged, calib)
+    seconds = time.perf_counter() - start
+    n_calib = sum(len(next(iter(b.values()))) for b in calib)
+    logger.info("quantised with %s from %d calibration pairs in %.1fs", method, n_calib, seconds)
+    checks = check_precisions(bundle, staged, eval_data, eval_pairs, threads)
+    os.replace(staged, bundle_dir / INT8_FILE)
+    describe = f"{method} post-training static quantisation (QDQ), {n_calib} calibration pairs from {data} train split"
+    manifest = json.loads((bundle_dir / MANIFEST).read_text())
+    manifest["precisions"] = {
+        "int8": {"file": INT8_FILE, "method": describe,
+                 "checks": [c.model_dump() for (_, p), c in checks.items() if p == "int8"]},
+        **{p: {"file": "model.onnx", "method": f"{p} as a runtime mode of model.onnx",
+               "checks": [c.model_dump() for (_, q), c in checks.items() if q == p]}
+           for p in ("fp32", "bf16") if any(q == p for _, q in checks)},
+    }
+    manifest["files"][INT8_FILE] = {"sha256": sha256_of(bundle_dir / INT8_FILE)}
+    (bundle_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    load_bundle(bundle_dir)
+    return {"method": method, "quantize_seconds": round(seconds, 1), "calibration_pairs": n_calib,
+            "int8_bytes": (bundle_dir / INT8_FILE).stat().st_size,
+            "checks": {f"{r} {p}": {**c.model_dump(include={"top1_agreement", "min_cosine", "accuracy",
+                                                             "fp32_accuracy"}), "failures": c.failures()}
+                       for (r, p), c in checks.items()}}

@@ -1,0 +1,51 @@
+"""The engine interface: `infer(inputs) -> outputs`, `warm_up(batch_sizes)`, `info()`."""
+
+from __future__ import annotations
+
+import abc
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.bundle import Bundle
+
+
+class Engine(abc.ABC):
+    """One loaded model file on one runtime. Subclasses implement `_run` and `info`.
+
+    `infer` maps the service's modality names to the graph's input names (from the manifest) and
+    returns outputs by ONNX output name, each with one row per input pair."""
+
+    def __init__(self, bundle: Bundle, model_path: Path, precision: str) -> None:
+        m = bundle.manifest
+        self.bundle, self.model_path, self.precision = bundle, model_path, precision
+        self.input_names = {"visual": m.inputs.visual.onnx_name, "tactile": m.inputs.tactile.onnx_name}
+        self.output_names = [m.outputs.embedding.onnx_name, *(h.onnx_name for h in m.outputs.heads)]
+        self.load_seconds = 0.0
+
+    @abc.abstractmethod
+    def _run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Graph input name -> array; returns the arrays of `self.output_names`, in that order."""
+
+    @abc.abstractmethod
+    def info(self) -> dict[str, Any]:
+        """What /model and /stats show about the engine."""
+
+    def infer(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """{"visual": (B,3,H,W), "tactile": (B,C,H,W)} float32 -> {onnx output name: (B, ...)}."""
+        feeds = {self.input_names[k]: np.ascontiguousarray(v, dtype=np.float32) for k, v in inputs.items()}
+        return dict(zip(self.output_names, self._run(feeds), strict=True))
+
+    def warm_up(self, batch_sizes: list[int]) -> dict[int, float]:
+        """Run once per batch size (allocations, kernel choice, compilation); returns ms per call."""
+        v, t = self.bundle.visual_spec.size, self.bundle.tactile_spec.size
+        channels = self.bundle.manifest.architecture.tactile_channels
+        timings = {}
+        for b in batch_sizes:
+            start = time.perf_counter()
+            self.infer({"visual": np.zeros((b, 3, *v), np.float32),
+                        "tactile": np.zeros((b, channels, *t), np.float32)})
+            timings[b] = (time.perf_counter() - start) * 1000
+        return timings

@@ -1,0 +1,98 @@
+"""OpenVINO on the CPU: reads the bundle's ONNX file (fp32, or its int8 QDQ model); bf16 through the
+inference-precision hint (AMX or AVX-512 BF16 where the CPU has them).
+
+Static shapes: one compiled model per batch size 1..max_batch (compiled at start-up; OpenVINO plans
+memory and picks kernels per shape, which beats one dynamic-shape model), with a dynamic-shape model
+for anything else. Each compiled model keeps a small pool of infer requests so that several engine
+workers can run batches at once (with the THROUGHPUT hint, on separate streams).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import openvino as ov
+
+from service.bundle import Bundle
+from service.engines.base import Engine
+
+logger = logging.getLogger(__name__)
+
+HINT_PRECISION = {"fp32": "f32", "bf16": "bf16", "int8": "bf16"}  # int8's non-quantised ops run in bf16
+
+
+def cpu_capabilities() -> list[str]:
+    """OpenVINO's view of the CPU, e.g. ['FP32', 'BF16', 'INT8', ...]."""
+    return [str(c) for c in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")]
+
+
+class _Compiled:
+    """A compiled model and a pool of its infer requests (one per concurrent caller)."""
+
+    def __init__(self, compiled: ov.CompiledModel, requests: int) -> None:
+        self.compiled = compiled
+        self.pool: queue.Queue[ov.InferRequest] = queue.Queue()
+        for _ in range(requests):
+            self.pool.put(compiled.create_infer_request())
+
+    def run(self, feeds: dict[str, np.ndarray], outputs: list[str]) -> list[np.ndarray]:
+        request = self.pool.get()
+        try:
+            result = request.infer(feeds, share_inputs=True)
+            return [np.array(result[self.compiled.output(name)]) for name in outputs]
+        finally:
+            self.pool.put(request)
+
+
+class OpenVinoEngine(Engine):
+    def __init__(self, bundle: Bundle, model_path: Path, precision: str, threads: int = 0,
+                 max_batch: int = 8, streams: int = 1, static_shapes: bool = True) -> None:
+        super().__init__(bundle, model_path, precision)
+        if precision not in HINT_PRECISION:
+            raise ValueError(f"openvino serves fp32, bf16 or int8, not {precision!r}")
+        self.threads, self.streams, self.static_shapes = threads, streams, static_shapes
+        self.config: dict[str, Any] = {
+            "INFERENCE_PRECISION_HINT": HINT_PRECISION[precision],
+            "PERFORMANCE_HINT": "THROUGHPUT" if streams > 1 else "LATENCY",
+            "NUM_STREAMS": str(streams),
+        }
+        if threads:
+            self.config["INFERENCE_NUM_THREADS"] = threads
+        start = time.perf_counter()
+        core = ov.Core()
+        model = core.read_model(str(model_path))
+        self._dynamic = _Compiled(core.compile_model(model, "CPU", self.config), streams)
+        self._static: dict[int, _Compiled] = {}
+        if static_shapes:
+            for b in range(1, max_batch + 1):
+                self._static[b] = _Compiled(core.compile_model(self._reshaped(model, b), "CPU", self.config),
+                                            streams)
+        self.load_seconds = time.perf_counter() - start
+        logger.info("openvino: %s (%s, %s) in %.2fs", model_path.name, precision,
+                    f"static batch 1..{max_batch}" if static_shapes else "dynamic batch", self.load_seconds)
+
+    def _reshaped(self, model: ov.Model, batch: int) -> ov.Model:
+        clone = model.clone()
+        shapes = {}
+        for port in clone.inputs:
+            dims = list(port.get_partial_shape())
+            shapes[port.get_any_name()] = ov.PartialShape([batch, *dims[1:]])
+        clone.reshape(shapes)
+        return clone
+
+    def _run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        batch = len(next(iter(feeds.values())))
+        return self._static.get(batch, self._dynamic).run(feeds, self.output_names)
+
+    def info(self) -> dict[str, Any]:
+        return {"runtime": "openvino", "version": ov.get_version(), "precision": self.precision,
+                "device": "CPU", "threads": self.threads or "all", "streams": self.streams,
+                "performance_hint": self.config["PERFORMANCE_HINT"],
+                "inference_precision": self.config["INFERENCE_PRECISION_HINT"],
+                "shapes": f"static 1..{max(self._static)}" if self._static else "dynamic",
+                "model_file": self.model_path.name, "load_seconds": round(self.load_seconds, 2)}

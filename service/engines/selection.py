@@ -1,0 +1,138 @@
+"""Which runtime and precision to serve: the settings, the bundle's verified precisions, this machine.
+
+`auto` walks a ranking, fastest first on this kind of hardware (measured: README, Performance), and
+takes the first combination that this process can run and that the bundle marks as verified, i.e.
+whose measured agreement with ONNX Runtime fp32 meets the accuracy gate (service.bundle.GATE).
+fp32 on ONNX Runtime is the reference and always allowed. An explicit runtime/precision is honoured
+even when unverified (with a warning); an impossible one is refused with a message that says why.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+from service.bundle import Bundle
+from service.engines.base import Engine
+from service.settings import Settings
+
+logger = logging.getLogger(__name__)
+
+# Fastest first on a CPU (this machine, batch 8: openvino int8 > openvino bf16 > onnxruntime int8 >
+# openvino fp32 ~ onnxruntime fp32); on a GPU onnxruntime's CUDA/TensorRT providers come first.
+CPU_RANKING = (("openvino", "int8"), ("openvino", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32"))
+GPU_RANKING = (("onnxruntime", "fp32"),)
+
+
+@dataclass(frozen=True)
+class Choice:
+    runtime: str
+    precision: str
+    model_path: Path
+    verified: bool
+    reason: str
+
+
+def openvino_installed() -> bool:
+    return importlib.util.find_spec("openvino") is not None
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def hardware_supports(precision: str, flags: set[str]) -> bool:
+    """int8 pays with VNNI or AMX-INT8, bf16 with AMX-BF16 or AVX-512 BF16; fp32 always."""
+    if precision == "int8":
+        return bool(flags & {"avx512_vnni", "avx_vnni", "amx_int8"})
+    if precision == "bf16":
+        return bool(flags & {"amx_bf16", "avx512_bf16"})
+    return True
+
+
+def runnable(runtime: str, precision: str, bundle: Bundle) -> str | None:
+    """None if this process can run the combination, else why not."""
+    if runtime == "openvino" and not openvino_installed():
+        return "the openvino package is not installed"
+    if runtime == "onnxruntime" and precision == "bf16":
+        return "onnxruntime has no bf16 path on the CPU"
+    if precision == "fp16":
+        from service.engines.onnxruntime_engine import gpu_providers
+
+        if runtime != "onnxruntime" or "TensorrtExecutionProvider" not in gpu_providers():
+            return "fp16 is served by onnxruntime's TensorRT provider (a GPU build of onnxruntime)"
+        return None
+    if precision == "int8" and precision not in bundle.manifest.precisions:
+        return (f"the bundle has no {precision} model (make one with: python -m model_export quantize "
+                f"--bundle {bundle.path} --data DIR)")
+    return None
+
+
+def _gpu_available(settings: Settings) -> bool:
+    from service.engines.onnxruntime_engine import gpu_providers
+
+    return settings.providers.strip().lower() != "cpu" and bool(gpu_providers())
+
+
+def _auto(settings: Settings, bundle: Bundle) -> Choice:
+    flags = _cpu_flags()
+    gpu = _gpu_available(settings)
+    ranking = GPU_RANKING if gpu else CPU_RANKING
+    skipped: list[str] = []
+    for runtime, precision in ranking:
+        if settings.runtime not in ("auto", runtime) or settings.precision not in ("auto", precision):
+            continue
+        why = runnable(runtime, precision, bundle)
+        if why is None and not gpu and not hardware_supports(precision, flags):
+            why = f"this CPU has no {precision} instructions"
+        if why is None and not bundle.verified(runtime, precision):
+            why = f"the bundle does not mark {runtime} {precision} as verified (accuracy gate)"
+        if why is None:
+            where = "a GPU provider is present" if gpu else "CPU"
+            skip = f"; skipped: {'; '.join(skipped)}" if skipped else ""
+            return Choice(runtime, precision, bundle.file_for(precision), True,
+                          f"auto: fastest verified combination on this machine ({where}){skip}")
+        skipped.append(f"{runtime} {precision}: {why}")
+    raise ValueError(f"no engine fits VITAPES_RUNTIME={settings.runtime} VITAPES_PRECISION={settings.precision}: "
+                     + "; ".join(skipped))
+
+
+def choose(settings: Settings, bundle: Bundle) -> Choice:
+    """The runtime and precision to serve, and why."""
+    if settings.runtime == "auto" or settings.precision == "auto":
+        return _auto(settings, bundle)
+    runtime, precision = settings.runtime, settings.precision
+    why = runnable(runtime, precision, bundle)
+    if why is not None:
+        raise ValueError(f"cannot serve {runtime} {precision}: {why}")
+    verified = runtime == "onnxruntime" and precision == "fp32" or bundle.verified(runtime, precision)
+    if not verified:
+        logger.warning("serving %s %s although the bundle does not mark it as verified", runtime, precision)
+    return Choice(runtime, precision, bundle.file_for(precision), verified,
+                  "set by VITAPES_RUNTIME and VITAPES_PRECISION")
+
+
+def open_engine(settings: Settings, bundle: Bundle) -> tuple[Engine, Choice]:
+    choice = choose(settings, bundle)
+    engine: Engine
+    if choice.runtime == "openvino":
+        from service.engines.openvino_engine import OpenVinoEngine
+
+        engine = OpenVinoEngine(bundle, choice.model_path, choice.precision, settings.intra_op_threads,
+                                settings.max_batch_size, streams=settings.engine_workers)
+    else:
+        from service.engines.onnxruntime_engine import OnnxRuntimeEngine, resolve_providers
+
+        engine = OnnxRuntimeEngine(bundle, choice.model_path, choice.precision,
+                                   resolve_providers(settings.providers), settings.intra_op_threads)
+    logger.info("engine: %s %s (%s)", choice.runtime, choice.precision, choice.reason)
+    return engine, choice

@@ -1,0 +1,85 @@
+"""model_export.quantize on a tiny exported bundle: the int8 model goes into the bundle with its
+sha256, every runtime/precision is measured against ONNX Runtime fp32, and the service serves it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model_export.quantize import FLOAT_PATTERN, INT8_FILE, quantize_bundle
+from service.bundle import load_bundle, sha256_of
+from service.engines import open_engine
+from service.errors import BundleError
+from service.settings import Settings
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def int8_bundle(tiny_bundle: Path, synth_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    folder = tmp_path_factory.mktemp("quantized") / "tiny-int8"
+    shutil.copytree(tiny_bundle, folder)
+    report = quantize_bundle(folder, synth_dir, calib_pairs=16, eval_pairs=24, threads=2)
+    return folder, report
+
+
+def test_the_int8_model_is_listed_with_its_sum_and_checks(int8_bundle: tuple[Path, dict]) -> None:
+    folder, report = int8_bundle
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["files"][INT8_FILE]["sha256"] == sha256_of(folder / INT8_FILE)
+    int8 = manifest["precisions"]["int8"]
+    assert int8["file"] == INT8_FILE
+    assert "calibration pairs" in int8["method"]
+    assert {c["runtime"] for c in int8["checks"]} == {"onnxruntime", "openvino"}
+    assert {c["runtime"] for c in manifest["precisions"]["bf16"]["checks"]} == {"openvino"}
+    for check in int8["checks"]:
+        assert check["pairs"] == 24
+        assert set(check["top1_agreement"]) == {"category", "hardness", "texture"}
+        assert -1.0 <= check["min_cosine"] <= 1.0
+    assert report["calibration_pairs"] == 16
+    assert set(report["checks"]) >= {"onnxruntime int8", "openvino int8"}
+
+
+def test_the_float_scope_stays_float(int8_bundle: tuple[Path, dict]) -> None:
+    import re
+
+    import onnx
+
+    graph = onnx.load(str(int8_bundle[0] / INT8_FILE)).graph
+    producers = {o: n for n in graph.node for o in n.output}
+    kept = [n for n in graph.node if re.fullmatch(FLOAT_PATTERN, n.name) and n.op_type in ("Conv", "MatMul")]
+    assert kept, "the patch embedding and the stem should be in the graph"
+    for node in kept:  # no activation of these nodes comes through a DequantizeLinear
+        assert producers.get(node.input[0]) is None or producers[node.input[0]].op_type != "DequantizeLinear", node.name
+    assert any(n.op_type == "QuantizeLinear" for n in graph.node)
+
+
+def test_a_tampered_int8_file_is_refused(int8_bundle: tuple[Path, dict], tmp_path: Path) -> None:
+    copy = tmp_path / "b"
+    shutil.copytree(int8_bundle[0], copy)
+    with (copy / INT8_FILE).open("ab") as f:
+        f.write(b"\0")
+    with pytest.raises(BundleError, match=INT8_FILE):
+        load_bundle(copy)
+
+
+@pytest.mark.parametrize(("runtime", "precision"), [("onnxruntime", "int8"), ("openvino", "int8"),
+                                                    ("openvino", "bf16"), ("openvino", "fp32")])
+def test_each_engine_agrees_with_fp32(int8_bundle: tuple[Path, dict], runtime: str, precision: str) -> None:
+    bundle = load_bundle(int8_bundle[0])
+    rng = np.random.default_rng(0)
+    inputs = {"visual": rng.standard_normal((3, 3, 32, 32)).astype(np.float32),
+              "tactile": rng.standard_normal((3, 3, 32, 32)).astype(np.float32)}
+    fp32, _ = open_engine(Settings(model_dir=bundle.path, runtime="onnxruntime", precision="fp32"), bundle)
+    engine, choice = open_engine(Settings(model_dir=bundle.path, runtime=runtime, precision=precision,
+                                          max_batch_size=4, max_pairs_per_request=4), bundle)
+    assert (choice.runtime, choice.precision) == (runtime, precision)
+    a, b = fp32.infer(inputs)["embedding"], engine.infer(inputs)["embedding"]
+    assert b.shape == a.shape == (3, 32)
+    cos = np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    assert cos.min() > 0.9, cos  # loose: a random tiny model; the real gate is measured on the shipped one
+    assert engine.info()["runtime"] == runtime
