@@ -34,7 +34,7 @@ from service.errors import (
     Unauthorized,
     UnsupportedMediaType,
 )
-from service.gallery import Gallery
+from service.gallery import open_gallery
 from service.metrics import Metrics
 from service.middleware import RequestGuard
 from service.pipeline import Preprocessor, RawPair, b64_image, l2_normalise, postprocess
@@ -62,7 +62,7 @@ def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float
     engine = OnnxEngine(bundle, model_path, resolve_providers(settings.providers),
                         settings.intra_op_threads, settings.variant)
     warm = engine.warm_up(sorted({1, settings.max_batch_size})) if settings.warmup else {}
-    gallery = Gallery(bundle.references, settings.data_dir, bundle.name)
+    gallery = open_gallery(settings, bundle)
     limits = ImageLimits(settings.max_image_bytes, settings.max_image_pixels)
     batcher = DynamicBatcher(engine.infer, max_batch_size=settings.max_batch_size,
                              max_delay_ms=settings.max_delay_ms, max_queue_pairs=settings.max_queue_pairs,
@@ -85,6 +85,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         state.ready = False
         await loaded.batcher.stop(state.settings.drain_s)
         loaded.preprocessor.close()
+        await asyncio.to_thread(loaded.gallery.close)
 
 
 # -- request parsing --------------------------------------------------------------------------------
@@ -252,12 +253,13 @@ def _reference_routes(app: FastAPI, state: AppState) -> None:
     @app.post("/references", response_model=ReferencesAdded, status_code=201, responses=err,
               tags=["references"], openapi_extra=_body_schema(ReferencesAdd, multipart=False))
     async def add_references(request: Request) -> Any:
-        """Register labelled pairs (persisted under VITAPES_DATA_DIR); needs the API key if set."""
+        """Register labelled pairs, all or none (persisted in the gallery store); needs the API key if set."""
         check_key(request, settings)
         loaded = state.require()
         if content_type(request) != "application/json":
             raise UnsupportedMediaType("POST /references takes application/json")
         req = validate_json(ReferencesAdd, await request.body())
+        loaded.gallery.require_writable()
         limit = settings.max_image_bytes
         pairs = [RawPair(b64_image(it.visual, f"items[{i}].visual", limit),
                          b64_image(it.tactile, f"items[{i}].tactile", limit)) for i, it in enumerate(req.items)]
@@ -292,9 +294,10 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
 
     @app.get("/health/ready", response_model=Health, responses={503: err[503]}, tags=["health"])
     async def ready() -> Any:
-        """200 once the model is loaded and warmed up; 503 before that and while draining."""
-        state.require()
-        return {"status": "ready"}
+        """200 once the model is loaded and warmed up; 503 before that and while draining. The detail
+        says whether the gallery store is ok or degraded (predictions go on with known references)."""
+        loaded = state.require()
+        return {"status": "ready", "detail": {"gallery": loaded.gallery.status()}}
 
     @app.get("/stats", tags=["observability"])
     async def stats() -> dict[str, Any]:
@@ -311,7 +314,8 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
                            "expired_requests": loaded.batcher.expired})
         q = loaded.batcher if loaded else None
         snap = state.metrics.snapshot(q.queued_pairs if q else 0, q.queued_requests if q else 0, engine)
-        return {"ready": state.ready and not state.draining, **snap}
+        gallery = loaded.gallery.status() if loaded else None
+        return {"ready": state.ready and not state.draining, **snap, "gallery": gallery}
 
     @app.get("/metrics", tags=["observability"], response_class=Response,
              responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}})

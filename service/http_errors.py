@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import errors
-from service.gallery import ReferenceConflict
+from service.gallery import GalleryUnavailable, ReferenceConflict
 from service.schemas import ErrorResponse
 
 logger = logging.getLogger(__name__)
@@ -35,6 +35,7 @@ STATUS: dict[type[errors.ServiceError], int] = {
     ReferenceConflict: 409,
     errors.QueueFull: 503,
     errors.NotReady: 503,
+    GalleryUnavailable: 503,
     errors.DeadlineExceeded: 504,
     errors.EngineFailed: 500,
 }
@@ -46,7 +47,8 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         400: "undecodable or unsupported image, or bad tensor", 401: "missing API key",
         403: "wrong API key", 404: "unknown reference or model", 409: "reference id conflict",
         413: "body, image or pair count over the limit", 415: "wrong content type",
-        422: "request does not match the schema", 503: "queue full (Retry-After) or not ready",
+        422: "request does not match the schema",
+        503: "queue full (Retry-After), not ready, or gallery database unreachable",
         504: "deadline passed before the request was computed",
     }.items()
 }
@@ -62,11 +64,12 @@ def _service_error(_: Request, exc: Exception) -> JSONResponse:
     headers = None
     if isinstance(exc, errors.QueueFull):
         headers = {"Retry-After": str(max(1, round(exc.retry_after_s)))}
-    elif isinstance(exc, errors.NotReady):
+    elif isinstance(exc, errors.NotReady | GalleryUnavailable):
         headers = {"Retry-After": "1"}
     elif isinstance(exc, errors.Unauthorized):
         headers = {"WWW-Authenticate": "Bearer"}
-    if status >= 500 and not isinstance(exc, errors.QueueFull | errors.NotReady | errors.DeadlineExceeded):
+    if status >= 500 and not isinstance(exc, errors.QueueFull | errors.NotReady | errors.DeadlineExceeded
+                                                   | GalleryUnavailable):
         logger.error("%s: %s", exc.code, exc.message)
     return error_response(status, exc.code, exc.message, headers)
 

@@ -37,6 +37,10 @@ class Settings(BaseSettings):
     variant: Literal["fp32", "int8"] = Field("fp32", description="model precision; int8 is derived "
                                               "from model.onnx at start-up and cached in data_dir")
     data_dir: Path = Field(Path("var"), description="run-time references and derived model variants")
+    gallery_url: SecretStr | None = Field(None, description="postgresql://... : run-time references in a "
+                                          "database every replica shares; unset: a file under data_dir")
+    gallery_resync_s: float = Field(1.0, gt=0, le=60, description="with gallery_url, how often each replica "
+                                    "checks the gallery version besides LISTEN/NOTIFY")
     api_key: SecretStr | None = Field(None, description="bearer key required for reference mutations")
     drain_s: float = Field(10.0, ge=0, description="on SIGTERM, time allowed to finish queued work")
     warmup: bool = Field(True, description="run the engine at batch 1 and max batch before ready")
@@ -50,6 +54,9 @@ class Settings(BaseSettings):
                              "stay together in one batch)")
         if self.max_queue_pairs < self.max_batch_size:
             raise ValueError("max_queue_pairs must be >= max_batch_size")
+        url = self.gallery_url.get_secret_value() if self.gallery_url else None
+        if url is not None and not url.startswith(("postgresql://", "postgres://")):
+            raise ValueError("gallery_url must be a postgresql:// (or postgres://) URL, or unset for the file store")
         if self.max_delay_ms >= self.request_timeout_ms:
             raise ValueError("max_delay_ms must be shorter than request_timeout_ms")
         return self

@@ -14,7 +14,12 @@ import pytest
 
 from service.bundle import References
 from service.errors import UnknownReference
-from service.gallery import Gallery, ReferenceConflict
+from service.gallery import FileStore, Gallery, ReferenceConflict
+from service.gallery.search import Snapshot, apply_change, empty_references
+
+
+def file_gallery(bundled: References, data_dir: Path) -> Gallery:
+    return Gallery(bundled, FileStore(data_dir, "m", bundled.embeddings.shape[1]))
 
 
 def unit(v: list[float]) -> np.ndarray:
@@ -28,7 +33,7 @@ def bundled() -> References:
 
 
 def test_search_ranks_by_cosine(bundled: References, tmp_path: Path) -> None:
-    g = Gallery(bundled, tmp_path, "m")
+    g = file_gallery(bundled, tmp_path)
     found = g.search(np.stack([unit([0.9, 0.1, 0]), unit([0, 0, 1])]), 2)
     assert [m.id for m in found[0]] == ["a", "b"]
     assert found[0][0].similarity > found[0][1].similarity
@@ -36,23 +41,51 @@ def test_search_ranks_by_cosine(bundled: References, tmp_path: Path) -> None:
 
 
 def test_runtime_references_persist_across_restarts(bundled: References, tmp_path: Path) -> None:
-    g = Gallery(bundled, tmp_path, "m")
+    g = file_gallery(bundled, tmp_path)
     g.add(["c"], ["C"], np.stack([unit([0, 0, 1])]))
     assert [i["source"] for i in g.items()] == ["bundled", "bundled", "runtime"]
-    again = Gallery(bundled, tmp_path, "m")
+    again = file_gallery(bundled, tmp_path)
     assert [m.id for m in again.search(np.stack([unit([0, 0, 1])]), 1)[0]] == ["c"]
     again.delete("c")
-    assert len(Gallery(bundled, tmp_path, "m")) == 2
+    assert len(file_gallery(bundled, tmp_path)) == 2
 
 
 def test_mutation_errors(bundled: References, tmp_path: Path) -> None:
-    g = Gallery(bundled, tmp_path, "m")
+    g = file_gallery(bundled, tmp_path)
     with pytest.raises(ReferenceConflict, match="bundled"):
         g.add(["a"], ["A"], np.stack([unit([1, 1, 0])]))
     with pytest.raises(ReferenceConflict, match="bundle"):
         g.delete("a")
     with pytest.raises(UnknownReference, match="zzz"):
         g.delete("zzz")
+    g.add(["c"], ["C"], np.stack([unit([0, 0, 1])]))
+    with pytest.raises(ReferenceConflict, match="already registered"):  # a batch is all or nothing
+        g.add(["d", "c"], ["D", "C2"], np.stack([unit([0, 1, 1]), unit([1, 0, 1])]))
+    assert [i["id"] for i in g.items()] == ["a", "b", "c"]
+    assert [i["id"] for i in file_gallery(bundled, tmp_path).items()] == ["a", "b", "c"]
+
+
+def test_search_top_k_matches_a_full_sort() -> None:
+    rng = np.random.default_rng(3)
+    refs = rng.standard_normal((500, 16)).astype(np.float32)
+    refs /= np.linalg.norm(refs, axis=1, keepdims=True)
+    snap = Snapshot.of(References(refs, np.array([f"r{i}" for i in range(500)]), np.array(["L"] * 500)),
+                       empty_references(16))
+    queries = refs[:4] + 0.1 * rng.standard_normal((4, 16)).astype(np.float32)
+    for k in (1, 7, 500, 900):
+        found = snap.search(queries, k)
+        expected = np.argsort(-(queries @ refs.T), axis=1)[:, :min(k, 500)]
+        assert [[m.id for m in row] for row in found] == [[f"r{j}" for j in row] for row in expected]
+
+
+def test_apply_change_deletes_then_appends() -> None:
+    def refs(*ids: str) -> References:
+        return References(np.eye(len(ids), 4, dtype=np.float32), np.array(ids, str), np.array(ids, str))
+
+    out = apply_change(refs("a", "b", "c"), ["b"], refs("c", "d"))
+    assert out.ids.tolist() == ["a", "c", "d"]
+    assert out.embeddings.shape == (3, 4)
+    assert apply_change(refs("a"), ["zz"], empty_references(4)).ids.tolist() == ["a"]
 
 
 WRITER = textwrap.dedent("""
@@ -60,9 +93,9 @@ WRITER = textwrap.dedent("""
     import numpy as np
     from pathlib import Path
     from service.bundle import References
-    from service.gallery import Gallery
+    from service.gallery import FileStore, Gallery
     refs = References(np.eye(1, 64, dtype=np.float32), np.array(["seed"]), np.array(["S"]))
-    g = Gallery(refs, Path(sys.argv[1]), "m")
+    g = Gallery(refs, FileStore(Path(sys.argv[1]), "m", 64))
     big = np.random.default_rng(0).standard_normal((20000, 64)).astype(np.float32)
     big /= np.linalg.norm(big, axis=1, keepdims=True)
     i = 0
@@ -87,5 +120,5 @@ def test_kill_9_during_writes_leaves_a_loadable_gallery(tmp_path: Path) -> None:
     proc.send_signal(signal.SIGKILL)
     proc.wait(10)
     refs = References(np.eye(1, 64, dtype=np.float32), np.array(["seed"]), np.array(["S"]))
-    g = Gallery(refs, tmp_path, "m")  # loads whatever the last complete write left
+    g = Gallery(refs, FileStore(tmp_path, "m", 64))  # loads whatever the last complete write left
     assert len(g) >= 2  # a torn write would have left an unreadable store and only the seed

@@ -1,0 +1,110 @@
+"""The embedded default store: `<data_dir>/<model name>/references.npz`, one process, nothing to install.
+
+Every change rewrites the file atomically (temporary file, fsync, rename), so a crash in the middle
+of a write leaves the previous file intact.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.bundle import References
+from service.errors import BundleError, UnknownReference
+from service.gallery.search import apply_change, empty_references
+from service.gallery.store import ReferenceConflict
+
+__all__ = ["FileStore", "read_npz", "write_npz_atomic"]
+
+logger = logging.getLogger(__name__)
+
+
+class FileStore:
+    backend = "file"
+
+    def __init__(self, data_dir: Path, model_name: str, dim: int) -> None:
+        self.path = data_dir / model_name / "references.npz"
+        self.dim = dim
+        self._lock = threading.Lock()
+        self._refs = empty_references(dim)
+        self._on_change: Callable[[], None] = lambda: None
+
+    def start(self, on_change: Callable[[], None]) -> None:
+        self._refs = read_npz(self.path, self.dim)
+        self._on_change = on_change
+        on_change()
+
+    def runtime(self) -> References:
+        return self._refs
+
+    def insert(self, ids: list[str], labels: list[str], embeddings: np.ndarray) -> None:
+        with self._lock:
+            known = set(self._refs.ids.tolist())
+            taken = [i for i in ids if i in known]
+            if taken:
+                raise ReferenceConflict(f"reference id {taken[0]!r} is already registered; DELETE "
+                                        f"/references/{taken[0]} first to replace it")
+            added = References(embeddings.astype(np.float32), np.array(ids, str), np.array(labels, str))
+            self._commit(apply_change(self._refs, (), added))
+
+    def delete(self, ref_id: str) -> None:
+        with self._lock:
+            if ref_id not in set(self._refs.ids.tolist()):
+                raise UnknownReference(f"no reference with id {ref_id!r}")
+            self._commit(apply_change(self._refs, [ref_id], empty_references(self.dim)))
+
+    def _commit(self, refs: References) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        write_npz_atomic(self.path, embeddings=refs.embeddings, ids=refs.ids.astype(str),
+                         labels=refs.labels.astype(str))
+        self._refs = refs
+        self._on_change()
+
+    def status(self) -> dict[str, Any]:
+        return {"backend": self.backend, "status": "ok", "runtime_references": len(self._refs.ids)}
+
+    def close(self) -> None:
+        pass
+
+
+def read_npz(path: Path, dim: int) -> References:
+    """The references in a file store's file; empty if there is none or it is unreadable."""
+    if not path.exists():
+        return empty_references(dim)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            refs = References(data["embeddings"].astype(np.float32), data["ids"].astype(str),
+                              data["labels"].astype(str))
+    except Exception as exc:  # a corrupt store must not stop the service from serving
+        logger.error("ignoring unreadable run-time references %s: %s", path, exc)
+        return empty_references(dim)
+    if refs.embeddings.ndim != 2 or refs.embeddings.shape[1] != dim:
+        raise BundleError(f"{path}: embeddings of shape {refs.embeddings.shape} do not fit this model "
+                          f"(dim {dim}); move the file away to start afresh")
+    return refs
+
+
+def write_npz_atomic(path: Path, **arrays: Any) -> None:
+    """Write to a temporary file in the same folder, fsync, then rename over `path`."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,240 @@
+"""PostgreSQL store: run-time references that every replica shares (`VITAPES_GALLERY_URL`).
+
+Writes commit in one transaction (a batch is all or nothing) and send a NOTIFY; each replica
+follows with a LISTEN connection and also checks the gallery's version every `resync_s`, so a
+missed notification (a reconnect) costs at most that long. While the database cannot be reached
+the store is "degraded": the last known references stay searchable, writes raise
+GalleryUnavailable, and the follower keeps reconnecting until it can sync again.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import psycopg
+
+from service.bundle import References
+from service.errors import UnknownReference
+from service.gallery.schema import ensure_schema
+from service.gallery.search import apply_change, empty_references
+from service.gallery.store import GalleryUnavailable, ReferenceConflict
+
+__all__ = ["CHANNEL", "PostgresStore", "connect"]
+
+logger = logging.getLogger(__name__)
+
+CHANNEL = "vitapes_gallery"
+# Faults the database or network cause (server gone, restart, timeout): the store turns degraded.
+_UNREACHABLE = (psycopg.OperationalError, psycopg.InterfaceError)
+_KEY = "model_name = %s AND model_version = %s"
+
+
+def connect(url: str) -> psycopg.Connection[Any]:
+    """An autocommit connection that notices a dead server within seconds (keepalives, timeouts)."""
+    conn = psycopg.connect(url, autocommit=True, connect_timeout=3, keepalives=1, keepalives_idle=5,
+                           keepalives_interval=2, keepalives_count=2)
+    conn.execute("SET statement_timeout = 10000")
+    return conn
+
+
+class PostgresStore:
+    backend = "postgresql"
+
+    def __init__(self, url: str, model_name: str, model_version: str, dim: int, resync_s: float = 1.0,
+                 retry_s: float = 1.0) -> None:
+        self.dim = dim
+        self._url = url
+        self._key = (model_name, model_version)
+        self._resync_s, self._retry_s = resync_s, retry_s
+        self._refs = empty_references(dim)
+        self._version = 0  # the gallery version self._refs reflects
+        self._sync_lock = threading.Lock()  # version and refs move together
+        self._write_lock = threading.Lock()
+        self._writer: psycopg.Connection[Any] | None = None
+        self._on_change: Callable[[], None] = lambda: None
+        self._stop = threading.Event()
+        self._follower: threading.Thread | None = None
+        self._error: str | None = "not connected yet"
+        self._synced_at: float | None = None
+        self._schema_ready = False
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def start(self, on_change: Callable[[], None]) -> None:
+        """One sync now (so a reachable database's references are there before ready), then follow."""
+        self._on_change = on_change
+        try:
+            with self._connect() as conn:
+                self._sync(conn)
+        except (*_UNREACHABLE, GalleryUnavailable) as exc:
+            self._degraded(exc)
+        self._follower = threading.Thread(target=self._follow, name="gallery-follower", daemon=True)
+        self._follower.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._follower is not None:
+            self._follower.join(self._resync_s + 5)
+        with self._write_lock:
+            self._drop_writer()
+
+    def _connect(self) -> psycopg.Connection[Any]:
+        conn = connect(self._url)
+        if not self._schema_ready:
+            try:
+                ensure_schema(conn)
+            except BaseException:
+                conn.close()
+                raise
+            self._schema_ready = True
+        return conn
+
+    def _follow(self) -> None:
+        while not self._stop.is_set():
+            try:
+                with self._connect() as conn:
+                    conn.execute(f"LISTEN {CHANNEL}")
+                    self._sync(conn)
+                    while not self._stop.is_set():
+                        # Wake on the first notification or after resync_s: either way, check the version.
+                        for _ in conn.notifies(timeout=self._resync_s, stop_after=1):
+                            pass
+                        self._sync(conn)
+            except (*_UNREACHABLE, GalleryUnavailable) as exc:
+                self._degraded(exc)
+                self._stop.wait(self._retry_s)
+            except Exception:  # a bug must not end following for good
+                logger.exception("gallery follower failed; retrying")
+                self._stop.wait(self._retry_s)
+
+    # -- reading -----------------------------------------------------------------------------------
+    def runtime(self) -> References:
+        return self._refs
+
+    def _sync(self, conn: psycopg.Connection[Any]) -> None:
+        """Apply every change committed after the version held (all of it if the database went back)."""
+        with self._sync_lock:
+            with conn.transaction():
+                # One snapshot for the version and the rows it covers.
+                conn.execute("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ")
+                row = conn.execute(f"SELECT version, dim FROM vitapes_galleries WHERE {_KEY}", self._key).fetchone()
+                current = int(row[0]) if row else 0
+                if row is not None:
+                    self._check_dim(int(row[1]))
+                changed = current != self._version
+                if changed:
+                    since = self._version if current > self._version else 0
+                    added, deleted = self._changes_since(conn, since)
+            if changed:
+                base = self._refs if since else empty_references(self.dim)
+                self._refs = apply_change(base, deleted, added)
+                self._version = current
+                self._on_change()
+        self._healthy()
+
+    def _changes_since(self, conn: psycopg.Connection[Any], since: int) -> tuple[References, list[str]]:
+        cur = conn.cursor(binary=True)
+        rows = cur.execute(f"SELECT id, label, embedding FROM vitapes_references WHERE {_KEY} AND version > %s "
+                           "ORDER BY version, id", (*self._key, since)).fetchall()
+        deleted = [r[0] for r in conn.execute(f"SELECT id FROM vitapes_deletions WHERE {_KEY} AND version > %s",
+                                              (*self._key, since))]
+        emb = np.frombuffer(b"".join(r[2] for r in rows), "<f4").reshape(len(rows), self.dim)
+        added = References(emb.astype(np.float32), np.array([r[0] for r in rows], str),
+                           np.array([r[1] for r in rows], str))
+        return added, deleted
+
+    def _check_dim(self, dim: int) -> None:
+        if dim != self.dim:
+            raise GalleryUnavailable(f"the database's gallery for {self._key[0]} {self._key[1]} holds {dim}-d "
+                                     f"embeddings but this model makes {self.dim}-d ones")
+
+    # -- writing -----------------------------------------------------------------------------------
+    def insert(self, ids: list[str], labels: list[str], embeddings: np.ndarray) -> None:
+        blobs = [np.ascontiguousarray(row, "<f4").tobytes() for row in embeddings]
+
+        def write(conn: psycopg.Connection[Any]) -> None:
+            with conn.transaction():
+                version = self._bump(conn)
+                done = conn.execute(
+                    "INSERT INTO vitapes_references (model_name, model_version, id, label, embedding, version) "
+                    "SELECT %s, %s, i, l, e, %s FROM unnest(%s::text[], %s::text[], %s::bytea[]) AS t(i, l, e) "
+                    "ON CONFLICT DO NOTHING RETURNING id", (*self._key, version, ids, labels, blobs)).fetchall()
+                inserted = {r[0] for r in done}
+                taken = [i for i in ids if i not in inserted]
+                if taken:  # raising inside the transaction rolls the whole batch back
+                    raise ReferenceConflict(f"reference id {taken[0]!r} is already registered; DELETE "
+                                            f"/references/{taken[0]} first to replace it")
+                conn.execute(f"DELETE FROM vitapes_deletions WHERE {_KEY} AND id = ANY(%s)", (*self._key, ids))
+                conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, "/".join(self._key)))
+
+        self._write(write)
+
+    def delete(self, ref_id: str) -> None:
+        def write(conn: psycopg.Connection[Any]) -> None:
+            with conn.transaction():
+                version = self._bump(conn)
+                gone = conn.execute(f"DELETE FROM vitapes_references WHERE {_KEY} AND id = %s RETURNING id",
+                                    (*self._key, ref_id)).fetchone()
+                if gone is None:
+                    raise UnknownReference(f"no reference with id {ref_id!r}")
+                conn.execute("INSERT INTO vitapes_deletions (model_name, model_version, id, version) "
+                             "VALUES (%s, %s, %s, %s) ON CONFLICT (model_name, model_version, id) "
+                             "DO UPDATE SET version = EXCLUDED.version", (*self._key, ref_id, version))
+                conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, "/".join(self._key)))
+
+        self._write(write)
+
+    def _bump(self, conn: psycopg.Connection[Any]) -> int:
+        """The next gallery version; its row lock is held until commit, serialising this gallery's writers."""
+        conn.execute("INSERT INTO vitapes_galleries (model_name, model_version, dim) VALUES (%s, %s, %s) "
+                     "ON CONFLICT DO NOTHING", (*self._key, self.dim))
+        row = conn.execute(f"UPDATE vitapes_galleries SET version = version + 1 WHERE {_KEY} RETURNING version, dim",
+                           self._key).fetchone()
+        assert row is not None  # inserted just above
+        self._check_dim(int(row[1]))
+        return int(row[0])
+
+    def _write(self, write: Callable[[psycopg.Connection[Any]], None]) -> None:
+        with self._write_lock:
+            try:
+                if self._writer is None or self._writer.closed:
+                    self._writer = self._connect()
+                write(self._writer)
+            except _UNREACHABLE as exc:
+                self._drop_writer()
+                self._degraded(exc)
+                raise GalleryUnavailable("the shared gallery database cannot be reached, so the change was not "
+                                         "confirmed; retry when /health/ready shows the gallery ok") from None
+            try:  # read our own write before answering; the follower would get it within resync_s anyway
+                self._sync(self._writer)
+            except _UNREACHABLE as exc:
+                self._drop_writer()
+                self._degraded(exc)
+
+    def _drop_writer(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    # -- health ------------------------------------------------------------------------------------
+    def _degraded(self, exc: BaseException) -> None:
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if self._error is None:
+            logger.warning("gallery database unreachable, serving the last known references: %s", message)
+        self._error = message
+
+    def _healthy(self) -> None:
+        if self._error is not None:
+            logger.info("gallery database reachable; in sync at version %d", self._version)
+        self._error = None
+        self._synced_at = time.monotonic()
+
+    def status(self) -> dict[str, Any]:
+        age = None if self._synced_at is None else round(time.monotonic() - self._synced_at, 3)
+        return {"backend": self.backend, "status": "ok" if self._error is None else "degraded",
+                "error": self._error, "version": self._version, "runtime_references": len(self._refs.ids),
+                "last_sync_s_ago": age}

@@ -1,0 +1,49 @@
+"""What every gallery store offers: the run-time references of one model, and changes to them.
+
+A store is the source of truth for run-time references; the Gallery keeps the in-memory copy that
+searches read, and the store calls `on_change` after every change it has applied (its own writes,
+and for a shared store those of other replicas).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import numpy as np
+
+from service.bundle import References
+from service.errors import ServiceError
+
+__all__ = ["GalleryUnavailable", "ReferenceConflict", "Store"]
+
+
+class ReferenceConflict(ServiceError):
+    code = "reference_conflict"
+
+
+class GalleryUnavailable(ServiceError):
+    """The shared gallery's database cannot be reached; predictions go on with what is known."""
+
+    code = "gallery_unavailable"
+
+
+class Store(Protocol):
+    backend: str
+
+    def start(self, on_change: Callable[[], None]) -> None:
+        """Load what is stored (or note that it cannot yet) and begin following changes."""
+
+    def runtime(self) -> References:
+        """The run-time references as last known, in the store's canonical order."""
+
+    def insert(self, ids: list[str], labels: list[str], embeddings: np.ndarray) -> None:
+        """Add all items or none; ReferenceConflict if any id is already registered."""
+
+    def delete(self, ref_id: str) -> None:
+        """Remove one item; UnknownReference if it is not registered."""
+
+    def status(self) -> dict[str, Any]:
+        """{"backend", "status": "ok" | "degraded", ...} for readiness detail and /stats."""
+
+    def close(self) -> None: ...
