@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +11,7 @@ import pytest
 
 from service.settings import DEFAULT_MODEL_DIR
 from tests.helpers import encode
+from tests.support.postgres import PostgresServer
 
 
 @pytest.fixture(scope="session")
@@ -60,3 +63,33 @@ def real_pair(synth_dir: Path, gelsight_frames: np.ndarray) -> tuple[bytes, byte
     """A synthetic camera JPEG and a genuine GelSight press frame as PNG."""
     visual = next(synth_dir.glob("*/video_frame/*.jpg")).read_bytes()
     return visual, encode(gelsight_frames[3], ".png")
+
+
+@pytest.fixture(scope="session")
+def pg_server() -> Iterator[PostgresServer]:
+    """One real PostgreSQL server for the tests that do not stop it; each test gets its own database."""
+    server = PostgresServer()
+    server.start()
+    yield server
+    server.close()
+
+
+@pytest.fixture
+def pg_url(pg_server: PostgresServer) -> Iterator[str]:
+    """A fresh, empty database on the shared server."""
+    import psycopg
+
+    name = f"t_{uuid.uuid4().hex[:12]}"
+    with psycopg.connect(pg_server.url, autocommit=True) as conn:
+        conn.execute(f"CREATE DATABASE {name}")
+    yield pg_server.url.rsplit("/", 1)[0] + f"/{name}"
+    with psycopg.connect(pg_server.url, autocommit=True) as conn:
+        conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
+
+
+@pytest.fixture
+def own_pg() -> Iterator[PostgresServer]:
+    """A PostgreSQL server of the test's own (not started), for tests that stop or crash it."""
+    server = PostgresServer()
+    yield server
+    server.close()

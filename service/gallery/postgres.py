@@ -154,24 +154,39 @@ class PostgresStore:
 
     # -- writing -----------------------------------------------------------------------------------
     def insert(self, ids: list[str], labels: list[str], embeddings: np.ndarray) -> None:
-        blobs = [np.ascontiguousarray(row, "<f4").tobytes() for row in embeddings]
-
         def write(conn: psycopg.Connection[Any]) -> None:
             with conn.transaction():
-                version = self._bump(conn)
-                done = conn.execute(
-                    "INSERT INTO vitapes_references (model_name, model_version, id, label, embedding, version) "
-                    "SELECT %s, %s, i, l, e, %s FROM unnest(%s::text[], %s::text[], %s::bytea[]) AS t(i, l, e) "
-                    "ON CONFLICT DO NOTHING RETURNING id", (*self._key, version, ids, labels, blobs)).fetchall()
-                inserted = {r[0] for r in done}
+                inserted = self._insert_rows(conn, ids, labels, embeddings)
                 taken = [i for i in ids if i not in inserted]
                 if taken:  # raising inside the transaction rolls the whole batch back
                     raise ReferenceConflict(f"reference id {taken[0]!r} is already registered; DELETE "
                                             f"/references/{taken[0]} first to replace it")
-                conn.execute(f"DELETE FROM vitapes_deletions WHERE {_KEY} AND id = ANY(%s)", (*self._key, ids))
-                conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, "/".join(self._key)))
 
         self._write(write)
+
+    def import_missing(self, refs: References) -> int:
+        """Add the references whose ids are not stored yet, in one transaction; how many were added."""
+        added: set[str] = set()
+
+        def write(conn: psycopg.Connection[Any]) -> None:
+            with conn.transaction():
+                added.update(self._insert_rows(conn, refs.ids.tolist(), refs.labels.tolist(), refs.embeddings))
+
+        self._write(write)
+        return len(added)
+
+    def _insert_rows(self, conn: psycopg.Connection[Any], ids: list[str], labels: list[str],
+                     embeddings: np.ndarray) -> set[str]:
+        """Insert the ids not stored yet (inside the caller's transaction); the set of those inserted."""
+        version = self._bump(conn)
+        blobs = [np.ascontiguousarray(row, "<f4").tobytes() for row in embeddings]
+        done = conn.execute(
+            "INSERT INTO vitapes_references (model_name, model_version, id, label, embedding, version) "
+            "SELECT %s, %s, i, l, e, %s FROM unnest(%s::text[], %s::text[], %s::bytea[]) AS t(i, l, e) "
+            "ON CONFLICT DO NOTHING RETURNING id", (*self._key, version, ids, labels, blobs)).fetchall()
+        conn.execute(f"DELETE FROM vitapes_deletions WHERE {_KEY} AND id = ANY(%s)", (*self._key, ids))
+        conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, "/".join(self._key)))
+        return {r[0] for r in done}
 
     def delete(self, ref_id: str) -> None:
         def write(conn: psycopg.Connection[Any]) -> None:
