@@ -56,6 +56,7 @@ class PostgresStore:
         self._sync_lock = threading.Lock()  # version and refs move together
         self._write_lock = threading.Lock()
         self._writer: psycopg.Connection[Any] | None = None
+        self._writer_suspect = False  # set on any fault: the writer's socket may be dead without knowing it
         self._on_change: Callable[[], None] = lambda: None
         self._stop = threading.Event()
         self._follower: threading.Thread | None = None
@@ -216,6 +217,9 @@ class PostgresStore:
     def _write(self, write: Callable[[psycopg.Connection[Any]], None]) -> None:
         with self._write_lock:
             try:
+                if self._writer_suspect:
+                    self._drop_writer()
+                    self._writer_suspect = False
                 if self._writer is None or self._writer.closed:
                     self._writer = self._connect()
                 write(self._writer)
@@ -238,6 +242,7 @@ class PostgresStore:
     # -- health ------------------------------------------------------------------------------------
     def _degraded(self, exc: BaseException) -> None:
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        self._writer_suspect = True
         if self._error is None:
             logger.warning("gallery database unreachable, serving the last known references: %s", message)
         self._error = message
