@@ -1,21 +1,52 @@
 # docker compose -f docker/compose.yaml up --build
+# Two replicas of the service share one zero-shot gallery in PostgreSQL, behind one port (nginx).
+# Set VITAPES_DB_PASSWORD in the environment or in an .env file beside this one.
 services:
+  postgres:
+    image: docker.io/library/postgres:15-bookworm
+    environment:
+      POSTGRES_USER: vitapes
+      POSTGRES_DB: vitapes
+      POSTGRES_PASSWORD: ${VITAPES_DB_PASSWORD:-change-me}
+    volumes:
+      - vitapes-db:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "vitapes", "-d", "vitapes"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    restart: unless-stopped
+
   vitapes:
     build:
       context: ..
       dockerfile: docker/Dockerfile
     image: vitapes:latest
-    ports:
-      - "127.0.0.1:8000:8000"
+    deploy:
+      replicas: 2
+    expose:
+      - "8000"
     environment:
       VITAPES_MAX_BATCH_SIZE: "8"
       VITAPES_MAX_DELAY_MS: "5"
       VITAPES_DRAIN_S: "20"
+      VITAPES_GALLERY_URL: postgresql://vitapes:${VITAPES_DB_PASSWORD:-change-me}@postgres:5432/vitapes
       # VITAPES_API_KEY: "change-me"   # protects POST/DELETE /references
-    volumes:
-      - vitapes-data:/data
+    depends_on:
+      postgres:
+        condition: service_healthy   # not required (a replica starts degraded and re-syncs), but tidier
     stop_grace_period: 30s
     restart: unless-stopped
 
+  proxy:
+    image: docker.io/library/nginx:1.27-bookworm
+    ports:
+      - "127.0.0.1:8000:8000"
+    volumes:
+      - ./proxy/nginx.conf:/etc/nginx/nginx.conf:ro
+    depends_on:
+      - vitapes
+    restart: unless-stopped
+
 volumes:
-  vitapes-data:
+  vitapes-db:

@@ -33,6 +33,18 @@ spec:
               value: "8"
             - name: VITAPES_INTRA_OP_THREADS
               value: "2"
+            # Every replica shares one zero-shot gallery in PostgreSQL (secret.yaml); the pod's
+            # emptyDir below only caches derived model variants.
+            - name: VITAPES_GALLERY_URL
+              valueFrom:
+                secretKeyRef:
+                  name: vitapes
+                  key: VITAPES_GALLERY_URL
+            - name: VITAPES_API_KEY
+              valueFrom:
+                secretKeyRef:
+                  name: vitapes
+                  key: VITAPES_API_KEY
           resources:
             requests:
               cpu: "2"

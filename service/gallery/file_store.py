@@ -62,8 +62,9 @@ class FileStore:
 
     def _commit(self, refs: References) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        write_npz_atomic(self.path, embeddings=refs.embeddings, ids=refs.ids.astype(str),
-                         labels=refs.labels.astype(str))
+        # str arrays on disk: object arrays would need pickle to load
+        write_npz_atomic(self.path, embeddings=refs.embeddings, ids=np.array(refs.ids.tolist(), str),
+                         labels=np.array(refs.labels.tolist(), str))
         self._refs = refs
         self._on_change()
 

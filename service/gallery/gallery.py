@@ -34,7 +34,7 @@ class Gallery:
         self._snapshot = Snapshot.of(self._bundled, self._store.runtime())
 
     def __len__(self) -> int:
-        return len(self._snapshot.ids)
+        return len(self._snapshot)
 
     def items(self) -> list[dict[str, str]]:
         return self._snapshot.items()

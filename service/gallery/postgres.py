@@ -144,8 +144,8 @@ class PostgresStore:
         deleted = [r[0] for r in conn.execute(f"SELECT id FROM vitapes_deletions WHERE {_KEY} AND version > %s",
                                               (*self._key, since))]
         emb = np.frombuffer(b"".join(r[2] for r in rows), "<f4").reshape(len(rows), self.dim)
-        added = References(emb.astype(np.float32), np.array([r[0] for r in rows], str),
-                           np.array([r[1] for r in rows], str))
+        added = References(emb.astype(np.float32), np.array([r[0] for r in rows], object),
+                           np.array([r[1] for r in rows], object))
         return added, deleted
 
     def _check_dim(self, dim: int) -> None:

@@ -1,8 +1,8 @@
 """In-memory matching: one immutable matrix of every reference, swapped whole on each change.
 
-Rows are L2-normalised, so cosine similarity is one matrix product per batch. A search takes the
-current snapshot once and never sees a half-applied change: writers build a new snapshot and
-replace the reference to it (copy on write, O(references) per change).
+Rows are L2-normalised, so cosine similarity is one matrix product per batch (per part: bundled and
+run-time). A search takes the current snapshot once and never sees a half-applied change: writers
+build new arrays and replace the snapshot (copy on write, O(references) per change).
 """
 
 from __future__ import annotations
@@ -36,39 +36,46 @@ def apply_change(current: References, deleted: Iterable[str], added: References)
         current = References(current.embeddings[keep], current.ids[keep], current.labels[keep])
     if not len(added.ids):
         return current
+    # Object arrays: a fixed-width str array would spend the longest id's width on every row.
     return References(np.concatenate([current.embeddings, added.embeddings.astype(np.float32)]),
-                      np.concatenate([current.ids.astype(str), added.ids.astype(str)]),
-                      np.concatenate([current.labels.astype(str), added.labels.astype(str)]))
+                      np.concatenate([current.ids.astype(object), added.ids.astype(object)]),
+                      np.concatenate([current.labels.astype(object), added.labels.astype(object)]))
 
 
 @dataclass(frozen=True)
 class Snapshot:
-    """Bundled references first, then run-time ones: (R, D) float32 and R ids and labels."""
+    """Bundled references, then run-time ones; searched side by side, never copied together, so a
+    replica holds each run-time matrix once (and twice only while a change builds the next one)."""
 
-    embeddings: np.ndarray
-    ids: list[str]
-    labels: list[str]
-    bundled: int
+    bundled: References
+    runtime: References
 
     @classmethod
     def of(cls, bundled: References, runtime: References) -> Snapshot:
-        return cls(np.concatenate([bundled.embeddings, runtime.embeddings]),
-                   [*bundled.ids.tolist(), *runtime.ids.tolist()],
-                   [*bundled.labels.tolist(), *runtime.labels.tolist()], len(bundled.ids))
+        return cls(bundled, runtime)
+
+    def __len__(self) -> int:
+        return len(self.bundled.ids) + len(self.runtime.ids)
+
+    def _entry(self, j: int) -> tuple[str, str]:
+        nb = len(self.bundled.ids)
+        part, row = (self.bundled, j) if j < nb else (self.runtime, j - nb)
+        return str(part.ids[row]), str(part.labels[row])
 
     def search(self, queries: np.ndarray, k: int) -> list[list[Match]]:
         """(B, D) L2-normalised -> for each row the k most similar references, best first."""
-        n = len(self.ids)
+        n = len(self)
         if k <= 0 or n == 0:
             return [[] for _ in range(len(queries))]
-        sims = queries @ self.embeddings.T  # (B, R)
+        sims = np.concatenate([queries @ self.bundled.embeddings.T, queries @ self.runtime.embeddings.T], axis=1)
         k = min(k, n)
         # argpartition finds the k best in O(R); only those k are sorted.
         top = np.argpartition(-sims, k - 1, axis=1)[:, :k] if k < n else np.tile(np.arange(n), (len(sims), 1))
         order = np.argsort(-np.take_along_axis(sims, top, axis=1), axis=1, kind="stable")
         top = np.take_along_axis(top, order, axis=1)
-        return [[Match(self.ids[j], self.labels[j], float(sims[b, j])) for j in row] for b, row in enumerate(top)]
+        return [[Match(*self._entry(int(j)), float(sims[b, j])) for j in row] for b, row in enumerate(top)]
 
     def items(self) -> list[dict[str, str]]:
-        return [{"id": i, "label": lab, "source": "bundled" if n < self.bundled else "runtime"}
-                for n, (i, lab) in enumerate(zip(self.ids, self.labels, strict=True))]
+        return [{"id": str(i), "label": str(lab), "source": source}
+                for part, source in ((self.bundled, "bundled"), (self.runtime, "runtime"))
+                for i, lab in zip(part.ids.tolist(), part.labels.tolist(), strict=True)]

@@ -1,4 +1,5 @@
-"""docker/k8s manifests validate offline against the Kubernetes schemas; probes match the service."""
+"""docker/k8s manifests validate offline against the Kubernetes schemas; probes match the service;
+the gallery settings come from the Secret; compose runs two replicas on one PostgreSQL behind one port."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ def docs() -> list[tuple[Path, dict]]:  # type: ignore[type-arg]
     return [(path, doc) for path in sorted(K8S.glob("*.yaml")) for doc in yaml.safe_load_all(path.read_text()) if doc]
 
 
-@pytest.mark.parametrize("kind", ["Deployment", "Service", "HorizontalPodAutoscaler"])
+@pytest.mark.parametrize("kind", ["Deployment", "Service", "HorizontalPodAutoscaler", "Secret"])
 def test_each_kind_is_present(kind: str) -> None:
     assert kind in {d["kind"] for _, d in docs()}
 
@@ -45,3 +46,29 @@ def test_invalid_manifest_is_caught() -> None:
            "spec": {"replicas": "two", "selector": {}, "template": {}}}
     with pytest.raises(kubernetes_validate.ValidationError):
         kubernetes_validate.validate(bad, kubernetes_validate.latest_version(), strict=True)
+
+
+def test_gallery_settings_come_from_the_secret() -> None:
+    secret = next(d for _, d in docs() if d["kind"] == "Secret")
+    container = next(d for _, d in docs() if d["kind"] == "Deployment")["spec"]["template"]["spec"]["containers"][0]
+    from_secret = {e["name"]: e["valueFrom"]["secretKeyRef"] for e in container["env"] if "valueFrom" in e}
+    assert set(from_secret) == {"VITAPES_GALLERY_URL", "VITAPES_API_KEY"}
+    for ref in from_secret.values():
+        assert ref["name"] == secret["metadata"]["name"]
+        assert ref["key"] in secret["stringData"]
+    assert secret["stringData"]["VITAPES_GALLERY_URL"].startswith("postgresql://")
+
+
+def test_compose_runs_two_replicas_on_one_database_behind_one_port() -> None:
+    compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())["services"]
+    app, proxy = compose["vitapes"], compose["proxy"]
+    assert app["deploy"]["replicas"] == 2
+    assert "ports" not in app  # only the proxy publishes a port
+    assert app["environment"]["VITAPES_GALLERY_URL"].startswith("postgresql://")
+    assert "@postgres:5432/" in app["environment"]["VITAPES_GALLERY_URL"]
+    assert compose["postgres"]["healthcheck"]["test"][1] == "pg_isready"
+    assert proxy["ports"] == ["127.0.0.1:8000:8000"]
+    conf_mount = next(v for v in proxy["volumes"] if v.endswith(":/etc/nginx/nginx.conf:ro"))
+    conf = (ROOT / "docker" / conf_mount.split(":")[0]).resolve().read_text()
+    assert "server vitapes:8000" in conf
+    assert "listen 8000;" in conf
