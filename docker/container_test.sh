@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Build the real image (podman/buildah, no Docker engine needed), run its own command, wait for
-# readiness, post a real image pair to /predict, check the answer, stop it with SIGTERM, clean up.
+# readiness, post a real image pair to /predict, check the answer, stop it with SIGTERM; run it again
+# with the shared gallery against a real PostgreSQL (register, match, stored); clean up.
 # See ../shared/CONTAINER.md for why it runs this way on these machines.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,10 +12,16 @@ PY=${PY:-.venv/bin/python}
 WORK=$(mktemp -d)
 CTR=""
 SERVER_PID=""
+PGROOT=""
+PGBIN=""
 started=$(date +%s)
 
 cleanup() {
   if [ -n "$SERVER_PID" ] && kill -0 "$SERVER_PID" 2>/dev/null; then kill -KILL "$SERVER_PID" || true; fi
+  if [ -n "$PGROOT" ]; then
+    runuser -u postgres -- "$PGBIN/pg_ctl" -D "$PGROOT/data" -m immediate stop >/dev/null 2>&1 || true
+    rm -rf "$PGROOT"
+  fi
   if [ -n "$CTR" ]; then buildah umount "$CTR" >/dev/null 2>&1 || true; buildah rm "$CTR" >/dev/null 2>&1 || true; fi
   podman rmi -f "$IMAGE" >/dev/null 2>&1 || true
   rm -rf "$WORK"
@@ -46,23 +53,39 @@ echo "image size: $((size / 1024 / 1024)) MiB"
 
 # The image's own command, with its own environment and user, run by buildah under chroot.
 CMD=$(podman image inspect --format '{{join .Config.Cmd " "}}' "$IMAGE")
-PORT=$($PY -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])")
+free_port() { $PY -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])"; }
 CTR=$(buildah from "$IMAGE")
 MNT=$(buildah mount "$CTR")
-echo "== running '$CMD' on 127.0.0.1:$PORT"
-buildah run --isolation=chroot --network=host --user vitapes -e VITAPES_HOST=127.0.0.1 -e VITAPES_PORT="$PORT" \
-  "$CTR" -- sh -c "echo \$\$ > /tmp/server.pid; exec $CMD" >"$WORK/server.log" 2>&1 &
-RUNNER=$!
 
-for _ in $(seq 1 120); do
-  if curl -fsS "http://127.0.0.1:$PORT/health/ready" >/dev/null 2>&1; then break; fi
-  if ! kill -0 "$RUNNER" 2>/dev/null; then echo "the container exited:"; cat "$WORK/server.log"; exit 1; fi
-  sleep 1
-done
-curl -fsS "http://127.0.0.1:$PORT/health/ready" >/dev/null || { echo "not ready:"; tail -20 "$WORK/server.log"; exit 1; }
-SERVER_PID=$(cat "$MNT/tmp/server.pid")
-[ "$(stat -c %U "/proc/$SERVER_PID")" != root ] || { echo "the server runs as root"; exit 1; }
+start_image() {  # start_image LOG [-e NAME=VALUE ...]: run the image's command, wait for readiness
+  local log=$1; shift
+  PORT=$(free_port)
+  echo "== running '$CMD' on 127.0.0.1:$PORT $*"
+  buildah run --isolation=chroot --network=host --user vitapes -e VITAPES_HOST=127.0.0.1 -e VITAPES_PORT="$PORT" \
+    "$@" "$CTR" -- sh -c "echo \$\$ > /tmp/server.pid; exec $CMD" >"$log" 2>&1 &
+  RUNNER=$!
+  for _ in $(seq 1 120); do
+    if curl -fsS "http://127.0.0.1:$PORT/health/ready" >/dev/null 2>&1; then break; fi
+    if ! kill -0 "$RUNNER" 2>/dev/null; then echo "the container exited:"; cat "$log"; exit 1; fi
+    sleep 1
+  done
+  curl -fsS "http://127.0.0.1:$PORT/health/ready" >/dev/null || { echo "not ready:"; tail -20 "$log"; exit 1; }
+  SERVER_PID=$(cat "$MNT/tmp/server.pid")
+  [ "$(stat -c %U "/proc/$SERVER_PID")" != root ] || { echo "the server runs as root"; exit 1; }
+}
 
+stop_image() {  # SIGTERM, a clean exit within the drain time, exit code 0
+  local log=$1
+  echo "== SIGTERM"
+  kill -TERM "$SERVER_PID"
+  for _ in $(seq 1 40); do kill -0 "$SERVER_PID" 2>/dev/null || break; sleep 0.5; done
+  if kill -0 "$SERVER_PID" 2>/dev/null; then echo "did not stop on SIGTERM"; exit 1; fi
+  wait "$RUNNER" && rc=0 || rc=$?
+  [ "$rc" = 0 ] || { echo "exit code $rc after SIGTERM"; tail -20 "$log"; exit 1; }
+  SERVER_PID=""
+}
+
+start_image "$WORK/server.log"
 echo "== posting a real image pair"
 $PY -m model_export synth --out "$WORK/pair" --n 1 --seed 5 --contacts 1 --test-fraction 0 --workers 1 >/dev/null 2>&1
 V=$(ls "$WORK"/pair/*/video_frame/*.jpg | head -1)
@@ -77,12 +100,35 @@ assert len(result["predictions"]["category"]) == 3 and len(result["matches"]) ==
 assert answer["timing"]["batch_size"] == 1
 print("answer:", result["predictions"]["category"][0], "| model", answer["model"])
 PY
+stop_image "$WORK/server.log"
 
-echo "== SIGTERM"
-kill -TERM "$SERVER_PID"
-for _ in $(seq 1 40); do kill -0 "$SERVER_PID" 2>/dev/null || break; sleep 0.5; done
-if kill -0 "$SERVER_PID" 2>/dev/null; then echo "did not stop on SIGTERM"; exit 1; fi
-wait "$RUNNER" && rc=0 || rc=$?
-[ "$rc" = 0 ] || { echo "exit code $rc after SIGTERM"; tail -20 "$WORK/server.log"; exit 1; }
-SERVER_PID=""
+# The same image with the shared gallery, against a real PostgreSQL server started here.
+echo "== a PostgreSQL server for the shared gallery"
+bash tests/support/install_postgres.sh >/dev/null
+PGBIN=$(dirname "$(ls /usr/lib/postgresql/*/bin/initdb | tail -1)")
+PGROOT=$(mktemp -d /tmp/vitapes-ct-pg.XXXXXX)
+chown postgres "$PGROOT"
+PGPORT=$(free_port)
+runuser -u postgres -- "$PGBIN/initdb" -D "$PGROOT/data" -U postgres --auth=trust --no-sync >/dev/null
+runuser -u postgres -- "$PGBIN/pg_ctl" -D "$PGROOT/data" -l "$PGROOT/server.log" -w \
+  -o "-p $PGPORT -k $PGROOT -c listen_addresses=127.0.0.1" start >/dev/null
+GALLERY_URL="postgresql://postgres@127.0.0.1:$PGPORT/postgres"
+start_image "$WORK/server-pg.log" -e VITAPES_GALLERY_URL="$GALLERY_URL" -e VITAPES_API_KEY=ct
+$PY - "http://127.0.0.1:$PORT" "$GALLERY_URL" "$V" "$T" <<'PY'
+import base64, sys
+import httpx, psycopg
+url, db, v, t = sys.argv[1:]
+detail = httpx.get(f"{url}/health/ready").json()["detail"]["gallery"]
+assert detail["backend"] == "postgresql" and detail["status"] == "ok", detail
+b64 = lambda p: base64.b64encode(open(p, "rb").read()).decode()
+item = {"id": "ct/ref-1", "label": "Rubber", "visual": b64(v), "tactile": b64(t)}
+r = httpx.post(f"{url}/references", json={"items": [item]}, headers={"Authorization": "Bearer ct"}, timeout=60)
+assert r.status_code == 201, r.text
+body = {"pairs": [{"visual": item["visual"], "tactile": item["tactile"]}], "matches": 1}
+assert httpx.post(f"{url}/predict", json=body, timeout=60).json()["results"][0]["matches"][0]["id"] == "ct/ref-1"
+with psycopg.connect(db) as conn:
+    assert conn.execute("SELECT id FROM vitapes_references").fetchall() == [("ct/ref-1",)]
+print("shared gallery: registered, matched, stored in PostgreSQL")
+PY
+stop_image "$WORK/server-pg.log"
 echo "container test passed in $(( $(date +%s) - started )) s (image $((size / 1024 / 1024)) MiB)"

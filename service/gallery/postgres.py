@@ -105,7 +105,10 @@ class PostgresStore:
                         for _ in conn.notifies(timeout=self._resync_s, stop_after=1):
                             pass
                         self._sync(conn)
-            except (*_UNREACHABLE, GalleryUnavailable) as exc:
+            except (psycopg.Error, GalleryUnavailable) as exc:
+                # Any database error, also a schema that vanished (a database recreated empty):
+                # degraded, and the next connection checks the schema again.
+                self._schema_ready = False
                 self._degraded(exc)
                 self._stop.wait(self._retry_s)
             except Exception:  # a bug must not end following for good
