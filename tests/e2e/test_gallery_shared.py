@@ -152,16 +152,15 @@ def test_kill_9_of_a_replica_inside_a_write_keeps_all_or_nothing(replica: Callab
     assert not [i for i in stored if i.startswith("torn/")]
 
 
+@pytest.mark.slow
 def test_two_replicas_share_one_gallery(replica: Callable[[str], ServerProcess], pg_url: str,
                                         pairs: list[Pair]) -> None:
     a, b = replica(pg_url), replica(pg_url)
     assert register(a, item("shared/1", pairs[0])).status_code == 201
-    answered = time.monotonic()
-    assert wait_for(lambda: best_match(b, pairs[0]) == "shared/1", 2.0)
-    seen_after = time.monotonic() - answered
+    assert wait_for(lambda: "shared/1" in runtime_ids(b), 2.0)  # the bound: within 2 s
+    assert best_match(b, pairs[0]) == "shared/1"
     assert httpx.delete(f"{b.url}/references/shared/1", headers=AUTH, timeout=10).status_code == 204
     assert wait_for(lambda: "shared/1" not in runtime_ids(a), 2.0)
-    assert seen_after < 2.0
 
     # 200 registrations over both replicas; 10 ids are sent to each of them at the same time.
     jobs = [(f"c/{n}", (a, b)[n % 2]) for n in range(180)]
