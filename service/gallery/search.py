@@ -32,14 +32,26 @@ def apply_change(current: References, deleted: Iterable[str], added: References)
     """`current` less the `deleted` ids and less any id in `added`, then `added` appended in order."""
     gone = set(deleted) | set(added.ids.tolist())
     if gone and len(current.ids):
-        keep = np.fromiter((i not in gone for i in current.ids.tolist()), bool, len(current.ids))
-        current = References(current.embeddings[keep], current.ids[keep], current.labels[keep])
+        keep = _rows_not_in(current.ids, gone)
+        if not keep.all():
+            current = References(current.embeddings[keep], current.ids[keep], current.labels[keep])
     if not len(added.ids):
         return current
     # Object arrays: a fixed-width str array would spend the longest id's width on every row.
     return References(np.concatenate([current.embeddings, added.embeddings.astype(np.float32)]),
                       np.concatenate([current.ids.astype(object), added.ids.astype(object)]),
                       np.concatenate([current.labels.astype(object), added.labels.astype(object)]))
+
+
+def _rows_not_in(ids: np.ndarray, gone: set[str]) -> np.ndarray:
+    """(R,) bool: True where ids[r] is not in `gone`. A few ids (the usual change): one vectorised
+    comparison each; many: one pass with a set."""
+    if len(gone) <= 16:
+        keep = np.ones(len(ids), bool)
+        for ref_id in gone:
+            keep &= ids != ref_id
+        return keep
+    return np.fromiter((i not in gone for i in ids.tolist()), bool, len(ids))
 
 
 @dataclass(frozen=True)
