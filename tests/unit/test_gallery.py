@@ -122,3 +122,14 @@ def test_kill_9_during_writes_leaves_a_loadable_gallery(tmp_path: Path) -> None:
     refs = References(np.eye(1, 64, dtype=np.float32), np.array(["seed"]), np.array(["S"]))
     g = Gallery(refs, FileStore(tmp_path, "m", 64))  # loads whatever the last complete write left
     assert len(g) >= 2  # a torn write would have left an unreadable store and only the seed
+
+
+def test_gallery_url_must_be_postgresql(tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    with pytest.raises(ValidationError, match="postgresql://"):
+        Settings(gallery_url="mysql://db/x")
+    assert Settings(gallery_url="postgresql://u:p@db:5432/x").gallery_url is not None
+    assert "p@db" not in repr(Settings(gallery_url="postgresql://u:p@db:5432/x"))  # a secret: never logged
