@@ -81,6 +81,7 @@ def _single_pairs(feeds: list[dict[str, np.ndarray]]) -> Iterator[dict[str, np.n
 def quantize_nncf(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]) -> None:
     import nncf
 
+    logging.getLogger("nncf").setLevel(logging.WARNING)  # it logs every node it leaves in float
     samples = list(_single_pairs(calib))
     model = onnx.load(str(src))
     quantized = nncf.quantize(model, nncf.Dataset(samples), model_type=nncf.ModelType.TRANSFORMER,
