@@ -44,6 +44,7 @@ class Sample:
     queue_ms: float = 0.0
     inference_ms: float = 0.0
     batch_size: int = 0
+    server_total_ms: float = 0.0  # the server's own timing.total_ms: the rest is HTTP and the client
 
 
 @dataclass
@@ -74,7 +75,8 @@ async def one_request(client: httpx.AsyncClient, body: bytes, pairs: int, t0: fl
         status, timing = 0, {}  # connection-level failure
     latency = (time.perf_counter() - start) * 1000
     return Sample(start - t0, latency, status, pairs, float(timing.get("queue_ms", 0.0)),
-                  float(timing.get("inference_ms", 0.0)), int(timing.get("batch_size", 0)))
+                  float(timing.get("inference_ms", 0.0)), int(timing.get("batch_size", 0)),
+                  float(timing.get("total_ms", 0.0)))
 
 
 class Progress:
@@ -167,6 +169,7 @@ def summarise(level: Level) -> dict[str, Any]:
         "errors": errors, "error_share": round(1 - len(ok) / len(level.samples), 4) if level.samples else 0.0,
         "server": {"queue_ms_p50": pct([s.queue_ms for s in ok], 50), "queue_ms_p99": pct([s.queue_ms for s in ok], 99),
                    "inference_ms_p50": pct([s.inference_ms for s in ok], 50),
+                   "total_ms_p50": pct([s.server_total_ms for s in ok], 50),
                    "batch_size_mean": round(float(np.mean([s.batch_size for s in ok])), 3) if ok else 0.0,
                    "stats": level.server_stats},
     }

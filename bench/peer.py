@@ -27,14 +27,25 @@ from typing import Any
 import httpx
 import numpy as np
 
+from pydantic import BaseModel
+
 from bench import loadtest
+
+
+class Pair(BaseModel):
+    visual: str
+    tactile: str
+
+
+class Body(BaseModel):  # the peer's /predict body: a module-level model, so FastAPI reads it as the JSON body
+    pairs: list[Pair]
+    top_k: int = 3
 
 
 def create_peer_app(bundle_dir: Path, threads: int) -> Any:
     """JSON /predict like ours (base64 pairs), computed one request at a time by ORT fp32."""
     import onnxruntime as ort
     from fastapi import FastAPI
-    from pydantic import BaseModel
 
     from service.bundle import load_bundle
     from service.pipeline import softmax
@@ -46,14 +57,6 @@ def create_peer_app(bundle_dir: Path, threads: int) -> Any:
     session = ort.InferenceSession(str(bundle.model_path), sess_options=opts, providers=["CPUExecutionProvider"])
     heads = bundle.manifest.outputs.heads
     app = FastAPI(title="plain per-request ViTaPEs server (baseline)")
-
-    class Pair(BaseModel):
-        visual: str
-        tactile: str
-
-    class Body(BaseModel):
-        pairs: list[Pair]
-        top_k: int = 3
 
     @app.post("/predict")
     def predict(body: Body) -> dict[str, Any]:  # a plain def: FastAPI runs it in its thread pool
@@ -127,6 +130,9 @@ def compare(args: argparse.Namespace) -> dict[str, Any]:
         for c in [int(x) for x in args.concurrency.split(",")]:
             ours = level(args.url, args.images, c, args.duration, Path(args.out) / f"ours_c{c}")
             peer = level(peer_url, args.images, c, args.duration, Path(args.out) / f"peer_c{c}")
+            for name, result in (("ours", ours), ("peer", peer)):
+                if not result["ok"]:
+                    raise SystemExit(f"{name} answered no request with 200 at {c} clients: {result['errors']}")
             rows.append({"concurrency": c, "ours_pairs_per_s": ours["pairs_per_s"],
                          "peer_pairs_per_s": peer["pairs_per_s"],
                          "ratio": round(ours["pairs_per_s"] / max(peer["pairs_per_s"], 1e-9), 2),

@@ -15,7 +15,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import multiprocessing
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +33,15 @@ from service.settings import Settings
 
 def raw_engine(bundle_dir: Path, engine: dict[str, Any], threads: int, images: Path, max_batch: int,
                repeats: int) -> dict[str, float]:
+    """The raw engine in a child process: its runtime threads (OpenVINO's stay alive and poll) must not
+    compete with the server while the HTTP levels run."""
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+        return pool.submit(_raw_engine, bundle_dir, engine, threads, images, max_batch, repeats).result()
+
+
+def _raw_engine(bundle_dir: Path, engine: dict[str, Any], threads: int, images: Path, max_batch: int,
+                repeats: int) -> dict[str, float]:
     bundle = load_bundle(bundle_dir)
     settings = Settings(model_dir=bundle_dir, runtime=engine["runtime"], precision=engine["precision"],
                         intra_op_threads=threads, max_batch_size=max_batch, max_pairs_per_request=max_batch,

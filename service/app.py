@@ -17,7 +17,7 @@ import numpy as np
 from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse, ORJSONResponse
+from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
@@ -186,8 +186,9 @@ def _body_schema(*models: type[BaseModel], multipart: bool) -> dict[str, Any]:
 
 
 def create_app(settings: Settings) -> FastAPI:
+    # No ORJSONResponse: with a response model FastAPI serialises straight to JSON bytes in pydantic-core
+    # (Rust), which FastAPI documents as faster, and it deprecates ORJSONResponse.
     app = FastAPI(title="ViTaPEs visuotactile inference", version="1.0.0", lifespan=lifespan,
-                  default_response_class=ORJSONResponse,
                   description="Embeddings, class predictions and zero-shot matches for visual + "
                               "tactile image pairs, with dynamic batching and measured throughput.")
     state = AppState(settings, Metrics(settings.max_batch_size))
