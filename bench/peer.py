@@ -26,7 +26,6 @@ from typing import Any
 
 import httpx
 import numpy as np
-
 from pydantic import BaseModel
 
 from bench import loadtest
