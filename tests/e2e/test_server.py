@@ -10,7 +10,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -67,8 +67,41 @@ def test_predict_json_and_multipart_with_real_files(shared_server: ServerProcess
     assert m.json()["results"][0]["predictions"] == results[1]["predictions"]
 
 
-def test_service_equals_onnxruntime_run_independently(shared_server: ServerProcess, shipped_bundle: Path,
+@pytest.fixture(scope="module")
+def fp32_server(tmp_path_factory: pytest.TempPathFactory, shipped_bundle: Path) -> Iterator[ServerProcess]:
+    """The reference engine (ONNX Runtime fp32), which an independent client reproduces within 1e-4."""
+    tmp = tmp_path_factory.mktemp("fp32")
+    server = ServerProcess({"VITAPES_MODEL_DIR": str(shipped_bundle), "VITAPES_DATA_DIR": str(tmp / "var"),
+                            "VITAPES_RUNTIME": "onnxruntime", "VITAPES_PRECISION": "fp32"}, tmp / "server.log")
+    server.wait_ready()
+    yield server
+    server.stop()
+
+
+def test_default_engine_agrees_with_onnxruntime_run_independently(shared_server: ServerProcess, shipped_bundle: Path,
+                                                                  pairs: list[tuple[bytes, bytes]]) -> None:
+    """Whatever auto serves, a client with only the manifest and model.onnx gets the same top-1 labels
+    and embeddings within the manifest's accuracy gate."""
+    manifest = json.loads((shipped_bundle / "manifest.json").read_text())
+    engine = httpx.get(f"{shared_server.url}/model", timeout=10).json()["engine"]
+    assert engine["verified"] is True
+    session = ort.InferenceSession(str(shipped_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
+    for v, t in pairs:
+        feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"]),
+                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"])}
+        ref = dict(zip(["embedding", "category_logits"], session.run(["embedding", "category_logits"], feeds),
+                       strict=True))
+        body = {"pairs": [{"visual": b64(v), "tactile": b64(t)}], "include_embedding": True}
+        got = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60).json()["results"][0]
+        emb = ref["embedding"][0] / np.linalg.norm(ref["embedding"][0])
+        assert float(np.dot(got["embedding"], emb)) >= 0.99, engine
+        labels = manifest["outputs"]["heads"][0]["labels"]
+        assert got["predictions"]["category"][0]["label"] == labels[int(ref["category_logits"][0].argmax())]
+
+
+def test_service_equals_onnxruntime_run_independently(fp32_server: ServerProcess, shipped_bundle: Path,
                                                       pairs: list[tuple[bytes, bytes]]) -> None:
+    shared_server = fp32_server  # the 1e-4 parity holds for the fp32 reference engine
     manifest = json.loads((shipped_bundle / "manifest.json").read_text())
     session = ort.InferenceSession(str(shipped_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     names = ["embedding", *(h["onnx_name"] for h in manifest["outputs"]["heads"])]

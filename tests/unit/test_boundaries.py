@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +21,8 @@ def test_service_never_imports_torch_or_model_export() -> None:
         text = path.read_text()
         assert "import torch" not in text, path
         assert "from torch" not in text, path
-        assert "model_export" not in text.replace("model_export ->", ""), path
+        # a message may name the `python -m model_export` command; an import may not
+        assert not re.search(r"^\s*(from|import)\s+model_export", text, re.M), path
 
 
 def test_openapi_json_is_generated_from_the_app() -> None:
