@@ -23,6 +23,7 @@ from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
 
 from service import http_errors, kserve
+from service.admission import MemoryBudget
 from service.batcher import BatchResult, DynamicBatcher
 from service.bundle import load_bundle
 from service.dispatch import ClientGone, request_timeout_s, submit
@@ -37,6 +38,7 @@ from service.errors import (
 from service.gallery import Gallery
 from service.metrics import Metrics
 from service.middleware import RequestGuard
+from service.offload import run_sized
 from service.pipeline import Preprocessor, RawPair, b64_image, l2_normalise, postprocess
 from service.preprocess import ImageLimits
 from service.schemas import (
@@ -66,7 +68,8 @@ def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float
     limits = ImageLimits(settings.max_image_bytes, settings.max_image_pixels)
     batcher = DynamicBatcher(engine.infer, max_batch_size=settings.max_batch_size,
                              max_delay_ms=settings.max_delay_ms, max_queue_pairs=settings.max_queue_pairs,
-                             workers=settings.engine_workers, on_batch=metrics.observe_batch)
+                             workers=settings.engine_workers, engine_timeout_s=settings.engine_timeout_s,
+                             on_batch=metrics.observe_batch)
     return Loaded(bundle, engine, batcher, gallery, Preprocessor(bundle, limits)), warm
 
 
@@ -114,19 +117,34 @@ async def _form_file(form: Any, name: str, limit: int) -> bytes:
     return data
 
 
+async def read_chunks(request: Request) -> list[bytes]:
+    """The body as received; joined later, off the loop, with the parsing."""
+    return [chunk async for chunk in request.stream() if chunk]
+
+
+def _json_pairs(chunks: list[bytes], model: type[BaseModel], settings: Settings) -> tuple[list[RawPair], Any]:
+    """Join, validate, base64-decode (runs in a worker thread for large bodies)."""
+    body = b"".join(chunks)
+    chunks.clear()  # the parts are not needed once joined: halves the body's peak memory
+    req = validate_json(model, body)
+    del body
+    if len(req.pairs) > settings.max_pairs_per_request:
+        raise TooManyPairs(f"{len(req.pairs)} pairs in one request; the limit is "
+                           f"{settings.max_pairs_per_request}")
+    limit = settings.max_image_bytes
+    pairs = [RawPair(b64_image(p.visual, f"pairs[{i}].visual", limit),
+                     b64_image(p.tactile, f"pairs[{i}].tactile", limit)) for i, p in enumerate(req.pairs)]
+    return pairs, req.model_copy(update={"pairs": []})  # the base64 text is not kept while computing
+
+
 async def read_pairs(request: Request, settings: Settings, model: type[BaseModel]
                      ) -> tuple[list[RawPair], Any]:
     """JSON with base64 images, or multipart with files `visual` and `tactile` (one pair)."""
     ctype = content_type(request)
     limit = settings.max_image_bytes
     if ctype == "application/json":
-        req = validate_json(model, await request.body())
-        if len(req.pairs) > settings.max_pairs_per_request:
-            raise TooManyPairs(f"{len(req.pairs)} pairs in one request; the limit is "
-                               f"{settings.max_pairs_per_request}")
-        pairs = [RawPair(b64_image(p.visual, f"pairs[{i}].visual", limit),
-                         b64_image(p.tactile, f"pairs[{i}].tactile", limit)) for i, p in enumerate(req.pairs)]
-        return pairs, req
+        chunks = await read_chunks(request)
+        return await run_sized(sum(map(len, chunks)), _json_pairs, chunks, model, settings)
     if ctype == "multipart/form-data":
         async with request.form(max_files=2, max_fields=8) as form:
             pair = RawPair(await _form_file(form, "visual", limit), await _form_file(form, "tactile", limit))
@@ -154,6 +172,15 @@ async def compute(request: Request, loaded: Loaded, pairs: list[RawPair], deadli
         return await submit(request, loaded.batcher, tensors, deadline - time.monotonic(), reservation)
     finally:
         reservation.release()
+
+
+def _reference_pairs(chunks: list[bytes], settings: Settings) -> tuple[list[RawPair], ReferencesAdd]:
+    body = b"".join(chunks)
+    chunks.clear()
+    req: ReferencesAdd = validate_json(ReferencesAdd, body)
+    limit = settings.max_image_bytes
+    return [RawPair(b64_image(it.visual, f"items[{i}].visual", limit),
+                    b64_image(it.tactile, f"items[{i}].tactile", limit)) for i, it in enumerate(req.items)], req
 
 
 def timing(result: BatchResult, started: float) -> dict[str, Any]:
@@ -194,7 +221,9 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.vitapes = state
     http_errors.install(app)
     app.add_exception_handler(ClientGone, _client_gone_handler)
-    app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes, metrics=state.metrics)
+    state.budget = MemoryBudget(settings.inflight_budget())
+    app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes, metrics=state.metrics,
+                       budget=state.budget, body_timeout_s=settings.body_timeout_s)
     _inference_routes(app, state)
     _reference_routes(app, state)
     _ops_routes(app, state)
@@ -257,10 +286,8 @@ def _reference_routes(app: FastAPI, state: AppState) -> None:
         loaded = state.require()
         if content_type(request) != "application/json":
             raise UnsupportedMediaType("POST /references takes application/json")
-        req = validate_json(ReferencesAdd, await request.body())
-        limit = settings.max_image_bytes
-        pairs = [RawPair(b64_image(it.visual, f"items[{i}].visual", limit),
-                         b64_image(it.tactile, f"items[{i}].tactile", limit)) for i, it in enumerate(req.items)]
+        chunks = await read_chunks(request)
+        pairs, req = await run_sized(sum(map(len, chunks)), _reference_pairs, chunks, settings)
         deadline = time.monotonic() + request_timeout_s(request, settings)
         embeddings = []
         step = settings.max_batch_size
@@ -292,8 +319,9 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
 
     @app.get("/health/ready", response_model=Health, responses={503: err[503]}, tags=["health"])
     async def ready() -> Any:
-        """200 once the model is loaded and warmed up; 503 before that and while draining."""
-        state.require()
+        """200 once the model is loaded and warmed up; 503 before that, while draining, and while an
+        engine call that passed the watchdog has not returned."""
+        state.require_ready()
         return {"status": "ready"}
 
     @app.get("/stats", tags=["observability"])
@@ -308,10 +336,15 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
                            "request_timeout_ms": settings.request_timeout_ms,
                            "workers": settings.engine_workers, "warmup_ms": state.warmup_ms,
                            "cancelled_requests": loaded.batcher.cancelled,
-                           "expired_requests": loaded.batcher.expired})
+                           "expired_requests": loaded.batcher.expired,
+                           "watchdog_timeouts": loaded.batcher.watchdog_timeouts,
+                           "abandoned_calls": loaded.batcher.abandoned_calls})
+        budget = state.budget
+        admission = {"budget_bytes": budget.total, "in_flight_bytes": budget.used,
+                     "refused_requests": budget.refused} if budget else {}
         q = loaded.batcher if loaded else None
         snap = state.metrics.snapshot(q.queued_pairs if q else 0, q.queued_requests if q else 0, engine)
-        return {"ready": state.ready and not state.draining, **snap}
+        return {"ready": state.ready and not state.draining, "admission": admission, **snap}
 
     @app.get("/metrics", tags=["observability"], response_class=Response,
              responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}})

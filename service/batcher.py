@@ -9,6 +9,9 @@ Knows asyncio and numpy only: no HTTP, no ONNX Runtime.
 - The output-count invariant is checked: every output must have one row per input pair, else every
   request in the batch fails with EngineFailed; so does an exception from infer. The loop goes on.
 - infer runs in a thread pool (ONNX Runtime releases the GIL), `workers` batches at a time.
+- A watchdog: an infer call that has not returned after engine_timeout_s fails its batch with
+  EngineTimeout. Its thread cannot be stopped, so it is abandoned: later batches run in a fresh pool,
+  and `abandoned_calls` (readiness reads it) counts those still running.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.errors import DeadlineExceeded, EngineFailed, NotReady, QueueFull
+from service.errors import DeadlineExceeded, EngineFailed, EngineTimeout, NotReady, QueueFull
 
 logger = logging.getLogger(__name__)
 
@@ -76,7 +79,7 @@ class _Pending:
 
 class DynamicBatcher:
     def __init__(self, infer: InferFn, *, max_batch_size: int = 8, max_delay_ms: float = 5.0,
-                 max_queue_pairs: int = 64, workers: int = 1,
+                 max_queue_pairs: int = 64, workers: int = 1, engine_timeout_s: float | None = None,
                  on_batch: Callable[[BatchStats], None] | None = None) -> None:
         if max_batch_size < 1:
             raise ValueError("max_batch_size must be >= 1")
@@ -86,11 +89,14 @@ class DynamicBatcher:
             raise ValueError("max_queue_pairs must be >= max_batch_size")
         if workers < 1:
             raise ValueError("workers must be >= 1")
+        if engine_timeout_s is not None and engine_timeout_s <= 0:
+            raise ValueError("engine_timeout_s must be > 0 (or None: no watchdog)")
         self._infer = infer
         self.max_batch_size = max_batch_size
         self.max_delay_s = max_delay_ms / 1000.0
         self.max_queue_pairs = max_queue_pairs
         self.workers = workers
+        self.engine_timeout_s = engine_timeout_s
         self._on_batch = on_batch
         self._queue: deque[_Pending] = deque()
         self._queued_pairs = 0
@@ -102,10 +108,12 @@ class DynamicBatcher:
         self._accepting = False
         self.cancelled = 0  # requests dropped because their caller went away
         self.expired = 0  # requests dropped because their deadline passed
+        self.watchdog_timeouts = 0  # engine calls that passed engine_timeout_s
+        self.abandoned_calls = 0  # of those, the ones still running
 
     # -- life cycle -------------------------------------------------------------------------------
     async def start(self) -> None:
-        self._executor = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="infer")
+        self._executor = self._new_executor()
         self._accepting = True
         self._tasks = [asyncio.create_task(self._worker(i), name=f"batcher-{i}")
                        for i in range(self.workers)]
@@ -258,12 +266,14 @@ class DynamicBatcher:
         total = sum(p.pairs for p in batch)
         names = list(batch[0].inputs)
         inputs = {n: np.concatenate([np.asarray(p.inputs[n]) for p in batch]) for n in names}
-        loop = asyncio.get_running_loop()
         try:
-            outputs = await loop.run_in_executor(self._executor, self._infer, inputs)
+            outputs = await self._call_engine(inputs, total)
             _check_rows(outputs, total)
         except Exception as exc:
-            logger.exception("inference failed for a batch of %d pairs", total)
+            if isinstance(exc, EngineTimeout):
+                logger.error("%s", exc.message)
+            else:
+                logger.exception("inference failed for a batch of %d pairs", total)
             err = exc if isinstance(exc, EngineFailed) else EngineFailed(f"inference failed: {type(exc).__name__}")
             for p in batch:
                 self._fail(p, err)
@@ -277,6 +287,32 @@ class DynamicBatcher:
             if not p.future.done():
                 p.future.set_result(BatchResult(rows, q_ms, inference_ms, total))
         self._report(BatchStats(total, len(batch), queue_ms, inference_ms, True))
+
+    def _new_executor(self) -> ThreadPoolExecutor:
+        return ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="infer")
+
+    async def _call_engine(self, inputs: dict[str, np.ndarray], pairs: int) -> dict[str, np.ndarray]:
+        call = asyncio.get_running_loop().run_in_executor(self._executor, self._infer, inputs)
+        try:
+            return await asyncio.wait_for(asyncio.shield(call), self.engine_timeout_s)
+        except TimeoutError:
+            pass
+        self.watchdog_timeouts += 1
+        self.abandoned_calls += 1
+        call.add_done_callback(self._abandoned_call_returned)
+        # The stuck thread holds its pool's slot: the next batches get a fresh pool.
+        old, self._executor = self._executor, self._new_executor()
+        if old is not None:
+            old.shutdown(wait=False)
+        raise EngineTimeout(f"the engine did not return within {self.engine_timeout_s:g} s for a batch of "
+                            f"{pairs} pairs (watchdog); the batch was abandoned, retry shortly")
+
+    def _abandoned_call_returned(self, call: asyncio.Future[dict[str, np.ndarray]]) -> None:
+        self.abandoned_calls -= 1
+        if not call.cancelled():
+            call.exception()  # retrieved: nobody else waits for this result
+        logger.warning("an engine call abandoned by the watchdog has returned; %d still running",
+                       self.abandoned_calls)
 
     def _report(self, stats: BatchStats) -> None:
         if self._on_batch is not None:

@@ -61,6 +61,30 @@ class EngineFailed(ServiceError):
     code = "engine_failed"
 
 
+class EngineTimeout(EngineFailed):
+    """The engine call of a batch did not return within the watchdog's time."""
+
+    code = "engine_timeout"
+
+
+class ServerBusy(ServiceError):
+    """The memory budget for request bodies in flight has no room for this one now."""
+
+    code = "server_busy"
+
+
+class RequestTimeout(ServiceError):
+    """The request body did not arrive within the body-read timeout."""
+
+    code = "request_timeout"
+
+
+class StorageFull(ServiceError):
+    """The disk is full (ENOSPC, EDQUOT): a persistent write was abandoned, the old file kept."""
+
+    code = "insufficient_storage"
+
+
 class UnknownReference(ServiceError):
     code = "unknown_reference"
 

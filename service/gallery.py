@@ -7,10 +7,13 @@ fsync, rename), so a crash in the middle of a write leaves the previous file int
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import logging
 import os
 import tempfile
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from service.bundle import References
-from service.errors import BundleError, ServiceError, UnknownReference
+from service.errors import BundleError, ServiceError, StorageFull, UnknownReference
 
 logger = logging.getLogger(__name__)
 
@@ -94,7 +97,7 @@ class Gallery:
                                     "choose another id")
         if len(set(ids)) != len(ids):
             raise ReferenceConflict("reference ids in one request must be unique")
-        with self._lock:
+        with self._lock, self._restored_on_failure():
             keep = [n for n, i in enumerate(self._runtime_ids) if i not in set(ids)]
             self._runtime_ids = [self._runtime_ids[n] for n in keep] + list(ids)
             self._runtime_labels = [self._runtime_labels[n] for n in keep] + list(labels)
@@ -106,7 +109,7 @@ class Gallery:
         if ref_id in self._bundled_ids:
             raise ReferenceConflict(f"reference {ref_id!r} is part of the model bundle and cannot be "
                                     "deleted; only run-time references can")
-        with self._lock:
+        with self._lock, self._restored_on_failure():
             if ref_id not in self._runtime_ids:
                 raise UnknownReference(f"no reference with id {ref_id!r}")
             n = self._runtime_ids.index(ref_id)
@@ -114,6 +117,16 @@ class Gallery:
             self._runtime_emb = np.delete(self._runtime_emb, n, axis=0)
             self._persist()
             self._rebuild()
+
+    @contextlib.contextmanager
+    def _restored_on_failure(self) -> Iterator[None]:
+        """A change that could not be persisted (full disk) is not served either."""
+        saved = list(self._runtime_ids), list(self._runtime_labels), self._runtime_emb
+        try:
+            yield
+        except BaseException:
+            self._runtime_ids, self._runtime_labels, self._runtime_emb = saved
+            raise
 
     def _persist(self) -> None:
         self._store.parent.mkdir(parents=True, exist_ok=True)
@@ -123,7 +136,20 @@ class Gallery:
 
 
 def write_npz_atomic(path: Path, **arrays: Any) -> None:
-    """Write to a temporary file in the same folder, fsync, then rename over `path`."""
+    """Write to a temporary file in the same folder, fsync, then rename over `path`.
+
+    A full disk raises StorageFull; the temporary file is removed and `path` is left as it was."""
+    try:
+        _write_npz_atomic(path, **arrays)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        logger.error("disk full writing %s: %s", path, exc)
+        raise StorageFull(f"the disk holding {path.parent} is full; nothing was changed. Free space "
+                          "(or delete run-time references) and retry") from None
+
+
+def _write_npz_atomic(path: Path, **arrays: Any) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:

@@ -33,8 +33,12 @@ STATUS: dict[type[errors.ServiceError], int] = {
     errors.UnknownReference: 404,
     errors.UnknownModel: 404,
     ReferenceConflict: 409,
+    errors.RequestTimeout: 408,
     errors.QueueFull: 503,
+    errors.ServerBusy: 503,
     errors.NotReady: 503,
+    errors.EngineTimeout: 503,  # before EngineFailed, its base class
+    errors.StorageFull: 507,
     errors.DeadlineExceeded: 504,
     errors.EngineFailed: 500,
 }
@@ -44,10 +48,12 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in {
         400: "undecodable or unsupported image, or bad tensor", 401: "missing API key",
-        403: "wrong API key", 404: "unknown reference or model", 409: "reference id conflict",
+        403: "wrong API key", 404: "unknown reference or model", 408: "body not received in time",
+        409: "reference id conflict",
         413: "body, image or pair count over the limit", 415: "wrong content type",
-        422: "request does not match the schema", 503: "queue full (Retry-After) or not ready",
-        504: "deadline passed before the request was computed",
+        422: "request does not match the schema",
+        503: "queue full or memory budget busy (Retry-After), engine watchdog, or not ready",
+        504: "deadline passed before the request was computed", 507: "disk full; nothing was changed",
     }.items()
 }
 
@@ -62,11 +68,14 @@ def _service_error(_: Request, exc: Exception) -> JSONResponse:
     headers = None
     if isinstance(exc, errors.QueueFull):
         headers = {"Retry-After": str(max(1, round(exc.retry_after_s)))}
-    elif isinstance(exc, errors.NotReady):
+    elif isinstance(exc, errors.NotReady | errors.ServerBusy | errors.EngineTimeout):
         headers = {"Retry-After": "1"}
+    elif isinstance(exc, errors.RequestTimeout):
+        headers = {"Connection": "close"}  # the rest of the body may still come: this stream is done
     elif isinstance(exc, errors.Unauthorized):
         headers = {"WWW-Authenticate": "Bearer"}
-    if status >= 500 and not isinstance(exc, errors.QueueFull | errors.NotReady | errors.DeadlineExceeded):
+    if status >= 500 and not isinstance(exc, errors.QueueFull | errors.ServerBusy | errors.NotReady
+                                        | errors.DeadlineExceeded):
         logger.error("%s: %s", exc.code, exc.message)
     return error_response(status, exc.code, exc.message, headers)
 

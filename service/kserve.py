@@ -16,6 +16,7 @@ from pydantic import BaseModel, Field, ValidationError
 from service.dispatch import request_timeout_s, submit
 from service.errors import BadTensor, TooManyPairs, UnknownModel
 from service.http_errors import ERROR_RESPONSES
+from service.offload import run_sized
 from service.state import AppState, Loaded
 
 BINARY_HEADER = "inference-header-content-length"
@@ -99,6 +100,12 @@ def check_inputs(loaded: Loaded, arrays: dict[str, np.ndarray], max_pairs: int) 
     return out
 
 
+def _parse_and_check(body: bytes, header_length: str | None, loaded: Loaded, max_pairs: int
+                     ) -> tuple[InferRequest, dict[str, np.ndarray]]:
+    req, arrays = parse_infer_body(body, header_length)
+    return req, check_inputs(loaded, arrays, max_pairs)
+
+
 def encode_response(model: str, version: str, req: InferRequest, outputs: dict[str, np.ndarray]) -> Response:
     wanted = [o.name for o in req.outputs] if req.outputs else list(outputs)
     unknown = [n for n in wanted if n not in outputs]
@@ -146,7 +153,7 @@ def router(state: AppState) -> APIRouter:
 
     @r.get("/health/ready", responses={503: ERROR_RESPONSES[503]})
     async def v2_ready() -> dict[str, Any]:
-        state.require()
+        state.require_ready()
         return {"ready": True}
 
     @r.get("/models/{name}", responses=ERROR_RESPONSES)
@@ -173,8 +180,9 @@ def router(state: AppState) -> APIRouter:
     async def infer(name: str, request: Request) -> Response:
         started = time.monotonic()
         loaded = model_for(name)
-        req, arrays = parse_infer_body(await request.body(), request.headers.get(BINARY_HEADER))
-        tensors = check_inputs(loaded, arrays, state.settings.max_pairs_per_request)
+        body = await request.body()
+        req, tensors = await run_sized(len(body), _parse_and_check, body, request.headers.get(BINARY_HEADER),
+                                       loaded, state.settings.max_pairs_per_request)
         deadline = started + request_timeout_s(request, state.settings)
         result = await submit(request, loaded.batcher, tensors, deadline - time.monotonic())
         state.metrics.observe_served("/v2/infer", len(tensors["visual"]), (time.monotonic() - started) * 1000)

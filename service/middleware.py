@@ -1,14 +1,21 @@
-"""Pure ASGI middleware (no BaseHTTPMiddleware, so client disconnects still reach the routes):
-enforces the body limit before and while a body is read, and counts responses by route and status.
+"""Pure ASGI middleware (no BaseHTTPMiddleware, so client disconnects still reach the routes).
+
+Before a body is read: the body limit (413) and the memory budget (503 `server_busy` with
+Retry-After), both from Content-Length; a body without a length is charged as it streams. While it
+is read: the body limit again, and the body-read timeout (408 `request_timeout`). After: responses
+are counted by route and status.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
+import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
-from service.errors import PayloadTooLarge
+from service.admission import BODY_MEMORY_FACTOR, MemoryBudget
+from service.errors import PayloadTooLarge, RequestTimeout, ServerBusy
 from service.metrics import Metrics
 
 Scope = MutableMapping[str, Any]
@@ -17,59 +24,126 @@ Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
+BUSY_RETRY_AFTER_S = 1
+
 
 def _too_large_message(limit: int) -> str:
     return f"request body is over the limit of {limit} bytes"
 
 
+def _busy_message(budget: MemoryBudget) -> str:
+    return (f"requests in flight hold {budget.used} of the {budget.total} bytes of memory allowed for "
+            "request bodies; retry shortly")
+
+
+class BodyReader:
+    """The request's `receive`, guarded: body bytes against the limit and, for a body without a
+    length, the memory budget; the whole body against the read deadline. After the body is complete
+    receive() only waits for a disconnect, with no deadline."""
+
+    def __init__(self, receive: Receive, max_body_bytes: int, budget: MemoryBudget, charge_stream: bool,
+                 deadline: float) -> None:
+        self._receive, self._max, self._budget = receive, max_body_bytes, budget
+        self._charge_stream, self._deadline = charge_stream, deadline
+        self.seen = 0
+        self.charged = 0  # streamed-body bytes charged to the budget, released by the caller
+        self.done = False
+
+    async def receive(self) -> Message:
+        if self.done:
+            return await self._receive()
+        try:
+            message = await asyncio.wait_for(self._receive(), max(0.0, self._deadline - time.monotonic()))
+        except TimeoutError:
+            self.done = True
+            raise RequestTimeout("the request body did not arrive in time; send it without pauses") from None
+        if message["type"] != "http.request":
+            self.done = True
+            return message
+        self.done = not message.get("more_body", False)
+        self._account(len(message.get("body", b"")))
+        return message
+
+    def _account(self, nbytes: int) -> None:
+        self.seen += nbytes
+        if self.seen > self._max:  # the route's exception handler answers 413
+            raise PayloadTooLarge(_too_large_message(self._max))
+        if self._charge_stream and nbytes:
+            cost = nbytes * BODY_MEMORY_FACTOR
+            if not self._budget.try_charge(cost):
+                raise ServerBusy(_busy_message(self._budget))
+            self.charged += cost
+
+
 class RequestGuard:
-    def __init__(self, app: ASGIApp, max_body_bytes: int, metrics: Metrics) -> None:
+    def __init__(self, app: ASGIApp, max_body_bytes: int, metrics: Metrics, budget: MemoryBudget,
+                 body_timeout_s: float) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
         self.metrics = metrics
+        self.budget = budget
+        self.body_timeout_s = body_timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        status = {"code": 500, "started": False}
-        declared = dict(scope.get("headers") or []).get(b"content-length")
-        if declared is not None and declared.isdigit() and int(declared) > self.max_body_bytes:
-            await self._reject(send, status)
+        status = {"code": 500}
+        deadline = time.monotonic() + self.body_timeout_s
+        headers = dict(scope.get("headers") or [])
+        declared = _content_length(headers)
+        charge = await self._admit(declared, send, status)
+        if charge is None:
             self._count(scope, status["code"])
             return
-        seen = 0
-
-        async def guarded_receive() -> Message:
-            nonlocal seen
-            message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.max_body_bytes:  # the route's exception handler answers 413
-                    raise PayloadTooLarge(_too_large_message(self.max_body_bytes))
-            return message
+        reader = BodyReader(receive, self.max_body_bytes, self.budget,
+                            charge_stream=declared is None and b"transfer-encoding" in headers, deadline=deadline)
 
         async def tracking_send(message: Message) -> None:
             if message["type"] == "http.response.start":
                 status["code"] = message["status"]
-                status["started"] = True
             await send(message)
 
         try:
-            await self.app(scope, guarded_receive, tracking_send)
+            await self.app(scope, reader.receive, tracking_send)
         finally:
+            self.budget.release(charge + reader.charged)
             self._count(scope, status["code"])
 
-    async def _reject(self, send: Send, status: dict[str, Any]) -> None:
-        body = json.dumps({"error": {"code": "payload_too_large",
-                                     "message": _too_large_message(self.max_body_bytes)}}).encode()
-        status["code"] = 413
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
-        await send({"type": "http.response.body", "body": body})
+    async def _admit(self, declared: int | None, send: Send, status: dict[str, Any]) -> int | None:
+        """The bytes to charge for a request of this Content-Length, or None once it was refused."""
+        if declared is not None and declared > self.max_body_bytes:
+            await _answer(send, status, 413, "payload_too_large", _too_large_message(self.max_body_bytes))
+            return None
+        charge = (declared or 0) * BODY_MEMORY_FACTOR
+        if charge > self.budget.total:  # could never be admitted: retrying would not help
+            await _answer(send, status, 413, "payload_too_large", f"a body of {declared} bytes needs about "
+                          f"{charge} bytes of memory; this service allows {self.budget.total} for bodies in flight")
+            return None
+        if charge and not self.budget.try_charge(charge):
+            # At once, before the body is read. The connection is closed after the answer; clients
+            # still sending (httpx, curl) read the 503 when their write fails.
+            await _answer(send, status, 503, "server_busy", _busy_message(self.budget),
+                          extra=[(b"retry-after", str(BUSY_RETRY_AFTER_S).encode())])
+            return None
+        return charge
 
     def _count(self, scope: Scope, code: int) -> None:
         route = scope.get("route")
         endpoint = getattr(route, "path", None) or "unmatched"
         self.metrics.observe_request(endpoint, code)
+
+
+def _content_length(headers: dict[bytes, bytes]) -> int | None:
+    raw = headers.get(b"content-length")
+    return int(raw) if raw is not None and raw.isdigit() else None
+
+
+async def _answer(send: Send, status: dict[str, Any], code: int, error: str, message: str,
+                  extra: list[tuple[bytes, bytes]] | None = None) -> None:
+    body = json.dumps({"error": {"code": error, "message": message}}).encode()
+    status["code"] = code
+    await send({"type": "http.response.start", "status": code,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close"), *(extra or [])]})
+    await send({"type": "http.response.body", "body": body})

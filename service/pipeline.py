@@ -18,6 +18,8 @@ from service.errors import BadImage, ImageTooLarge, ServiceError
 from service.gallery import Gallery
 from service.preprocess import ImageLimits, preprocess_image
 
+B64_CHUNK_CHARS = 1 << 20  # a multiple of 4: every slice but the last decodes on its own
+
 
 @dataclass(frozen=True)
 class RawPair:
@@ -32,7 +34,11 @@ def b64_image(text: str, where: str, max_bytes: int) -> bytes:
     if len(text) * 3 // 4 > max_bytes + 3:
         raise ImageTooLarge(f"{where}: image is about {len(text) * 3 // 4} bytes; the limit is {max_bytes}")
     try:
-        return base64.b64decode(text, validate=True)
+        if len(text) <= B64_CHUNK_CHARS:
+            return base64.b64decode(text, validate=True)
+        # In slices, so that no single call holds the GIL for long (13 MB: ~45 ms in one call).
+        return b"".join(base64.b64decode(text[i:i + B64_CHUNK_CHARS], validate=True)
+                        for i in range(0, len(text), B64_CHUNK_CHARS))
     except (binascii.Error, ValueError):
         raise BadImage(f"{where}: not valid base64") from None
 

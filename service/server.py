@@ -15,8 +15,10 @@ import time
 from types import FrameType
 
 import uvicorn
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from service.app import create_app
+from service.log_limit import RateLimitFilter
 from service.settings import Settings
 from service.state import AppState
 
@@ -38,9 +40,20 @@ def configure_logging(settings: Settings) -> None:
         handler.setFormatter(JsonFormatter())
     else:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.addFilter(RateLimitFilter())  # a flood of bad requests must not flood the log
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(settings.log_level.upper())
+
+
+class IdleTimeoutH11(H11Protocol):
+    """uvicorn's h11 protocol, with its keep-alive timer armed as soon as a connection opens:
+    uvicorn arms it only after a response, so a client that connects and sends nothing would hold
+    its connection (and a file descriptor) forever."""
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self.timeout_keep_alive_task = self.loop.call_later(self.timeout_keep_alive, self.timeout_keep_alive_handler)
 
 
 class DrainingServer(uvicorn.Server):
@@ -71,8 +84,10 @@ class DrainingServer(uvicorn.Server):
 def serve(settings: Settings) -> int:
     configure_logging(settings)
     app = create_app(settings)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None,
-                            timeout_graceful_shutdown=max(1, int(settings.drain_s)), access_log=False)
+    # limit_concurrency: beyond that many open connections uvicorn answers 503 and closes.
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None, http=IdleTimeoutH11,
+                            timeout_graceful_shutdown=max(1, int(settings.drain_s)), access_log=False,
+                            limit_concurrency=settings.max_connections, timeout_keep_alive=settings.keep_alive_s)
     server = DrainingServer(config, app.state.vitapes)
     server.run()
     return 0 if server.started else 1

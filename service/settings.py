@@ -11,6 +11,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.admission import cgroup_memory_limit, default_budget
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MODEL_NAME = "vitapes-tag-synth"
 DEFAULT_MODEL_DIR = REPO_ROOT / "models" / DEFAULT_MODEL_NAME
@@ -30,6 +32,15 @@ class Settings(BaseSettings):
     max_image_bytes: int = Field(10 * 1024 * 1024, ge=1, description="encoded bytes per image")
     max_image_pixels: int = Field(40_000_000, ge=1, description="declared width x height per image")
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1, description="request body bytes at most")
+    max_inflight_bytes: int = Field(0, ge=0, description="memory for request bodies in flight (each charged "
+                                    "3x its length); 0 = the cgroup memory limit less 768 MiB, or 1 GiB "
+                                    "without a limit")
+    body_timeout_s: float = Field(30.0, gt=0, description="the whole request body must arrive within this; "
+                                  "else 408")
+    keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections are closed after this")
+    max_connections: int = Field(1024, ge=1, description="open connections at most; beyond: 503 and close")
+    engine_timeout_s: float = Field(30.0, gt=0, description="an engine call that takes longer fails its batch "
+                                    "(watchdog)")
     providers: str = Field("auto", description="ONNX Runtime execution providers, comma-separated, "
                            "or 'auto' (CUDA when installed, else CPU)")
     intra_op_threads: int = Field(0, ge=0, description="ONNX Runtime threads per session; 0 = all cores")
@@ -42,6 +53,10 @@ class Settings(BaseSettings):
     warmup: bool = Field(True, description="run the engine at batch 1 and max batch before ready")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = "text"
+
+    def inflight_budget(self) -> int:
+        """The memory budget in bytes: the setting, or derived from the cgroup limit."""
+        return self.max_inflight_bytes or default_budget(cgroup_memory_limit())
 
     @model_validator(mode="after")
     def _limits_agree(self) -> Settings:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from service.admission import MemoryBudget
 from service.batcher import DynamicBatcher
 from service.bundle import Bundle
 from service.engine import OnnxEngine
@@ -31,6 +32,7 @@ class AppState:
     ready: bool = False
     draining: bool = False
     warmup_ms: dict[int, float] = field(default_factory=dict)
+    budget: MemoryBudget | None = None  # set by create_app; read by /stats
 
     def require(self) -> Loaded:
         """The loaded model, or NotReady (503) while starting or draining."""
@@ -39,3 +41,12 @@ class AppState:
         if not self.ready or self.loaded is None:
             raise NotReady("the model is still loading; retry shortly")
         return self.loaded
+
+    def require_ready(self) -> Loaded:
+        """require(), and not while an engine call the watchdog gave up on is still running: an
+        engine that hangs keeps this replica out of rotation until it returns."""
+        loaded = self.require()
+        if loaded.batcher.abandoned_calls:
+            raise NotReady(f"{loaded.batcher.abandoned_calls} engine call(s) passed the watchdog and have not "
+                           "returned yet")
+        return loaded

@@ -25,6 +25,25 @@ def encode(img_bgr: np.ndarray, ext: str = ".jpg", **params: int) -> bytes:
     return buf.tobytes()
 
 
+def big_png(frame_bgr: np.ndarray, width: int = 1920, height: int = 1680) -> bytes:
+    """A real frame enlarged and stored as an uncompressed PNG: about width x height x 3 bytes
+    (the defaults give 9.7 MB, a legal image just under the 10 MiB limit)."""
+    img = cv2.resize(frame_bgr, (width, height), interpolation=cv2.INTER_LINEAR)
+    return encode(img, ".png", IMWRITE_PNG_COMPRESSION=0)
+
+
+def proc_status_kib(pid: int, field: str) -> int:
+    """A memory figure of /proc/<pid>/status in KiB: VmRSS (now) or VmHWM (peak)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(f"{field}:"):
+            return int(line.split()[1])
+    raise KeyError(field)
+
+
+def open_fds(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

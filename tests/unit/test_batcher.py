@@ -250,3 +250,42 @@ async def test_a_request_whose_deadline_passed_before_submit_is_refused() -> Non
         await b.submit(req(1), 0.0)
     assert b.queued_pairs == 0
     await b.stop()
+
+
+async def test_watchdog_fails_a_hung_batch_and_the_next_batch_runs() -> None:
+    e = FakeEngine()
+    hang = threading.Event()
+    e.gate = hang  # the first call hangs until released
+    b = await make(e, max_batch_size=4, engine_timeout_s=0.2)
+    with pytest.raises(EngineFailed, match="did not return within 0.2 s .*watchdog") as info:
+        await b.submit(req(1.0), timeout_s=5)
+    assert info.value.code == "engine_timeout"
+    assert (b.watchdog_timeouts, b.abandoned_calls) == (1, 1)
+    e.gate = None  # calls from now on return at once, in the fresh pool beside the stuck thread
+    result = await b.submit(req(2.0), timeout_s=5)
+    assert result.outputs["y"].tolist() == [[4.0]]
+    assert b.abandoned_calls == 1  # the hung call still has not returned
+    hang.set()
+    await b.stop(1)
+
+
+async def test_an_abandoned_call_that_returns_is_no_longer_counted() -> None:
+    gate = threading.Event()
+    e = FakeEngine()
+    e.gate = gate
+    b = await make(e, max_batch_size=4, engine_timeout_s=0.1)
+    with pytest.raises(EngineFailed, match="watchdog"):
+        await b.submit(req(1.0), timeout_s=5)
+    assert b.abandoned_calls == 1
+    gate.set()
+    for _ in range(100):
+        if b.abandoned_calls == 0:
+            break
+        await asyncio.sleep(0.02)
+    assert b.abandoned_calls == 0
+    await b.stop(1)
+
+
+def test_watchdog_timeout_is_validated() -> None:
+    with pytest.raises(ValueError, match="engine_timeout_s"):
+        DynamicBatcher(FakeEngine(), engine_timeout_s=0)

@@ -89,3 +89,29 @@ def test_kill_9_during_writes_leaves_a_loadable_gallery(tmp_path: Path) -> None:
     refs = References(np.eye(1, 64, dtype=np.float32), np.array(["seed"]), np.array(["S"]))
     g = Gallery(refs, tmp_path, "m")  # loads whatever the last complete write left
     assert len(g) >= 2  # a torn write would have left an unreadable store and only the seed
+
+
+def test_a_full_disk_keeps_the_previous_file_and_the_served_gallery(bundled: References, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    from service import gallery as gallery_module
+    from service.errors import StorageFull
+
+    g = Gallery(bundled, tmp_path, "m")
+    g.add(["r1"], ["R"], unit([0, 0, 1])[None])
+    store = tmp_path / "m" / "references.npz"
+    before = store.read_bytes()
+
+    def full(*_: object, **__: object) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(gallery_module.np, "savez", full)
+    with pytest.raises(StorageFull, match="is full; nothing was changed"):
+        g.add(["r2"], ["R"], unit([1, 1, 0])[None])
+    with pytest.raises(StorageFull):
+        g.delete("r1")
+    assert store.read_bytes() == before
+    assert [p.name for p in store.parent.iterdir()] == ["references.npz"]  # no temporary file left
+    assert [i["id"] for i in g.items()] == ["a", "b", "r1"]
+    assert g.search(unit([0, 0, 1])[None], 1)[0][0].id == "r1"
