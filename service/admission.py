@@ -22,17 +22,21 @@ BODY_MEMORY_FACTOR = 3
 # batch, Python and the libraries (measured RSS of a warmed-up idle server: about 0.45 GiB).
 RUNTIME_RESERVE_BYTES = 768 * 1024 * 1024
 MIN_BUDGET_BYTES = 128 * 1024 * 1024
-NO_CGROUP_BUDGET_BYTES = 1024 * 1024 * 1024
-CGROUP_MEMORY_MAX = Path("/sys/fs/cgroup/memory.max")
+NO_CGROUP_BUDGET_BYTES = 512 * 1024 * 1024
+CGROUP_LIMIT_FILES = (Path("/sys/fs/cgroup/memory.max"),  # cgroup v2
+                      Path("/sys/fs/cgroup/memory/memory.limit_in_bytes"))  # cgroup v1
+NO_LIMIT_ABOVE = 1 << 60  # cgroup v1 writes "no limit" as a number near 2**63
 
 
-def cgroup_memory_limit(path: Path = CGROUP_MEMORY_MAX) -> int | None:
-    """The cgroup v2 memory limit in bytes, or None when there is none (no file, or "max")."""
-    try:
-        text = path.read_text().strip()
-    except OSError:
-        return None
-    return int(text) if text.isdigit() else None
+def cgroup_memory_limit(paths: tuple[Path, ...] = CGROUP_LIMIT_FILES) -> int | None:
+    """The cgroup memory limit in bytes (v2, else v1), or None when there is none."""
+    for path in paths:
+        try:
+            text = path.read_text().strip()
+        except OSError:
+            continue
+        return int(text) if text.isdigit() and int(text) < NO_LIMIT_ABOVE else None
+    return None
 
 
 def default_budget(limit: int | None) -> int:

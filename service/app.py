@@ -36,9 +36,10 @@ from service.errors import (
     UnsupportedMediaType,
 )
 from service.gallery import Gallery
+from service.json_lift import lift_long_strings
 from service.metrics import Metrics
 from service.middleware import RequestGuard
-from service.offload import run_sized
+from service.offload import read_body, run_sized
 from service.pipeline import Preprocessor, RawPair, b64_image, l2_normalise, postprocess
 from service.preprocess import ImageLimits
 from service.schemas import (
@@ -99,7 +100,7 @@ def _body_errors(exc: ValidationError) -> RequestValidationError:
     return RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()])
 
 
-def validate_json(model: type[BaseModel], body: bytes) -> Any:
+def validate_json(model: type[BaseModel], body: bytes | bytearray) -> Any:
     try:
         return model.model_validate_json(body)
     except ValidationError as exc:
@@ -117,24 +118,31 @@ async def _form_file(form: Any, name: str, limit: int) -> bytes:
     return data
 
 
-async def read_chunks(request: Request) -> list[bytes]:
-    """The body as received; joined later, off the loop, with the parsing."""
-    return [chunk async for chunk in request.stream() if chunk]
+def _json_images(body: bytes | bytearray, model: type[BaseModel], items: str
+                 ) -> tuple[Any, list[tuple[str | memoryview, str | memoryview]]]:
+    """Validate a JSON body whose list `items` holds base64 `visual`/`tactile` strings -> the
+    request and each item's (visual, tactile). Long strings are not copied (json_lift)."""
+    lifted = lift_long_strings(body)
+    if lifted is not None:
+        req = validate_json(model, lifted.skeleton)
+        taken = [(lifted.take(it.visual), lifted.take(it.tactile)) for it in getattr(req, items)]
+        images = [(v, t) for v, t in taken if v is not None and t is not None]
+        if not lifted.strings and len(images) == len(taken):
+            return req, images
+    req = validate_json(model, body)  # a long string outside the image fields: the schema sees all
+    return req, [(it.visual, it.tactile) for it in getattr(req, items)]
 
 
-def _json_pairs(chunks: list[bytes], model: type[BaseModel], settings: Settings) -> tuple[list[RawPair], Any]:
-    """Join, validate, base64-decode (runs in a worker thread for large bodies)."""
-    body = b"".join(chunks)
-    chunks.clear()  # the parts are not needed once joined: halves the body's peak memory
-    req = validate_json(model, body)
-    del body
-    if len(req.pairs) > settings.max_pairs_per_request:
-        raise TooManyPairs(f"{len(req.pairs)} pairs in one request; the limit is "
+def _json_pairs(body: bytearray, model: type[BaseModel], settings: Settings) -> tuple[list[RawPair], Any]:
+    """Validate, then base64-decode (runs in the parsing thread for large bodies)."""
+    req, images = _json_images(body, model, "pairs")
+    if len(images) > settings.max_pairs_per_request:
+        raise TooManyPairs(f"{len(images)} pairs in one request; the limit is "
                            f"{settings.max_pairs_per_request}")
     limit = settings.max_image_bytes
-    pairs = [RawPair(b64_image(p.visual, f"pairs[{i}].visual", limit),
-                     b64_image(p.tactile, f"pairs[{i}].tactile", limit)) for i, p in enumerate(req.pairs)]
-    return pairs, req.model_copy(update={"pairs": []})  # the base64 text is not kept while computing
+    pairs = [RawPair(b64_image(v, f"pairs[{i}].visual", limit), b64_image(t, f"pairs[{i}].tactile", limit))
+             for i, (v, t) in enumerate(images)]
+    return pairs, req
 
 
 async def read_pairs(request: Request, settings: Settings, model: type[BaseModel]
@@ -143,8 +151,8 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
     ctype = content_type(request)
     limit = settings.max_image_bytes
     if ctype == "application/json":
-        chunks = await read_chunks(request)
-        return await run_sized(sum(map(len, chunks)), _json_pairs, chunks, model, settings)
+        body = await read_body(request)
+        return await run_sized(len(body), _json_pairs, body, model, settings)
     if ctype == "multipart/form-data":
         async with request.form(max_files=2, max_fields=8) as form:
             pair = RawPair(await _form_file(form, "visual", limit), await _form_file(form, "tactile", limit))
@@ -174,13 +182,11 @@ async def compute(request: Request, loaded: Loaded, pairs: list[RawPair], deadli
         reservation.release()
 
 
-def _reference_pairs(chunks: list[bytes], settings: Settings) -> tuple[list[RawPair], ReferencesAdd]:
-    body = b"".join(chunks)
-    chunks.clear()
-    req: ReferencesAdd = validate_json(ReferencesAdd, body)
+def _reference_pairs(body: bytearray, settings: Settings) -> tuple[list[RawPair], ReferencesAdd]:
+    req, images = _json_images(body, ReferencesAdd, "items")
     limit = settings.max_image_bytes
-    return [RawPair(b64_image(it.visual, f"items[{i}].visual", limit),
-                    b64_image(it.tactile, f"items[{i}].tactile", limit)) for i, it in enumerate(req.items)], req
+    return [RawPair(b64_image(v, f"items[{i}].visual", limit), b64_image(t, f"items[{i}].tactile", limit))
+            for i, (v, t) in enumerate(images)], req
 
 
 def timing(result: BatchResult, started: float) -> dict[str, Any]:
@@ -286,8 +292,8 @@ def _reference_routes(app: FastAPI, state: AppState) -> None:
         loaded = state.require()
         if content_type(request) != "application/json":
             raise UnsupportedMediaType("POST /references takes application/json")
-        chunks = await read_chunks(request)
-        pairs, req = await run_sized(sum(map(len, chunks)), _reference_pairs, chunks, settings)
+        body = await read_body(request)
+        pairs, req = await run_sized(len(body), _reference_pairs, body, settings)
         deadline = time.monotonic() + request_timeout_s(request, settings)
         embeddings = []
         step = settings.max_batch_size

@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field, ValidationError
 from service.dispatch import request_timeout_s, submit
 from service.errors import BadTensor, TooManyPairs, UnknownModel
 from service.http_errors import ERROR_RESPONSES
-from service.offload import run_sized
+from service.offload import read_body, run_sized
 from service.state import AppState, Loaded
 
 BINARY_HEADER = "inference-header-content-length"
@@ -43,7 +43,7 @@ class InferRequest(BaseModel):
     outputs: list[RequestedOutput] | None = None
 
 
-def parse_infer_body(body: bytes, header_length: str | None) -> tuple[InferRequest, dict[str, np.ndarray]]:
+def parse_infer_body(body: bytes | bytearray, header_length: str | None) -> tuple[InferRequest, dict[str, np.ndarray]]:
     """JSON (optionally followed by binary tensor data) -> request and input arrays by name."""
     json_len = len(body)
     if header_length is not None:
@@ -100,7 +100,7 @@ def check_inputs(loaded: Loaded, arrays: dict[str, np.ndarray], max_pairs: int) 
     return out
 
 
-def _parse_and_check(body: bytes, header_length: str | None, loaded: Loaded, max_pairs: int
+def _parse_and_check(body: bytes | bytearray, header_length: str | None, loaded: Loaded, max_pairs: int
                      ) -> tuple[InferRequest, dict[str, np.ndarray]]:
     req, arrays = parse_infer_body(body, header_length)
     return req, check_inputs(loaded, arrays, max_pairs)
@@ -180,7 +180,7 @@ def router(state: AppState) -> APIRouter:
     async def infer(name: str, request: Request) -> Response:
         started = time.monotonic()
         loaded = model_for(name)
-        body = await request.body()
+        body = await read_body(request)
         req, tensors = await run_sized(len(body), _parse_and_check, body, request.headers.get(BINARY_HEADER),
                                        loaded, state.settings.max_pairs_per_request)
         deadline = started + request_timeout_s(request, state.settings)

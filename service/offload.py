@@ -1,23 +1,55 @@
-"""Running CPU-heavy request steps (JSON parsing and validation, base64 decoding) off the event loop.
+"""Large request bodies: read without a final copy, and parsed (JSON parsing and validation,
+base64 decoding) off the event loop.
 
 A 50 MB JSON body takes tens of milliseconds to parse and as long again to decode; on the loop
-that would stall every other request, health probes included. Small bodies stay on the loop,
-where a thread hop would cost more than the work.
+that would stall every other request, health probes included. One thread does this for every
+request: the steps hold the GIL, so more threads would not parse faster, they would only take
+the GIL from the event loop more often; and one thread serves requests first in, first out, so
+under load the earliest finish in time instead of all finishing late. Small bodies stay on the
+loop, where a thread hop would cost more than the work.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import os
+import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
+
+from starlette.requests import Request
 
 T = TypeVar("T")
 
 OFF_LOOP_BYTES = 64 * 1024
+BACKGROUND_NICENESS = 5
+
+# Not lowered in priority, unlike the decoding threads: this thread holds the GIL, and while a
+# deprioritised holder waits for a core the event loop would wait with it.
+_PARSER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parse")
+
+
+def lower_priority() -> None:
+    """Run this thread below the event loop (Linux: per-thread niceness): when cores are short, the
+    loop, which answers health probes and admits or refuses requests, goes first. For threads that
+    mostly run without the GIL (OpenCV decoding)."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICENESS)
+
+
+async def read_body(request: Request) -> bytearray:
+    """The whole body, appended chunk by chunk as it arrives: a 50 MB body is never joined in one
+    copy (that alone holds the GIL for 10-20 ms)."""
+    body = bytearray()
+    async for chunk in request.stream():
+        body += chunk
+    return body
 
 
 async def run_sized(nbytes: int, fn: Callable[..., T], *args: object) -> T:
-    """fn(*args), in a worker thread when the input is over OFF_LOOP_BYTES."""
+    """fn(*args), in the parsing thread when the input is over OFF_LOOP_BYTES."""
     if nbytes > OFF_LOOP_BYTES:
-        return await asyncio.to_thread(fn, *args)
+        return await asyncio.get_running_loop().run_in_executor(_PARSER, fn, *args)
     return fn(*args)

@@ -5,20 +5,19 @@ postprocess (softmax, top-k labels, gallery matches). Images are decoded off the
 from __future__ import annotations
 
 import asyncio
-import base64
 import binascii
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import pybase64
 
 from service.bundle import Bundle
 from service.errors import BadImage, ImageTooLarge, ServiceError
 from service.gallery import Gallery
+from service.offload import lower_priority
 from service.preprocess import ImageLimits, preprocess_image
-
-B64_CHUNK_CHARS = 1 << 20  # a multiple of 4: every slice but the last decodes on its own
 
 
 @dataclass(frozen=True)
@@ -27,20 +26,24 @@ class RawPair:
     tactile: bytes
 
 
-def b64_image(text: str, where: str, max_bytes: int) -> bytes:
-    """base64 (optionally a data: URL) -> bytes; the size limit is checked before decoding."""
-    if text.startswith("data:"):
-        _, _, text = text.partition(",")
+def b64_image(text: str | memoryview, where: str, max_bytes: int) -> bytes:
+    """base64 (optionally a data: URL), as text or as a view of the request body's bytes -> bytes;
+    the size limit is checked before decoding."""
+    text = _strip_data_url(text)
     if len(text) * 3 // 4 > max_bytes + 3:
         raise ImageTooLarge(f"{where}: image is about {len(text) * 3 // 4} bytes; the limit is {max_bytes}")
     try:
-        if len(text) <= B64_CHUNK_CHARS:
-            return base64.b64decode(text, validate=True)
-        # In slices, so that no single call holds the GIL for long (13 MB: ~45 ms in one call).
-        return b"".join(base64.b64decode(text[i:i + B64_CHUNK_CHARS], validate=True)
-                        for i in range(0, len(text), B64_CHUNK_CHARS))
+        return pybase64.b64decode(text, validate=True)  # SIMD: ~2 ms for 13 MB (the stdlib: ~50 ms)
     except (binascii.Error, ValueError):
         raise BadImage(f"{where}: not valid base64") from None
+
+
+def _strip_data_url(text: str | memoryview) -> str | memoryview:
+    if isinstance(text, str):
+        return text.partition(",")[2] if text.startswith("data:") else text
+    head = bytes(text[:256])  # "data:image/png;base64," and the like are short
+    comma = head.find(b",")
+    return text[comma + 1:] if head.startswith(b"data:") and comma >= 0 else text
 
 
 class Preprocessor:
@@ -49,7 +52,7 @@ class Preprocessor:
     def __init__(self, bundle: Bundle, limits: ImageLimits, threads: int = 2) -> None:
         self.visual_spec, self.tactile_spec = bundle.visual_spec, bundle.tactile_spec
         self.limits = limits
-        self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="decode")
+        self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="decode", initializer=lower_priority)
 
     def _one(self, data: bytes, modality: str, index: int) -> np.ndarray:
         spec = self.visual_spec if modality == "visual" else self.tactile_spec

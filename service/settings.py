@@ -33,7 +33,7 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(40_000_000, ge=1, description="declared width x height per image")
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1, description="request body bytes at most")
     max_inflight_bytes: int = Field(0, ge=0, description="memory for request bodies in flight (each charged "
-                                    "3x its length); 0 = the cgroup memory limit less 768 MiB, or 1 GiB "
+                                    "3x its length); 0 = the cgroup memory limit less 768 MiB, or 512 MiB "
                                     "without a limit")
     body_timeout_s: float = Field(30.0, gt=0, description="the whole request body must arrive within this; "
                                   "else 408")

@@ -8,17 +8,19 @@ from __future__ import annotations
 import base64
 import json
 import socket
-import threading
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
-from tests.helpers import ServerProcess, big_png, open_fds, proc_status_kib
+from tests.helpers import ROOT, ServerProcess, big_png, open_fds, proc_status_kib
 
 
 def b64(data: bytes) -> str:
@@ -26,29 +28,17 @@ def b64(data: bytes) -> str:
 
 
 @contextmanager
-def probing(url: str, period_s: float = 0.05) -> Iterator[list[float]]:
-    """GET url on a fresh connection every period_s (as a kubelet probe does) while the block runs;
-    yields the list of latencies in ms, filled in as it goes. A failed probe counts as 10 s."""
+def probing(port: int, path: str, period_s: float = 0.05) -> Iterator[list[float]]:
+    """Health probes from their own process (tests/probe.py) while the block runs; the list of
+    latencies in ms is filled in when the block ends. A failed probe counts as 10 s."""
     latencies: list[float] = []
-    stop = threading.Event()
-
-    def loop() -> None:
-        while not stop.is_set():
-            started = time.monotonic()
-            try:
-                ok = httpx.get(url, timeout=10).status_code == 200
-            except httpx.HTTPError:
-                ok = False
-            latencies.append((time.monotonic() - started) * 1000 if ok else 10_000.0)
-            stop.wait(period_s)
-
-    thread = threading.Thread(target=loop, daemon=True)
-    thread.start()
+    prober = subprocess.Popen([sys.executable, "-m", "tests.probe", str(port), path, str(period_s)], cwd=ROOT,
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     try:
         yield latencies
     finally:
-        stop.set()
-        thread.join(15)
+        out, _ = prober.communicate(b"", timeout=30)
+        latencies.extend(json.loads(out))
 
 
 def _post_json(url: str, body: bytes) -> httpx.Response:
@@ -66,7 +56,7 @@ def test_forty_52_mb_bodies_stay_within_the_memory_budget_and_health_stays_fast(
     assert len(body) > 50_000_000
     footprint_kib = proc_status_kib(server.proc.pid, "VmHWM")  # loaded and warmed up, before any load
     budget = httpx.get(f"{server.url}/stats").json()["admission"]["budget_bytes"]
-    with probing(f"{server.url}/health/live") as probes, ThreadPoolExecutor(40) as pool:
+    with probing(server.port, "/health/live", period_s=0.02) as probes, ThreadPoolExecutor(40) as pool:
         answers = list(pool.map(lambda _: _post_json(f"{server.url}/predict", body), range(40)))
     peak_kib = proc_status_kib(server.proc.pid, "VmHWM")
     codes = [r.status_code for r in answers]
@@ -84,3 +74,208 @@ def test_forty_52_mb_bodies_stay_within_the_memory_budget_and_health_stays_fast(
     assert peak_kib * 1024 < footprint_kib * 1024 + budget
     assert len(probes) >= 10
     assert p99 < 100, f"/health/live p99 {p99:.1f} ms while 40 large bodies were served"
+
+
+STALLED_HEAD = (b"POST /predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                b"Content-Length: 1048576\r\n\r\n")
+
+
+def _open_stalled(port: int, n: int, head: bytes = STALLED_HEAD) -> list[socket.socket]:
+    """n connections that send headers announcing a 1 MB body, then nothing."""
+    socks = []
+    for _ in range(n):
+        s = socket.create_connection(("127.0.0.1", port), timeout=10)
+        s.sendall(head)
+        socks.append(s)
+    return socks
+
+
+def _first_lines_when_closed(socks: list[socket.socket], within_s: float) -> list[bytes | None]:
+    """Per socket: the status line of whatever it was answered, once the server closed it; None if
+    it was still open after within_s."""
+    import selectors
+
+    sel = selectors.DefaultSelector()
+    got: dict[int, bytes] = {}
+    for i, s in enumerate(socks):
+        s.setblocking(False)
+        sel.register(s, selectors.EVENT_READ, i)
+        got[i] = b""
+    closed: dict[int, bytes] = {}
+    end = time.monotonic() + within_s
+    while len(closed) < len(socks) and time.monotonic() < end:
+        for key, _ in sel.select(timeout=0.2):
+            i = key.data
+            try:
+                data = key.fileobj.recv(65536)  # type: ignore[union-attr]
+            except (ConnectionResetError, BlockingIOError):
+                data = b""
+            got[i] += data
+            if not data:
+                closed[i] = got[i].split(b"\r\n", 1)[0]
+                sel.unregister(key.fileobj)
+    sel.close()
+    return [closed.get(i) for i in range(len(socks))]
+
+
+@pytest.mark.slow
+def test_800_stalled_uploads_are_closed_within_the_body_timeout_and_the_service_stays_ready(
+        start_server: Callable[..., ServerProcess]) -> None:
+    server = start_server(VITAPES_BODY_TIMEOUT_S="3", VITAPES_KEEP_ALIVE_S="2")
+    pid = server.proc.pid
+    fds_idle = open_fds(pid)
+    with probing(server.port, "/health/ready", period_s=0.1) as probes:
+        socks = _open_stalled(server.port, 800)
+        fds_held = open_fds(pid)
+        started = time.monotonic()
+        lines = _first_lines_when_closed(socks, within_s=3 + 10)
+        closed_after_s = time.monotonic() - started
+        time.sleep(0.5)
+    for s in socks:
+        s.close()
+    time.sleep(0.5)
+    fds_after = open_fds(pid)
+    answers = {line for line in lines if line is not None}
+    print(f"\nfds idle {fds_idle}, with 800 stalled {fds_held}, after {fds_after}; all closed after "
+          f"{closed_after_s:.1f} s; answers {answers}; {len(probes)} readiness probes, "
+          f"{sum(p >= 10_000 for p in probes)} failed")
+    assert None not in lines, f"{lines.count(None)} of 800 stalled uploads still open"
+    assert answers <= {b"HTTP/1.1 408 Request Timeout", b"HTTP/1.1 503 Service Unavailable"}
+    assert b"HTTP/1.1 408 Request Timeout" in answers
+    assert probes
+    assert max(probes) < 10_000, "a readiness probe failed while uploads were stalled"
+    assert fds_held <= fds_idle + 800 + 16  # one per connection at most
+    assert fds_after <= fds_idle + 4
+    assert httpx.get(f"{server.url}/health/ready").status_code == 200
+
+
+def test_a_stalled_body_gets_408_request_timeout(start_server: Callable[..., ServerProcess]) -> None:
+    server = start_server(VITAPES_BODY_TIMEOUT_S="1")
+    with socket.create_connection(("127.0.0.1", server.port), timeout=20) as s:
+        s.sendall(STALLED_HEAD + b'{"pairs": [')
+        answer = b""
+        while chunk := s.recv(65536):
+            answer += chunk
+    head, _, body = answer.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 408")
+    assert b"connection: close" in head.lower()
+    error = json.loads(body)["error"]
+    assert error["code"] == "request_timeout"
+    assert "did not arrive in time" in error["message"]
+
+
+def test_connections_beyond_the_cap_get_503_and_idle_ones_are_closed(
+        start_server: Callable[..., ServerProcess]) -> None:
+    server = start_server(VITAPES_MAX_CONNECTIONS="20", VITAPES_BODY_TIMEOUT_S="4", VITAPES_KEEP_ALIVE_S="1")
+    silent = socket.create_connection(("127.0.0.1", server.port), timeout=10)  # sends nothing at all
+    held = _open_stalled(server.port, 30)
+    lines = _first_lines_when_closed(held + [silent], within_s=4 + 10)
+    refused = [line for line in lines[:30] if line == b"HTTP/1.1 503 Service Unavailable"]
+    assert None not in lines
+    assert len(refused) >= 10  # 30 connections against a cap of 20 (the silent one among them)
+    assert lines[30] == b""  # the silent connection was closed without an answer
+    for s in [*held, silent]:
+        s.close()
+    assert httpx.get(f"{server.url}/health/ready").status_code == 200
+
+
+def test_a_hung_engine_call_fails_its_batch_clearly_and_the_service_recovers(
+        start_server: Callable[..., ServerProcess], real_pair: tuple[bytes, bytes]) -> None:
+    # 10 ms is far below what 8 pairs of this model (84 GFLOP) can take on any CPU: the call is
+    # still running when the watchdog fires, as a hung one would be.
+    server = start_server(VITAPES_ENGINE_TIMEOUT_S="0.01", VITAPES_MAX_BATCH_SIZE="8",
+                          VITAPES_MAX_PAIRS_PER_REQUEST="8")
+    v, t = real_pair
+    r = httpx.post(f"{server.url}/predict", json={"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}, timeout=60)
+    assert r.status_code == 503, r.text
+    assert r.headers["retry-after"] == "1"
+    error = r.json()["error"]
+    assert error["code"] == "engine_timeout"
+    assert "did not return within 0.01 s" in error["message"]
+    assert "watchdog" in error["message"]
+    end = time.monotonic() + 60
+    while httpx.get(f"{server.url}/health/ready").status_code != 200 and time.monotonic() < end:
+        time.sleep(0.1)
+    stats = httpx.get(f"{server.url}/stats").json()["engine"]
+    assert (stats["watchdog_timeouts"], stats["abandoned_calls"]) == (1, 0)
+    assert "abandoned by the watchdog has returned" in server.log()
+
+
+@pytest.fixture
+def small_disk(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """A real 1 MiB tmpfs: a disk that really fills up (root only; skipped where mount is refused)."""
+    import subprocess
+
+    path = tmp_path_factory.mktemp("disk")
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(path)],
+                             capture_output=True, check=False)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def _fill(disk: Path) -> Path:
+    """Write zeros until the disk refuses (unbuffered, so the refusal comes from the write)."""
+    import os
+
+    filler = disk / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
+    try:
+        while os.write(fd, b"\0" * 4096):
+            pass
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    return filler
+
+
+def test_a_full_disk_answers_507_and_keeps_the_gallery(start_server: Callable[..., ServerProcess],
+                                                       small_disk: Path, real_pair: tuple[bytes, bytes]) -> None:
+    server = start_server(VITAPES_DATA_DIR=str(small_disk), VITAPES_API_KEY="k")
+    auth = {"Authorization": "Bearer k"}
+    v, t = real_pair
+
+    def add(ref_id: str) -> httpx.Response:
+        item = {"id": ref_id, "label": "Rubber", "visual": b64(v), "tactile": b64(t)}
+        return httpx.post(f"{server.url}/references", json={"items": [item]}, headers=auth, timeout=60)
+
+    assert add("lab/first").status_code == 201
+    store = next(small_disk.rglob("references.npz"))
+    before = store.read_bytes()
+    filler = _fill(small_disk)
+    full = add("lab/second")
+    assert full.status_code == 507, full.text
+    assert full.json()["error"]["code"] == "insufficient_storage"
+    assert "is full; nothing was changed" in full.json()["error"]["message"]
+    deleted = httpx.delete(f"{server.url}/references/lab/first", headers=auth)
+    assert deleted.status_code == 507
+    assert store.read_bytes() == before
+    assert not [p for p in store.parent.iterdir() if p.name != "references.npz"]  # no temporary file left
+    ids = [i["id"] for i in httpx.get(f"{server.url}/references").json()["items"]]
+    assert "lab/first" in ids
+    assert "lab/second" not in ids
+    filler.unlink()
+    assert add("lab/second").status_code == 201
+
+
+def test_a_storm_of_bad_requests_does_not_flood_the_log(start_server: Callable[..., ServerProcess]) -> None:
+    server = start_server()
+    for _ in range(300):  # malformed HTTP: uvicorn logs a warning for each one
+        with socket.create_connection(("127.0.0.1", server.port), timeout=10) as s:
+            s.sendall(b"NOT HTTP AT ALL\r\n\r\n")
+            while s.recv(4096):
+                pass
+    with httpx.Client(timeout=30) as client:
+        for _ in range(300):  # bad images: answered 400, logged not at all
+            r = client.post(f"{server.url}/predict", json={"pairs": [{"visual": "AAAA", "tactile": "AAAA"}]})
+            assert r.status_code == 400
+    assert httpx.get(f"{server.url}/health/ready").status_code == 200
+    log = server.log()
+    invalid = log.count("Invalid HTTP request received.")
+    print(f"\n{invalid} of 300 'Invalid HTTP request' warnings logged; log has {len(log.splitlines())} lines")
+    assert 1 <= invalid <= 10
+    assert len(log.splitlines()) < 40

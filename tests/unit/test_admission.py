@@ -18,12 +18,16 @@ from service.settings import Settings
 
 
 def test_cgroup_limit_is_read_and_max_means_none(tmp_path: Path) -> None:
-    f = tmp_path / "memory.max"
-    f.write_text("2147483648\n")
-    assert cgroup_memory_limit(f) == 2 * 1024**3
-    f.write_text("max\n")
-    assert cgroup_memory_limit(f) is None
-    assert cgroup_memory_limit(tmp_path / "absent") is None
+    v2, v1 = tmp_path / "memory.max", tmp_path / "memory.limit_in_bytes"
+    v2.write_text("2147483648\n")
+    assert cgroup_memory_limit((v2, v1)) == 2 * 1024**3
+    v2.write_text("max\n")
+    assert cgroup_memory_limit((v2, v1)) is None
+    v1.write_text("1073741824\n")
+    assert cgroup_memory_limit((tmp_path / "absent", v1)) == 1024**3
+    v1.write_text("9223372036854771712\n")  # v1's "unlimited"
+    assert cgroup_memory_limit((tmp_path / "absent", v1)) is None
+    assert cgroup_memory_limit((tmp_path / "absent",)) is None
 
 
 def test_default_budget_leaves_room_for_the_runtime() -> None:
