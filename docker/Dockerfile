@@ -25,6 +25,8 @@ RUN python3 -m venv /opt/venv \
 COPY models ./models
 
 # Settings come from the environment (see the README); these are the container's defaults.
+# VITAPES_MAX_INFLIGHT_BYTES is left unset: the memory budget for request bodies then derives from
+# the container's cgroup memory limit (the limit less 768 MiB for the runtime).
 ENV VITAPES_HOST=0.0.0.0 \
     VITAPES_PORT=8000 \
     VITAPES_MODEL_DIR=/app/models/vitapes-tag-synth \

@@ -42,9 +42,10 @@ class BodyReader:
     receive() only waits for a disconnect, with no deadline."""
 
     def __init__(self, receive: Receive, max_body_bytes: int, budget: MemoryBudget, charge_stream: bool,
-                 deadline: float) -> None:
+                 timeout_s: float) -> None:
         self._receive, self._max, self._budget = receive, max_body_bytes, budget
-        self._charge_stream, self._deadline = charge_stream, deadline
+        self._charge_stream, self._timeout_s = charge_stream, timeout_s
+        self._deadline = time.monotonic() + timeout_s
         self.seen = 0
         self.charged = 0  # streamed-body bytes charged to the budget, released by the caller
         self.done = False
@@ -56,7 +57,8 @@ class BodyReader:
             message = await asyncio.wait_for(self._receive(), max(0.0, self._deadline - time.monotonic()))
         except TimeoutError:
             self.done = True
-            raise RequestTimeout("the request body did not arrive in time; send it without pauses") from None
+            raise RequestTimeout(f"the request body did not arrive within {self._timeout_s:g} s of its headers; "
+                                 "send it without pauses") from None
         if message["type"] != "http.request":
             self.done = True
             return message
@@ -89,7 +91,6 @@ class RequestGuard:
             await self.app(scope, receive, send)
             return
         status = {"code": 500}
-        deadline = time.monotonic() + self.body_timeout_s
         headers = dict(scope.get("headers") or [])
         declared = _content_length(headers)
         charge = await self._admit(declared, send, status)
@@ -97,7 +98,8 @@ class RequestGuard:
             self._count(scope, status["code"])
             return
         reader = BodyReader(receive, self.max_body_bytes, self.budget,
-                            charge_stream=declared is None and b"transfer-encoding" in headers, deadline=deadline)
+                            charge_stream=declared is None and b"transfer-encoding" in headers,
+                            timeout_s=self.body_timeout_s)
 
         async def tracking_send(message: Message) -> None:
             if message["type"] == "http.response.start":

@@ -47,13 +47,24 @@ def configure_logging(settings: Settings) -> None:
 
 
 class IdleTimeoutH11(H11Protocol):
-    """uvicorn's h11 protocol, with its keep-alive timer armed as soon as a connection opens:
-    uvicorn arms it only after a response, so a client that connects and sends nothing would hold
-    its connection (and a file descriptor) forever."""
+    """uvicorn's h11 protocol, with its idle timer (keep-alive) armed whenever no request is being
+    served: uvicorn arms it only after a response and cancels it on any data, so a client that
+    connects and sends nothing, sends half a request head, or stops in the middle of a body nobody
+    reads would hold its connection (and a file descriptor) forever."""
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
-        self.timeout_keep_alive_task = self.loop.call_later(self.timeout_keep_alive, self.timeout_keep_alive_handler)
+        self._arm_idle_timer()
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        if self.cycle is None or self.cycle.response_complete:
+            self._arm_idle_timer()
+
+    def _arm_idle_timer(self) -> None:
+        if self.timeout_keep_alive_task is None and not self.transport.is_closing():
+            self.timeout_keep_alive_task = self.loop.call_later(self.timeout_keep_alive,
+                                                                self.timeout_keep_alive_handler)
 
 
 class DrainingServer(uvicorn.Server):

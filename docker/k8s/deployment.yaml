@@ -33,17 +33,32 @@ spec:
               value: "8"
             - name: VITAPES_INTRA_OP_THREADS
               value: "2"
+            # Bodies must arrive within 30 s (else 408); idle connections close after 5 s; at most
+            # 1024 open connections (beyond: 503 and close).
+            - name: VITAPES_BODY_TIMEOUT_S
+              value: "30"
+            - name: VITAPES_KEEP_ALIVE_S
+              value: "5"
+            - name: VITAPES_MAX_CONNECTIONS
+              value: "1024"
+          # Measured (README, "Heavy and hostile load"): a warmed-up replica holds about 0.3 GiB;
+          # 40 concurrent 52 MB bodies peaked at footprint + 0.3 GiB with a 512 MiB budget. The
+          # budget for bodies in flight (VITAPES_MAX_INFLIGHT_BYTES, unset) derives from this limit:
+          # 2 GiB less 768 MiB for the runtime = 1.25 GiB, so the peak stays under the limit.
           resources:
             requests:
               cpu: "2"
               memory: 1Gi
             limits:
               memory: 2Gi
+          # Probe timeouts: /health/live answered within 0.1-0.3 s (p99, max) while large bodies were
+          # parsed on a shared 2-core machine; 2 s leaves room, 3 failures in a row before a restart.
           readinessProbe:
             httpGet:
               path: /health/ready
               port: http
             periodSeconds: 5
+            timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:
             httpGet:
@@ -51,12 +66,14 @@ spec:
               port: http
             initialDelaySeconds: 10
             periodSeconds: 10
+            timeoutSeconds: 2
             failureThreshold: 3
           startupProbe:
             httpGet:
               path: /health/ready
               port: http
             periodSeconds: 2
+            timeoutSeconds: 2
             failureThreshold: 60
           volumeMounts:
             - name: data

@@ -161,20 +161,22 @@ def test_a_stalled_body_gets_408_request_timeout(start_server: Callable[..., Ser
     assert b"connection: close" in head.lower()
     error = json.loads(body)["error"]
     assert error["code"] == "request_timeout"
-    assert "did not arrive in time" in error["message"]
+    assert "did not arrive within 1 s of its headers" in error["message"]
 
 
 def test_connections_beyond_the_cap_get_503_and_idle_ones_are_closed(
         start_server: Callable[..., ServerProcess]) -> None:
     server = start_server(VITAPES_MAX_CONNECTIONS="20", VITAPES_BODY_TIMEOUT_S="4", VITAPES_KEEP_ALIVE_S="1")
     silent = socket.create_connection(("127.0.0.1", server.port), timeout=10)  # sends nothing at all
+    half = socket.create_connection(("127.0.0.1", server.port), timeout=10)
+    half.sendall(b"POST /predict HTTP/1.1\r\nHost: 127.")  # half a request head, then nothing
     held = _open_stalled(server.port, 30)
-    lines = _first_lines_when_closed(held + [silent], within_s=4 + 10)
+    lines = _first_lines_when_closed([*held, silent, half], within_s=4 + 10)
     refused = [line for line in lines[:30] if line == b"HTTP/1.1 503 Service Unavailable"]
     assert None not in lines
-    assert len(refused) >= 10  # 30 connections against a cap of 20 (the silent one among them)
-    assert lines[30] == b""  # the silent connection was closed without an answer
-    for s in [*held, silent]:
+    assert len(refused) >= 10  # 30 connections against a cap of 20 (two idle ones among them)
+    assert lines[30:] == [b"", b""]  # the idle connections were closed without an answer
+    for s in [*held, silent, half]:
         s.close()
     assert httpx.get(f"{server.url}/health/ready").status_code == 200
 

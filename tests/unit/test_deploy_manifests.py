@@ -45,3 +45,28 @@ def test_invalid_manifest_is_caught() -> None:
            "spec": {"replicas": "two", "selector": {}, "template": {}}}
     with pytest.raises(kubernetes_validate.ValidationError):
         kubernetes_validate.validate(bad, kubernetes_validate.latest_version(), strict=True)
+
+
+def _bytes(quantity: str) -> int:
+    units = {"Ki": 1024, "Mi": 1024**2, "Gi": 1024**3}
+    return int(quantity[:-2]) * units[quantity[-2:]] if quantity[-2:] in units else int(quantity)
+
+
+def test_memory_limit_budget_and_probe_timeouts_agree() -> None:
+    """The budget derived from the pod's limit admits the largest legal body, and leaves the runtime
+    its reserve; probes wait longer than the measured worst answer under load."""
+    from service.admission import BODY_MEMORY_FACTOR, RUNTIME_RESERVE_BYTES, default_budget
+    from service.settings import Settings
+
+    deployment = next(d for _, d in docs() if d["kind"] == "Deployment")
+    container = deployment["spec"]["template"]["spec"]["containers"][0]
+    env = {e["name"]: e["value"] for e in container["env"]}
+    assert "VITAPES_MAX_INFLIGHT_BYTES" not in env  # derived from the limit below
+    limit = _bytes(container["resources"]["limits"]["memory"])
+    request = _bytes(container["resources"]["requests"]["memory"])
+    budget = default_budget(limit)
+    assert budget == limit - RUNTIME_RESERVE_BYTES
+    assert budget >= Settings().max_body_bytes * BODY_MEMORY_FACTOR
+    assert RUNTIME_RESERVE_BYTES <= request <= limit
+    for probe in ("readinessProbe", "livenessProbe", "startupProbe"):
+        assert container[probe]["timeoutSeconds"] >= 2, probe
