@@ -228,8 +228,7 @@ def create_app(settings: Settings) -> FastAPI:
     http_errors.install(app)
     app.add_exception_handler(ClientGone, _client_gone_handler)
     state.budget = MemoryBudget(settings.inflight_budget())
-    app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes, metrics=state.metrics,
-                       budget=state.budget, body_timeout_s=settings.body_timeout_s)
+    app.add_middleware(RequestGuard, state=state)
     _inference_routes(app, state)
     _reference_routes(app, state)
     _ops_routes(app, state)

@@ -17,6 +17,7 @@ from typing import Any
 from service.admission import BODY_MEMORY_FACTOR, MemoryBudget
 from service.errors import PayloadTooLarge, RequestTimeout, ServerBusy
 from service.metrics import Metrics
+from service.state import AppState
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -78,13 +79,16 @@ class BodyReader:
 
 
 class RequestGuard:
-    def __init__(self, app: ASGIApp, max_body_bytes: int, metrics: Metrics, budget: MemoryBudget,
-                 body_timeout_s: float) -> None:
+    """Admission, body guarding and counting for every HTTP request; `state.requests_in_flight`
+    counts the requests inside the app, so that a drain can let them finish."""
+
+    def __init__(self, app: ASGIApp, state: AppState) -> None:
         self.app = app
-        self.max_body_bytes = max_body_bytes
-        self.metrics = metrics
-        self.budget = budget
-        self.body_timeout_s = body_timeout_s
+        self.state = state
+        self.max_body_bytes = state.settings.max_body_bytes
+        self.metrics: Metrics = state.metrics
+        self.budget = state.budget or MemoryBudget(state.settings.inflight_budget())
+        self.body_timeout_s = state.settings.body_timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -106,9 +110,11 @@ class RequestGuard:
                 status["code"] = message["status"]
             await send(message)
 
+        self.state.requests_in_flight += 1
         try:
             await self.app(scope, reader.receive, tracking_send)
         finally:
+            self.state.requests_in_flight -= 1
             self.budget.release(charge + reader.charged)
             self._count(scope, status["code"])
 

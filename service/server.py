@@ -1,7 +1,8 @@
 """Running the app under uvicorn with a graceful drain on SIGTERM.
 
-On the first SIGTERM/SIGINT readiness goes 503 and new work is refused at once; queued and in-flight
-requests finish (at most VITAPES_DRAIN_S); then uvicorn closes and the process exits 0.
+On the first SIGTERM/SIGINT readiness goes 503 and new work is refused at once; requests already
+inside, queued and in-flight work finish (at most VITAPES_DRAIN_S); then uvicorn closes and the
+process exits 0.
 A second signal stops at once.
 """
 
@@ -86,6 +87,9 @@ class DrainingServer(uvicorn.Server):
         loaded = self.state.loaded
         assert loaded is not None
         end = time.monotonic() + self.state.settings.drain_s
+        # Requests already inside (reading, parsing, decoding) finish first; new ones get 503.
+        while self.state.requests_in_flight and time.monotonic() < end:
+            await asyncio.sleep(0.01)
         await loaded.batcher.stop(max(0.0, end - time.monotonic()))
         await asyncio.sleep(0.05)  # let finished requests write their responses
         logger.info("drained; shutting down")

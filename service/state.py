@@ -33,6 +33,7 @@ class AppState:
     draining: bool = False
     warmup_ms: dict[int, float] = field(default_factory=dict)
     budget: MemoryBudget | None = None  # set by create_app; read by /stats
+    requests_in_flight: int = 0  # HTTP requests inside the app (RequestGuard counts them)
 
     def require(self) -> Loaded:
         """The loaded model, or NotReady (503) while starting or draining."""
