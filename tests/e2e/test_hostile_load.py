@@ -6,14 +6,16 @@ disk, a storm of bad requests. Every load here is bounded in count and time and 
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
+import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -27,7 +29,7 @@ def b64(data: bytes) -> str:
     return base64.b64encode(data).decode()
 
 
-@contextmanager
+@contextlib.contextmanager
 def probing(port: int, path: str, period_s: float = 0.05) -> Iterator[list[float]]:
     """Health probes from their own process (tests/probe.py) while the block runs; the list of
     latencies in ms is filled in when the block ends. A failed probe counts as 10 s."""
@@ -42,6 +44,10 @@ def probing(port: int, path: str, period_s: float = 0.05) -> Iterator[list[float
 
 
 def _post_json(url: str, body: bytes) -> httpx.Response:
+    """POST from a client thread that yields to the server under test: here both share two cores,
+    where in service they would not (each of 40 clients copies its 52 MB body at once)."""
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
     return httpx.post(url, content=body, headers={"content-type": "application/json"}, timeout=120)
 
 
@@ -221,8 +227,6 @@ def small_disk(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
 def _fill(disk: Path) -> Path:
     """Write zeros until the disk refuses (unbuffered, so the refusal comes from the write)."""
-    import os
-
     filler = disk / "filler"
     fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
     try:
