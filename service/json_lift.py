@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 LIFT_MIN_CHARS = 64 * 1024
 FIND_WINDOW = 256 * 1024
+MAX_LITERALS = 4096  # an image request has a few per pair; scanning millions in Python would be slow
 QUOTE, BACKSLASH = 0x22, 0x5C
 
 
@@ -43,7 +44,9 @@ def lift_long_strings(body: bytes | bytearray, min_chars: int = LIFT_MIN_CHARS) 
     out: list[bytes | bytearray] = []
     lifted = Lifted(b"", prefix)
     pos = 0
-    for start, end in _string_literals(body):
+    for count, (start, end) in enumerate(_string_literals(body)):
+        if count >= MAX_LITERALS:
+            return None  # not the shape of an image request: pydantic's parse is faster at this
         if end - start - 1 < min_chars or _find(body, BACKSLASH, start, end) >= 0:
             continue
         token = f"{prefix}{len(lifted.strings)}"

@@ -83,3 +83,11 @@ def test_a_data_url_view_is_stripped_before_decoding() -> None:
     assert isinstance(got[0][0], memoryview)
     assert b64_image(got[0][0], "pairs[0].visual", 10**6) == data
     assert b64_image(got[0][1], "pairs[0].tactile", 10**6) == data
+
+
+def test_a_body_of_many_strings_is_left_to_the_schema() -> None:
+    from service.json_lift import MAX_LITERALS
+
+    v, t = images()
+    body = json.dumps({"pairs": [{"visual": v, "tactile": t}], "junk": [""] * (MAX_LITERALS + 1)}).encode()
+    assert lift_long_strings(body) is None
