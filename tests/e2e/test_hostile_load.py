@@ -285,3 +285,22 @@ def test_a_storm_of_bad_requests_does_not_flood_the_log(start_server: Callable[.
     print(f"\n{invalid} of 300 'Invalid HTTP request' warnings logged; log has {len(log.splitlines())} lines")
     assert 1 <= invalid <= 10
     assert len(log.splitlines()) < 40
+
+
+def test_bodies_are_charged_from_their_length_or_as_they_stream(start_server: Callable[..., ServerProcess]) -> None:
+    server = start_server(VITAPES_MAX_INFLIGHT_BYTES="3000000")  # room for about 1 MB of body
+
+    def chunks() -> Iterator[bytes]:
+        for _ in range(20):
+            yield b" " * 100_000  # 2 MB in all, without a Content-Length
+
+    streamed = httpx.post(f"{server.url}/predict", content=chunks(), headers={"content-type": "application/json"},
+                          timeout=60)
+    assert streamed.status_code == 503
+    assert streamed.json()["error"]["code"] == "server_busy"
+    assert streamed.headers["retry-after"] == "1"
+    never = httpx.post(f"{server.url}/predict", content=b" " * 2_000_000, headers={"content-type": "application/json"},
+                       timeout=60)
+    assert never.status_code == 413  # 2 MB would need 6 MB: it could never be admitted
+    assert "allows 3000000 for bodies in flight" in never.json()["error"]["message"]
+    assert httpx.get(f"{server.url}/stats").json()["admission"]["in_flight_bytes"] == 0
