@@ -196,7 +196,7 @@ def run_all(runners: dict[str, Runner], bundle: Bundle, v: np.ndarray, t: np.nda
     times = time_interleaved(runners, v, t, batches, repeats)
     emb = bundle.manifest.outputs.embedding.onnx_name
     reference = _all_outputs(runners["onnxruntime fp32"], v, t)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name, runner in runners.items():
         agree = {} if "random weights" in name else agreement(reference, _all_outputs(runner, v, t), emb)
         for b in batches:

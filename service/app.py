@@ -23,6 +23,7 @@ from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
 
 from service import http_errors, kserve
+from service.admission import MemoryBudget
 from service.batcher import BatchResult, DynamicBatcher
 from service.bundle import load_bundle
 from service.dispatch import ClientGone, request_timeout_s, submit
@@ -35,8 +36,10 @@ from service.errors import (
     UnsupportedMediaType,
 )
 from service.gallery import open_gallery
+from service.json_lift import lift_long_strings
 from service.metrics import Metrics
 from service.middleware import RequestGuard
+from service.offload import read_body, run_sized
 from service.pipeline import Preprocessor, RawPair, b64_image, l2_normalise, postprocess
 from service.preprocess import ImageLimits
 from service.schemas import (
@@ -63,7 +66,8 @@ def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float
     limits = ImageLimits(settings.max_image_bytes, settings.max_image_pixels)
     batcher = DynamicBatcher(engine.infer, max_batch_size=settings.max_batch_size,
                              max_delay_ms=settings.max_delay_ms, max_queue_pairs=settings.max_queue_pairs,
-                             workers=settings.engine_workers, on_batch=metrics.observe_batch)
+                             workers=settings.engine_workers, engine_timeout_s=settings.engine_timeout_s,
+                             on_batch=metrics.observe_batch)
     decode_threads = settings.decode_threads or cores_available()
     return Loaded(bundle, engine, choice, batcher, gallery, Preprocessor(bundle, limits, decode_threads)), warm
 
@@ -95,7 +99,7 @@ def _body_errors(exc: ValidationError) -> RequestValidationError:
     return RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()])
 
 
-def validate_json(model: type[BaseModel], body: bytes) -> Any:
+def validate_json(model: type[BaseModel], body: bytes | bytearray) -> Any:
     try:
         return model.model_validate_json(body)
     except ValidationError as exc:
@@ -113,19 +117,41 @@ async def _form_file(form: Any, name: str, limit: int) -> bytes:
     return data
 
 
+def _json_images(body: bytes | bytearray, model: type[BaseModel], items: str
+                 ) -> tuple[Any, list[tuple[str | memoryview, str | memoryview]]]:
+    """Validate a JSON body whose list `items` holds base64 `visual`/`tactile` strings -> the
+    request and each item's (visual, tactile). Long strings are not copied (json_lift)."""
+    lifted = lift_long_strings(body)
+    if lifted is not None:
+        req = validate_json(model, lifted.skeleton)
+        taken = [(lifted.take(it.visual), lifted.take(it.tactile)) for it in getattr(req, items)]
+        images = [(v, t) for v, t in taken if v is not None and t is not None]
+        if not lifted.strings and len(images) == len(taken):
+            return req, images
+    req = validate_json(model, body)  # a long string outside the image fields: the schema sees all
+    return req, [(it.visual, it.tactile) for it in getattr(req, items)]
+
+
+def _json_pairs(body: bytearray, model: type[BaseModel], settings: Settings) -> tuple[list[RawPair], Any]:
+    """Validate, then base64-decode (runs in the parsing thread for large bodies)."""
+    req, images = _json_images(body, model, "pairs")
+    if len(images) > settings.max_pairs_per_request:
+        raise TooManyPairs(f"{len(images)} pairs in one request; the limit is "
+                           f"{settings.max_pairs_per_request}")
+    limit = settings.max_image_bytes
+    pairs = [RawPair(b64_image(v, f"pairs[{i}].visual", limit), b64_image(t, f"pairs[{i}].tactile", limit))
+             for i, (v, t) in enumerate(images)]
+    return pairs, req
+
+
 async def read_pairs(request: Request, settings: Settings, model: type[BaseModel]
                      ) -> tuple[list[RawPair], Any]:
     """JSON with base64 images, or multipart with files `visual` and `tactile` (one pair)."""
     ctype = content_type(request)
     limit = settings.max_image_bytes
     if ctype == "application/json":
-        req = validate_json(model, await request.body())
-        if len(req.pairs) > settings.max_pairs_per_request:
-            raise TooManyPairs(f"{len(req.pairs)} pairs in one request; the limit is "
-                               f"{settings.max_pairs_per_request}")
-        pairs = [RawPair(b64_image(p.visual, f"pairs[{i}].visual", limit),
-                         b64_image(p.tactile, f"pairs[{i}].tactile", limit)) for i, p in enumerate(req.pairs)]
-        return pairs, req
+        body = await read_body(request)
+        return await run_sized(len(body), _json_pairs, body, model, settings)
     if ctype == "multipart/form-data":
         async with request.form(max_files=2, max_fields=8) as form:
             pair = RawPair(await _form_file(form, "visual", limit), await _form_file(form, "tactile", limit))
@@ -153,6 +179,13 @@ async def compute(request: Request, loaded: Loaded, pairs: list[RawPair], deadli
         return await submit(request, loaded.batcher, tensors, deadline - time.monotonic(), reservation)
     finally:
         reservation.release()
+
+
+def _reference_pairs(body: bytearray, settings: Settings) -> tuple[list[RawPair], ReferencesAdd]:
+    req, images = _json_images(body, ReferencesAdd, "items")
+    limit = settings.max_image_bytes
+    return [RawPair(b64_image(v, f"items[{i}].visual", limit), b64_image(t, f"items[{i}].tactile", limit))
+            for i, (v, t) in enumerate(images)], req
 
 
 def timing(result: BatchResult, started: float) -> dict[str, Any]:
@@ -195,7 +228,8 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.vitapes = state
     http_errors.install(app)
     app.add_exception_handler(ClientGone, _client_gone_handler)
-    app.add_middleware(RequestGuard, max_body_bytes=settings.max_body_bytes, metrics=state.metrics)
+    state.budget = MemoryBudget(settings.inflight_budget())
+    app.add_middleware(RequestGuard, state=state)
     _inference_routes(app, state)
     _reference_routes(app, state)
     _ops_routes(app, state)
@@ -258,11 +292,9 @@ def _reference_routes(app: FastAPI, state: AppState) -> None:
         loaded = state.require()
         if content_type(request) != "application/json":
             raise UnsupportedMediaType("POST /references takes application/json")
-        req = validate_json(ReferencesAdd, await request.body())
+        body = await read_body(request)
+        pairs, req = await run_sized(len(body), _reference_pairs, body, settings)
         loaded.gallery.require_writable()
-        limit = settings.max_image_bytes
-        pairs = [RawPair(b64_image(it.visual, f"items[{i}].visual", limit),
-                         b64_image(it.tactile, f"items[{i}].tactile", limit)) for i, it in enumerate(req.items)]
         deadline = time.monotonic() + request_timeout_s(request, settings)
         embeddings = []
         step = settings.max_batch_size
@@ -294,9 +326,10 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
 
     @app.get("/health/ready", response_model=Health, responses={503: err[503]}, tags=["health"])
     async def ready() -> Any:
-        """200 once the model is loaded and warmed up; 503 before that and while draining. The detail
-        says whether the gallery store is ok or degraded (predictions go on with known references)."""
-        loaded = state.require()
+        """200 once the model is loaded and warmed up; 503 before that, while draining, and while an
+        engine call that passed the watchdog has not returned. The detail says whether the gallery
+        store is ok or degraded (predictions go on with known references)."""
+        loaded = state.require_ready()
         return {"status": "ready", "detail": {"gallery": loaded.gallery.status()}}
 
     @app.get("/stats", tags=["observability"])
@@ -311,11 +344,16 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
                            "request_timeout_ms": settings.request_timeout_ms,
                            "workers": settings.engine_workers, "warmup_ms": state.warmup_ms,
                            "cancelled_requests": loaded.batcher.cancelled,
-                           "expired_requests": loaded.batcher.expired})
+                           "expired_requests": loaded.batcher.expired,
+                           "watchdog_timeouts": loaded.batcher.watchdog_timeouts,
+                           "abandoned_calls": loaded.batcher.abandoned_calls})
+        budget = state.budget
+        admission = {"budget_bytes": budget.total, "in_flight_bytes": budget.used,
+                     "refused_requests": budget.refused} if budget else {}
         q = loaded.batcher if loaded else None
         snap = state.metrics.snapshot(q.queued_pairs if q else 0, q.queued_requests if q else 0, engine)
         gallery = loaded.gallery.status() if loaded else None
-        return {"ready": state.ready and not state.draining, **snap, "gallery": gallery}
+        return {"ready": state.ready and not state.draining, "admission": admission, **snap, "gallery": gallery}
 
     @app.get("/metrics", tags=["observability"], response_class=Response,
              responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}})

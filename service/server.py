@@ -1,7 +1,8 @@
 """Running the app under uvicorn with a graceful drain on SIGTERM.
 
-On the first SIGTERM/SIGINT readiness goes 503 and new work is refused at once; queued and in-flight
-requests finish (at most VITAPES_DRAIN_S); then uvicorn closes and the process exits 0.
+On the first SIGTERM/SIGINT readiness goes 503 and new work is refused at once; requests already
+inside, queued and in-flight work finish (at most VITAPES_DRAIN_S); then uvicorn closes and the
+process exits 0.
 A second signal stops at once.
 """
 
@@ -15,8 +16,10 @@ import time
 from types import FrameType
 
 import uvicorn
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from service.app import create_app
+from service.log_limit import RateLimitFilter
 from service.settings import Settings
 from service.state import AppState
 
@@ -38,9 +41,31 @@ def configure_logging(settings: Settings) -> None:
         handler.setFormatter(JsonFormatter())
     else:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.addFilter(RateLimitFilter())  # a flood of bad requests must not flood the log
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(settings.log_level.upper())
+
+
+class IdleTimeoutH11(H11Protocol):
+    """uvicorn's h11 protocol, with its idle timer (keep-alive) armed whenever no request is being
+    served: uvicorn arms it only after a response and cancels it on any data, so a client that
+    connects and sends nothing, sends half a request head, or stops in the middle of a body nobody
+    reads would hold its connection (and a file descriptor) forever."""
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._arm_idle_timer()
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        if self.cycle is None or self.cycle.response_complete:
+            self._arm_idle_timer()
+
+    def _arm_idle_timer(self) -> None:
+        if self.timeout_keep_alive_task is None and not self.transport.is_closing():
+            self.timeout_keep_alive_task = self.loop.call_later(self.timeout_keep_alive,
+                                                                self.timeout_keep_alive_handler)
 
 
 class DrainingServer(uvicorn.Server):
@@ -62,6 +87,9 @@ class DrainingServer(uvicorn.Server):
         loaded = self.state.loaded
         assert loaded is not None
         end = time.monotonic() + self.state.settings.drain_s
+        # Requests already inside (reading, parsing, decoding) finish first; new ones get 503.
+        while self.state.requests_in_flight and time.monotonic() < end:
+            await asyncio.sleep(0.01)
         await loaded.batcher.stop(max(0.0, end - time.monotonic()))
         await asyncio.sleep(0.05)  # let finished requests write their responses
         logger.info("drained; shutting down")
@@ -71,8 +99,10 @@ class DrainingServer(uvicorn.Server):
 def serve(settings: Settings) -> int:
     configure_logging(settings)
     app = create_app(settings)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None,
-                            timeout_graceful_shutdown=max(1, int(settings.drain_s)), access_log=False)
+    # limit_concurrency: beyond that many open connections uvicorn answers 503 and closes.
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None, http=IdleTimeoutH11,
+                            timeout_graceful_shutdown=max(1, int(settings.drain_s)), access_log=False,
+                            limit_concurrency=settings.max_connections, timeout_keep_alive=settings.keep_alive_s)
     server = DrainingServer(config, app.state.vitapes)
     server.run()
     return 0 if server.started else 1

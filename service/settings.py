@@ -14,6 +14,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.admission import cgroup_memory_limit, default_budget
+
 logger = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -42,6 +44,15 @@ class Settings(BaseSettings):
         "fp16 a TensorRT mode; auto: the fastest the bundle marks as verified")
     variant: Literal["fp32", "int8"] | None = Field(
         None, description="deprecated old name of VITAPES_PRECISION", deprecated=True)
+    max_inflight_bytes: int = Field(0, ge=0, description="memory for request bodies in flight (each charged "
+                                    "3x its length); 0 = the cgroup memory limit less 768 MiB, or 512 MiB "
+                                    "without a limit")
+    body_timeout_s: float = Field(30.0, gt=0, description="the whole request body must arrive within this; "
+                                  "else 408")
+    keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections are closed after this")
+    max_connections: int = Field(1024, ge=1, description="open connections at most; beyond: 503 and close")
+    engine_timeout_s: float = Field(30.0, gt=0, description="an engine call that takes longer fails its batch "
+                                    "(watchdog)")
     providers: str = Field("auto", description="ONNX Runtime execution providers, comma-separated, "
                            "or 'auto' (TensorRT/CUDA when this build has them, else CPU)")
     intra_op_threads: int = Field(0, ge=0, description="engine threads; 0 = the cores given to the process")
@@ -57,6 +68,10 @@ class Settings(BaseSettings):
     warmup: bool = Field(True, description="run the engine at every batch size up to the max before ready")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = "text"
+
+    def inflight_budget(self) -> int:
+        """The memory budget in bytes: the setting, or derived from the cgroup limit."""
+        return self.max_inflight_bytes or default_budget(cgroup_memory_limit())
 
     @model_validator(mode="after")
     def _old_names(self) -> Settings:

@@ -6,6 +6,7 @@ of a write leaves the previous file intact.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import tempfile
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from service.bundle import References
-from service.errors import BundleError, UnknownReference
+from service.errors import BundleError, StorageFull, UnknownReference
 from service.gallery.search import apply_change, empty_references
 from service.gallery.store import ReferenceConflict
 
@@ -93,7 +94,21 @@ def read_npz(path: Path, dim: int) -> References:
 
 
 def write_npz_atomic(path: Path, **arrays: Any) -> None:
-    """Write to a temporary file in the same folder, fsync, then rename over `path`."""
+    """Write to a temporary file in the same folder, fsync, then rename over `path`.
+
+    A full disk raises StorageFull (507); the temporary file is removed and `path` is left as it was,
+    and the caller keeps serving what it had (FileStore assigns its references only after the write)."""
+    try:
+        _write_npz_atomic(path, **arrays)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        logger.error("disk full writing %s: %s", path, exc)
+        raise StorageFull(f"the disk holding {path.parent} is full; nothing was changed. Free space "
+                          "(or delete run-time references) and retry") from None
+
+
+def _write_npz_atomic(path: Path, **arrays: Any) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:

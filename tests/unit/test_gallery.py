@@ -133,3 +133,29 @@ def test_gallery_url_must_be_postgresql(tmp_path: Path) -> None:
         Settings(gallery_url="mysql://db/x")
     assert Settings(gallery_url="postgresql://u:p@db:5432/x").gallery_url is not None
     assert "p@db" not in repr(Settings(gallery_url="postgresql://u:p@db:5432/x"))  # a secret: never logged
+
+
+def test_a_full_disk_keeps_the_previous_file_and_the_served_gallery(bundled: References, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+
+    from service.errors import StorageFull
+    from service.gallery import file_store
+
+    g = file_gallery(bundled, tmp_path)
+    g.add(["r1"], ["R"], unit([0, 0, 1])[None])
+    store = tmp_path / "m" / "references.npz"
+    before = store.read_bytes()
+
+    def full(*_: object, **__: object) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(file_store.np, "savez", full)
+    with pytest.raises(StorageFull, match="is full; nothing was changed"):
+        g.add(["r2"], ["R"], unit([1, 1, 0])[None])
+    with pytest.raises(StorageFull):
+        g.delete("r1")
+    assert store.read_bytes() == before
+    assert [p.name for p in store.parent.iterdir()] == ["references.npz"]  # no temporary file left
+    assert [i["id"] for i in g.items()] == ["a", "b", "r1"]
+    assert g.search(unit([0, 0, 1])[None], 1)[0][0].id == "r1"
