@@ -247,6 +247,7 @@ def _inference_routes(app: FastAPI, state: AppState) -> None:
                         ) -> tuple[Loaded, Any, BatchResult, float, int]:
         started = time.monotonic()
         loaded = state.require()
+        loaded.batcher.refuse_if_full()
         pairs, req = await read_pairs(request, settings, model)
         result = await compute(request, loaded, pairs, started + request_timeout_s(request, settings))
         return loaded, req, result, started, len(pairs)

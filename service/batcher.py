@@ -164,6 +164,11 @@ class DynamicBatcher:
         self._reserved += pairs
         return Reservation(self, pairs)
 
+    def refuse_if_full(self) -> None:
+        """QueueFull/NotReady now if not even one more pair could be queued: lets the caller refuse a
+        request before reading and parsing its body, the costliest part of a refusal under overload."""
+        self.reserve(1).release()
+
     async def submit(self, inputs: Arrays, timeout_s: float, reservation: Reservation | None = None) -> BatchResult:
         """Queue one request (arrays with a leading pair axis) and wait for its rows of the outputs.
 

@@ -289,3 +289,18 @@ async def test_an_abandoned_call_that_returns_is_no_longer_counted() -> None:
 def test_watchdog_timeout_is_validated() -> None:
     with pytest.raises(ValueError, match="engine_timeout_s"):
         DynamicBatcher(FakeEngine(), engine_timeout_s=0)
+
+
+async def test_refuse_if_full_refuses_before_any_body_is_read() -> None:
+    b = DynamicBatcher(lambda x: x, max_batch_size=2, max_queue_pairs=2)
+    await b.start()
+    try:
+        b.refuse_if_full()  # room: nothing is held afterwards
+        assert b.reserved_pairs == 0
+        held = b.reserve(2)
+        with pytest.raises(QueueFull):
+            b.refuse_if_full()
+        held.release()
+        b.refuse_if_full()
+    finally:
+        await b.stop()
