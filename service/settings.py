@@ -55,7 +55,7 @@ class Settings(BaseSettings):
                                     "(watchdog)")
     providers: str = Field("auto", description="ONNX Runtime execution providers, comma-separated, "
                            "or 'auto' (TensorRT/CUDA when this build has them, else CPU)")
-    intra_op_threads: int = Field(0, ge=0, description="engine threads; 0 = the cores given to the process")
+    intra_op_threads: int = Field(0, ge=0, description="engine threads; 0 = the runtime's default (all cores)")
     engine_workers: int = Field(1, ge=1, description="batches computed concurrently (OpenVINO: streams)")
     decode_threads: int = Field(0, ge=0, description="image decoding threads; 0 = the cores given to the process")
     data_dir: Path = Field(Path("var"), description="run-time references")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -46,7 +47,7 @@ def _provider_options(providers: list[str], precision: str) -> list[tuple[str, d
         opts: dict[str, Any] = {}
         if p == "TensorrtExecutionProvider":
             opts = {"trt_fp16_enable": precision == "fp16", "trt_engine_cache_enable": True,
-                    "trt_engine_cache_path": os.environ.get("VITAPES_TRT_CACHE", "/tmp/vitapes-trt")}
+                    "trt_engine_cache_path": os.path.join(tempfile.gettempdir(), "vitapes-trt")}
         out.append((p, opts))
     return out
 

@@ -21,8 +21,10 @@ from service.settings import Settings
 logger = logging.getLogger(__name__)
 
 # Fastest first on a CPU (this machine, batch 8: openvino int8 > openvino bf16 > onnxruntime int8 >
-# openvino fp32 ~ onnxruntime fp32); on a GPU onnxruntime's CUDA/TensorRT providers come first.
-CPU_RANKING = (("openvino", "int8"), ("openvino", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32"))
+# onnxruntime fp32, the reference); openvino fp32 last, reached only with VITAPES_RUNTIME=openvino.
+# On a GPU onnxruntime's CUDA/TensorRT providers.
+CPU_RANKING = (("openvino", "int8"), ("openvino", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32"),
+               ("openvino", "fp32"))
 GPU_RANKING = (("onnxruntime", "fp32"),)
 
 

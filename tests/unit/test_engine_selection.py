@@ -109,3 +109,9 @@ def test_the_old_variant_setting_still_works(monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setenv("VITAPES_PRECISION", "fp32")
     with pytest.warns(DeprecationWarning, match="VITAPES_PRECISION"):
         assert Settings().precision == "fp32"
+
+
+def test_a_pinned_openvino_falls_back_to_its_fp32(bundle: Bundle) -> None:
+    b = with_precisions(bundle, fp32=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]))
+    choice = choose(settings(runtime="openvino"), b)
+    assert (choice.runtime, choice.precision, choice.verified) == ("openvino", "fp32", True)
