@@ -1,9 +1,11 @@
 """OpenVINO on the CPU: reads the bundle's ONNX file (fp32, or its int8 QDQ model); bf16 through the
 inference-precision hint (AMX or AVX-512 BF16 where the CPU has them).
 
-Static shapes: one compiled model per batch size 1..max_batch (compiled at start-up; OpenVINO plans
-memory and picks kernels per shape, which beats one dynamic-shape model), with a dynamic-shape model
-for anything else. Each compiled model keeps a small pool of infer requests so that several engine
+Static shapes for batch 1 and the max batch (compiled at start-up; OpenVINO plans memory and picks
+kernels per shape: +8% over a dynamic-shape model at both sizes, measured), with a dynamic-shape
+model for the sizes between. Only those two: every static model costs about 50 MB of memory (all
+of 1..8 took the idle service from 320 to 750 MB), and a lone client (batch 1) and saturation (max
+batch) are where the speed matters. Each compiled model keeps a small pool of infer requests so that several engine
 workers can run batches at once (with the THROUGHPUT hint, on separate streams).
 """
 
@@ -69,12 +71,12 @@ class OpenVinoEngine(Engine):
         self._dynamic = _Compiled(core.compile_model(model, "CPU", self.config), streams)
         self._static: dict[int, _Compiled] = {}
         if static_shapes:
-            for b in range(1, max_batch + 1):
+            for b in sorted({1, max_batch}):
                 self._static[b] = _Compiled(core.compile_model(self._reshaped(model, b), "CPU", self.config),
                                             streams)
         self.load_seconds = time.perf_counter() - start
         logger.info("openvino: %s (%s, %s) in %.2fs", model_path.name, precision,
-                    f"static batch 1..{max_batch}" if static_shapes else "dynamic batch", self.load_seconds)
+                    f"static batch {sorted(self._static)}" if static_shapes else "dynamic batch", self.load_seconds)
 
     def _reshaped(self, model: ov.Model, batch: int) -> ov.Model:
         clone = model.clone()
@@ -94,5 +96,5 @@ class OpenVinoEngine(Engine):
                 "device": "CPU", "threads": self.threads or "all", "streams": self.streams,
                 "performance_hint": self.config["PERFORMANCE_HINT"],
                 "inference_precision": self.config["INFERENCE_PRECISION_HINT"],
-                "shapes": f"static 1..{max(self._static)}" if self._static else "dynamic",
+                "shapes": f"static {sorted(self._static)}, dynamic otherwise" if self._static else "dynamic",
                 "model_file": self.model_path.name, "load_seconds": round(self.load_seconds, 2)}
