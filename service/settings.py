@@ -37,13 +37,6 @@ class Settings(BaseSettings):
     max_image_bytes: int = Field(10 * 1024 * 1024, ge=1, description="encoded bytes per image")
     max_image_pixels: int = Field(40_000_000, ge=1, description="declared width x height per image")
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1, description="request body bytes at most")
-    runtime: Literal["auto", "onnxruntime", "openvino"] = Field(
-        "auto", description="inference runtime; auto: the fastest verified runtime/precision on this machine")
-    precision: Literal["auto", "fp32", "bf16", "int8", "fp16"] = Field(
-        "auto", description="model precision; int8 is the bundle's quantised model, bf16 an OpenVINO mode, "
-        "fp16 a TensorRT mode; auto: the fastest the bundle marks as verified")
-    variant: Literal["fp32", "int8"] | None = Field(
-        None, description="deprecated old name of VITAPES_PRECISION", deprecated=True)
     max_inflight_bytes: int = Field(0, ge=0, description="memory for request bodies in flight (each charged "
                                     "3x its length); 0 = the cgroup memory limit less 768 MiB, or 512 MiB "
                                     "without a limit")
@@ -53,6 +46,13 @@ class Settings(BaseSettings):
     max_connections: int = Field(1024, ge=1, description="open connections at most; beyond: 503 and close")
     engine_timeout_s: float = Field(30.0, gt=0, description="an engine call that takes longer fails its batch "
                                     "(watchdog)")
+    runtime: Literal["auto", "onnxruntime", "openvino"] = Field(
+        "auto", description="inference runtime; auto: the fastest verified runtime/precision on this machine")
+    precision: Literal["auto", "fp32", "bf16", "int8", "fp16"] = Field(
+        "auto", description="model precision; int8 is the bundle's quantised model, bf16 an OpenVINO mode, "
+        "fp16 a TensorRT mode; auto: the fastest the bundle marks as verified")
+    variant: Literal["fp32", "int8"] | None = Field(
+        None, description="deprecated old name of VITAPES_PRECISION", deprecated=True)
     providers: str = Field("auto", description="ONNX Runtime execution providers, comma-separated, "
                            "or 'auto' (TensorRT/CUDA when this build has them, else CPU)")
     intra_op_threads: int = Field(0, ge=0, description="engine threads; 0 = the runtime's default (all cores)")
