@@ -56,6 +56,19 @@ class Level:
     server_stats: dict[str, Any] = field(default_factory=dict)
 
 
+def wait_ready(url: str, timeout_s: float) -> bool:
+    """Poll `url`/health/ready until it answers 200 (True) or `timeout_s` passes (False)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            if httpx.get(f"{url}/health/ready", timeout=1).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.3)
+    return False
+
+
 def is_loopback(url: str) -> bool:
     host = urlparse(url).hostname or ""
     try:

@@ -20,7 +20,6 @@ import os
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -99,14 +98,8 @@ def start_peer(bundle: str, threads: int) -> tuple[subprocess.Popen[bytes], str]
     proc = subprocess.Popen([sys.executable, "-m", "bench.peer", "serve", "--bundle", bundle, "--port", str(port),
                              "--threads", str(threads)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{url}/health/ready", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.3)
+    if loadtest.wait_ready(url, 60):
+        return proc, url
     proc.kill()
     raise SystemExit("the peer server did not become ready within 60 s")
 

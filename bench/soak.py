@@ -36,7 +36,7 @@ import cv2
 import httpx
 import numpy as np
 
-from bench.loadtest import is_loopback
+from bench.loadtest import is_loopback, wait_ready
 from bench.payloads import find_pairs
 
 logger = logging.getLogger(__name__)
@@ -215,14 +215,8 @@ def start_server(args: argparse.Namespace) -> tuple[subprocess.Popen[bytes], str
     log.parent.mkdir(parents=True, exist_ok=True)
     proc = subprocess.Popen([sys.executable, "-m", "service"], env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
-    end = time.monotonic() + 120
-    while time.monotonic() < end:
-        try:
-            if httpx.get(f"{url}/health/ready", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.5)
+    if wait_ready(url, 120):
+        return proc, url
     proc.terminate()
     raise SystemExit(f"the server did not become ready; see {log}")
 

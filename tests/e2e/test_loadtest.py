@@ -43,3 +43,21 @@ def test_refuses_a_remote_target() -> None:
     assert loadtest.parse_args(["--url", "http://192.0.2.10:8000", "--allow-remote"]).allow_remote
     assert loadtest.is_loopback("http://127.0.0.1:8000")
     assert loadtest.is_loopback("http://localhost:1")
+
+
+def test_peer_compare_runs_both_servers(shared_server: ServerProcess, synth_dir: Path, tmp_path: Path,
+                                        shipped_bundle: Path) -> None:
+    from bench import peer
+
+    out = tmp_path / "peer"
+    rc = peer.main(["compare", "--url", shared_server.url, "--bundle", str(shipped_bundle), "--concurrency", "2",
+                    "--duration", "2", "--images", str(synth_dir), "--out", str(out)])
+    assert rc == 0
+    report = json.loads((out / "peer.json").read_text())
+    (row,) = report["rows"]
+    assert row["concurrency"] == 2
+    assert row["ours_pairs_per_s"] > 0
+    assert row["peer_pairs_per_s"] > 0
+    assert row["ratio"] == pytest.approx(row["ours_pairs_per_s"] / row["peer_pairs_per_s"], rel=0.01)
+    assert report["ours_engine"]["runtime"] in ("onnxruntime", "openvino")
+    assert "| 2 |" in (out / "peer.md").read_text()
