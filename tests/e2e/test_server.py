@@ -64,7 +64,12 @@ def test_predict_json_and_multipart_with_real_files(shared_server: ServerProcess
     files = {"visual": ("v.jpg", v, "image/jpeg"), "tactile": ("gelsight.png", t, "image/png")}
     m = httpx.post(f"{shared_server.url}/predict", files=files, timeout=60)
     assert m.status_code == 200, m.text
-    assert m.json()["results"][0]["predictions"] == results[1]["predictions"]
+    # The same pair alone (batch 1) and among three (batch 3): the same labels in the same order; the
+    # scores agree to the engine's batch-size numerics (int8/bf16 kernels differ per shape).
+    alone, among = m.json()["results"][0]["predictions"], results[1]["predictions"]
+    for head, ranked in among.items():
+        assert [p["label"] for p in alone[head]] == [p["label"] for p in ranked], head
+        np.testing.assert_allclose([p["score"] for p in alone[head]], [p["score"] for p in ranked], atol=2e-3)
 
 
 @pytest.fixture(scope="module")
@@ -191,11 +196,14 @@ def test_client_that_disconnects_before_dispatch_is_not_computed(
 
 def test_sigterm_drains_in_flight_work_and_exits_0(start_server: Callable[..., ServerProcess],
                                                    pairs: list[tuple[bytes, bytes]]) -> None:
-    server = start_server(VITAPES_DRAIN_S="30", VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8")
+    # The fp32 reference engine, the slowest: 32 pairs keep it busy for seconds, long enough to see
+    # the drain refuse new work while accepted work finishes (the default int8 engine would be done).
+    server = start_server(VITAPES_DRAIN_S="30", VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8",
+                          VITAPES_RUNTIME="onnxruntime", VITAPES_PRECISION="fp32")
     v, t = pairs[0]
     eight = {"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}
     with ThreadPoolExecutor(4) as pool:
-        in_flight = [pool.submit(httpx.post, f"{server.url}/predict", json=eight, timeout=120) for _ in range(3)]
+        in_flight = [pool.submit(httpx.post, f"{server.url}/predict", json=eight, timeout=120) for _ in range(4)]
         time.sleep(0.5)
         server.proc.send_signal(signal.SIGTERM)
         time.sleep(0.2)
@@ -205,7 +213,7 @@ def test_sigterm_drains_in_flight_work_and_exits_0(start_server: Callable[..., S
     assert ready.status_code == 503
     assert refused.status_code == 503
     assert refused.json()["error"]["code"] == "not_ready"
-    assert codes == [200, 200, 200]  # nothing that was accepted is lost
+    assert codes == [200, 200, 200, 200]  # nothing that was accepted is lost
     assert server.proc.wait(40) == 0, server.log()
 
 
