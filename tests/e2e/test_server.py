@@ -179,7 +179,9 @@ def _raw_request_then_hang_up(port: int, body: bytes, after_s: float) -> None:
 
 def test_client_that_disconnects_before_dispatch_is_not_computed(
         start_server: Callable[..., ServerProcess], pairs: list[tuple[bytes, bytes]]) -> None:
-    server = start_server(VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8")
+    # The slow fp32 engine: 32 pairs keep it busy for seconds (the int8 default takes about 0.6 s).
+    server = start_server(VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8",
+                          VITAPES_RUNTIME="onnxruntime", VITAPES_PRECISION="fp32")
     v, t = pairs[0]
     eight = {"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}
     blockers = threading.Thread(target=_post_many, args=(server.url, eight, 4))
