@@ -28,11 +28,6 @@ logger = logging.getLogger(__name__)
 HINT_PRECISION = {"fp32": "f32", "bf16": "bf16", "int8": "bf16"}  # int8's non-quantised ops run in bf16
 
 
-def cpu_capabilities() -> list[str]:
-    """OpenVINO's view of the CPU, e.g. ['FP32', 'BF16', 'INT8', ...]."""
-    return [str(c) for c in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")]
-
-
 class _Compiled:
     """A compiled model and a pool of its infer requests (one per concurrent caller)."""
 
@@ -57,7 +52,7 @@ class OpenVinoEngine(Engine):
         super().__init__(bundle, model_path, precision)
         if precision not in HINT_PRECISION:
             raise ValueError(f"openvino serves fp32, bf16 or int8, not {precision!r}")
-        self.threads, self.streams, self.static_shapes = threads, streams, static_shapes
+        self.threads, self.streams = threads, streams
         self.config: dict[str, Any] = {
             "INFERENCE_PRECISION_HINT": HINT_PRECISION[precision],
             "PERFORMANCE_HINT": "THROUGHPUT" if streams > 1 else "LATENCY",
