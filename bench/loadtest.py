@@ -29,7 +29,8 @@ from urllib.parse import urlparse
 import httpx
 import numpy as np
 
-from bench.payloads import find_pairs, predict_bodies
+from bench.payloads import EXAMPLES, find_pairs, predict_bodies
+from service.client import AsyncVitapesClient, VitapesError
 
 logger = logging.getLogger(__name__)
 MAX_OPEN_LOOP_IN_FLIGHT = 2048
@@ -78,18 +79,16 @@ def is_loopback(url: str) -> bool:
     return all(ipaddress.ip_address(info[4][0]).is_loopback for info in infos)
 
 
-async def one_request(client: httpx.AsyncClient, body: bytes, pairs: int, t0: float) -> Sample:
+async def one_request(client: AsyncVitapesClient, body: bytes, pairs: int, t0: float) -> Sample:
     start = time.perf_counter()
     try:
-        r = await client.post("/predict", content=body, headers={"content-type": "application/json"})
-        status = r.status_code
-        timing = r.json().get("timing", {}) if status == 200 else {}
-    except httpx.HTTPError:
-        status, timing = 0, {}  # connection-level failure
+        t = (await client.predict_encoded(body)).timing
+    except VitapesError as exc:
+        return Sample(start - t0, (time.perf_counter() - start) * 1000, exc.status, pairs)
+    except httpx.HTTPError:  # connection-level failure
+        return Sample(start - t0, (time.perf_counter() - start) * 1000, 0, pairs)
     latency = (time.perf_counter() - start) * 1000
-    return Sample(start - t0, latency, status, pairs, float(timing.get("queue_ms", 0.0)),
-                  float(timing.get("inference_ms", 0.0)), int(timing.get("batch_size", 0)),
-                  float(timing.get("total_ms", 0.0)))
+    return Sample(start - t0, latency, 200, pairs, t.queue_ms, t.inference_ms, t.batch_size, t.total_ms)
 
 
 class Progress:
@@ -113,7 +112,7 @@ class Progress:
             sys.stderr.write("\n")
 
 
-async def closed_loop(client: httpx.AsyncClient, bodies: list[bytes], pairs: int, concurrency: int,
+async def closed_loop(client: AsyncVitapesClient, bodies: list[bytes], pairs: int, concurrency: int,
                       duration: float, progress: bool) -> list[Sample]:
     samples: list[Sample] = []
     t0 = time.perf_counter()
@@ -132,7 +131,7 @@ async def closed_loop(client: httpx.AsyncClient, bodies: list[bytes], pairs: int
     return samples
 
 
-async def open_loop(client: httpx.AsyncClient, bodies: list[bytes], pairs: int, rate: float, duration: float,
+async def open_loop(client: AsyncVitapesClient, bodies: list[bytes], pairs: int, rate: float, duration: float,
                     progress: bool, seed: int = 0) -> list[Sample]:
     rng = random.Random(seed)
     samples: list[Sample] = []
@@ -189,18 +188,20 @@ def summarise(level: Level) -> dict[str, Any]:
 
 
 async def run(args: argparse.Namespace) -> dict[str, Any]:
-    pairs = find_pairs(Path(args.images))
+    pairs = find_pairs(Path(args.images) if args.images else EXAMPLES)
     bodies = predict_bodies(pairs, args.pairs_per_request)
     # Enough connections that the client's own pool never queues requests (open loop: arrivals don't wait).
     connections = max(64, 2 * max(args.concurrency or [1]), 512 if args.rates else 0)
     limits = httpx.Limits(max_connections=connections, max_keepalive_connections=connections)
     timeout = httpx.Timeout(args.timeout)
     levels: list[Level] = []
-    async with httpx.AsyncClient(base_url=args.url, limits=limits, timeout=timeout) as client:
-        ready = await client.get("/health/ready")
-        if ready.status_code != 200:
-            raise SystemExit(f"{args.url} is not ready ({ready.status_code}): {ready.text[:200]}")
-        model = (await client.get("/model")).json()
+    http = httpx.AsyncClient(base_url=args.url, limits=limits, timeout=timeout)
+    async with AsyncVitapesClient(http=http) as client:
+        try:
+            await client.ready()
+        except VitapesError as exc:
+            raise SystemExit(f"{args.url} is not ready: {exc}") from None
+        model = await client.model()
         if args.warmup > 0:
             await closed_loop(client, bodies, args.pairs_per_request, 2, args.warmup, progress=False)
         plan = [("closed", float(c)) for c in args.concurrency] + [("open", r) for r in args.rates]
@@ -210,7 +211,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                                             not args.quiet)
             else:
                 samples = await open_loop(client, bodies, args.pairs_per_request, target, args.duration, not args.quiet)
-            stats = (await client.get("/stats")).json()
+            stats = await client.stats()
             levels.append(Level(mode, target, args.duration, samples,
                                 {"latency": stats.get("latency"), "batches": stats.get("batches"),
                                  "throughput": stats.get("throughput")}))
@@ -280,7 +281,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--warmup", type=float, default=2.0, help="seconds of unmeasured load first")
     p.add_argument("--pause", type=float, default=0.5, help="seconds between levels")
     p.add_argument("--pairs-per-request", type=int, default=1)
-    p.add_argument("--images", default="data/eval_gelsight", help="Touch-and-Go style folder of image files")
+    p.add_argument("--images", default=None,
+                   help="folder of image pairs (Touch-and-Go layout, or like examples/); default: examples/")
     p.add_argument("--timeout", type=float, default=60.0, help="client timeout per request, s")
     p.add_argument("--out", default="out/loadtest")
     p.add_argument("--allow-remote", action="store_true", help="permit a target that is not loopback")

@@ -1,24 +1,33 @@
-"""Request payloads from real encoded image files (a Touch-and-Go style folder)."""
+"""Request payloads from real encoded image files: a Touch-and-Go style folder, or examples/."""
 
 from __future__ import annotations
 
-import base64
-import json
 from pathlib import Path
 
+from service.client import Pair, predict_body
 
-def find_pairs(folder: Path, limit: int = 64) -> list[tuple[bytes, bytes]]:
-    """(visual, tactile) file bytes from `<folder>/<session>/{video_frame,gelsight_frame}/<frame>.jpg`."""
-    pairs = []
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def _layout_pairs(folder: Path) -> list[tuple[Path, Path]]:
+    """Touch-and-Go: `<session>/{video_frame,gelsight_frame}/<frame>`; examples/: `<pair>/{visual,tactile}.*`."""
+    found = []
     for visual in sorted(folder.glob("*/video_frame/*")):
         tactile = visual.parent.parent / "gelsight_frame" / visual.name
         if tactile.exists():
-            pairs.append((visual.read_bytes(), tactile.read_bytes()))
-        if len(pairs) == limit:
-            break
+            found.append((visual, tactile))
+    for visual in sorted(folder.glob("*/visual.*")):
+        found += [(visual, t) for t in sorted(visual.parent.glob("tactile.*"))[:1]]
+    return found
+
+
+def find_pairs(folder: Path, limit: int = 64) -> list[tuple[bytes, bytes]]:
+    """(visual, tactile) file bytes of the pairs under `folder`, at most `limit`."""
+    pairs = [(v.read_bytes(), t.read_bytes()) for v, t in _layout_pairs(folder)[:limit]]
     if not pairs:
-        raise SystemExit(f"no image pairs under {folder} (want */video_frame/X and */gelsight_frame/X); make some "
-                         f"with: python -m model_export synth --out {folder} --n 64")
+        raise SystemExit(f"no image pairs under {folder} (want */video_frame/X with */gelsight_frame/X, or "
+                         f"*/visual.jpg with */tactile.png as in examples/); make some with: "
+                         f"python -m model_export synth --out {folder} --n 64")
     return pairs
 
 
@@ -26,8 +35,6 @@ def predict_bodies(pairs: list[tuple[bytes, bytes]], pairs_per_request: int) -> 
     """Pre-encoded JSON bodies for POST /predict, cycling through the files."""
     bodies = []
     for start in range(len(pairs)):
-        chunk = [pairs[(start + k) % len(pairs)] for k in range(pairs_per_request)]
-        body = {"pairs": [{"visual": base64.b64encode(v).decode(), "tactile": base64.b64encode(t).decode()}
-                          for v, t in chunk], "matches": 5}
-        bodies.append(json.dumps(body).encode())
+        chunk = [Pair(*pairs[(start + k) % len(pairs)]) for k in range(pairs_per_request)]
+        bodies.append(predict_body(chunk, matches=5))
     return bodies

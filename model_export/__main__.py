@@ -1,4 +1,4 @@
-"""`python -m model_export {synth,train,export,quantize,references,evaluate}`: see each verb's --help."""
+"""`python -m model_export {synth,examples,train,export,quantize,references,evaluate}`: see each verb's --help."""
 
 from __future__ import annotations
 
@@ -28,6 +28,20 @@ def add_synth(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of instances in test.txt")
     p.add_argument("--workers", type=int, default=2, help="processes")
     p.set_defaults(func=cmd_synth)
+
+
+def cmd_examples(args: argparse.Namespace) -> int:
+    from model_export.examples import make_examples
+
+    index = make_examples(Path(args.out))
+    print(json.dumps({"pairs": [e["name"] for e in index], "out": args.out}))
+    return 0
+
+
+def add_examples(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("examples", help="write the few small example pairs of examples/ (generator and taxim frames)")
+    p.add_argument("--out", default="examples", help="folder to write (its pair folders are replaced)")
+    p.set_defaults(func=cmd_examples)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -186,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-VERBS = [add_synth, add_train, add_export, add_quantize, add_references, add_evaluate]
+VERBS = [add_synth, add_examples, add_train, add_export, add_quantize, add_references, add_evaluate]
 
 if __name__ == "__main__":
     sys.exit(main())

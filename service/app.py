@@ -22,7 +22,7 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
 
-from service import http_errors, kserve
+from service import http_errors, kserve, web
 from service.admission import MemoryBudget
 from service.batcher import BatchResult, DynamicBatcher
 from service.bundle import load_bundle
@@ -222,6 +222,7 @@ def create_app(settings: Settings) -> FastAPI:
     # No ORJSONResponse: with a response model FastAPI serialises straight to JSON bytes in pydantic-core
     # (Rust), which FastAPI documents as faster, and it deprecates ORJSONResponse.
     app = FastAPI(title="ViTaPEs visuotactile inference", version="1.0.0", lifespan=lifespan,
+                  docs_url=None, redoc_url=None,  # served offline by service.web
                   description="Embeddings, class predictions and zero-shot matches for visual + "
                               "tactile image pairs, with dynamic batching and measured throughput.")
     state = AppState(settings, Metrics(settings.max_batch_size))
@@ -234,6 +235,7 @@ def create_app(settings: Settings) -> FastAPI:
     _reference_routes(app, state)
     _ops_routes(app, state)
     app.include_router(kserve.router(state))
+    web.install(app, settings.examples_dir)
     _attach_openapi(app)
     return app
 

@@ -59,6 +59,8 @@ class Settings(BaseSettings):
     engine_workers: int = Field(1, ge=1, description="batches computed concurrently (OpenVINO: streams)")
     decode_threads: int = Field(0, ge=0, description="image decoding threads; 0 = the cores given to the process")
     data_dir: Path = Field(Path("var"), description="run-time references")
+    examples_dir: Path = Field(REPO_ROOT / "examples", description="example image pairs the web page at / "
+                               "offers (served under /examples/); none offered when the folder is missing")
     gallery_url: SecretStr | None = Field(None, description="postgresql://... : run-time references in a "
                                           "database every replica shares; unset: a file under data_dir")
     gallery_resync_s: float = Field(1.0, gt=0, le=60, description="with gallery_url, how often each replica "

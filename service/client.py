@@ -1,0 +1,266 @@
+"""A small typed client of the ViTaPEs HTTP API (httpx), sync and async.
+
+    from service.client import VitapesClient
+
+    with VitapesClient("http://127.0.0.1:8000") as client:
+        result = client.predict("examples/synth-glass/visual.jpg", "examples/synth-glass/tactile.png")
+        print(result.results[0].predictions["category"][0], result.timing.total_ms)
+
+Images are file paths or encoded bytes (JPEG, PNG, WebP, BMP); they are sent as base64 JSON, so
+several pairs go in one request (computed together). An error answer of the server raises
+`VitapesError` with its HTTP status, error code and message (`{"error": {"code", "message"}}`);
+network failures raise httpx's own `httpx.TransportError`.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self, TypeVar
+from urllib.parse import quote
+
+import httpx
+from pydantic import BaseModel
+
+from service.schemas import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
+
+__all__ = ["AsyncVitapesClient", "Image", "Pair", "Reference", "VitapesClient", "VitapesError", "predict_body"]
+
+Image = bytes | str | os.PathLike[str]  # encoded image bytes, or the path of an image file
+Response = TypeVar("Response", bound=BaseModel)
+DEFAULT_URL = "http://127.0.0.1:8000"
+
+
+class VitapesError(Exception):
+    """The server answered with an error: `status` (HTTP), `code` (e.g. bad_image) and `message`."""
+
+    def __init__(self, status: int, code: str, message: str, retry_after_s: float | None = None) -> None:
+        super().__init__(f"{status} {code}: {message}")
+        self.status, self.code, self.message, self.retry_after_s = status, code, message, retry_after_s
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One visual/tactile pair; `tactile_b` is the second tactile frame of a 6-channel bundle."""
+
+    visual: Image
+    tactile: Image
+    tactile_b: Image | None = None
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A labelled pair to register in the zero-shot gallery."""
+
+    id: str
+    label: str
+    visual: Image
+    tactile: Image
+    tactile_b: Image | None = None
+
+
+def _b64(image: Image) -> str:
+    data = image if isinstance(image, bytes) else Path(image).read_bytes()
+    return base64.b64encode(data).decode("ascii")
+
+
+def _pair_json(pair: Pair | Reference) -> dict[str, str]:
+    item = {"visual": _b64(pair.visual), "tactile": _b64(pair.tactile)}
+    if pair.tactile_b is not None:
+        item["tactile_b"] = _b64(pair.tactile_b)
+    return item
+
+
+def predict_body(pairs: Sequence[Pair], top_k: int = 3, matches: int = 5, include_embedding: bool = False) -> bytes:
+    """The JSON body of POST /predict for `pairs` (encode once, send many times: load generators)."""
+    return json.dumps({"pairs": [_pair_json(p) for p in pairs], "top_k": top_k, "matches": matches,
+                       "include_embedding": include_embedding}).encode()
+
+
+def _embed_body(pairs: Sequence[Pair]) -> bytes:
+    return json.dumps({"pairs": [_pair_json(p) for p in pairs]}).encode()
+
+
+def _references_body(items: Sequence[Reference]) -> bytes:
+    return json.dumps({"items": [{"id": it.id, "label": it.label, **_pair_json(it)} for it in items]}).encode()
+
+
+def _error(response: httpx.Response) -> VitapesError:
+    """The server's error body, or (a proxy's or uvicorn's plain-text answer) the start of the text."""
+    code, message = f"http_{response.status_code}", response.text[:300] or response.reason_phrase
+    try:
+        body = response.json()["error"]
+        code, message = str(body["code"]), str(body["message"])
+    except (ValueError, KeyError, TypeError):
+        pass
+    retry = response.headers.get("retry-after")
+    return VitapesError(response.status_code, code, message,
+                        float(retry) if retry and retry.replace(".", "", 1).isdigit() else None)
+
+
+def _checked(response: httpx.Response) -> httpx.Response:
+    if response.is_error:
+        raise _error(response)
+    return response
+
+
+def _parse(response: httpx.Response, model: type[Response]) -> Response:
+    return model.model_validate_json(_checked(response).content)
+
+
+def _headers(api_key: str | None, timeout_ms: float | None, json_body: bool = False) -> dict[str, str]:
+    headers = {"content-type": "application/json"} if json_body else {}
+    if api_key:
+        headers["authorization"] = f"Bearer {api_key}"
+    if timeout_ms is not None:
+        headers["x-request-timeout-ms"] = f"{timeout_ms:g}"
+    return headers
+
+
+def _one(visual: Image, tactile: Image, tactile_b: Image | None) -> list[Pair]:
+    return [Pair(visual, tactile, tactile_b)]
+
+
+class VitapesClient:
+    """Blocking client. `timeout_s` is httpx's per-request timeout; `timeout_ms` on a call asks the
+    server for a shorter deadline (header X-Request-Timeout-Ms; past it: 504 deadline_exceeded)."""
+
+    def __init__(self, url: str = DEFAULT_URL, *, api_key: str | None = None, timeout_s: float = 60.0,
+                 http: httpx.Client | None = None) -> None:
+        self.api_key = api_key
+        self.http = http or httpx.Client(base_url=url, timeout=timeout_s)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.http.close()
+
+    def predict(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None, top_k: int = 3,
+                matches: int = 5, include_embedding: bool = False, timeout_ms: float | None = None
+                ) -> PredictResponse:
+        """Predictions, nearest references (and optionally the embedding) of one pair."""
+        return self.predict_pairs(_one(visual, tactile, tactile_b), top_k=top_k, matches=matches,
+                                  include_embedding=include_embedding, timeout_ms=timeout_ms)
+
+    def predict_pairs(self, pairs: Sequence[Pair], *, top_k: int = 3, matches: int = 5,
+                      include_embedding: bool = False, timeout_ms: float | None = None) -> PredictResponse:
+        """Several pairs in one request (at most the server's VITAPES_MAX_PAIRS_PER_REQUEST)."""
+        return self.predict_encoded(predict_body(pairs, top_k, matches, include_embedding), timeout_ms=timeout_ms)
+
+    def predict_encoded(self, body: bytes, *, timeout_ms: float | None = None) -> PredictResponse:
+        """POST /predict with a body made by `predict_body`."""
+        r = self.http.post("/predict", content=body, headers=_headers(None, timeout_ms, json_body=True))
+        return _parse(r, PredictResponse)
+
+    def embed(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None,
+              timeout_ms: float | None = None) -> EmbedResponse:
+        """The L2-normalised embedding of one pair (`.embeddings[0]`)."""
+        return self.embed_pairs(_one(visual, tactile, tactile_b), timeout_ms=timeout_ms)
+
+    def embed_pairs(self, pairs: Sequence[Pair], *, timeout_ms: float | None = None) -> EmbedResponse:
+        r = self.http.post("/embed", content=_embed_body(pairs), headers=_headers(None, timeout_ms, json_body=True))
+        return _parse(r, EmbedResponse)
+
+    def references(self) -> ReferencesList:
+        """The zero-shot gallery: bundled and run-time references."""
+        return _parse(self.http.get("/references"), ReferencesList)
+
+    def add_references(self, items: Sequence[Reference], *, timeout_ms: float | None = None) -> ReferencesAdded:
+        """Register labelled pairs, all or none (409 reference_conflict for an id already there)."""
+        r = self.http.post("/references", content=_references_body(items),
+                           headers=_headers(self.api_key, timeout_ms, json_body=True))
+        return _parse(r, ReferencesAdded)
+
+    def delete_reference(self, ref_id: str) -> None:
+        _checked(self.http.delete(f"/references/{quote(ref_id)}", headers=_headers(self.api_key, None)))
+
+    def live(self) -> Health:
+        return _parse(self.http.get("/health/live"), Health)
+
+    def ready(self) -> Health:
+        """200 once loaded and warmed up; raises VitapesError 503 not_ready before that and while draining."""
+        return _parse(self.http.get("/health/ready"), Health)
+
+    def stats(self) -> dict[str, Any]:
+        """Measured throughput, batch sizes, latency percentiles, engine (GET /stats)."""
+        return dict(_checked(self.http.get("/stats")).json())
+
+    def model(self) -> dict[str, Any]:
+        """The manifest's public part and the engine in use (GET /model)."""
+        return dict(_checked(self.http.get("/model")).json())
+
+
+class AsyncVitapesClient:
+    """The same calls as VitapesClient, awaitable (one httpx.AsyncClient, its connections pooled)."""
+
+    def __init__(self, url: str = DEFAULT_URL, *, api_key: str | None = None, timeout_s: float = 60.0,
+                 http: httpx.AsyncClient | None = None) -> None:
+        self.api_key = api_key
+        self.http = http or httpx.AsyncClient(base_url=url, timeout=timeout_s)
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                        tb: TracebackType | None) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self.http.aclose()
+
+    async def predict(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None, top_k: int = 3,
+                      matches: int = 5, include_embedding: bool = False, timeout_ms: float | None = None
+                      ) -> PredictResponse:
+        return await self.predict_pairs(_one(visual, tactile, tactile_b), top_k=top_k, matches=matches,
+                                        include_embedding=include_embedding, timeout_ms=timeout_ms)
+
+    async def predict_pairs(self, pairs: Sequence[Pair], *, top_k: int = 3, matches: int = 5,
+                            include_embedding: bool = False, timeout_ms: float | None = None) -> PredictResponse:
+        return await self.predict_encoded(predict_body(pairs, top_k, matches, include_embedding),
+                                          timeout_ms=timeout_ms)
+
+    async def predict_encoded(self, body: bytes, *, timeout_ms: float | None = None) -> PredictResponse:
+        r = await self.http.post("/predict", content=body, headers=_headers(None, timeout_ms, json_body=True))
+        return _parse(r, PredictResponse)
+
+    async def embed(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None,
+                    timeout_ms: float | None = None) -> EmbedResponse:
+        return await self.embed_pairs(_one(visual, tactile, tactile_b), timeout_ms=timeout_ms)
+
+    async def embed_pairs(self, pairs: Sequence[Pair], *, timeout_ms: float | None = None) -> EmbedResponse:
+        r = await self.http.post("/embed", content=_embed_body(pairs),
+                                 headers=_headers(None, timeout_ms, json_body=True))
+        return _parse(r, EmbedResponse)
+
+    async def references(self) -> ReferencesList:
+        return _parse(await self.http.get("/references"), ReferencesList)
+
+    async def add_references(self, items: Sequence[Reference], *, timeout_ms: float | None = None
+                             ) -> ReferencesAdded:
+        r = await self.http.post("/references", content=_references_body(items),
+                                 headers=_headers(self.api_key, timeout_ms, json_body=True))
+        return _parse(r, ReferencesAdded)
+
+    async def delete_reference(self, ref_id: str) -> None:
+        _checked(await self.http.delete(f"/references/{quote(ref_id)}", headers=_headers(self.api_key, None)))
+
+    async def live(self) -> Health:
+        return _parse(await self.http.get("/health/live"), Health)
+
+    async def ready(self) -> Health:
+        return _parse(await self.http.get("/health/ready"), Health)
+
+    async def stats(self) -> dict[str, Any]:
+        return dict(_checked(await self.http.get("/stats")).json())
+
+    async def model(self) -> dict[str, Any]:
+        return dict(_checked(await self.http.get("/model")).json())

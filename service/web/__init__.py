@@ -1,0 +1,59 @@
+"""The web page at `/` and offline API docs at `/docs` and `/redoc`.
+
+The page is plain HTML, CSS and JavaScript (service/web/static/, no build step) that calls the same
+HTTP API as any client. Swagger UI and ReDoc load their JavaScript and CSS from the app: the files
+ship in the `fastapi-offline` package, so nothing is fetched from the internet (a lab without one
+still gets working docs).
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
+from fastapi.responses import FileResponse, HTMLResponse
+from fastapi.staticfiles import StaticFiles
+
+__all__ = ["install"]
+
+STATIC = Path(__file__).resolve().parent / "static"
+DOCS_ASSETS = "/docs-assets"
+
+
+def _docs_assets() -> Path:
+    return Path(str(resources.files("fastapi_offline") / "static"))
+
+
+def install(app: FastAPI, examples_dir: Path) -> None:
+    """Mount the page, its static files, the examples (if `examples_dir` exists) and the docs.
+    Create the app with docs_url=None and redoc_url=None: these routes replace FastAPI's CDN ones."""
+    app.mount("/static", StaticFiles(directory=STATIC), name="web")
+    app.mount(DOCS_ASSETS, StaticFiles(directory=_docs_assets()), name="docs-assets")
+    if examples_dir.is_dir():
+        app.mount("/examples", StaticFiles(directory=examples_dir), name="examples")
+    openapi_url = app.openapi_url or "/openapi.json"
+    oauth2_url = app.swagger_ui_oauth2_redirect_url or "/docs/oauth2-redirect"
+
+    @app.get("/", include_in_schema=False)
+    async def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html", headers={"cache-control": "no-cache"})
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url=openapi_url, title=f"{app.title} - Swagger UI",
+                                   oauth2_redirect_url=oauth2_url,
+                                   swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+                                   swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+                                   swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png")
+
+    @app.get(oauth2_url, include_in_schema=False)
+    async def swagger_ui_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc() -> HTMLResponse:
+        return get_redoc_html(openapi_url=openapi_url, title=f"{app.title} - ReDoc",
+                              redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js",
+                              redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False)
