@@ -14,9 +14,11 @@ network failures raise httpx's own `httpx.TransportError`.
 
 from __future__ import annotations
 
+import argparse
 import base64
 import json
 import os
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,9 +29,11 @@ from urllib.parse import quote
 import httpx
 from pydantic import BaseModel
 
+from service.preprocess import InputSpec, preprocess_image
 from service.schemas import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
 
-__all__ = ["AsyncVitapesClient", "Image", "Pair", "Reference", "VitapesClient", "VitapesError", "predict_body"]
+__all__ = ["AsyncVitapesClient", "Image", "Pair", "Reference", "VitapesClient", "VitapesError", "kserve_body",
+           "predict_body"]
 
 Image = bytes | str | os.PathLike[str]  # encoded image bytes, or the path of an image file
 Response = TypeVar("Response", bound=BaseModel)
@@ -80,6 +84,22 @@ def predict_body(pairs: Sequence[Pair], top_k: int = 3, matches: int = 5, includ
     """The JSON body of POST /predict for `pairs` (encode once, send many times: load generators)."""
     return json.dumps({"pairs": [_pair_json(p) for p in pairs], "top_k": top_k, "matches": matches,
                        "include_embedding": include_embedding}).encode()
+
+
+def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair]) -> dict[str, Any]:
+    """A KServe v2 infer request (JSON tensors) of `pairs`, preprocessed here as GET /model's `inputs` say."""
+    tensors: dict[str, list[Any]] = {}
+    for pair in pairs:
+        for field in ("visual", "tactile", "tactile_b"):
+            image, entry = getattr(pair, field), model_info["inputs"].get(field)
+            if image is None or entry is None:
+                continue
+            spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]))  # type: ignore[arg-type]
+            data = image if isinstance(image, bytes) else Path(image).read_bytes()
+            tensors.setdefault(entry["onnx_name"], []).append(preprocess_image(data, spec))
+    return {"inputs": [{"name": name, "shape": [len(arrays), *arrays[0].shape], "datatype": "FP32",
+                        "data": [round(float(x), 6) for a in arrays for x in a.ravel()]}
+                       for name, arrays in tensors.items()]}
 
 
 def _embed_body(pairs: Sequence[Pair]) -> bytes:
@@ -264,3 +284,24 @@ class AsyncVitapesClient:
 
     async def model(self) -> dict[str, Any]:
         return dict(_checked(await self.http.get("/model")).json())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m service.client kserve-body VISUAL TACTILE [--url URL]`: print a KServe v2 infer body."""
+    p = argparse.ArgumentParser(prog="python -m service.client", description=main.__doc__)
+    sub = p.add_subparsers(dest="verb", required=True)
+    k = sub.add_parser("kserve-body", help="a KServe v2 infer request of one pair, preprocessed as /model says")
+    k.add_argument("visual")
+    k.add_argument("tactile")
+    k.add_argument("--tactile-b", default=None, help="the second tactile image of a 6-channel bundle")
+    k.add_argument("--url", default=DEFAULT_URL, help="the server whose /model gives the preprocessing")
+    args = p.parse_args(argv)
+    with VitapesClient(args.url) as client:
+        info = client.model()
+    json.dump(kserve_body(info, [Pair(args.visual, args.tactile, args.tactile_b)]), sys.stdout)
+    sys.stdout.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
