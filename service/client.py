@@ -94,7 +94,7 @@ def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair]) -> dict[str, 
             image, entry = getattr(pair, field), model_info["inputs"].get(field)
             if image is None or entry is None:
                 continue
-            spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]))  # type: ignore[arg-type]
+            spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]))
             data = image if isinstance(image, bytes) else Path(image).read_bytes()
             tensors.setdefault(entry["onnx_name"], []).append(preprocess_image(data, spec))
     return {"inputs": [{"name": name, "shape": [len(arrays), *arrays[0].shape], "datatype": "FP32",
