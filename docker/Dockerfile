@@ -23,6 +23,7 @@ RUN python3 -m venv /opt/venv \
  && pip install ${PIP_CERT:+--cert "$PIP_CERT"} . \
  && find /opt/venv -name "__pycache__" -prune -exec rm -rf {} +
 COPY models ./models
+COPY examples ./examples
 
 # Settings come from the environment (see the README); these are the container's defaults.
 # VITAPES_MAX_INFLIGHT_BYTES is left unset: the memory budget for request bodies then derives from
@@ -31,6 +32,7 @@ ENV VITAPES_HOST=0.0.0.0 \
     VITAPES_PORT=8000 \
     VITAPES_MODEL_DIR=/app/models/vitapes-tag-synth \
     VITAPES_DATA_DIR=/data \
+    VITAPES_EXAMPLES_DIR=/app/examples \
     VITAPES_LOG_FORMAT=json \
     VITAPES_DRAIN_S=20
 

@@ -108,6 +108,11 @@ engine = json.load(open(sys.argv[1]))["engine"]
 assert engine["verified"] is True, engine
 print("engine:", engine["runtime"], engine["precision"], "|", engine["reason"])
 PY
+echo "== the web page, its examples and the offline docs ship in the image"
+for path in / /static/app.js /static/style.css /examples/index.json /examples/synth-glass/tactile.png \
+            /docs /redoc /docs-assets/swagger-ui-bundle.js /docs-assets/redoc.standalone.js; do
+  curl -fsS -o /dev/null "http://127.0.0.1:$PORT$path" || { echo "GET $path failed"; exit 1; }
+done
 stop_image "$WORK/server.log"
 
 # The same image with the shared gallery, against a real PostgreSQL server started here.
