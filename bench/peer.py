@@ -20,6 +20,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -58,9 +59,12 @@ def create_peer_app(bundle_dir: Path, threads: int) -> Any:
 
     @app.post("/predict")
     def predict(body: Body) -> dict[str, Any]:  # a plain def: FastAPI runs it in its thread pool
+        started = time.perf_counter()
         v = np.stack([preprocess_image(base64.b64decode(p.visual), bundle.visual_spec) for p in body.pairs])
         t = np.stack([preprocess_image(base64.b64decode(p.tactile), bundle.tactile_spec) for p in body.pairs])
+        computed = time.perf_counter()
         outs = session.run([h.onnx_name for h in heads], {"visual": v, "tactile": t})
+        inference_ms = (time.perf_counter() - computed) * 1000
         results = []
         for b in range(len(v)):
             preds = {}
@@ -68,8 +72,12 @@ def create_peer_app(bundle_dir: Path, threads: int) -> Any:
                 probs = softmax(logits[b])
                 preds[h.name] = [{"label": h.labels[j], "score": float(probs[j])}
                                  for j in np.argsort(-probs)[:body.top_k]]
-            results.append({"predictions": preds})
-        return {"results": results, "timing": {"batch_size": len(v)}}
+            results.append({"predictions": preds, "matches": []})
+        # The same response shape as ours (no gallery, no queue), so the same client reads both.
+        timing = {"queue_ms": 0.0, "inference_ms": inference_ms, "batch_size": len(v),
+                  "total_ms": (time.perf_counter() - started) * 1000}
+        return {"model": {"name": bundle.name, "version": bundle.manifest.version}, "results": results,
+                "timing": timing}
 
     @app.get("/health/ready")
     def ready() -> dict[str, str]:

@@ -12,10 +12,10 @@ from bench import loadtest
 from tests.helpers import ServerProcess
 
 
-def test_short_sweep_writes_a_complete_report(shared_server: ServerProcess, synth_dir: Path, tmp_path: Path) -> None:
-    out = tmp_path / "load"
+def test_short_sweep_writes_a_complete_report(shared_server: ServerProcess, tmp_path: Path) -> None:
+    out = tmp_path / "load"  # no --images: the pairs of examples/
     rc = loadtest.main(["--url", shared_server.url, "--concurrency", "1,4", "--rates", "4", "--duration", "2",
-                        "--warmup", "0.5", "--pause", "0", "--images", str(synth_dir), "--out", str(out), "--quiet"])
+                        "--warmup", "0.5", "--pause", "0", "--out", str(out), "--quiet"])
     assert rc == 0
     report = json.loads((out / "loadtest.json").read_text())
     levels = report["levels"]
@@ -35,6 +35,15 @@ def test_short_sweep_writes_a_complete_report(shared_server: ServerProcess, synt
     assert float(rows[0]["pairs_per_s"]) > 0
     png = (out / "loadtest.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_examples_are_the_default_pairs() -> None:
+    from bench.payloads import EXAMPLES, find_pairs
+
+    assert loadtest.parse_args([]).images is None
+    pairs = find_pairs(EXAMPLES)
+    assert len(pairs) == len(list(EXAMPLES.glob("*/visual.jpg"))) >= 4
+    assert all(v[:3] == b"\xff\xd8\xff" and t[:8] == b"\x89PNG\r\n\x1a\n" for v, t in pairs)
 
 
 def test_refuses_a_remote_target() -> None:

@@ -20,6 +20,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
+from service.client import Pair, Reference, VitapesClient, VitapesError
 from tests.helpers import ROOT, ServerProcess, encode
 
 
@@ -54,22 +55,20 @@ def pairs(synth_dir: Path, gelsight_frames: np.ndarray) -> list[tuple[bytes, byt
 
 def test_predict_json_and_multipart_with_real_files(shared_server: ServerProcess,
                                                     pairs: list[tuple[bytes, bytes]]) -> None:
-    body = {"pairs": [{"visual": b64(v), "tactile": b64(t)} for v, t in pairs], "matches": 3}
-    r = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60)
-    assert r.status_code == 200, r.text
-    results = r.json()["results"]
+    with VitapesClient(shared_server.url) as client:
+        results = client.predict_pairs([Pair(v, t) for v, t in pairs], matches=3).results
     assert len(results) == 3
-    assert all(len(x["matches"]) == 3 for x in results)
+    assert all(len(x.matches) == 3 for x in results)
     v, t = pairs[1]
     files = {"visual": ("v.jpg", v, "image/jpeg"), "tactile": ("gelsight.png", t, "image/png")}
-    m = httpx.post(f"{shared_server.url}/predict", files=files, timeout=60)
+    m = httpx.post(f"{shared_server.url}/predict", files=files, timeout=60)  # multipart: the client sends JSON
     assert m.status_code == 200, m.text
     # The same pair alone (batch 1) and among three (batch 3): the same labels in the same order; the
     # scores agree to the engine's batch-size numerics (int8/bf16 kernels differ per shape).
-    alone, among = m.json()["results"][0]["predictions"], results[1]["predictions"]
+    alone, among = m.json()["results"][0]["predictions"], results[1].predictions
     for head, ranked in among.items():
-        assert [p["label"] for p in alone[head]] == [p["label"] for p in ranked], head
-        np.testing.assert_allclose([p["score"] for p in alone[head]], [p["score"] for p in ranked], atol=2e-3)
+        assert [p["label"] for p in alone[head]] == [p.label for p in ranked], head
+        np.testing.assert_allclose([p["score"] for p in alone[head]], [p.score for p in ranked], atol=2e-3)
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +87,8 @@ def test_default_engine_agrees_with_onnxruntime_run_independently(shared_server:
     """Whatever auto serves, a client with only the manifest and model.onnx gets the same top-1 labels
     and embeddings within the manifest's accuracy gate."""
     manifest = json.loads((shipped_bundle / "manifest.json").read_text())
-    engine = httpx.get(f"{shared_server.url}/model", timeout=10).json()["engine"]
+    client = VitapesClient(shared_server.url)
+    engine = client.model()["engine"]
     assert engine["verified"] is True
     session = ort.InferenceSession(str(shipped_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     for v, t in pairs:
@@ -96,12 +96,12 @@ def test_default_engine_agrees_with_onnxruntime_run_independently(shared_server:
                  "tactile": independent_preprocess(t, manifest["inputs"]["tactile"])}
         ref = dict(zip(["embedding", "category_logits"], session.run(["embedding", "category_logits"], feeds),
                        strict=True))
-        body = {"pairs": [{"visual": b64(v), "tactile": b64(t)}], "include_embedding": True}
-        got = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60).json()["results"][0]
+        got = client.predict(v, t, include_embedding=True).results[0]
         emb = ref["embedding"][0] / np.linalg.norm(ref["embedding"][0])
-        assert float(np.dot(got["embedding"], emb)) >= 0.99, engine
+        assert float(np.dot(got.embedding or [], emb)) >= 0.99, engine
         labels = manifest["outputs"]["heads"][0]["labels"]
-        assert got["predictions"]["category"][0]["label"] == labels[int(ref["category_logits"][0].argmax())]
+        assert got.predictions["category"][0].label == labels[int(ref["category_logits"][0].argmax())]
+    client.close()
 
 
 def test_service_equals_onnxruntime_run_independently(fp32_server: ServerProcess, shipped_bundle: Path,
@@ -110,17 +110,17 @@ def test_service_equals_onnxruntime_run_independently(fp32_server: ServerProcess
     manifest = json.loads((shipped_bundle / "manifest.json").read_text())
     session = ort.InferenceSession(str(shipped_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     names = ["embedding", *(h["onnx_name"] for h in manifest["outputs"]["heads"])]
+    client = VitapesClient(shared_server.url)
     for v, t in pairs:
         feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"]),
                  "tactile": independent_preprocess(t, manifest["inputs"]["tactile"])}
         ref = dict(zip(names, session.run(names, feeds), strict=True))
-        body = {"pairs": [{"visual": b64(v), "tactile": b64(t)}], "top_k": 100, "include_embedding": True}
-        got = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60).json()["results"][0]
+        got = client.predict(v, t, top_k=100, include_embedding=True).results[0]
         emb = ref["embedding"][0] / np.linalg.norm(ref["embedding"][0])
-        np.testing.assert_allclose(got["embedding"], emb, atol=1e-4)
+        np.testing.assert_allclose(got.embedding or [], emb, atol=1e-4)
         for head in manifest["outputs"]["heads"]:
             probs = softmax(ref[head["onnx_name"]][0])
-            served = {p["label"]: p["score"] for p in got["predictions"][head["name"]]}
+            served = {p.label: p.score for p in got.predictions[head["name"]]}
             np.testing.assert_allclose([served[lab] for lab in head["labels"]], probs, atol=1e-4)
         # and the raw logits through KServe v2 with the same preprocessed tensors
         infer = {"inputs": [{"name": k, "shape": list(a.shape), "datatype": "FP32", "data": a.ravel().tolist()}
@@ -129,6 +129,7 @@ def test_service_equals_onnxruntime_run_independently(fp32_server: ServerProcess
         by_name = {o["name"]: np.array(o["data"]).reshape(o["shape"]) for o in out["outputs"]}
         for name in names:
             np.testing.assert_allclose(by_name[name], ref[name], atol=1e-4)
+    client.close()
 
 
 def test_tritonclient_matches_predict(shared_server: ServerProcess, shipped_bundle: Path,
@@ -156,10 +157,10 @@ def test_tritonclient_matches_predict(shared_server: ServerProcess, shipped_bund
     result = client.infer(name, inputs, outputs=outputs)
     emb = result.as_numpy("embedding")[0]
     logits = result.as_numpy("category_logits")[0]
-    body = {"pairs": [{"visual": b64(v), "tactile": b64(t)}], "top_k": 20, "include_embedding": True}
-    pred = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60).json()["results"][0]
-    np.testing.assert_allclose(emb / np.linalg.norm(emb), pred["embedding"], atol=1e-4)
-    served = {p["label"]: p["score"] for p in pred["predictions"]["category"]}
+    with VitapesClient(shared_server.url) as ours:
+        pred = ours.predict(v, t, top_k=20, include_embedding=True).results[0]
+    np.testing.assert_allclose(emb / np.linalg.norm(emb), pred.embedding or [], atol=1e-4)
+    served = {p.label: p.score for p in pred.predictions["category"]}
     labels = manifest["outputs"]["heads"][0]["labels"]
     np.testing.assert_allclose(softmax(logits), [served[lab] for lab in labels], atol=1e-4)
 
@@ -191,7 +192,7 @@ def test_client_that_disconnects_before_dispatch_is_not_computed(
     _raw_request_then_hang_up(server.port, one, after_s=0.3)
     blockers.join(120)
     time.sleep(0.3)
-    stats = httpx.get(f"{server.url}/stats").json()
+    stats = VitapesClient(server.url).stats()
     assert stats["engine"]["cancelled_requests"] == 1
     assert stats["totals"]["pairs"] == 32  # the hung-up request's pair was never computed
 
@@ -209,12 +210,14 @@ def test_sigterm_drains_in_flight_work_and_exits_0(start_server: Callable[..., S
         time.sleep(0.5)
         server.proc.send_signal(signal.SIGTERM)
         time.sleep(0.2)
-        ready = httpx.get(f"{server.url}/health/ready", timeout=5)
-        refused = httpx.post(f"{server.url}/predict", json={"pairs": eight["pairs"][:1]}, timeout=30)
+        with VitapesClient(server.url, timeout_s=30) as client:
+            with pytest.raises(VitapesError) as ready:
+                client.ready()
+            with pytest.raises(VitapesError) as refused:
+                client.predict(v, t)
         codes = [f.result().status_code for f in in_flight]
-    assert ready.status_code == 503
-    assert refused.status_code == 503
-    assert refused.json()["error"]["code"] == "not_ready"
+    assert (ready.value.status, ready.value.code) == (503, "not_ready")
+    assert (refused.value.status, refused.value.code) == (503, "not_ready")
     assert codes == [200, 200, 200, 200]  # nothing that was accepted is lost
     assert server.proc.wait(40) == 0, server.log()
 
@@ -223,17 +226,13 @@ def test_runtime_references_survive_a_restart(start_server: Callable[..., Server
                                               pairs: list[tuple[bytes, bytes]]) -> None:
     v, t = pairs[2]
     first = start_server(VITAPES_API_KEY="k")
-    item = {"id": "lab/bench-7", "label": "Rubber", "visual": b64(v), "tactile": b64(t)}
-    r = httpx.post(f"{first.url}/references", json={"items": [item]}, headers={"Authorization": "Bearer k"},
-                   timeout=60)
-    assert r.status_code == 201, r.text
+    with VitapesClient(first.url, api_key="k") as client:
+        assert client.add_references([Reference("lab/bench-7", "Rubber", v, t)]).added == ["lab/bench-7"]
     assert first.stop() == 0
     second = start_server(VITAPES_API_KEY="k")
-    ids = [i["id"] for i in httpx.get(f"{second.url}/references").json()["items"]]
-    assert "lab/bench-7" in ids
-    body = {"pairs": [{"visual": b64(v), "tactile": b64(t)}], "matches": 1}
-    assert httpx.post(f"{second.url}/predict", json=body, timeout=60).json()["results"][0]["matches"][0]["id"] == \
-        "lab/bench-7"
+    with VitapesClient(second.url) as client:
+        assert "lab/bench-7" in [r.id for r in client.references().items]
+        assert client.predict(v, t, matches=1).results[0].matches[0].id == "lab/bench-7"
 
 
 def test_a_corrupted_bundle_is_refused_at_start(tmp_path: Path, shipped_bundle: Path) -> None:
