@@ -1,0 +1,39 @@
+"""The README's API commands, run as they are written (curl, the example pairs) against a real server."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from tests.helpers import ROOT, ServerProcess
+
+
+def readme_api_block() -> str:
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## The HTTP API", 1)[1]
+    return section.split("```bash\n", 1)[1].split("```", 1)[0]
+
+
+def test_every_api_command_of_the_readme_succeeds(start_server: Callable[..., ServerProcess], tmp_path: Path) -> None:
+    server = start_server(VITAPES_API_KEY="readme-key")  # the gallery commands send $VITAPES_API_KEY
+    block = readme_api_block()
+    assert "URL=http://127.0.0.1:8000" in block
+    assert "examples/" in block
+    script = (block.replace("URL=http://127.0.0.1:8000", f"URL={server.url}")
+              .replace(".venv/bin/python", sys.executable)
+              .replace("infer.json", str(tmp_path / "infer.json")))
+    # curl -f: an HTTP error status fails the command, and with it the script (set -e).
+    prelude = 'set -euo pipefail\ncurl() { command curl -fsS "$@"; echo; }\n'
+    result = subprocess.run(["bash", "-c", prelude + script], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                            check=False, env={**os.environ, "VITAPES_API_KEY": "readme-key"})
+    assert result.returncode == 0, result.stderr[-2000:]
+    out = result.stdout
+    assert out.count('"predictions"') == 2  # /predict multipart and JSON
+    assert '"added":["lab/mug-1"]' in out
+    assert '"embeddings"' in out
+    assert '"status":"ready"' in out
+    assert "vitapes_requests_total" in out
+    assert '"model_name": "vitapes-tag-synth"' in out or '"model_name":"vitapes-tag-synth"' in out
