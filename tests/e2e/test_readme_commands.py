@@ -37,3 +37,16 @@ def test_every_api_command_of_the_readme_succeeds(start_server: Callable[..., Se
     assert '"status":"ready"' in out
     assert "vitapes_requests_total" in out
     assert '"model_name": "vitapes-tag-synth"' in out or '"model_name":"vitapes-tag-synth"' in out
+
+
+def test_the_client_example_of_the_readme_runs(shared_server: ServerProcess) -> None:
+    section = (ROOT / "README.md").read_text().split("### The Python client", 1)[1]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    assert "http://127.0.0.1:8000" in code
+    result = subprocess.run([sys.executable, "-c", code.replace("http://127.0.0.1:8000", shared_server.url)],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("Glass ")  # the shipped model on the generator's glass pair
+    assert lines[2] == "lab/glass-1"  # the reference just registered is the nearest match
+    assert lines[-1].startswith("400 unsupported_image pairs[0].tactile: GIF")

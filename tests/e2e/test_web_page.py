@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+import httpx
 import numpy as np
 import pytest
 
@@ -156,3 +157,31 @@ def test_docs_and_redoc_render_every_operation_offline(shared_server: ServerProc
     page.wait_for_selector("[data-section-id^='operation/']", state="attached", timeout=WAIT_MS)
     assert page.locator("[data-section-id^='operation/']").count() == operations
     assert page.title().endswith("ReDoc")
+
+
+def test_a_six_channel_bundle_asks_for_the_second_tactile_image(shared_server: ServerProcess,
+                                                                offline: Offline) -> None:
+    """/model as a 6-channel bundle would answer it: the page asks for `tactile_b` and sends it."""
+    page = offline.page
+    model = httpx.get(f"{shared_server.url}/model", timeout=10).json()
+    model["architecture"]["tactile_channels"] = 6
+    page.route(f"{shared_server.url}/model", lambda route: route.fulfill(json=model))
+    sent: list[bytes] = []
+
+    def capture(route: Any) -> None:
+        sent.append(route.request.post_data_buffer or b"")
+        route.fulfill(status=400, json={"error": {"code": "bad_image", "message": "captured by the test"}})
+
+    page.route(f"{shared_server.url}/predict", capture)
+    page.goto(f"{shared_server.url}/")
+    page.wait_for_selector(".drop[data-field='tactile_b']:not([hidden])", timeout=WAIT_MS)
+    visual, tactile = _example("taxim-press-3")
+    page.set_input_files(".drop[data-field='visual'] input[type=file]", str(visual))
+    page.set_input_files(".drop[data-field='tactile'] input[type=file]", str(tactile))
+    assert page.is_disabled("#predict")  # the second tactile image is still missing
+    page.set_input_files(".drop[data-field='tactile_b'] input[type=file]", str(tactile))
+    page.click("#predict")
+    page.wait_for_selector("#error:not([hidden])", timeout=WAIT_MS)
+    assert len(sent) == 1
+    for field in ("visual", "tactile", "tactile_b"):
+        assert f'name="{field}"'.encode() in sent[0], field
