@@ -3,15 +3,14 @@ and every runtime and precision of the shipped bundle answers /predict through a
 
 from __future__ import annotations
 
-import base64
 import os
 import subprocess
 from pathlib import Path
 
-import httpx
 import pytest
 
 from service.bundle import load_bundle
+from service.client import VitapesClient
 from service.engines import choose
 from service.settings import Settings
 from tests.helpers import ROOT, ServerProcess
@@ -39,13 +38,10 @@ def start(runtime_python: Path, shipped_bundle: Path, tmp: Path, **env: str) -> 
     return server
 
 
-def predict(server: ServerProcess, pair: tuple[bytes, bytes]) -> dict[str, object]:
-    body = {"pairs": [{"visual": base64.b64encode(pair[0]).decode(), "tactile": base64.b64encode(pair[1]).decode()}],
-            "include_embedding": True}
-    r = httpx.post(f"{server.url}/predict", json=body, timeout=60)
-    assert r.status_code == 200, r.text
-    result: dict[str, object] = r.json()["results"][0]
-    return result
+def predict(server: ServerProcess, pair: tuple[bytes, bytes]) -> str:
+    """The top category label of the pair."""
+    with VitapesClient(server.url) as client:
+        return client.predict(*pair, include_embedding=True).results[0].predictions["category"][0].label
 
 
 def test_the_runtime_install_has_no_torch(runtime_python: Path) -> None:
@@ -54,20 +50,28 @@ def test_the_runtime_install_has_no_torch(runtime_python: Path) -> None:
     assert "No module named 'torch'" in probe.stderr
 
 
+def test_the_client_and_the_page_need_only_the_runtime(runtime_python: Path) -> None:
+    code = ("import service.client, service.web; from fastapi_offline import FastAPIOffline; "
+            "assert (service.web.STATIC / 'app.js').is_file()")
+    probe = subprocess.run([str(runtime_python), "-c", code], capture_output=True, text=True, check=False)
+    assert probe.returncode == 0, probe.stderr
+
+
 def test_every_runtime_and_precision_answers_without_torch(runtime_python: Path, shipped_bundle: Path,
                                                            real_pair: tuple[bytes, bytes], tmp_path: Path) -> None:
     answers = {}
     for runtime, precision in COMBINATIONS:
         server = start(runtime_python, shipped_bundle, tmp_path, VITAPES_RUNTIME=runtime, VITAPES_PRECISION=precision)
         try:
-            engine = httpx.get(f"{server.url}/model", timeout=10).json()["engine"]
+            with VitapesClient(server.url) as client:
+                engine = client.model()["engine"]
             assert (engine["runtime"], engine["precision"]) == (runtime, precision)
             answers[(runtime, precision)] = predict(server, real_pair)
         finally:
             assert server.stop() == 0
-    reference = answers[("onnxruntime", "fp32")]["predictions"]["category"][0]["label"]  # type: ignore[index]
-    for key, result in answers.items():
-        assert result["predictions"]["category"][0]["label"] == reference, key  # type: ignore[index]
+    reference = answers[("onnxruntime", "fp32")]
+    for key, label in answers.items():
+        assert label == reference, key
 
 
 def test_auto_and_the_precision_setting_alone(runtime_python: Path, shipped_bundle: Path,
@@ -76,8 +80,8 @@ def test_auto_and_the_precision_setting_alone(runtime_python: Path, shipped_bund
     for env, want in (({}, (expected.runtime, expected.precision)), ({"VITAPES_PRECISION": "int8"}, None)):
         server = start(runtime_python, shipped_bundle, tmp_path, **env)
         try:
-            engine = httpx.get(f"{server.url}/model", timeout=10).json()["engine"]
-            stats_engine = httpx.get(f"{server.url}/stats", timeout=10).json()["engine"]
+            with VitapesClient(server.url) as client:
+                engine, stats_engine = client.model()["engine"], client.stats()["engine"]
             assert engine["reason"]
             assert stats_engine["reason"] == engine["reason"]
             if want is not None:

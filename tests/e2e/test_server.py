@@ -192,7 +192,8 @@ def test_client_that_disconnects_before_dispatch_is_not_computed(
     _raw_request_then_hang_up(server.port, one, after_s=0.3)
     blockers.join(120)
     time.sleep(0.3)
-    stats = VitapesClient(server.url).stats()
+    with VitapesClient(server.url) as client:
+        stats = client.stats()
     assert stats["engine"]["cancelled_requests"] == 1
     assert stats["totals"]["pairs"] == 32  # the hung-up request's pair was never computed
 
