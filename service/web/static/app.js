@@ -1,4 +1,5 @@
 // The ViTaPEs page: plain JavaScript over the service's own HTTP API (no build step, no libraries).
+// URLs are relative, so the page also works behind a proxy that serves the API under a path prefix.
 "use strict";
 
 const STATS_EVERY_MS = 1000;
@@ -37,7 +38,7 @@ function kib(bytes) {
 async function loadModel() {
   const box = $("#model");
   try {
-    const r = await fetch("/model");
+    const r = await fetch("model");
     const info = await r.json();
     if (!r.ok) throw new Error(errorText(r.status, info));
     const engine = info.engine || {};
@@ -86,7 +87,7 @@ function wireDrop(zone) {
 async function loadExamples() {
   const select = $("#example");
   try {
-    const r = await fetch("/examples/index.json");
+    const r = await fetch("examples/index.json");
     if (!r.ok) throw new Error(String(r.status));
     state.examples = await r.json();
   } catch {
@@ -105,7 +106,7 @@ async function useExample() {
   for (const field of ["visual", "tactile", "tactile_b"]) {
     const path = ex.files[field];
     if (!path) continue;
-    const r = await fetch(`/examples/${path}`);
+    const r = await fetch(`examples/${path}`);
     if (!r.ok) { showError(`example file ${path}: HTTP ${r.status}`); return; }
     const blob = await r.blob();
     setImage(field, new File([blob], `${ex.name}/${path.split("/").pop()}`, { type: blob.type }));
@@ -146,7 +147,7 @@ async function predict() {
   hideError();
   const started = performance.now();
   try {
-    const r = await fetch("/predict", { method: "POST", body: form });
+    const r = await fetch("predict", { method: "POST", body: form });
     const body = await r.json().catch(() => null);
     if (!r.ok) { showError(errorText(r.status, body)); return; }
     renderResult(body, performance.now() - started);
@@ -188,7 +189,7 @@ function bar(label, fraction, text) {
 // -- live stats ---------------------------------------------------------------------------------
 async function pollStats() {
   try {
-    const r = await fetch("/stats", { cache: "no-store" });
+    const r = await fetch("stats", { cache: "no-store" });
     if (r.ok) addStats(await r.json());
   } catch {
     // the server is restarting or gone: keep the chart, try again next tick
