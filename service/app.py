@@ -8,40 +8,29 @@ import asyncio
 import contextlib
 import hmac
 import logging
-import time
 from collections.abc import AsyncIterator
 from typing import Any
 
 import cv2
 import numpy as np
 from fastapi import FastAPI, Request, Response
-from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST
-from pydantic import BaseModel, ValidationError
-from starlette.datastructures import UploadFile
+from pydantic import BaseModel
 
 from service import http_errors, kserve
 from service.admission import MemoryBudget
-from service.batcher import BatchResult, DynamicBatcher
+from service.batcher import DynamicBatcher
 from service.bundle import load_bundle
-from service.dispatch import ClientGone, request_timeout_s, submit
 from service.engines import open_engine
-from service.errors import (
-    Forbidden,
-    ImageTooLarge,
-    TooManyPairs,
-    Unauthorized,
-    UnsupportedMediaType,
-)
+from service.errors import Forbidden, Unauthorized, UnsupportedMediaType
 from service.gallery import open_gallery
-from service.json_lift import lift_long_strings
 from service.metrics import Metrics
 from service.middleware import RequestGuard
-from service.offload import read_body, run_sized
-from service.pipeline import Preprocessor, RawPair, b64_image, l2_normalise, postprocess
+from service.parsing import IMAGE_FIELDS, content_type, form_options, read_json_pairs, read_pairs
+from service.pipeline import Preprocessor, RawPair, l2_normalise, postprocess
 from service.preprocess import ImageLimits
+from service.request_path import Computed, RequestPath, Work
 from service.schemas import (
     EmbedRequest,
     EmbedResponse,
@@ -90,107 +79,12 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         await asyncio.to_thread(loaded.gallery.close)
 
 
-# -- request parsing --------------------------------------------------------------------------------
-def content_type(request: Request) -> str:
-    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+# -- request handling -------------------------------------------------------------------------------
+def image_work(loaded: Loaded, pairs: list[RawPair]) -> Work:
+    async def decode(start: int, stop: int) -> dict[str, np.ndarray]:
+        return await loaded.preprocessor.tensors(pairs[start:stop])
 
-
-def _body_errors(exc: ValidationError) -> RequestValidationError:
-    return RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()])
-
-
-def validate_json(model: type[BaseModel], body: bytes | bytearray) -> Any:
-    try:
-        return model.model_validate_json(body)
-    except ValidationError as exc:
-        raise _body_errors(exc) from None
-
-
-async def _form_file(form: Any, name: str, limit: int) -> bytes:
-    item = form.get(name)
-    if not isinstance(item, UploadFile):
-        raise RequestValidationError([{"loc": ("body", name), "msg": "Field required (a file part)",
-                                       "type": "missing"}])
-    data = await item.read(limit + 1)
-    if len(data) > limit:
-        raise ImageTooLarge(f"pairs[0].{name}: image is over the limit of {limit} bytes")
-    return data
-
-
-def _json_images(body: bytes | bytearray, model: type[BaseModel], items: str
-                 ) -> tuple[Any, list[tuple[str | memoryview, str | memoryview]]]:
-    """Validate a JSON body whose list `items` holds base64 `visual`/`tactile` strings -> the
-    request and each item's (visual, tactile). Long strings are not copied (json_lift)."""
-    lifted = lift_long_strings(body)
-    if lifted is not None:
-        req = validate_json(model, lifted.skeleton)
-        taken = [(lifted.take(it.visual), lifted.take(it.tactile)) for it in getattr(req, items)]
-        images = [(v, t) for v, t in taken if v is not None and t is not None]
-        if not lifted.strings and len(images) == len(taken):
-            return req, images
-    req = validate_json(model, body)  # a long string outside the image fields: the schema sees all
-    return req, [(it.visual, it.tactile) for it in getattr(req, items)]
-
-
-def _json_pairs(body: bytearray, model: type[BaseModel], settings: Settings) -> tuple[list[RawPair], Any]:
-    """Validate, then base64-decode (runs in the parsing thread for large bodies)."""
-    req, images = _json_images(body, model, "pairs")
-    if len(images) > settings.max_pairs_per_request:
-        raise TooManyPairs(f"{len(images)} pairs in one request; the limit is "
-                           f"{settings.max_pairs_per_request}")
-    limit = settings.max_image_bytes
-    pairs = [RawPair(b64_image(v, f"pairs[{i}].visual", limit), b64_image(t, f"pairs[{i}].tactile", limit))
-             for i, (v, t) in enumerate(images)]
-    return pairs, req
-
-
-async def read_pairs(request: Request, settings: Settings, model: type[BaseModel]
-                     ) -> tuple[list[RawPair], Any]:
-    """JSON with base64 images, or multipart with files `visual` and `tactile` (one pair)."""
-    ctype = content_type(request)
-    limit = settings.max_image_bytes
-    if ctype == "application/json":
-        body = await read_body(request)
-        return await run_sized(len(body), _json_pairs, body, model, settings)
-    if ctype == "multipart/form-data":
-        async with request.form(max_files=2, max_fields=8) as form:
-            pair = RawPair(await _form_file(form, "visual", limit), await _form_file(form, "tactile", limit))
-            fields = {k: v for k, v in form.items() if isinstance(v, str)}
-        options: dict[str, Any] = {k: fields[k] for k in ("top_k", "matches", "include_embedding") if k in fields}
-        placeholder: dict[str, Any] = {"pairs": [{"visual": "", "tactile": ""}]}
-        if model is PredictRequest:
-            placeholder.update(options)
-        try:
-            req = model.model_validate(placeholder)
-        except ValidationError as exc:
-            raise _body_errors(exc) from None
-        return [pair], req
-    raise UnsupportedMediaType(f"content type {ctype or '(none)'!r} is not supported; send "
-                               "application/json or multipart/form-data")
-
-
-async def compute(request: Request, loaded: Loaded, pairs: list[RawPair], deadline: float) -> BatchResult:
-    """Admit (or refuse with 503 before any decoding), decode off the loop, batch, infer.
-
-    `deadline` is time.monotonic() based and counts from the request's arrival."""
-    reservation = loaded.batcher.reserve(len(pairs))
-    try:
-        tensors = await loaded.preprocessor.tensors(pairs)
-        return await submit(request, loaded.batcher, tensors, deadline - time.monotonic(), reservation)
-    finally:
-        reservation.release()
-
-
-def _reference_pairs(body: bytearray, settings: Settings) -> tuple[list[RawPair], ReferencesAdd]:
-    req, images = _json_images(body, ReferencesAdd, "items")
-    limit = settings.max_image_bytes
-    return [RawPair(b64_image(v, f"items[{i}].visual", limit), b64_image(t, f"items[{i}].tactile", limit))
-            for i, (v, t) in enumerate(images)], req
-
-
-def timing(result: BatchResult, started: float) -> dict[str, Any]:
-    return {"queue_ms": round(result.queue_ms, 3), "inference_ms": round(result.inference_ms, 3),
-            "total_ms": round((time.monotonic() - started) * 1000, 3), "batch_size": result.batch_size}
+    return Work(len(pairs), decode)
 
 
 def check_key(request: Request, settings: Settings) -> None:
@@ -205,16 +99,17 @@ def check_key(request: Request, settings: Settings) -> None:
 
 
 # -- the application --------------------------------------------------------------------------------
-def _body_schema(*models: type[BaseModel], multipart: bool) -> dict[str, Any]:
-    content: dict[str, Any] = {"application/json": {"schema": {"$ref": f"#/components/schemas/{models[0].__name__}"}}}
+def _body_schema(model: type[BaseModel], multipart: bool) -> dict[str, Any]:
+    """The request body of a route parsed by hand: JSON per the model; multipart with one pair's
+    files and the model's options as text fields, with the JSON schema's own types and limits."""
+    content: dict[str, Any] = {"application/json": {"schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}
     if multipart:
-        props: dict[str, Any] = {"visual": {"type": "string", "format": "binary"},
-                                 "tactile": {"type": "string", "format": "binary"}}
-        if models[0] is PredictRequest:
-            props.update({"top_k": {"type": "integer", "default": 3}, "matches": {"type": "integer", "default": 5},
-                          "include_embedding": {"type": "boolean", "default": False}})
-        content["multipart/form-data"] = {"schema": {"type": "object", "required": ["visual", "tactile"],
-                                                     "properties": props}}
+        file = {"type": "string", "format": "binary", "description": "an encoded JPEG/PNG/WebP/BMP image file"}
+        props: dict[str, Any] = dict.fromkeys(IMAGE_FIELDS, file)
+        options = model.model_json_schema()["properties"]
+        props.update({k: options[k] for k in form_options(model)})
+        content["multipart/form-data"] = {"schema": {"type": "object", "required": list(IMAGE_FIELDS),
+                                                     "properties": props, "additionalProperties": False}}
     return {"requestBody": {"required": True, "content": content}}
 
 
@@ -227,55 +122,45 @@ def create_app(settings: Settings) -> FastAPI:
     state = AppState(settings, Metrics(settings.max_batch_size))
     app.state.vitapes = state
     http_errors.install(app)
-    app.add_exception_handler(ClientGone, _client_gone_handler)
     state.budget = MemoryBudget(settings.inflight_budget())
     app.add_middleware(RequestGuard, state=state)
-    _inference_routes(app, state)
-    _reference_routes(app, state)
+    path = RequestPath(state)
+    _inference_routes(app, state, path)
+    _reference_routes(app, state, path)
     _ops_routes(app, state)
-    app.include_router(kserve.router(state))
-    _attach_openapi(app)
+    app.include_router(kserve.router(state, path))
+    _attach_openapi(app, settings)
     return app
 
 
-
-
-def _inference_routes(app: FastAPI, state: AppState) -> None:
+def _inference_routes(app: FastAPI, state: AppState, path: RequestPath) -> None:
     settings, err = state.settings, http_errors.ERROR_RESPONSES
 
-    async def run_model(request: Request, model: type[BaseModel]
-                        ) -> tuple[Loaded, Any, BatchResult, float, int]:
-        started = time.monotonic()
-        loaded = state.require()
-        loaded.batcher.refuse_if_full()
+    async def run_model(request: Request, model: type[BaseModel]) -> tuple[Loaded, Any, Computed]:
+        loaded, started = path.admit()
         pairs, req = await read_pairs(request, settings, model)
-        result = await compute(request, loaded, pairs, started + request_timeout_s(request, settings))
-        return loaded, req, result, started, len(pairs)
+        return loaded, req, await path.compute(request, loaded, image_work(loaded, pairs), started)
 
     @app.post("/predict", response_model=PredictResponse, responses=err, tags=["inference"],
               openapi_extra=_body_schema(PredictRequest, multipart=True))
     async def predict(request: Request) -> Any:
         """Class predictions per head, nearest references, and optionally the embedding."""
-        loaded, req, result, started, n = await run_model(request, PredictRequest)
-        results = postprocess(loaded.bundle, loaded.gallery, result.outputs, req.top_k, req.matches,
+        loaded, req, done = await run_model(request, PredictRequest)
+        results = postprocess(loaded.bundle, loaded.gallery, done.outputs, req.top_k, req.matches,
                               req.include_embedding)
-        t = timing(result, started)
-        state.metrics.observe_served("/predict", n, t["total_ms"])
-        return {"model": _model_ref(loaded), "results": results, "timing": t}
+        return {"model": _model_ref(loaded), "results": results, "timing": path.served("/predict", done)}
 
     @app.post("/embed", response_model=EmbedResponse, responses=err, tags=["inference"],
               openapi_extra=_body_schema(EmbedRequest, multipart=True))
     async def embed(request: Request) -> Any:
         """L2-normalised embeddings of the pairs."""
-        loaded, _, result, started, n = await run_model(request, EmbedRequest)
-        emb = result.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name]
-        emb = l2_normalise(emb)
-        t = timing(result, started)
-        state.metrics.observe_served("/embed", n, t["total_ms"])
-        return {"model": _model_ref(loaded), "dim": int(emb.shape[1]), "embeddings": emb.tolist(), "timing": t}
+        loaded, _, done = await run_model(request, EmbedRequest)
+        emb = l2_normalise(done.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
+        return {"model": _model_ref(loaded), "dim": int(emb.shape[1]), "embeddings": emb.tolist(),
+                "timing": path.served("/embed", done)}
 
 
-def _reference_routes(app: FastAPI, state: AppState) -> None:
+def _reference_routes(app: FastAPI, state: AppState, path: RequestPath) -> None:
     settings, err = state.settings, http_errors.ERROR_RESPONSES
 
     @app.get("/references", response_model=ReferencesList, tags=["references"])
@@ -290,22 +175,16 @@ def _reference_routes(app: FastAPI, state: AppState) -> None:
     async def add_references(request: Request) -> Any:
         """Register labelled pairs, all or none (persisted in the gallery store); needs the API key if set."""
         check_key(request, settings)
-        loaded = state.require()
+        loaded, started = path.admit()
         if content_type(request) != "application/json":
             raise UnsupportedMediaType("POST /references takes application/json")
-        body = await read_body(request)
-        pairs, req = await run_sized(len(body), _reference_pairs, body, settings)
+        pairs, req = await read_json_pairs(request, settings, ReferencesAdd, items="items")
         loaded.gallery.require_writable()
-        deadline = time.monotonic() + request_timeout_s(request, settings)
-        embeddings = []
-        step = settings.max_batch_size
-        for start in range(0, len(pairs), step):
-            result = await compute(request, loaded, pairs[start:start + step], deadline)
-            embeddings.append(result.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
-        emb = np.concatenate(embeddings)
-        emb = l2_normalise(emb)
+        done = await path.compute(request, loaded, image_work(loaded, pairs), started, chunk=settings.max_batch_size)
+        emb = l2_normalise(done.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
         await asyncio.to_thread(loaded.gallery.add, [it.id for it in req.items],
                                 [it.label for it in req.items], emb)
+        path.served("/references", done)
         return {"added": [it.id for it in req.items], "count": len(loaded.gallery)}
 
     @app.delete("/references/{ref_id:path}", status_code=204, responses=err, tags=["references"])
@@ -375,8 +254,9 @@ def _model_ref(loaded: Loaded) -> dict[str, str]:
     return {"name": loaded.bundle.name, "version": loaded.bundle.manifest.version}
 
 
-def _attach_openapi(app: FastAPI) -> None:
-    """Request bodies parsed by hand (JSON or multipart) still get their schemas in components."""
+def _attach_openapi(app: FastAPI, settings: Settings) -> None:
+    """Request bodies parsed by hand (JSON or multipart) still get their schemas in components, with
+    the limits of the settings in effect (`maxItems` of pairs)."""
     extra = (PredictRequest, EmbedRequest, ReferencesAdd, kserve.InferRequest)
 
     def openapi() -> dict[str, Any]:
@@ -390,13 +270,9 @@ def _attach_openapi(app: FastAPI) -> None:
             for name, sub in full.pop("$defs", {}).items():
                 schemas.setdefault(name, sub)
             schemas[model.__name__] = full
+        for model in (PredictRequest, EmbedRequest):
+            schemas[model.__name__]["properties"]["pairs"]["maxItems"] = settings.max_pairs_per_request
         app.openapi_schema = spec
         return spec
 
     app.openapi = openapi  # type: ignore[method-assign]
-
-
-async def _client_gone_handler(_: Request, __: Exception) -> Response:
-    return JSONResponse({"error": {"code": "client_closed", "message": "client disconnected"}}, status_code=499)
-
-

@@ -10,13 +10,10 @@ from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 
 from service.batcher import BatchResult, DynamicBatcher, Reservation
+from service.errors import ClientGone
 from service.settings import Settings
 
 TIMEOUT_HEADER = "x-request-timeout-ms"
-
-
-class ClientGone(Exception):
-    """The client disconnected before its request was dispatched; nobody reads the answer."""
 
 
 def request_timeout_s(request: Request, settings: Settings) -> float:

@@ -85,6 +85,23 @@ class StorageFull(ServiceError):
     code = "insufficient_storage"
 
 
+class InvalidRequest(ServiceError):
+    """The request does not match the schema (422), found after the schema's own pass: a long image
+    string that is not base64, a multipart field of the wrong type."""
+
+    code = "invalid_request"
+
+
+class ReferenceConflict(ServiceError):
+    code = "reference_conflict"
+
+
+class GalleryUnavailable(ServiceError):
+    """The shared gallery's database cannot be reached; predictions go on with what is known."""
+
+    code = "gallery_unavailable"
+
+
 class UnknownReference(ServiceError):
     code = "unknown_reference"
 
@@ -99,6 +116,10 @@ class Unauthorized(ServiceError):
 
 class Forbidden(ServiceError):
     code = "forbidden"
+
+
+class ClientGone(Exception):
+    """The client disconnected before its request was dispatched; nobody reads the answer."""
 
 
 class BundleError(ServiceError):

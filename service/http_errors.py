@@ -6,16 +6,17 @@ message; anything unexpected is logged with its traceback and answered with a ge
 
 from __future__ import annotations
 
+import json
 import logging
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from service import errors
-from service.gallery import GalleryUnavailable, ReferenceConflict
 from service.schemas import ErrorResponse
 
 logger = logging.getLogger(__name__)
@@ -28,16 +29,17 @@ STATUS: dict[type[errors.ServiceError], int] = {
     errors.TooManyPairs: 413,
     errors.PayloadTooLarge: 413,
     errors.UnsupportedMediaType: 415,
+    errors.InvalidRequest: 422,
     errors.Unauthorized: 401,
     errors.Forbidden: 403,
     errors.UnknownReference: 404,
     errors.UnknownModel: 404,
-    ReferenceConflict: 409,
+    errors.ReferenceConflict: 409,
     errors.RequestTimeout: 408,
     errors.QueueFull: 503,
     errors.ServerBusy: 503,
     errors.NotReady: 503,
-    GalleryUnavailable: 503,
+    errors.GalleryUnavailable: 503,
     errors.EngineTimeout: 503,  # before EngineFailed, its base class
     errors.StorageFull: 507,
     errors.DeadlineExceeded: 504,
@@ -60,29 +62,34 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+def error_body(code: str, message: str) -> bytes:
+    """The JSON of every error answer, also for the ASGI middleware that answers before routing."""
+    return json.dumps({"error": {"code": code, "message": message}}).encode()
 
 
-def _service_error(_: Request, exc: Exception) -> JSONResponse:
+def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> Response:
+    return Response(error_body(code, message), status_code=status, headers=headers, media_type="application/json")
+
+
+def _service_error(_: Request, exc: Exception) -> Response:
     assert isinstance(exc, errors.ServiceError)
     status = next((s for cls, s in STATUS.items() if isinstance(exc, cls)), 500)
     headers = None
     if isinstance(exc, errors.QueueFull):
         headers = {"Retry-After": str(max(1, round(exc.retry_after_s)))}
-    elif isinstance(exc, errors.NotReady | errors.ServerBusy | errors.EngineTimeout | GalleryUnavailable):
+    elif isinstance(exc, errors.NotReady | errors.ServerBusy | errors.EngineTimeout | errors.GalleryUnavailable):
         headers = {"Retry-After": "1"}
     elif isinstance(exc, errors.RequestTimeout):
         headers = {"Connection": "close"}  # the rest of the body may still come: this stream is done
     elif isinstance(exc, errors.Unauthorized):
         headers = {"WWW-Authenticate": "Bearer"}
     if status >= 500 and not isinstance(exc, errors.QueueFull | errors.ServerBusy | errors.NotReady
-                                        | errors.DeadlineExceeded | GalleryUnavailable):
+                                        | errors.DeadlineExceeded | errors.GalleryUnavailable):
         logger.error("%s: %s", exc.code, exc.message)
     return error_response(status, exc.code, exc.message, headers)
 
 
-def _validation_error(_: Request, exc: Exception) -> JSONResponse:
+def _validation_error(_: Request, exc: Exception) -> Response:
     assert isinstance(exc, RequestValidationError)
     parts = []
     for err in exc.errors()[:5]:
@@ -91,22 +98,41 @@ def _validation_error(_: Request, exc: Exception) -> JSONResponse:
     return error_response(422, "invalid_request", "; ".join(parts) or "the request is invalid")
 
 
-def _http_error(_: Request, exc: Exception) -> JSONResponse:
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route takes at this path. Starlette's 405 names only those of the first
+    route that matched the path (GET /references, not POST /references too)."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches({**request.scope, "method": "\x00"})  # a method no route takes
+        if match is Match.PARTIAL:
+            methods |= getattr(route, "methods", None) or set()
+    return sorted(methods)
+
+
+def _http_error(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, StarletteHTTPException)
     codes = {404: "not_found", 405: "method_not_allowed"}
     message = exc.detail if isinstance(exc.detail, str) else "request failed"
+    headers = dict(exc.headers) if exc.headers else {}
     if exc.status_code == 404 and message == "Not Found":
         message = "no such endpoint; see /docs or openapi.json"
-    return error_response(exc.status_code, codes.get(exc.status_code, "http_error"), message,
-                          dict(exc.headers) if exc.headers else None)
+    if exc.status_code == 405:
+        headers["Allow"] = ", ".join(allowed_methods(request))
+        message = f"{request.method} is not allowed here; use {headers['Allow']}"
+    return error_response(exc.status_code, codes.get(exc.status_code, "http_error"), message, headers or None)
 
 
-def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+def _unexpected(request: Request, exc: Exception) -> Response:
     logger.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     return error_response(500, "internal", "internal error; the server log has the details")
 
 
+def _client_gone(_: Request, __: Exception) -> Response:
+    return error_response(499, "client_closed", "client disconnected")  # nginx's code; nobody reads it
+
+
 def install(app: FastAPI) -> None:
+    app.add_exception_handler(errors.ClientGone, _client_gone)
     app.add_exception_handler(errors.ServiceError, _service_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)

@@ -39,7 +39,8 @@ class Lifted:
 def lift_long_strings(body: bytes | bytearray, min_chars: int = LIFT_MIN_CHARS) -> Lifted | None:
     """Cut long, escape-free string literals out of a JSON body; None if there are none (or the body
     is not well-formed JSON text as far as strings go: the schema's parse reports that)."""
-    prefix = f"lifted-{secrets.token_hex(8)}-"
+    # Tokens are 32 letters and digits, so they pass the image fields' base64 pattern (schemas.py).
+    prefix = f"lifted{secrets.token_hex(9)}"
     view = memoryview(body)
     out: list[bytes | bytearray] = []
     lifted = Lifted(b"", prefix)
@@ -49,7 +50,7 @@ def lift_long_strings(body: bytes | bytearray, min_chars: int = LIFT_MIN_CHARS) 
             return None  # not the shape of an image request: pydantic's parse is faster at this
         if end - start - 1 < min_chars or _find(body, BACKSLASH, start, end) >= 0:
             continue
-        token = f"{prefix}{len(lifted.strings)}"
+        token = f"{prefix}{len(lifted.strings):08d}"
         out += [body[pos:start], b'"', token.encode(), b'"']
         lifted.strings[token] = view[start + 1:end]
         pos = end + 1

@@ -6,17 +6,19 @@ go through the same batcher as /predict.
 from __future__ import annotations
 
 import json
-import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, Request, Response
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from service.dispatch import request_timeout_s, submit
 from service.errors import BadTensor, TooManyPairs, UnknownModel
 from service.http_errors import ERROR_RESPONSES
 from service.offload import read_body, run_sized
+from service.parsing import body_errors
+from service.request_path import RequestPath, Work
+from service.schemas import JsonInt
 from service.state import AppState, Loaded
 
 BINARY_HEADER = "inference-header-content-length"
@@ -24,86 +26,116 @@ DTYPES = {"FP32": np.float32}
 
 
 class InferTensor(BaseModel):
+    model_config = ConfigDict(strict=True)
     name: str
-    shape: list[int]
+    shape: list[JsonInt]
     datatype: str
     parameters: dict[str, Any] | None = None
     data: list[Any] | None = None
 
 
 class RequestedOutput(BaseModel):
+    model_config = ConfigDict(strict=True)
     name: str
     parameters: dict[str, Any] | None = None
 
 
 class InferRequest(BaseModel):
+    model_config = ConfigDict(strict=True)
     id: str | None = None
     parameters: dict[str, Any] | None = None
     inputs: list[InferTensor] = Field(min_length=1)
     outputs: list[RequestedOutput] | None = None
 
 
-def parse_infer_body(body: bytes | bytearray, header_length: str | None) -> tuple[InferRequest, dict[str, np.ndarray]]:
-    """JSON (optionally followed by binary tensor data) -> request and input arrays by name."""
+@dataclass(frozen=True)
+class TensorSource:
+    """Where an input's values are: binary bytes [start, stop) of the body, or the JSON `data` list."""
+
+    modality: str
+    tensor: InferTensor
+    binary: tuple[int, int] | None
+
+
+def parse_infer_header(body: bytes | bytearray, header_length: str | None) -> tuple[InferRequest, int]:
+    """-> the JSON request and where its binary tensor data starts (Inference-Header-Content-Length)."""
     json_len = len(body)
     if header_length is not None:
         if not header_length.isdigit() or int(header_length) > len(body):
             raise BadTensor("Inference-Header-Content-Length is not a valid length for this body")
         json_len = int(header_length)
     try:
-        req = InferRequest.model_validate_json(body[:json_len])
+        return InferRequest.model_validate_json(body[:json_len]), json_len
     except ValidationError as exc:
-        first = exc.errors()[0]
-        raise BadTensor(f"infer request {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
-    offset = json_len
-    arrays = {}
+        raise body_errors(exc) from None
+
+
+def plan_inputs(loaded: Loaded, req: InferRequest, offset: int, body_len: int, max_pairs: int
+                ) -> tuple[int, list[TensorSource]]:
+    """Check names, datatypes, shapes and binary sizes against the model, without touching values
+    -> the batch size and where each input's values are. Cheap: it runs before admission."""
+    m = loaded.bundle.manifest
+    by_name = {t.name: t for t in req.inputs}
+    sources, batch = [], set()
+    for given in req.inputs:
+        if given.datatype not in DTYPES:
+            raise BadTensor(f"input '{given.name}' has datatype {given.datatype}; only FP32 is accepted")
+    for modality, entry in (("visual", m.inputs.visual), ("tactile", m.inputs.tactile)):
+        t = by_name.get(entry.onnx_name)
+        if t is None:
+            raise BadTensor(f"input '{entry.onnx_name}' is missing; the model takes "
+                            f"'{m.inputs.visual.onnx_name}' and '{m.inputs.tactile.onnx_name}'")
+        want = [3, *entry.size]
+        if len(t.shape) != 4 or t.shape[1:] != want or t.shape[0] < 1:
+            raise BadTensor(f"input '{t.name}' has shape {t.shape}; want [B, {want[0]}, {want[1]}, {want[2]}] "
+                            "(preprocessed as /model's manifest says)")
+        batch.add(t.shape[0])
+        sources.append(TensorSource(modality, t, None))
+    if len(batch) != 1:
+        raise BadTensor("inputs 'visual' and 'tactile' need the same batch size")
+    count = batch.pop()
+    if count > max_pairs:
+        raise TooManyPairs(f"batch of {count} in one request; the limit is {max_pairs}")
+    return count, _binary_ranges(req, sources, offset, body_len)
+
+
+def _binary_ranges(req: InferRequest, sources: list[TensorSource], offset: int, body_len: int
+                   ) -> list[TensorSource]:
+    """Binary tensors follow the JSON header in the order of `inputs`, unused ones included."""
+    ranges = {}
     for t in req.inputs:
-        if t.datatype not in DTYPES:
-            raise BadTensor(f"input '{t.name}' has datatype {t.datatype}; only FP32 is accepted")
-        count = int(np.prod(t.shape)) if t.shape else 0
         size = (t.parameters or {}).get("binary_data_size")
-        if size is not None:
-            if size != count * 4 or offset + size > len(body):
-                raise BadTensor(f"input '{t.name}': binary_data_size {size} does not fit shape {t.shape}")
-            arr = np.frombuffer(body[offset:offset + size], dtype="<f4").reshape(t.shape)
-            offset += size
+        if size is None:
+            continue
+        count = int(np.prod(t.shape)) if t.shape else 0
+        if not isinstance(size, int) or size != count * 4 or offset + size > body_len:
+            raise BadTensor(f"input '{t.name}': binary_data_size {size} does not fit shape {t.shape}")
+        ranges[t.name] = (offset, offset + size)
+        offset += size
+    out = []
+    for s in sources:
+        if s.tensor.name not in ranges and s.tensor.data is None:
+            raise BadTensor(f"input '{s.tensor.name}' has neither 'data' nor binary data")
+        out.append(TensorSource(s.modality, s.tensor, ranges.get(s.tensor.name)))
+    return out
+
+
+def decode_inputs(body: bytes | bytearray, sources: list[TensorSource]) -> dict[str, np.ndarray]:
+    """The checked inputs' values -> {"visual", "tactile"} float32 arrays (B, 3, H, W)."""
+    out = {}
+    for s in sources:
+        t = s.tensor
+        if s.binary is not None:
+            arr = np.frombuffer(body[s.binary[0]:s.binary[1]], dtype="<f4").reshape(t.shape)
         else:
-            if t.data is None:
-                raise BadTensor(f"input '{t.name}' has neither 'data' nor binary data")
             try:
                 arr = np.asarray(t.data, dtype=np.float32).reshape(t.shape)
             except (ValueError, TypeError):
                 raise BadTensor(f"input '{t.name}': data does not match shape {t.shape}") from None
-        arrays[t.name] = arr
-    return req, arrays
-
-
-def check_inputs(loaded: Loaded, arrays: dict[str, np.ndarray], max_pairs: int) -> dict[str, np.ndarray]:
-    m = loaded.bundle.manifest
-    out = {}
-    for modality, entry in (("visual", m.inputs.visual), ("tactile", m.inputs.tactile)):
-        if entry.onnx_name not in arrays:
-            raise BadTensor(f"input '{entry.onnx_name}' is missing; the model takes "
-                            f"'{m.inputs.visual.onnx_name}' and '{m.inputs.tactile.onnx_name}'")
-        arr = arrays[entry.onnx_name]
-        want = [3, *entry.size]
-        if arr.ndim != 4 or list(arr.shape[1:]) != want or arr.shape[0] < 1:
-            raise BadTensor(f"input '{entry.onnx_name}' has shape {list(arr.shape)}; want [B, {want[0]}, "
-                            f"{want[1]}, {want[2]}] (preprocessed as /model's manifest says)")
         if not np.isfinite(arr).all():
-            raise BadTensor(f"input '{entry.onnx_name}' contains NaN or infinity")
-        out[modality] = np.ascontiguousarray(arr, dtype=np.float32)
-    if out["visual"].shape[0] != out["tactile"].shape[0]:
-        raise BadTensor("inputs 'visual' and 'tactile' need the same batch size")
-    if out["visual"].shape[0] > max_pairs:
-        raise TooManyPairs(f"batch of {out['visual'].shape[0]} in one request; the limit is {max_pairs}")
+            raise BadTensor(f"input '{t.name}' contains NaN or infinity")
+        out[s.modality] = np.ascontiguousarray(arr, dtype=np.float32)
     return out
-
-
-def _parse_and_check(body: bytes | bytearray, header_length: str | None, loaded: Loaded, max_pairs: int
-                     ) -> tuple[InferRequest, dict[str, np.ndarray]]:
-    req, arrays = parse_infer_body(body, header_length)
-    return req, check_inputs(loaded, arrays, max_pairs)
 
 
 def encode_response(model: str, version: str, req: InferRequest, outputs: dict[str, np.ndarray]) -> Response:
@@ -134,7 +166,7 @@ def encode_response(model: str, version: str, req: InferRequest, outputs: dict[s
                     headers={"Inference-Header-Content-Length": str(len(header))})
 
 
-def router(state: AppState) -> APIRouter:
+def router(state: AppState, path: RequestPath) -> APIRouter:
     r = APIRouter(prefix="/v2", tags=["kserve-v2"])
 
     def model_for(name: str) -> Loaded:
@@ -171,21 +203,27 @@ def router(state: AppState) -> APIRouter:
         model_for(name)
         return {"name": name, "ready": True}
 
-    @r.post("/models/{name}/infer", responses=ERROR_RESPONSES,
-            openapi_extra={"requestBody": {"required": True, "content": {
-                "application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}},
-                "application/octet-stream": {"schema": {"type": "string", "format": "binary",
-                                                        "description": "JSON header then binary tensors "
-                                                        "(Inference-Header-Content-Length)"}}}}})
+    @r.post("/models/{name}/infer", responses=ERROR_RESPONSES, openapi_extra={"requestBody": {
+                "required": True, "content": {
+                    "application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}}}}})
     async def infer(name: str, request: Request) -> Response:
-        started = time.monotonic()
-        loaded = model_for(name)
+        """FP32 tensors `visual` and `tactile` [B, 3, H, W], preprocessed as /model says -> the
+        embedding and the logits of each head. Triton's binary tensor extension is accepted too
+        (what `tritonclient[http]` sends): the JSON header, then the raw little-endian tensors,
+        with the header's length in `Inference-Header-Content-Length`."""
+        loaded, started = path.admit()
+        if name != loaded.bundle.name:
+            raise UnknownModel(f"no model named {name!r}; this server serves {loaded.bundle.name!r}")
         body = await read_body(request)
-        req, tensors = await run_sized(len(body), _parse_and_check, body, request.headers.get(BINARY_HEADER),
-                                       loaded, state.settings.max_pairs_per_request)
-        deadline = started + request_timeout_s(request, state.settings)
-        result = await submit(request, loaded.batcher, tensors, deadline - time.monotonic())
-        state.metrics.observe_served("/v2/infer", len(tensors["visual"]), (time.monotonic() - started) * 1000)
-        return encode_response(name, loaded.bundle.manifest.version, req, result.outputs)
+        req, offset = await run_sized(len(body), parse_infer_header, body, request.headers.get(BINARY_HEADER))
+        count, sources = plan_inputs(loaded, req, offset, len(body), state.settings.max_pairs_per_request)
+
+        async def decode(start: int, stop: int) -> dict[str, np.ndarray]:
+            arrays = await run_sized(len(body), decode_inputs, body, sources)
+            return {k: v[start:stop] for k, v in arrays.items()}
+
+        done = await path.compute(request, loaded, Work(count, decode), started)
+        path.served("/v2/infer", done)
+        return encode_response(name, loaded.bundle.manifest.version, req, done.outputs)
 
     return r

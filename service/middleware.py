@@ -9,13 +9,13 @@ are counted by route and status.
 from __future__ import annotations
 
 import asyncio
-import json
 import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
 from service.admission import BODY_MEMORY_FACTOR, MemoryBudget
 from service.errors import PayloadTooLarge, RequestTimeout, ServerBusy
+from service.http_errors import error_body
 from service.metrics import Metrics
 from service.state import AppState
 
@@ -149,7 +149,7 @@ def _content_length(headers: dict[bytes, bytes]) -> int | None:
 
 async def _answer(send: Send, status: dict[str, Any], code: int, error: str, message: str,
                   extra: list[tuple[bytes, bytes]] | None = None) -> None:
-    body = json.dumps({"error": {"code": error, "message": message}}).encode()
+    body = error_body(error, message)
     status["code"] = code
     await send({"type": "http.response.start", "status": code,
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),

@@ -14,7 +14,7 @@ import numpy as np
 import pybase64
 
 from service.bundle import Bundle
-from service.errors import BadImage, ImageTooLarge, ServiceError
+from service.errors import BadImage, ImageTooLarge, InvalidRequest, ServiceError
 from service.gallery import Gallery
 from service.offload import lower_priority
 from service.preprocess import ImageLimits, preprocess_image
@@ -28,14 +28,18 @@ class RawPair:
 
 def b64_image(text: str | memoryview, where: str, max_bytes: int) -> bytes:
     """base64 (optionally a data: URL), as text or as a view of the request body's bytes -> bytes;
-    the size limit is checked before decoding."""
+    the size limit is checked before decoding. Not base64 is a schema violation (422, as the
+    schema's pattern says); it gets here only for strings too long for the schema's pass."""
     text = _strip_data_url(text)
     if len(text) * 3 // 4 > max_bytes + 3:
         raise ImageTooLarge(f"{where}: image is about {len(text) * 3 // 4} bytes; the limit is {max_bytes}")
     try:
-        return pybase64.b64decode(text, validate=True)  # SIMD: ~2 ms for 13 MB (the stdlib: ~50 ms)
+        data = pybase64.b64decode(text, validate=True)  # SIMD: ~2 ms for 13 MB (the stdlib: ~50 ms)
     except (binascii.Error, ValueError):
-        raise BadImage(f"{where}: not valid base64") from None
+        raise InvalidRequest(f"{where}: not valid base64 (padded, standard alphabet)") from None
+    if not data:
+        raise InvalidRequest(f"{where}: the image string is empty")
+    return data
 
 
 def _strip_data_url(text: str | memoryview) -> str | memoryview:

@@ -2,27 +2,52 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
+
+# Padded standard base64 with at least one quantum, optionally behind a data: URL prefix: what
+# service.pipeline.b64_image decodes. Strings too long for the schema's pass (service.json_lift)
+# are checked by that decoder instead, with the same 422.
+BASE64_PATTERN = r"^(?:data:[^,]*,)?(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=|[A-Za-z0-9+/]{4})$"
+
+
+# An 8x8 two-colour PNG: the example of every image field, so "Try it out" in /docs gets an answer.
+EXAMPLE_PNG = ("iVBORw0KGgoAAAANSUhEUgAAAAgAAAAICAIAAABLbSncAAAAG0lEQVQI12M8UaHBgA0wMeAApEsw2mw5QWs7AMWnAy/"
+               "xXE19AAAAAElFTkSuQmCC")
+# Request bodies are validated strictly, as JSON Schema reads them: 0 is not a boolean, "3" not an
+# integer; but 3.0 is an integer (JsonInt).
+REQUEST = ConfigDict(extra="forbid", strict=True)
+
+
+def _integral_float(value: Any) -> Any:
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+JsonInt = Annotated[int, Strict(), BeforeValidator(_integral_float)]
+
+
+def base64_image(what: str) -> Any:
+    return Field(min_length=4, pattern=BASE64_PATTERN, examples=[EXAMPLE_PNG],
+                 description=f"base64 of an encoded JPEG/PNG/WebP/BMP {what} (a data: URL prefix is allowed)")
 
 
 class ImagePair(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    visual: str = Field(description="base64 of an encoded JPEG/PNG/WebP/BMP camera image")
-    tactile: str = Field(description="base64 of an encoded JPEG/PNG/WebP/BMP tactile (GelSight/DIGIT) image")
+    model_config = REQUEST
+    visual: Annotated[str, base64_image("camera image")]
+    tactile: Annotated[str, base64_image("tactile (GelSight/DIGIT) image")]
 
 
 class PredictRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
     pairs: list[ImagePair] = Field(min_length=1, description="visual/tactile pairs, computed together")
-    top_k: int = Field(3, ge=1, le=100, description="labels per head, best first")
-    matches: int = Field(5, ge=0, le=100, description="nearest references per pair (0 = none)")
+    top_k: JsonInt = Field(3, ge=1, le=100, description="labels per head, best first")
+    matches: JsonInt = Field(5, ge=0, le=100, description="nearest references per pair (0 = none)")
     include_embedding: bool = Field(False, description="return the L2-normalised embedding too")
 
 
 class EmbedRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
     pairs: list[ImagePair] = Field(min_length=1)
 
 
@@ -69,15 +94,15 @@ class EmbedResponse(BaseModel):
 
 
 class ReferenceIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
     id: str = Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._:/-]+$")
     label: str = Field(min_length=1, max_length=200)
-    visual: str = Field(description="base64 encoded image")
-    tactile: str = Field(description="base64 encoded image")
+    visual: Annotated[str, base64_image("camera image")]
+    tactile: Annotated[str, base64_image("tactile image")]
 
 
 class ReferencesAdd(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
     items: list[ReferenceIn] = Field(min_length=1)
 
 

@@ -13,19 +13,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from service.bundle import References
-from service.errors import ServiceError
+from service.errors import GalleryUnavailable, ReferenceConflict
 
-__all__ = ["GalleryUnavailable", "ReferenceConflict", "Store"]
-
-
-class ReferenceConflict(ServiceError):
-    code = "reference_conflict"
-
-
-class GalleryUnavailable(ServiceError):
-    """The shared gallery's database cannot be reached; predictions go on with what is known."""
-
-    code = "gallery_unavailable"
+__all__ = ["GalleryUnavailable", "ReferenceConflict", "Store"]  # the errors live in service.errors
 
 
 class Store(Protocol):

@@ -1,0 +1,153 @@
+"""Request bodies -> the validated request and each pair's encoded image bytes.
+
+JSON carries base64 images in a list (`pairs`, or `items` for references); multipart carries one
+pair as files. Nothing here decodes pixels: that comes after admission (service.request_path).
+The rules are the schema's (service.schemas), for both content types: a multipart text field is
+read as its JSON literal and validated strictly, so `include_embedding=0` is refused as it would
+be in JSON.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import AsyncIterator
+from typing import Any
+
+from fastapi import Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, ValidationError
+from starlette.datastructures import FormData, UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.errors import ImageTooLarge, InvalidRequest, TooManyPairs, UnsupportedMediaType
+from service.json_lift import lift_long_strings
+from service.offload import read_body, run_sized
+from service.pipeline import RawPair, b64_image
+from service.settings import Settings
+
+# The image fields of one pair, in the order RawPair takes them.
+IMAGE_FIELDS = ("visual", "tactile")
+# The multipart text fields each request model takes besides its images.
+FORM_OPTIONS = ("top_k", "matches", "include_embedding")
+# A placeholder pair for validating a multipart request's options (its files are checked apart).
+_PLACEHOLDER = dict.fromkeys(IMAGE_FIELDS, "AAAA")
+
+Images = dict[str, str | memoryview]
+
+
+def content_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+def body_errors(exc: ValidationError) -> RequestValidationError:
+    return RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()])
+
+
+def validate_json(model: type[BaseModel], body: bytes | bytearray) -> Any:
+    try:
+        return model.model_validate_json(body)
+    except ValidationError as exc:
+        raise body_errors(exc) from None
+
+
+def json_images(body: bytes | bytearray, model: type[BaseModel], items: str) -> tuple[Any, list[Images]]:
+    """Validate a JSON body whose list `items` holds base64 image strings -> the request and each
+    item's images by field. Long strings are not copied (json_lift)."""
+    lifted = lift_long_strings(body)
+    if lifted is not None:
+        req = validate_json(model, lifted.skeleton)
+        taken = [{f: lifted.take(getattr(it, f)) for f in IMAGE_FIELDS} for it in getattr(req, items)]
+        if not lifted.strings and all(v is not None for it in taken for v in it.values()):
+            return req, taken  # type: ignore[return-value]  # None was ruled out just above
+    req = validate_json(model, body)  # a long string outside the image fields: the schema sees all
+    return req, [{f: getattr(it, f) for f in IMAGE_FIELDS} for it in getattr(req, items)]
+
+
+def decode_items(images: list[Images], items: str, max_bytes: int) -> list[RawPair]:
+    """base64 -> bytes per image; errors name the item and field (`pairs[1].tactile`)."""
+    return [RawPair(**{f: b64_image(s, f"{items}[{i}].{f}", max_bytes) for f, s in it.items()})
+            for i, it in enumerate(images)]
+
+
+def json_pairs(body: bytearray, model: type[BaseModel], items: str, settings: Settings,
+               max_pairs: int | None) -> tuple[list[RawPair], Any]:
+    """Validate, check the pair count, then base64-decode (in the parsing thread for large bodies)."""
+    req, images = json_images(body, model, items)
+    if max_pairs is not None and len(images) > max_pairs:
+        raise TooManyPairs(f"{len(images)} pairs in one request; the limit is {max_pairs}")
+    return decode_items(images, items, settings.max_image_bytes), req
+
+
+async def read_json_pairs(request: Request, settings: Settings, model: type[BaseModel], items: str = "pairs",
+                          max_pairs: int | None = None) -> tuple[list[RawPair], Any]:
+    body = await read_body(request)
+    return await run_sized(len(body), json_pairs, body, model, items, settings, max_pairs)
+
+
+async def _form_file(form: Any, name: str, limit: int) -> bytes:
+    item = form.get(name)
+    if not isinstance(item, UploadFile):
+        raise RequestValidationError([{"loc": ("body", name), "msg": "Field required (a file part)",
+                                       "type": "missing"}])
+    data = await item.read(limit + 1)
+    if len(data) > limit:
+        raise ImageTooLarge(f"pairs[0].{name}: image is over the limit of {limit} bytes")
+    return data
+
+
+def _literal(text: str) -> Any:
+    """A form field's text as the JSON value it spells ("3" -> 3, "true" -> True), else the text."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def form_options(model: type[BaseModel]) -> tuple[str, ...]:
+    """The text fields a multipart request for `model` may carry."""
+    return tuple(k for k in FORM_OPTIONS if k in model.model_fields)
+
+
+def form_request(model: type[BaseModel], fields: dict[str, str]) -> Any:
+    """The request model from a multipart form's text fields, validated as JSON would be (the
+    models are strict: no "0" for false)."""
+    options = {k: _literal(fields[k]) for k in form_options(model) if k in fields}
+    try:
+        return model.model_validate({"pairs": [_PLACEHOLDER], **options})
+    except ValidationError as exc:
+        raise body_errors(exc) from None
+
+
+@contextlib.asynccontextmanager
+async def _form(request: Request) -> AsyncIterator[FormData]:
+    """The parsed multipart form; a body that is not one (or has more parts than the schema's
+    fields) is a schema violation, 422, where Starlette would answer 400."""
+    limit = len(IMAGE_FIELDS) + len(FORM_OPTIONS)
+    try:
+        form = await request.form(max_files=limit, max_fields=limit)
+    except StarletteHTTPException as exc:
+        raise InvalidRequest(f"multipart body: {exc.detail}") from None
+    try:
+        yield form
+    finally:
+        await form.close()
+
+
+async def read_pairs(request: Request, settings: Settings, model: type[BaseModel]) -> tuple[list[RawPair], Any]:
+    """JSON with base64 images, or multipart with one pair's image files."""
+    ctype = content_type(request)
+    if ctype == "application/json":
+        return await read_json_pairs(request, settings, model, max_pairs=settings.max_pairs_per_request)
+    if ctype == "multipart/form-data":
+        async with _form(request) as form:
+            known = IMAGE_FIELDS + form_options(model)
+            unknown = sorted(set(form) - set(known))
+            if unknown:
+                raise InvalidRequest(f"multipart field {unknown[0]!r} is not one of this endpoint's: "
+                                     f"{', '.join(known)}")
+            files = {f: await _form_file(form, f, settings.max_image_bytes) for f in IMAGE_FIELDS}
+            fields = {k: v for k, v in form.items() if isinstance(v, str)}
+        return [RawPair(**files)], form_request(model, fields)
+    raise UnsupportedMediaType(f"content type {ctype or '(none)'!r} is not supported; send "
+                               "application/json or multipart/form-data")

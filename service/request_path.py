@@ -1,0 +1,86 @@
+"""The one path every computing route takes: admit -> read and parse -> reserve -> decode -> submit
+-> (the route's own postprocess) -> observe.
+
+/predict, /embed, POST /references and KServe's infer differ only in how a body becomes `Work`
+(how many pairs, and how rows of them become the model's input tensors) and in what they make of
+the outputs. Admission is the same for all: a full queue is refused before the body is read, and
+room for the request's pairs is reserved before anything is decoded.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+import numpy as np
+from fastapi import Request
+
+from service.batcher import BatchResult
+from service.dispatch import request_timeout_s, submit
+from service.state import AppState, Loaded
+
+Decode = Callable[[int, int], Awaitable[dict[str, np.ndarray]]]
+
+
+@dataclass(frozen=True)
+class Work:
+    """`count` pairs to compute; decode(start, stop) -> the model's inputs for rows [start, stop),
+    each (stop - start, ...) float32. Decoding is where the cost is, so it runs after admission."""
+
+    count: int
+    decode: Decode
+
+
+@dataclass(frozen=True)
+class Computed:
+    """The outputs of a request's pairs in order; `result` is the batch of its last chunk (timing)."""
+
+    outputs: dict[str, np.ndarray]
+    result: BatchResult
+    pairs: int
+    started: float
+
+
+class RequestPath:
+    """Admission, reservation, decoding and submission for the routes of one app."""
+
+    def __init__(self, state: AppState) -> None:
+        self.state = state
+
+    def admit(self) -> tuple[Loaded, float]:
+        """-> the loaded model and the request's start (time.monotonic()), or NotReady/QueueFull now,
+        before the body is read: the costliest part of a refusal under overload."""
+        started = time.monotonic()
+        loaded = self.state.require()
+        loaded.batcher.refuse_if_full()
+        return loaded, started
+
+    async def compute(self, request: Request, loaded: Loaded, work: Work, started: float,
+                      chunk: int | None = None) -> Computed:
+        """Reserve room, decode off the loop, submit, and wait; `chunk` pairs per submission at most
+        (a registration of many references), all within the request's one deadline."""
+        deadline = started + request_timeout_s(request, self.state.settings)
+        step = chunk or work.count
+        parts: list[dict[str, np.ndarray]] = []
+        result: BatchResult | None = None
+        for start in range(0, work.count, step):
+            stop = min(start + step, work.count)
+            reservation = loaded.batcher.reserve(stop - start)
+            try:
+                tensors = await work.decode(start, stop)
+                result = await submit(request, loaded.batcher, tensors, deadline - time.monotonic(), reservation)
+            finally:
+                reservation.release()
+            parts.append(result.outputs)
+        assert result is not None, "a request has at least one pair (the schema's minItems)"
+        outputs = parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return Computed(outputs, result, work.count, started)
+
+    def served(self, endpoint: str, computed: Computed) -> dict[str, float | int]:
+        """Record a computed request for /stats and /metrics -> the response's `timing`."""
+        r = computed.result
+        total_ms = (time.monotonic() - computed.started) * 1000
+        self.state.metrics.observe_served(endpoint, computed.pairs, total_ms)
+        return {"queue_ms": round(r.queue_ms, 3), "inference_ms": round(r.inference_ms, 3),
+                "total_ms": round(total_ms, 3), "batch_size": r.batch_size}

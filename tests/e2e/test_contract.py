@@ -1,0 +1,37 @@
+"""The contract is exact: schemathesis, with every check it has (stateful phase included), against a
+real server finds no request where the server and openapi.json disagree. The status codes it
+expects are in schemathesis.toml next to this file, with the reasons."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from tests.helpers import ServerProcess
+
+CONFIG = Path(__file__).with_name("schemathesis.toml")
+# Bounded so that the run takes about a minute on a quiet 2-core machine; the seed makes a failure
+# reproducible (`st replay` needs the same seed and server settings).
+MAX_EXAMPLES = 40
+SEED = 2
+
+
+@pytest.mark.slow
+def test_schemathesis_finds_no_mismatch(start_server: Callable[..., ServerProcess], tmp_path: Path) -> None:
+    server = start_server(VITAPES_MAX_DELAY_MS="2")
+    report = tmp_path / "report"
+    run = subprocess.run(
+        [sys.executable, "-m", "schemathesis.cli", "--config-file", str(CONFIG), "run", f"{server.url}/openapi.json",
+         "--checks", "all", "--phases", "examples,coverage,fuzzing,stateful", "-n", str(MAX_EXAMPLES),
+         "--seed", str(SEED), "--workers", "1", "--generation-database", "none", "--no-color",
+         "--continue-on-failure", "--report", "junit", "--report-dir", str(report)],
+        capture_output=True, text=True, timeout=600, check=False)
+    summary = run.stdout[run.stdout.find("FAILURES"):] if "FAILURES" in run.stdout else run.stdout[-3000:]
+    assert run.returncode == 0, f"schemathesis found mismatches:\n{summary}\n{run.stderr[-2000:]}"
+    assert " passed" in run.stdout and "failed" not in run.stdout.split("SUMMARY")[-1], run.stdout[-3000:]
+    assert (report / "junit.xml").exists()
+    assert "Traceback" not in server.log()
