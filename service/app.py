@@ -9,11 +9,11 @@ import contextlib
 import hmac
 import logging
 from collections.abc import AsyncIterator
-from typing import Any
+from typing import Annotated, Any
 
 import cv2
 import numpy as np
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI, Path, Request, Response
 from fastapi.openapi.utils import get_openapi
 from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel
@@ -32,6 +32,7 @@ from service.pipeline import Preprocessor, RawPair, l2_normalise, postprocess
 from service.preprocess import ImageLimits
 from service.request_path import Computed, RequestPath, Work
 from service.schemas import (
+    REFERENCE_ID_PATTERN,
     EmbedRequest,
     EmbedResponse,
     Health,
@@ -188,7 +189,8 @@ def _reference_routes(app: FastAPI, state: AppState, path: RequestPath) -> None:
         return {"added": [it.id for it in req.items], "count": len(loaded.gallery)}
 
     @app.delete("/references/{ref_id:path}", status_code=204, responses=err, tags=["references"])
-    async def delete_reference(ref_id: str, request: Request) -> Response:
+    async def delete_reference(request: Request, ref_id: Annotated[str, Path(pattern=REFERENCE_ID_PATTERN,
+                                                                             max_length=200)]) -> Response:
         """Remove a run-time reference; needs the API key if set."""
         check_key(request, settings)
         loaded = state.require()

@@ -1,21 +1,20 @@
 """Image decoding and preprocessing: the one implementation shared by training and serving.
 
-Pipeline: bytes -> sniff format -> read the declared size from the header (limits are enforced
-before any full decode, so a decompression bomb costs nothing) -> cv2 decode -> 8-bit RGB ->
+Pipeline: bytes -> sniff format -> read the declared size from the header (Pillow's lazy open;
+limits are enforced before any full decode, so a decompression bomb costs nothing) -> cv2 decode -> 8-bit RGB ->
 resize (cv2.INTER_AREA) -> float32 CHW scaled to [0, 1] and normalised by the manifest's mean/std.
 """
 
 from __future__ import annotations
 
-import struct
+import io
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from service.errors import BadImage, ImageTooLarge, UnsupportedImage
-
-SUPPORTED_FORMATS = ("jpeg", "png", "webp", "bmp")
 
 
 @dataclass(frozen=True)
@@ -53,66 +52,22 @@ def sniff_format(data: bytes) -> str:
     raise BadImage("the bytes are not an image: expected JPEG, PNG, WebP or BMP")
 
 
-def _png_size(data: bytes) -> tuple[int, int]:
-    if len(data) < 24 or data[12:16] != b"IHDR":
-        raise BadImage("truncated PNG: no IHDR header")
-    width, height = struct.unpack(">II", data[16:24])
-    return width, height
-
-
-_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-
-
-def _jpeg_size(data: bytes) -> tuple[int, int]:
-    pos = 2
-    while pos + 4 <= len(data):
-        if data[pos] != 0xFF:
-            raise BadImage("corrupt JPEG: bad marker before the frame header")
-        marker = data[pos + 1]
-        if marker == 0xFF:  # fill byte
-            pos += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            pos += 2
-            continue
-        (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
-        if marker in _JPEG_SOF:
-            if pos + 9 > len(data):
-                break
-            height, width = struct.unpack(">HH", data[pos + 5 : pos + 9])
-            return width, height
-        pos += 2 + length
-    raise BadImage("truncated JPEG: no frame header")
-
-
-def _webp_size(data: bytes) -> tuple[int, int]:
-    chunk = data[12:16]
-    if chunk == b"VP8X" and len(data) >= 30:
-        width = 1 + int.from_bytes(data[24:27], "little")
-        height = 1 + int.from_bytes(data[27:30], "little")
-        return width, height
-    if chunk == b"VP8 " and len(data) >= 30:
-        width, height = struct.unpack("<HH", data[26:30])
-        return width & 0x3FFF, height & 0x3FFF
-    if chunk == b"VP8L" and len(data) >= 25:
-        bits = int.from_bytes(data[21:25], "little")
-        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
-    raise BadImage("truncated or unknown WebP header")
-
-
-def _bmp_size(data: bytes) -> tuple[int, int]:
-    if len(data) < 26:
-        raise BadImage("truncated BMP header")
-    width, height = struct.unpack("<ii", data[18:26])
-    return abs(width), abs(height)
-
-
-_SIZE_READERS = {"jpeg": _jpeg_size, "png": _png_size, "webp": _webp_size, "bmp": _bmp_size}
+# Pillow's names of the formats sniff_format() lets through.
+_PIL_FORMATS = {"jpeg": "JPEG", "png": "PNG", "webp": "WEBP", "bmp": "BMP"}
 
 
 def declared_size(data: bytes, fmt: str) -> tuple[int, int]:
-    """(width, height) as the file's header declares them, read without decoding pixels."""
-    return _SIZE_READERS[fmt](data)
+    """(width, height) as the file's header declares them: Pillow's lazy open reads the header and
+    decodes no pixels. Pillow's own decompression-bomb guard (far above VITAPES_MAX_IMAGE_PIXELS
+    by default) counts as too large too."""
+    try:
+        with Image.open(io.BytesIO(data), formats=[_PIL_FORMATS[fmt]]) as img:
+            width, height = img.size
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+        raise ImageTooLarge(f"{fmt} image: {exc}") from None
+    except Exception as exc:  # Pillow raises OSError, SyntaxError, ValueError, struct.error... on bad headers
+        raise BadImage(f"corrupt or truncated {fmt} header ({type(exc).__name__})") from None
+    return int(width), int(height)
 
 
 def _to_rgb8(img: np.ndarray) -> np.ndarray:
@@ -147,7 +102,10 @@ def decode_image(data: bytes, limits: ImageLimits | None = None) -> np.ndarray:
             f"{fmt} declares {width}x{height} = {width * height} pixels; "
             f"the limit is {limits.max_pixels} pixels"
         )
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        img = None  # OpenCV raises on some pathological files instead of returning None
     if img is None or img.size == 0:
         raise BadImage(f"could not decode the {fmt} image: the file is corrupt or truncated")
     if _looks_truncated(data, fmt):

@@ -12,6 +12,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 BASE64_PATTERN = r"^(?:data:[^,]*,)?(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=|[A-Za-z0-9+/]{4})$"
 
 
+REFERENCE_ID_PATTERN = r"^[A-Za-z0-9._:/-]+$"  # bundled ids are paths such as leather/20220602_005339/0010087000
 # An 8x8 two-colour PNG: the example of every image field, so "Try it out" in /docs gets an answer.
 EXAMPLE_PNG = ("iVBORw0KGgoAAAANSUhEUgAAAAgAAAAICAIAAABLbSncAAAAG0lEQVQI12M8UaHBgA0wMeAApEsw2mw5QWs7AMWnAy/"
                "xXE19AAAAAElFTkSuQmCC")
@@ -95,7 +96,7 @@ class EmbedResponse(BaseModel):
 
 class ReferenceIn(BaseModel):
     model_config = REQUEST
-    id: str = Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._:/-]+$")
+    id: str = Field(min_length=1, max_length=200, pattern=REFERENCE_ID_PATTERN)
     label: str = Field(min_length=1, max_length=200)
     visual: Annotated[str, base64_image("camera image")]
     tactile: Annotated[str, base64_image("tactile image")]

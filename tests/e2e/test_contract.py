@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from xml.etree import ElementTree
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,15 +24,18 @@ SEED = 2
 @pytest.mark.slow
 def test_schemathesis_finds_no_mismatch(start_server: Callable[..., ServerProcess], tmp_path: Path) -> None:
     server = start_server(VITAPES_MAX_DELAY_MS="2")
-    report = tmp_path / "report"
+    junit = tmp_path / "schemathesis.xml"
     run = subprocess.run(
         [sys.executable, "-m", "schemathesis.cli", "--config-file", str(CONFIG), "run", f"{server.url}/openapi.json",
          "--checks", "all", "--phases", "examples,coverage,fuzzing,stateful", "-n", str(MAX_EXAMPLES),
          "--seed", str(SEED), "--workers", "1", "--generation-database", "none", "--no-color",
-         "--continue-on-failure", "--report", "junit", "--report-dir", str(report)],
+         "--continue-on-failure", "--report", "junit", "--report-junit-path", str(junit)],
         capture_output=True, text=True, timeout=600, check=False)
     summary = run.stdout[run.stdout.find("FAILURES"):] if "FAILURES" in run.stdout else run.stdout[-3000:]
     assert run.returncode == 0, f"schemathesis found mismatches:\n{summary}\n{run.stderr[-2000:]}"
     assert " passed" in run.stdout and "failed" not in run.stdout.split("SUMMARY")[-1], run.stdout[-3000:]
-    assert (report / "junit.xml").exists()
+    suites = ElementTree.parse(junit).getroot()
+    cases = suites.findall(".//testcase")
+    assert len(cases) >= 16, "every operation of openapi.json was tested"
+    assert not suites.findall(".//failure") and not suites.findall(".//error")
     assert "Traceback" not in server.log()

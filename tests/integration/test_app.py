@@ -89,12 +89,21 @@ async def test_error_table(settings_for: Callable[..., Settings], pair_json: dic
     big = encode(np.random.default_rng(0).integers(0, 255, (700, 700, 3), np.uint8), ".png")
     settings = settings_for(max_image_bytes=1_000_000, max_body_bytes=3_000_000, max_pairs_per_request=2,
                             max_batch_size=2)
+    files = {"visual": ("v.jpg", jpeg, "image/jpeg"), "tactile": ("t.png", real_pair[1], "image/png")}
     async with running_app(settings) as (client, _):
         cases: list[tuple[int, str, dict[str, Any]]] = [
-            (400, "bad_image", {"json": _bad_pair(pair_json, visual="***not base64***")}),
+            (422, "invalid_request", {"json": _bad_pair(pair_json, visual="***not base64***")}),
+            (422, "invalid_request", {"json": _bad_pair(pair_json, visual="QUJD" * 20_000 + "*")}),  # lifted, then checked
+            (422, "invalid_request", {"json": _bad_pair(pair_json, visual="data:image/png;base64,")}),
             (400, "bad_image", {"json": _bad_pair(pair_json, tactile=b64(b"this is not an image"))}),
             (400, "bad_image", {"json": _bad_pair(pair_json, visual=b64(jpeg[: len(jpeg) // 2]))}),
-            (400, "bad_image", {"json": _bad_pair(pair_json, visual="")}),
+            (422, "invalid_request", {"json": _bad_pair(pair_json, visual="")}),
+            (422, "invalid_request", {"json": {"pairs": [pair_json], "include_embedding": 0}}),
+            (422, "invalid_request", {"json": {"pairs": [pair_json], "top_k": "3"}}),
+            (422, "invalid_request", {"files": files, "data": {"include_embedding": "0"}}),
+            (422, "invalid_request", {"files": files, "data": {"top_k": "many"}}),
+            (422, "invalid_request", {"files": files, "data": {"colour": "red"}}),
+            (422, "invalid_request", {"content": b"garbage", "headers": {"content-type": "multipart/form-data; boundary=x"}}),
             (400, "unsupported_image", {"json": _bad_pair(pair_json, visual=b64(gif))}),
             (400, "unsupported_image", {"json": _bad_pair(pair_json, tactile=b64(tiff))}),
             (400, "unsupported_image", {"json": _bad_pair(pair_json, visual=b64(svg))}),
@@ -116,10 +125,14 @@ async def test_error_table(settings_for: Callable[..., Settings], pair_json: dic
         ]
         for status, code, request in cases:
             await _expect(client, status, code, **request)
+        headers = await _expect(client, 405, "method_not_allowed", method="PUT", url="/references")
+        assert headers["allow"] == "GET, POST"  # both routes of the path, not only the first
+        assert (await client.post("/predict", files=files, data={"include_embedding": "true", "top_k": "2.0"})
+                ).status_code == 200  # JSON's reading of the text: 2.0 is an integer
         assert (await client.get("/health/ready")).status_code == 200
         assert (await client.post("/predict", json={"pairs": [pair_json]})).status_code == 200
         metrics = (await client.get("/metrics")).text
-        assert 'vitapes_requests_total{endpoint="/predict",status="400"} 7.0' in metrics
+        assert 'vitapes_requests_total{endpoint="/predict",status="400"} 5.0' in metrics
 
 
 async def test_queue_full_is_503_with_retry_after(settings_for: Callable[..., Settings],

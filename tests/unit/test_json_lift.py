@@ -10,9 +10,15 @@ from typing import Any
 import pytest
 from fastapi.exceptions import RequestValidationError
 
-from service.app import _json_images
+from service.parsing import json_images
 from service.json_lift import _string_literals, lift_long_strings
 from service.schemas import PredictRequest, ReferencesAdd
+
+
+def _json_images(body: bytes, model: type, items: str) -> tuple[Any, list[tuple[Any, Any]]]:
+    """service.parsing.json_images with each item's images as (visual, tactile)."""
+    req, images = json_images(body, model, items)
+    return req, [(it["visual"], it["tactile"]) for it in images]
 
 
 def literals(body: bytes) -> list[bytes]:

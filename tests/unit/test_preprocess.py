@@ -123,8 +123,10 @@ def png_bomb(width: int, height: int) -> bytes:
 def test_decompression_bomb_is_refused_before_decoding() -> None:
     bomb = png_bomb(30000, 30000)
     assert len(bomb) < 64 * 1024
-    with pytest.raises(ImageTooLarge, match="30000x30000"):
+    with pytest.raises(ImageTooLarge, match="900000000 pixels"):  # Pillow's own guard answers first
         decode_image(bomb)
+    with pytest.raises(ImageTooLarge, match="6000x6000"):
+        decode_image(png_bomb(6000, 6000), ImageLimits(max_pixels=1_000_000))
 
 
 def test_jpeg_header_size_without_decoding(rgb: np.ndarray) -> None:

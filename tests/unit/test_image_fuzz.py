@@ -1,0 +1,80 @@
+"""Mutated real image files through the decoder path: every outcome is a tensor or a client error
+(a ServiceError the API answers with a 4xx), never another exception and never a 5xx.
+
+The seeds are real files: a synthetic camera JPEG and genuine GelSight frames (taxim's) as PNG,
+JPEG, WebP and BMP. Mutations flip, overwrite, insert and cut bytes, biased towards the headers
+where the size readers and the decoders branch."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from service.errors import ServiceError
+from service.http_errors import STATUS
+from service.preprocess import ImageLimits, InputSpec, preprocess_image
+from tests.helpers import encode
+
+SPEC = InputSpec(size=(224, 224), mean=(0.5, 0.5, 0.5), std=(0.25, 0.25, 0.25))
+LIMITS = ImageLimits(max_bytes=2 * 1024 * 1024, max_pixels=4_000_000)
+
+
+@pytest.fixture(scope="module")
+def seeds(synth_dir: Path, gelsight_frames: np.ndarray) -> list[bytes]:
+    frame = gelsight_frames[3][::2, ::2]  # 240x320: keeps each decode short
+    return [next(synth_dir.glob("*/video_frame/*.jpg")).read_bytes(), encode(frame, ".png"),
+            encode(frame, ".jpg"), encode(frame, ".webp"), encode(frame, ".bmp")]
+
+
+@st.composite
+def mutation(draw: st.DrawFn, n: int) -> tuple[int, list[tuple[str, int, bytes]]]:
+    """Which seed, and a few edits: (kind, position, bytes); positions mostly within the header."""
+    index = draw(st.integers(0, n - 1))
+    near_head = st.integers(0, 96)
+    anywhere = st.floats(0, 1)
+    edits = draw(st.lists(st.tuples(st.sampled_from(["flip", "set", "insert", "cut"]),
+                                    st.one_of(near_head, anywhere.map(lambda f: -1 - int(f * 1e9))),
+                                    st.binary(min_size=1, max_size=8)), min_size=1, max_size=4))
+    return index, edits
+
+
+def apply(data: bytes, edits: list[tuple[str, int, bytes]]) -> bytes:
+    buf = bytearray(data)
+    for kind, pos, chunk in edits:
+        at = pos if pos >= 0 else (-1 - pos) % max(1, len(buf))
+        at = min(at, len(buf))
+        if kind == "flip" and at < len(buf):
+            buf[at] ^= chunk[0] or 0xFF
+        elif kind == "set":
+            buf[at:at + len(chunk)] = chunk
+        elif kind == "insert":
+            buf[at:at] = chunk
+        else:
+            del buf[at:]
+    return bytes(buf)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_mutated_images_give_a_tensor_or_a_client_error(seeds: list[bytes], data: st.DataObject) -> None:
+    index, edits = data.draw(mutation(len(seeds)))
+    mutated = apply(seeds[index], edits)
+    try:
+        tensor = preprocess_image(mutated, SPEC, LIMITS)
+    except ServiceError as exc:
+        status = next((s for cls, s in STATUS.items() if isinstance(exc, cls)), 500)
+        assert 400 <= status < 500, f"{type(exc).__name__} ({status}) for a bad image: {exc.message}"
+        assert exc.message
+        return
+    assert tensor.shape == (3, 224, 224)
+    assert tensor.dtype == np.float32
+    assert np.isfinite(tensor).all()
+
+
+def test_the_seeds_themselves_decode(seeds: list[bytes]) -> None:
+    for seed in seeds:
+        assert preprocess_image(seed, SPEC, LIMITS).shape == (3, 224, 224)
