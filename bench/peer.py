@@ -41,18 +41,17 @@ class Body(BaseModel):  # the peer's /predict body: a module-level model, so Fas
 
 
 def create_peer_app(bundle_dir: Path, threads: int) -> Any:
-    """JSON /predict like ours (base64 pairs), computed one request at a time by ORT fp32."""
-    import onnxruntime as ort
+    """JSON /predict like ours (base64 pairs), computed one request at a time by ORT fp32 (the
+    service's own engine class, without its batcher)."""
     from fastapi import FastAPI
 
     from service.bundle import load_bundle
+    from service.engines.onnxruntime_engine import OnnxRuntimeEngine
     from service.pipeline import softmax
     from service.preprocess import preprocess_image
 
     bundle = load_bundle(bundle_dir)
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    session = ort.InferenceSession(str(bundle.model_path), sess_options=opts, providers=["CPUExecutionProvider"])
+    engine = OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads)
     heads = bundle.manifest.outputs.heads
     app = FastAPI(title="plain per-request ViTaPEs server (baseline)")
 
@@ -60,12 +59,12 @@ def create_peer_app(bundle_dir: Path, threads: int) -> Any:
     def predict(body: Body) -> dict[str, Any]:  # a plain def: FastAPI runs it in its thread pool
         v = np.stack([preprocess_image(base64.b64decode(p.visual), bundle.visual_spec) for p in body.pairs])
         t = np.stack([preprocess_image(base64.b64decode(p.tactile), bundle.tactile_spec) for p in body.pairs])
-        outs = session.run([h.onnx_name for h in heads], {"visual": v, "tactile": t})
+        outs = engine.infer({"visual": v, "tactile": t})
         results = []
         for b in range(len(v)):
             preds = {}
-            for h, logits in zip(heads, outs, strict=True):
-                probs = softmax(logits[b])
+            for h in heads:
+                probs = softmax(outs[h.onnx_name][b])
                 preds[h.name] = [{"label": h.labels[j], "score": float(probs[j])}
                                  for j in np.argsort(-probs)[:body.top_k]]
             results.append({"predictions": preds})

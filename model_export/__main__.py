@@ -133,13 +133,13 @@ def add_export(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 
 
 def cmd_references(args: argparse.Namespace) -> int:
-    from model_export.export import write_manifest, write_references
-    from model_export.references import build_references
-    from service.bundle import load_bundle
+    from model_export.export import write_references
+    from model_export.references import build_references, unsealed_bundle
+    from service.bundle import load_bundle, write_manifest
 
     folder = Path(args.bundle)
     manifest = json.loads((folder / "manifest.json").read_text())
-    emb, ids, labels = build_references(folder / "model.onnx", manifest, Path(args.data), args.split,
+    emb, ids, labels = build_references(unsealed_bundle(folder, manifest), Path(args.data), args.split,
                                         args.per_class)
     write_references(folder / "references.npz", emb, ids, labels)
     write_manifest(folder, manifest)

@@ -93,9 +93,6 @@ class ViTaPEsConfig:
             d["heads"] = tuple((str(n), int(k)) for n, k in d["heads"])
         return cls(**d)
 
-    def replace(self, **changes: Any) -> ViTaPEsConfig:
-        return dataclasses.replace(self, **changes)
-
 
 # The paper's scaling table (Appendix, "Effect of encoder scale"), plus its supervised setting.
 def minimal(**kw: Any) -> ViTaPEsConfig:

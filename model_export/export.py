@@ -8,7 +8,6 @@ from a labelled set, embedded with the exported ONNX model itself -> manifest.js
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -20,7 +19,7 @@ import onnxruntime as ort
 import torch
 
 from model_export.model import ViTaPEs
-from service.bundle import FORMAT, MANIFEST, Bundle, load_bundle, sha256_of
+from service.bundle import FORMAT, Bundle, Manifest, load_bundle, write_manifest
 from service.pipeline import l2_normalise
 
 logger = logging.getLogger(__name__)
@@ -98,12 +97,13 @@ def check_parity(diffs: dict[str, float]) -> None:
 
 def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
                  metrics: dict[str, float]) -> dict[str, Any]:
+    """The manifest without its file sums, validated by the service's own schema (service.bundle)."""
     cfg = model.cfg
     labels = meta["labels"]
     inputs = {m: {"onnx_name": m, "size": list(meta["inputs"][m]["size"]),
                   "mean": list(meta["inputs"][m]["mean"]), "std": list(meta["inputs"][m]["std"])}
               for m in ("visual", "tactile")}
-    return {
+    manifest = Manifest.model_validate({
         "format": FORMAT, "name": name, "version": version,
         "architecture": {"preset": cfg.preset, "img_size": cfg.img_size, "patch_size": cfg.patch_size,
                          "embed_dim": cfg.embed_dim, "depth": cfg.depth, "num_heads": cfg.num_heads,
@@ -118,14 +118,8 @@ def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
         "files": {},
         "training": {"data": meta.get("data", "unknown"), "metrics": metrics,
                      "steps": meta.get("step"), "train_seconds": round(float(meta.get("elapsed_s", 0)), 1)},
-    }
-
-
-def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
-    """Fill in the sha256 sums of the bundle's files (precision models included) and write manifest.json."""
-    names = ["model.onnx", "references.npz", *(p["file"] for p in manifest.get("precisions", {}).values())]
-    manifest["files"] = {n: {"sha256": sha256_of(folder / n)} for n in dict.fromkeys(names)}
-    (folder / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    })
+    return manifest.model_dump(mode="json")
 
 
 def write_references(path: Path, embeddings: np.ndarray, ids: list[str], labels: list[str]) -> None:
@@ -138,7 +132,7 @@ def export_bundle(model: ViTaPEs, meta: dict[str, Any], out: Path, name: str, ve
                   per_class: int = 4, metrics: dict[str, float] | None = None,
                   card: str | None = None) -> tuple[Bundle, dict[str, Any]]:
     """Export, check, and write a complete bundle to `out`; returns the loaded bundle and a report."""
-    from model_export.references import build_references
+    from model_export.references import build_references, unsealed_bundle
 
     out.mkdir(parents=True, exist_ok=True)
     seconds = export_onnx(model, out / "model.onnx")
@@ -147,7 +141,7 @@ def export_bundle(model: ViTaPEs, meta: dict[str, Any], out: Path, name: str, ve
     logger.info("exported %s in %.1fs; parity %s", out / "model.onnx", seconds, diffs)
     manifest = manifest_for(model, meta, name, version, metrics or {})
     if references_data is not None:
-        emb, ids, labels = build_references(out / "model.onnx", manifest, references_data,
+        emb, ids, labels = build_references(unsealed_bundle(out, manifest), references_data,
                                             references_split, per_class)
     else:
         emb, ids, labels = np.zeros((0, model.cfg.embed_dim), np.float32), [], []

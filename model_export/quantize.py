@@ -29,7 +29,7 @@ import numpy as np
 import onnx
 
 from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
-from service.bundle import MANIFEST, Bundle, PrecisionCheck, load_bundle, sha256_of
+from service.bundle import MANIFEST, Bundle, PrecisionCheck, load_bundle, write_manifest
 from service.engines.base import Engine
 from service.preprocess import normalise_batch
 
@@ -196,8 +196,7 @@ def quantize_bundle(bundle_dir: Path, data: Path, eval_data: Path | None = None,
                "checks": [c.model_dump() for (_, q), c in checks.items() if q == p]}
            for p in ("fp32", "bf16") if any(q == p for _, q in checks)},
     }
-    manifest["files"][INT8_FILE] = {"sha256": sha256_of(bundle_dir / INT8_FILE)}
-    (bundle_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    write_manifest(bundle_dir, manifest)
     load_bundle(bundle_dir)
     return {"method": method, "quantize_seconds": round(seconds, 1), "calibration_pairs": n_calib,
             "int8_bytes": (bundle_dir / INT8_FILE).stat().st_size,

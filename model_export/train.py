@@ -23,6 +23,7 @@ from torch import nn
 
 from model_export.config import ViTaPEsConfig
 from model_export.data.tag import labels_of, load_pairs, read_category_names, read_split
+from model_export.materials import HARDNESS_LABELS, TEXTURE_LABELS
 from model_export.model import ViTaPEs
 from service.preprocess import InputSpec, normalise_batch
 
@@ -170,8 +171,8 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     params = trainable_parameters(module, opts.mode)
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay, betas=(0.9, 0.95))
     meta = {"config": cfg.to_dict(), "mode": opts.mode, "data": str(opts.data),
-            "labels": {"category": read_category_names(opts.data), "hardness": ["hard", "soft"],
-                       "texture": ["smooth", "rough"]},
+            "labels": {"category": read_category_names(opts.data), "hardness": list(HARDNESS_LABELS),
+                       "texture": list(TEXTURE_LABELS)},
             "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__},
             "options": {k: str(v) for k, v in opts.__dict__.items()}}
     start_step, elapsed_before = resume(opts.out / "last", module, optimizer)

@@ -26,14 +26,17 @@ logger = logging.getLogger(__name__)
 
 FORMAT = "vitapes-bundle/1"
 MANIFEST = "manifest.json"
-REQUIRED_FILES = ("model.onnx", "references.npz")
+REQUIRED_FILES = ("model.onnx", "references.npz")  # besides the precisions' model files
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="allow", frozen=True)
+class _Schema(BaseModel):
+    """Every key the exporter writes is modelled; an unknown key is an error, so the writer
+    (model_export.export, which builds the manifest from these models) and the reader cannot drift."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class ArchitectureSpec(_Strict):
+class ArchitectureSpec(_Schema):
     preset: str
     img_size: int = Field(gt=0)
     patch_size: int = Field(gt=0)
@@ -43,52 +46,59 @@ class ArchitectureSpec(_Strict):
     stem_hidden: int = Field(ge=0)
     cls_token: bool
     tactile_channels: int = Field(3, gt=0)
+    # The ablation switches of model_export.config.ViTaPEsConfig, for the record (the service reads none).
+    local_pe: Literal["learned", "sinusoidal", "none"] = "learned"
+    global_pe: Literal["learned", "sinusoidal", "none"] = "learned"
+    stem: Literal["nonlinear", "linear", "none", "pe_after"] = "nonlinear"
+    modalities: Literal["both", "visual", "tactile"] = "both"
 
 
-class InputEntry(_Strict):
+class InputEntry(_Schema):
     onnx_name: str
     size: tuple[int, int]
     mean: tuple[float, float, float]
     std: tuple[float, float, float]
 
 
-class Inputs(_Strict):
+class Inputs(_Schema):
     visual: InputEntry
     tactile: InputEntry
 
 
-class Preprocess(_Strict):
+class Preprocess(_Schema):
     color: Literal["RGB"]
     scale: Literal["1/255"]
     resize: Literal["cv2.INTER_AREA"]
 
 
-class EmbeddingOutput(_Strict):
+class EmbeddingOutput(_Schema):
     onnx_name: str
     dim: int = Field(gt=0)
 
 
-class HeadOutput(_Strict):
+class HeadOutput(_Schema):
     name: str
     onnx_name: str
     labels: list[str] = Field(min_length=1)
 
 
-class Outputs(_Strict):
+class Outputs(_Schema):
     embedding: EmbeddingOutput
     heads: list[HeadOutput] = Field(min_length=1)
 
 
-class FileEntry(_Strict):
+class FileEntry(_Schema):
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
 
 
-class Training(_Strict):
+class Training(_Schema):
     data: str
     metrics: dict[str, float]
+    steps: int | None = None
+    train_seconds: float | None = None
 
 
-class Gate(_Strict):
+class Gate(_Schema):
     """The accuracy gate a precision must meet, against ONNX Runtime fp32 on the evaluation pairs,
     before `auto` may serve it. The primary head is the manifest's first (category by default)."""
 
@@ -100,7 +110,7 @@ class Gate(_Strict):
 GATE = Gate()
 
 
-class PrecisionCheck(_Strict):
+class PrecisionCheck(_Schema):
     """One runtime at one precision, measured against ONNX Runtime fp32 on `pairs` evaluation pairs."""
 
     runtime: Literal["onnxruntime", "openvino"]
@@ -125,7 +135,7 @@ class PrecisionCheck(_Strict):
         return out
 
 
-class PrecisionEntry(_Strict):
+class PrecisionEntry(_Schema):
     """A precision the bundle offers: its model file (listed in `files`) and how it was checked."""
 
     file: str
@@ -133,7 +143,7 @@ class PrecisionEntry(_Strict):
     checks: list[PrecisionCheck] = []
 
 
-class Manifest(_Strict):
+class Manifest(_Schema):
     format: Literal["vitapes-bundle/1"]
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9._-]+$")
     version: str = Field(min_length=1)
@@ -212,6 +222,16 @@ def sha256_of(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    """Fill in the sha256 sums of the bundle's files (REQUIRED_FILES and the precisions' model
+    files), check the whole against the schema above, and write manifest.json. The exporter, the
+    references and the quantize commands all write through this."""
+    names = [*REQUIRED_FILES, *(p["file"] for p in manifest.get("precisions", {}).values())]
+    files = {n: {"sha256": sha256_of(folder / n)} for n in dict.fromkeys(names)}
+    checked = Manifest.model_validate({**manifest, "files": files}).model_dump(mode="json")
+    (folder / MANIFEST).write_text(json.dumps(checked, indent=2) + "\n")
 
 
 def read_manifest(folder: Path) -> Manifest:

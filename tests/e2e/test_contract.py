@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from xml.etree import ElementTree
 from collections.abc import Callable
 from pathlib import Path
+from xml.etree import ElementTree
 
 import pytest
 
@@ -33,9 +33,9 @@ def test_schemathesis_finds_no_mismatch(start_server: Callable[..., ServerProces
         capture_output=True, text=True, timeout=600, check=False)
     summary = run.stdout[run.stdout.find("FAILURES"):] if "FAILURES" in run.stdout else run.stdout[-3000:]
     assert run.returncode == 0, f"schemathesis found mismatches:\n{summary}\n{run.stderr[-2000:]}"
-    assert " passed" in run.stdout and "failed" not in run.stdout.split("SUMMARY")[-1], run.stdout[-3000:]
     suites = ElementTree.parse(junit).getroot()
     cases = suites.findall(".//testcase")
     assert len(cases) >= 16, "every operation of openapi.json was tested"
-    assert not suites.findall(".//failure") and not suites.findall(".//error")
+    assert not suites.findall(".//failure"), summary
+    assert not suites.findall(".//error"), summary
     assert "Traceback" not in server.log()

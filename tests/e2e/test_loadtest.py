@@ -26,7 +26,7 @@ def test_short_sweep_writes_a_complete_report(shared_server: ServerProcess, synt
         assert lv["requests_per_s"] > 0
         lat = lv["latency_ms"]
         assert 0 < lat["p50"] <= lat["p90"] <= lat["p95"] <= lat["p99"]
-        assert isinstance(lv["errors"], dict)
+        assert lv["errors"] == {}, lv["errors"]  # a light sweep: every request answered 200
         assert lv["server"]["inference_ms_p50"] > 0
         assert "latency" in lv["server"]["stats"]
     assert report["model"]["name"]

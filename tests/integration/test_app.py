@@ -93,7 +93,8 @@ async def test_error_table(settings_for: Callable[..., Settings], pair_json: dic
     async with running_app(settings) as (client, _):
         cases: list[tuple[int, str, dict[str, Any]]] = [
             (422, "invalid_request", {"json": _bad_pair(pair_json, visual="***not base64***")}),
-            (422, "invalid_request", {"json": _bad_pair(pair_json, visual="QUJD" * 20_000 + "*")}),  # lifted, then checked
+            # long enough to be lifted out of the body (json_lift), then checked by the decoder
+            (422, "invalid_request", {"json": _bad_pair(pair_json, visual="QUJD" * 20_000 + "*")}),
             (422, "invalid_request", {"json": _bad_pair(pair_json, visual="data:image/png;base64,")}),
             (400, "bad_image", {"json": _bad_pair(pair_json, tactile=b64(b"this is not an image"))}),
             (400, "bad_image", {"json": _bad_pair(pair_json, visual=b64(jpeg[: len(jpeg) // 2]))}),
@@ -103,7 +104,8 @@ async def test_error_table(settings_for: Callable[..., Settings], pair_json: dic
             (422, "invalid_request", {"files": files, "data": {"include_embedding": "0"}}),
             (422, "invalid_request", {"files": files, "data": {"top_k": "many"}}),
             (422, "invalid_request", {"files": files, "data": {"colour": "red"}}),
-            (422, "invalid_request", {"content": b"garbage", "headers": {"content-type": "multipart/form-data; boundary=x"}}),
+            (422, "invalid_request", {"content": b"garbage",
+                                      "headers": {"content-type": "multipart/form-data; boundary=x"}}),
             (400, "unsupported_image", {"json": _bad_pair(pair_json, visual=b64(gif))}),
             (400, "unsupported_image", {"json": _bad_pair(pair_json, tactile=b64(tiff))}),
             (400, "unsupported_image", {"json": _bad_pair(pair_json, visual=b64(svg))}),

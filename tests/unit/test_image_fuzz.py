@@ -66,9 +66,13 @@ def test_mutated_images_give_a_tensor_or_a_client_error(seeds: list[bytes], data
     try:
         tensor = preprocess_image(mutated, SPEC, LIMITS)
     except ServiceError as exc:
-        status = next((s for cls, s in STATUS.items() if isinstance(exc, cls)), 500)
-        assert 400 <= status < 500, f"{type(exc).__name__} ({status}) for a bad image: {exc.message}"
-        assert exc.message
+        refused: ServiceError | None = exc
+    else:
+        refused = None
+    if refused is not None:
+        status = next((s for cls, s in STATUS.items() if isinstance(refused, cls)), 500)
+        assert 400 <= status < 500, f"{type(refused).__name__} ({status}) for a bad image: {refused.message}"
+        assert refused.message
         return
     assert tensor.shape == (3, 224, 224)
     assert tensor.dtype == np.float32

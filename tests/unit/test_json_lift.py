@@ -10,8 +10,8 @@ from typing import Any
 import pytest
 from fastapi.exceptions import RequestValidationError
 
-from service.parsing import json_images
 from service.json_lift import _string_literals, lift_long_strings
+from service.parsing import json_images
 from service.schemas import PredictRequest, ReferencesAdd
 
 

@@ -1,4 +1,6 @@
-"""The training pipeline end to end on a tiny config: train -> checkpoint -> resume -> export -> bundle -> evaluate."""
+"""The training pipeline end to end on a tiny config: train -> checkpoint -> resume -> export -> bundle -> evaluate.
+
+The CLI's commands return 0 or raise, so the tests check what each command wrote."""
 
 from __future__ import annotations
 
@@ -16,19 +18,19 @@ def test_tiny_train_export_evaluate(synth_dir: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     common = ["--data", str(synth_dir), "--out", str(run), "--preset", "tiny", "--batch-size", "8",
               "--warmup-steps", "2", "--threads", "1"]
-    assert cli(["train", *common, "--steps", "4"]) == 0
+    cli(["train", *common, "--steps", "4"])
     assert (run / "last.safetensors").exists()
     assert (run / "final.safetensors").exists()
-    assert cli(["train", *common, "--steps", "6"]) == 0  # resumes from last.* at step 4
+    cli(["train", *common, "--steps", "6"])  # resumes from last.* at step 4
     assert json.loads((run / "final.json").read_text())["step"] == 6
     bundle_dir = tmp_path / "bundle"
-    assert cli(["export", "--checkpoint", str(run / "final.safetensors"), "--out", str(bundle_dir),
-                "--references-data", str(synth_dir), "--per-class", "1"]) == 0
+    cli(["export", "--checkpoint", str(run / "final.safetensors"), "--out", str(bundle_dir),
+         "--references-data", str(synth_dir), "--per-class", "1"])
     bundle = load_bundle(bundle_dir)
     assert bundle.manifest.architecture.preset == "tiny"
     assert len(bundle.references.ids) > 0
     report_path = tmp_path / "eval.json"
-    assert cli(["evaluate", "--bundle", str(bundle_dir), "--data", str(synth_dir), "--json", str(report_path)]) == 0
+    cli(["evaluate", "--bundle", str(bundle_dir), "--data", str(synth_dir), "--json", str(report_path)])
     report = json.loads(report_path.read_text())
     for key in ("category_top1", "hardness_top1", "texture_top1", "zero_shot_top1_same_sensor"):
         assert 0.0 <= report[key] <= 1.0
@@ -39,11 +41,12 @@ def test_tiny_train_export_evaluate(synth_dir: Path, tmp_path: Path) -> None:
 def test_mae_and_linear_probe_modes_run(synth_dir: Path, tmp_path: Path) -> None:
     common = ["--data", str(synth_dir), "--preset", "tiny", "--batch-size", "8", "--warmup-steps", "1",
               "--threads", "1", "--steps", "2"]
-    assert cli(["train", *common, "--out", str(tmp_path / "sup")]) == 0
-    assert cli(["train", *common, "--out", str(tmp_path / "mae"), "--mode", "mae"]) == 0
+    cli(["train", *common, "--out", str(tmp_path / "sup")])
+    assert json.loads((tmp_path / "sup" / "final.json").read_text())["step"] == 2
+    cli(["train", *common, "--out", str(tmp_path / "mae"), "--mode", "mae"])
     # the paper's SSL protocol: MAE-pretrained encoder, frozen, plus linear heads
-    assert cli(["train", *common, "--out", str(tmp_path / "probe"), "--mode", "linear-probe",
-                "--init", str(tmp_path / "mae" / "final.safetensors")]) == 0
+    cli(["train", *common, "--out", str(tmp_path / "probe"), "--mode", "linear-probe",
+         "--init", str(tmp_path / "mae" / "final.safetensors")])
     from model_export.train import load_checkpoint
 
     probe, _ = load_checkpoint(tmp_path / "probe" / "final")
