@@ -94,6 +94,10 @@ def plan_inputs(loaded: Loaded, req: InferRequest, offset: int, body_len: int, m
     if len(batch) != 1:
         raise BadTensor("inputs 'visual' and 'tactile' need the same batch size")
     count = batch.pop()
+    outputs = [m.outputs.embedding.onnx_name, *(h.onnx_name for h in m.outputs.heads)]
+    unknown = [o.name for o in req.outputs or [] if o.name not in outputs]
+    if unknown:  # before computing, not after
+        raise BadTensor(f"unknown output {unknown[0]!r}; outputs are {sorted(outputs)}")
     if count > max_pairs:
         raise TooManyPairs(f"batch of {count} in one request; the limit is {max_pairs}")
     return count, _binary_ranges(req, sources, offset, body_len)

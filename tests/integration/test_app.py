@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import json
 from collections.abc import Callable
 from typing import Any
 
@@ -210,3 +211,31 @@ async def test_grey_and_16_bit_images_are_accepted(settings_for: Callable[..., S
         assert r.status_code == 200, r.text
 
 
+async def test_kserve_goes_through_the_same_admission_and_path(settings_for: Callable[..., Settings],
+                                                               pair_json: dict[str, str]) -> None:
+    settings = settings_for(max_batch_size=1, max_queue_pairs=1, max_pairs_per_request=1)
+    async with running_app(settings, slow_ms=300) as (client, state):
+        bundle = state.loaded.bundle
+        shape = [1, 3, *bundle.visual_spec.size]
+        blob = np.zeros(shape, np.float32).tobytes()
+        header = json.dumps({"inputs": [{"name": n, "shape": shape, "datatype": "FP32",
+                                         "parameters": {"binary_data_size": len(blob)}} for n in ("visual", "tactile")],
+                             "outputs": [{"name": "embedding"}]}).encode()
+        binary = {"content": header + blob + blob, "headers": {"Inference-Header-Content-Length": str(len(header))}}
+        url = f"/v2/models/{bundle.name}/infer"
+        first = asyncio.ensure_future(client.post("/predict", json={"pairs": [pair_json]}))
+        await asyncio.sleep(0.1)
+        second = asyncio.ensure_future(client.post("/predict", json={"pairs": [pair_json]}))
+        await asyncio.sleep(0.1)
+        await _expect(client, 503, "queue_full", url=url, **binary)  # refused as /predict is, not parsed
+        assert (await first).status_code == 200
+        assert (await second).status_code == 200
+        r = await client.post(url, **binary)
+        assert r.status_code == 200, r.text
+        await _expect(client, 400, "bad_tensor", url=url, json={
+            "inputs": [{"name": n, "shape": shape, "datatype": "FP32", "data": [0.0] * (len(blob) // 4)}
+                       for n in ("visual", "tactile")], "outputs": [{"name": "nope"}]})
+        await _expect(client, 422, "invalid_request", url=url, json={"inputs": [{"name": "visual", "shape": [True],
+                                                                                  "datatype": "FP32"}]})
+        stats = (await client.get("/stats")).json()
+        assert stats["totals"]["pairs"] == 3  # two /predict and one KServe pair; the refused ones never computed
