@@ -3,16 +3,19 @@
 
 The seeds are real files: a synthetic camera JPEG and genuine GelSight frames (taxim's) as PNG,
 JPEG, WebP and BMP. Mutations flip, overwrite, insert and cut bytes, biased towards the headers
-where the size readers and the decoders branch."""
+where the size readers and the decoders branch. A few tens of them also go through the app over
+ASGI, as multipart uploads: 200 or a 4xx with an error body."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from starlette.testclient import TestClient
 
 from service.errors import ServiceError
 from service.http_errors import STATUS
@@ -82,3 +85,29 @@ def test_mutated_images_give_a_tensor_or_a_client_error(seeds: list[bytes], data
 def test_the_seeds_themselves_decode(seeds: list[bytes]) -> None:
     for seed in seeds:
         assert preprocess_image(seed, SPEC, LIMITS).shape == (3, 224, 224)
+
+
+@pytest.fixture(scope="module")
+def http_client(tiny_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    """The real app over ASGI (lifespan, batcher, engine), shared by the examples below."""
+    from service.app import create_app
+    from service.settings import Settings
+
+    config = Settings(model_dir=tiny_bundle, data_dir=tmp_path_factory.mktemp("var"),
+                      max_image_bytes=LIMITS.max_bytes, max_image_pixels=LIMITS.max_pixels)
+    with TestClient(create_app(config), raise_server_exceptions=False) as client:
+        yield client
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_mutated_images_over_http_get_200_or_a_4xx(http_client: TestClient, seeds: list[bytes],
+                                                    data: st.DataObject) -> None:
+    index, edits = data.draw(mutation(len(seeds)))
+    mutated = apply(seeds[index], edits)
+    files = {"visual": ("v", mutated), "tactile": ("t", seeds[1])}
+    r = http_client.post("/predict", files=files)
+    assert r.status_code == 200 or 400 <= r.status_code < 500, r.text
+    if r.status_code != 200:
+        assert set(r.json()) == {"error"}
+        assert "Traceback" not in r.text
