@@ -257,8 +257,10 @@ def _inference_routes(app: FastAPI, state: AppState) -> None:
     async def predict(request: Request) -> Any:
         """Class predictions per head, nearest references, and optionally the embedding."""
         loaded, req, result, started, n = await run_model(request, PredictRequest)
-        results = postprocess(loaded.bundle, loaded.gallery, result.outputs, req.top_k, req.matches,
-                              req.include_embedding)
+        # Off the event loop: the gallery search is a matrix product linear in its size, or a query
+        # to the database's index.
+        results = await asyncio.to_thread(postprocess, loaded.bundle, loaded.gallery, result.outputs, req.top_k,
+                                          req.matches, req.include_embedding)
         t = timing(result, started)
         state.metrics.observe_served("/predict", n, t["total_ms"])
         return {"model": _model_ref(loaded), "results": results, "timing": t}

@@ -63,6 +63,13 @@ class Settings(BaseSettings):
                                           "database every replica shares; unset: a file under data_dir")
     gallery_resync_s: float = Field(1.0, gt=0, le=60, description="with gallery_url, how often each replica "
                                     "checks the gallery version besides LISTEN/NOTIFY")
+    gallery_ann_threshold: int = Field(50_000, ge=1, description="with gallery_url on a database with "
+                                       "pgvector: from this many run-time references on, nearest references "
+                                       "come from its HNSW index; below it, and without pgvector, the exact "
+                                       "search in memory")
+    gallery_ann_ef_search: int = Field(100, ge=1, le=1000, description="pgvector's hnsw.ef_search for those "
+                                       "searches (at least the matches asked for): higher is slower, with "
+                                       "better recall")
     api_key: SecretStr | None = Field(None, description="bearer key required for reference mutations")
     drain_s: float = Field(10.0, ge=0, description="on SIGTERM, time allowed to finish queued work")
     warmup: bool = Field(True, description="run the engine at every batch size up to the max before ready")

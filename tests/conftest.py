@@ -11,7 +11,7 @@ import pytest
 
 from service.settings import DEFAULT_MODEL_DIR
 from tests.helpers import encode
-from tests.support.postgres import PostgresServer
+from tests.support.postgres import PostgresServer, pgvector_bin_dir
 
 
 @pytest.fixture(scope="session")
@@ -74,17 +74,45 @@ def pg_server() -> Iterator[PostgresServer]:
     server.close()
 
 
-@pytest.fixture
-def pg_url(pg_server: PostgresServer) -> Iterator[str]:
-    """A fresh, empty database on the shared server."""
+def fresh_database(server: PostgresServer) -> Iterator[str]:
+    """A fresh, empty database on `server`, dropped afterwards."""
     import psycopg
 
     name = f"t_{uuid.uuid4().hex[:12]}"
-    with psycopg.connect(pg_server.url, autocommit=True) as conn:
+    with psycopg.connect(server.url, autocommit=True) as conn:
         conn.execute(f"CREATE DATABASE {name}")
-    yield pg_server.url.rsplit("/", 1)[0] + f"/{name}"
-    with psycopg.connect(pg_server.url, autocommit=True) as conn:
+    yield server.url.rsplit("/", 1)[0] + f"/{name}"
+    with psycopg.connect(server.url, autocommit=True) as conn:
         conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
+
+
+@pytest.fixture
+def pg_url(pg_server: PostgresServer) -> Iterator[str]:
+    """A fresh, empty database on the shared server (Debian's PostgreSQL: no pgvector)."""
+    yield from fresh_database(pg_server)
+
+
+@pytest.fixture(scope="session")
+def pgvector_server() -> Iterator[PostgresServer]:
+    """One real PostgreSQL server with pgvector (pgserver's bundled build), shared like pg_server."""
+    server = PostgresServer(binaries=pgvector_bin_dir())
+    server.start()
+    yield server
+    server.close()
+
+
+@pytest.fixture
+def pgvector_url(pgvector_server: PostgresServer) -> Iterator[str]:
+    """A fresh, empty database on the pgvector server."""
+    yield from fresh_database(pgvector_server)
+
+
+@pytest.fixture
+def own_pgvector() -> Iterator[PostgresServer]:
+    """A pgvector server of the test's own (not started), for tests that stop it."""
+    server = PostgresServer(binaries=pgvector_bin_dir())
+    yield server
+    server.close()
 
 
 @pytest.fixture

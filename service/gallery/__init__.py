@@ -20,8 +20,8 @@ def open_store(settings: Settings, bundle: Bundle) -> Store:
     from service.gallery.postgres import PostgresStore  # psycopg is needed only for this backend
 
     return PostgresStore(settings.gallery_url.get_secret_value(), bundle.name, bundle.manifest.version, dim,
-                         resync_s=settings.gallery_resync_s)
+                         resync_s=settings.gallery_resync_s, ann_ef_search=settings.gallery_ann_ef_search)
 
 
 def open_gallery(settings: Settings, bundle: Bundle) -> Gallery:
-    return Gallery(bundle.references, open_store(settings, bundle))
+    return Gallery(bundle.references, open_store(settings, bundle), settings.gallery_ann_threshold)

@@ -19,7 +19,7 @@ import numpy as np
 
 from service.bundle import References
 from service.errors import BundleError, StorageFull, UnknownReference
-from service.gallery.search import apply_change, empty_references
+from service.gallery.search import Match, apply_change, empty_references
 from service.gallery.store import ReferenceConflict
 
 __all__ = ["FileStore", "read_npz", "write_npz_atomic"]
@@ -69,8 +69,12 @@ class FileStore:
         self._refs = refs
         self._on_change()
 
+    def nearest(self, queries: np.ndarray, k: int) -> list[list[Match]] | None:  # noqa: ARG002
+        return None  # no index: the Gallery's exact search in memory is the search
+
     def status(self) -> dict[str, Any]:
-        return {"backend": self.backend, "status": "ok", "runtime_references": len(self._refs.ids)}
+        return {"backend": self.backend, "status": "ok", "runtime_references": len(self._refs.ids),
+                "ann": {"available": False, "detail": "the file store searches in memory (exact)"}}
 
     def close(self) -> None:
         pass

@@ -1,7 +1,10 @@
 """The zero-shot gallery: bundled references (from the bundle) plus run-time ones (from a store).
 
 Searches read an in-memory snapshot in this process; mutations go to the store, which is the
-source of truth and tells the gallery when to rebuild its snapshot.
+source of truth and tells the gallery when to rebuild its snapshot. A gallery of at least
+`ann_threshold` run-time references asks the store for their nearest ones first (PostgreSQL with
+pgvector: its HNSW index); a store that cannot answer (none, or the database failing) leaves the
+exact search in memory, which always has every reference.
 """
 
 from __future__ import annotations
@@ -12,18 +15,26 @@ from typing import Any
 import numpy as np
 
 from service.bundle import References
-from service.gallery.search import Match, Snapshot
+from service.gallery.search import Match, Snapshot, best_of, empty_references
 from service.gallery.store import GalleryUnavailable, ReferenceConflict, Store
+from service.settings import Settings
 
-__all__ = ["Gallery"]
+__all__ = ["DEFAULT_ANN_THRESHOLD", "Gallery"]
 
 logger = logging.getLogger(__name__)
 
+# Where the HNSW index starts to beat the matrix product (README, gallery Scale): the setting's default.
+DEFAULT_ANN_THRESHOLD: int = Settings.model_fields["gallery_ann_threshold"].default
+
 
 class Gallery:
-    def __init__(self, bundled: References, store: Store) -> None:
+    def __init__(self, bundled: References, store: Store, ann_threshold: int = DEFAULT_ANN_THRESHOLD) -> None:
+        if ann_threshold < 1:
+            raise ValueError("ann_threshold must be >= 1")
         self.dim = bundled.embeddings.shape[1]
+        self.ann_threshold = ann_threshold
         self._bundled = bundled
+        self._bundled_only = Snapshot.of(bundled, empty_references(self.dim))
         self._bundled_ids = set(bundled.ids.tolist())
         self._store = store
         self._snapshot = Snapshot.of(bundled, store.runtime())
@@ -41,7 +52,19 @@ class Gallery:
 
     def search(self, embeddings: np.ndarray, k: int) -> list[list[Match]]:
         """(B, D) L2-normalised -> for each row the k most similar references, best first."""
-        return self._snapshot.search(embeddings, k)
+        snapshot = self._snapshot
+        if k > 0 and len(snapshot.runtime.ids) >= self.ann_threshold:
+            runtime = self._store.nearest(embeddings, k)
+            if runtime is not None:
+                return best_of(self._bundled_only.search(embeddings, k), runtime, k)
+        return snapshot.search(embeddings, k)
+
+    def search_mode(self) -> str:
+        """"hnsw" when searches go to the store's index, else "exact" (in memory)."""
+        store = self._store.status()
+        uses_index = (len(self._snapshot.runtime.ids) >= self.ann_threshold and store["status"] == "ok"
+                      and store["ann"]["available"])
+        return "hnsw" if uses_index else "exact"
 
     def add(self, ids: list[str], labels: list[str], embeddings: np.ndarray) -> None:
         """Register run-time references, all or none; bundled and registered ids cannot be reused."""
@@ -67,7 +90,8 @@ class Gallery:
         self._store.delete(ref_id)
 
     def status(self) -> dict[str, Any]:
-        return {**self._store.status(), "bundled_references": len(self._bundled.ids)}
+        return {**self._store.status(), "bundled_references": len(self._bundled.ids),
+                "search": self.search_mode(), "ann_threshold": self.ann_threshold}
 
     def close(self) -> None:
         self._store.close()

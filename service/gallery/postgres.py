@@ -5,6 +5,9 @@ follows with a LISTEN connection and also checks the gallery's version every `re
 missed notification (a reconnect) costs at most that long. While the database cannot be reached
 the store is "degraded": the last known references stay searchable, writes raise
 GalleryUnavailable, and the follower keeps reconnecting until it can sync again.
+
+Where the database has pgvector, the gallery also gets an HNSW index (ann.py) and `nearest`
+answers from it; the Gallery asks for that above its threshold and searches in memory otherwise.
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ import psycopg
 
 from service.bundle import References
 from service.errors import UnknownReference
+from service.gallery import ann
 from service.gallery.schema import ensure_schema
-from service.gallery.search import apply_change, empty_references
+from service.gallery.search import Match, apply_change, empty_references
 from service.gallery.store import GalleryUnavailable, ReferenceConflict
 
 __all__ = ["CHANNEL", "PostgresStore", "connect"]
@@ -32,12 +36,20 @@ CHANNEL = "vitapes_gallery"
 # Faults the database or network cause (server gone, restart, timeout): the store turns degraded.
 _UNREACHABLE = (psycopg.OperationalError, psycopg.InterfaceError)
 _KEY = "model_name = %s AND model_version = %s"
+_INSERT = ("INSERT INTO vitapes_references (model_name, model_version, id, label, embedding, version) "
+           "SELECT %s, %s, i, l, e, %s FROM unnest(%s::text[], %s::text[], %s::bytea[]) AS t(i, l, e) "
+           "ON CONFLICT DO NOTHING RETURNING id")
+_INSERT_WITH_VECTOR = (
+    "INSERT INTO vitapes_references (model_name, model_version, id, label, embedding, version, embedding_vec) "
+    "SELECT %s, %s, i, l, e, %s, v FROM unnest(%s::text[], %s::text[], %s::bytea[], %b::vector[]) "
+    "AS t(i, l, e, v) ON CONFLICT DO NOTHING RETURNING id")
 
 
-def connect(url: str) -> psycopg.Connection[Any]:
-    """An autocommit connection that notices a dead server within seconds (keepalives, timeouts)."""
+def connect(url: str, application_name: str = "vitapes-gallery") -> psycopg.Connection[Any]:
+    """An autocommit connection that notices a dead server within seconds (keepalives, timeouts);
+    named for pg_stat_activity."""
     conn = psycopg.connect(url, autocommit=True, connect_timeout=3, keepalives=1, keepalives_idle=5,
-                           keepalives_interval=2, keepalives_count=2)
+                           keepalives_interval=2, keepalives_count=2, application_name=application_name)
     conn.execute("SET statement_timeout = 10000")
     return conn
 
@@ -46,7 +58,7 @@ class PostgresStore:
     backend = "postgresql"
 
     def __init__(self, url: str, model_name: str, model_version: str, dim: int, resync_s: float = 1.0,
-                 retry_s: float = 1.0) -> None:
+                 retry_s: float = 1.0, ann_ef_search: int = 100) -> None:
         self.dim = dim
         self._url = url
         self._key = (model_name, model_version)
@@ -63,6 +75,8 @@ class PostgresStore:
         self._error: str | None = "not connected yet"
         self._synced_at: float | None = None
         self._schema_ready = False
+        self._ann = ann.UNCHECKED
+        self._searcher = ann.Searcher(lambda: connect(url, "vitapes-gallery-search"), self._key, dim, ann_ef_search)
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self, on_change: Callable[[], None]) -> None:
@@ -82,17 +96,27 @@ class PostgresStore:
             self._follower.join(self._resync_s + 5)
         with self._write_lock:
             self._drop_writer()
+        self._searcher.close()
 
     def _connect(self) -> psycopg.Connection[Any]:
         conn = connect(self._url)
         if not self._schema_ready:
             try:
                 ensure_schema(conn)
+                self._set_ann(ann.prepare(conn, self._key, self.dim))
             except BaseException:
                 conn.close()
                 raise
             self._schema_ready = True
         return conn
+
+    def _set_ann(self, status: ann.AnnStatus) -> None:
+        if status != self._ann:  # said once per change, not on every reconnect
+            if status.available:
+                logger.info("gallery: nearest-reference search can use the database's index: %s", status.detail)
+            else:
+                logger.warning("gallery: no approximate index, search stays exact in memory: %s", status.detail)
+        self._ann = status
 
     def _follow(self) -> None:
         while not self._stop.is_set():
@@ -156,6 +180,18 @@ class PostgresStore:
             raise GalleryUnavailable(f"the database's gallery for {self._key[0]} {self._key[1]} holds {dim}-d "
                                      f"embeddings but this model makes {self.dim}-d ones")
 
+    def nearest(self, queries: np.ndarray, k: int) -> list[list[Match]] | None:
+        """(B, D) -> the k nearest run-time references per row from the HNSW index; None when there
+        is none or the database fails (the caller then searches exactly, in memory)."""
+        if not self._ann.available or self._error is not None:
+            return None
+        try:
+            return self._searcher.search(queries, k)
+        except psycopg.Error as exc:
+            logger.warning("gallery: index search failed, searching exactly in memory: %s",
+                           str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            return None
+
     # -- writing -----------------------------------------------------------------------------------
     def insert(self, ids: list[str], labels: list[str], embeddings: np.ndarray) -> None:
         def write(conn: psycopg.Connection[Any]) -> None:
@@ -181,13 +217,15 @@ class PostgresStore:
 
     def _insert_rows(self, conn: psycopg.Connection[Any], ids: list[str], labels: list[str],
                      embeddings: np.ndarray) -> set[str]:
-        """Insert the ids not stored yet (inside the caller's transaction); the set of those inserted."""
-        version = self._bump(conn)
+        """Insert the ids not stored yet (inside the caller's transaction); the set of those inserted.
+        A gallery marked `ann` gets the pgvector copy of each embedding in the same row."""
+        version, indexed = self._bump(conn)
         blobs = [np.ascontiguousarray(row, "<f4").tobytes() for row in embeddings]
-        done = conn.execute(
-            "INSERT INTO vitapes_references (model_name, model_version, id, label, embedding, version) "
-            "SELECT %s, %s, i, l, e, %s FROM unnest(%s::text[], %s::text[], %s::bytea[]) AS t(i, l, e) "
-            "ON CONFLICT DO NOTHING RETURNING id", (*self._key, version, ids, labels, blobs)).fetchall()
+        if indexed and ann.register_vector(conn):
+            done = conn.execute(_INSERT_WITH_VECTOR, (*self._key, version, ids, labels, blobs,
+                                                      [ann.Vector(row) for row in embeddings])).fetchall()
+        else:
+            done = conn.execute(_INSERT, (*self._key, version, ids, labels, blobs)).fetchall()
         conn.execute(f"DELETE FROM vitapes_deletions WHERE {_KEY} AND id = ANY(%s)", (*self._key, ids))
         conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, "/".join(self._key)))
         return {r[0] for r in done}
@@ -195,7 +233,7 @@ class PostgresStore:
     def delete(self, ref_id: str) -> None:
         def write(conn: psycopg.Connection[Any]) -> None:
             with conn.transaction():
-                version = self._bump(conn)
+                version, _ = self._bump(conn)
                 gone = conn.execute(f"DELETE FROM vitapes_references WHERE {_KEY} AND id = %s RETURNING id",
                                     (*self._key, ref_id)).fetchone()
                 if gone is None:
@@ -207,15 +245,16 @@ class PostgresStore:
 
         self._write(write)
 
-    def _bump(self, conn: psycopg.Connection[Any]) -> int:
-        """The next gallery version; its row lock is held until commit, serialising this gallery's writers."""
+    def _bump(self, conn: psycopg.Connection[Any]) -> tuple[int, bool]:
+        """The next gallery version, and whether the gallery is marked `ann`; its row lock is held
+        until commit, serialising this gallery's writers (and ann.prepare)."""
         conn.execute("INSERT INTO vitapes_galleries (model_name, model_version, dim) VALUES (%s, %s, %s) "
                      "ON CONFLICT DO NOTHING", (*self._key, self.dim))
-        row = conn.execute(f"UPDATE vitapes_galleries SET version = version + 1 WHERE {_KEY} RETURNING version, dim",
-                           self._key).fetchone()
+        row = conn.execute(f"UPDATE vitapes_galleries SET version = version + 1 WHERE {_KEY} "
+                           "RETURNING version, dim, ann", self._key).fetchone()
         assert row is not None  # inserted just above
         self._check_dim(int(row[1]))
-        return int(row[0])
+        return int(row[0]), bool(row[2])
 
     def _write(self, write: Callable[[psycopg.Connection[Any]], None]) -> None:
         with self._write_lock:
@@ -260,4 +299,4 @@ class PostgresStore:
         age = None if self._synced_at is None else round(time.monotonic() - self._synced_at, 3)
         return {"backend": self.backend, "status": "ok" if self._error is None else "degraded",
                 "error": self._error, "version": self._version, "runtime_references": len(self._refs.ids),
-                "last_sync_s_ago": age}
+                "last_sync_s_ago": age, "ann": self._ann.as_dict()}

@@ -4,6 +4,10 @@
 bumps inside its transaction. The row lock this takes serialises the writers of one gallery, so
 versions commit in order and a replica can ask for "every change after the version I hold":
 rows carry the version that wrote them, deleted ids leave a tombstone with the deleting version.
+
+Version 2 adds `vitapes_galleries.ann`: the gallery has pgvector's HNSW index, and its writers
+store a `vector` copy of each embedding (ann.py; the column and the index exist only where the
+database has pgvector). A version-1 service, which would leave that copy out, refuses the schema.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ __all__ = ["SCHEMA_VERSION", "ensure_schema"]
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 _LOCK_KEY = 0x56495441  # pg_advisory_xact_lock key: one schema change at a time across replicas
 
 _MIGRATIONS: dict[int, list[str]] = {
@@ -36,6 +40,7 @@ _MIGRATIONS: dict[int, list[str]] = {
                model_name text NOT NULL, model_version text NOT NULL, id text NOT NULL,
                version bigint NOT NULL, PRIMARY KEY (model_name, model_version, id))""",
     ],
+    2: ["ALTER TABLE vitapes_galleries ADD COLUMN ann boolean NOT NULL DEFAULT false"],
 }
 
 

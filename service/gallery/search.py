@@ -14,7 +14,7 @@ import numpy as np
 
 from service.bundle import References
 
-__all__ = ["Match", "Snapshot", "apply_change", "empty_references"]
+__all__ = ["Match", "Snapshot", "apply_change", "best_of", "empty_references"]
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,11 @@ def apply_change(current: References, deleted: Iterable[str], added: References)
     return References(np.concatenate([current.embeddings, added.embeddings.astype(np.float32)]),
                       np.concatenate([current.ids.astype(object), added.ids.astype(object)]),
                       np.concatenate([current.labels.astype(object), added.labels.astype(object)]))
+
+
+def best_of(a: list[list[Match]], b: list[list[Match]], k: int) -> list[list[Match]]:
+    """Per query, the k most similar of two best-first candidate lists (say bundled and run-time)."""
+    return [sorted(x + y, key=lambda m: -m.similarity)[:k] for x, y in zip(a, b, strict=True)]
 
 
 def _rows_not_in(ids: np.ndarray, gone: set[str]) -> np.ndarray:

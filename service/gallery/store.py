@@ -14,6 +14,7 @@ import numpy as np
 
 from service.bundle import References
 from service.errors import ServiceError
+from service.gallery.search import Match
 
 __all__ = ["GalleryUnavailable", "ReferenceConflict", "Store"]
 
@@ -43,7 +44,12 @@ class Store(Protocol):
     def delete(self, ref_id: str) -> None:
         """Remove one item; UnknownReference if it is not registered."""
 
+    def nearest(self, queries: np.ndarray, k: int) -> list[list[Match]] | None:
+        """(B, D) L2-normalised -> the k nearest run-time references per row from an index the store
+        keeps, best first; None when it has none (the Gallery then searches exactly, in memory)."""
+
     def status(self) -> dict[str, Any]:
-        """{"backend", "status": "ok" | "degraded", ...} for readiness detail and /stats."""
+        """{"backend", "status": "ok" | "degraded", "ann": {"available", "detail"}, ...} for
+        readiness detail and /stats."""
 
     def close(self) -> None: ...

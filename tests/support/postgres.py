@@ -1,11 +1,15 @@
 """A real, throw-away PostgreSQL server for tests: initdb into a temporary folder, run as a
 non-root user on a free 127.0.0.1 port, stopped (or crashed and restarted) on demand.
+
+Two builds: Debian's PostgreSQL 15 (no pgvector: Debian's bookworm has no postgresql-15-pgvector
+package), and the PostgreSQL 16 with pgvector that the `pgserver` wheel bundles (the dev extra).
 """
 
 from __future__ import annotations
 
 import contextlib
 import glob
+import importlib.util
 import os
 import pwd
 import shutil
@@ -29,11 +33,25 @@ def bin_dir() -> Path:
     return Path(found[-1]).parent
 
 
-class PostgresServer:
-    """initdb once; start(), stop(mode) and start() again keep the same data and port."""
+def pgvector_bin_dir() -> Path:
+    """The binaries of the PostgreSQL that `pgserver` bundles with pgvector (found, not imported:
+    importing pgserver sets up state of its own that the tests do not use)."""
+    spec = importlib.util.find_spec("pgserver")
+    if spec is None or spec.origin is None:
+        raise RuntimeError("no pgserver package: install the dev extra (pip install -e '.[dev]'), which "
+                           "brings PostgreSQL with pgvector for the HNSW tests")
+    found = Path(spec.origin).parent / "pginstall" / "bin"
+    if not (found / "initdb").exists():
+        raise RuntimeError(f"pgserver has no PostgreSQL binaries at {found}")
+    return found
 
-    def __init__(self, user: str = "postgres") -> None:
-        self.bin = bin_dir()
+
+class PostgresServer:
+    """initdb once; start(), stop(mode) and start() again keep the same data and port.
+    `binaries` picks the build (default: Debian's; pgvector_bin_dir() for pgvector)."""
+
+    def __init__(self, user: str = "postgres", binaries: Path | None = None) -> None:
+        self.bin = binaries or bin_dir()
         self.port = free_port()
         self.root = Path(tempfile.mkdtemp(prefix="vitapes-pg-"))
         self.data = self.root / "data"
