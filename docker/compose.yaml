@@ -3,7 +3,9 @@
 # Set VITAPES_DB_PASSWORD in the environment or in an .env file beside this one.
 services:
   postgres:
-    image: docker.io/library/postgres:15-bookworm
+    # PostgreSQL 15 (as before: the data volume stays readable) with pgvector, for the HNSW index
+    # of big galleries; docker.io/library/postgres:15-bookworm works too, with exact search only.
+    image: docker.io/pgvector/pgvector:pg15
     environment:
       POSTGRES_USER: vitapes
       POSTGRES_DB: vitapes
@@ -31,6 +33,7 @@ services:
       VITAPES_MAX_DELAY_MS: "5"
       VITAPES_DRAIN_S: "20"
       VITAPES_GALLERY_URL: postgresql://vitapes:${VITAPES_DB_PASSWORD:-change-me}@postgres:5432/vitapes
+      VITAPES_GALLERY_ANN_THRESHOLD: "50000"   # from here on: pgvector's HNSW index (README, gallery)
       # VITAPES_API_KEY: "change-me"   # protects POST/DELETE /references
     depends_on:
       postgres:

@@ -40,6 +40,10 @@ spec:
                 secretKeyRef:
                   name: vitapes
                   key: VITAPES_GALLERY_URL
+            # From this many run-time references on, nearest references come from pgvector's HNSW
+            # index when the database has pgvector (>= 0.5); without it the search stays exact.
+            - name: VITAPES_GALLERY_ANN_THRESHOLD
+              value: "50000"
             - name: VITAPES_API_KEY
               valueFrom:
                 secretKeyRef:

@@ -122,6 +122,8 @@ def prepare(conn: psycopg.Connection[Any], key: tuple[str, str], dim: int) -> An
             conn.execute(sql.SQL("CREATE INDEX IF NOT EXISTS {} ON vitapes_references USING hnsw (({}) "
                                  "vector_cosine_ops) WHERE {}").format(sql.Identifier(name), _vector_expr(dim),
                                                                         _gallery(key)))
+            if filled:
+                conn.execute("ANALYZE vitapes_references")  # the planner's view of the gallery's size
     except _Unavailable as exc:
         return AnnStatus(False, str(exc))
     except psycopg.OperationalError:  # the connection failed: the caller's reconnect handles it
@@ -234,9 +236,11 @@ class Searcher:
                 if not register_vector(conn):
                     raise psycopg.errors.UndefinedObject("the database has no vector type")
                 conn.execute(f"SET statement_timeout = {_SEARCH_TIMEOUT_MS}")
-                # Above the threshold the index is what was asked for, also where the planner would
-                # guess a scan of a small table is cheaper.
+                # Above the threshold the index is what was asked for. Without these the planner may
+                # pick a scan of the gallery's rows and a sort (exact, and linear in N) wherever its
+                # statistics say the gallery is small, e.g. before ANALYZE has seen a bulk load.
                 conn.execute("SET enable_seqscan = off")
+                conn.execute("SET enable_sort = off")
             except BaseException:
                 conn.close()
                 raise
