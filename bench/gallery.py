@@ -115,6 +115,7 @@ def store_plain(url: str, key: tuple[str, str], embeddings: np.ndarray) -> None:
     from service.gallery.schema import ensure_schema
 
     with connect(url) as conn:
+        conn.execute("SET statement_timeout = 0")  # one COPY of N rows
         ensure_schema(conn)
         conn.execute("DELETE FROM vitapes_references WHERE model_name = %s AND model_version = %s", key)
         conn.execute("DELETE FROM vitapes_galleries WHERE model_name = %s AND model_version = %s", key)

@@ -189,15 +189,16 @@ def _mark_gallery(conn: psycopg.Connection[Any], key: tuple[str, str], dim: int)
 
 def _fill_vectors(conn: psycopg.Connection[Any], key: tuple[str, str], dim: int) -> int:
     """Give every row of the gallery stored without a vector (before pgvector was there) its copy."""
-    select = sql.SQL("SELECT id, embedding FROM vitapes_references WHERE {} AND embedding_vec IS NULL "
-                     "LIMIT {}").format(_gallery(key), sql.Literal(_FILL_ROWS))
+    # In id order from where the last batch ended (the primary key's order): one pass over the rows.
+    select = sql.SQL("SELECT id, embedding FROM vitapes_references WHERE {} AND id > %s AND embedding_vec IS NULL "
+                     "ORDER BY id LIMIT {}").format(_gallery(key), sql.Literal(_FILL_ROWS))
     update = sql.SQL("UPDATE vitapes_references r SET embedding_vec = t.v FROM unnest(%s::text[], %b::vector[]) "
                      "AS t(i, v) WHERE r.id = t.i AND {}").format(_gallery(key))
-    filled = 0
-    while rows := conn.execute(select).fetchall():
+    filled, last = 0, ""
+    while rows := conn.execute(select, (last,)).fetchall():
         emb = np.frombuffer(b"".join(r[1] for r in rows), "<f4").reshape(len(rows), dim)
         conn.execute(update, ([r[0] for r in rows], [Vector(e) for e in emb]))
-        filled += len(rows)
+        filled, last = filled + len(rows), rows[-1][0]
     return filled
 
 

@@ -210,6 +210,8 @@ class PostgresStore:
 
         def write(conn: psycopg.Connection[Any]) -> None:
             with conn.transaction():
+                # An offline bulk copy (migrate): no 10 s limit; with pgvector each row also enters the index.
+                conn.execute("SET LOCAL statement_timeout = 0")
                 added.update(self._insert_rows(conn, refs.ids.tolist(), refs.labels.tolist(), refs.embeddings))
 
         self._write(write)

@@ -68,8 +68,12 @@ def galleries() -> Iterator[Callable[..., Gallery]]:
 
 
 def add(g: Gallery, refs: np.ndarray, start: int = 0) -> None:
-    ids = [f"r{i}" for i in range(start, start + len(refs))]
-    g.add(ids, [f"L{i // 60}" for i in range(start, start + len(refs))], refs)
+    """Register refs as r<start>..., in batches of 200 as clients would (each row also enters the
+    HNSW index inside its transaction, which has 10 s)."""
+    for at in range(0, len(refs), 200):
+        n = start + at
+        block = refs[at:at + 200]
+        g.add([f"r{i}" for i in range(n, n + len(block))], [f"L{i // 60}" for i in range(n, n + len(block))], block)
 
 
 def index_scans(url: str) -> int:
