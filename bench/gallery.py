@@ -148,20 +148,22 @@ def interleaved(snap: Snapshot, searcher: Any, queries: np.ndarray, k: int) -> d
 
 
 def measure_ann(url: str, n: int, data: str, dim: int, k: int, n_queries: int, efs: list[int],
-                maintenance_mem: str, rng: np.random.Generator) -> list[dict[str, Any]]:
+                maintenance_mem: str, reuse: bool, rng: np.random.Generator) -> list[dict[str, Any]]:
     from service.gallery import ann
     from service.gallery.postgres import connect
 
     key = ("bench-gallery", f"{data}-{n}")
     emb = clustered_rows(rng, n, dim) if data == "clustered" else unit_rows(rng, n, dim)
-    t = time.perf_counter()
-    store_plain(url, key, emb)
-    stored_s = time.perf_counter() - t
+    stored_s = setup_s = None
+    if not reuse:
+        t = time.perf_counter()
+        store_plain(url, key, emb)
+        stored_s = round(time.perf_counter() - t, 1)
     with connect(url) as conn:
         conn.execute("SELECT set_config('maintenance_work_mem', %s, false)", (maintenance_mem,))  # graph in memory
         t = time.perf_counter()
         status = ann.prepare(conn, key, dim)
-        setup_s = time.perf_counter() - t
+        setup_s = None if reuse else round(time.perf_counter() - t, 1)
     if not status.available:
         raise SystemExit(f"no HNSW index: {status.detail}")
     snap = Snapshot.of(empty_references(dim), References(emb, np.array([f"r{i}" for i in range(n)], object),
@@ -173,7 +175,7 @@ def measure_ann(url: str, n: int, data: str, dim: int, k: int, n_queries: int, e
         try:
             for kind, q in queries.items():
                 rows.append({"references": n, "data": data, "dim": dim, "k": k, "ef_search": ef, "queries": kind,
-                             "stored_s": round(stored_s, 1), "index_setup_s": round(setup_s, 1),
+                             "stored_s": stored_s, "index_setup_s": setup_s,
                              **interleaved(snap, searcher, q, k)})
                 print(json.dumps(rows[-1]), flush=True)
         finally:
@@ -194,13 +196,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default="clustered,random", help="with --ann: reference sets, comma-separated")
     p.add_argument("--ef", default="40,100", help="with --ann: hnsw.ef_search values, comma-separated")
     p.add_argument("--maintenance-mem", default="3GB", help="with --ann: maintenance_work_mem for the build")
+    p.add_argument("--reuse", action="store_true", help="with --ann: search the galleries an earlier run with "
+                   "the same --sizes and --data stored (the same seed makes the same references)")
     args = p.parse_args(argv)
     rng = np.random.default_rng(0)
     if args.ann:
         efs = [int(e) for e in args.ef.split(",")]
         ann_rows = [row for n in args.sizes.split(",") for data in args.data.split(",") for row in
                     measure_ann(args.ann, int(n), data, args.dim, args.k, args.queries, efs, args.maintenance_mem,
-                                rng)]
+                                args.reuse, rng)]
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "gallery_ann.json").write_text(json.dumps(ann_rows, indent=2) + "\n")
         return 0
