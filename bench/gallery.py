@@ -58,7 +58,7 @@ def unit_rows(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
 
 
 def clustered_rows(rng: np.random.Generator, n: int, dim: int, per_cluster: int = 100) -> np.ndarray:
-    """(n, dim) unit rows in groups of per_cluster around random centres (cosine ~0.6 within a group),
+    """(n, dim) unit rows in groups of per_cluster around random centres (cosine ~0.4 within a group),
     like the embeddings of many objects of fewer classes; random rows have no such structure."""
     centres = unit_rows(rng, -(-n // per_cluster), dim)
     out = np.empty((n, dim), np.float32)

@@ -39,7 +39,7 @@ def clustered(n_clusters: int, per_cluster: int, seed: int = 0) -> np.ndarray:
     """(n_clusters * per_cluster, DIM): references around cluster centres, like objects of a class."""
     rng = np.random.default_rng(seed)
     centres = unit(rng.standard_normal((n_clusters, DIM)))
-    noise = rng.standard_normal((n_clusters, per_cluster, DIM)) * 0.06  # within a cluster: cosine ~0.6
+    noise = rng.standard_normal((n_clusters, per_cluster, DIM)) * 0.06  # within a cluster: cosine ~0.4
     return unit((centres[:, None, :] + noise).reshape(-1, DIM))
 
 
