@@ -149,8 +149,10 @@ def _inference_routes(app: FastAPI, state: AppState, path: RequestPath) -> None:
     async def predict(request: Request) -> Any:
         """Class predictions per head, nearest references, and optionally the embedding."""
         loaded, req, done = await run_model(request, PredictRequest)
-        results = postprocess(loaded.bundle, loaded.gallery, done.outputs, req.top_k, req.matches,
-                              req.include_embedding)
+        # Off the event loop: the gallery search is a matrix product linear in its size, or a query
+        # to the database's index.
+        results = await asyncio.to_thread(postprocess, loaded.bundle, loaded.gallery, done.outputs, req.top_k,
+                                          req.matches, req.include_embedding)
         return {"model": _model_ref(loaded), "results": results, "timing": path.served("/predict", done)}
 
     @app.post("/embed", response_model=EmbedResponse, responses=err, tags=["inference"],
