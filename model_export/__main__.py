@@ -10,6 +10,13 @@ from pathlib import Path
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
+    if args.task == "grasp":
+        from model_export.grasp_synth import generate_grasps
+
+        print(json.dumps(generate_grasps(Path(args.out), n=args.n, seed=args.seed, sensor=args.sensor,
+                                         per_object=args.contacts, test_fraction=args.test_fraction,
+                                         workers=args.workers)))
+        return 0
     from model_export.synth import generate
 
     stats = generate(Path(args.out), n=args.n, seed=args.seed, sensor=args.sensor,
@@ -19,12 +26,15 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def add_synth(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("synth", help="generate a synthetic visuotactile data set (Touch-and-Go layout)")
+    p = sub.add_parser("synth", help="generate a synthetic visuotactile data set (Touch-and-Go layout; "
+                       "--task grasp: robot grasps in the Calandra layout)")
     p.add_argument("--out", required=True, help="folder to write")
     p.add_argument("--n", type=int, required=True, help="number of visual/tactile pairs")
     p.add_argument("--seed", type=int, default=0, help="seeds instances and contacts; same seed, same files")
     p.add_argument("--sensor", choices=["gelsight", "gelsight_mini"], default="gelsight")
-    p.add_argument("--contacts", type=int, default=8, help="touches per object instance")
+    p.add_argument("--task", choices=["material", "grasp"], default="material",
+                   help="material: Touch-and-Go pairs; grasp: a camera frame and two GelSight jaws per grasp")
+    p.add_argument("--contacts", type=int, default=8, help="touches (grasps) per object instance")
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of instances in test.txt")
     p.add_argument("--workers", type=int, default=2, help="processes")
     p.set_defaults(func=cmd_synth)
@@ -42,7 +52,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                         steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                         weight_decay=args.weight_decay, warmup_steps=args.warmup_steps, seed=args.seed,
                         bf16=not args.no_bf16, threads=args.threads, max_minutes=args.max_minutes,
-                        init=Path(args.init) if args.init else None)
+                        init=Path(args.init) if args.init else None, tactile_sensors=args.tactile_sensors)
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
     return 0
@@ -50,11 +60,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("train", help="train ViTaPEs (supervised, MAE pretraining, or linear probe)")
-    p.add_argument("--data", required=True, help="Touch-and-Go style folder (train.txt, ...)")
+    p.add_argument("--data", required=True, help="data folder: Touch-and-Go, Calandra grasp (*.h5), "
+                   "ObjectFolder Real or YCB-Slide layout (detected)")
     p.add_argument("--out", required=True, help="run folder: checkpoints last.* and final.*; resumes")
     p.add_argument("--mode", choices=["supervised", "mae", "linear-probe"], default="supervised")
     p.add_argument("--preset", default="supervised",
-                   help="minimal | moderate | balanced | extended | supervised | tiny")
+                   help="minimal | moderate | balanced | extended | supervised | compact | tiny")
     p.add_argument("--img-size", type=int, help="override the preset's image size")
     p.add_argument("--modalities", choices=["both", "visual", "tactile"])
     p.add_argument("--local-pe", choices=["learned", "sinusoidal", "none"])
@@ -69,7 +80,10 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-minutes", type=float, default=0.0, help="stop (and save) after this long")
     p.add_argument("--no-bf16", action="store_true", help="train in fp32 instead of bf16 autocast")
-    p.add_argument("--init", help="checkpoint to initialise the encoder from (linear probe)")
+    p.add_argument("--init", help="checkpoint to initialise the encoder from (linear probe, fine-tuning; "
+                   "a 3-channel tactile encoder is inflated to 6 channels for two sensors)")
+    p.add_argument("--tactile-sensors", type=int, choices=[0, 1, 2], default=0,
+                   help="grasp data: 2 stacks both jaws (6 channels), 1 uses jaw A only; 0: the data's own")
     p.set_defaults(func=cmd_train)
 
 

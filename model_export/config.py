@@ -118,6 +118,13 @@ def supervised(**kw: Any) -> ViTaPEsConfig:
     return ViTaPEsConfig(preset="supervised", embed_dim=384, depth=6, num_heads=6, **kw)
 
 
+def compact(**kw: Any) -> ViTaPEsConfig:
+    """A small encoder for a shared CPU (the grasp bundle): D192 L3 h3 at 96x96, 16x16 patches."""
+    base: dict[str, Any] = {"img_size": 96, "embed_dim": 192, "depth": 3, "num_heads": 3, "stem_hidden": 384}
+    base.update(kw)
+    return ViTaPEsConfig(preset="compact", **base)
+
+
 def tiny(**kw: Any) -> ViTaPEsConfig:
     """For tests and CI smoke runs only: seconds, not hours."""
     base: dict[str, Any] = {"img_size": 32, "patch_size": 8, "embed_dim": 32, "depth": 2, "num_heads": 2,
@@ -126,7 +133,7 @@ def tiny(**kw: Any) -> ViTaPEsConfig:
     return ViTaPEsConfig(preset="tiny", **base)
 
 
-PRESETS = {f.__name__: f for f in (minimal, moderate, balanced, extended, supervised, tiny)}
+PRESETS = {f.__name__: f for f in (minimal, moderate, balanced, extended, supervised, compact, tiny)}
 
 
 def preset(name: str, **kw: Any) -> ViTaPEsConfig:

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
+from model_export.data.samples import DataError, PairSet, load_set, normalise_stacked
 from service.bundle import Bundle, load_bundle
 from service.engines.base import Engine
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
@@ -43,7 +43,7 @@ class BundleRunner:
         outs: dict[str, list[np.ndarray]] = {n: [] for n in self.names}
         for start in range(0, len(visual_u8), batch):
             v = normalise_batch(visual_u8[start:start + batch], self.bundle.visual_spec)
-            t = normalise_batch(tactile_u8[start:start + batch], self.bundle.tactile_spec)
+            t = normalise_stacked(tactile_u8[start:start + batch], self.bundle.tactile_spec)
             if mask_fraction > 0:
                 t = mask_patches(t, self.bundle.manifest.architecture.patch_size, mask_fraction, rng)
             for name, value in self.engine.infer({"visual": v, "tactile": t}).items():
@@ -75,39 +75,42 @@ def zero_shot(queries: np.ndarray, q_labels: np.ndarray, refs: np.ndarray, r_lab
     return float((r_labels[nearest] == q_labels).mean())
 
 
-def _load(root: Path, split: str, size: tuple[int, int]) -> tuple[list[TagItem], np.ndarray, np.ndarray]:
-    items = read_split(root, split)
-    v, t = load_pairs(root, items, size)
-    return items, v, t
+def _load(root: Path, split: str, bundle: Bundle) -> PairSet:
+    data = load_set(root, split, bundle.visual_spec.size, bundle.manifest.architecture.tactile_channels // 3)
+    missing = [h.name for h in bundle.manifest.outputs.heads if h.name not in data.labels]
+    if missing:
+        raise DataError(f"{root}: has no labels for the bundle's heads {missing} (it has {sorted(data.labels)})")
+    return data
 
 
 def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None) -> dict[str, Any]:
+    """Top-1 per head, zero-shot and tactile masking on the primary (first) head of the bundle."""
     bundle = load_bundle(bundle_dir)
     runner = BundleRunner(bundle)
-    size = bundle.visual_spec.size
     emb_name = bundle.manifest.outputs.embedding.onnx_name
     heads = {h.name: h.onnx_name for h in bundle.manifest.outputs.heads}
-    items, v, t = _load(data, "test", size)
-    y = labels_of(items)
-    out = runner.run(v, t)
-    report: dict[str, Any] = {"bundle": str(bundle_dir), "data": str(data), "test_pairs": len(items)}
+    primary = next(iter(heads))
+    test = _load(data, "test", bundle)
+    v = test.visual_or_blank()
+    out = runner.run(v, test.tactile)
+    report: dict[str, Any] = {"bundle": str(bundle_dir), "data": str(data), "test_pairs": len(test)}
     for head, onnx_name in heads.items():
-        report[f"{head}_top1"] = top1(out[onnx_name], y[head])
-    ref_items, rv, rt = _load(data, "train", size)
-    refs = runner.run(rv, rt)[emb_name]
-    r_labels = labels_of(ref_items)["category"]
-    report["zero_shot_references"] = len(ref_items)
-    report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], y["category"], refs, r_labels)
-    report["tactile_masking_category_top1"] = {
-        f"{p:.1f}": top1(runner.run(v, t, mask_fraction=p, seed=1)[heads["category"]], y["category"])
+        report[f"{head}_top1"] = top1(out[onnx_name], test.labels[head])
+    ref = _load(data, "train", bundle)
+    refs = runner.run(ref.visual_or_blank(), ref.tactile)[emb_name]
+    r_labels = ref.labels[primary]
+    report["zero_shot_head"] = primary
+    report["zero_shot_references"] = len(ref)
+    report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], test.labels[primary], refs, r_labels)
+    report[f"tactile_masking_{primary}_top1"] = {
+        f"{p:.1f}": top1(runner.run(v, test.tactile, mask_fraction=p, seed=1)[heads[primary]], test.labels[primary])
         for p in MASK_FRACTIONS}
     if cross_data is not None:
-        c_items, cv, ct = _load(cross_data, "test", size)
-        cy = labels_of(c_items)
-        c_out = runner.run(cv, ct)
+        cross = _load(cross_data, "test", bundle)
+        c_out = runner.run(cross.visual_or_blank(), cross.tactile)
         report["cross_sensor_data"] = str(cross_data)
-        report["cross_sensor_category_top1"] = top1(c_out[heads["category"]], cy["category"])
-        report["zero_shot_top1_cross_sensor"] = zero_shot(c_out[emb_name], cy["category"], refs, r_labels)
+        report[f"cross_sensor_{primary}_top1"] = top1(c_out[heads[primary]], cross.labels[primary])
+        report["zero_shot_top1_cross_sensor"] = zero_shot(c_out[emb_name], cross.labels[primary], refs, r_labels)
     report["manifest_metrics"] = {k: round(v, 4) for k, v in report.items()
                                   if isinstance(v, float) and (k.endswith("top1") or "zero_shot" in k)}
     return report

@@ -103,6 +103,9 @@ def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
     inputs = {m: {"onnx_name": m, "size": list(meta["inputs"][m]["size"]),
                   "mean": list(meta["inputs"][m]["mean"]), "std": list(meta["inputs"][m]["std"])}
               for m in ("visual", "tactile")}
+    if cfg.tactile_channels == 6:  # two sensors: the second frame fills channels 3-5 of the same input
+        inputs["tactile"]["channels"] = [0, 3]
+        inputs["tactile_b"] = {**inputs["tactile"], "channels": [3, 6]}
     return {
         "format": FORMAT, "name": name, "version": version,
         "architecture": {"preset": cfg.preset, "img_size": cfg.img_size, "patch_size": cfg.patch_size,

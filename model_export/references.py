@@ -11,21 +11,19 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from model_export.data.tag import TagItem, read_category_names, read_split
+from model_export.data.samples import PairSet, load_set, normalise_stacked
 from service.pipeline import l2_normalise
-from service.preprocess import ImageLimits, InputSpec, preprocess_image
-
-_LIMITS = ImageLimits(max_bytes=64 * 1024 * 1024, max_pixels=100_000_000)
+from service.preprocess import InputSpec, normalise_batch
 
 
-def pick_references(items: list[TagItem], per_class: int) -> list[TagItem]:
-    """Up to `per_class` pairs per category, each from a different instance where possible."""
-    by_class: dict[int, list[TagItem]] = defaultdict(list)
+def pick_references(data: PairSet, head: str, per_class: int) -> list[int]:
+    """Up to `per_class` pairs per class of `head`, each from a different group (object) where possible."""
+    by_class: dict[int, list[int]] = defaultdict(list)
     seen: set[str] = set()
-    for item in items:  # first pass: one touch per instance
-        if item.instance not in seen and len(by_class[item.category]) < per_class:
-            by_class[item.category].append(item)
-            seen.add(item.instance)
+    for i, (label, group) in enumerate(zip(data.labels[head], data.groups, strict=True)):
+        if group not in seen and len(by_class[int(label)]) < per_class:
+            by_class[int(label)].append(i)
+            seen.add(group)
     return [i for c in sorted(by_class) for i in by_class[c]]
 
 
@@ -34,16 +32,15 @@ def spec_of(manifest: dict[str, Any], modality: str) -> InputSpec:
     return InputSpec(tuple(m["size"]), tuple(m["mean"]), tuple(m["std"]))  # type: ignore[arg-type]
 
 
-def embed_items(onnx_path: Path, manifest: dict[str, Any], root: Path, items: list[TagItem],
-                batch: int = 8) -> np.ndarray:
-    """(len(items), D) L2-normalised embeddings from model.onnx."""
+def embed_set(onnx_path: Path, manifest: dict[str, Any], data: PairSet, batch: int = 8) -> np.ndarray:
+    """(len(data), D) L2-normalised embeddings from model.onnx."""
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     vs, ts = spec_of(manifest, "visual"), spec_of(manifest, "tactile")
+    visual = data.visual_or_blank()
     out = []
-    for start in range(0, len(items), batch):
-        chunk = items[start:start + batch]
-        v = np.stack([preprocess_image(i.visual_path(root).read_bytes(), vs, _LIMITS) for i in chunk])
-        t = np.stack([preprocess_image(i.tactile_path(root).read_bytes(), ts, _LIMITS) for i in chunk])
+    for start in range(0, len(data), batch):
+        v = normalise_batch(visual[start:start + batch], vs)
+        t = normalise_stacked(data.tactile[start:start + batch], ts)
         (emb,) = session.run([manifest["outputs"]["embedding"]["onnx_name"]], {"visual": v, "tactile": t})
         out.append(emb)
     emb = np.concatenate(out) if out else np.zeros((0, manifest["outputs"]["embedding"]["dim"]), np.float32)
@@ -52,8 +49,15 @@ def embed_items(onnx_path: Path, manifest: dict[str, Any], root: Path, items: li
 
 def build_references(onnx_path: Path, manifest: dict[str, Any], root: Path, split: str,
                      per_class: int) -> tuple[np.ndarray, list[str], list[str]]:
-    names = read_category_names(root)
-    items = pick_references(read_split(root, split), per_class)
-    emb = embed_items(onnx_path, manifest, root, items)
-    ids = [f"{names[i.category].lower().replace(' ', '_')}/{i.rel_path.removesuffix('.jpg')}" for i in items]
-    return emb, ids, [names[i.category] for i in items]
+    """References for the manifest's first head (category by default, grasp for grasps)."""
+    head = manifest["outputs"]["heads"][0]["name"]
+    size = tuple(manifest["inputs"]["visual"]["size"])
+    sensors = manifest["architecture"].get("tactile_channels", 3) // 3
+    data = load_set(root, split, size, sensors)  # type: ignore[arg-type]
+    names = data.label_names[head]
+    chosen = pick_references(data, head, per_class)
+    emb = embed_set(onnx_path, manifest, data.subset(np.array(chosen, np.int64)))
+    labels = [names[int(data.labels[head][i])] for i in chosen]
+    ids = [f"{label.lower().replace(' ', '_')}/{data.ids[i].removesuffix('.jpg')}"
+           for label, i in zip(labels, chosen, strict=True)]
+    return emb, ids, labels

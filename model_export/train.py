@@ -22,7 +22,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from model_export.config import ViTaPEsConfig
-from model_export.data.tag import labels_of, load_pairs, read_category_names, read_split
+from model_export.data.samples import PairSet, load_set, normalise_stacked
 from model_export.model import ViTaPEs
 from service.preprocess import InputSpec, normalise_batch
 
@@ -50,6 +50,7 @@ class TrainOptions:
     max_minutes: float = 0.0  # 0 = no wall-clock limit
     save_every: int = 200
     init: Path | None = None  # encoder weights to start from (linear probe, fine-tuning)
+    tactile_sensors: int = 0  # grasp data: 2 stacks both jaws (6 channels), 1 jaw A only; 0 = the data's own
     progress: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -103,7 +104,7 @@ class PairBatches:
             self.order = np.concatenate([self.order, self.rng.permutation(len(self.visual))])
         idx, self.order = self.order[: self.batch_size], self.order[self.batch_size:]
         v = torch.from_numpy(normalise_batch(self.visual[idx], self.specs[0]))
-        t = torch.from_numpy(normalise_batch(self.tactile[idx], self.specs[1]))
+        t = torch.from_numpy(normalise_stacked(self.tactile[idx], self.specs[1]))
         return v, t, {k: torch.from_numpy(a[idx]) for k, a in self.labels.items()}
 
 
@@ -127,8 +128,7 @@ def load_checkpoint(path: Path) -> tuple[ViTaPEs, dict[str, Any]]:
     state = load_file(str(path.with_suffix(".safetensors")))
     if meta.get("mode") == "mae":  # keep the encoder, drop the reconstruction decoder
         state = {k[len("encoder."):]: v for k, v in state.items() if k.startswith("encoder.")}
-    model_state = state
-    missing, unexpected = model.load_state_dict(model_state, strict=False)
+    missing, unexpected = model.load_state_dict(state, strict=False)
     if unexpected or [m for m in missing if not m.startswith("heads.")]:
         raise ValueError(f"{path}: checkpoint does not match its config (missing {missing[:3]}, "
                          f"unexpected {unexpected[:3]})")
@@ -141,7 +141,8 @@ def supervised_loss(model: ViTaPEs, v: torch.Tensor, t: torch.Tensor,
     out = model(v, t)
     losses = {name: F.cross_entropy(out[name].float(), y[name]) for name in model.heads}
     total = sum(HEAD_WEIGHTS.get(n, 1.0) * loss for n, loss in losses.items())
-    acc = (out["category"].argmax(-1) == y["category"]).float().mean().item() if "category" in out else 0.0
+    first = next(iter(model.heads))  # the primary head: category by default, grasp for grasps
+    acc = (out[first].argmax(-1) == y[first]).float().mean().item()
     assert isinstance(total, torch.Tensor)
     return total, {"loss": total.item(), "acc": acc}
 
@@ -154,24 +155,21 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
 
     torch.set_num_threads(opts.threads)
     torch.manual_seed(opts.seed)
-    items = read_split(opts.data, "train")
     specs = specs_for(cfg)
-    visual, tactile = load_pairs(opts.data, items, specs[0].size, progress=opts.progress)
-    batches = PairBatches(visual, tactile, labels_of(items), specs, opts.batch_size, opts.seed)
+    data = load_set(opts.data, "train", specs[0].size, opts.tactile_sensors)
+    cfg = fit_to_data(cfg, data)
+    batches = PairBatches(data.visual_or_blank(), data.tactile, data.labels, specs, opts.batch_size, opts.seed)
     module: nn.Module
     if opts.mode == "mae":
         module = mae.MaskedAutoencoder(cfg, **opts.extra)
     else:
         module = ViTaPEs(cfg)
         if opts.init is not None:
-            encoder, _ = load_checkpoint(opts.init)
-            module.load_state_dict({k: v for k, v in encoder.state_dict().items()
-                                    if not k.startswith("heads.")}, strict=False)
+            transfer_encoder(module, load_checkpoint(opts.init)[0])
     params = trainable_parameters(module, opts.mode)
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay, betas=(0.9, 0.95))
     meta = {"config": cfg.to_dict(), "mode": opts.mode, "data": str(opts.data),
-            "labels": {"category": read_category_names(opts.data), "hardness": ["hard", "soft"],
-                       "texture": ["smooth", "rough"]},
+            "labels": {head: data.label_names[head] for head, _ in cfg.heads},
             "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__},
             "options": {k: str(v) for k, v in opts.__dict__.items()}}
     start_step, elapsed_before = resume(opts.out / "last", module, optimizer)
@@ -214,6 +212,34 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     save_checkpoint(final, module, {**meta, "step": done,
                                     "elapsed_s": elapsed_before + time.perf_counter() - t0})
     return final
+
+
+def fit_to_data(cfg: ViTaPEsConfig, data: PairSet) -> ViTaPEsConfig:
+    """The heads and tactile channels the data calls for (grasps: one `grasp` head, 6 channels).
+
+    Touch-and-Go data keeps the configured heads (category, hardness, texture by default)."""
+    heads = tuple((head, len(data.label_names[head])) for head in data.labels)
+    if {h for h, _ in cfg.heads} == set(data.labels):
+        heads = cfg.heads
+    return cfg.replace(heads=heads, tactile_channels=data.tactile_channels)
+
+
+def transfer_encoder(module: ViTaPEs, encoder: ViTaPEs) -> None:
+    """Start `module` from a pretrained encoder's weights (the heads stay fresh).
+
+    A 3-channel tactile patch embedding is inflated to 6 channels for two stacked sensors: the
+    weights are split over the two frames (halved), so two identical frames embed as one did."""
+    state = {k: v for k, v in encoder.state_dict().items() if not k.startswith("heads.")}
+    key = "patch_tactile.proj.weight"
+    want = module.state_dict()[key].shape
+    if key in state and state[key].shape != want:
+        if want[1] != 2 * state[key].shape[1]:
+            raise ValueError(f"cannot map a {state[key].shape[1]}-channel tactile encoder onto {want[1]} channels")
+        state[key] = torch.cat([state[key], state[key]], dim=1) / 2
+    mismatched = [k for k, v in state.items() if k in module.state_dict() and module.state_dict()[k].shape != v.shape]
+    if mismatched:
+        raise ValueError(f"--init encoder does not match the model ({mismatched[:3]}): same preset and image size?")
+    module.load_state_dict(state, strict=False)
 
 
 def trainable_parameters(module: nn.Module, mode: str) -> list[nn.Parameter]:

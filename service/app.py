@@ -43,6 +43,7 @@ from service.offload import read_body, run_sized
 from service.pipeline import Preprocessor, RawPair, b64_image, l2_normalise, postprocess
 from service.preprocess import ImageLimits
 from service.schemas import (
+    TACTILE_B,
     EmbedRequest,
     EmbedResponse,
     Health,
@@ -117,19 +118,31 @@ async def _form_file(form: Any, name: str, limit: int) -> bytes:
     return data
 
 
+Image = str | memoryview
+
+
 def _json_images(body: bytes | bytearray, model: type[BaseModel], items: str
-                 ) -> tuple[Any, list[tuple[str | memoryview, str | memoryview]]]:
-    """Validate a JSON body whose list `items` holds base64 `visual`/`tactile` strings -> the
-    request and each item's (visual, tactile). Long strings are not copied (json_lift)."""
+                 ) -> tuple[Any, list[tuple[Image, Image, Image | None]]]:
+    """Validate a JSON body whose list `items` holds base64 `visual`/`tactile`[/`tactile_b`] strings
+    -> the request and each item's (visual, tactile, tactile_b or None). Long strings are not copied
+    (json_lift)."""
     lifted = lift_long_strings(body)
     if lifted is not None:
         req = validate_json(model, lifted.skeleton)
-        taken = [(lifted.take(it.visual), lifted.take(it.tactile)) for it in getattr(req, items)]
-        images = [(v, t) for v, t in taken if v is not None and t is not None]
+        taken = [(lifted.take(it.visual), lifted.take(it.tactile),
+                  None if it.tactile_b is None else lifted.take(it.tactile_b)) for it in getattr(req, items)]
+        images = [(v, t, b) for (v, t, b), it in zip(taken, getattr(req, items), strict=True)
+                  if v is not None and t is not None and (b is not None) == (it.tactile_b is not None)]
         if not lifted.strings and len(images) == len(taken):
             return req, images
     req = validate_json(model, body)  # a long string outside the image fields: the schema sees all
-    return req, [(it.visual, it.tactile) for it in getattr(req, items)]
+    return req, [(it.visual, it.tactile, it.tactile_b) for it in getattr(req, items)]
+
+
+def _raw_pairs(images: list[tuple[Image, Image, Image | None]], item: str, limit: int) -> list[RawPair]:
+    return [RawPair(b64_image(v, f"{item}[{i}].visual", limit), b64_image(t, f"{item}[{i}].tactile", limit),
+                    None if b is None else b64_image(b, f"{item}[{i}].tactile_b", limit))
+            for i, (v, t, b) in enumerate(images)]
 
 
 def _json_pairs(body: bytearray, model: type[BaseModel], settings: Settings) -> tuple[list[RawPair], Any]:
@@ -138,23 +151,21 @@ def _json_pairs(body: bytearray, model: type[BaseModel], settings: Settings) -> 
     if len(images) > settings.max_pairs_per_request:
         raise TooManyPairs(f"{len(images)} pairs in one request; the limit is "
                            f"{settings.max_pairs_per_request}")
-    limit = settings.max_image_bytes
-    pairs = [RawPair(b64_image(v, f"pairs[{i}].visual", limit), b64_image(t, f"pairs[{i}].tactile", limit))
-             for i, (v, t) in enumerate(images)]
-    return pairs, req
+    return _raw_pairs(images, "pairs", settings.max_image_bytes), req
 
 
 async def read_pairs(request: Request, settings: Settings, model: type[BaseModel]
                      ) -> tuple[list[RawPair], Any]:
-    """JSON with base64 images, or multipart with files `visual` and `tactile` (one pair)."""
+    """JSON with base64 images, or multipart with files `visual`, `tactile` [and `tactile_b`] (one pair)."""
     ctype = content_type(request)
     limit = settings.max_image_bytes
     if ctype == "application/json":
         body = await read_body(request)
         return await run_sized(len(body), _json_pairs, body, model, settings)
     if ctype == "multipart/form-data":
-        async with request.form(max_files=2, max_fields=8) as form:
-            pair = RawPair(await _form_file(form, "visual", limit), await _form_file(form, "tactile", limit))
+        async with request.form(max_files=3, max_fields=8) as form:
+            second = await _form_file(form, "tactile_b", limit) if "tactile_b" in form else None
+            pair = RawPair(await _form_file(form, "visual", limit), await _form_file(form, "tactile", limit), second)
             fields = {k: v for k, v in form.items() if isinstance(v, str)}
         options: dict[str, Any] = {k: fields[k] for k in ("top_k", "matches", "include_embedding") if k in fields}
         placeholder: dict[str, Any] = {"pairs": [{"visual": "", "tactile": ""}]}
@@ -183,9 +194,7 @@ async def compute(request: Request, loaded: Loaded, pairs: list[RawPair], deadli
 
 def _reference_pairs(body: bytearray, settings: Settings) -> tuple[list[RawPair], ReferencesAdd]:
     req, images = _json_images(body, ReferencesAdd, "items")
-    limit = settings.max_image_bytes
-    return [RawPair(b64_image(v, f"items[{i}].visual", limit), b64_image(t, f"items[{i}].tactile", limit))
-            for i, (v, t) in enumerate(images)], req
+    return _raw_pairs(images, "items", settings.max_image_bytes), req
 
 
 def timing(result: BatchResult, started: float) -> dict[str, Any]:
@@ -209,7 +218,8 @@ def _body_schema(*models: type[BaseModel], multipart: bool) -> dict[str, Any]:
     content: dict[str, Any] = {"application/json": {"schema": {"$ref": f"#/components/schemas/{models[0].__name__}"}}}
     if multipart:
         props: dict[str, Any] = {"visual": {"type": "string", "format": "binary"},
-                                 "tactile": {"type": "string", "format": "binary"}}
+                                 "tactile": {"type": "string", "format": "binary"},
+                                 "tactile_b": {"type": "string", "format": "binary", "description": TACTILE_B}}
         if models[0] is PredictRequest:
             props.update({"top_k": {"type": "integer", "default": 3}, "matches": {"type": "integer", "default": 5},
                           "include_embedding": {"type": "boolean", "default": False}})

@@ -50,11 +50,21 @@ class InputEntry(_Strict):
     size: tuple[int, int]
     mean: tuple[float, float, float]
     std: tuple[float, float, float]
+    # Which channels [start, stop) of the ONNX input this image fills: a two-sensor bundle feeds
+    # `tactile` into channels 0-2 and `tactile_b` into 3-5 of the one 6-channel "tactile" input.
+    channels: tuple[int, int] = (0, 3)
 
 
 class Inputs(_Strict):
+    """The images a pair must carry: `visual`, `tactile`, and `tactile_b` exactly when present."""
+
     visual: InputEntry
     tactile: InputEntry
+    tactile_b: InputEntry | None = None
+
+    @property
+    def pair_fields(self) -> tuple[str, ...]:
+        return ("visual", "tactile", "tactile_b") if self.tactile_b is not None else ("visual", "tactile")
 
 
 class Preprocess(_Strict):
@@ -192,6 +202,16 @@ class Bundle:
         return _spec(self.manifest.inputs.tactile)
 
     @property
+    def tactile_b_spec(self) -> InputSpec | None:
+        entry = self.manifest.inputs.tactile_b
+        return _spec(entry) if entry is not None else None
+
+    @property
+    def pair_fields(self) -> tuple[str, ...]:
+        """The image fields of a pair this bundle needs: visual, tactile[, tactile_b]."""
+        return self.manifest.inputs.pair_fields
+
+    @property
     def embedding_dim(self) -> int:
         return self.manifest.outputs.embedding.dim
 
@@ -248,6 +268,26 @@ def verify_files(folder: Path, manifest: Manifest) -> None:
                               "in 'files' (every model file needs its sha256)")
 
 
+def verify_inputs(folder: Path, manifest: Manifest) -> None:
+    """The tactile images must fill the declared tactile channels: 3 -> `tactile`; 6 -> `tactile`
+    in channels [0, 3) and `tactile_b` in [3, 6) of the same ONNX input."""
+    channels = manifest.architecture.tactile_channels
+    t, b = manifest.inputs.tactile, manifest.inputs.tactile_b
+    where = folder / MANIFEST
+    if channels not in (3, 6):
+        raise BundleError(f"{where}: 'architecture.tactile_channels' is {channels}; want 3 (one sensor) or 6 (two)")
+    if channels == 6 and b is None:
+        raise BundleError(f"{where}: 'architecture.tactile_channels' is 6 but 'inputs.tactile_b' is missing "
+                          "(two sensors need both tactile inputs)")
+    if channels == 3 and b is not None:
+        raise BundleError(f"{where}: 'inputs.tactile_b' is given but 'architecture.tactile_channels' is 3")
+    if tuple(t.channels) != (0, 3) or (b is not None and (tuple(b.channels) != (3, 6) or b.onnx_name != t.onnx_name)):
+        raise BundleError(f"{where}: 'inputs.tactile.channels' must be [0, 3] and 'inputs.tactile_b' must fill "
+                          "channels [3, 6] of the same ONNX input")
+    if tuple(manifest.inputs.visual.channels) != (0, 3):
+        raise BundleError(f"{where}: 'inputs.visual.channels' must be [0, 3]")
+
+
 def _dims(value_info: onnx.ValueInfoProto) -> list[int | str]:
     shape = value_info.type.tensor_type.shape
     return [d.dim_value if d.HasField("dim_value") else (d.dim_param or "?") for d in shape.dim]
@@ -264,6 +304,10 @@ def verify_onnx(path: Path, manifest: Manifest) -> None:
             raise BundleError(f"{path}: has no input '{entry.onnx_name}' "
                               f"(manifest.json 'inputs.{modality}.onnx_name'); inputs are {sorted(inputs)}")
         dims = inputs[entry.onnx_name]
+        want_c = manifest.architecture.tactile_channels if modality == "tactile" else 3
+        if len(dims) == 4 and isinstance(dims[1], int) and dims[1] != want_c:
+            raise BundleError(f"{path}: input '{entry.onnx_name}' has {dims[1]} channels; manifest.json "
+                              f"declares {want_c} ('architecture.tactile_channels' for tactile)")
         if len(dims) != 4 or dims[2:] != list(entry.size) or isinstance(dims[0], int):
             raise BundleError(f"{path}: input '{entry.onnx_name}' has shape {dims}; manifest.json "
                               f"'inputs.{modality}.size' wants [batch, C, {entry.size[0]}, {entry.size[1]}]"
@@ -301,6 +345,7 @@ def load_bundle(folder: str | Path) -> Bundle:
     """Read and verify a bundle; raises BundleError naming the file and field at fault."""
     folder = Path(folder)
     manifest = read_manifest(folder)
+    verify_inputs(folder, manifest)
     verify_files(folder, manifest)
     for model_file in sorted({"model.onnx", *(p.file for p in manifest.precisions.values())}):
         verify_onnx(folder / model_file, manifest)

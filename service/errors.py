@@ -37,6 +37,12 @@ class TooManyPairs(ServiceError):
     code = "too_many_pairs"
 
 
+class InvalidPair(ServiceError):
+    """A pair's image fields do not match the model's inputs (a missing or surplus `tactile_b`)."""
+
+    code = "invalid_request"
+
+
 class BadTensor(ServiceError):
     code = "bad_tensor"
 

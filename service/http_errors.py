@@ -28,6 +28,7 @@ STATUS: dict[type[errors.ServiceError], int] = {
     errors.TooManyPairs: 413,
     errors.PayloadTooLarge: 413,
     errors.UnsupportedMediaType: 415,
+    errors.InvalidPair: 422,
     errors.Unauthorized: 401,
     errors.Forbidden: 403,
     errors.UnknownReference: 404,

@@ -13,6 +13,7 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, Field, ValidationError
 
+from service.bundle import Manifest
 from service.dispatch import request_timeout_s, submit
 from service.errors import BadTensor, TooManyPairs, UnknownModel
 from service.http_errors import ERROR_RESPONSES
@@ -78,6 +79,11 @@ def parse_infer_body(body: bytes | bytearray, header_length: str | None) -> tupl
     return req, arrays
 
 
+def channels_of(m: Manifest, modality: str) -> int:
+    """Channels of the ONNX input: 3 for visual; 3 or 6 (two stacked sensors) for tactile."""
+    return m.architecture.tactile_channels if modality == "tactile" else 3
+
+
 def check_inputs(loaded: Loaded, arrays: dict[str, np.ndarray], max_pairs: int) -> dict[str, np.ndarray]:
     m = loaded.bundle.manifest
     out = {}
@@ -86,7 +92,7 @@ def check_inputs(loaded: Loaded, arrays: dict[str, np.ndarray], max_pairs: int) 
             raise BadTensor(f"input '{entry.onnx_name}' is missing; the model takes "
                             f"'{m.inputs.visual.onnx_name}' and '{m.inputs.tactile.onnx_name}'")
         arr = arrays[entry.onnx_name]
-        want = [3, *entry.size]
+        want = [channels_of(m, modality), *entry.size]
         if arr.ndim != 4 or list(arr.shape[1:]) != want or arr.shape[0] < 1:
             raise BadTensor(f"input '{entry.onnx_name}' has shape {list(arr.shape)}; want [B, {want[0]}, "
                             f"{want[1]}, {want[2]}] (preprocessed as /model's manifest says)")
@@ -159,8 +165,8 @@ def router(state: AppState) -> APIRouter:
     @r.get("/models/{name}", responses=ERROR_RESPONSES)
     async def model_metadata(name: str) -> dict[str, Any]:
         m = model_for(name).bundle.manifest
-        inputs = [{"name": e.onnx_name, "datatype": "FP32", "shape": [-1, 3, *e.size]}
-                  for e in (m.inputs.visual, m.inputs.tactile)]
+        inputs = [{"name": e.onnx_name, "datatype": "FP32", "shape": [-1, channels_of(m, modality), *e.size]}
+                  for modality, e in (("visual", m.inputs.visual), ("tactile", m.inputs.tactile))]
         outputs = [{"name": m.outputs.embedding.onnx_name, "datatype": "FP32", "shape": [-1, m.outputs.embedding.dim]}]
         outputs += [{"name": h.onnx_name, "datatype": "FP32", "shape": [-1, len(h.labels)]} for h in m.outputs.heads]
         return {"name": m.name, "versions": [m.version], "platform": "onnxruntime_onnx",

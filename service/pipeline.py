@@ -14,7 +14,7 @@ import numpy as np
 import pybase64
 
 from service.bundle import Bundle
-from service.errors import BadImage, ImageTooLarge, ServiceError
+from service.errors import BadImage, ImageTooLarge, InvalidPair, ServiceError
 from service.gallery import Gallery
 from service.offload import lower_priority
 from service.preprocess import ImageLimits, preprocess_image
@@ -24,6 +24,7 @@ from service.preprocess import ImageLimits, preprocess_image
 class RawPair:
     visual: bytes
     tactile: bytes
+    tactile_b: bytes | None = None  # the second tactile sensor (jaw B): bundles with 6 tactile channels
 
 
 def b64_image(text: str | memoryview, where: str, max_bytes: int) -> bytes:
@@ -50,12 +51,27 @@ class Preprocessor:
     """Decodes and preprocesses image pairs in a thread pool; errors name the pair and modality."""
 
     def __init__(self, bundle: Bundle, limits: ImageLimits, threads: int = 2) -> None:
-        self.visual_spec, self.tactile_spec = bundle.visual_spec, bundle.tactile_spec
+        self.specs = {"visual": bundle.visual_spec, "tactile": bundle.tactile_spec}
+        if bundle.tactile_b_spec is not None:
+            self.specs["tactile_b"] = bundle.tactile_b_spec
+        self.fields = bundle.pair_fields
+        self.channels = bundle.manifest.architecture.tactile_channels
         self.limits = limits
         self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="decode", initializer=lower_priority)
 
+    def check_fields(self, pairs: list[RawPair], item: str = "pairs") -> None:
+        """`tactile_b` exactly when the model declares two tactile sensors (6 channels); else 422."""
+        two = "tactile_b" in self.fields
+        for i, p in enumerate(pairs):
+            if two and p.tactile_b is None:
+                raise InvalidPair(f"{item}[{i}].tactile_b: field required: this model declares {self.channels} "
+                                  "tactile channels (two sensors); send the second sensor's frame as 'tactile_b'")
+            if not two and p.tactile_b is not None:
+                raise InvalidPair(f"{item}[{i}].tactile_b: not accepted: this model declares {self.channels} "
+                                  "tactile channels (one sensor); send only 'tactile'")
+
     def _one(self, data: bytes, modality: str, index: int) -> np.ndarray:
-        spec = self.visual_spec if modality == "visual" else self.tactile_spec
+        spec = self.specs[modality]
         try:
             return preprocess_image(data, spec, self.limits)
         except ServiceError as exc:
@@ -64,12 +80,18 @@ class Preprocessor:
             raise BadImage(f"pairs[{index}].{modality}: could not decode the image ({type(exc).__name__})") from None
 
     async def tensors(self, pairs: list[RawPair]) -> dict[str, np.ndarray]:
-        """-> {"visual": (B, 3, H, W), "tactile": (B, 3, H, W)} float32."""
+        """-> {"visual": (B, 3, H, W), "tactile": (B, C, H, W)} float32; C = 6 stacks `tactile`
+        (channels 0-2) and `tactile_b` (3-5), each normalised by its own manifest entry."""
+        self.check_fields(pairs)
         loop = asyncio.get_running_loop()
+        n = len(self.fields)
         jobs = [loop.run_in_executor(self.pool, self._one, getattr(p, m), m, i)
-                for i, p in enumerate(pairs) for m in ("visual", "tactile")]
+                for i, p in enumerate(pairs) for m in self.fields]
         arrays = await asyncio.gather(*jobs)
-        return {"visual": np.stack(arrays[0::2]), "tactile": np.stack(arrays[1::2])}
+        tactile = np.stack(arrays[1::n])
+        if n == 3:
+            tactile = np.concatenate([tactile, np.stack(arrays[2::n])], axis=1)
+        return {"visual": np.stack(arrays[0::n]), "tactile": tactile}
 
     def close(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)

@@ -6,11 +6,16 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+TACTILE_B = ("base64 of the second tactile sensor's image (e.g. a gripper's jaw B); required exactly when "
+             "the model declares 6 tactile channels (GET /model: architecture.tactile_channels, inputs.tactile_b), "
+             "refused otherwise")
+
 
 class ImagePair(BaseModel):
     model_config = ConfigDict(extra="forbid")
     visual: str = Field(description="base64 of an encoded JPEG/PNG/WebP/BMP camera image")
     tactile: str = Field(description="base64 of an encoded JPEG/PNG/WebP/BMP tactile (GelSight/DIGIT) image")
+    tactile_b: str | None = Field(None, description=TACTILE_B)
 
 
 class PredictRequest(BaseModel):
@@ -74,6 +79,7 @@ class ReferenceIn(BaseModel):
     label: str = Field(min_length=1, max_length=200)
     visual: str = Field(description="base64 encoded image")
     tactile: str = Field(description="base64 encoded image")
+    tactile_b: str | None = Field(None, description=TACTILE_B)
 
 
 class ReferencesAdd(BaseModel):

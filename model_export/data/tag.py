@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.materials import hardness_of
+from model_export.data.samples import PairSet
+from model_export.materials import HARDNESS_LABELS, TEXTURE_LABELS, hardness_of
 from service.preprocess import ImageLimits, decode_image, resize_rgb
 
 logger = logging.getLogger(__name__)
@@ -114,3 +115,13 @@ def labels_of(items: list[TagItem]) -> dict[str, np.ndarray]:
     return {"category": np.array([i.category for i in items], np.int64),
             "hardness": np.array([i.hardness for i in items], np.int64),
             "texture": np.array([i.texture for i in items], np.int64)}
+
+
+def load(root: Path, split: str, size: tuple[int, int]) -> PairSet:
+    """The split as the `PairSet` the trainer and the evaluator use (heads category, hardness, texture)."""
+    items = read_split(root, split)
+    visual, tactile = load_pairs(root, items, size, progress=False)
+    names = {"category": read_category_names(root), "hardness": list(HARDNESS_LABELS),
+             "texture": list(TEXTURE_LABELS)}
+    return PairSet([i.rel_path for i in items], [i.instance for i in items], visual, tactile, labels_of(items),
+                   names)
