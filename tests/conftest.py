@@ -45,6 +45,36 @@ def tiny_bundle(tmp_path_factory: pytest.TempPathFactory, synth_dir: Path) -> Pa
 
 
 @pytest.fixture(scope="session")
+def grasp_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small synthetic grasp set in the Calandra layout (two GelSight jaws per grasp)."""
+    from model_export.grasp_synth import generate_grasps
+
+    out = tmp_path_factory.mktemp("grasp")
+    generate_grasps(out, n=16, seed=5, per_object=4, test_fraction=0.5, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_grasp_bundle(tmp_path_factory: pytest.TempPathFactory, grasp_dir: Path) -> Path:
+    """A randomly initialised tiny two-sensor (6 tactile channels) ViTaPEs with a `grasp` head."""
+    import torch
+
+    from model_export.config import tiny
+    from model_export.export import export_bundle
+    from model_export.model import ViTaPEs
+    from model_export.train import specs_for
+
+    torch.manual_seed(1)
+    model = ViTaPEs(tiny(tactile_channels=6, heads=(("grasp", 2),)))
+    specs = specs_for(model.cfg)
+    meta = {"labels": {"grasp": ["success", "failure"]}, "data": "random init",
+            "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__}}
+    out = tmp_path_factory.mktemp("bundles") / "tiny-grasp"
+    export_bundle(model, meta, out, name="tiny-grasp", version="0.0.1", references_data=grasp_dir, per_class=2)
+    return out
+
+
+@pytest.fixture(scope="session")
 def shipped_bundle() -> Path:
     assert (DEFAULT_MODEL_DIR / "manifest.json").exists(), f"the shipped default bundle {DEFAULT_MODEL_DIR} is missing"
     return DEFAULT_MODEL_DIR
