@@ -1,5 +1,7 @@
 # docker compose -f docker/compose.yaml up --build
-# Two replicas of the service share one zero-shot gallery in PostgreSQL, behind one port (nginx).
+# Two replicas of the material model share one zero-shot gallery in PostgreSQL, behind one port
+# (nginx, 8000); the grasp model runs beside them from the same image (port 8001), with its own
+# VITAPES_MODEL_DIR and its own gallery in the same database (galleries are keyed by model).
 # Set VITAPES_DB_PASSWORD in the environment or in an .env file beside this one.
 services:
   postgres:
@@ -27,6 +29,7 @@ services:
     expose:
       - "8000"
     environment:
+      VITAPES_MODEL_DIR: /app/models/vitapes-tag-synth   # the material model (the image's default)
       VITAPES_MAX_BATCH_SIZE: "8"
       VITAPES_MAX_DELAY_MS: "5"
       VITAPES_DRAIN_S: "20"
@@ -35,6 +38,24 @@ services:
     depends_on:
       postgres:
         condition: service_healthy   # not required (a replica starts degraded and re-syncs), but tidier
+    stop_grace_period: 30s
+    restart: unless-stopped
+
+  vitapes-grasp:
+    image: vitapes:latest   # the same image, built by the service above
+    ports:
+      - "127.0.0.1:8001:8000"
+    environment:
+      VITAPES_MODEL_DIR: /app/models/vitapes-grasp-synth   # pairs carry tactile and tactile_b (two jaws)
+      VITAPES_MAX_BATCH_SIZE: "8"
+      VITAPES_MAX_DELAY_MS: "5"
+      VITAPES_DRAIN_S: "20"
+      VITAPES_GALLERY_URL: postgresql://vitapes:${VITAPES_DB_PASSWORD:-change-me}@postgres:5432/vitapes
+    depends_on:
+      vitapes:
+        condition: service_started   # its build makes the image
+      postgres:
+        condition: service_healthy
     stop_grace_period: 30s
     restart: unless-stopped
 

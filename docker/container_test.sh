@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Build the real image (podman/buildah, no Docker engine needed), run its own command, wait for
 # readiness, post a real image pair to /predict, check the answer, stop it with SIGTERM; run it again
+# with VITAPES_MODEL_DIR set to the grasp model (a camera frame and two GelSight jaws per grasp), and
 # with the shared gallery against a real PostgreSQL (register, match, stored); clean up.
 # See ../shared/CONTAINER.md for why it runs this way on these machines.
 set -euo pipefail
@@ -109,6 +110,35 @@ assert engine["verified"] is True, engine
 print("engine:", engine["runtime"], engine["precision"], "|", engine["reason"])
 PY
 stop_image "$WORK/server.log"
+
+# The same image serving the grasp model: a camera frame and the two gripper jaws' GelSight frames.
+start_image "$WORK/server-grasp.log" -e VITAPES_MODEL_DIR=/app/models/vitapes-grasp-synth
+echo "== posting a real grasp (camera, jaw A, jaw B)"
+$PY -m model_export synth --task grasp --out "$WORK/grasp" --n 1 --seed 5 --contacts 1 --test-fraction 0 --workers 1 >/dev/null 2>&1
+$PY - "$WORK/grasp" <<'PY'
+import sys
+from pathlib import Path
+import h5py
+root = Path(sys.argv[1])
+with h5py.File(next(root.glob("*.h5"))) as f:
+    for key, name in (("kinectA_rgb_during", "cam.jpg"), ("gelsightA_during", "a.jpg"), ("gelsightB_during", "b.jpg")):
+        (root / name).write_bytes(f["0"][key][()].tobytes())
+PY
+curl -fsS -X POST "http://127.0.0.1:$PORT/predict" -F "visual=@$WORK/grasp/cam.jpg" -F "tactile=@$WORK/grasp/a.jpg" \
+  -F "tactile_b=@$WORK/grasp/b.jpg" -F matches=3 >"$WORK/grasp-answer.json"
+code=$(curl -s -o /dev/null -w '%{http_code}' -X POST "http://127.0.0.1:$PORT/predict" -F "visual=@$WORK/grasp/cam.jpg" \
+  -F "tactile=@$WORK/grasp/a.jpg")
+[ "$code" = 422 ] || { echo "a grasp without tactile_b answered $code, not 422"; exit 1; }
+$PY - "$WORK/grasp-answer.json" <<'PY'
+import json, sys
+answer = json.load(open(sys.argv[1]))
+result = answer["results"][0]
+assert set(result["predictions"]) == {"grasp"}, result
+assert {p["label"] for p in result["predictions"]["grasp"]} == {"success", "failure"}, result
+assert len(result["matches"]) == 3 and answer["model"]["name"] == "vitapes-grasp-synth", answer
+print("grasp answer:", result["predictions"]["grasp"][0], "| model", answer["model"])
+PY
+stop_image "$WORK/server-grasp.log"
 
 # The same image with the shared gallery, against a real PostgreSQL server started here.
 echo "== a PostgreSQL server for the shared gallery"

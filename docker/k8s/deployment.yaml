@@ -27,6 +27,9 @@ spec:
             - name: http
               containerPort: 8000
           env:
+            # The material model (the image's default); grasp.yaml runs the grasp model from the same image.
+            - name: VITAPES_MODEL_DIR
+              value: /app/models/vitapes-tag-synth
             - name: VITAPES_DRAIN_S
               value: "20"
             - name: VITAPES_MAX_BATCH_SIZE

@@ -10,6 +10,7 @@ datapoint-wise 80/20 split (a stable hash of the id). Head `grasp`: 0 = success,
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -71,16 +72,38 @@ def _split_ids(root: Path, split: str) -> set[str] | None:
     return {line.strip() for line in path.read_text().splitlines() if line.strip()}
 
 
-def load(root: Path, split: str, size: tuple[int, int], sensors: int = 2) -> PairSet:
-    """The split's grasps; `sensors` 2 stacks jaw A and jaw B (6 channels), 1 keeps jaw A."""
-    import h5py
+def _cache_path(root: Path, files: list[Path], split: str, size: tuple[int, int], sensors: int) -> Path:
+    """Decoded arrays are cached beside the data, keyed by the files' names, sizes and times."""
+    h = hashlib.sha1(split.encode())
+    for p in [*files, root / f"{split}.txt"]:
+        st = p.stat() if p.exists() else None
+        h.update(f"{p.name}:{st.st_size if st else -1}:{st.st_mtime_ns if st else -1};".encode())
+    return root / f".cache_grasp_{h.hexdigest()[:12]}_{sensors}x{size[0]}x{size[1]}.npz"
 
+
+def load(root: Path, split: str, size: tuple[int, int], sensors: int = 2, cache: bool = True) -> PairSet:
+    """The split's grasps; `sensors` 2 stacks jaw A and jaw B (6 channels), 1 keeps jaw A."""
     if sensors not in (1, 2):
         raise ValueError(f"sensors must be 1 or 2, not {sensors}")
-    wanted = _split_ids(root, split)
     files = sorted([*root.glob("*.h5"), *root.glob("*.hdf5")])
     if not files:
         raise DataError(f"{root}: no .h5 files (the Calandra grasp layout)")
+    cache_file = _cache_path(root, files, split, size, sensors)
+    if cache and cache_file.exists():
+        with np.load(cache_file, allow_pickle=False) as d:
+            return PairSet(d["ids"].tolist(), d["groups"].tolist(), d["visual"], d["tactile"],
+                           {"grasp": d["grasp"]}, {"grasp": list(GRASP_LABELS)})
+    data = _read(root, files, split, size, sensors)
+    if cache:
+        np.savez(cache_file, ids=np.array(data.ids), groups=np.array(data.groups), visual=data.visual,
+                 tactile=data.tactile, grasp=data.labels["grasp"])
+    return data
+
+
+def _read(root: Path, files: list[Path], split: str, size: tuple[int, int], sensors: int) -> PairSet:
+    import h5py
+
+    wanted = _split_ids(root, split)
     ids: list[str] = []
     groups: list[str] = []
     visual, tactile, labels = [], [], []

@@ -23,15 +23,41 @@ def test_each_kind_is_present(kind: str) -> None:
     assert kind in {d["kind"] for _, d in docs()}
 
 
+def material(kind: str) -> dict:  # type: ignore[type-arg]
+    return next(d for _, d in docs() if d["kind"] == kind and d["metadata"]["name"] == "vitapes")
+
+
 def test_manifests_validate_strictly() -> None:
     version = kubernetes_validate.latest_version()
     for path, doc in docs():
         kubernetes_validate.validate(doc, version, strict=True)  # raises with the path to the bad field
-        assert doc["metadata"]["name"] == "vitapes", path
+        assert doc["metadata"]["name"] in ("vitapes", "vitapes-grasp"), path
+
+
+def env_of(deployment: dict) -> dict[str, str]:  # type: ignore[type-arg]
+    container = deployment["spec"]["template"]["spec"]["containers"][0]
+    return {e["name"]: e["value"] for e in container["env"] if "value" in e}
+
+
+def test_material_and_grasp_models_are_two_deployments_of_one_image() -> None:
+    deployments = {d["metadata"]["name"]: d for _, d in docs() if d["kind"] == "Deployment"}
+    assert set(deployments) == {"vitapes", "vitapes-grasp"}
+    images = {d["spec"]["template"]["spec"]["containers"][0]["image"] for d in deployments.values()}
+    assert len(images) == 1
+    dirs = {name: env_of(d)["VITAPES_MODEL_DIR"] for name, d in deployments.items()}
+    assert dirs == {"vitapes": "/app/models/vitapes-tag-synth", "vitapes-grasp": "/app/models/vitapes-grasp-synth"}
+    for folder in dirs.values():  # the image copies models/ to /app/models
+        assert (ROOT / folder.removeprefix("/app/") / "manifest.json").is_file(), folder
+    services = {d["metadata"]["name"]: d for _, d in docs() if d["kind"] == "Service"}
+    for name, deployment in deployments.items():  # each Service selects its own pods only
+        assert services[name]["spec"]["selector"] == deployment["spec"]["template"]["metadata"]["labels"]
+    compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())["services"]
+    assert compose["vitapes"]["image"] == compose["vitapes-grasp"]["image"]
+    assert {compose[s]["environment"]["VITAPES_MODEL_DIR"] for s in ("vitapes", "vitapes-grasp")} == set(dirs.values())
 
 
 def test_deployment_probes_and_grace_period() -> None:
-    deployment = next(d for _, d in docs() if d["kind"] == "Deployment")
+    deployment = material("Deployment")
     pod = deployment["spec"]["template"]["spec"]
     container = pod["containers"][0]
     assert container["readinessProbe"]["httpGet"]["path"] == "/health/ready"
@@ -50,7 +76,7 @@ def test_invalid_manifest_is_caught() -> None:
 
 def test_gallery_settings_come_from_the_secret() -> None:
     secret = next(d for _, d in docs() if d["kind"] == "Secret")
-    container = next(d for _, d in docs() if d["kind"] == "Deployment")["spec"]["template"]["spec"]["containers"][0]
+    container = material("Deployment")["spec"]["template"]["spec"]["containers"][0]
     from_secret = {e["name"]: e["valueFrom"]["secretKeyRef"] for e in container["env"] if "valueFrom" in e}
     assert set(from_secret) == {"VITAPES_GALLERY_URL", "VITAPES_API_KEY"}
     for ref in from_secret.values():
@@ -85,9 +111,9 @@ def test_memory_limit_budget_and_probe_timeouts_agree() -> None:
     from service.admission import BODY_MEMORY_FACTOR, RUNTIME_RESERVE_BYTES, default_budget
     from service.settings import Settings
 
-    deployment = next(d for _, d in docs() if d["kind"] == "Deployment")
+    deployment = material("Deployment")
     container = deployment["spec"]["template"]["spec"]["containers"][0]
-    env = {e["name"]: e["value"] for e in container["env"] if "value" in e}
+    env = env_of(deployment)
     assert "VITAPES_MAX_INFLIGHT_BYTES" not in env  # derived from the limit below
     limit = _bytes(container["resources"]["limits"]["memory"])
     request = _bytes(container["resources"]["requests"]["memory"])
