@@ -119,8 +119,8 @@ def supervised(**kw: Any) -> ViTaPEsConfig:
 
 
 def compact(**kw: Any) -> ViTaPEsConfig:
-    """A small encoder for a shared CPU (the grasp bundle): D192 L3 h3 at 96x96, 16x16 patches."""
-    base: dict[str, Any] = {"img_size": 96, "embed_dim": 192, "depth": 3, "num_heads": 3, "stem_hidden": 384}
+    """A small encoder for a shared CPU (the grasp bundle): D128 L3 h4 at 64x64, 16x16 patches."""
+    base: dict[str, Any] = {"img_size": 64, "embed_dim": 128, "depth": 3, "num_heads": 4, "stem_hidden": 256}
     base.update(kw)
     return ViTaPEsConfig(preset="compact", **base)
 
