@@ -52,7 +52,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                         steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                         weight_decay=args.weight_decay, warmup_steps=args.warmup_steps, seed=args.seed,
                         bf16=not args.no_bf16, threads=args.threads, max_minutes=args.max_minutes,
-                        init=Path(args.init) if args.init else None, tactile_sensors=args.tactile_sensors)
+                        init=Path(args.init) if args.init else None, tactile_sensors=args.tactile_sensors,
+                        augment=args.augment)
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
     return 0
@@ -82,6 +83,9 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--no-bf16", action="store_true", help="train in fp32 instead of bf16 autocast")
     p.add_argument("--init", help="checkpoint to initialise the encoder from (linear probe, fine-tuning; "
                    "a 3-channel tactile encoder is inflated to 6 channels for two sensors)")
+    p.add_argument("--augment", type=float, default=1.0,
+                   help="augmentation strength (crop, flip, rotation, brightness; tactile at half); 0: none, "
+                   "for tasks where an object's size or a contact's extent is the signal (grasps)")
     p.add_argument("--tactile-sensors", type=int, choices=[0, 1, 2], default=0,
                    help="grasp data: 2 stacks both jaws (6 channels), 1 uses jaw A only; 0: the data's own")
     p.set_defaults(func=cmd_train)

@@ -51,6 +51,7 @@ class TrainOptions:
     save_every: int = 200
     init: Path | None = None  # encoder weights to start from (linear probe, fine-tuning)
     tactile_sensors: int = 0  # grasp data: 2 stacks both jaws (6 channels), 1 jaw A only; 0 = the data's own
+    augment: float = 1.0  # strength of the augmentations (tactile at half); 0 = none, where scale is the signal
     progress: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -183,7 +184,8 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, opts)
         v, t, y = batches.next()
-        v, t = augment(v, gen), augment(t, gen, strength=0.5)
+        if opts.augment > 0:
+            v, t = augment(v, gen, opts.augment), augment(t, gen, strength=0.5 * opts.augment)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=opts.bf16):
             if opts.mode == "mae":
                 loss = module(v, t)
