@@ -11,6 +11,7 @@ datapoint-wise 80/20 split (a stable hash of the id). Head `grasp`: 0 = success,
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 from typing import Any
 
@@ -94,9 +95,11 @@ def load(root: Path, split: str, size: tuple[int, int], sensors: int = 2, cache:
             return PairSet(d["ids"].tolist(), d["groups"].tolist(), d["visual"], d["tactile"],
                            {"grasp": d["grasp"]}, {"grasp": list(GRASP_LABELS)})
     data = _read(root, files, split, size, sensors)
-    if cache:
-        np.savez(cache_file, ids=np.array(data.ids), groups=np.array(data.groups), visual=data.visual,
+    if cache:  # written aside and renamed: concurrent readers never see half a file
+        tmp = cache_file.with_name(f"{cache_file.stem}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, ids=np.array(data.ids), groups=np.array(data.groups), visual=data.visual,
                  tactile=data.tactile, grasp=data.labels["grasp"])
+        os.replace(tmp, cache_file)
     return data
 
 
