@@ -21,7 +21,7 @@ from pydantic import BaseModel
 from service import http_errors, kserve, web
 from service.admission import MemoryBudget
 from service.batcher import DynamicBatcher
-from service.bundle import load_bundle
+from service.bundle import load_bundle, read_manifest
 from service.engines import open_engine
 from service.errors import Forbidden, Unauthorized, UnsupportedMediaType
 from service.gallery import open_gallery
@@ -33,6 +33,7 @@ from service.preprocess import ImageLimits
 from service.request_path import Computed, RequestPath, Work
 from service.schemas import (
     REFERENCE_ID_PATTERN,
+    TACTILE_B,
     EmbedRequest,
     EmbedResponse,
     Health,
@@ -107,6 +108,7 @@ def _body_schema(model: type[BaseModel], multipart: bool) -> dict[str, Any]:
     if multipart:
         file = {"type": "string", "format": "binary", "description": "an encoded JPEG/PNG/WebP/BMP image file"}
         props: dict[str, Any] = dict.fromkeys(IMAGE_FIELDS, file)
+        props["tactile_b"] = {**file, "description": TACTILE_B}
         options = model.model_json_schema()["properties"]
         props.update({k: options[k] for k in form_options(model)})
         content["multipart/form-data"] = {"schema": {"type": "object", "required": list(IMAGE_FIELDS),
@@ -260,6 +262,26 @@ def _model_ref(loaded: Loaded) -> dict[str, str]:
     return {"name": loaded.bundle.name, "version": loaded.bundle.manifest.version}
 
 
+def _second_tactile_frame(spec: dict[str, Any], required: bool) -> None:
+    """`tactile_b` is required by a bundle with 6 tactile channels and refused by any other: the
+    served schema says which, for the bundle it serves (the field's description says why)."""
+    schemas = spec["components"]["schemas"]
+    bodies = [schemas["ImagePair"], schemas["ReferenceIn"]]
+    for item in spec["paths"].values():
+        for operation in item.values():
+            form = operation.get("requestBody", {}).get("content", {}).get("multipart/form-data")
+            if form is not None:
+                bodies.append(form["schema"])
+    for body in bodies:
+        if required:
+            prop = body["properties"]["tactile_b"]
+            if "anyOf" in prop:  # the model's `str | None`: here a string it must be
+                body["properties"]["tactile_b"] = {**prop["anyOf"][0], "description": prop.get("description", "")}
+            body["required"] = [*body.get("required", []), "tactile_b"]
+        else:
+            body["properties"].pop("tactile_b", None)
+
+
 def _attach_openapi(app: FastAPI, settings: Settings) -> None:
     """Request bodies parsed by hand (JSON or multipart) still get their schemas in components, with
     the limits of the settings in effect (`maxItems` of pairs)."""
@@ -278,6 +300,7 @@ def _attach_openapi(app: FastAPI, settings: Settings) -> None:
             schemas[model.__name__] = full
         for model in (PredictRequest, EmbedRequest):
             schemas[model.__name__]["properties"]["pairs"]["maxItems"] = settings.max_pairs_per_request
+        _second_tactile_frame(spec, read_manifest(settings.model_dir).architecture.tactile_channels == 6)
         app.openapi_schema = spec
         return spec
 

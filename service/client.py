@@ -27,6 +27,7 @@ from typing import Any, Self, TypeVar
 from urllib.parse import quote
 
 import httpx
+import numpy as np
 from pydantic import BaseModel
 
 from service.preprocess import InputSpec, preprocess_image
@@ -90,13 +91,16 @@ def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair]) -> dict[str, 
     """A KServe v2 infer request (JSON tensors) of `pairs`, preprocessed here as GET /model's `inputs` say."""
     tensors: dict[str, list[Any]] = {}
     for pair in pairs:
+        rows: dict[str, list[Any]] = {}  # per ONNX input, this pair's images in channel order
         for field in ("visual", "tactile", "tactile_b"):
             image, entry = getattr(pair, field), model_info["inputs"].get(field)
             if image is None or entry is None:
                 continue
             spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]))
             data = image if isinstance(image, bytes) else Path(image).read_bytes()
-            tensors.setdefault(entry["onnx_name"], []).append(preprocess_image(data, spec))
+            rows.setdefault(entry["onnx_name"], []).append(preprocess_image(data, spec))
+        for name, images in rows.items():  # a 6-channel `tactile` stacks tactile and tactile_b
+            tensors.setdefault(name, []).append(np.concatenate(images, axis=0))
     return {"inputs": [{"name": name, "shape": [len(arrays), *arrays[0].shape], "datatype": "FP32",
                         "data": [round(float(x), 6) for a in arrays for x in a.ravel()]}
                        for name, arrays in tensors.items()]}

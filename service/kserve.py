@@ -13,6 +13,7 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from service.bundle import Manifest
 from service.errors import BadTensor, TooManyPairs, UnknownModel
 from service.http_errors import ERROR_RESPONSES
 from service.offload import read_body, run_sized
@@ -70,6 +71,11 @@ def parse_infer_header(body: bytes | bytearray, header_length: str | None) -> tu
         raise body_errors(exc) from None
 
 
+def channels_of(m: Manifest, modality: str) -> int:
+    """Channels of the ONNX input: 3 for visual; 3 or 6 (two stacked sensors) for tactile."""
+    return m.architecture.tactile_channels if modality == "tactile" else 3
+
+
 def plan_inputs(loaded: Loaded, req: InferRequest, offset: int, body_len: int, max_pairs: int
                 ) -> tuple[int, list[TensorSource]]:
     """Check names, datatypes, shapes and binary sizes against the model, without touching values
@@ -85,7 +91,7 @@ def plan_inputs(loaded: Loaded, req: InferRequest, offset: int, body_len: int, m
         if t is None:
             raise BadTensor(f"input '{entry.onnx_name}' is missing; the model takes "
                             f"'{m.inputs.visual.onnx_name}' and '{m.inputs.tactile.onnx_name}'")
-        want = [3, *entry.size]
+        want = [channels_of(m, modality), *entry.size]
         if len(t.shape) != 4 or t.shape[1:] != want or t.shape[0] < 1:
             raise BadTensor(f"input '{t.name}' has shape {t.shape}; want [B, {want[0]}, {want[1]}, {want[2]}] "
                             "(preprocessed as /model's manifest says)")
@@ -195,8 +201,8 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     @r.get("/models/{name}", responses=ERROR_RESPONSES)
     async def model_metadata(name: str) -> dict[str, Any]:
         m = model_for(name).bundle.manifest
-        inputs = [{"name": e.onnx_name, "datatype": "FP32", "shape": [-1, 3, *e.size]}
-                  for e in (m.inputs.visual, m.inputs.tactile)]
+        inputs = [{"name": e.onnx_name, "datatype": "FP32", "shape": [-1, channels_of(m, modality), *e.size]}
+                  for modality, e in (("visual", m.inputs.visual), ("tactile", m.inputs.tactile))]
         outputs = [{"name": m.outputs.embedding.onnx_name, "datatype": "FP32", "shape": [-1, m.outputs.embedding.dim]}]
         outputs += [{"name": h.onnx_name, "datatype": "FP32", "shape": [-1, len(h.labels)]} for h in m.outputs.heads]
         return {"name": m.name, "versions": [m.version], "platform": "onnxruntime_onnx",

@@ -26,8 +26,10 @@ from service.offload import read_body, run_sized
 from service.pipeline import RawPair, b64_image
 from service.settings import Settings
 
-# The image fields of one pair, in the order RawPair takes them.
+# The image fields of one pair, in the order RawPair takes them; `tactile_b` (the second sensor of
+# a 6-channel bundle) may be absent here, and the Preprocessor checks it against the bundle.
 IMAGE_FIELDS = ("visual", "tactile")
+OPTIONAL_IMAGE_FIELDS = ("tactile_b",)
 # The multipart text fields each request model takes besides its images.
 FORM_OPTIONS = ("top_k", "matches", "include_embedding")
 # A placeholder pair for validating a multipart request's options (its files are checked apart).
@@ -57,11 +59,16 @@ def json_images(body: bytes | bytearray, model: type[BaseModel], items: str) -> 
     lifted = lift_long_strings(body)
     if lifted is not None:
         req = validate_json(model, lifted.skeleton)
-        taken = [{f: lifted.take(getattr(it, f)) for f in IMAGE_FIELDS} for it in getattr(req, items)]
+        taken = [{f: lifted.take(getattr(it, f)) for f in _given(it)} for it in getattr(req, items)]
         if not lifted.strings and all(v is not None for it in taken for v in it.values()):
             return req, taken  # type: ignore[return-value]  # None was ruled out just above
     req = validate_json(model, body)  # a long string outside the image fields: the schema sees all
-    return req, [{f: getattr(it, f) for f in IMAGE_FIELDS} for it in getattr(req, items)]
+    return req, [{f: getattr(it, f) for f in _given(it)} for it in getattr(req, items)]
+
+
+def _given(item: Any) -> tuple[str, ...]:
+    """The image fields an item carries: the required ones, and each optional one that is set."""
+    return IMAGE_FIELDS + tuple(f for f in OPTIONAL_IMAGE_FIELDS if getattr(item, f, None) is not None)
 
 
 def decode_items(images: list[Images], items: str, max_bytes: int) -> list[RawPair]:
@@ -123,7 +130,7 @@ def form_request(model: type[BaseModel], fields: dict[str, str]) -> Any:
 async def _form(request: Request) -> AsyncIterator[FormData]:
     """The parsed multipart form; a body that is not one (or has more parts than the schema's
     fields) is a schema violation, 422, where Starlette would answer 400."""
-    limit = len(IMAGE_FIELDS) + len(FORM_OPTIONS)
+    limit = len(IMAGE_FIELDS) + len(OPTIONAL_IMAGE_FIELDS) + len(FORM_OPTIONS)
     try:
         form = await request.form(max_files=limit, max_fields=limit)
     except StarletteHTTPException as exc:
@@ -141,12 +148,13 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
         return await read_json_pairs(request, settings, model, max_pairs=settings.max_pairs_per_request)
     if ctype == "multipart/form-data":
         async with _form(request) as form:
-            known = IMAGE_FIELDS + form_options(model)
+            known = IMAGE_FIELDS + OPTIONAL_IMAGE_FIELDS + form_options(model)
             unknown = sorted(set(form) - set(known))
             if unknown:
                 raise InvalidRequest(f"multipart field {unknown[0]!r} is not one of this endpoint's: "
                                      f"{', '.join(known)}")
-            files = {f: await _form_file(form, f, settings.max_image_bytes) for f in IMAGE_FIELDS}
+            present = IMAGE_FIELDS + tuple(f for f in OPTIONAL_IMAGE_FIELDS if f in form)
+            files = {f: await _form_file(form, f, settings.max_image_bytes) for f in present}
             fields = {k: v for k, v in form.items() if isinstance(v, str)}
         return [RawPair(**files)], form_request(model, fields)
     raise UnsupportedMediaType(f"content type {ctype or '(none)'!r} is not supported; send "

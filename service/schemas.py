@@ -32,11 +32,16 @@ def base64_image(what: str) -> Any:
     return Field(min_length=4, pattern=BASE64_PATTERN, examples=[EXAMPLE_PNG],
                  description=f"base64 of an encoded JPEG/PNG/WebP/BMP {what} (a data: URL prefix is allowed)")
 
+TACTILE_B = ("base64 of the second tactile sensor's image (e.g. a gripper's jaw B); required exactly when "
+             "the model declares 6 tactile channels (GET /model: architecture.tactile_channels, inputs.tactile_b), "
+             "refused otherwise")
+
 
 class ImagePair(BaseModel):
     model_config = REQUEST
     visual: Annotated[str, base64_image("camera image")]
     tactile: Annotated[str, base64_image("tactile (GelSight/DIGIT) image")]
+    tactile_b: Annotated[str, base64_image("second tactile image (jaw B)")] | None = Field(None, description=TACTILE_B)
 
 
 class PredictRequest(BaseModel):
@@ -100,6 +105,7 @@ class ReferenceIn(BaseModel):
     label: str = Field(min_length=1, max_length=200)
     visual: Annotated[str, base64_image("camera image")]
     tactile: Annotated[str, base64_image("tactile image")]
+    tactile_b: Annotated[str, base64_image("second tactile image")] | None = Field(None, description=TACTILE_B)
 
 
 class ReferencesAdd(BaseModel):
