@@ -160,3 +160,22 @@ def test_a_surplus_second_frame_is_a_422_on_a_one_sensor_model(shared_server: Se
     assert "tactile_b" in m.json()["error"]["message"]
     meta = httpx.get(f"{shared_server.url}/v2/models/vitapes-tag-synth", timeout=10).json()
     assert {i["name"]: i["shape"][1] for i in meta["inputs"]} == {"visual": 3, "tactile": 3}
+
+
+def test_the_served_schema_says_which_tactile_frames_the_bundle_takes(
+        grasp_server: tuple[ServerProcess, Path], shared_server: ServerProcess) -> None:
+    def bodies(url: str) -> list[dict]:
+        spec = httpx.get(f"{url}/openapi.json", timeout=10).json()
+        schemas = spec["components"]["schemas"]
+        forms = [op["requestBody"]["content"]["multipart/form-data"]["schema"]
+                 for item in spec["paths"].values() for op in item.values()
+                 if "multipart/form-data" in op.get("requestBody", {}).get("content", {})]
+        assert len(forms) == 2  # /predict and /embed
+        return [schemas["ImagePair"], schemas["ReferenceIn"], *forms]
+
+    for body in bodies(grasp_server[0].url):
+        assert "tactile_b" in body["required"]
+        assert body["properties"]["tactile_b"]["type"] == "string"
+    for body in bodies(shared_server.url):
+        assert "tactile_b" not in body["properties"]
+        assert "tactile_b" not in body.get("required", [])
