@@ -1,4 +1,5 @@
-"""`python -m model_export {synth,train,export,quantize,references,evaluate}`: see each verb's --help."""
+"""`python -m model_export {synth,train,export,quantize,references,evaluate,from-onnx,ablate}`: see each
+verb's --help."""
 
 from __future__ import annotations
 
@@ -42,7 +43,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                         steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                         weight_decay=args.weight_decay, warmup_steps=args.warmup_steps, seed=args.seed,
                         bf16=not args.no_bf16, threads=args.threads, max_minutes=args.max_minutes,
-                        init=Path(args.init) if args.init else None)
+                        init=Path(args.init) if args.init else None, init_heads=args.init_heads,
+                        sensor_aug=args.sensor_aug, save_every=args.save_every)
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
     return 0
@@ -69,7 +71,13 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-minutes", type=float, default=0.0, help="stop (and save) after this long")
     p.add_argument("--no-bf16", action="store_true", help="train in fp32 instead of bf16 autocast")
-    p.add_argument("--init", help="checkpoint to initialise the encoder from (linear probe)")
+    p.add_argument("--init", help="checkpoint to initialise the encoder from (linear probe, fine-tuning)")
+    p.add_argument("--init-heads", action="store_true",
+                   help="fine-tuning: take the heads from --init too (where names and shapes match)")
+    p.add_argument("--sensor-aug", type=float, default=0.0, metavar="P",
+                   help="probability per pair of a random sensor look for the tactile frame (other "
+                   "background and colour response; see train.sensor_augment)")
+    p.add_argument("--save-every", type=int, default=200, help="steps between resumable checkpoints")
     p.set_defaults(func=cmd_train)
 
 
@@ -176,6 +184,49 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     p.set_defaults(func=cmd_evaluate)
 
 
+def cmd_from_onnx(args: argparse.Namespace) -> int:
+    from model_export.from_onnx import checkpoint_from_bundle
+
+    print(json.dumps(checkpoint_from_bundle(Path(args.bundle), Path(args.out).with_suffix(""))))
+    return 0
+
+
+def add_from_onnx(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("from-onnx", help="rebuild a torch checkpoint from a bundle's model.onnx (to fine-tune)")
+    p.add_argument("--bundle", required=True)
+    p.add_argument("--out", required=True, help="checkpoint path without suffix: writes .safetensors + .json")
+    p.set_defaults(func=cmd_from_onnx)
+
+
+def cmd_ablate(args: argparse.Namespace) -> int:
+    from model_export.ablate import Recipe, ablate
+
+    recipe = Recipe(data=args.data, eval_data=args.eval_data, cross_data=args.cross_data, out=args.out,
+                    preset=args.preset, img_size=args.img_size, steps=args.steps,
+                    batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+                    seeds=tuple(int(s) for s in args.seeds.split(",")))
+    path = ablate(recipe, only=args.only.split(",") if args.only else None)
+    print(path.read_text())
+    return 0
+
+
+def add_ablate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("ablate", help="train, export and evaluate the paper's PE and stem ablation arms")
+    p.add_argument("--data", default="data/train")
+    p.add_argument("--eval-data", default="data/eval_gelsight")
+    p.add_argument("--cross-data", default="data/eval_mini")
+    p.add_argument("--out", default="runs/ablate", help="one folder per arm and seed, and table.md")
+    p.add_argument("--preset", default="minimal")
+    p.add_argument("--img-size", type=int, default=96)
+    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--warmup-steps", type=int, default=60)
+    p.add_argument("--seeds", default="0,1", help="comma-separated")
+    p.add_argument("--only", help="comma-separated arm slugs to run (others are reported if done)")
+    p.set_defaults(func=cmd_ablate)
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     parser = argparse.ArgumentParser(prog="python -m model_export", description=__doc__)
@@ -186,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-VERBS = [add_synth, add_train, add_export, add_quantize, add_references, add_evaluate]
+VERBS = [add_synth, add_train, add_export, add_quantize, add_references, add_evaluate, add_from_onnx, add_ablate]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -50,6 +50,8 @@ class TrainOptions:
     max_minutes: float = 0.0  # 0 = no wall-clock limit
     save_every: int = 200
     init: Path | None = None  # encoder weights to start from (linear probe, fine-tuning)
+    init_heads: bool = False  # fine-tuning: also take the heads from `init` where names and shapes match
+    sensor_aug: float = 0.0  # probability per pair of a random sensor look for the tactile frame
     progress: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -86,6 +88,51 @@ def augment(x: torch.Tensor, gen: torch.Generator, strength: float = 1.0) -> tor
     gain = 1 + (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength
     bias = (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength
     return x * gain + bias
+
+
+def background_estimate(tactile_u8: np.ndarray, spec: InputSpec, max_frames: int = 256,
+                        seed: int = 0) -> torch.Tensor:
+    """The sensor's no-contact frame, estimated as the per-pixel median of training frames.
+
+    Contacts fall at different places in different frames, so the median keeps the background
+    (gel, markers, illumination). (N, H, W, 3) uint8 -> (1, 3, H, W) normalised with `spec`."""
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(tactile_u8), size=min(max_frames, len(tactile_u8)), replace=False)
+    median = torch.from_numpy(tactile_u8[np.sort(pick)]).median(dim=0).values.numpy()  # (H, W, 3)
+    return torch.from_numpy(normalise_batch(median[None], spec))
+
+
+def smooth_field(batch: int, hw: tuple[int, int], gen: torch.Generator, cells: int = 3) -> torch.Tensor:
+    """Per-sample, per-channel low-frequency noise on about [-1, 1]: (batch, 3, H, W)."""
+    coarse = torch.rand(batch, 3, cells, cells + 1, generator=gen) * 2 - 1
+    return F.interpolate(coarse, size=hw, mode="bicubic", align_corners=True)
+
+
+def sensor_augment(t: torch.Tensor, background: torch.Tensor, spec: InputSpec, gen: torch.Generator,
+                   p: float) -> torch.Tensor:
+    """A random other sensor's look for a fraction p of normalised tactile frames (B, 3, H, W).
+
+    Two sensors built alike differ in their no-contact frame (the gel's colour and illumination,
+    uneven across the frame) and in their colour response to the same indentation. The frame is
+    split into background (the training sensor's, estimated by `background_estimate`) and contact
+    signal; the background gets a random per-channel gain and offset plus a smooth uneven field,
+    the signal a random 3x3 colour response (per-channel gains over 0.5-3x, with cross-talk)."""
+    B, _, H, W = t.shape
+    mean = torch.tensor(spec.mean, dtype=t.dtype).reshape(1, 3, 1, 1)
+    std = torch.tensor(spec.std, dtype=t.dtype).reshape(1, 3, 1, 1)
+    bg = background * std + mean  # (1, 3, H, W) on [0, 1]
+    signal = (t * std + mean) - bg  # (B, 3, H, W)
+    u = torch.rand(B, 9, generator=gen)
+    gains = torch.exp(math.log(0.5) + (math.log(3.0) - math.log(0.5)) * u[:, :3])  # (B, 3)
+    cross = (torch.rand(B, 3, 3, generator=gen) - 0.5) * 0.8 * (1 - torch.eye(3))
+    response = torch.diag_embed(gains) + cross * gains[:, None, :]  # (B, 3, 3)
+    signal = torch.einsum("bij,bjhw->bihw", response, signal)
+    bg_gain = (0.6 + 0.6 * u[:, 3:6]).reshape(B, 3, 1, 1)
+    bg_shift = (-0.25 + 0.35 * u[:, 6:9]).reshape(B, 3, 1, 1)
+    uneven = smooth_field(B, (H, W), gen) * 0.15 * torch.rand(B, 1, 1, 1, generator=gen)
+    new = ((bg * bg_gain + bg_shift + uneven + signal).clamp(0, 1) - mean) / std
+    chosen = (torch.rand(B, 1, 1, 1, generator=gen) < p).to(t.dtype)
+    return chosen * new + (1 - chosen) * t
 
 
 class PairBatches:
@@ -165,8 +212,11 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
         module = ViTaPEs(cfg)
         if opts.init is not None:
             encoder, _ = load_checkpoint(opts.init)
+            own = module.state_dict()
             module.load_state_dict({k: v for k, v in encoder.state_dict().items()
-                                    if not k.startswith("heads.")}, strict=False)
+                                    if not k.startswith("heads.")
+                                    or (opts.init_heads and k in own and own[k].shape == v.shape)},
+                                   strict=False)
     params = trainable_parameters(module, opts.mode)
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay, betas=(0.9, 0.95))
     meta = {"config": cfg.to_dict(), "mode": opts.mode, "data": str(opts.data),
@@ -174,6 +224,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
                        "texture": ["smooth", "rough"]},
             "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__},
             "options": {k: str(v) for k, v in opts.__dict__.items()}}
+    background = background_estimate(tactile, specs[1], seed=opts.seed) if opts.sensor_aug > 0 else None
     start_step, elapsed_before = resume(opts.out / "last", module, optimizer)
     gen = torch.Generator().manual_seed(opts.seed + start_step)
     module.train()
@@ -185,6 +236,8 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, opts)
         v, t, y = batches.next()
+        if background is not None:  # before the geometric augmentation: the background is aligned
+            t = sensor_augment(t, background, specs[1], gen, opts.sensor_aug)
         v, t = augment(v, gen), augment(t, gen, strength=0.5)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=opts.bf16):
             if opts.mode == "mae":

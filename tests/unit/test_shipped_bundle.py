@@ -10,11 +10,14 @@ import numpy as np
 import pytest
 
 from model_export.data.tag import labels_of, load_pairs, read_split
-from model_export.evaluate import BundleRunner, top1
+from model_export.evaluate import BundleRunner, top1, zero_shot
 from model_export.synth import generate
 from service.bundle import load_bundle
 
 MARGIN = 0.07  # 200 fresh pairs: about 3 standard errors at 90% accuracy
+# Zero-shot against 200 fresh references (the card's figures use 500): fewer neighbours to find,
+# so a wider margin, about 4 standard errors at 85%.
+ZERO_SHOT_MARGIN = 0.10
 
 
 @pytest.fixture(scope="module")
@@ -23,6 +26,47 @@ def fresh_test_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("fresh")
     generate(out, n=200, seed=4242, contacts=4, test_fraction=1.0, workers=2, progress=False)
     return out
+
+
+@pytest.fixture(scope="module")
+def fresh_both_sensors(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The same 400 fresh contacts (100 unseen instances) rendered by each sensor: half queries
+    (test.txt), half zero-shot references from other instances (train.txt), as `evaluate` splits."""
+    folders = {}
+    for sensor in ("gelsight", "gelsight_mini"):
+        folders[sensor] = tmp_path_factory.mktemp(sensor)
+        generate(folders[sensor], n=400, seed=4243, sensor=sensor, contacts=4, test_fraction=0.5,
+                 workers=2, progress=False)
+    return folders
+
+
+@pytest.mark.slow
+def test_shipped_bundle_holds_its_card_on_each_sensor(shipped_bundle: Path,
+                                                      fresh_both_sensors: dict[str, Path]) -> None:
+    """Trained on GelSight frames only: same-sensor and GelSight Mini figures both hold on pairs of
+    instances the model never saw, within the stated margins of the manifest's (the card's) figures."""
+    bundle = load_bundle(shipped_bundle)
+    claimed = bundle.manifest.training.metrics
+    runner = BundleRunner(bundle)
+    emb, category = bundle.manifest.outputs.embedding.onnx_name, bundle.manifest.outputs.heads[0].onnx_name
+    size = bundle.visual_spec.size
+
+    def run(sensor: str, split: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        items = read_split(fresh_both_sensors[sensor], split)
+        v, t = load_pairs(fresh_both_sensors[sensor], items, size, cache=False, progress=False)
+        return runner.run(v, t), labels_of(items)["category"]
+
+    refs, ref_labels = run("gelsight", "train")
+    measured = {}
+    for sensor, (head_key, zs_key) in {
+            "gelsight": ("category_top1", "zero_shot_top1_same_sensor"),
+            "gelsight_mini": ("cross_sensor_category_top1", "zero_shot_top1_cross_sensor")}.items():
+        out, labels = run(sensor, "test")
+        measured[head_key] = top1(out[category], labels)
+        measured[zs_key] = zero_shot(out[emb], labels, refs[emb], ref_labels)
+    for key, value in measured.items():
+        margin = ZERO_SHOT_MARGIN if key.startswith("zero_shot") else MARGIN
+        assert value >= claimed[key] - margin, (key, value, claimed[key], measured)
 
 
 @pytest.mark.slow

@@ -1,0 +1,144 @@
+"""The paper's positional-encoding and stem ablations, run with the project's own commands.
+
+Every arm is trained on the same data with the same recipe, budget and seed schedule, exported and
+evaluated exactly as a shipped model is (`python -m model_export train / export / evaluate`, each a
+subprocess, so the table's numbers come from the commands it prints). Resumable: a finished arm
+(its eval.json exists) is skipped, an interrupted one resumes from its last checkpoint. The table
+(mean and spread over seeds) is rewritten after every arm, so an unfinished run still reports.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Arm:
+    name: str
+    flags: tuple[str, ...]  # train flags that make this arm (the rest of the recipe is shared)
+    paper: str  # what the paper reports for it (TAG category top-1, supervised)
+
+
+ARMS = (
+    Arm("both learned (reference)", ("--local-pe", "learned", "--global-pe", "learned"), "80.1"),
+    Arm("only global", ("--local-pe", "none", "--global-pe", "learned"), "76.9"),
+    Arm("only local", ("--local-pe", "learned", "--global-pe", "none"), "77.2"),
+    Arm("neither", ("--local-pe", "none", "--global-pe", "none"), "-"),
+    Arm("sinusoidal local and global", ("--local-pe", "sinusoidal", "--global-pe", "sinusoidal"), "76.2-76.5"),
+    Arm("PE after g", ("--stem", "pe_after"), "3-5 below"),
+    Arm("linear g", ("--stem", "linear"), "3-5 below"),
+    Arm("no g", ("--stem", "none"), "3-5 below"),
+)
+
+COLUMNS = (  # (header, key in evaluate's report)
+    ("category", "category_top1"), ("hardness", "hardness_top1"), ("texture", "texture_top1"),
+    ("zero-shot same sensor", "zero_shot_top1_same_sensor"),
+    ("zero-shot cross sensor", "zero_shot_top1_cross_sensor"),
+    ("category, 40% tactile masked", "mask_0.4"), ("category, 100% tactile masked", "mask_1.0"),
+)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    data: str
+    eval_data: str
+    cross_data: str
+    out: str
+    preset: str = "minimal"
+    img_size: int = 96
+    steps: int = 600
+    batch_size: int = 32
+    lr: float = 3e-4
+    warmup_steps: int = 60
+    seeds: tuple[int, ...] = (0, 1)
+
+    def slug(self, arm: Arm) -> str:
+        return arm.name.split(" (")[0].replace(" ", "-").replace("and-", "")
+
+    def commands(self, arm: Arm, seed: int) -> list[list[str]]:
+        run = Path(self.out) / f"{self.slug(arm)}-s{seed}"
+        py = [sys.executable, "-m", "model_export"]
+        return [
+            [*py, "train", "--data", self.data, "--out", str(run), "--preset", self.preset,
+             "--img-size", str(self.img_size), *arm.flags, "--steps", str(self.steps),
+             "--batch-size", str(self.batch_size), "--lr", str(self.lr),
+             "--warmup-steps", str(self.warmup_steps), "--seed", str(seed)],
+            [*py, "export", "--checkpoint", str(run / "final.safetensors"), "--out", str(run / "bundle"),
+             "--name", f"ablation-{self.slug(arm)}-s{seed}"],
+            [*py, "evaluate", "--bundle", str(run / "bundle"), "--data", self.eval_data,
+             "--cross-data", self.cross_data, "--json", str(run / "eval.json")],
+        ]
+
+
+def run_arm(recipe: Recipe, arm: Arm, seed: int) -> dict[str, Any] | None:
+    """Train, export and evaluate one (arm, seed) unless done; returns its report (None on failure)."""
+    run = Path(recipe.out) / f"{recipe.slug(arm)}-s{seed}"
+    report_path = run / "eval.json"
+    if not report_path.exists():
+        run.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        for cmd in recipe.commands(arm, seed):
+            logger.info("$ %s", shlex.join(cmd))
+            with (run / "log.txt").open("a") as log:
+                if subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=False).returncode:
+                    logger.error("%s seed %d failed; see %s", arm.name, seed, run / "log.txt")
+                    return None
+        (run / "wall.json").write_text(json.dumps({"seconds": time.perf_counter() - start}))
+    report: dict[str, Any] = json.loads(report_path.read_text())
+    return report
+
+
+def row_values(report: dict[str, Any]) -> dict[str, float]:
+    masked = report["tactile_masking_category_top1"]
+    values = {k: float(report[k]) for _, k in COLUMNS if k in report}
+    values["mask_0.4"], values["mask_1.0"] = float(masked["0.4"]), float(masked["1.0"])
+    return values
+
+
+def table(recipe: Recipe, results: dict[tuple[str, int], dict[str, float]]) -> str:
+    """Markdown: mean (and min-max over seeds) per column, in %, plus the paper's figure."""
+    head = "| arm | seeds done | " + " | ".join(h for h, _ in COLUMNS) + " | paper (TAG category) |"
+    lines = [head, "|" + "---|" * (len(COLUMNS) + 3)]
+    for arm in ARMS:
+        runs = [results[(arm.name, s)] for s in recipe.seeds if (arm.name, s) in results]
+        cells = []
+        for _, key in COLUMNS:
+            vals = [100 * r[key] for r in runs]
+            if not vals:
+                cells.append("not run")
+            elif len(vals) == 1:
+                cells.append(f"{vals[0]:.1f}")
+            else:
+                cells.append(f"{sum(vals) / len(vals):.1f} ({min(vals):.1f}-{max(vals):.1f})")
+        lines.append(f"| {arm.name} | {len(runs)}/{len(recipe.seeds)} | " + " | ".join(cells)
+                     + f" | {arm.paper} |")
+    return "\n".join(lines) + "\n"
+
+
+def ablate(recipe: Recipe, only: list[str] | None = None) -> Path:
+    """Run every (arm, seed) in seed-major order (one seed of every arm first), rewriting
+    `<out>/table.md` after each; returns its path."""
+    out = Path(recipe.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "recipe.json").write_text(json.dumps(recipe.__dict__, indent=2))
+    results: dict[tuple[str, int], dict[str, float]] = {}
+    for seed in recipe.seeds:
+        for arm in ARMS:
+            done = out / f"{recipe.slug(arm)}-s{seed}" / "eval.json"
+            if only and recipe.slug(arm) not in only and not done.exists():
+                continue
+            report = run_arm(recipe, arm, seed)
+            if report is not None:
+                results[(arm.name, seed)] = row_values(report)
+            (out / "table.md").write_text(table(recipe, results))
+    return out / "table.md"
