@@ -4,7 +4,9 @@ The exporter keeps the torch state-dict names for every initializer except the L
 it stores transposed under anonymous names (`onnx::MatMul_695`) as the right operand of a MatMul.
 Each such MatMul feeds one Add whose other operand is the named bias (`model.stem.0.bias`), so the
 weight's name is the bias's with `.weight`, and its value is the initializer transposed. The
-rebuilt model is checked against ONNX Runtime on random inputs before it is written.
+rebuilt model is checked against ONNX Runtime on random inputs before it is written. A model that
+was never trained has identical zero biases, which the exporter stores once: it cannot be read back
+(and need not be: fine-tune from a trained bundle).
 """
 
 from __future__ import annotations

@@ -1,0 +1,105 @@
+"""Fine-tuning from a bundle and the sensor augmentation used to make the default model transfer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model_export.ablate import ARMS, Recipe, table
+from model_export.from_onnx import checkpoint_from_bundle, load_bundle_model, parity_with_onnx
+from model_export.train import TACTILE_SPEC, background_estimate, load_checkpoint, sensor_augment
+from service.preprocess import InputSpec, normalise_batch
+
+
+@pytest.fixture(scope="module")
+def trained_like_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny bundle whose every parameter is distinct, as after training (a fresh model's zero
+    biases are deduplicated by the exporter and cannot name their weights)."""
+    from model_export.config import tiny
+    from model_export.export import export_bundle
+    from model_export.model import ViTaPEs
+    from model_export.train import specs_for
+
+    torch.manual_seed(0)
+    model = ViTaPEs(tiny())
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    specs = specs_for(model.cfg)
+    meta = {"labels": {"category": [f"class{i}" for i in range(20)], "hardness": ["hard", "soft"],
+                       "texture": ["smooth", "rough"]},
+            "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__}, "data": "random"}
+    out = tmp_path_factory.mktemp("bundles") / "tiny-trained"
+    export_bundle(model, meta, out, name="tiny-trained", version="0.0.2")
+    return out
+
+
+def test_a_bundle_loads_back_into_torch_within_1e_4(trained_like_bundle: Path, tmp_path: Path) -> None:
+    model, manifest = load_bundle_model(trained_like_bundle)
+    assert parity_with_onnx(model, trained_like_bundle / "model.onnx") <= 1e-4
+    report = checkpoint_from_bundle(trained_like_bundle, tmp_path / "init")
+    reloaded, meta = load_checkpoint(Path(report["checkpoint"]))
+    assert meta["source"]["version"] == manifest["version"]
+    for key, value in model.state_dict().items():
+        torch.testing.assert_close(reloaded.state_dict()[key], value, rtol=0, atol=0)
+
+
+def test_the_shipped_bundle_loads_back_into_torch(shipped_bundle: Path) -> None:
+    model, _ = load_bundle_model(shipped_bundle)
+    assert parity_with_onnx(model, shipped_bundle / "model.onnx", batch=2) <= 1e-4
+
+
+def _frames(n: int, size: int = 32) -> np.ndarray:
+    """A fixed background with a bright blob at a different place in each frame."""
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:size, 0:size]
+    background = np.stack([yy * 3 + 60, xx * 2 + 90, np.full_like(xx, 120)], -1).astype(np.float32)
+    frames = []
+    for _ in range(n):
+        cy, cx = rng.uniform(4, size - 4, 2)
+        blob = 80 * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 8.0)
+        frames.append(np.clip(background + blob[..., None], 0, 255))
+    return np.stack(frames).astype(np.uint8)
+
+
+def test_background_estimate_recovers_the_no_contact_frame() -> None:
+    spec = InputSpec((32, 32), TACTILE_SPEC.mean, TACTILE_SPEC.std)
+    frames = _frames(64)
+    estimate = background_estimate(frames, spec)
+    truth = normalise_batch(_frames(1)[:1] * 0 + frames.min(0, keepdims=True), spec)
+    assert estimate.shape == (1, 3, 32, 32)
+    assert float((estimate - torch.from_numpy(truth)).abs().max()) < 0.2  # within ~2 grey levels
+
+
+def test_sensor_augment_changes_the_look_but_keeps_shape_and_range() -> None:
+    spec = InputSpec((32, 32), TACTILE_SPEC.mean, TACTILE_SPEC.std)
+    frames = _frames(16)
+    t = torch.from_numpy(normalise_batch(frames, spec))
+    bg = background_estimate(frames, spec)
+    gen = torch.Generator().manual_seed(0)
+    out = sensor_augment(t, bg, spec, gen, p=1.0)
+    assert out.shape == t.shape
+    assert torch.isfinite(out).all()
+    mean = torch.tensor(spec.mean).reshape(1, 3, 1, 1)
+    std = torch.tensor(spec.std).reshape(1, 3, 1, 1)
+    rgb = out * std + mean
+    assert float(rgb.min()) >= -1e-5
+    assert float(rgb.max()) <= 1 + 1e-5
+    assert float((out - t).abs().mean()) > 0.1  # a visible change of look
+    untouched = sensor_augment(t, bg, spec, torch.Generator().manual_seed(0), p=0.0)
+    torch.testing.assert_close(untouched, t)
+
+
+def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
+    recipe = Recipe(data="d", eval_data="e", cross_data="c", out="o")
+    row = {"category_top1": 0.9, "hardness_top1": 0.95, "texture_top1": 0.97,
+           "zero_shot_top1_same_sensor": 0.8, "zero_shot_top1_cross_sensor": 0.6,
+           "mask_0.4": 0.85, "mask_1.0": 0.5}
+    text = table(recipe, {(ARMS[0].name, 0): row, (ARMS[0].name, 1): {**row, "category_top1": 0.8}})
+    assert "| both learned (reference) | 2/2 | 85.0 (80.0-90.0) |" in text
+    assert text.count("not run") == 7 * (len(ARMS) - 1)
+    assert len({recipe.slug(a) for a in ARMS}) == len(ARMS)
+    assert recipe.commands(ARMS[5], 1)[0][-2:] == ["--seed", "1"]
