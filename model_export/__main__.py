@@ -168,7 +168,8 @@ def add_references(sub: argparse._SubParsersAction) -> None:  # type: ignore[typ
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from model_export.evaluate import evaluate, write_report
 
-    report = evaluate(Path(args.bundle), Path(args.data), Path(args.cross_data) if args.cross_data else None)
+    report = evaluate(Path(args.bundle), Path(args.data), Path(args.cross_data) if args.cross_data else None,
+                      mask_fractions=tuple(float(p) for p in args.mask_fractions.split(",")))
     if args.json:
         write_report(report, Path(args.json))
     print(json.dumps(report, indent=2))
@@ -181,6 +182,8 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     p.add_argument("--data", required=True, help="folder with test.txt (queries) and train.txt (references)")
     p.add_argument("--cross-data", help="the same contacts rendered by another sensor")
     p.add_argument("--json", help="write the report here")
+    p.add_argument("--mask-fractions", default="0,0.2,0.4,0.6,0.8,1.0",
+                   help="comma-separated fractions of tactile patches blanked for the masking curve")
     p.set_defaults(func=cmd_evaluate)
 
 

@@ -76,7 +76,8 @@ class Recipe:
             [*py, "export", "--checkpoint", str(run / "final.safetensors"), "--out", str(run / "bundle"),
              "--name", f"ablation-{self.slug(arm)}-s{seed}"],
             [*py, "evaluate", "--bundle", str(run / "bundle"), "--data", self.eval_data,
-             "--cross-data", self.cross_data, "--json", str(run / "eval.json")],
+             "--cross-data", self.cross_data, "--json", str(run / "eval.json"),
+             "--mask-fractions", "0,0.4,1.0"],
         ]
 
 

@@ -81,7 +81,8 @@ def _load(root: Path, split: str, size: tuple[int, int]) -> tuple[list[TagItem],
     return items, v, t
 
 
-def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None) -> dict[str, Any]:
+def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
+             mask_fractions: tuple[float, ...] = MASK_FRACTIONS) -> dict[str, Any]:
     bundle = load_bundle(bundle_dir)
     runner = BundleRunner(bundle)
     size = bundle.visual_spec.size
@@ -98,9 +99,10 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None) -> di
     r_labels = labels_of(ref_items)["category"]
     report["zero_shot_references"] = len(ref_items)
     report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], y["category"], refs, r_labels)
-    report["tactile_masking_category_top1"] = {
-        f"{p:.1f}": top1(runner.run(v, t, mask_fraction=p, seed=1)[heads["category"]], y["category"])
-        for p in MASK_FRACTIONS}
+    report["tactile_masking_category_top1"] = {  # p = 0 is the unmasked pass above
+        f"{p:.1f}": report["category_top1"] if p == 0 else
+        top1(runner.run(v, t, mask_fraction=p, seed=1)[heads["category"]], y["category"])
+        for p in mask_fractions}
     if cross_data is not None:
         c_items, cv, ct = _load(cross_data, "test", size)
         cy = labels_of(c_items)
