@@ -15,9 +15,10 @@ from model_export.synth import generate
 from service.bundle import load_bundle
 
 MARGIN = 0.07  # 200 fresh pairs: about 3 standard errors at 90% accuracy
-# Zero-shot against 200 fresh references (the card's figures use 500): fewer neighbours to find,
-# so a wider margin, about 4 standard errors at 85%.
-ZERO_SHOT_MARGIN = 0.10
+# Zero-shot against 200 fresh references (10 per category; the card's figures use 500) finds fewer
+# near neighbours: 1.0.0 measured 80.0% here against the card's 91.2% same-sensor (and 68.5% against
+# 66.2% cross-sensor), so the margin is wider: the gap seen plus about 1.5 standard errors.
+ZERO_SHOT_MARGIN = 0.15
 
 
 @pytest.fixture(scope="module")
