@@ -20,6 +20,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -41,35 +42,41 @@ class Body(BaseModel):  # the peer's /predict body: a module-level model, so Fas
 
 
 def create_peer_app(bundle_dir: Path, threads: int) -> Any:
-    """JSON /predict like ours (base64 pairs), computed one request at a time by ORT fp32."""
-    import onnxruntime as ort
+    """JSON /predict like ours (base64 pairs), computed one request at a time by ORT fp32 (the
+    service's own engine class, without its batcher)."""
     from fastapi import FastAPI
 
     from service.bundle import load_bundle
+    from service.engines.onnxruntime_engine import OnnxRuntimeEngine
     from service.pipeline import softmax
     from service.preprocess import preprocess_image
 
     bundle = load_bundle(bundle_dir)
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    session = ort.InferenceSession(str(bundle.model_path), sess_options=opts, providers=["CPUExecutionProvider"])
+    engine = OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads)
     heads = bundle.manifest.outputs.heads
     app = FastAPI(title="plain per-request ViTaPEs server (baseline)")
 
     @app.post("/predict")
     def predict(body: Body) -> dict[str, Any]:  # a plain def: FastAPI runs it in its thread pool
+        started = time.perf_counter()
         v = np.stack([preprocess_image(base64.b64decode(p.visual), bundle.visual_spec) for p in body.pairs])
         t = np.stack([preprocess_image(base64.b64decode(p.tactile), bundle.tactile_spec) for p in body.pairs])
-        outs = session.run([h.onnx_name for h in heads], {"visual": v, "tactile": t})
+        computed = time.perf_counter()
+        outs = engine.infer({"visual": v, "tactile": t})
+        inference_ms = (time.perf_counter() - computed) * 1000
         results = []
         for b in range(len(v)):
             preds = {}
-            for h, logits in zip(heads, outs, strict=True):
-                probs = softmax(logits[b])
+            for h in heads:
+                probs = softmax(outs[h.onnx_name][b])
                 preds[h.name] = [{"label": h.labels[j], "score": float(probs[j])}
                                  for j in np.argsort(-probs)[:body.top_k]]
-            results.append({"predictions": preds})
-        return {"results": results, "timing": {"batch_size": len(v)}}
+            results.append({"predictions": preds, "matches": []})
+        # The same response shape as ours (no gallery, no queue), so the same client reads both.
+        timing = {"queue_ms": 0.0, "inference_ms": inference_ms, "batch_size": len(v),
+                  "total_ms": (time.perf_counter() - started) * 1000}
+        return {"model": {"name": bundle.name, "version": bundle.manifest.version}, "results": results,
+                "timing": timing}
 
     @app.get("/health/ready")
     def ready() -> dict[str, str]:

@@ -93,9 +93,6 @@ class ViTaPEsConfig:
             d["heads"] = tuple((str(n), int(k)) for n, k in d["heads"])
         return cls(**d)
 
-    def replace(self, **changes: Any) -> ViTaPEsConfig:
-        return dataclasses.replace(self, **changes)
-
 
 # The paper's scaling table (Appendix, "Effect of encoder scale"), plus its supervised setting.
 def minimal(**kw: Any) -> ViTaPEsConfig:
@@ -118,6 +115,13 @@ def supervised(**kw: Any) -> ViTaPEsConfig:
     return ViTaPEsConfig(preset="supervised", embed_dim=384, depth=6, num_heads=6, **kw)
 
 
+def compact(**kw: Any) -> ViTaPEsConfig:
+    """A small encoder for a shared CPU (the grasp bundle): D128 L3 h4 at 64x64, 16x16 patches."""
+    base: dict[str, Any] = {"img_size": 64, "embed_dim": 128, "depth": 3, "num_heads": 4, "stem_hidden": 256}
+    base.update(kw)
+    return ViTaPEsConfig(preset="compact", **base)
+
+
 def tiny(**kw: Any) -> ViTaPEsConfig:
     """For tests and CI smoke runs only: seconds, not hours."""
     base: dict[str, Any] = {"img_size": 32, "patch_size": 8, "embed_dim": 32, "depth": 2, "num_heads": 2,
@@ -126,7 +130,7 @@ def tiny(**kw: Any) -> ViTaPEsConfig:
     return ViTaPEsConfig(preset="tiny", **base)
 
 
-PRESETS = {f.__name__: f for f in (minimal, moderate, balanced, extended, supervised, tiny)}
+PRESETS = {f.__name__: f for f in (minimal, moderate, balanced, extended, supervised, compact, tiny)}
 
 
 def preset(name: str, **kw: Any) -> ViTaPEsConfig:

@@ -26,14 +26,17 @@ logger = logging.getLogger(__name__)
 
 FORMAT = "vitapes-bundle/1"
 MANIFEST = "manifest.json"
-REQUIRED_FILES = ("model.onnx", "references.npz")
+REQUIRED_FILES = ("model.onnx", "references.npz")  # besides the precisions' model files
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="allow", frozen=True)
+class _Schema(BaseModel):
+    """Every key the exporter writes is modelled; an unknown key is an error, so the writer
+    (model_export.export, which builds the manifest from these models) and the reader cannot drift."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class ArchitectureSpec(_Strict):
+class ArchitectureSpec(_Schema):
     preset: str
     img_size: int = Field(gt=0)
     patch_size: int = Field(gt=0)
@@ -43,52 +46,69 @@ class ArchitectureSpec(_Strict):
     stem_hidden: int = Field(ge=0)
     cls_token: bool
     tactile_channels: int = Field(3, gt=0)
+    # The ablation switches of model_export.config.ViTaPEsConfig, for the record (the service reads none).
+    local_pe: Literal["learned", "sinusoidal", "none"] = "learned"
+    global_pe: Literal["learned", "sinusoidal", "none"] = "learned"
+    stem: Literal["nonlinear", "linear", "none", "pe_after"] = "nonlinear"
+    modalities: Literal["both", "visual", "tactile"] = "both"
 
 
-class InputEntry(_Strict):
+class InputEntry(_Schema):
     onnx_name: str
     size: tuple[int, int]
     mean: tuple[float, float, float]
     std: tuple[float, float, float]
+    # Which channels [start, stop) of the ONNX input this image fills: a two-sensor bundle feeds
+    # `tactile` into channels 0-2 and `tactile_b` into 3-5 of the one 6-channel "tactile" input.
+    channels: tuple[int, int] = (0, 3)
 
 
-class Inputs(_Strict):
+class Inputs(_Schema):
+    """The images a pair must carry: `visual`, `tactile`, and `tactile_b` exactly when present."""
+
     visual: InputEntry
     tactile: InputEntry
+    tactile_b: InputEntry | None = None
+
+    @property
+    def pair_fields(self) -> tuple[str, ...]:
+        return ("visual", "tactile", "tactile_b") if self.tactile_b is not None else ("visual", "tactile")
 
 
-class Preprocess(_Strict):
+class Preprocess(_Schema):
     color: Literal["RGB"]
     scale: Literal["1/255"]
     resize: Literal["cv2.INTER_AREA"]
 
 
-class EmbeddingOutput(_Strict):
+class EmbeddingOutput(_Schema):
     onnx_name: str
     dim: int = Field(gt=0)
 
 
-class HeadOutput(_Strict):
+class HeadOutput(_Schema):
     name: str
     onnx_name: str
     labels: list[str] = Field(min_length=1)
 
 
-class Outputs(_Strict):
+class Outputs(_Schema):
     embedding: EmbeddingOutput
     heads: list[HeadOutput] = Field(min_length=1)
 
 
-class FileEntry(_Strict):
+class FileEntry(_Schema):
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
 
 
-class Training(_Strict):
+class Training(_Schema):
     data: str
     metrics: dict[str, float]
+    steps: int | None = None
+    train_seconds: float | None = None
 
 
-class Gate(_Strict):
+class Gate(_Schema):
     """The accuracy gate a precision must meet, against ONNX Runtime fp32 on the evaluation pairs,
     before `auto` may serve it. The primary head is the manifest's first (category by default)."""
 
@@ -100,7 +120,7 @@ class Gate(_Strict):
 GATE = Gate()
 
 
-class PrecisionCheck(_Strict):
+class PrecisionCheck(_Schema):
     """One runtime at one precision, measured against ONNX Runtime fp32 on `pairs` evaluation pairs."""
 
     runtime: Literal["onnxruntime", "openvino"]
@@ -125,7 +145,7 @@ class PrecisionCheck(_Strict):
         return out
 
 
-class PrecisionEntry(_Strict):
+class PrecisionEntry(_Schema):
     """A precision the bundle offers: its model file (listed in `files`) and how it was checked."""
 
     file: str
@@ -133,7 +153,7 @@ class PrecisionEntry(_Strict):
     checks: list[PrecisionCheck] = []
 
 
-class Manifest(_Strict):
+class Manifest(_Schema):
     format: Literal["vitapes-bundle/1"]
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9._-]+$")
     version: str = Field(min_length=1)
@@ -192,6 +212,16 @@ class Bundle:
         return _spec(self.manifest.inputs.tactile)
 
     @property
+    def tactile_b_spec(self) -> InputSpec | None:
+        entry = self.manifest.inputs.tactile_b
+        return _spec(entry) if entry is not None else None
+
+    @property
+    def pair_fields(self) -> tuple[str, ...]:
+        """The image fields of a pair this bundle needs: visual, tactile[, tactile_b]."""
+        return self.manifest.inputs.pair_fields
+
+    @property
     def embedding_dim(self) -> int:
         return self.manifest.outputs.embedding.dim
 
@@ -212,6 +242,16 @@ def sha256_of(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    """Fill in the sha256 sums of the bundle's files (REQUIRED_FILES and the precisions' model
+    files), check the whole against the schema above, and write manifest.json. The exporter, the
+    references and the quantize commands all write through this."""
+    names = [*REQUIRED_FILES, *(p["file"] for p in manifest.get("precisions", {}).values())]
+    files = {n: {"sha256": sha256_of(folder / n)} for n in dict.fromkeys(names)}
+    checked = Manifest.model_validate({**manifest, "files": files}).model_dump(mode="json")
+    (folder / MANIFEST).write_text(json.dumps(checked, indent=2) + "\n")
 
 
 def read_manifest(folder: Path) -> Manifest:
@@ -248,6 +288,26 @@ def verify_files(folder: Path, manifest: Manifest) -> None:
                               "in 'files' (every model file needs its sha256)")
 
 
+def verify_inputs(folder: Path, manifest: Manifest) -> None:
+    """The tactile images must fill the declared tactile channels: 3 -> `tactile`; 6 -> `tactile`
+    in channels [0, 3) and `tactile_b` in [3, 6) of the same ONNX input."""
+    channels = manifest.architecture.tactile_channels
+    t, b = manifest.inputs.tactile, manifest.inputs.tactile_b
+    where = folder / MANIFEST
+    if channels not in (3, 6):
+        raise BundleError(f"{where}: 'architecture.tactile_channels' is {channels}; want 3 (one sensor) or 6 (two)")
+    if channels == 6 and b is None:
+        raise BundleError(f"{where}: 'architecture.tactile_channels' is 6 but 'inputs.tactile_b' is missing "
+                          "(two sensors need both tactile inputs)")
+    if channels == 3 and b is not None:
+        raise BundleError(f"{where}: 'inputs.tactile_b' is given but 'architecture.tactile_channels' is 3")
+    if tuple(t.channels) != (0, 3) or (b is not None and (tuple(b.channels) != (3, 6) or b.onnx_name != t.onnx_name)):
+        raise BundleError(f"{where}: 'inputs.tactile.channels' must be [0, 3] and 'inputs.tactile_b' must fill "
+                          "channels [3, 6] of the same ONNX input")
+    if tuple(manifest.inputs.visual.channels) != (0, 3):
+        raise BundleError(f"{where}: 'inputs.visual.channels' must be [0, 3]")
+
+
 def _dims(value_info: onnx.ValueInfoProto) -> list[int | str]:
     shape = value_info.type.tensor_type.shape
     return [d.dim_value if d.HasField("dim_value") else (d.dim_param or "?") for d in shape.dim]
@@ -264,6 +324,10 @@ def verify_onnx(path: Path, manifest: Manifest) -> None:
             raise BundleError(f"{path}: has no input '{entry.onnx_name}' "
                               f"(manifest.json 'inputs.{modality}.onnx_name'); inputs are {sorted(inputs)}")
         dims = inputs[entry.onnx_name]
+        want_c = manifest.architecture.tactile_channels if modality == "tactile" else 3
+        if len(dims) == 4 and isinstance(dims[1], int) and dims[1] != want_c:
+            raise BundleError(f"{path}: input '{entry.onnx_name}' has {dims[1]} channels; manifest.json "
+                              f"declares {want_c} ('architecture.tactile_channels' for tactile)")
         if len(dims) != 4 or dims[2:] != list(entry.size) or isinstance(dims[0], int):
             raise BundleError(f"{path}: input '{entry.onnx_name}' has shape {dims}; manifest.json "
                               f"'inputs.{modality}.size' wants [batch, C, {entry.size[0]}, {entry.size[1]}]"
@@ -301,6 +365,7 @@ def load_bundle(folder: str | Path) -> Bundle:
     """Read and verify a bundle; raises BundleError naming the file and field at fault."""
     folder = Path(folder)
     manifest = read_manifest(folder)
+    verify_inputs(folder, manifest)
     verify_files(folder, manifest)
     for model_file in sorted({"model.onnx", *(p.file for p in manifest.precisions.values())}):
         verify_onnx(folder / model_file, manifest)

@@ -11,7 +11,7 @@ import pytest
 
 from service.settings import DEFAULT_MODEL_DIR
 from tests.helpers import encode
-from tests.support.postgres import PostgresServer
+from tests.support.postgres import PostgresServer, pgvector_bin_dir
 
 
 @pytest.fixture(scope="session")
@@ -45,6 +45,36 @@ def tiny_bundle(tmp_path_factory: pytest.TempPathFactory, synth_dir: Path) -> Pa
 
 
 @pytest.fixture(scope="session")
+def grasp_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small synthetic grasp set in the Calandra layout (two GelSight jaws per grasp)."""
+    from model_export.grasp_synth import generate_grasps
+
+    out = tmp_path_factory.mktemp("grasp")
+    generate_grasps(out, n=16, seed=5, per_object=4, test_fraction=0.5, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_grasp_bundle(tmp_path_factory: pytest.TempPathFactory, grasp_dir: Path) -> Path:
+    """A randomly initialised tiny two-sensor (6 tactile channels) ViTaPEs with a `grasp` head."""
+    import torch
+
+    from model_export.config import tiny
+    from model_export.export import export_bundle
+    from model_export.model import ViTaPEs
+    from model_export.train import specs_for
+
+    torch.manual_seed(1)
+    model = ViTaPEs(tiny(tactile_channels=6, heads=(("grasp", 2),)))
+    specs = specs_for(model.cfg)
+    meta = {"labels": {"grasp": ["success", "failure"]}, "data": "random init",
+            "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__}}
+    out = tmp_path_factory.mktemp("bundles") / "tiny-grasp"
+    export_bundle(model, meta, out, name="tiny-grasp", version="0.0.1", references_data=grasp_dir, per_class=2)
+    return out
+
+
+@pytest.fixture(scope="session")
 def shipped_bundle() -> Path:
     assert (DEFAULT_MODEL_DIR / "manifest.json").exists(), f"the shipped default bundle {DEFAULT_MODEL_DIR} is missing"
     return DEFAULT_MODEL_DIR
@@ -74,17 +104,45 @@ def pg_server() -> Iterator[PostgresServer]:
     server.close()
 
 
-@pytest.fixture
-def pg_url(pg_server: PostgresServer) -> Iterator[str]:
-    """A fresh, empty database on the shared server."""
+def fresh_database(server: PostgresServer) -> Iterator[str]:
+    """A fresh, empty database on `server`, dropped afterwards."""
     import psycopg
 
     name = f"t_{uuid.uuid4().hex[:12]}"
-    with psycopg.connect(pg_server.url, autocommit=True) as conn:
+    with psycopg.connect(server.url, autocommit=True) as conn:
         conn.execute(f"CREATE DATABASE {name}")
-    yield pg_server.url.rsplit("/", 1)[0] + f"/{name}"
-    with psycopg.connect(pg_server.url, autocommit=True) as conn:
+    yield server.url.rsplit("/", 1)[0] + f"/{name}"
+    with psycopg.connect(server.url, autocommit=True) as conn:
         conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
+
+
+@pytest.fixture
+def pg_url(pg_server: PostgresServer) -> Iterator[str]:
+    """A fresh, empty database on the shared server (Debian's PostgreSQL: no pgvector)."""
+    yield from fresh_database(pg_server)
+
+
+@pytest.fixture(scope="session")
+def pgvector_server() -> Iterator[PostgresServer]:
+    """One real PostgreSQL server with pgvector (pgserver's bundled build), shared like pg_server."""
+    server = PostgresServer(binaries=pgvector_bin_dir())
+    server.start()
+    yield server
+    server.close()
+
+
+@pytest.fixture
+def pgvector_url(pgvector_server: PostgresServer) -> Iterator[str]:
+    """A fresh, empty database on the pgvector server."""
+    yield from fresh_database(pgvector_server)
+
+
+@pytest.fixture
+def own_pgvector() -> Iterator[PostgresServer]:
+    """A pgvector server of the test's own (not started), for tests that stop it."""
+    server = PostgresServer(binaries=pgvector_bin_dir())
+    yield server
+    server.close()
 
 
 @pytest.fixture

@@ -27,6 +27,9 @@ spec:
             - name: http
               containerPort: 8000
           env:
+            # The material model (the image's default); grasp.yaml runs the grasp model from the same image.
+            - name: VITAPES_MODEL_DIR
+              value: /app/models/vitapes-tag-synth
             - name: VITAPES_DRAIN_S
               value: "20"
             - name: VITAPES_MAX_BATCH_SIZE
@@ -40,6 +43,10 @@ spec:
                 secretKeyRef:
                   name: vitapes
                   key: VITAPES_GALLERY_URL
+            # From this many run-time references on, nearest references come from pgvector's HNSW
+            # index when the database has pgvector (>= 0.5); without it the search stays exact.
+            - name: VITAPES_GALLERY_ANN_THRESHOLD
+              value: "50000"
             - name: VITAPES_API_KEY
               valueFrom:
                 secretKeyRef:

@@ -13,19 +13,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from service.bundle import References
-from service.errors import ServiceError
+from service.errors import GalleryUnavailable, ReferenceConflict
+from service.gallery.search import Match
 
-__all__ = ["GalleryUnavailable", "ReferenceConflict", "Store"]
-
-
-class ReferenceConflict(ServiceError):
-    code = "reference_conflict"
-
-
-class GalleryUnavailable(ServiceError):
-    """The shared gallery's database cannot be reached; predictions go on with what is known."""
-
-    code = "gallery_unavailable"
+__all__ = ["GalleryUnavailable", "ReferenceConflict", "Store"]  # the errors live in service.errors
 
 
 class Store(Protocol):
@@ -43,7 +34,12 @@ class Store(Protocol):
     def delete(self, ref_id: str) -> None:
         """Remove one item; UnknownReference if it is not registered."""
 
+    def nearest(self, queries: np.ndarray, k: int) -> list[list[Match]] | None:
+        """(B, D) L2-normalised -> the k nearest run-time references per row from an index the store
+        keeps, best first; None when it has none (the Gallery then searches exactly, in memory)."""
+
     def status(self) -> dict[str, Any]:
-        """{"backend", "status": "ok" | "degraded", ...} for readiness detail and /stats."""
+        """{"backend", "status": "ok" | "degraded", "ann": {"available", "detail"}, ...} for
+        readiness detail and /stats."""
 
     def close(self) -> None: ...
