@@ -1,4 +1,5 @@
-"""`python -m model_export {synth,examples,train,export,quantize,references,evaluate}`: see each verb's --help."""
+"""`python -m model_export {synth,examples,train,export,quantize,references,evaluate,from-onnx,ablate}`:
+see each verb's --help."""
 
 from __future__ import annotations
 
@@ -67,7 +68,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                         weight_decay=args.weight_decay, warmup_steps=args.warmup_steps, seed=args.seed,
                         bf16=not args.no_bf16, threads=args.threads, max_minutes=args.max_minutes,
                         init=Path(args.init) if args.init else None, tactile_sensors=args.tactile_sensors,
-                        augment=args.augment)
+                        augment=args.augment, init_heads=args.init_heads, sensor_aug=args.sensor_aug,
+                        save_every=args.save_every)
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
     return 0
@@ -102,6 +104,12 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
                    "for tasks where an object's size or a contact's extent is the signal (grasps)")
     p.add_argument("--tactile-sensors", type=int, choices=[0, 1, 2], default=0,
                    help="grasp data: 2 stacks both jaws (6 channels), 1 uses jaw A only; 0: the data's own")
+    p.add_argument("--init-heads", action="store_true",
+                   help="fine-tuning: take the heads from --init too (where names and shapes match)")
+    p.add_argument("--sensor-aug", type=float, default=0.0, metavar="P",
+                   help="probability per pair of a random sensor look for the tactile frame (other "
+                   "background and colour response; see train.sensor_augment)")
+    p.add_argument("--save-every", type=int, default=200, help="steps between resumable checkpoints")
     p.set_defaults(func=cmd_train)
 
 
@@ -192,7 +200,8 @@ def add_references(sub: argparse._SubParsersAction) -> None:  # type: ignore[typ
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from model_export.evaluate import evaluate, write_report
 
-    report = evaluate(Path(args.bundle), Path(args.data), Path(args.cross_data) if args.cross_data else None)
+    report = evaluate(Path(args.bundle), Path(args.data), Path(args.cross_data) if args.cross_data else None,
+                      mask_fractions=tuple(float(p) for p in args.mask_fractions.split(",")))
     if args.json:
         write_report(report, Path(args.json))
     print(json.dumps(report, indent=2))
@@ -205,7 +214,52 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     p.add_argument("--data", required=True, help="folder with test.txt (queries) and train.txt (references)")
     p.add_argument("--cross-data", help="the same contacts rendered by another sensor")
     p.add_argument("--json", help="write the report here")
+    p.add_argument("--mask-fractions", default="0,0.2,0.4,0.6,0.8,1.0",
+                   help="comma-separated fractions of tactile patches blanked for the masking curve")
     p.set_defaults(func=cmd_evaluate)
+
+
+def cmd_from_onnx(args: argparse.Namespace) -> int:
+    from model_export.from_onnx import checkpoint_from_bundle
+
+    print(json.dumps(checkpoint_from_bundle(Path(args.bundle), Path(args.out).with_suffix(""))))
+    return 0
+
+
+def add_from_onnx(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("from-onnx", help="rebuild a torch checkpoint from a bundle's model.onnx (to fine-tune)")
+    p.add_argument("--bundle", required=True)
+    p.add_argument("--out", required=True, help="checkpoint path without suffix: writes .safetensors + .json")
+    p.set_defaults(func=cmd_from_onnx)
+
+
+def cmd_ablate(args: argparse.Namespace) -> int:
+    from model_export.ablate import Recipe, ablate
+
+    recipe = Recipe(data=args.data, eval_data=args.eval_data, cross_data=args.cross_data, out=args.out,
+                    preset=args.preset, img_size=args.img_size, steps=args.steps,
+                    batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+                    seeds=tuple(int(s) for s in args.seeds.split(",")))
+    path = ablate(recipe, only=args.only.split(",") if args.only else None)
+    print(path.read_text())
+    return 0
+
+
+def add_ablate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("ablate", help="train, export and evaluate the paper's PE and stem ablation arms")
+    p.add_argument("--data", default="data/train")
+    p.add_argument("--eval-data", default="data/eval_gelsight")
+    p.add_argument("--cross-data", default="data/eval_mini")
+    p.add_argument("--out", default="runs/ablate", help="one folder per arm and seed, and table.md")
+    p.add_argument("--preset", default="minimal")
+    p.add_argument("--img-size", type=int, default=96)
+    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--warmup-steps", type=int, default=60)
+    p.add_argument("--seeds", default="0,1", help="comma-separated")
+    p.add_argument("--only", help="comma-separated arm slugs to run (others are reported if done)")
+    p.set_defaults(func=cmd_ablate)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -218,7 +272,8 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-VERBS = [add_synth, add_examples, add_train, add_export, add_quantize, add_references, add_evaluate]
+VERBS = [add_synth, add_examples, add_train, add_export, add_quantize, add_references, add_evaluate,
+         add_from_onnx, add_ablate]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -83,7 +83,8 @@ def _load(root: Path, split: str, bundle: Bundle) -> PairSet:
     return data
 
 
-def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None) -> dict[str, Any]:
+def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
+             mask_fractions: tuple[float, ...] = MASK_FRACTIONS) -> dict[str, Any]:
     """Top-1 per head, zero-shot and tactile masking on the primary (first) head of the bundle."""
     bundle = load_bundle(bundle_dir)
     runner = BundleRunner(bundle)
@@ -102,9 +103,10 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None) -> di
     report["zero_shot_head"] = primary
     report["zero_shot_references"] = len(ref)
     report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], test.labels[primary], refs, r_labels)
-    report[f"tactile_masking_{primary}_top1"] = {
-        f"{p:.1f}": top1(runner.run(v, test.tactile, mask_fraction=p, seed=1)[heads[primary]], test.labels[primary])
-        for p in MASK_FRACTIONS}
+    report[f"tactile_masking_{primary}_top1"] = {  # p = 0 is the unmasked pass above
+        f"{p:.1f}": report[f"{primary}_top1"] if p == 0 else
+        top1(runner.run(v, test.tactile, mask_fraction=p, seed=1)[heads[primary]], test.labels[primary])
+        for p in mask_fractions}
     if cross_data is not None:
         cross = _load(cross_data, "test", bundle)
         c_out = runner.run(cross.visual_or_blank(), cross.tactile)
