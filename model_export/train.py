@@ -7,6 +7,7 @@ checkpoints with a JSON sidecar, resumable from the last checkpoint in the run f
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -275,7 +276,7 @@ def fit_to_data(cfg: ViTaPEsConfig, data: PairSet) -> ViTaPEsConfig:
     heads = tuple((head, len(data.label_names[head])) for head in data.labels)
     if {h for h, _ in cfg.heads} == set(data.labels):
         heads = cfg.heads
-    return cfg.replace(heads=heads, tactile_channels=data.tactile_channels)
+    return dataclasses.replace(cfg, heads=heads, tactile_channels=data.tactile_channels)
 
 
 def transfer_encoder(module: ViTaPEs, encoder: ViTaPEs, heads: bool = False) -> None:
