@@ -42,7 +42,7 @@ async function loadModel() {
     const info = await r.json();
     if (!r.ok) throw new Error(errorText(r.status, info));
     const engine = info.engine || {};
-    state.needsTactileB = (info.architecture || {}).tactile_channels === 6 || "tactile_b" in (info.inputs || {});
+    state.needsTactileB = (info.architecture || {}).tactile_channels === 6 || (info.inputs || {}).tactile_b != null;
     document.querySelector('.drop[data-field="tactile_b"]').hidden = !state.needsTactileB;
     const heads = (info.outputs.heads || []).map((h) => `${h.name} (${h.labels.length})`).join(", ");
     box.replaceChildren(
