@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -89,3 +90,13 @@ class ServerProcess:
                 self.proc.wait(10)
         self._log.close()
         return int(self.proc.returncode)
+
+
+def wait_for(check: Callable[[], bool], timeout: float) -> bool:
+    """Poll `check` every 20 ms until it holds or `timeout` seconds pass -> whether it held."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if check():
+            return True
+        time.sleep(0.02)
+    return check()

@@ -16,7 +16,7 @@ import httpx
 import psycopg
 import pytest
 
-from tests.helpers import ServerProcess
+from tests.helpers import ServerProcess, wait_for
 from tests.support.postgres import PostgresServer
 
 KEY = "k"
@@ -68,14 +68,6 @@ def best_match(server: ServerProcess, pair: Pair) -> str:
     assert r.status_code == 200, r.text
     return str(r.json()["results"][0]["matches"][0]["id"])
 
-
-def wait_for(check: Callable[[], bool], timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if check():
-            return True
-        time.sleep(0.05)
-    return check()
 
 
 def expect_error(r: httpx.Response, status: int, code: str) -> None:

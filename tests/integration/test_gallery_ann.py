@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -23,6 +22,7 @@ from service.gallery.ann import index_name, prepare
 from service.gallery.postgres import PostgresStore
 from service.gallery.schema import SCHEMA_VERSION, ensure_schema
 from service.settings import Settings
+from tests.helpers import wait_for
 from tests.integration.conftest import running_app
 from tests.support.postgres import PostgresServer
 
@@ -92,14 +92,6 @@ def search_connections(url: str) -> int:
                            "'vitapes-gallery-search' AND datname = current_database()").fetchone()
     return int(row[0]) if row else 0
 
-
-def wait_for(check: Callable[[], bool], timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if check():
-            return True
-        time.sleep(0.05)
-    return check()
 
 
 def test_hnsw_agrees_with_exact_search(galleries: Callable[..., Gallery], pgvector_url: str) -> None:

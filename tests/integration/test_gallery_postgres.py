@@ -8,7 +8,6 @@ import json
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from service.errors import UnknownReference
 from service.gallery import FileStore, Gallery, GalleryUnavailable, ReferenceConflict
 from service.gallery.postgres import PostgresStore
 from service.gallery.schema import SCHEMA_VERSION, ensure_schema
-from tests.helpers import ROOT
+from tests.helpers import ROOT, wait_for
 from tests.support.postgres import PostgresServer
 
 DIM = 8
@@ -48,14 +47,6 @@ def replicas(pg_url: str) -> Iterator[Callable[[], Gallery]]:
     for g in made:
         g.close()
 
-
-def wait_for(check: Callable[[], bool], timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if check():
-            return True
-        time.sleep(0.02)
-    return check()
 
 
 def runtime_ids(g: Gallery) -> list[str]:
