@@ -30,6 +30,7 @@ import httpx
 import numpy as np
 
 from bench.payloads import EXAMPLES, find_pairs, predict_bodies
+from bench.wire import Pool, WireError
 from service.client import AsyncVitapesClient, VitapesError
 
 logger = logging.getLogger(__name__)
@@ -79,16 +80,19 @@ def is_loopback(url: str) -> bool:
     return all(ipaddress.ip_address(info[4][0]).is_loopback for info in infos)
 
 
-async def one_request(client: AsyncVitapesClient, body: bytes, pairs: int, t0: float) -> Sample:
+async def one_request(pool: Pool, raw: bytes, pairs: int, t0: float, timeout_s: float) -> Sample:
+    """One POST /predict on the lean wire client (bench.wire: the generator's own CPU is taken from
+    the server it measures)."""
     start = time.perf_counter()
     try:
-        t = (await client.predict_encoded(body)).timing
-    except VitapesError as exc:
-        return Sample(start - t0, (time.perf_counter() - start) * 1000, exc.status, pairs)
-    except httpx.HTTPError:  # connection-level failure
+        reply = await asyncio.wait_for(pool.send(raw), timeout_s)
+    except (WireError, TimeoutError):  # connection-level failure
         return Sample(start - t0, (time.perf_counter() - start) * 1000, 0, pairs)
     latency = (time.perf_counter() - start) * 1000
-    return Sample(start - t0, latency, 200, pairs, t.queue_ms, t.inference_ms, t.batch_size, t.total_ms)
+    if reply.status != 200:
+        return Sample(start - t0, latency, reply.status, pairs)
+    t = reply.json()["timing"]
+    return Sample(start - t0, latency, 200, pairs, t["queue_ms"], t["inference_ms"], t["batch_size"], t["total_ms"])
 
 
 class Progress:
@@ -112,8 +116,8 @@ class Progress:
             sys.stderr.write("\n")
 
 
-async def closed_loop(client: AsyncVitapesClient, bodies: list[bytes], pairs: int, concurrency: int,
-                      duration: float, progress: bool) -> list[Sample]:
+async def closed_loop(pool: Pool, bodies: list[bytes], pairs: int, concurrency: int,
+                      duration: float, progress: bool, timeout_s: float) -> list[Sample]:
     samples: list[Sample] = []
     t0 = time.perf_counter()
     end = t0 + duration
@@ -122,7 +126,7 @@ async def closed_loop(client: AsyncVitapesClient, bodies: list[bytes], pairs: in
     async def worker(k: int) -> None:
         i = k
         while time.perf_counter() < end:
-            samples.append(await one_request(client, bodies[i % len(bodies)], pairs, t0))
+            samples.append(await one_request(pool, bodies[i % len(bodies)], pairs, t0, timeout_s))
             i += concurrency
             bar.update(samples)
 
@@ -131,8 +135,8 @@ async def closed_loop(client: AsyncVitapesClient, bodies: list[bytes], pairs: in
     return samples
 
 
-async def open_loop(client: AsyncVitapesClient, bodies: list[bytes], pairs: int, rate: float, duration: float,
-                    progress: bool, seed: int = 0) -> list[Sample]:
+async def open_loop(pool: Pool, bodies: list[bytes], pairs: int, rate: float, duration: float,
+                    progress: bool, timeout_s: float, seed: int = 0) -> list[Sample]:
     rng = random.Random(seed)
     samples: list[Sample] = []
     tasks: set[asyncio.Task[None]] = set()
@@ -141,7 +145,7 @@ async def open_loop(client: AsyncVitapesClient, bodies: list[bytes], pairs: int,
     next_at, i = 0.0, 0
 
     async def fire(body: bytes) -> None:
-        samples.append(await one_request(client, body, pairs, t0))
+        samples.append(await one_request(pool, body, pairs, t0, timeout_s))
 
     while next_at < duration:
         delay = t0 + next_at - time.perf_counter()
@@ -190,33 +194,33 @@ def summarise(level: Level) -> dict[str, Any]:
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     pairs = find_pairs(Path(args.images) if args.images else EXAMPLES)
     bodies = predict_bodies(pairs, args.pairs_per_request)
-    # Enough connections that the client's own pool never queues requests (open loop: arrivals don't wait).
-    connections = max(64, 2 * max(args.concurrency or [1]), 512 if args.rates else 0)
-    limits = httpx.Limits(max_connections=connections, max_keepalive_connections=connections)
-    timeout = httpx.Timeout(args.timeout)
+    pool = Pool(args.url)  # the load: one keep-alive connection per request in flight
+    raws = [pool.predict_request(b) for b in bodies]
     levels: list[Level] = []
-    http = httpx.AsyncClient(base_url=args.url, limits=limits, timeout=timeout)
-    async with AsyncVitapesClient(http=http) as client:
+    # The project's client for everything but the load itself.
+    async with AsyncVitapesClient(http=httpx.AsyncClient(base_url=args.url, timeout=args.timeout)) as client:
         try:
             await client.ready()
         except VitapesError as exc:
             raise SystemExit(f"{args.url} is not ready: {exc}") from None
         model = await client.model()
         if args.warmup > 0:
-            await closed_loop(client, bodies, args.pairs_per_request, 2, args.warmup, progress=False)
+            await closed_loop(pool, raws, args.pairs_per_request, 2, args.warmup, False, args.timeout)
         plan = [("closed", float(c)) for c in args.concurrency] + [("open", r) for r in args.rates]
         for mode, target in plan:
             if mode == "closed":
-                samples = await closed_loop(client, bodies, args.pairs_per_request, int(target), args.duration,
-                                            not args.quiet)
+                samples = await closed_loop(pool, raws, args.pairs_per_request, int(target), args.duration,
+                                            not args.quiet, args.timeout)
             else:
-                samples = await open_loop(client, bodies, args.pairs_per_request, target, args.duration, not args.quiet)
+                samples = await open_loop(pool, raws, args.pairs_per_request, target, args.duration,
+                                          not args.quiet, args.timeout)
             stats = await client.stats()
             levels.append(Level(mode, target, args.duration, samples,
                                 {"latency": stats.get("latency"), "batches": stats.get("batches"),
                                  "throughput": stats.get("throughput")}))
             if args.pause > 0:
                 await asyncio.sleep(args.pause)
+    pool.close()
     return {"url": args.url, "model": {"name": model.get("name"), "version": model.get("version"),
                                        "engine": model.get("engine")},
             "pairs_per_request": args.pairs_per_request, "levels": [summarise(level) for level in levels]}

@@ -5,7 +5,9 @@
 3. behaviour at 4x saturation (open loop): p99 of accepted requests, share of 503s, other errors.
 Raw figures come from the same engine as the server's (runtime, precision, model file, threads; read
 from its /model), built in this process by service.engines, measured before and after the HTTP load
-(the mean of both is used).
+(the mean of both is used). During the saturation level the server's CPU time is read per thread
+group from /proc (bench.threadcpu: engine, decode, event loop, parse), which shows where the cores
+went when the service falls short of its engine.
 
     python -m bench.saturation --url http://127.0.0.1:8000 --bundle models/vitapes-tag-synth --out out/saturation
 """
@@ -17,14 +19,16 @@ import asyncio
 import json
 import multiprocessing
 import sys
+import threading
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlparse
 
 import httpx
 import numpy as np
 
-from bench import loadtest
+from bench import loadtest, threadcpu
 from bench.engine import engine_runner, real_inputs, time_interleaved
 from service.bundle import load_bundle
 from service.engines import open_engine
@@ -51,6 +55,23 @@ def _raw_engine(bundle_dir: Path, engine: dict[str, Any], threads: int, images: 
     times = time_interleaved({"raw": runner}, v, t, sorted({1, max_batch}), repeats)
     b1, bmax = float(np.median(times[("raw", 1)])), float(np.median(times[("raw", max_batch)]))
     return {"batch1_ms": b1 * 1000, "max_batch_pairs_per_s": max_batch / bmax, "max_batch": max_batch}
+
+
+class ServerCpu(threading.Thread):
+    """Per-thread-group CPU of the server (found by its listening port) during a level."""
+
+    def __init__(self, url: str, start_after_s: float, seconds: float) -> None:
+        super().__init__(daemon=True)
+        self.pid = threadcpu.listening_pid(int(urlparse(url).port or 80))
+        self.start_after_s, self.seconds = start_after_s, seconds
+        self.shares: dict[str, float] | None = None
+        self.start()
+
+    def run(self) -> None:
+        if self.pid is None:  # another user's process, or not Linux: the figure is left out
+            return
+        threading.Event().wait(self.start_after_s)
+        self.shares = threadcpu.measure(self.pid, self.seconds)
 
 
 def http_level(url: str, images: str, out: Path, extra: list[str]) -> dict[str, Any]:
@@ -83,8 +104,10 @@ def main(argv: list[str] | None = None) -> int:
 
     raw_before = raw_engine(Path(args.bundle), engine, args.threads, Path(args.images), max_batch, args.repeats)
     c1 = http_level(args.url, args.images, out / "c1", ["--concurrency", "1", "--duration", str(args.duration)])
+    cpu = ServerCpu(args.url, start_after_s=3.0, seconds=max(1.0, args.duration - 2.0))
     sat = http_level(args.url, args.images, out / "saturation",
                      ["--concurrency", str(args.saturation_concurrency), "--duration", str(args.duration)])
+    cpu.join()
     overload_rate = 4 * sat["requests_per_s"]
     over = http_level(args.url, args.images, out / "overload",
                       ["--concurrency", "", "--rates", f"{overload_rate:.2f}", "--duration", str(args.duration),
@@ -100,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         "raw": {"before": raw_before, "after": raw_after},
         "saturation": {"service_pairs_per_s": sat["pairs_per_s"], "raw_pairs_per_s": round(raw_pps, 2),
                        "ratio": round(sat["pairs_per_s"] / raw_pps, 3), "concurrency": args.saturation_concurrency,
-                       "p50_ms": sat["latency_ms"]["p50"], "p99_ms": sat["latency_ms"]["p99"]},
+                       "p50_ms": sat["latency_ms"]["p50"], "p99_ms": sat["latency_ms"]["p99"],
+                       "server_cpu_core_percent": cpu.shares},
         "concurrency_1": {"service_p50_ms": c1["latency_ms"]["p50"], "raw_batch1_ms": round(raw_b1, 2),
                           "ratio": round(c1["latency_ms"]["p50"] / raw_b1, 3)},
         "overload": {"offered_requests_per_s": round(overload_rate, 2), "accepted_p99_ms": over["latency_ms"]["p99"],

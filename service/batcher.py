@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.errors import DeadlineExceeded, EngineFailed, EngineTimeout, NotReady, QueueFull
+from service.threads import name_os_thread
 
 logger = logging.getLogger(__name__)
 
@@ -294,7 +295,7 @@ class DynamicBatcher:
         self._report(BatchStats(total, len(batch), queue_ms, inference_ms, True))
 
     def _new_executor(self) -> ThreadPoolExecutor:
-        return ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="infer")
+        return ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="infer", initializer=name_os_thread)
 
     async def _call_engine(self, inputs: dict[str, np.ndarray], pairs: int) -> dict[str, np.ndarray]:
         call = asyncio.get_running_loop().run_in_executor(self._executor, self._infer, inputs)

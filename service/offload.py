@@ -12,31 +12,21 @@ loop, where a thread hop would cost more than the work.
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import os
-import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
 from starlette.requests import Request
 
+from service.threads import name_os_thread
+
 T = TypeVar("T")
 
 OFF_LOOP_BYTES = 64 * 1024
-BACKGROUND_NICENESS = 5
 
 # Not lowered in priority, unlike the decoding threads: this thread holds the GIL, and while a
 # deprioritised holder waits for a core the event loop would wait with it.
-_PARSER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parse")
-
-
-def lower_priority() -> None:
-    """Run this thread below the event loop (Linux: per-thread niceness): when cores are short, the
-    loop, which answers health probes and admits or refuses requests, goes first. For threads that
-    mostly run without the GIL (OpenCV decoding)."""
-    with contextlib.suppress(OSError, AttributeError):
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICENESS)
+_PARSER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parse", initializer=name_os_thread)
 
 
 async def read_body(request: Request) -> bytearray:

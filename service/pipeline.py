@@ -16,8 +16,8 @@ import pybase64
 from service.bundle import Bundle
 from service.errors import BadImage, ImageTooLarge, InvalidRequest, ServiceError
 from service.gallery import Gallery
-from service.offload import lower_priority
 from service.preprocess import ImageLimits, preprocess_image
+from service.threads import lower_priority
 
 
 @dataclass(frozen=True)

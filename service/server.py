@@ -16,7 +16,7 @@ import time
 from types import FrameType
 
 import uvicorn
-from uvicorn.protocols.http.h11_impl import H11Protocol
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from service.app import create_app
 from service.log_limit import RateLimitFilter
@@ -47,11 +47,13 @@ def configure_logging(settings: Settings) -> None:
     root.setLevel(settings.log_level.upper())
 
 
-class IdleTimeoutH11(H11Protocol):
-    """uvicorn's h11 protocol, with its idle timer (keep-alive) armed whenever no request is being
-    served: uvicorn arms it only after a response and cancels it on any data, so a client that
-    connects and sends nothing, sends half a request head, or stops in the middle of a body nobody
-    reads would hold its connection (and a file descriptor) forever."""
+class IdleTimeoutHttpTools(HttpToolsProtocol):
+    """uvicorn's httptools protocol (its parser is C; uvicorn's h11 protocol, served before, is pure
+    Python and held the event loop for most of its time per /predict request at saturation), with
+    its idle timer (keep-alive) armed whenever no request is being served: uvicorn arms it only
+    after a response and cancels it on any data, so a client that connects and sends nothing,
+    sends half a request head, or stops in the middle of a body nobody reads would hold its
+    connection (and a file descriptor) forever."""
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
@@ -100,7 +102,7 @@ def serve(settings: Settings) -> int:
     configure_logging(settings)
     app = create_app(settings)
     # limit_concurrency: beyond that many open connections uvicorn answers 503 and closes.
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None, http=IdleTimeoutH11,
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None, http=IdleTimeoutHttpTools,
                             timeout_graceful_shutdown=max(1, int(settings.drain_s)), access_log=False,
                             limit_concurrency=settings.max_connections, timeout_keep_alive=settings.keep_alive_s)
     server = DrainingServer(config, app.state.vitapes)
