@@ -21,7 +21,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from model_export.synth import generate
 
     stats = generate(Path(args.out), n=args.n, seed=args.seed, sensor=args.sensor,
-                     contacts=args.contacts, test_fraction=args.test_fraction, workers=args.workers)
+                     contacts=args.contacts, test_fraction=args.test_fraction, workers=args.workers,
+                     located=args.located_touch)
     print(json.dumps(stats))
     return 0
 
@@ -38,6 +39,10 @@ def add_synth(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--contacts", type=int, default=8, help="touches (grasps) per object instance")
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of instances in test.txt")
     p.add_argument("--workers", type=int, default=2, help="processes")
+    p.add_argument("--located-touch", action="store_true",
+                   help="material task: the camera shows the touched surface beside a distractor, and the "
+                        "contact sits where the camera sees the touched one (ties camera and tactile "
+                        "locations; see model_export/synth.py)")
     p.set_defaults(func=cmd_synth)
 
 

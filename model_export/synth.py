@@ -6,6 +6,15 @@ the real GelSight calibration that the `taxim` package ships: the surface, on a 
 pressed into the gel; the gel's deformation is smoothed, its gradients binned by magnitude and
 direction, the per-bin polynomials give the colour change, which is added to the sensor's real
 no-contact frame; then markers displaced by the deformation, and sensor noise.
+
+By default the two are rendered independently: the camera's view is warped at random and the
+contact lands anywhere on the gel, so nothing ties a camera location to a tactile location.
+`located=True` (`synth --located-touch`, for the positional-encoding ablations of models/ABLATIONS.md)
+ties them: the camera sees two surfaces side by side, the touched material and a distractor that
+feels the same where the material table has one (Glass/Metal, Plastic/Tile, Leather/Paper,
+Brick/Gravel), split by a vertical line; the gel's contact is centred at the touched point's
+place in the camera frame (both in normalised coordinates). Which of the two looks is the label
+then follows only from where the contact sits: a model must align positions across modalities.
 """
 
 from __future__ import annotations
@@ -204,8 +213,10 @@ def camera_warp(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return cv2.warpPerspective(img, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
-def gel_deformation(inst: Instance, rng: np.random.Generator, calib: SensorCalib) -> np.ndarray:
-    """Gel indentation in mm at work resolution: the object's surface pressed into the gel."""
+def gel_deformation(inst: Instance, rng: np.random.Generator, calib: SensorCalib,
+                    centre: tuple[float, float] | None = None) -> np.ndarray:
+    """Gel indentation in mm at work resolution: the object's surface pressed into the gel, centred
+    at `centre` (y, x in [0, 1] of the frame) or at random near the middle."""
     feel = FEELS[CATEGORIES[inst.material][2]]
     H, W = calib.background.shape[:2]
     h, w = H // WORK_DIV, W // WORK_DIV
@@ -216,6 +227,8 @@ def gel_deformation(inst: Instance, rng: np.random.Generator, calib: SensorCalib
     amp = feel.amp_mm * inst.amp_scale * compliance * rng.uniform(0.85, 1.15)
     texture = pattern_field(feel.pattern, rng, (h, w), period_px) * amp
     cy, cx = rng.uniform(0.3, 0.7) * h, rng.uniform(0.3, 0.7) * w
+    if centre is not None:
+        cy, cx = centre[0] * h, centre[1] * w
     yy, xx = pixel_grid(h, w)
     r2 = ((yy - cy) ** 2 + (xx - cx) ** 2) * pix * pix
     radius = inst.radius_mm * rng.uniform(0.85, 1.15)
@@ -264,10 +277,11 @@ def marker_shading(shape: tuple[int, int], deform_mm: np.ndarray, rng: np.random
     return mask
 
 
-def render_tactile(inst: Instance, rng: np.random.Generator, sensor: str) -> np.ndarray:
+def render_tactile(inst: Instance, rng: np.random.Generator, sensor: str,
+                   centre: tuple[float, float] | None = None) -> np.ndarray:
     """A GelSight frame of one contact -> (480, 640, 3) uint8, channel order as the sensor's files."""
     calib = load_calib(sensor)
-    deform = gel_deformation(inst, rng, calib)
+    deform = gel_deformation(inst, rng, calib, centre)
     H, W = calib.background.shape[:2]
     img = cv2.resize(shade_tactile(deform, calib), (W, H), interpolation=cv2.INTER_LINEAR)
     img += calib.background  # full-resolution work below is in place: these arrays are 3.7 MB each
@@ -315,16 +329,45 @@ def plan_samples(n: int, seed: int, contacts: int) -> list[Sample]:
     return samples
 
 
-def render_sample(sample: Sample, sensor: str) -> tuple[np.ndarray, np.ndarray]:
+def render_sample(sample: Sample, sensor: str, located: bool = False) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng([sample.instance.seed, sample.contact])
+    if located:
+        return render_located(sample, sensor, rng)
     visual = render_visual(sample.instance, rng)
     tactile = render_tactile(sample.instance, rng, sensor)
     return visual, tactile
 
 
-def _write_sample(args: tuple[Sample, str, str]) -> None:
-    sample, sensor, out = args
-    visual, tactile = render_sample(sample, sensor)
+def distractor_of(material: int, rng: np.random.Generator) -> int:
+    """A material that feels the same as `material` where the table has one, else any other."""
+    feel = CATEGORIES[material][2]
+    same_feel = [i for i, c in enumerate(CATEGORIES) if c[2] == feel and i != material]
+    others = same_feel or [i for i in range(len(CATEGORIES)) if i != material]
+    return int(rng.choice(others))
+
+
+def render_located(sample: Sample, sensor: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The touched surface and a distractor side by side; the contact sits where the camera sees
+    the touched surface (module docstring)."""
+    inst = sample.instance
+    other = make_instance(distractor_of(inst.material, rng), inst.key, int(rng.integers(2**31)))
+    h, w = VISUAL_HW
+    split = rng.uniform(0.4, 0.6)  # of the width
+    touched_left = bool(rng.integers(2))
+    # The touched point: inside the touched side, clear of the split, in the gel's central box.
+    lo, hi = (0.3, split - 0.04) if touched_left else (split + 0.04, 0.7)
+    centre = (float(rng.uniform(0.3, 0.7)), float(rng.uniform(lo, hi)))
+    mine, theirs = render_visual(inst, rng), render_visual(other, rng)
+    left = np.arange(w) < int(split * w)
+    visual = np.where((left if touched_left else ~left)[None, :, None], mine, theirs)
+    cv2.line(visual, (int(split * w), 0), (int(split * w), h), (40, 40, 40), 1)  # the seam between them
+    tactile = render_tactile(inst, rng, sensor, centre)
+    return visual, tactile
+
+
+def _write_sample(args: tuple[Sample, str, str, bool]) -> None:
+    sample, sensor, out, located = args
+    visual, tactile = render_sample(sample, sensor, located)
     root = Path(out) / sample.instance.key
     cv2.imwrite(str(root / "video_frame" / f"{sample.frame}.jpg"), visual, [cv2.IMWRITE_JPEG_QUALITY, 92])
     cv2.imwrite(str(root / "gelsight_frame" / f"{sample.frame}.jpg"), tactile, [cv2.IMWRITE_JPEG_QUALITY, 92])
@@ -346,7 +389,8 @@ def write_split_files(out: Path, samples: list[Sample], test_fraction: float, se
 
 
 def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: int = 8,
-             test_fraction: float = 0.2, workers: int = 2, progress: bool = True) -> dict[str, float]:
+             test_fraction: float = 0.2, workers: int = 2, progress: bool = True,
+             located: bool = False) -> dict[str, float]:
     """Write n pairs under `out` in the Touch-and-Go layout; returns timing figures."""
     import time
 
@@ -358,7 +402,7 @@ def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: i
         (out / key / "video_frame").mkdir(parents=True, exist_ok=True)
         (out / key / "gelsight_frame").mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    jobs = [(s, sensor, str(out)) for s in samples]
+    jobs = [(s, sensor, str(out), located) for s in samples]
     # spawn, not fork: forking a parent whose torch/OpenMP threads are running can deadlock the child
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=cv2.setNumThreads,
@@ -369,6 +413,7 @@ def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: i
     elapsed = time.perf_counter() - start
     write_split_files(out, samples, test_fraction, seed)
     meta = {"n": n, "seed": seed, "sensor": sensor, "contacts": contacts, "test_fraction": test_fraction,
+            "located_touch": located,
             "generator": "model_export.synth", "hardness": [hardness_of(i) for i in range(len(CATEGORIES))]}
     (out / "synth.json").write_text(json.dumps(meta, indent=2))
     return {"pairs": n, "seconds": elapsed, "pairs_per_s": n / elapsed}
