@@ -6,7 +6,8 @@ A box-shaped object of one of the 20 materials (length L along the camera's x ax
 H, density rho) is grasped by a parallel-jaw gripper whose fingers close at a horizontal offset d
 from its centre of mass, each pressing with normal force N. Lifting, each jaw must carry half the
 weight m g by friction and both together the torque m g d of the offset. With Coulomb friction mu
-and a circular contact patch of radius a (Hertz: a grows as N^(1/3)), the translational capacity
+and a circular contact patch of radius a (growing as N^0.6 here: steeper than Hertz's N^(1/3), so
+that the patch shows the force at the model's resolution), the translational capacity
 is 2 mu N and the torsional one 2 * (2/3) mu N a; a linear interaction of the two loads gives
 
     success  <=>  m g (1 + 1.5 d / a)  <=  2 mu N          (`holds`)
@@ -17,8 +18,11 @@ What each sense sees:
 - the GelSight jaws: the contact patch (its size and depth follow N), the material's surface
   texture (mu, roughly), and marker shear from the weight's tangential load on each jaw, which
   grows with m g / (2 mu N) and saturates at slip; not the offset d, nor the object's size.
-N and d are drawn so that the force term and the offset term spread about equally in log space:
-vision alone misses the force, touch alone misses the lever arm, together they decide.
+The gripper either squeezes gently or firmly (two force settings, each with its spread) and either
+closes near the centre of mass or well off it (a planner that hits or misses the centre). Objects
+are heavy enough (solid, densities below) that a grasp holds mostly when it is both firm and
+centred: vision alone sees the offset but not the force, touch alone sees the force (the patch)
+and the shear but not the lever arm; together they decide.
 `python -m model_export synth --task grasp` writes `design.json` with the share of grasps each
 sense alone could call right with everything it sees exactly (measured on the drawn physics).
 
@@ -62,12 +66,14 @@ FRICTION = {"flat": 0.35, "orange": 0.5, "fine_grain": 0.75, "bumps": 0.6, "coar
             "rubber": 1.1, "weave_fine": 0.6, "weave_coarse": 0.7, "soil": 0.55, "sand": 0.65,
             "grass": 0.5, "leaf": 0.45, "wood": 0.5, "bark": 0.85, "cells": 0.6, "hatch": 0.55}
 # Density in g/cm^3 of a hollow or solid object of the material, by look (shared looks, shared rho).
-DENSITY = {"grey_speckle": 0.9, "plastic": 0.35, "glass": 0.6, "wood": 0.5, "metal": 1.0, "brick": 0.9,
-           "tile": 0.8, "leather": 0.3, "fabric": 0.15, "paper": 0.2, "soil": 0.7, "green": 0.15,
-           "gravel": 0.9, "other": 0.4}
+DENSITY = {"grey_speckle": 1.8, "plastic": 0.7, "glass": 1.2, "wood": 1.0, "metal": 2.0, "brick": 1.8,
+           "tile": 1.6, "leather": 0.6, "fabric": 0.3, "paper": 0.4, "soil": 1.4, "green": 0.3,
+           "gravel": 1.8, "other": 0.8}
 PX_PER_MM = 1.6  # camera scale at the table
-FORCE_N = (1.5, 10.0)  # per-jaw normal force, log-uniform
-PATCH_MM = (1.6, 5.0)  # contact radius at the two ends of the force range (a ~ N^(1/3))
+FORCE_N = (1.5, 10.0)  # per-jaw normal force: the range of the patch model below
+GENTLE_N, FIRM_N = (1.5, 3.0), (6.0, 10.0)  # the two force settings, log-uniform within each
+CENTRED, OFF_CENTRE = (0.0, 0.06), (0.2, 0.42)  # offset from the centre of mass, in object lengths
+PATCH_MM = (1.6, 5.0)  # contact radius at the two ends of the force range (a ~ N^0.6)
 SHEAR_PX = 14.0  # marker shift at slip, full-resolution sensor pixels
 
 
@@ -106,8 +112,8 @@ def draw_grasp(material: int, rng: np.random.Generator) -> Grasp:
     density = DENSITY[look] * rng.uniform(0.85, 1.15)
     mass = density * length * height * height / 1000.0 / 1000.0  # cm^3 x g/cm^3 -> kg
     friction = FRICTION[feel] * rng.uniform(0.9, 1.1)
-    force = math.exp(rng.uniform(*np.log(FORCE_N)))
-    offset = rng.uniform(0.0, 0.42) * length
+    force = math.exp(rng.uniform(*np.log(FIRM_N if rng.random() < 0.5 else GENTLE_N)))
+    offset = rng.uniform(*(CENTRED if rng.random() < 0.5 else OFF_CENTRE)) * length
     patch = patch_radius(force)
     ratio = mass * G / (2 * friction * force)
     return Grasp(material, float(length), float(height), float(density), float(mass), float(friction),
