@@ -62,6 +62,14 @@ class PatchEmbed(nn.Module):
         self.proj = nn.Conv2d(channels, dim, kernel_size=patch, stride=patch)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_autocast_enabled(x.device.type):
+            # In fp32 even under bf16 autocast: torch 2.13's CPU bf16 convolution returns garbage
+            # for 6 input channels (two stacked tactile sensors) with these patch-sized kernels
+            # (relative error 1.09 against fp32; 3 channels: 0.003), so a grasp model trained with
+            # autocast learned from noise and answered differently in fp32 (ONNX). The patch
+            # embedding is a sliver of the model's compute. tests/unit/test_model.py checks it.
+            with torch.autocast(x.device.type, enabled=False):
+                return self.proj(x.float()).flatten(2).transpose(1, 2)
         return self.proj(x).flatten(2).transpose(1, 2)
 
 

@@ -168,3 +168,18 @@ def test_single_modality_ablation_ignores_the_other_stream(modalities: str) -> N
             "embedding"]
     torch.testing.assert_close(a, b)
     assert model.cfg.num_tokens == 1 + 16
+
+
+@pytest.mark.parametrize("channels", [3, 6])
+def test_bf16_autocast_forward_agrees_with_fp32(channels: int) -> None:
+    # Training runs under bf16 autocast and the exported model in fp32: they must compute the same
+    # function. torch 2.13's CPU bf16 convolution breaks the 6-channel patch embedding (model.PatchEmbed).
+    torch.manual_seed(0)
+    model = ViTaPEs(config.compact(tactile_channels=channels, heads=(("grasp", 2),))).eval()
+    v, t = torch.randn(8, 3, 64, 64), torch.randn(8, channels, 64, 64)
+    with torch.no_grad():
+        full = model(v, t)["embedding"]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            half = model(v, t)["embedding"].float()
+    cosine = torch.nn.functional.cosine_similarity(full, half, dim=1)
+    assert cosine.min() > 0.99, cosine
