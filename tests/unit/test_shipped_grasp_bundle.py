@@ -16,7 +16,7 @@ from service.settings import Settings
 from tests.helpers import ROOT
 
 BUNDLE = ROOT / "models" / "vitapes-grasp-synth"
-MARGIN = 0.09  # 240 fresh grasps: about 3 standard errors at 80% accuracy
+MARGIN = 0.07  # 240 fresh grasps of 240 new objects: about 3 standard errors at 87.5% accuracy
 
 
 def test_manifest_declares_two_sensors_and_the_grasp_head() -> None:
@@ -38,7 +38,7 @@ def test_manifest_declares_two_sensors_and_the_grasp_head() -> None:
 def test_grasp_bundle_scores_within_margin_of_its_manifest(tmp_path: Path) -> None:
     bundle = load_bundle(BUNDLE)
     claimed = bundle.manifest.training.metrics["grasp_top1"]
-    generate_grasps(tmp_path, n=240, seed=4242, per_object=8, test_fraction=1.0, workers=2, progress=False)
+    generate_grasps(tmp_path, n=240, seed=4242, per_object=1, test_fraction=1.0, workers=2, progress=False)
     data = load_set(tmp_path, "test", bundle.visual_spec.size)
     out = BundleRunner(bundle).run(data.visual_or_blank(), data.tactile)
     assert top1(out["grasp_logits"], data.labels["grasp"]) >= claimed - MARGIN
