@@ -54,12 +54,12 @@ class Recipe:
     eval_data: str
     cross_data: str
     out: str
-    preset: str = "minimal"
+    preset: str = "compact"  # D128 L3: 1800 steps fit a 2-core CPU, and touch is learned (models/ABLATIONS.md)
     img_size: int = 96
-    steps: int = 600
+    steps: int = 1800
     batch_size: int = 32
-    lr: float = 3e-4
-    warmup_steps: int = 60
+    lr: float = 5e-4
+    warmup_steps: int = 100
     seeds: tuple[int, ...] = (0, 1)
 
     def slug(self, arm: Arm) -> str:
