@@ -2,22 +2,21 @@
 streams, each request's bytes built once, the response's status, headers and body read by hand.
 
 Why not the project's client (httpx): on this 2-core machine the load generator shares the cores
-with the server it measures, and httpx with pydantic response models costs about 1 ms of CPU per
-request (bench/README numbers: `python -m bench.wire --compare`). Every millisecond the generator
+with the server it measures, and httpx with pydantic response models costs about 3 ms of CPU per
+request (`python -m bench.wire --compare 200`; the README's Performance section). Every millisecond the generator
 spends is taken from the engine, and under overload an open-loop generator that falls behind its
-schedule counts its own backlog as server latency. This client costs a few tens of microseconds
-per request; correctness of the API is the job of service/client.py and the tests, not of this.
+schedule counts its own backlog as server latency. This client costs about 0.4 ms per request,
+parsing the answer's JSON included; correctness of the API is the job of service/client.py and the tests, not of this.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlparse
-
-import orjson
 
 
 @dataclass(frozen=True)
@@ -27,7 +26,7 @@ class Reply:
     retry_after: str | None = None
 
     def json(self) -> Any:
-        return orjson.loads(self.body)
+        return json.loads(self.body)
 
 
 class WireError(Exception):
@@ -162,7 +161,6 @@ async def _compare(url: str, bodies: list[bytes], n: int) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     import argparse
-    import json
     from pathlib import Path
 
     from bench.payloads import EXAMPLES, find_pairs, predict_bodies
