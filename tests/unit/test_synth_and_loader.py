@@ -131,12 +131,15 @@ def test_located_touch_puts_the_contact_where_the_camera_sees_the_touched_surfac
     deform = gel_deformation(inst, np.random.default_rng(1), calib, centre=(0.35, 0.65))
     h, w = deform.shape
     ys, xs = np.nonzero(deform > 0.5 * deform.max())
-    assert abs(ys.mean() / h - 0.35) < 0.06 and abs(xs.mean() / w - 0.65) < 0.06
+    assert abs(ys.mean() / h - 0.35) < 0.06
+    assert abs(xs.mean() / w - 0.65) < 0.06
 
     sample = plan_samples(1, seed=4, contacts=1)[0]
     visual, tactile = render_located(sample, "gelsight", np.random.default_rng(2))
     again = render_located(sample, "gelsight", np.random.default_rng(2))
-    assert visual.shape == (240, 320, 3) and tactile.shape == (480, 640, 3)
-    assert np.array_equal(visual, again[0]) and np.array_equal(tactile, again[1])
+    assert visual.shape == (240, 320, 3)
+    assert tactile.shape == (480, 640, 3)
+    assert np.array_equal(visual, again[0])
+    assert np.array_equal(tactile, again[1])
     left, right = visual[:, :100].astype(float), visual[:, -100:].astype(float)
     assert abs(left.mean() - right.mean()) + abs(left.std() - right.std()) > 1  # two surfaces side by side

@@ -22,7 +22,8 @@ def _answer(status: int, body: bytes, close: bool = False) -> bytes:
 
 async def _read_request(reader: asyncio.StreamReader) -> bytes:
     head = await reader.readuntil(b"\r\n\r\n")
-    length = next(int(line.split(b":")[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length"))
+    lines = head.split(b"\r\n")
+    length = next(int(line.split(b":")[1]) for line in lines if line.lower().startswith(b"content-length"))
     return await reader.readexactly(length)
 
 
@@ -53,7 +54,8 @@ def test_keeps_the_connection_alive_and_parses_the_answer() -> None:
         pool = Pool(url)
         for n in (3, 5, 7):
             reply = await pool.send(pool.predict_request(b"x" * n))
-            assert reply.status == 200 and reply.json() == {"echo": n}
+            assert reply.status == 200
+            assert reply.json() == {"echo": n}
         pool.close()
 
     asyncio.run(_serve(handler, check))
@@ -104,7 +106,8 @@ def test_an_early_answer_with_connection_close_is_read() -> None:
     async def check(url: str) -> None:
         pool = Pool(url)
         reply = await pool.send(pool.predict_request(b"z" * 1000))
-        assert reply.status == 503 and reply.json()["error"] == "server_busy"
+        assert reply.status == 503
+        assert reply.json()["error"] == "server_busy"
 
     asyncio.run(_serve(handler, check))
 
@@ -112,4 +115,5 @@ def test_an_early_answer_with_connection_close_is_read() -> None:
 def test_request_bytes_declare_the_body_length() -> None:
     raw = request_bytes("127.0.0.1:8000", "/predict", b"{}")
     assert raw.startswith(b"POST /predict HTTP/1.1\r\nHost: 127.0.0.1:8000\r\n")
-    assert b"Content-Length: 2\r\n" in raw and raw.endswith(b"\r\n\r\n{}")
+    assert b"Content-Length: 2\r\n" in raw
+    assert raw.endswith(b"\r\n\r\n{}")
