@@ -5,31 +5,33 @@ from __future__ import annotations
 import os
 import socket
 import threading
-import time
 from pathlib import Path
 
 from bench import threadcpu
 from service.threads import name_os_thread
 
 
-def _spin(seconds: float) -> None:
-    end = time.perf_counter() + seconds
-    while time.perf_counter() < end:
-        pass
-
-
 def test_a_named_thread_shows_its_name_to_the_os_and_its_cpu_is_grouped() -> None:
     seen: dict[str, str] = {}
+    named, stop = threading.Event(), threading.Event()
 
     def work() -> None:
         name_os_thread()
         seen["comm"] = Path(f"/proc/self/task/{threading.get_native_id()}/comm").read_text().strip()
-        _spin(1.0)
+        named.set()
+        # Spin until told to stop, not for a fixed time: reading /proc for every thread of a
+        # test process that holds many runtime pools can outlast any fixed spin under the GIL.
+        while not stop.is_set():
+            pass
 
     thread = threading.Thread(target=work, name="decode_7")
     thread.start()
-    shares = threadcpu.measure(os.getpid(), 0.6)
-    thread.join()
+    try:
+        assert named.wait(10)
+        shares = threadcpu.measure(os.getpid(), 0.6)
+    finally:
+        stop.set()
+        thread.join()
     assert seen["comm"] == "decode_7"
     assert shares["decode"] > 40  # one thread spinning for the whole window: most of one core
     assert shares["total"] >= shares["decode"]
