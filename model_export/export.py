@@ -65,10 +65,25 @@ def export_onnx(model: ViTaPEs, path: Path) -> float:
         torch.onnx.export(_OnnxWrapper(model), example, str(path), input_names=["visual", "tactile"],
                           output_names=names, dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
     proto = onnx.load(str(path))
+    _fix_output_widths(proto, model)
+    onnx.save(proto, str(path))
     onnx.checker.check_model(proto, full_check=True)
     if any(t.data_location == onnx.TensorProto.EXTERNAL for t in proto.graph.initializer):
         raise RuntimeError(f"{path}: export wrote external data; the bundle needs one self-contained file")
     return time.perf_counter() - start
+
+
+def _fix_output_widths(proto: onnx.ModelProto, model: ViTaPEs) -> None:
+    """Write each output's width into the graph. The TorchScript exporter leaves it symbolic where
+    no layer fixes it (with stem "none" the embedding comes straight from a Gather), and the
+    service refuses a bundle whose output shapes disagree with its manifest."""
+    widths = {"embedding": model.cfg.embed_dim,
+              **{f"{name}_logits": layer.out_features for name, layer in model.heads.items()}}
+    for output in proto.graph.output:
+        dim = output.type.tensor_type.shape.dim[1]
+        if dim.HasField("dim_param"):
+            dim.ClearField("dim_param")
+        dim.dim_value = widths[output.name]
 
 
 def parity(model: ViTaPEs, onnx_path: Path, batches: tuple[int, ...] = PARITY_BATCHES,

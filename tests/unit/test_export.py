@@ -59,3 +59,17 @@ def test_single_modality_bundle_keeps_both_inputs(tmp_path: Path) -> None:
     export_onnx(model, path)
     assert [i.name for i in onnx.load(str(path)).graph.input] == ["visual", "tactile"]
     assert max(parity(model, path, batches=(2,)).values()) <= PARITY_TOLERANCE
+
+
+def test_every_stem_exports_static_output_widths(tmp_path: Path) -> None:
+    # With stem "none" the exporter left the embedding's width symbolic, and the service refuses
+    # a bundle whose output shapes disagree with its manifest.
+    for stem in ("none", "linear", "pe_after"):
+        cfg = tiny(stem=stem)
+        model = ViTaPEs(cfg).eval()
+        path = tmp_path / f"{stem}.onnx"
+        export_onnx(model, path)
+        widths = {o.name: o.type.tensor_type.shape.dim[1].dim_value for o in onnx.load(str(path)).graph.output}
+        assert widths["embedding"] == cfg.embed_dim, stem
+        assert all(w > 0 for w in widths.values()), (stem, widths)
+        assert max(parity(model, path, batches=(2,)).values()) <= PARITY_TOLERANCE
