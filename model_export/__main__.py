@@ -1,4 +1,5 @@
-"""`python -m model_export {synth,examples,train,export,quantize,references,evaluate,from-onnx,ablate}`:
+"""`python -m model_export {synth,examples,train,export,quantize,decode-check,references,evaluate,from-onnx,
+ablate}`:
 see each verb's --help."""
 
 from __future__ import annotations
@@ -66,7 +67,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     overrides = {k: v for k, v in {"img_size": args.img_size, "modalities": args.modalities,
                                    "local_pe": args.local_pe, "global_pe": args.global_pe,
-                                   "stem": args.stem}.items() if v is not None}
+                                   "stem": args.stem, "sinusoid_scale": args.sinusoid_scale}.items()
+                 if v is not None}
     cfg = preset(args.preset, **overrides)
     opts = TrainOptions(data=Path(args.data), out=Path(args.out), mode=args.mode.replace("-", "_"),
                         steps=args.steps, batch_size=args.batch_size, lr=args.lr,
@@ -93,6 +95,7 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--local-pe", choices=["learned", "sinusoidal", "none"])
     p.add_argument("--global-pe", choices=["learned", "sinusoidal", "none"])
     p.add_argument("--stem", choices=["nonlinear", "linear", "none", "pe_after"])
+    p.add_argument("--sinusoid-scale", type=float, help="multiplies the sinusoidal PE tables (default 1)")
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-4)
@@ -160,6 +163,24 @@ def add_quantize(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     p.add_argument("--bundle", required=True)
     add_quantize_options(p, "--data", required=True)
     p.set_defaults(func=cmd_quantize)
+
+
+def cmd_decode_check(args: argparse.Namespace) -> int:
+    from model_export.decode_check import decode_check
+
+    report = decode_check(Path(args.bundle), Path(args.data), args.pairs, apply=args.apply)
+    print(json.dumps(report, indent=2))
+    return 1 if report["failures"] else 0
+
+
+def add_decode_check(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("decode-check", help="measure decoding large JPEGs at reduced DCT scale against full "
+                       "decoding; --apply declares it in the manifest if it passes the accuracy gate")
+    p.add_argument("--bundle", required=True)
+    p.add_argument("--data", required=True, help="Touch-and-Go style folder; its test split is measured")
+    p.add_argument("--pairs", type=int, default=500, help="test pairs, spread over the categories")
+    p.add_argument("--apply", action="store_true", help="write preprocess.decode and the check if it passes")
+    p.set_defaults(func=cmd_decode_check)
 
 
 def add_export(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -277,8 +298,8 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-VERBS = [add_synth, add_examples, add_train, add_export, add_quantize, add_references, add_evaluate,
-         add_from_onnx, add_ablate]
+VERBS = [add_synth, add_examples, add_train, add_export, add_quantize, add_decode_check, add_references,
+         add_evaluate, add_from_onnx, add_ablate]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -38,6 +38,10 @@ ARMS = (
     Arm("PE after g", ("--stem", "pe_after"), "3-5 below"),
     Arm("linear g", ("--stem", "linear"), "3-5 below"),
     Arm("no g", ("--stem", "none"), "3-5 below"),
+    # Not one of the paper's arms: the sinusoidal arm at the learned tables' initial scale, to tell
+    # a PE's kind from its amplitude (models/ABLATIONS.md).
+    Arm("sinusoidal scaled (x0.028)", ("--local-pe", "sinusoidal", "--global-pe", "sinusoidal",
+                                      "--sinusoid-scale", "0.028"), "-"),
 )
 
 COLUMNS = (  # (header, key in evaluate's report)

@@ -41,6 +41,10 @@ class ViTaPEsConfig:
     global_pe: PEKind = "learned"
     stem: StemKind = "nonlinear"
     modalities: Modalities = "both"
+    # Multiplies the fixed sine-cosine tables (amplitude 1) of local_pe/global_pe "sinusoidal": the
+    # stem's output starts about 0.07 RMS, so unscaled tables hold 99% of the joint sequence's energy
+    # at initialisation. 0.028 gives them the learned tables' initial RMS (0.02 std).
+    sinusoid_scale: float = 1.0
     dropout: float = 0.0
     heads: tuple[tuple[str, int], ...] = field(default=DEFAULT_HEADS)
 

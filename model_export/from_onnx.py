@@ -54,7 +54,7 @@ def onnx_state_dict(proto: onnx.ModelProto) -> dict[str, torch.Tensor]:
 def config_of(architecture: dict[str, Any], heads: list[dict[str, Any]]) -> ViTaPEsConfig:
     """The manifest's architecture and heads -> the model configuration."""
     keys = ("preset", "img_size", "patch_size", "embed_dim", "depth", "num_heads", "stem_hidden",
-            "local_pe", "global_pe", "stem", "modalities", "tactile_channels")
+            "local_pe", "global_pe", "stem", "modalities", "tactile_channels", "sinusoid_scale")
     fields = {k: architecture[k] for k in keys if k in architecture}
     return ViTaPEsConfig(**fields, heads=tuple((h["name"], len(h["labels"])) for h in heads))
 

@@ -131,14 +131,14 @@ class ViTaPEs(nn.Module):
         super().__init__()
         self.cfg = cfg
         D, n, grid = cfg.embed_dim, cfg.patches_per_modality, cfg.img_size // cfg.patch_size
-        local_sin = sincos_2d(grid, D) if cfg.local_pe == "sinusoidal" else None
+        local_sin = cfg.sinusoid_scale * sincos_2d(grid, D) if cfg.local_pe == "sinusoidal" else None
         self.patch_visual = PatchEmbed(cfg.visual_channels, cfg.patch_size, D)
         self.patch_tactile = PatchEmbed(cfg.tactile_channels, cfg.patch_size, D)
         self.pe_visual = PositionalEncoding(cfg.local_pe, n, D, local_sin)
         self.pe_tactile = PositionalEncoding(cfg.local_pe, n, D, local_sin)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, D))
         self.stem = make_stem(cfg)
-        global_sin = (sincos_1d(torch.arange(cfg.num_tokens, dtype=torch.float32), D)
+        global_sin = (cfg.sinusoid_scale * sincos_1d(torch.arange(cfg.num_tokens, dtype=torch.float32), D)
                       if cfg.global_pe == "sinusoidal" else None)
         self.pe_global = PositionalEncoding(cfg.global_pe, cfg.num_tokens, D, global_sin)
         self.blocks = nn.Sequential(*[Block(D, cfg.num_heads, cfg.mlp_ratio, cfg.dropout)

@@ -17,7 +17,7 @@ from typing import Any, Literal
 
 import numpy as np
 import onnx
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from service.errors import BundleError
 from service.preprocess import InputSpec
@@ -51,6 +51,7 @@ class ArchitectureSpec(_Schema):
     global_pe: Literal["learned", "sinusoidal", "none"] = "learned"
     stem: Literal["nonlinear", "linear", "none", "pe_after"] = "nonlinear"
     modalities: Literal["both", "visual", "tactile"] = "both"
+    sinusoid_scale: float = 1.0
 
 
 class InputEntry(_Schema):
@@ -73,12 +74,6 @@ class Inputs(_Schema):
     @property
     def pair_fields(self) -> tuple[str, ...]:
         return ("visual", "tactile", "tactile_b") if self.tactile_b is not None else ("visual", "tactile")
-
-
-class Preprocess(_Schema):
-    color: Literal["RGB"]
-    scale: Literal["1/255"]
-    resize: Literal["cv2.INTER_AREA"]
 
 
 class EmbeddingOutput(_Schema):
@@ -133,16 +128,58 @@ class PrecisionCheck(_Schema):
 
     def failures(self, gate: Gate = GATE) -> list[str]:
         """What misses the gate (empty: passed), judged on the primary (first) head."""
-        head = next(iter(self.top1_agreement))
-        out = []
-        if self.top1_agreement[head] < gate.min_top1_agreement:
-            out.append(f"{head} top-1 agreement {self.top1_agreement[head]:.4f} < {gate.min_top1_agreement}")
-        if self.min_cosine < gate.min_cosine:
-            out.append(f"min embedding cosine {self.min_cosine:.4f} < {gate.min_cosine}")
-        drop = self.fp32_accuracy[head] - self.accuracy[head]
-        if drop > gate.max_accuracy_drop:
-            out.append(f"{head} accuracy {drop * 100:.2f} points below fp32 (> {gate.max_accuracy_drop * 100})")
-        return out
+        return gate_failures(self.top1_agreement, self.min_cosine, self.accuracy, self.fp32_accuracy, "fp32", gate)
+
+
+class DecodeCheck(_Schema):
+    """Decoding JPEG frames at reduced DCT scale against decoding them in full, both through ONNX
+    Runtime fp32 on `pairs` evaluation pairs: the precisions' gate, with full decoding the reference."""
+
+    pairs: int = Field(gt=0)
+    data: str
+    top1_agreement: dict[str, float]  # per head: share of pairs with the same top-1 label
+    min_cosine: float  # smallest cosine between the two decodings' embeddings
+    accuracy: dict[str, float]  # per head, top-1 against the labels, scaled decoding
+    full_decode_accuracy: dict[str, float]
+
+    def failures(self, gate: Gate = GATE) -> list[str]:
+        return gate_failures(self.top1_agreement, self.min_cosine, self.accuracy, self.full_decode_accuracy,
+                             "full decoding", gate)
+
+
+def gate_failures(top1_agreement: dict[str, float], min_cosine: float, accuracy: dict[str, float],
+                  reference_accuracy: dict[str, float], reference: str, gate: Gate = GATE) -> list[str]:
+    """What misses `gate` (empty: passed) against `reference`, judged on the primary (first) head."""
+    head = next(iter(top1_agreement))
+    out = []
+    if top1_agreement[head] < gate.min_top1_agreement:
+        out.append(f"{head} top-1 agreement {top1_agreement[head]:.4f} < {gate.min_top1_agreement}")
+    if min_cosine < gate.min_cosine:
+        out.append(f"min embedding cosine {min_cosine:.4f} < {gate.min_cosine}")
+    drop = reference_accuracy[head] - accuracy[head]
+    if drop > gate.max_accuracy_drop:
+        out.append(f"{head} accuracy {drop * 100:.2f} points below {reference} (> {gate.max_accuracy_drop * 100})")
+    return out
+
+
+class Preprocess(_Schema):
+    color: Literal["RGB"]
+    scale: Literal["1/255"]
+    resize: Literal["cv2.INTER_AREA"]
+    # "jpeg-dct-scaled": large JPEGs decoded at reduced DCT scale (service.preprocess), allowed only
+    # with the passing check that `python -m model_export decode-check --apply` writes.
+    decode: Literal["full", "jpeg-dct-scaled"] = "full"
+    decode_check: DecodeCheck | None = None
+
+    @model_validator(mode="after")
+    def _scaled_decoding_is_checked(self) -> Preprocess:
+        if self.decode == "jpeg-dct-scaled":
+            if self.decode_check is None:
+                raise ValueError("'jpeg-dct-scaled' needs 'decode_check'; "
+                                 "`python -m model_export decode-check --apply` measures it")
+            if failures := self.decode_check.failures():
+                raise ValueError(f"'decode_check' misses the accuracy gate: {'; '.join(failures)}")
+        return self
 
 
 class PrecisionEntry(_Schema):
@@ -205,16 +242,16 @@ class Bundle:
 
     @property
     def visual_spec(self) -> InputSpec:
-        return _spec(self.manifest.inputs.visual)
+        return _spec(self.manifest.inputs.visual, self.manifest.preprocess.decode)
 
     @property
     def tactile_spec(self) -> InputSpec:
-        return _spec(self.manifest.inputs.tactile)
+        return _spec(self.manifest.inputs.tactile, self.manifest.preprocess.decode)
 
     @property
     def tactile_b_spec(self) -> InputSpec | None:
         entry = self.manifest.inputs.tactile_b
-        return _spec(entry) if entry is not None else None
+        return _spec(entry, self.manifest.preprocess.decode) if entry is not None else None
 
     @property
     def pair_fields(self) -> tuple[str, ...]:
@@ -232,8 +269,8 @@ class Bundle:
         return info
 
 
-def _spec(entry: InputEntry) -> InputSpec:
-    return InputSpec(tuple(entry.size), tuple(entry.mean), tuple(entry.std))  # type: ignore[arg-type]
+def _spec(entry: InputEntry, decode: str) -> InputSpec:
+    return InputSpec(tuple(entry.size), tuple(entry.mean), tuple(entry.std), decode)  # type: ignore[arg-type]
 
 
 def sha256_of(path: Path) -> str:

@@ -96,7 +96,8 @@ def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair]) -> dict[str, 
             image, entry = getattr(pair, field), model_info["inputs"].get(field)
             if image is None or entry is None:
                 continue
-            spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]))
+            spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]),
+                             model_info.get("preprocess", {}).get("decode", "full"))
             data = image if isinstance(image, bytes) else Path(image).read_bytes()
             rows.setdefault(entry["onnx_name"], []).append(preprocess_image(data, spec))
         for name, images in rows.items():  # a 6-channel `tactile` stacks tactile and tactile_b

@@ -3,6 +3,12 @@
 Pipeline: bytes -> sniff format -> read the declared size from the header (Pillow's lazy open;
 limits are enforced before any full decode, so a decompression bomb costs nothing) -> cv2 decode -> 8-bit RGB ->
 resize (cv2.INTER_AREA) -> float32 CHW scaled to [0, 1] and normalised by the manifest's mean/std.
+
+A bundle whose manifest says `preprocess.decode: "jpeg-dct-scaled"` (and carries the passing check
+that `python -m model_export decode-check` measured) has a JPEG at least twice its input size in
+both axes decoded at 1/2, 1/4 or 1/8 scale inside libjpeg's DCT, the smallest that still covers the
+input, before the same resize: a 640x480 GelSight frame for a 224x224 input then costs 2.4 ms
+instead of 5.5 (`python -m bench.decode`). The default, "full", decodes every pixel.
 """
 
 from __future__ import annotations
@@ -24,6 +30,14 @@ class InputSpec:
     size: tuple[int, int]  # (height, width) fed to the model
     mean: tuple[float, float, float]  # per RGB channel, on [0, 1]-scaled pixels
     std: tuple[float, float, float]
+    decode: str = "full"  # or "jpeg-dct-scaled" (module docstring): the manifest's preprocess.decode
+
+
+DECODES = ("full", "jpeg-dct-scaled")
+# libjpeg's scaled decodes, largest reduction first. IMREAD_REDUCED_* implies IMREAD_COLOR, which
+# would rotate by the EXIF orientation; the full decode (IMREAD_UNCHANGED) does not, nor may these.
+_REDUCED_READS = tuple((factor, flag | cv2.IMREAD_IGNORE_ORIENTATION) for factor, flag in (
+    (8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2)))
 
 
 @dataclass(frozen=True)
@@ -86,8 +100,21 @@ def _to_rgb8(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def decode_image(data: bytes, limits: ImageLimits | None = None) -> np.ndarray:
-    """Encoded bytes -> (H, W, 3) uint8 RGB. Raises BadImage, UnsupportedImage or ImageTooLarge."""
+def dct_reduction(width: int, height: int, fit: tuple[int, int]) -> int:
+    """The largest of 8, 4, 2 (else 1) by which a (width, height) JPEG can shrink in the DCT and still
+    cover `fit` (height, width) in both axes, so the resize after it only ever shrinks."""
+    for factor, _ in _REDUCED_READS:
+        if width >= factor * fit[1] and height >= factor * fit[0]:
+            return factor
+    return 1
+
+
+def decode_image(data: bytes, limits: ImageLimits | None = None,
+                 fit: tuple[int, int] | None = None) -> np.ndarray:
+    """Encoded bytes -> (H, W, 3) uint8 RGB. Raises BadImage, UnsupportedImage or ImageTooLarge.
+
+    fit: (height, width) the image will be resized to; given, a large JPEG is decoded at reduced
+    DCT scale (`dct_reduction`) instead of at full size."""
     limits = limits or ImageLimits()
     if not data:
         raise BadImage("the image is empty (0 bytes)")
@@ -102,8 +129,12 @@ def decode_image(data: bytes, limits: ImageLimits | None = None) -> np.ndarray:
             f"{fmt} declares {width}x{height} = {width * height} pixels; "
             f"the limit is {limits.max_pixels} pixels"
         )
+    flags = cv2.IMREAD_UNCHANGED
+    if fit is not None and fmt == "jpeg":
+        factor = dct_reduction(width, height, fit)
+        flags = dict(_REDUCED_READS).get(factor, flags)
     try:
-        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     except cv2.error:
         img = None  # OpenCV raises on some pathological files instead of returning None
     if img is None or img.size == 0:
@@ -133,8 +164,9 @@ def normalise(img: np.ndarray, spec: InputSpec) -> np.ndarray:
 
 
 def preprocess_image(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:
-    """Encoded bytes -> model-ready (3, H, W) float32 tensor."""
-    return normalise(resize_rgb(decode_image(data, limits), spec.size), spec)
+    """Encoded bytes -> model-ready (3, H, W) float32 tensor, decoded as `spec.decode` says."""
+    fit = spec.size if spec.decode == "jpeg-dct-scaled" else None
+    return normalise(resize_rgb(decode_image(data, limits, fit), spec.size), spec)
 
 
 def normalise_batch(imgs: np.ndarray, spec: InputSpec) -> np.ndarray:

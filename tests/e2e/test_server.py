@@ -28,11 +28,17 @@ def b64(data: bytes) -> str:
     return base64.b64encode(data).decode()
 
 
-def independent_preprocess(data: bytes, entry: dict) -> np.ndarray:  # type: ignore[type-arg]
+def independent_preprocess(data: bytes, entry: dict, preprocess: dict) -> np.ndarray:  # type: ignore[type-arg]
     """What a client who reads only manifest.json does; deliberately not service.preprocess."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     h, w = entry["size"]
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if preprocess.get("decode") == "jpeg-dct-scaled" and data[:3] == b"\xff\xd8\xff":
+        # the README's rule: the largest of 8, 4, 2 by which the JPEG still covers the input in both axes
+        factor = next((f for f in (8, 4, 2) if img.shape[1] >= f * w and img.shape[0] >= f * h), 1)
+        flag = {8: cv2.IMREAD_REDUCED_COLOR_8, 4: cv2.IMREAD_REDUCED_COLOR_4, 2: cv2.IMREAD_REDUCED_COLOR_2,
+                1: cv2.IMREAD_COLOR}[factor]
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
     img = (img - np.array(entry["mean"], np.float32)) / np.array(entry["std"], np.float32)
     return img.transpose(2, 0, 1)[None]
@@ -92,8 +98,8 @@ def test_default_engine_agrees_with_onnxruntime_run_independently(shared_server:
     assert engine["verified"] is True
     session = ort.InferenceSession(str(shipped_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     for v, t in pairs:
-        feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"]),
-                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"])}
+        feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
+                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"])}
         ref = dict(zip(["embedding", "category_logits"], session.run(["embedding", "category_logits"], feeds),
                        strict=True))
         got = client.predict(v, t, include_embedding=True).results[0]
@@ -112,8 +118,8 @@ def test_service_equals_onnxruntime_run_independently(fp32_server: ServerProcess
     names = ["embedding", *(h["onnx_name"] for h in manifest["outputs"]["heads"])]
     client = VitapesClient(shared_server.url)
     for v, t in pairs:
-        feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"]),
-                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"])}
+        feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
+                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"])}
         ref = dict(zip(names, session.run(names, feeds), strict=True))
         got = client.predict(v, t, top_k=100, include_embedding=True).results[0]
         emb = ref["embedding"][0] / np.linalg.norm(ref["embedding"][0])
@@ -145,8 +151,8 @@ def test_tritonclient_matches_predict(shared_server: ServerProcess, shipped_bund
     meta = client.get_model_metadata(name)
     assert [i["name"] for i in meta["inputs"]] == ["visual", "tactile"]
     v, t = pairs[0]
-    feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"]),
-             "tactile": independent_preprocess(t, manifest["inputs"]["tactile"])}
+    feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
+             "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"])}
     inputs = []
     for key, arr in feeds.items():
         inp = tc.InferInput(key, list(arr.shape), "FP32")

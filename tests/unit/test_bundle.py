@@ -110,3 +110,27 @@ def test_references_wrong_dim_or_unnormalised(bundle_copy: Path) -> None:
     refresh_sums(bundle_copy)
     with pytest.raises(BundleError, match="L2-normalised"):
         load_bundle(bundle_copy)
+
+
+CHECK = {"pairs": 40, "data": "test split", "top1_agreement": {"category": 1.0}, "min_cosine": 0.999,
+         "accuracy": {"category": 0.9}, "full_decode_accuracy": {"category": 0.9}}
+
+
+@pytest.mark.parametrize(("preprocess", "message"), [
+    ({"decode": "jpeg-dct-scaled"}, "needs 'decode_check'"),
+    ({"decode": "jpeg-dct-scaled", "decode_check": {**CHECK, "min_cosine": 0.9}}, "misses the accuracy gate"),
+    ({"decode": "jpeg-dct-scaled", "decode_check": {**CHECK, "accuracy": {"category": 0.8}}},
+     "points below full decoding"),
+    ({"decode": "half"}, "preprocess.decode"),
+])
+def test_scaled_decoding_needs_a_passing_check(bundle_copy: Path, preprocess: dict, message: str) -> None:  # type: ignore[type-arg]
+    edit_manifest(bundle_copy, lambda m: m["preprocess"].update(preprocess))
+    with pytest.raises(BundleError, match=message):
+        load_bundle(bundle_copy)
+
+
+def test_a_checked_scaled_decode_reaches_the_input_specs(bundle_copy: Path) -> None:
+    assert load_bundle(bundle_copy).tactile_spec.decode == "full"  # the default for older manifests
+    edit_manifest(bundle_copy, lambda m: m["preprocess"].update(decode="jpeg-dct-scaled", decode_check=CHECK))
+    bundle = load_bundle(bundle_copy)
+    assert bundle.visual_spec.decode == bundle.tactile_spec.decode == "jpeg-dct-scaled"

@@ -146,6 +146,13 @@ def test_pe_kinds(kind: str) -> None:
         assert torch.count_nonzero(pe.table) > 0
 
 
+def test_sinusoid_scale_multiplies_both_fixed_tables() -> None:
+    plain = ViTaPEs(config.tiny(local_pe="sinusoidal", global_pe="sinusoidal"))
+    scaled = ViTaPEs(config.tiny(local_pe="sinusoidal", global_pe="sinusoidal", sinusoid_scale=0.028))
+    for name in ("pe_visual", "pe_tactile", "pe_global"):
+        torch.testing.assert_close(getattr(scaled, name).table, 0.028 * getattr(plain, name).table)
+
+
 @pytest.mark.parametrize(("stem", "kind"), [("linear", nn.Linear), ("none", nn.Identity)])
 def test_stem_ablations(stem: str, kind: type) -> None:
     assert isinstance(ViTaPEs(config.tiny(stem=stem)).stem, kind)

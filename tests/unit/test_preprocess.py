@@ -13,6 +13,7 @@ from service.errors import BadImage, ImageTooLarge, UnsupportedImage
 from service.preprocess import (
     ImageLimits,
     InputSpec,
+    dct_reduction,
     declared_size,
     decode_image,
     normalise,
@@ -135,3 +136,30 @@ def test_jpeg_header_size_without_decoding(rgb: np.ndarray) -> None:
     assert declared_size(data, "jpeg") == (1000, 700)
     with pytest.raises(ImageTooLarge, match="1000x700"):
         decode_image(data, ImageLimits(max_pixels=500_000))
+
+
+@pytest.mark.parametrize(("size", "fit", "factor"), [
+    ((640, 480), (224, 224), 2),  # a GelSight frame for the default model
+    ((640, 480), (64, 64), 4),
+    ((4000, 3000), (224, 224), 8),
+    ((320, 240), (224, 224), 1),  # the camera frame: already close to the input
+    ((640, 200), (224, 224), 1),  # one axis too short
+])
+def test_dct_reduction_never_goes_below_the_input(size: tuple[int, int], fit: tuple[int, int], factor: int) -> None:
+    assert dct_reduction(*size, fit) == factor
+
+
+def test_scaled_decoding_is_close_to_full_decoding_of_a_genuine_frame(gelsight_frames: np.ndarray) -> None:
+    frame = gelsight_frames[3]  # 480x640 RGB
+    jpeg = encode(frame[:, :, ::-1], ".jpg", IMWRITE_JPEG_QUALITY=95)
+    reduced = decode_image(jpeg, fit=(224, 224))
+    assert reduced.shape == (240, 320, 3)
+    full = decode_image(jpeg)
+    assert full.shape == (480, 640, 3)
+    scaled_spec = InputSpec(SPEC.size, SPEC.mean, SPEC.std, "jpeg-dct-scaled")
+    a, b = preprocess_image(jpeg, SPEC), preprocess_image(jpeg, scaled_spec)
+    assert a.shape == b.shape == (3, 224, 224)
+    pixel_error = np.abs(a - b) * np.asarray(SPEC.std, np.float32)[:, None, None] * 255  # back to 0-255 levels
+    assert 0 < pixel_error.mean() < 1.5  # not the same decode, but within a grey level on average
+    png = encode(frame[:, :, ::-1], ".png")
+    assert decode_image(png, fit=(224, 224)).shape == (480, 640, 3)  # only JPEG scales in its DCT

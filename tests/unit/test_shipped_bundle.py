@@ -104,3 +104,14 @@ def test_every_verified_precision_meets_the_gate_on_fresh_pairs(shipped_bundle: 
     for (runtime, precision), check in checks.items():
         if bundle.verified(runtime, precision):  # what the manifest promises holds on pairs it never saw
             assert not check.failures(), (runtime, precision, check)
+
+
+@pytest.mark.slow
+def test_the_declared_scaled_decode_meets_the_gate_on_fresh_pairs(shipped_bundle: Path, fresh_test_set: Path) -> None:
+    from model_export.decode_check import SCALED, check_decode
+
+    bundle = load_bundle(shipped_bundle)
+    assert bundle.manifest.preprocess.decode == SCALED  # the card's "Decoding" section
+    check, _ = check_decode(bundle, fresh_test_set, limit=200, others=False)
+    assert check.pairs == 200
+    assert not check.failures(), check
