@@ -7,8 +7,8 @@ resize (cv2.INTER_AREA) -> float32 CHW scaled to [0, 1] and normalised by the ma
 A bundle whose manifest says `preprocess.decode: "jpeg-dct-scaled"` (and carries the passing check
 that `python -m model_export decode-check` measured) has a JPEG at least twice its input size in
 both axes decoded at 1/2, 1/4 or 1/8 scale inside libjpeg's DCT, the smallest that still covers the
-input, before the same resize: a 640x480 GelSight frame for a 224x224 input then costs 2.4 ms
-instead of 5.5 (`python -m bench.decode`). The default, "full", decodes every pixel.
+input, before the same resize: a 640x480 GelSight frame for a 224x224 input then takes 2.3 ms to
+decode and resize instead of 3.8 (`python -m bench.decode`). The default, "full", decodes every pixel.
 """
 
 from __future__ import annotations
