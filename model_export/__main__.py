@@ -260,12 +260,15 @@ def add_from_onnx(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
-    from model_export.ablate import Recipe, ablate
+    from model_export.ablate import Recipe, ablate, init_energy
 
     recipe = Recipe(data=args.data, eval_data=args.eval_data, cross_data=args.cross_data, out=args.out,
                     preset=args.preset, img_size=args.img_size, steps=args.steps,
                     batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                     seeds=tuple(int(s) for s in args.seeds.split(",")))
+    if args.init_energy:
+        print(init_energy(recipe))
+        return 0
     path = ablate(recipe, only=args.only.split(",") if args.only else None)
     print(path.read_text())
     return 0
@@ -285,6 +288,8 @@ def add_ablate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--warmup-steps", type=int, default=100)
     p.add_argument("--seeds", default="0,1", help="comma-separated")
     p.add_argument("--only", help="comma-separated arm slugs to run (others are reported if done)")
+    p.add_argument("--init-energy", action="store_true", help="train nothing: print each arm's joint-sequence "
+                   "RMS and input-dependent energy share at initialisation")
     p.set_defaults(func=cmd_ablate)
 
 

@@ -130,6 +130,35 @@ def table(recipe: Recipe, results: dict[tuple[str, int], dict[str, float]]) -> s
     return "\n".join(lines) + "\n"
 
 
+def arm_config(arm: Arm) -> dict[str, Any]:
+    """The arm's train flags as ViTaPEsConfig overrides ("--local-pe none" -> local_pe="none")."""
+    pairs = zip(arm.flags[0::2], arm.flags[1::2], strict=True)
+    return {flag[2:].replace("-", "_"): float(value) if flag == "--sinusoid-scale" else value
+            for flag, value in pairs}
+
+
+def init_energy(recipe: Recipe, batch: int = 16, seed: int = 0) -> str:
+    """Markdown: per arm, at initialisation, the RMS of the joint sequence that enters the encoder
+    (after g and the PEs) and the share of its energy that depends on the input (its variance over
+    a batch of random normalised images, over its mean square). No training: a few seconds."""
+    import torch
+
+    from model_export.config import preset
+    from model_export.model import ViTaPEs
+
+    torch.manual_seed(seed)
+    size = recipe.img_size
+    visual, tactile = torch.randn(batch, 3, size, size), torch.randn(batch, 3, size, size)
+    lines = ["| arm | token RMS | input-dependent share of energy |", "|---|---|---|"]
+    for arm in ARMS:
+        model = ViTaPEs(preset(recipe.preset, img_size=size, **arm_config(arm))).eval()
+        with torch.no_grad():
+            x = model.fuse(model.embed_visual(visual), model.embed_tactile(tactile))
+        energy = float(x.pow(2).mean())
+        lines.append(f"| {arm.name} | {energy ** 0.5:.3f} | {float(x.var(0).mean()) / energy:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
 def ablate(recipe: Recipe, only: list[str] | None = None) -> Path:
     """Run every (arm, seed) in seed-major order (one seed of every arm first), rewriting
     `<out>/table.md` after each; returns its path."""

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_export.ablate import ARMS, Recipe, table
+from model_export.ablate import ARMS, Recipe, arm_config, init_energy, table
 from model_export.from_onnx import checkpoint_from_bundle, load_bundle_model, parity_with_onnx
 from model_export.train import TACTILE_SPEC, background_estimate, load_checkpoint, sensor_augment
 from service.preprocess import InputSpec, normalise_batch
@@ -103,3 +103,14 @@ def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
     assert text.count("not run") == 7 * (len(ARMS) - 1)
     assert len({recipe.slug(a) for a in ARMS}) == len(ARMS)
     assert recipe.commands(ARMS[5], 1)[0][-2:] == ["--seed", "1"]
+
+
+def test_init_energy_shows_fixed_tables_swamping_the_tokens() -> None:
+    assert arm_config(ARMS[-1]) == {"local_pe": "sinusoidal", "global_pe": "sinusoidal", "sinusoid_scale": 0.028}
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:]
+            for line in init_energy(Recipe(data="d", eval_data="e", cross_data="c", out="o", preset="tiny",
+                                           img_size=32)).splitlines()[2:]}
+    assert set(rows) == {a.name for a in ARMS}
+    share = {name: float(cells[1].strip(" |")) for name, cells in rows.items()}
+    assert share["sinusoidal local and global"] < 0.1 < share["both learned (reference)"]  # amplitude-1 tables
+    assert share["sinusoidal scaled (x0.028)"] > 0.1
