@@ -47,7 +47,8 @@ def test_batch_rows_are_independent_in_onnx(tmp_path: Path) -> None:
 def test_bundle_manifest_is_complete(tiny_bundle: Path) -> None:
     m = json.loads((tiny_bundle / "manifest.json").read_text())
     assert m["format"] == "vitapes-bundle/1"
-    assert m["preprocess"] == {"color": "RGB", "scale": "1/255", "resize": "cv2.INTER_AREA"}
+    assert m["preprocess"] == {"color": "RGB", "scale": "1/255", "resize": "cv2.INTER_AREA", "decode": "full",
+                               "decode_check": None}
     assert [h["name"] for h in m["outputs"]["heads"]] == ["category", "hardness", "texture"]
     assert set(m["files"]) == {"model.onnx", "references.npz"}
     assert (tiny_bundle / "MODEL_CARD.md").exists()
