@@ -62,8 +62,11 @@ start_image() {  # start_image LOG [-e NAME=VALUE ...]: run the image's command,
   local log=$1; shift
   PORT=$(free_port)
   echo "== running '$CMD' on 127.0.0.1:$PORT $*"
+  rm -f "$MNT/tmp/server.pid" "$MNT/tmp/server.rc"
+  # The server's own exit code goes to a file: buildah itself has exited non-zero (a Go trace)
+  # after a clean server exit on these machines, and that is not the image's fault.
   buildah run --isolation=chroot --network=host --user vitapes -e VITAPES_HOST=127.0.0.1 -e VITAPES_PORT="$PORT" \
-    "$@" "$CTR" -- sh -c "echo \$\$ > /tmp/server.pid; exec $CMD" >"$log" 2>&1 &
+    "$@" "$CTR" -- sh -c "$CMD & echo \$! > /tmp/server.pid; wait \$!; echo \$? > /tmp/server.rc" >"$log" 2>&1 &
   RUNNER=$!
   for _ in $(seq 1 120); do
     if curl -fsS "http://127.0.0.1:$PORT/health/ready" >/dev/null 2>&1; then break; fi
@@ -81,8 +84,11 @@ stop_image() {  # SIGTERM, a clean exit within the drain time, exit code 0
   kill -TERM "$SERVER_PID"
   for _ in $(seq 1 40); do kill -0 "$SERVER_PID" 2>/dev/null || break; sleep 0.5; done
   if kill -0 "$SERVER_PID" 2>/dev/null; then echo "did not stop on SIGTERM"; exit 1; fi
-  wait "$RUNNER" && rc=0 || rc=$?
-  [ "$rc" = 0 ] || { echo "exit code $rc after SIGTERM"; tail -20 "$log"; exit 1; }
+  for _ in $(seq 1 20); do [ -s "$MNT/tmp/server.rc" ] && break; sleep 0.5; done
+  rc=$(cat "$MNT/tmp/server.rc" 2>/dev/null || echo "unknown (no exit code written)")
+  [ "$rc" = 0 ] || { echo "the server's exit code after SIGTERM: $rc"; tail -20 "$log"; exit 1; }
+  wait "$RUNNER" && runner_rc=0 || runner_rc=$?
+  [ "$runner_rc" = 0 ] || echo "note: buildah run exited $runner_rc after the server exited 0"
   SERVER_PID=""
 }
 
