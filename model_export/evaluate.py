@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from model_export.data.samples import DataError, PairSet, load_set, normalise_stacked
+from model_export.materials import CATEGORIES
 from service.bundle import Bundle, load_bundle
 from service.engines.base import Engine
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
@@ -75,6 +76,17 @@ def zero_shot(queries: np.ndarray, q_labels: np.ndarray, refs: np.ndarray, r_lab
     return float((r_labels[nearest] == q_labels).mean())
 
 
+def top1_by_feel(logits: np.ndarray, labels: np.ndarray, names: list[str]) -> dict[str, float] | None:
+    """Category top-1 on the generator's categories whose feel has a twin (a material that feels
+    the same: touch alone cannot tell them apart; on `synth --located-touch` data only where the
+    contact sits can) and on the others; None where the labels are not the generator's categories."""
+    if names != [c[0] for c in CATEGORIES]:
+        return None
+    twins = [i for i, (_, _, feel) in enumerate(CATEGORIES) if sum(c[2] == feel for c in CATEGORIES) > 1]
+    mask = np.isin(labels, twins)
+    return {"twins": top1(logits[mask], labels[mask]), "others": top1(logits[~mask], labels[~mask])}
+
+
 def _load(root: Path, split: str, bundle: Bundle) -> PairSet:
     data = load_set(root, split, bundle.visual_spec.size, bundle.manifest.architecture.tactile_channels // 3)
     missing = [h.name for h in bundle.manifest.outputs.heads if h.name not in data.labels]
@@ -97,6 +109,9 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
     report: dict[str, Any] = {"bundle": str(bundle_dir), "data": str(data), "test_pairs": len(test)}
     for head, onnx_name in heads.items():
         report[f"{head}_top1"] = top1(out[onnx_name], test.labels[head])
+    if "category" in heads and (split := top1_by_feel(out[heads["category"]], test.labels["category"],
+                                                      test.label_names["category"])) is not None:
+        report["category_top1_by_feel"] = split
     ref = _load(data, "train", bundle)
     refs = runner.run(ref.visual_or_blank(), ref.tactile)[emb_name]
     r_labels = ref.labels[primary]

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from model_export.__main__ import main as cli
@@ -35,6 +36,22 @@ def test_tiny_train_export_evaluate(synth_dir: Path, tmp_path: Path) -> None:
     for key in ("category_top1", "hardness_top1", "texture_top1", "zero_shot_top1_same_sensor"):
         assert 0.0 <= report[key] <= 1.0
     assert list(report["tactile_masking_category_top1"]) == ["0.0", "0.2", "0.4", "0.6", "0.8", "1.0"]
+    assert set(report["category_top1_by_feel"]) == {"twins", "others"}  # the generator's categories
+    assert "category_top1_by_feel" not in report["manifest_metrics"]
+
+
+def test_the_feel_split_names_the_generators_eight_twin_categories() -> None:
+    from model_export.evaluate import top1_by_feel
+    from model_export.materials import CATEGORIES
+
+    names = [c[0] for c in CATEGORIES]
+    labels = np.arange(len(names))
+    split = top1_by_feel(np.eye(len(names))[labels], labels, names)  # every answer right
+    assert split == {"twins": 1.0, "others": 1.0}
+    twins = {"Glass", "Metal", "Plastic", "Tile", "Leather", "Paper", "Brick", "Gravel"}  # the README's pairs
+    wrong = np.array([(i + 1) % len(names) if n in twins else i for i, n in enumerate(names)])
+    assert top1_by_feel(np.eye(len(names))[wrong], labels, names) == {"twins": 0.0, "others": 1.0}
+    assert top1_by_feel(np.eye(2)[[0, 1]], np.array([0, 1]), ["a", "b"]) is None
 
 
 @pytest.mark.slow
