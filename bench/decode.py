@@ -37,7 +37,7 @@ def _median_ms(fn: Callable[[Any], Any], items: list[Any], repeats: int) -> floa
 
 def stages(images: list[bytes], spec: InputSpec, repeats: int) -> dict[str, Any]:
     """Per stage, as the bundle's `preprocess.decode` says (a scaled JPEG decode yields a smaller image)."""
-    fit = spec.size if spec.decode == "jpeg-dct-scaled" else None
+    fit = spec.decode_fit
     decoded = [decode_image(b, fit=fit) for b in images]
     resized = [resize_rgb(img, spec.size) for img in decoded]
     return {"decode": spec.decode, "size": list(decoded[0].shape[:2]),

@@ -32,12 +32,17 @@ class InputSpec:
     std: tuple[float, float, float]
     decode: str = "full"  # or "jpeg-dct-scaled" (module docstring): the manifest's preprocess.decode
 
+    @property
+    def decode_fit(self) -> tuple[int, int] | None:
+        """What `decode_image` may scale a JPEG down to: the input size, or None (full decoding)."""
+        return self.size if self.decode == "jpeg-dct-scaled" else None
+
 
 DECODES = ("full", "jpeg-dct-scaled")
 # libjpeg's scaled decodes, largest reduction first. IMREAD_REDUCED_* implies IMREAD_COLOR, which
 # would rotate by the EXIF orientation; the full decode (IMREAD_UNCHANGED) does not, nor may these.
-_REDUCED_READS = tuple((factor, flag | cv2.IMREAD_IGNORE_ORIENTATION) for factor, flag in (
-    (8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2)))
+_REDUCED_READS = {factor: flag | cv2.IMREAD_IGNORE_ORIENTATION for factor, flag in (
+    (8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))}
 
 
 @dataclass(frozen=True)
@@ -103,7 +108,7 @@ def _to_rgb8(img: np.ndarray) -> np.ndarray:
 def dct_reduction(width: int, height: int, fit: tuple[int, int]) -> int:
     """The largest of 8, 4, 2 (else 1) by which a (width, height) JPEG can shrink in the DCT and still
     cover `fit` (height, width) in both axes, so the resize after it only ever shrinks."""
-    for factor, _ in _REDUCED_READS:
+    for factor in _REDUCED_READS:
         if width >= factor * fit[1] and height >= factor * fit[0]:
             return factor
     return 1
@@ -131,8 +136,7 @@ def decode_image(data: bytes, limits: ImageLimits | None = None,
         )
     flags = cv2.IMREAD_UNCHANGED
     if fit is not None and fmt == "jpeg":
-        factor = dct_reduction(width, height, fit)
-        flags = dict(_REDUCED_READS).get(factor, flags)
+        flags = _REDUCED_READS.get(dct_reduction(width, height, fit), flags)
     try:
         img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     except cv2.error:
@@ -165,8 +169,7 @@ def normalise(img: np.ndarray, spec: InputSpec) -> np.ndarray:
 
 def preprocess_image(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:
     """Encoded bytes -> model-ready (3, H, W) float32 tensor, decoded as `spec.decode` says."""
-    fit = spec.size if spec.decode == "jpeg-dct-scaled" else None
-    return normalise(resize_rgb(decode_image(data, limits, fit), spec.size), spec)
+    return normalise(resize_rgb(decode_image(data, limits, spec.decode_fit), spec.size), spec)
 
 
 def normalise_batch(imgs: np.ndarray, spec: InputSpec) -> np.ndarray:
