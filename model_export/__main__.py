@@ -1,5 +1,5 @@
-"""`python -m model_export {synth,examples,train,export,quantize,decode-check,references,evaluate,from-onnx,
-ablate}`:
+"""`python -m model_export {synth,no-contact-frame,examples,train,export,quantize,decode-check,references,
+evaluate,from-onnx,ablate}`:
 see each verb's --help."""
 
 from __future__ import annotations
@@ -47,6 +47,22 @@ def add_synth(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.set_defaults(func=cmd_synth)
 
 
+def cmd_no_contact_frame(args: argparse.Namespace) -> int:
+    from model_export.synth import write_no_contact_frame
+
+    write_no_contact_frame(args.sensor, Path(args.out))
+    print(json.dumps({"sensor": args.sensor, "frame": args.out}))
+    return 0
+
+
+def add_no_contact_frame(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("no-contact-frame", help="write a sensor's genuine no-contact frame (taxim's), the "
+                       "reference that --tactile-reference and a bundle's sensors/ subtract")
+    p.add_argument("--sensor", choices=["gelsight", "gelsight_mini"], required=True)
+    p.add_argument("--out", required=True, help="image file to write (.png keeps it lossless)")
+    p.set_defaults(func=cmd_no_contact_frame)
+
+
 def cmd_examples(args: argparse.Namespace) -> int:
     from model_export.examples import make_examples
 
@@ -76,7 +92,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                         bf16=not args.no_bf16, threads=args.threads, max_minutes=args.max_minutes,
                         init=Path(args.init) if args.init else None, tactile_sensors=args.tactile_sensors,
                         augment=args.augment, init_heads=args.init_heads, sensor_aug=args.sensor_aug,
-                        save_every=args.save_every)
+                        save_every=args.save_every, sensor=args.sensor or "",
+                        tactile_reference=Path(args.tactile_reference) if args.tactile_reference else None)
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
     return 0
@@ -117,22 +134,37 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--sensor-aug", type=float, default=0.0, metavar="P",
                    help="probability per pair of a random sensor look for the tactile frame (other "
                    "background and colour response; see train.sensor_augment)")
+    p.add_argument("--tactile-reference", metavar="IMAGE",
+                   help="the training sensor's no-contact frame: tactile frames are fed as frame minus it "
+                   "(`no-contact-frame` writes taxim's); --sensor-aug then varies the colour response only")
+    p.add_argument("--sensor", help="the name of --tactile-reference's sensor (default: the data's synth.json)")
     p.add_argument("--save-every", type=int, default=200, help="steps between resumable checkpoints")
     p.set_defaults(func=cmd_train)
 
 
+def _sensor_frame_args(values: list[str]) -> dict[str, Path]:
+    frames = {}
+    for value in values:
+        name, sep, path = value.partition("=")
+        if not sep or not name or not path:
+            raise SystemExit(f"--sensor-frame {value!r}: write NAME=IMAGE, e.g. gelsight_mini=mini.png")
+        frames[name] = Path(path)
+    return frames
+
+
 def cmd_export(args: argparse.Namespace) -> int:
-    from model_export.export import export_bundle
+    from model_export.export import copy_sensor_frames, export_bundle
     from model_export.train import load_checkpoint
 
     model, meta = load_checkpoint(Path(args.checkpoint))
     out = Path(args.out)
     metrics = json.loads(Path(args.metrics).read_text()).get("manifest_metrics", {}) if args.metrics else {}
     card = Path(args.card).read_text() if args.card else None
+    frames = copy_sensor_frames(meta, Path(args.checkpoint).parent, _sensor_frame_args(args.sensor_frame), out)
     _, report = export_bundle(model, meta, out, name=args.name or out.name, version=args.version,
                               references_data=Path(args.references_data) if args.references_data else None,
                               references_split=args.references_split, per_class=args.per_class,
-                              metrics=metrics, card=card)
+                              metrics=metrics, card=card, sensor_frames=frames)
     if args.calib_data:
         report["quantize"] = _quantize(out, args.calib_data, args.eval_data, args.method)
     print(json.dumps(report, indent=2))
@@ -194,6 +226,9 @@ def add_export(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--per-class", type=int, default=4, help="references per category")
     p.add_argument("--metrics", help="evaluate --json output; its manifest_metrics go into the manifest")
     p.add_argument("--card", help="MODEL_CARD.md to include")
+    p.add_argument("--sensor-frame", action="append", default=[], metavar="NAME=IMAGE",
+                   help="a model trained on difference frames (train --tactile-reference): another sensor's "
+                   "no-contact frame for the bundle's sensors/ (repeatable; the training sensor's comes along)")
     add_quantize_options(p, "--calib-data", required=False)
     p.set_defaults(func=cmd_export)
 
@@ -303,8 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-VERBS = [add_synth, add_examples, add_train, add_export, add_quantize, add_decode_check, add_references,
-         add_evaluate, add_from_onnx, add_ablate]
+VERBS = [add_synth, add_no_contact_frame, add_examples, add_train, add_export, add_quantize, add_decode_check,
+         add_references, add_evaluate, add_from_onnx, add_ablate]
 
 if __name__ == "__main__":
     sys.exit(main())

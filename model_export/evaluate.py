@@ -18,13 +18,13 @@ from typing import Any
 
 import numpy as np
 
-from model_export.data.samples import DataError, PairSet, load_set, normalise_stacked
+from model_export.data.samples import DataError, PairSet, load_set, normalise_stacked, tactile_spec_of
 from model_export.materials import CATEGORIES
 from service.bundle import Bundle, load_bundle
 from service.engines.base import Engine
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
 from service.pipeline import l2_normalise
-from service.preprocess import normalise_batch
+from service.preprocess import InputSpec, normalise_batch
 
 logger = logging.getLogger(__name__)
 
@@ -38,13 +38,15 @@ class BundleRunner:
         self.names = self.engine.output_names
 
     def run(self, visual_u8: np.ndarray, tactile_u8: np.ndarray, mask_fraction: float = 0.0,
-            seed: int = 0, batch: int = 16) -> dict[str, np.ndarray]:
-        """uint8 (N, H, W, 3) pairs -> outputs by ONNX name (embedding L2-normalised)."""
+            seed: int = 0, batch: int = 16, tactile: InputSpec | None = None) -> dict[str, np.ndarray]:
+        """uint8 (N, H, W, 3) pairs -> outputs by ONNX name (embedding L2-normalised). tactile: the
+        tactile frames' spec (`tactile_spec_of` the data), else the bundle's training sensor's."""
+        tactile = tactile or self.bundle.tactile_spec
         rng = np.random.default_rng(seed)
         outs: dict[str, list[np.ndarray]] = {n: [] for n in self.names}
         for start in range(0, len(visual_u8), batch):
             v = normalise_batch(visual_u8[start:start + batch], self.bundle.visual_spec)
-            t = normalise_stacked(tactile_u8[start:start + batch], self.bundle.tactile_spec)
+            t = normalise_stacked(tactile_u8[start:start + batch], tactile)
             if mask_fraction > 0:
                 t = mask_patches(t, self.bundle.manifest.architecture.patch_size, mask_fraction, rng)
             for name, value in self.engine.infer({"visual": v, "tactile": t}).items():
@@ -105,7 +107,7 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
     primary = next(iter(heads))
     test = _load(data, "test", bundle)
     v = test.visual_or_blank()
-    out = runner.run(v, test.tactile)
+    out = runner.run(v, test.tactile, tactile=tactile_spec_of(bundle, test))
     report: dict[str, Any] = {"bundle": str(bundle_dir), "data": str(data), "test_pairs": len(test)}
     for head, onnx_name in heads.items():
         report[f"{head}_top1"] = top1(out[onnx_name], test.labels[head])
@@ -113,18 +115,19 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
                                                       test.label_names["category"])) is not None:
         report["category_top1_by_feel"] = split
     ref = _load(data, "train", bundle)
-    refs = runner.run(ref.visual_or_blank(), ref.tactile)[emb_name]
+    refs = runner.run(ref.visual_or_blank(), ref.tactile, tactile=tactile_spec_of(bundle, ref))[emb_name]
     r_labels = ref.labels[primary]
     report["zero_shot_head"] = primary
     report["zero_shot_references"] = len(ref)
     report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], test.labels[primary], refs, r_labels)
     report[f"tactile_masking_{primary}_top1"] = {  # p = 0 is the unmasked pass above
         f"{p:.1f}": report[f"{primary}_top1"] if p == 0 else
-        top1(runner.run(v, test.tactile, mask_fraction=p, seed=1)[heads[primary]], test.labels[primary])
+        top1(runner.run(v, test.tactile, mask_fraction=p, seed=1, tactile=tactile_spec_of(bundle, test))[
+            heads[primary]], test.labels[primary])
         for p in mask_fractions}
     if cross_data is not None:
         cross = _load(cross_data, "test", bundle)
-        c_out = runner.run(cross.visual_or_blank(), cross.tactile)
+        c_out = runner.run(cross.visual_or_blank(), cross.tactile, tactile=tactile_spec_of(bundle, cross))
         report["cross_sensor_data"] = str(cross_data)
         report[f"cross_sensor_{primary}_top1"] = top1(c_out[heads[primary]], cross.labels[primary])
         report["zero_shot_top1_cross_sensor"] = zero_shot(c_out[emb_name], cross.labels[primary], refs, r_labels)

@@ -9,6 +9,7 @@ from a labelled set, embedded with the exported ONNX model itself -> manifest.js
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -111,8 +112,10 @@ def check_parity(diffs: dict[str, float]) -> None:
 
 
 def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
-                 metrics: dict[str, float]) -> dict[str, Any]:
-    """The manifest without its file sums, validated by the service's own schema (service.bundle)."""
+                 metrics: dict[str, float], sensor_frames: dict[str, str] | None = None) -> dict[str, Any]:
+    """The manifest without its file sums, validated by the service's own schema (service.bundle).
+    sensor_frames: sensor name -> its no-contact frame's file in the bundle, for a model trained on
+    difference frames (the checkpoint's `inputs.tactile.reference_sensor` names the training one)."""
     cfg = model.cfg
     labels = meta["labels"]
     inputs = {m: {"onnx_name": m, "size": list(meta["inputs"][m]["size"]),
@@ -129,7 +132,8 @@ def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
                          "global_pe": cfg.global_pe, "stem": cfg.stem, "modalities": cfg.modalities,
                          "tactile_channels": cfg.tactile_channels, "sinusoid_scale": cfg.sinusoid_scale},
         "inputs": inputs,
-        "preprocess": {"color": "RGB", "scale": "1/255", "resize": "cv2.INTER_AREA"},
+        "preprocess": {"color": "RGB", "scale": "1/255", "resize": "cv2.INTER_AREA",
+                       **tactile_reference_entry(meta, sensor_frames or {})},
         "outputs": {"embedding": {"onnx_name": "embedding", "dim": cfg.embed_dim},
                     "heads": [{"name": h, "onnx_name": f"{h}_logits", "labels": list(labels[h])}
                               for h, _ in cfg.heads]},
@@ -140,6 +144,40 @@ def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
     return manifest.model_dump(mode="json")
 
 
+def tactile_reference_entry(meta: dict[str, Any], sensor_frames: dict[str, str]) -> dict[str, Any]:
+    """The manifest's `preprocess.tactile_reference`, or nothing for a model fed frames as they are."""
+    trained_on = meta["inputs"]["tactile"].get("reference_sensor")
+    if trained_on is None:
+        if sensor_frames:
+            raise ValueError("--sensor-frame: this checkpoint was trained on tactile frames as they are "
+                             "(no --tactile-reference); it takes no sensor frames")
+        return {}
+    return {"tactile_reference": {"mode": "subtract", "trained_on": trained_on, "frames": sensor_frames}}
+
+
+def copy_sensor_frames(meta: dict[str, Any], checkpoint_dir: Path, extra: dict[str, Path],
+                       out: Path) -> dict[str, str]:
+    """Copy the training sensor's no-contact frame (kept beside the checkpoint) and `extra` ones into
+    `out`/sensors/ -> sensor name -> file in the bundle."""
+    tactile = meta["inputs"]["tactile"]
+    frames = dict(extra)
+    if "reference_sensor" in tactile:
+        trained_on = tactile["reference_sensor"]
+        if trained_on in frames:
+            raise ValueError(f"--sensor-frame {trained_on}: that is the training sensor, whose frame the "
+                             "checkpoint brings; a unit of your own goes in VITAPES_SENSOR_FRAMES at serving")
+        frames[trained_on] = checkpoint_dir / tactile["reference_file"]
+    written = {}
+    for sensor, source in sorted(frames.items()):
+        if not source.is_file():
+            raise ValueError(f"sensor {sensor}: no-contact frame {source} not found")
+        file = f"sensors/{sensor}{source.suffix.lower()}"
+        (out / "sensors").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, out / file)
+        written[sensor] = file
+    return written
+
+
 def write_references(path: Path, embeddings: np.ndarray, ids: list[str], labels: list[str]) -> None:
     emb = l2_normalise(embeddings.astype(np.float32))
     np.savez(path, embeddings=emb, ids=np.array(ids, dtype=str), labels=np.array(labels, dtype=str))
@@ -148,8 +186,10 @@ def write_references(path: Path, embeddings: np.ndarray, ids: list[str], labels:
 def export_bundle(model: ViTaPEs, meta: dict[str, Any], out: Path, name: str, version: str,
                   references_data: Path | None = None, references_split: str = "test",
                   per_class: int = 4, metrics: dict[str, float] | None = None,
-                  card: str | None = None) -> tuple[Bundle, dict[str, Any]]:
-    """Export, check, and write a complete bundle to `out`; returns the loaded bundle and a report."""
+                  card: str | None = None, sensor_frames: dict[str, str] | None = None
+                  ) -> tuple[Bundle, dict[str, Any]]:
+    """Export, check, and write a complete bundle to `out`; returns the loaded bundle and a report.
+    sensor_frames: as `copy_sensor_frames` wrote them into `out`."""
     from model_export.references import build_references, unsealed_bundle
 
     out.mkdir(parents=True, exist_ok=True)
@@ -157,7 +197,7 @@ def export_bundle(model: ViTaPEs, meta: dict[str, Any], out: Path, name: str, ve
     diffs = parity(model, out / "model.onnx")
     check_parity(diffs)
     logger.info("exported %s in %.1fs; parity %s", out / "model.onnx", seconds, diffs)
-    manifest = manifest_for(model, meta, name, version, metrics or {})
+    manifest = manifest_for(model, meta, name, version, metrics or {}, sensor_frames)
     if references_data is not None:
         emb, ids, labels = build_references(unsealed_bundle(out, manifest), references_data,
                                             references_split, per_class)

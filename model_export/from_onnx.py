@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -99,6 +100,12 @@ def checkpoint_from_bundle(bundle: Path, out: Path) -> dict[str, Any]:
                            f"(> {PARITY_TOLERANCE})")
     inputs = {m: {"size": list(manifest["inputs"][m]["size"]), "mean": list(manifest["inputs"][m]["mean"]),
                   "std": list(manifest["inputs"][m]["std"])} for m in ("visual", "tactile")}
+    if reference := manifest["preprocess"].get("tactile_reference"):  # difference frames: keep the frame
+        frame = bundle / reference["frames"][reference["trained_on"]]
+        copy = out.parent / f"{out.name}.tactile_reference_{reference['trained_on']}{frame.suffix}"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(frame, copy)
+        inputs["tactile"].update(reference_sensor=reference["trained_on"], reference_file=copy.name)
     meta = {"config": model.cfg.to_dict(), "mode": "supervised",
             "data": manifest.get("training", {}).get("data", "unknown"),
             "labels": {h["name"]: h["labels"] for h in manifest["outputs"]["heads"]},

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from model_export.data.samples import PairSet, load_set, normalise_stacked
-from service.bundle import Bundle, Manifest, References
+from model_export.data.samples import PairSet, load_set, normalise_stacked, tactile_spec_of
+from service.bundle import Bundle, Manifest, References, load_sensor_frames
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
 from service.pipeline import l2_normalise
 from service.preprocess import normalise_batch
@@ -30,14 +30,16 @@ def pick_references(data: PairSet, head: str, per_class: int) -> list[int]:
 
 def embed_set(bundle: Bundle, data: PairSet, batch: int = 8, threads: int = 2) -> np.ndarray:
     """(len(data), D) L2-normalised embeddings from the bundle's model.onnx, through the service's
-    own engine (ONNX Runtime fp32, the manifest's input and output names)."""
+    own engine (ONNX Runtime fp32, the manifest's input and output names); tactile frames as the
+    data's sensor's (`PairSet.sensor`)."""
     engine = OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads)
     name = bundle.manifest.outputs.embedding.onnx_name
     visual = data.visual_or_blank()
+    tactile = tactile_spec_of(bundle, data)
     out = []
     for start in range(0, len(data), batch):
         v = normalise_batch(visual[start:start + batch], bundle.visual_spec)
-        t = normalise_stacked(data.tactile[start:start + batch], bundle.tactile_spec)
+        t = normalise_stacked(data.tactile[start:start + batch], tactile)
         out.append(engine.infer({"visual": v, "tactile": t})[name])
     emb = np.concatenate(out) if out else np.zeros((0, bundle.embedding_dim), np.float32)
     return l2_normalise(emb).astype(np.float32)
@@ -47,7 +49,8 @@ def unsealed_bundle(folder: Path, manifest: dict[str, Any]) -> Bundle:
     """The bundle being written in `folder` (model.onnx there, no references or file sums yet), for
     computing its references before manifest.json is sealed."""
     no_refs = References(np.zeros((0, 1), np.float32), np.array([], dtype=str), np.array([], dtype=str))
-    return Bundle(folder, Manifest.model_validate(manifest), no_refs)
+    checked = Manifest.model_validate(manifest)
+    return Bundle(folder, checked, no_refs, load_sensor_frames(folder, checked))
 
 
 def build_references(bundle: Bundle, root: Path, split: str, per_class: int) -> tuple[np.ndarray, list[str], list[str]]:

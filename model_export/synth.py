@@ -297,6 +297,14 @@ def render_tactile(inst: Instance, rng: np.random.Generator, sensor: str,
     return img.astype(np.uint8)
 
 
+def write_no_contact_frame(sensor: str, path: Path) -> None:
+    """The sensor's genuine no-contact frame, as taxim ships it, to an image file (channel order as
+    the rendered frames', so both decode alike): what a user captures with nothing touching the gel."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), real_frames(sensor)[0]):
+        raise ValueError(f"could not write {path}: name it .png or .jpg")
+
+
 # -- the data set on disk ---------------------------------------------------------------------
 @dataclass(frozen=True)
 class Sample:

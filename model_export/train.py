@@ -25,7 +25,7 @@ from torch import nn
 from model_export.config import ViTaPEsConfig
 from model_export.data.samples import PairSet, load_set, normalise_stacked
 from model_export.model import ViTaPEs
-from service.preprocess import InputSpec, normalise_batch
+from service.preprocess import InputSpec, load_rgb, normalise_batch
 
 logger = logging.getLogger(__name__)
 
@@ -55,6 +55,10 @@ class TrainOptions:
     augment: float = 1.0  # strength of the augmentations (tactile at half); 0 = none, where scale is the signal
     init_heads: bool = False  # fine-tuning: also take the heads from `init` where names and shapes match
     sensor_aug: float = 0.0  # probability per pair of a random sensor look for the tactile frame
+    # The training sensor's no-contact frame (an image file): tactile frames are fed as the difference
+    # frame - reference (service/preprocess.py); `sensor` names it (default: the data's synth.json).
+    tactile_reference: Path | None = None
+    sensor: str = ""
     progress: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -105,6 +109,18 @@ def background_estimate(tactile_u8: np.ndarray, spec: InputSpec, max_frames: int
     return torch.from_numpy(normalise_batch(median[None], spec))
 
 
+def reference_spec(tactile_u8: np.ndarray, reference: np.ndarray, spec: InputSpec, max_frames: int = 512,
+                   seed: int = 0) -> InputSpec:
+    """`spec` subtracting `reference`, with the mean and std of the difference (on the [0, 1] scale)
+    measured per channel over up to `max_frames` training frames, so the model's inputs stay standardised."""
+    rng = np.random.default_rng(seed)
+    pick = np.sort(rng.choice(len(tactile_u8), size=min(max_frames, len(tactile_u8)), replace=False))
+    diff = (tactile_u8[pick].astype(np.float32) - reference.astype(np.float32)) / 255.0
+    mean = tuple(round(float(m), 5) for m in diff.mean(axis=(0, 1, 2)))
+    std = tuple(round(float(s), 5) for s in diff.std(axis=(0, 1, 2)))
+    return InputSpec(spec.size, mean, std, spec.decode).with_reference(reference)  # type: ignore[arg-type]
+
+
 def smooth_field(batch: int, hw: tuple[int, int], gen: torch.Generator, cells: int = 3) -> torch.Tensor:
     """Per-sample, per-channel low-frequency noise on about [-1, 1]: (batch, 3, H, W)."""
     coarse = torch.rand(batch, 3, cells, cells + 1, generator=gen) * 2 - 1
@@ -124,18 +140,62 @@ def sensor_augment(t: torch.Tensor, background: torch.Tensor, spec: InputSpec, g
     mean = torch.tensor(spec.mean, dtype=t.dtype).reshape(1, 3, 1, 1)
     std = torch.tensor(spec.std, dtype=t.dtype).reshape(1, 3, 1, 1)
     bg = background * std + mean  # (1, 3, H, W) on [0, 1]
-    signal = (t * std + mean) - bg  # (B, 3, H, W)
+    signal = random_colour_response((t * std + mean) - bg, gen)  # (B, 3, H, W)
     u = torch.rand(B, 9, generator=gen)
-    gains = torch.exp(math.log(0.5) + (math.log(3.0) - math.log(0.5)) * u[:, :3])  # (B, 3)
-    cross = (torch.rand(B, 3, 3, generator=gen) - 0.5) * 0.8 * (1 - torch.eye(3))
-    response = torch.diag_embed(gains) + cross * gains[:, None, :]  # (B, 3, 3)
-    signal = torch.einsum("bij,bjhw->bihw", response, signal)
     bg_gain = (0.6 + 0.6 * u[:, 3:6]).reshape(B, 3, 1, 1)
     bg_shift = (-0.25 + 0.35 * u[:, 6:9]).reshape(B, 3, 1, 1)
     uneven = smooth_field(B, (H, W), gen) * 0.15 * torch.rand(B, 1, 1, 1, generator=gen)
     new = ((bg * bg_gain + bg_shift + uneven + signal).clamp(0, 1) - mean) / std
     chosen = (torch.rand(B, 1, 1, 1, generator=gen) < p).to(t.dtype)
     return chosen * new + (1 - chosen) * t
+
+
+def random_colour_response(signal: torch.Tensor, gen: torch.Generator, cross_talk: float = 0.4,
+                           permute: bool = False) -> torch.Tensor:
+    """A (B, 3, H, W) colour signal through a random 3x3 response per sample: per-channel gains
+    log-uniform over 0.5-3x, cross-talk between channels up to `cross_talk` of a gain (either sign),
+    and with `permute` the channels in a random order (another sensor's LEDs placed otherwise)."""
+    B = signal.shape[0]
+    u = torch.rand(B, 3, generator=gen)
+    gains = torch.exp(math.log(0.5) + (math.log(3.0) - math.log(0.5)) * u)  # (B, 3)
+    cross = (torch.rand(B, 3, 3, generator=gen) - 0.5) * 2 * cross_talk * (1 - torch.eye(3))
+    response = torch.diag_embed(gains) + cross * gains[:, None, :]  # (B, 3, 3)
+    if permute:
+        order = torch.argsort(torch.rand(B, 3, generator=gen), dim=1)
+        response = torch.eye(3)[order] @ response
+    return torch.einsum("bij,bjhw->bihw", response.to(signal.dtype), signal)
+
+
+def reference_augment(t: torch.Tensor, spec: InputSpec, gen: torch.Generator, p: float) -> torch.Tensor:
+    """A random other sensor's look for a fraction p of normalised difference frames (B, 3, H, W).
+
+    With the sensor's own no-contact frame subtracted (`reference_spec`), what differs between two
+    sensors is the colour response to the same indentation: a random 3x3 response with the channels
+    in a random order and strong cross-talk (`random_colour_response`: the LEDs' colours and places
+    differ from one sensor design to another), plus a small per-channel offset and uneven field for
+    what the subtraction leaves (illumination drift, the frame's overall gain)."""
+    B, _, H, W = t.shape
+    mean = torch.tensor(spec.mean, dtype=t.dtype).reshape(1, 3, 1, 1)
+    std = torch.tensor(spec.std, dtype=t.dtype).reshape(1, 3, 1, 1)
+    signal = random_colour_response(t * std + mean, gen, cross_talk=0.8, permute=True)
+    offset = (torch.rand(B, 3, 1, 1, generator=gen) - 0.5) * 0.06
+    uneven = smooth_field(B, (H, W), gen) * 0.03 * torch.rand(B, 1, 1, 1, generator=gen)
+    new = (signal + offset + uneven - mean) / std
+    chosen = (torch.rand(B, 1, 1, 1, generator=gen) < p).to(t.dtype)
+    return chosen * new + (1 - chosen) * t
+
+
+def augment_pair(v: torch.Tensor, t: torch.Tensor, background: torch.Tensor | None, tactile: InputSpec,
+                 gen: torch.Generator, opts: TrainOptions) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch's augmentations: the sensor look first (a background, where there is one, is aligned
+    with the frame only before the geometric augmentation), then each stream's own draws."""
+    if background is not None:
+        t = sensor_augment(t, background, tactile, gen, opts.sensor_aug)
+    elif opts.sensor_aug > 0:  # difference frames (--tactile-reference)
+        t = reference_augment(t, tactile, gen, opts.sensor_aug)
+    if opts.augment > 0:
+        v, t = augment(v, gen, opts.augment), augment(t, gen, strength=0.5 * opts.augment)
+    return v, t
 
 
 class PairBatches:
@@ -206,6 +266,9 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     torch.manual_seed(opts.seed)
     specs = specs_for(cfg)
     data = load_set(opts.data, "train", specs[0].size, opts.tactile_sensors)
+    reference: dict[str, str] = {}
+    if opts.tactile_reference is not None:
+        specs, reference = with_tactile_reference(specs, data, opts)
     cfg = fit_to_data(cfg, data)
     batches = PairBatches(data.visual_or_blank(), data.tactile, data.labels, specs, opts.batch_size, opts.seed)
     module: nn.Module
@@ -219,11 +282,13 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay, betas=(0.9, 0.95))
     meta = {"config": cfg.to_dict(), "mode": opts.mode, "data": str(opts.data),
             "labels": {head: data.label_names[head] for head, _ in cfg.heads},
-            "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__},
+            "inputs": {"visual": specs[0].describe(), "tactile": {**specs[1].describe(), **reference}},
             "options": {k: str(v) for k, v in opts.__dict__.items()}}
     if opts.sensor_aug > 0 and data.tactile.shape[-1] != 3:
         raise ValueError("--sensor-aug needs one 3-channel tactile frame per pair")
-    background = background_estimate(data.tactile, specs[1], seed=opts.seed) if opts.sensor_aug > 0 else None
+    background = None
+    if opts.sensor_aug > 0 and opts.tactile_reference is None:
+        background = background_estimate(data.tactile, specs[1], seed=opts.seed)
     start_step, elapsed_before = resume(opts.out / "last", module, optimizer)
     gen = torch.Generator().manual_seed(opts.seed + start_step)
     module.train()
@@ -235,10 +300,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, opts)
         v, t, y = batches.next()
-        if background is not None:  # before the geometric augmentation: the background is aligned
-            t = sensor_augment(t, background, specs[1], gen, opts.sensor_aug)
-        if opts.augment > 0:
-            v, t = augment(v, gen, opts.augment), augment(t, gen, strength=0.5 * opts.augment)
+        v, t = augment_pair(v, t, background, specs[1], gen, opts)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=opts.bf16):
             if opts.mode == "mae":
                 loss = module(v, t)
@@ -267,6 +329,25 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     save_checkpoint(final, module, {**meta, "step": done,
                                     "elapsed_s": elapsed_before + time.perf_counter() - t0})
     return final
+
+
+def with_tactile_reference(specs: tuple[InputSpec, InputSpec], data: PairSet,
+                           opts: TrainOptions) -> tuple[tuple[InputSpec, InputSpec], dict[str, str]]:
+    """The specs with the tactile one subtracting the training sensor's no-contact frame, and what the
+    checkpoint records of it. The frame's file is copied into the run folder, where export finds it."""
+    assert opts.tactile_reference is not None
+    if data.tactile.shape[-1] != 3:
+        raise ValueError("--tactile-reference needs one 3-channel tactile frame per pair")
+    sensor = opts.sensor or data.sensor or "default"
+    raw = opts.tactile_reference.read_bytes()
+    frame = load_rgb(raw, specs[1])
+    opts.out.mkdir(parents=True, exist_ok=True)
+    copy = opts.out / f"tactile_reference_{sensor}{opts.tactile_reference.suffix.lower()}"
+    copy.write_bytes(raw)
+    spec = reference_spec(data.tactile, frame, specs[1], seed=opts.seed)
+    logger.info("tactile frames minus %s's no-contact frame %s: mean %s std %s", sensor,
+                opts.tactile_reference, spec.mean, spec.std)
+    return (specs[0], spec), {"reference_sensor": sensor, "reference_file": copy.name}
 
 
 def fit_to_data(cfg: ViTaPEsConfig, data: PairSet) -> ViTaPEsConfig:

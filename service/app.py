@@ -37,12 +37,14 @@ from service.schemas import (
     EmbedRequest,
     EmbedResponse,
     Health,
+    ImagePair,
     PredictRequest,
     PredictResponse,
     ReferencesAdd,
     ReferencesAdded,
     ReferencesList,
 )
+from service.sensors import with_frames_from
 from service.settings import Settings, cores_available
 from service.state import AppState, Loaded
 
@@ -50,7 +52,7 @@ logger = logging.getLogger(__name__)
 
 # -- lifespan ---------------------------------------------------------------------------------------
 def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float]]:
-    bundle = load_bundle(settings.model_dir)
+    bundle = with_frames_from(load_bundle(settings.model_dir), settings.sensor_frames)
     engine, choice = open_engine(settings, bundle)
     warm = engine.warm_up(list(range(1, settings.max_batch_size + 1))) if settings.warmup else {}
     gallery = open_gallery(settings, bundle)
@@ -109,6 +111,7 @@ def _body_schema(model: type[BaseModel], multipart: bool) -> dict[str, Any]:
         file = {"type": "string", "format": "binary", "description": "an encoded JPEG/PNG/WebP/BMP image file"}
         props: dict[str, Any] = dict.fromkeys(IMAGE_FIELDS, file)
         props["tactile_b"] = {**file, "description": TACTILE_B}
+        props["sensor"] = ImagePair.model_json_schema()["properties"]["sensor"]
         options = model.model_json_schema()["properties"]
         props.update({k: options[k] for k in form_options(model)})
         content["multipart/form-data"] = {"schema": {"type": "object", "required": list(IMAGE_FIELDS),
@@ -255,16 +258,15 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
         """The bundle manifest's public part, plus the engine and batching in use."""
         loaded = state.require()
         return {**loaded.bundle.public_info(), "engine": loaded.engine_info(),
-                "references": len(loaded.gallery)}
+                "references": len(loaded.gallery), "sensors": list(loaded.bundle.sensors)}
 
 
 def _model_ref(loaded: Loaded) -> dict[str, str]:
     return {"name": loaded.bundle.name, "version": loaded.bundle.manifest.version}
 
 
-def _second_tactile_frame(spec: dict[str, Any], required: bool) -> None:
-    """`tactile_b` is required by a bundle with 6 tactile channels and refused by any other: the
-    served schema says which, for the bundle it serves (the field's description says why)."""
+def _pair_bodies(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    """The schemas that describe one pair: JSON's ImagePair and ReferenceIn, and each multipart form."""
     schemas = spec["components"]["schemas"]
     bodies = [schemas["ImagePair"], schemas["ReferenceIn"]]
     for item in spec["paths"].values():
@@ -272,7 +274,20 @@ def _second_tactile_frame(spec: dict[str, Any], required: bool) -> None:
             form = operation.get("requestBody", {}).get("content", {}).get("multipart/form-data")
             if form is not None:
                 bodies.append(form["schema"])
-    for body in bodies:
+    return bodies
+
+
+def _sensor_field(spec: dict[str, Any], taken: bool) -> None:
+    """`sensor` exists only for a bundle fed difference frames (preprocess.tactile_reference)."""
+    if not taken:
+        for body in _pair_bodies(spec):
+            body["properties"].pop("sensor", None)
+
+
+def _second_tactile_frame(spec: dict[str, Any], required: bool) -> None:
+    """`tactile_b` is required by a bundle with 6 tactile channels and refused by any other: the
+    served schema says which, for the bundle it serves (the field's description says why)."""
+    for body in _pair_bodies(spec):
         if required:
             prop = body["properties"]["tactile_b"]
             if "anyOf" in prop:  # the model's `str | None`: here a string it must be
@@ -300,7 +315,9 @@ def _attach_openapi(app: FastAPI, settings: Settings) -> None:
             schemas[model.__name__] = full
         for model in (PredictRequest, EmbedRequest):
             schemas[model.__name__]["properties"]["pairs"]["maxItems"] = settings.max_pairs_per_request
-        _second_tactile_frame(spec, read_manifest(settings.model_dir).architecture.tactile_channels == 6)
+        manifest = read_manifest(settings.model_dir)
+        _second_tactile_frame(spec, manifest.architecture.tactile_channels == 6)
+        _sensor_field(spec, manifest.preprocess.tactile_reference is not None)
         app.openapi_schema = spec
         return spec
 

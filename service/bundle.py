@@ -1,16 +1,20 @@
 """The model bundle (format "vitapes-bundle/1"): load, verify, and describe it.
 
-A bundle folder holds manifest.json, model.onnx, references.npz and MODEL_CARD.md. Loading checks
-the manifest's schema, the sha256 sum of every listed file, the ONNX graph's input and output names
-and shapes against the manifest, and the reference gallery's arrays. Any mismatch raises BundleError
-with a message naming the file and the field. The exporter and the service both call this.
+A bundle folder holds manifest.json, model.onnx, references.npz and MODEL_CARD.md, and, for a model
+fed difference frames, sensors/<name>.png: each sensor's no-contact frame (service/sensors.py).
+Loading checks the manifest's schema, the sha256 sum of every listed file, the ONNX graph's input
+and output names and shapes against the manifest, the reference gallery's arrays and the sensor
+frames. Any mismatch raises BundleError with a message naming the file and the field. The exporter
+and the service both call this.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -19,8 +23,9 @@ import numpy as np
 import onnx
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from service.errors import BundleError
+from service.errors import BundleError, UnknownSensor
 from service.preprocess import InputSpec
+from service.sensors import SENSOR_NAME_PATTERN, load_frame
 
 logger = logging.getLogger(__name__)
 
@@ -162,6 +167,24 @@ def gate_failures(top1_agreement: dict[str, float], min_cosine: float, accuracy:
     return out
 
 
+class TactileReference(_Schema):
+    """Tactile frames are fed minus their sensor's no-contact frame (service/preprocess.py): the
+    frames the bundle holds, by sensor name, and the one training subtracted (the default)."""
+
+    mode: Literal["subtract"] = "subtract"
+    trained_on: str = Field(pattern=SENSOR_NAME_PATTERN)
+    frames: dict[str, str] = Field(min_length=1)  # sensor name -> file in the bundle, listed in `files`
+
+    @model_validator(mode="after")
+    def _trained_on_is_held(self) -> TactileReference:
+        if self.trained_on not in self.frames:
+            raise ValueError(f"'trained_on' {self.trained_on!r} has no entry in 'frames'")
+        for name in self.frames:
+            if not re.fullmatch(SENSOR_NAME_PATTERN, name):
+                raise ValueError(f"sensor name {name!r} must match {SENSOR_NAME_PATTERN}")
+        return self
+
+
 class Preprocess(_Schema):
     color: Literal["RGB"]
     scale: Literal["1/255"]
@@ -170,6 +193,7 @@ class Preprocess(_Schema):
     # with the passing check that `python -m model_export decode-check --apply` writes.
     decode: Literal["full", "jpeg-dct-scaled"] = "full"
     decode_check: DecodeCheck | None = None
+    tactile_reference: TactileReference | None = None
 
     @model_validator(mode="after")
     def _scaled_decoding_is_checked(self) -> Preprocess:
@@ -215,6 +239,9 @@ class Bundle:
     path: Path
     manifest: Manifest
     references: References
+    # Each sensor's no-contact frame at the tactile input size (service/sensors.py); empty for a
+    # bundle fed the frames themselves.
+    sensor_frames: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -246,7 +273,30 @@ class Bundle:
 
     @property
     def tactile_spec(self) -> InputSpec:
-        return _spec(self.manifest.inputs.tactile, self.manifest.preprocess.decode)
+        """The tactile spec of the sensor training used (with its no-contact frame, if any)."""
+        return self.tactile_spec_for(None)
+
+    def tactile_spec_for(self, sensor: str | None) -> InputSpec:
+        """The tactile spec for frames from `sensor` (None: the training sensor). Raises UnknownSensor
+        for a name the bundle holds no frame for, or any name when the model takes no sensor frames."""
+        spec = _spec(self.manifest.inputs.tactile, self.manifest.preprocess.decode)
+        reference = self.manifest.preprocess.tactile_reference
+        if reference is None:
+            if sensor is not None:
+                raise UnknownSensor(f"sensor {sensor!r}: this model takes tactile frames as they are "
+                                    "(no 'preprocess.tactile_reference'); leave 'sensor' out")
+            return spec
+        name = reference.trained_on if sensor is None else sensor
+        if name not in self.sensor_frames:
+            raise UnknownSensor(f"unknown sensor {name!r}: this model holds no-contact frames for "
+                                f"{', '.join(sorted(self.sensor_frames))}; add yours as <name>.png to the "
+                                "folder VITAPES_SENSOR_FRAMES names")
+        return spec.with_reference(self.sensor_frames[name])
+
+    @property
+    def sensors(self) -> tuple[str, ...]:
+        """The sensors whose no-contact frames the bundle (and VITAPES_SENSOR_FRAMES) holds."""
+        return tuple(sorted(self.sensor_frames))
 
     @property
     def tactile_b_spec(self) -> InputSpec | None:
@@ -285,7 +335,8 @@ def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
     """Fill in the sha256 sums of the bundle's files (REQUIRED_FILES and the precisions' model
     files), check the whole against the schema above, and write manifest.json. The exporter, the
     references and the quantize commands all write through this."""
-    names = [*REQUIRED_FILES, *(p["file"] for p in manifest.get("precisions", {}).values())]
+    frames = ((manifest.get("preprocess") or {}).get("tactile_reference") or {}).get("frames", {})
+    names = [*REQUIRED_FILES, *(p["file"] for p in manifest.get("precisions", {}).values()), *frames.values()]
     files = {n: {"sha256": sha256_of(folder / n)} for n in dict.fromkeys(names)}
     checked = Manifest.model_validate({**manifest, "files": files}).model_dump(mode="json")
     (folder / MANIFEST).write_text(json.dumps(checked, indent=2) + "\n")
@@ -323,6 +374,11 @@ def verify_files(folder: Path, manifest: Manifest) -> None:
         if p.file not in manifest.files:
             raise BundleError(f"{folder / MANIFEST}: 'precisions.{precision}.file' {p.file!r} is not listed "
                               "in 'files' (every model file needs its sha256)")
+    reference = manifest.preprocess.tactile_reference
+    for sensor, file in (reference.frames.items() if reference else ()):
+        if file not in manifest.files:
+            raise BundleError(f"{folder / MANIFEST}: 'preprocess.tactile_reference.frames.{sensor}' {file!r} "
+                              "is not listed in 'files' (every frame needs its sha256)")
 
 
 def verify_inputs(folder: Path, manifest: Manifest) -> None:
@@ -407,5 +463,16 @@ def load_bundle(folder: str | Path) -> Bundle:
     for model_file in sorted({"model.onnx", *(p.file for p in manifest.precisions.values())}):
         verify_onnx(folder / model_file, manifest)
     refs = load_references(folder / "references.npz", manifest.outputs.embedding.dim)
-    logger.info("bundle %s %s verified (%d references)", manifest.name, manifest.version, len(refs.ids))
-    return Bundle(folder, manifest, refs)
+    frames = load_sensor_frames(folder, manifest)
+    logger.info("bundle %s %s verified (%d references, sensor frames: %s)", manifest.name, manifest.version,
+                len(refs.ids), ", ".join(frames) or "none")
+    return Bundle(folder, manifest, refs, frames)
+
+
+def load_sensor_frames(folder: Path, manifest: Manifest) -> dict[str, np.ndarray]:
+    """Each listed no-contact frame, decoded and resized as the tactile frames will be."""
+    reference = manifest.preprocess.tactile_reference
+    if reference is None:
+        return {}
+    spec = _spec(manifest.inputs.tactile, manifest.preprocess.decode)
+    return {name: load_frame(folder / file, spec) for name, file in reference.frames.items()}

@@ -19,7 +19,7 @@ import base64
 import json
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -30,7 +30,7 @@ import httpx
 import numpy as np
 from pydantic import BaseModel
 
-from service.preprocess import InputSpec, preprocess_image
+from service.preprocess import InputSpec, load_rgb, preprocess_image
 from service.schemas import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
 
 __all__ = ["AsyncVitapesClient", "Image", "Pair", "Reference", "VitapesClient", "VitapesError", "kserve_body",
@@ -51,11 +51,13 @@ class VitapesError(Exception):
 
 @dataclass(frozen=True)
 class Pair:
-    """One visual/tactile pair; `tactile_b` is the second tactile frame of a 6-channel bundle."""
+    """One visual/tactile pair; `tactile_b` is the second tactile frame of a 6-channel bundle;
+    `sensor` names the tactile sensor, for a model fed difference frames (GET /model: sensors)."""
 
     visual: Image
     tactile: Image
     tactile_b: Image | None = None
+    sensor: str | None = None
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,7 @@ class Reference:
     visual: Image
     tactile: Image
     tactile_b: Image | None = None
+    sensor: str | None = None
 
 
 def _b64(image: Image) -> str:
@@ -78,6 +81,8 @@ def _pair_json(pair: Pair | Reference) -> dict[str, str]:
     item = {"visual": _b64(pair.visual), "tactile": _b64(pair.tactile)}
     if pair.tactile_b is not None:
         item["tactile_b"] = _b64(pair.tactile_b)
+    if pair.sensor is not None:
+        item["sensor"] = pair.sensor
     return item
 
 
@@ -87,8 +92,13 @@ def predict_body(pairs: Sequence[Pair], top_k: int = 3, matches: int = 5, includ
                        "include_embedding": include_embedding}).encode()
 
 
-def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair]) -> dict[str, Any]:
-    """A KServe v2 infer request (JSON tensors) of `pairs`, preprocessed here as GET /model's `inputs` say."""
+def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair],
+                sensor_frames: Mapping[str, Image] | None = None) -> dict[str, Any]:
+    """A KServe v2 infer request (JSON tensors) of `pairs`, preprocessed here as GET /model's `inputs`
+    and `preprocess` say. A model fed difference frames needs each pair's sensor's no-contact frame
+    in `sensor_frames` (the bundle's sensors/ folder holds its own), by name: the pair's `sensor`,
+    else the training sensor's (`preprocess.tactile_reference.trained_on`)."""
+    preprocess = model_info.get("preprocess", {})
     tensors: dict[str, list[Any]] = {}
     for pair in pairs:
         rows: dict[str, list[Any]] = {}  # per ONNX input, this pair's images in channel order
@@ -97,14 +107,29 @@ def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair]) -> dict[str, 
             if image is None or entry is None:
                 continue
             spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]),
-                             model_info.get("preprocess", {}).get("decode", "full"))
-            data = image if isinstance(image, bytes) else Path(image).read_bytes()
-            rows.setdefault(entry["onnx_name"], []).append(preprocess_image(data, spec))
+                             preprocess.get("decode", "full"))
+            if field == "tactile" and preprocess.get("tactile_reference"):
+                spec = spec.with_reference(_sensor_frame(preprocess["tactile_reference"], pair.sensor,
+                                                         sensor_frames or {}, spec))
+            rows.setdefault(entry["onnx_name"], []).append(preprocess_image(_read(image), spec))
         for name, images in rows.items():  # a 6-channel `tactile` stacks tactile and tactile_b
             tensors.setdefault(name, []).append(np.concatenate(images, axis=0))
     return {"inputs": [{"name": name, "shape": [len(arrays), *arrays[0].shape], "datatype": "FP32",
                         "data": [round(float(x), 6) for a in arrays for x in a.ravel()]}
                        for name, arrays in tensors.items()]}
+
+
+def _read(image: Image) -> bytes:
+    return image if isinstance(image, bytes) else Path(image).read_bytes()
+
+
+def _sensor_frame(reference: dict[str, Any], sensor: str | None, frames: Mapping[str, Image],
+                  spec: InputSpec) -> np.ndarray:
+    name = sensor or reference["trained_on"]
+    if name not in frames:
+        raise ValueError(f"this model subtracts each sensor's no-contact frame: pass sensor_frames={{{name!r}: "
+                         "image}} (the bundle's sensors/ folder holds the ones it was exported with)")
+    return load_rgb(_read(frames[name]), spec)
 
 
 def _embed_body(pairs: Sequence[Pair]) -> bytes:
@@ -147,8 +172,8 @@ def _headers(api_key: str | None, timeout_ms: float | None, json_body: bool = Fa
     return headers
 
 
-def _one(visual: Image, tactile: Image, tactile_b: Image | None) -> list[Pair]:
-    return [Pair(visual, tactile, tactile_b)]
+def _one(visual: Image, tactile: Image, tactile_b: Image | None, sensor: str | None) -> list[Pair]:
+    return [Pair(visual, tactile, tactile_b, sensor)]
 
 
 class VitapesClient:
@@ -169,11 +194,11 @@ class VitapesClient:
     def close(self) -> None:
         self.http.close()
 
-    def predict(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None, top_k: int = 3,
-                matches: int = 5, include_embedding: bool = False, timeout_ms: float | None = None
+    def predict(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None, sensor: str | None = None,
+                top_k: int = 3, matches: int = 5, include_embedding: bool = False, timeout_ms: float | None = None
                 ) -> PredictResponse:
         """Predictions, nearest references (and optionally the embedding) of one pair."""
-        return self.predict_pairs(_one(visual, tactile, tactile_b), top_k=top_k, matches=matches,
+        return self.predict_pairs(_one(visual, tactile, tactile_b, sensor), top_k=top_k, matches=matches,
                                   include_embedding=include_embedding, timeout_ms=timeout_ms)
 
     def predict_pairs(self, pairs: Sequence[Pair], *, top_k: int = 3, matches: int = 5,
@@ -187,9 +212,9 @@ class VitapesClient:
         return _parse(r, PredictResponse)
 
     def embed(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None,
-              timeout_ms: float | None = None) -> EmbedResponse:
+              sensor: str | None = None, timeout_ms: float | None = None) -> EmbedResponse:
         """The L2-normalised embedding of one pair (`.embeddings[0]`)."""
-        return self.embed_pairs(_one(visual, tactile, tactile_b), timeout_ms=timeout_ms)
+        return self.embed_pairs(_one(visual, tactile, tactile_b, sensor), timeout_ms=timeout_ms)
 
     def embed_pairs(self, pairs: Sequence[Pair], *, timeout_ms: float | None = None) -> EmbedResponse:
         r = self.http.post("/embed", content=_embed_body(pairs), headers=_headers(None, timeout_ms, json_body=True))
@@ -242,10 +267,10 @@ class AsyncVitapesClient:
     async def aclose(self) -> None:
         await self.http.aclose()
 
-    async def predict(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None, top_k: int = 3,
-                      matches: int = 5, include_embedding: bool = False, timeout_ms: float | None = None
-                      ) -> PredictResponse:
-        return await self.predict_pairs(_one(visual, tactile, tactile_b), top_k=top_k, matches=matches,
+    async def predict(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None,
+                      sensor: str | None = None, top_k: int = 3, matches: int = 5, include_embedding: bool = False,
+                      timeout_ms: float | None = None) -> PredictResponse:
+        return await self.predict_pairs(_one(visual, tactile, tactile_b, sensor), top_k=top_k, matches=matches,
                                         include_embedding=include_embedding, timeout_ms=timeout_ms)
 
     async def predict_pairs(self, pairs: Sequence[Pair], *, top_k: int = 3, matches: int = 5,
@@ -258,8 +283,8 @@ class AsyncVitapesClient:
         return _parse(r, PredictResponse)
 
     async def embed(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None,
-                    timeout_ms: float | None = None) -> EmbedResponse:
-        return await self.embed_pairs(_one(visual, tactile, tactile_b), timeout_ms=timeout_ms)
+                    sensor: str | None = None, timeout_ms: float | None = None) -> EmbedResponse:
+        return await self.embed_pairs(_one(visual, tactile, tactile_b, sensor), timeout_ms=timeout_ms)
 
     async def embed_pairs(self, pairs: Sequence[Pair], *, timeout_ms: float | None = None) -> EmbedResponse:
         r = await self.http.post("/embed", content=_embed_body(pairs),
@@ -300,10 +325,20 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("tactile")
     k.add_argument("--tactile-b", default=None, help="the second tactile image of a 6-channel bundle")
     k.add_argument("--url", default=DEFAULT_URL, help="the server whose /model gives the preprocessing")
+    k.add_argument("--sensor", help="the tactile sensor's name, for a model fed difference frames")
+    k.add_argument("--sensor-frame", metavar="IMAGE", help="that sensor's no-contact frame (the bundle's "
+                   "sensors/<name>.png for its own sensors)")
     args = p.parse_args(argv)
     with VitapesClient(args.url) as client:
         info = client.model()
-    json.dump(kserve_body(info, [Pair(args.visual, args.tactile, args.tactile_b)]), sys.stdout)
+    reference = info.get("preprocess", {}).get("tactile_reference")
+    name = args.sensor or (reference or {}).get("trained_on")
+    frames = {name: args.sensor_frame} if args.sensor_frame and name else None
+    try:
+        body = kserve_body(info, [Pair(args.visual, args.tactile, args.tactile_b, args.sensor)], frames)
+    except ValueError as exc:
+        p.error(f"{exc}; give it as --sensor-frame")
+    json.dump(body, sys.stdout)
     sys.stdout.write("\n")
     return 0
 

@@ -37,6 +37,12 @@ class TooManyPairs(ServiceError):
     code = "too_many_pairs"
 
 
+class UnknownSensor(ServiceError):
+    """A request names a tactile sensor the model holds no no-contact frame for."""
+
+    code = "unknown_sensor"
+
+
 class BadTensor(ServiceError):
     code = "bad_tensor"
 

@@ -30,6 +30,7 @@ STATUS: dict[type[errors.ServiceError], int] = {
     errors.PayloadTooLarge: 413,
     errors.UnsupportedMediaType: 415,
     errors.InvalidRequest: 422,
+    errors.UnknownSensor: 422,
     errors.Unauthorized: 401,
     errors.Forbidden: 403,
     errors.UnknownReference: 404,

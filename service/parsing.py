@@ -24,14 +24,16 @@ from service.errors import ImageTooLarge, InvalidRequest, TooManyPairs, Unsuppor
 from service.json_lift import lift_long_strings
 from service.offload import read_body, run_sized
 from service.pipeline import RawPair, b64_image
+from service.schemas import ImagePair
 from service.settings import Settings
 
 # The image fields of one pair, in the order RawPair takes them; `tactile_b` (the second sensor of
 # a 6-channel bundle) may be absent here, and the Preprocessor checks it against the bundle.
 IMAGE_FIELDS = ("visual", "tactile")
 OPTIONAL_IMAGE_FIELDS = ("tactile_b",)
-# The multipart text fields each request model takes besides its images.
+# The multipart text fields each request model takes besides its images; `sensor` is the pair's.
 FORM_OPTIONS = ("top_k", "matches", "include_embedding")
+PAIR_TEXT_FIELDS = ("sensor",)
 # A placeholder pair for validating a multipart request's options (its files are checked apart).
 _PLACEHOLDER = dict.fromkeys(IMAGE_FIELDS, "AAAA")
 
@@ -71,10 +73,12 @@ def _given(item: Any) -> tuple[str, ...]:
     return IMAGE_FIELDS + tuple(f for f in OPTIONAL_IMAGE_FIELDS if getattr(item, f, None) is not None)
 
 
-def decode_items(images: list[Images], items: str, max_bytes: int) -> list[RawPair]:
+def decode_items(images: list[Images], items: str, max_bytes: int,
+                 sensors: list[str | None] | None = None) -> list[RawPair]:
     """base64 -> bytes per image; errors name the item and field (`pairs[1].tactile`)."""
-    return [RawPair(**{f: b64_image(s, f"{items}[{i}].{f}", max_bytes) for f, s in it.items()})
-            for i, it in enumerate(images)]
+    sensors = sensors or [None] * len(images)
+    return [RawPair(**{f: b64_image(s, f"{items}[{i}].{f}", max_bytes) for f, s in it.items()}, sensor=sensor)
+            for i, (it, sensor) in enumerate(zip(images, sensors, strict=True))]
 
 
 def json_pairs(body: bytearray, model: type[BaseModel], items: str, settings: Settings,
@@ -83,7 +87,8 @@ def json_pairs(body: bytearray, model: type[BaseModel], items: str, settings: Se
     req, images = json_images(body, model, items)
     if max_pairs is not None and len(images) > max_pairs:
         raise TooManyPairs(f"{len(images)} pairs in one request; the limit is {max_pairs}")
-    return decode_items(images, items, settings.max_image_bytes), req
+    sensors = [getattr(it, "sensor", None) for it in getattr(req, items)]
+    return decode_items(images, items, settings.max_image_bytes, sensors), req
 
 
 async def read_json_pairs(request: Request, settings: Settings, model: type[BaseModel], items: str = "pairs",
@@ -126,11 +131,21 @@ def form_request(model: type[BaseModel], fields: dict[str, str]) -> Any:
         raise body_errors(exc) from None
 
 
+def form_sensor(fields: dict[str, str]) -> str | None:
+    """The multipart `sensor` text field, checked as the JSON schema checks a pair's `sensor`."""
+    if "sensor" not in fields:
+        return None
+    try:
+        return ImagePair.model_validate({**_PLACEHOLDER, "sensor": fields["sensor"]}).sensor
+    except ValidationError as exc:
+        raise RequestValidationError([{**e, "loc": ("body", "sensor")} for e in exc.errors()]) from None
+
+
 @contextlib.asynccontextmanager
 async def _form(request: Request) -> AsyncIterator[FormData]:
     """The parsed multipart form; a body that is not one (or has more parts than the schema's
     fields) is a schema violation, 422, where Starlette would answer 400."""
-    limit = len(IMAGE_FIELDS) + len(OPTIONAL_IMAGE_FIELDS) + len(FORM_OPTIONS)
+    limit = len(IMAGE_FIELDS) + len(OPTIONAL_IMAGE_FIELDS) + len(FORM_OPTIONS) + len(PAIR_TEXT_FIELDS)
     try:
         form = await request.form(max_files=limit, max_fields=limit)
     except StarletteHTTPException as exc:
@@ -148,7 +163,7 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
         return await read_json_pairs(request, settings, model, max_pairs=settings.max_pairs_per_request)
     if ctype == "multipart/form-data":
         async with _form(request) as form:
-            known = IMAGE_FIELDS + OPTIONAL_IMAGE_FIELDS + form_options(model)
+            known = IMAGE_FIELDS + OPTIONAL_IMAGE_FIELDS + PAIR_TEXT_FIELDS + form_options(model)
             unknown = sorted(set(form) - set(known))
             if unknown:
                 raise InvalidRequest(f"multipart field {unknown[0]!r} is not one of this endpoint's: "
@@ -156,6 +171,6 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
             present = IMAGE_FIELDS + tuple(f for f in OPTIONAL_IMAGE_FIELDS if f in form)
             files = {f: await _form_file(form, f, settings.max_image_bytes) for f in present}
             fields = {k: v for k, v in form.items() if isinstance(v, str)}
-        return [RawPair(**files)], form_request(model, fields)
+        return [RawPair(**files, sensor=form_sensor(fields))], form_request(model, fields)
     raise UnsupportedMediaType(f"content type {ctype or '(none)'!r} is not supported; send "
                                "application/json or multipart/form-data")

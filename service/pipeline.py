@@ -14,9 +14,9 @@ import numpy as np
 import pybase64
 
 from service.bundle import Bundle
-from service.errors import BadImage, ImageTooLarge, InvalidRequest, ServiceError
+from service.errors import BadImage, ImageTooLarge, InvalidRequest, ServiceError, UnknownSensor
 from service.gallery import Gallery
-from service.preprocess import ImageLimits, preprocess_image
+from service.preprocess import ImageLimits, InputSpec, preprocess_image
 from service.threads import lower_priority
 
 
@@ -25,6 +25,7 @@ class RawPair:
     visual: bytes
     tactile: bytes
     tactile_b: bytes | None = None  # the second tactile sensor (jaw B): bundles with 6 tactile channels
+    sensor: str | None = None  # whose no-contact frame `tactile` is taken against (service/sensors.py)
 
 
 def b64_image(text: str | memoryview, where: str, max_bytes: int) -> bytes:
@@ -55,6 +56,7 @@ class Preprocessor:
     """Decodes and preprocesses image pairs in a thread pool; errors name the pair and modality."""
 
     def __init__(self, bundle: Bundle, limits: ImageLimits, threads: int = 2) -> None:
+        self.bundle = bundle
         self.specs = {"visual": bundle.visual_spec, "tactile": bundle.tactile_spec}
         if bundle.tactile_b_spec is not None:
             self.specs["tactile_b"] = bundle.tactile_b_spec
@@ -64,9 +66,11 @@ class Preprocessor:
         self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="decode", initializer=lower_priority)
 
     def check_fields(self, pairs: list[RawPair], item: str = "pairs") -> None:
-        """`tactile_b` exactly when the model declares two tactile sensors (6 channels); else 422."""
+        """`tactile_b` exactly when the model declares two tactile sensors (6 channels), and a `sensor`
+        the model holds a frame for; else 422."""
         two = "tactile_b" in self.fields
         for i, p in enumerate(pairs):
+            self._tactile_spec(p.sensor, f"{item}[{i}]")
             if two and p.tactile_b is None:
                 raise InvalidRequest(f"{item}[{i}].tactile_b: field required: this model declares {self.channels} "
                                      "tactile channels (two sensors); send the second sensor's frame as 'tactile_b'")
@@ -74,8 +78,14 @@ class Preprocessor:
                 raise InvalidRequest(f"{item}[{i}].tactile_b: not accepted: this model declares {self.channels} "
                                      "tactile channels (one sensor); send only 'tactile'")
 
-    def _one(self, data: bytes, modality: str, index: int) -> np.ndarray:
-        spec = self.specs[modality]
+    def _tactile_spec(self, sensor: str | None, where: str) -> InputSpec:
+        try:
+            return self.bundle.tactile_spec_for(sensor)
+        except UnknownSensor as exc:
+            raise UnknownSensor(f"{where}.sensor: {exc.message}") from None
+
+    def _one(self, data: bytes, modality: str, index: int, sensor: str | None) -> np.ndarray:
+        spec = self._tactile_spec(sensor, f"pairs[{index}]") if modality == "tactile" else self.specs[modality]
         try:
             return preprocess_image(data, spec, self.limits)
         except ServiceError as exc:
@@ -89,7 +99,7 @@ class Preprocessor:
         self.check_fields(pairs)
         loop = asyncio.get_running_loop()
         n = len(self.fields)
-        jobs = [loop.run_in_executor(self.pool, self._one, getattr(p, m), m, i)
+        jobs = [loop.run_in_executor(self.pool, self._one, getattr(p, m), m, i, p.sensor)
                 for i, p in enumerate(pairs) for m in self.fields]
         arrays = await asyncio.gather(*jobs)
         tactile = np.stack(arrays[1::n])

@@ -9,12 +9,17 @@ that `python -m model_export decode-check` measured) has a JPEG at least twice i
 both axes decoded at 1/2, 1/4 or 1/8 scale inside libjpeg's DCT, the smallest that still covers the
 input, before the same resize: a 640x480 GelSight frame for a 224x224 input then takes 2.3 ms to
 decode and resize instead of 3.8 (`python -m bench.decode`). The default, "full", decodes every pixel.
+
+A spec with a `reference` (a tactile sensor's no-contact frame, decoded and resized the same way)
+normalises the difference frame - reference instead of the frame: what remains is the contact's
+signal, without the sensor's own background (gel colour, illumination, vignette). The manifest's
+`preprocess.tactile_reference` says so, and which sensors' frames the bundle holds (service/sensors.py).
 """
 
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -31,11 +36,25 @@ class InputSpec:
     mean: tuple[float, float, float]  # per RGB channel, on [0, 1]-scaled pixels
     std: tuple[float, float, float]
     decode: str = "full"  # or "jpeg-dct-scaled" (module docstring): the manifest's preprocess.decode
+    # (H, W, 3) uint8 no-contact frame at `size`, subtracted before normalising (module docstring);
+    # mean and std then describe the difference on the [0, 1] scale.
+    reference: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     @property
     def decode_fit(self) -> tuple[int, int] | None:
         """What `decode_image` may scale a JPEG down to: the input size, or None (full decoding)."""
         return self.size if self.decode == "jpeg-dct-scaled" else None
+
+    def with_reference(self, reference: np.ndarray | None) -> InputSpec:
+        """This spec subtracting `reference` (checked to be (H, W, 3) uint8 at `size`), or not (None)."""
+        if reference is not None and (reference.dtype != np.uint8 or reference.shape != (*self.size, 3)):
+            raise ValueError(f"a reference frame must be {self.size[0]}x{self.size[1]}x3 uint8, "
+                             f"not {reference.shape} {reference.dtype}")
+        return InputSpec(self.size, self.mean, self.std, self.decode, reference)
+
+    def describe(self) -> dict[str, object]:
+        """The JSON-able fields (the reference frame is kept as a file, not inline)."""
+        return {"size": list(self.size), "mean": list(self.mean), "std": list(self.std), "decode": self.decode}
 
 
 DECODES = ("full", "jpeg-dct-scaled")
@@ -167,19 +186,27 @@ def normalise(img: np.ndarray, spec: InputSpec) -> np.ndarray:
     return out
 
 
+def load_rgb(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:
+    """Encoded bytes -> (H, W, 3) uint8 RGB at `spec.size`, decoded as `spec.decode` says."""
+    return resize_rgb(decode_image(data, limits, spec.decode_fit), spec.size)
+
+
 def preprocess_image(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:
     """Encoded bytes -> model-ready (3, H, W) float32 tensor, decoded as `spec.decode` says."""
-    return normalise(resize_rgb(decode_image(data, limits, spec.decode_fit), spec.size), spec)
+    return normalise(load_rgb(data, spec, limits), spec)
 
 
 def normalise_batch(imgs: np.ndarray, spec: InputSpec) -> np.ndarray:
     """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) float32; the batched form of `normalise`.
 
     (x / 255 - mean) / std as one multiply-add per pixel, x * 1/(255 std) + (-mean/std), written
-    straight into the channel-first output: 6x faster than the literal form, within 2e-6 of it."""
+    straight into the channel-first output: 6x faster than the literal form, within 2e-6 of it.
+    With a reference frame, x is the signed difference imgs - reference."""
     std = np.asarray(spec.std, np.float64)
     scale = (1.0 / (255.0 * std)).astype(np.float32).reshape(1, 3, 1, 1)
     shift = (-np.asarray(spec.mean, np.float64) / std).astype(np.float32).reshape(1, 3, 1, 1)
+    if spec.reference is not None:
+        imgs = imgs.astype(np.int16) - spec.reference.astype(np.int16)
     chw = imgs.transpose(0, 3, 1, 2)
     out = np.empty(chw.shape, np.float32)
     np.multiply(chw, scale, out=out)

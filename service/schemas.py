@@ -6,6 +6,8 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 
+from service.sensors import SENSOR_NAME_PATTERN
+
 # Padded standard base64 with at least one quantum, optionally behind a data: URL prefix: what
 # service.pipeline.b64_image decodes. Strings too long for the schema's pass (service.json_lift)
 # are checked by that decoder instead, with the same 422.
@@ -37,11 +39,18 @@ TACTILE_B = ("base64 of the second tactile sensor's image (e.g. a gripper's jaw 
              "refused otherwise")
 
 
+SENSOR = ("the tactile sensor that took `tactile`, for a model fed difference frames (GET /model: "
+          "preprocess.tactile_reference): its no-contact frame is subtracted (GET /model: sensors lists the "
+          "names); left out, the sensor the model was trained on. Refused by a model that takes frames as they are")
+SENSOR_FIELD = Field(None, pattern=SENSOR_NAME_PATTERN, description=SENSOR, examples=["gelsight_mini"])
+
+
 class ImagePair(BaseModel):
     model_config = REQUEST
     visual: Annotated[str, base64_image("camera image")]
     tactile: Annotated[str, base64_image("tactile (GelSight/DIGIT) image")]
     tactile_b: Annotated[str, base64_image("second tactile image (jaw B)")] | None = Field(None, description=TACTILE_B)
+    sensor: str | None = SENSOR_FIELD
 
 
 class PredictRequest(BaseModel):
@@ -106,6 +115,7 @@ class ReferenceIn(BaseModel):
     visual: Annotated[str, base64_image("camera image")]
     tactile: Annotated[str, base64_image("tactile image")]
     tactile_b: Annotated[str, base64_image("second tactile image")] | None = Field(None, description=TACTILE_B)
+    sensor: str | None = SENSOR_FIELD
 
 
 class ReferencesAdd(BaseModel):

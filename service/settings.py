@@ -58,6 +58,9 @@ class Settings(BaseSettings):
     intra_op_threads: int = Field(0, ge=0, description="engine threads; 0 = the runtime's default (all cores)")
     engine_workers: int = Field(1, ge=1, description="batches computed concurrently (OpenVINO: streams)")
     decode_threads: int = Field(0, ge=0, description="image decoding threads; 0 = the cores given to the process")
+    sensor_frames: Path | None = Field(None, description="folder of tactile sensors' no-contact frames "
+                                       "(<name>.png or .jpg) for a model fed difference frames: adds sensors a "
+                                       "request may name, or replaces a bundled frame with this unit's own")
     data_dir: Path = Field(Path("var"), description="run-time references")
     examples_dir: Path = Field(REPO_ROOT / "examples", description="example image pairs the web page at / "
                                "offers (served under /examples/); none offered when the folder is missing")

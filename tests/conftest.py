@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -41,6 +43,25 @@ def tiny_bundle(tmp_path_factory: pytest.TempPathFactory, synth_dir: Path) -> Pa
             "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__}, "data": "random init"}
     out = tmp_path_factory.mktemp("bundles") / "tiny-test"
     export_bundle(model, meta, out, name="tiny-test", version="0.0.1", references_data=synth_dir, per_class=1)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_reference_bundle(tmp_path_factory: pytest.TempPathFactory, tiny_bundle: Path) -> Path:
+    """The tiny bundle declaring difference frames: trained on "gelsight", genuine no-contact frames
+    of GelSight and GelSight Mini in sensors/ (a random model: for the plumbing, not for accuracy)."""
+    from model_export.synth import write_no_contact_frame
+    from service.bundle import sha256_of
+
+    out = tmp_path_factory.mktemp("bundles") / "tiny-diff"
+    shutil.copytree(tiny_bundle, out)
+    frames = {s: f"sensors/{s}.png" for s in ("gelsight", "gelsight_mini")}
+    for sensor, file in frames.items():
+        write_no_contact_frame(sensor, out / file)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["preprocess"]["tactile_reference"] = {"mode": "subtract", "trained_on": "gelsight", "frames": frames}
+    manifest["files"].update({f: {"sha256": sha256_of(out / f)} for f in frames.values()})
+    (out / "manifest.json").write_text(json.dumps(manifest))
     return out
 
 

@@ -9,14 +9,19 @@ object. `load_set` picks the loader from what the folder holds.
 from __future__ import annotations
 
 import hashlib
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from service.errors import BadImage
 from service.preprocess import ImageLimits, InputSpec, decode_image, normalise_batch, resize_rgb
+
+if TYPE_CHECKING:
+    from service.bundle import Bundle
 
 LIMITS = ImageLimits(max_bytes=64 * 1024 * 1024, max_pixels=100_000_000)
 
@@ -33,6 +38,7 @@ class PairSet:
     tactile: np.ndarray  # (N, H, W, 3 * sensors) uint8 RGB; two sensors stacked channel-wise (A then B)
     labels: dict[str, np.ndarray]  # head -> (N,) int64
     label_names: dict[str, list[str]]  # head -> names by label index
+    sensor: str | None = None  # the tactile sensor, where the data says (synth.json); see tactile_spec_of
 
     def __post_init__(self) -> None:
         n = len(self.ids)
@@ -52,7 +58,7 @@ class PairSet:
     def subset(self, index: np.ndarray) -> PairSet:
         return PairSet([self.ids[i] for i in index], [self.groups[i] for i in index],
                        None if self.visual is None else self.visual[index], self.tactile[index],
-                       {k: v[index] for k, v in self.labels.items()}, self.label_names)
+                       {k: v[index] for k, v in self.labels.items()}, self.label_names, self.sensor)
 
     def visual_or_blank(self) -> np.ndarray:
         """The camera frames, or mid-grey frames where the layout has none."""
@@ -114,7 +120,23 @@ def load_set(root: Path, split: str, size: tuple[int, int], tactile_sensors: int
         raise DataError(f"{root}: a {layout} layout has one tactile sensor; {tactile_sensors} were asked for")
     loaders: dict[str, Loader] = {"tag": tag.load, "objectfolder": objectfolder.load,
                                   "ycb_slide": ycb_slide.load}
-    return loaders[layout](root, split, size)
+    data = loaders[layout](root, split, size)
+    data.sensor = data_sensor(root)
+    return data
+
+
+def data_sensor(root: Path) -> str | None:
+    """The sensor a synthetic data set was rendered for (its synth.json), else None (not said)."""
+    meta = root / "synth.json"
+    return str(json.loads(meta.read_text())["sensor"]) if meta.is_file() else None
+
+
+def tactile_spec_of(bundle: Bundle, data: PairSet) -> InputSpec:
+    """How `bundle` preprocesses the tactile frames of `data`: for a model fed difference frames,
+    against the no-contact frame of the data's sensor (the training sensor's where the data names none)."""
+    if bundle.manifest.preprocess.tactile_reference is None:
+        return bundle.tactile_spec
+    return bundle.tactile_spec_for(data.sensor)
 
 
 def normalise_stacked(imgs: np.ndarray, spec: InputSpec) -> np.ndarray:

@@ -48,7 +48,7 @@ def test_bundle_manifest_is_complete(tiny_bundle: Path) -> None:
     m = json.loads((tiny_bundle / "manifest.json").read_text())
     assert m["format"] == "vitapes-bundle/1"
     assert m["preprocess"] == {"color": "RGB", "scale": "1/255", "resize": "cv2.INTER_AREA", "decode": "full",
-                               "decode_check": None}
+                               "decode_check": None, "tactile_reference": None}
     assert [h["name"] for h in m["outputs"]["heads"]] == ["category", "hardness", "texture"]
     assert set(m["files"]) == {"model.onnx", "references.npz"}
     assert (tiny_bundle / "MODEL_CARD.md").exists()

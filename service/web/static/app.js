@@ -44,6 +44,7 @@ async function loadModel() {
     const engine = info.engine || {};
     state.needsTactileB = (info.architecture || {}).tactile_channels === 6 || (info.inputs || {}).tactile_b != null;
     document.querySelector('.drop[data-field="tactile_b"]').hidden = !state.needsTactileB;
+    showSensors(info);
     const heads = (info.outputs.heads || []).map((h) => `${h.name} (${h.labels.length})`).join(", ");
     box.replaceChildren(
       el("div", { class: "model-name" }, `${info.name} `, el("span", { class: "muted" }, `v${info.version}`)),
@@ -54,6 +55,17 @@ async function loadModel() {
     box.replaceChildren(el("span", { class: "error-inline" }, `model unavailable: ${err.message}`));
   }
   updateButton();
+}
+
+// A model fed difference frames subtracts the tactile sensor's no-contact frame: offer its sensors,
+// the training sensor first (what the service uses when none is named).
+function showSensors(info) {
+  const reference = (info.preprocess || {}).tactile_reference;
+  const select = $("#sensor");
+  $("#sensor-option").hidden = !reference;
+  if (!reference) return;
+  const names = (info.sensors || []).filter((n) => n !== reference.trained_on);
+  select.replaceChildren(...[reference.trained_on, ...names].map((n) => el("option", { value: n }, n)));
 }
 
 // -- images: drop, choose, or an example ---------------------------------------------------------
@@ -139,6 +151,7 @@ async function predict() {
   for (const [field, file] of Object.entries(state.files)) {
     if (file && (field !== "tactile_b" || state.needsTactileB)) form.append(field, file, file.name);
   }
+  if (!$("#sensor-option").hidden) form.append("sensor", $("#sensor").value);
   form.append("top_k", $("#top_k").value);
   form.append("matches", $("#matches").value);
   const button = $("#predict");

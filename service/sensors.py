@@ -1,0 +1,71 @@
+"""Tactile sensors' no-contact frames: what a bundle fed difference frames subtracts.
+
+A GelSight-type sensor's frame is its own background (gel colour, LED illumination, vignette) plus
+the contact's signal. A model trained on frame - no-contact frame (`train --tactile-reference`)
+sees only the signal, so a second sensor of the same kind needs only its own no-contact frame,
+captured with nothing touching the gel, to be served. The bundle holds the frames it was exported
+with (`sensors/<name>.png`, listed in the manifest's `preprocess.tactile_reference`); the folder
+that VITAPES_SENSOR_FRAMES names adds more (`<name>.png` or `.jpg`), or replaces a bundled one with
+that unit's own. A request picks one by the pair's `sensor` field; none picks the training sensor's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import re
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from service.errors import BundleError, ServiceError
+from service.preprocess import InputSpec, load_rgb
+
+if TYPE_CHECKING:  # service.bundle imports this module
+    from service.bundle import Bundle
+
+logger = logging.getLogger(__name__)
+
+SENSOR_NAME_PATTERN = r"^[A-Za-z0-9._-]{1,64}$"
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def load_frame(path: Path, spec: InputSpec) -> np.ndarray:
+    """A no-contact frame file -> (H, W, 3) uint8 RGB at the spec's size, decoded as the spec decodes
+    tactile frames, so the subtraction cancels the sensor's background exactly."""
+    try:
+        return load_rgb(path.read_bytes(), spec)
+    except OSError as exc:
+        raise BundleError(f"{path}: cannot read the sensor frame ({exc.strerror})") from None
+    except ServiceError as exc:
+        raise BundleError(f"{path}: not a usable sensor frame: {exc.message}") from None
+
+
+def frames_in(folder: Path, spec: InputSpec) -> dict[str, np.ndarray]:
+    """Every `<name>.png|.jpg` in `folder`, by sensor name (the file's stem)."""
+    if not folder.is_dir():
+        raise BundleError(f"VITAPES_SENSOR_FRAMES={folder}: not a folder")
+    frames = {}
+    for path in sorted(folder.iterdir()):
+        if path.suffix.lower() not in FRAME_SUFFIXES:
+            continue
+        if not re.fullmatch(SENSOR_NAME_PATTERN, path.stem):
+            raise BundleError(f"{path}: a sensor's name (the file's stem) must match {SENSOR_NAME_PATTERN}")
+        frames[path.stem] = load_frame(path, spec)
+    if not frames:
+        raise BundleError(f"VITAPES_SENSOR_FRAMES={folder}: holds no .png or .jpg no-contact frame")
+    return frames
+
+
+def with_frames_from(bundle: Bundle, folder: Path | None) -> Bundle:
+    """The bundle with the frames in `folder` (VITAPES_SENSOR_FRAMES) added or replacing its own."""
+    if folder is None:
+        return bundle
+    if bundle.manifest.preprocess.tactile_reference is None:
+        raise BundleError(f"VITAPES_SENSOR_FRAMES={folder}: model {bundle.name} takes tactile frames as they "
+                          "are (no 'preprocess.tactile_reference'); unset it")
+    extra = frames_in(folder, bundle.tactile_spec_for(None))
+    for name in sorted(extra.keys() & bundle.sensor_frames.keys()):
+        logger.info("sensor %s: the no-contact frame in %s replaces the bundled one", name, folder)
+    return dataclasses.replace(bundle, sensor_frames={**bundle.sensor_frames, **extra})
