@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from model_export.data.samples import data_sensor, tactile_spec_of
 from model_export.data.tag import TagItem, labels_of, read_split
 from model_export.quantize import INT8_FILE, compare, engines_to_check, run_engine, spread
 from service.bundle import MANIFEST, Bundle, DecodeCheck, PrecisionCheck, load_bundle, write_manifest
@@ -33,7 +34,8 @@ SCALED = "jpeg-dct-scaled"
 def feeds(bundle: Bundle, root: Path, items: list[TagItem], decode: str,
           batch: int = 8) -> list[dict[str, np.ndarray]]:
     """The pairs preprocessed as the service would with `decode`, as ONNX input batches."""
-    visual, tactile = (replace(bundle.visual_spec, decode=decode), replace(bundle.tactile_spec, decode=decode))
+    visual = replace(bundle.visual_spec, decode=decode)
+    tactile = replace(tactile_spec_of(bundle, data_sensor(root)), decode=decode)
 
     def one(item: TagItem) -> tuple[np.ndarray, np.ndarray]:
         return (preprocess_image(item.visual_path(root).read_bytes(), visual),

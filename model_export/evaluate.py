@@ -107,7 +107,8 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
     primary = next(iter(heads))
     test = _load(data, "test", bundle)
     v = test.visual_or_blank()
-    out = runner.run(v, test.tactile, tactile=tactile_spec_of(bundle, test))
+    test_tactile = tactile_spec_of(bundle, test.sensor)  # difference frames: the data's sensor's
+    out = runner.run(v, test.tactile, tactile=test_tactile)
     report: dict[str, Any] = {"bundle": str(bundle_dir), "data": str(data), "test_pairs": len(test)}
     for head, onnx_name in heads.items():
         report[f"{head}_top1"] = top1(out[onnx_name], test.labels[head])
@@ -115,19 +116,19 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
                                                       test.label_names["category"])) is not None:
         report["category_top1_by_feel"] = split
     ref = _load(data, "train", bundle)
-    refs = runner.run(ref.visual_or_blank(), ref.tactile, tactile=tactile_spec_of(bundle, ref))[emb_name]
+    refs = runner.run(ref.visual_or_blank(), ref.tactile, tactile=tactile_spec_of(bundle, ref.sensor))[emb_name]
     r_labels = ref.labels[primary]
     report["zero_shot_head"] = primary
     report["zero_shot_references"] = len(ref)
     report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], test.labels[primary], refs, r_labels)
     report[f"tactile_masking_{primary}_top1"] = {  # p = 0 is the unmasked pass above
         f"{p:.1f}": report[f"{primary}_top1"] if p == 0 else
-        top1(runner.run(v, test.tactile, mask_fraction=p, seed=1, tactile=tactile_spec_of(bundle, test))[
-            heads[primary]], test.labels[primary])
+        top1(runner.run(v, test.tactile, mask_fraction=p, seed=1, tactile=test_tactile)[heads[primary]],
+             test.labels[primary])
         for p in mask_fractions}
     if cross_data is not None:
         cross = _load(cross_data, "test", bundle)
-        c_out = runner.run(cross.visual_or_blank(), cross.tactile, tactile=tactile_spec_of(bundle, cross))
+        c_out = runner.run(cross.visual_or_blank(), cross.tactile, tactile=tactile_spec_of(bundle, cross.sensor))
         report["cross_sensor_data"] = str(cross_data)
         report[f"cross_sensor_{primary}_top1"] = top1(c_out[heads[primary]], cross.labels[primary])
         report["zero_shot_top1_cross_sensor"] = zero_shot(c_out[emb_name], cross.labels[primary], refs, r_labels)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import onnx
 
+from model_export.data.samples import data_sensor, tactile_spec_of
 from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
 from service.bundle import MANIFEST, Bundle, PrecisionCheck, load_bundle, write_manifest
 from service.engines.base import Engine
@@ -64,9 +65,10 @@ def feeds_of(bundle: Bundle, data: Path, split: str, limit: int, batch: int = 8
     if not items:
         raise ValueError(f"{data}: split {split!r} has no pairs")
     v, t = load_pairs(data, items, bundle.visual_spec.size)
+    tactile = tactile_spec_of(bundle, data_sensor(data))
     names = bundle.manifest.inputs
     feeds = [{names.visual.onnx_name: normalise_batch(v[i:i + batch], bundle.visual_spec),
-              names.tactile.onnx_name: normalise_batch(t[i:i + batch], bundle.tactile_spec)}
+              names.tactile.onnx_name: normalise_batch(t[i:i + batch], tactile)}
              for i in range(0, len(items), batch)]
     return feeds, labels_of(items)
 

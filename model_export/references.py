@@ -35,7 +35,7 @@ def embed_set(bundle: Bundle, data: PairSet, batch: int = 8, threads: int = 2) -
     engine = OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads)
     name = bundle.manifest.outputs.embedding.onnx_name
     visual = data.visual_or_blank()
-    tactile = tactile_spec_of(bundle, data)
+    tactile = tactile_spec_of(bundle, data.sensor)
     out = []
     for start in range(0, len(data), batch):
         v = normalise_batch(visual[start:start + batch], bundle.visual_spec)

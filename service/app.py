@@ -23,7 +23,7 @@ from service.admission import MemoryBudget
 from service.batcher import DynamicBatcher
 from service.bundle import load_bundle, read_manifest
 from service.engines import open_engine
-from service.errors import Forbidden, Unauthorized, UnsupportedMediaType
+from service.errors import Forbidden, NoSensorFrame, Unauthorized, UnsupportedMediaType
 from service.gallery import open_gallery
 from service.metrics import Metrics
 from service.middleware import RequestGuard
@@ -44,7 +44,7 @@ from service.schemas import (
     ReferencesAdded,
     ReferencesList,
 )
-from service.sensors import with_frames_from
+from service.sensors import encode_frame, with_frames_from
 from service.settings import Settings, cores_available
 from service.state import AppState, Loaded
 
@@ -259,6 +259,18 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
         loaded = state.require()
         return {**loaded.bundle.public_info(), "engine": loaded.engine_info(),
                 "references": len(loaded.gallery), "sensors": list(loaded.bundle.sensors)}
+
+    @app.get("/model/sensors/{name}", tags=["model"], response_class=Response,
+             responses={200: {"content": {"image/png": {}}, "description": "the no-contact frame"},
+                        404: err[404], 503: err[503]})
+    async def sensor_frame(name: str) -> Response:
+        """A sensor's no-contact frame as the model subtracts it: PNG at the tactile input size (for
+        clients that preprocess themselves, such as KServe v2's)."""
+        bundle = state.require().bundle
+        if name not in bundle.sensor_frames:
+            known = ", ".join(bundle.sensors) or "none: this model takes tactile frames as they are"
+            raise NoSensorFrame(f"no no-contact frame for sensor {name!r}; the model holds {known}")
+        return Response(encode_frame(bundle.sensor_frames[name]), media_type="image/png")
 
 
 def _model_ref(loaded: Loaded) -> dict[str, str]:

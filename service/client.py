@@ -248,6 +248,10 @@ class VitapesClient:
         """The manifest's public part and the engine in use (GET /model)."""
         return dict(_checked(self.http.get("/model")).json())
 
+    def sensor_frame(self, name: str) -> bytes:
+        """A sensor's no-contact frame as the model subtracts it (PNG), for `kserve_body`'s sensor_frames."""
+        return _checked(self.http.get(f"/model/sensors/{quote(name, safe='')}")).content
+
 
 class AsyncVitapesClient:
     """The same calls as VitapesClient, awaitable (one httpx.AsyncClient, its connections pooled)."""
@@ -315,6 +319,19 @@ class AsyncVitapesClient:
     async def model(self) -> dict[str, Any]:
         return dict(_checked(await self.http.get("/model")).json())
 
+    async def sensor_frame(self, name: str) -> bytes:
+        return _checked(await self.http.get(f"/model/sensors/{quote(name, safe='')}")).content
+
+
+def _cli_sensor_frames(client: VitapesClient, info: dict[str, Any], sensor: str | None,
+                       frame: str | None) -> dict[str, Image] | None:
+    """The no-contact frame a model fed difference frames needs: the file given, else the server's."""
+    reference = info.get("preprocess", {}).get("tactile_reference")
+    if not reference:
+        return None
+    name = sensor or reference["trained_on"]
+    return {name: frame if frame else client.sensor_frame(name)}
+
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m service.client kserve-body VISUAL TACTILE [--url URL]`: print a KServe v2 infer body."""
@@ -326,19 +343,13 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--tactile-b", default=None, help="the second tactile image of a 6-channel bundle")
     k.add_argument("--url", default=DEFAULT_URL, help="the server whose /model gives the preprocessing")
     k.add_argument("--sensor", help="the tactile sensor's name, for a model fed difference frames")
-    k.add_argument("--sensor-frame", metavar="IMAGE", help="that sensor's no-contact frame (the bundle's "
-                   "sensors/<name>.png for its own sensors)")
+    k.add_argument("--sensor-frame", metavar="IMAGE", help="that sensor's no-contact frame (default: the "
+                   "server's, GET /model/sensors/NAME)")
     args = p.parse_args(argv)
     with VitapesClient(args.url) as client:
         info = client.model()
-    reference = info.get("preprocess", {}).get("tactile_reference")
-    name = args.sensor or (reference or {}).get("trained_on")
-    frames = {name: args.sensor_frame} if args.sensor_frame and name else None
-    try:
-        body = kserve_body(info, [Pair(args.visual, args.tactile, args.tactile_b, args.sensor)], frames)
-    except ValueError as exc:
-        p.error(f"{exc}; give it as --sensor-frame")
-    json.dump(body, sys.stdout)
+        frames = _cli_sensor_frames(client, info, args.sensor, args.sensor_frame)
+    json.dump(kserve_body(info, [Pair(args.visual, args.tactile, args.tactile_b, args.sensor)], frames), sys.stdout)
     sys.stdout.write("\n")
     return 0
 

@@ -43,6 +43,10 @@ class UnknownSensor(ServiceError):
     code = "unknown_sensor"
 
 
+class NoSensorFrame(UnknownSensor):
+    """GET /model/sensors/{name} of a sensor the model holds no frame for (a path: 404)."""
+
+
 class BadTensor(ServiceError):
     code = "bad_tensor"
 

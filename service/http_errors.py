@@ -30,10 +30,11 @@ STATUS: dict[type[errors.ServiceError], int] = {
     errors.PayloadTooLarge: 413,
     errors.UnsupportedMediaType: 415,
     errors.InvalidRequest: 422,
-    errors.UnknownSensor: 422,
     errors.Unauthorized: 401,
     errors.Forbidden: 403,
     errors.UnknownReference: 404,
+    errors.NoSensorFrame: 404,
+    errors.UnknownSensor: 422,  # after its subclass NoSensorFrame: the first match wins
     errors.UnknownModel: 404,
     errors.ReferenceConflict: 409,
     errors.RequestTimeout: 408,

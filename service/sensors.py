@@ -17,6 +17,7 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 from service.errors import BundleError, ServiceError
@@ -40,6 +41,14 @@ def load_frame(path: Path, spec: InputSpec) -> np.ndarray:
         raise BundleError(f"{path}: cannot read the sensor frame ({exc.strerror})") from None
     except ServiceError as exc:
         raise BundleError(f"{path}: not a usable sensor frame: {exc.message}") from None
+
+
+def encode_frame(frame: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB -> PNG bytes, which decode back to the same array (lossless)."""
+    ok, png = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("could not encode the frame as PNG")
+    return png.tobytes()
 
 
 def frames_in(folder: Path, spec: InputSpec) -> dict[str, np.ndarray]:

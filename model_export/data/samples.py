@@ -131,12 +131,13 @@ def data_sensor(root: Path) -> str | None:
     return str(json.loads(meta.read_text())["sensor"]) if meta.is_file() else None
 
 
-def tactile_spec_of(bundle: Bundle, data: PairSet) -> InputSpec:
-    """How `bundle` preprocesses the tactile frames of `data`: for a model fed difference frames,
-    against the no-contact frame of the data's sensor (the training sensor's where the data names none)."""
+def tactile_spec_of(bundle: Bundle, sensor: str | None) -> InputSpec:
+    """How `bundle` preprocesses tactile frames of `sensor` (a PairSet's, or `data_sensor`'s): for a
+    model fed difference frames, against that sensor's no-contact frame (the training sensor's
+    where the data names none); else as they are, whatever the sensor."""
     if bundle.manifest.preprocess.tactile_reference is None:
         return bundle.tactile_spec
-    return bundle.tactile_spec_for(data.sensor)
+    return bundle.tactile_spec_for(sensor)
 
 
 def normalise_stacked(imgs: np.ndarray, spec: InputSpec) -> np.ndarray:

@@ -106,7 +106,10 @@ def test_kserve_body_reproduces_predict(shared_server: ServerProcess) -> None:
                          timeout=120)
     body = json.loads(out.stdout)
     with VitapesClient(shared_server.url) as client:
-        assert body == kserve_body(client.model(), [Pair(*GLASS)])
+        info = client.model()
+        reference = info["preprocess"].get("tactile_reference")  # difference frames: the frame subtracted
+        frames = {reference["trained_on"]: client.sensor_frame(reference["trained_on"])} if reference else None
+        assert body == kserve_body(info, [Pair(*GLASS)], frames)
         name = client.model()["name"]
         pred = client.predict(*GLASS, include_embedding=True).results[0]
     r = httpx.post(f"{shared_server.url}/v2/models/{name}/infer", json=body, timeout=60)

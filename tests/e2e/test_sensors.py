@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import base64
 import json
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,8 +17,10 @@ import onnxruntime as ort
 import pytest
 
 from model_export.synth import real_frames, write_no_contact_frame
+from service.bundle import load_bundle
 from service.client import Pair, VitapesClient, kserve_body
-from tests.helpers import ServerProcess, encode
+from service.preprocess import load_rgb
+from tests.helpers import ROOT, ServerProcess, encode
 
 
 def b64(data: bytes) -> str:
@@ -111,6 +115,29 @@ def test_multipart_and_kserve_take_the_sensor_too(server: ServerProcess, tiny_re
     logits = np.array(next(o for o in out["outputs"] if o["name"] == "category_logits")["data"])
     labels = info["outputs"]["heads"][0]["labels"]
     assert labels[int(logits.argmax())] == want["category"][0].label
+
+
+def test_the_frames_are_served_and_the_cli_fetches_them(server: ServerProcess, tiny_reference_bundle: Path,
+                                                        pair: tuple[bytes, bytes], tmp_path: Path) -> None:
+    mini = tiny_reference_bundle / "sensors" / "gelsight_mini.png"
+    r = httpx.get(f"{server.url}/model/sensors/gelsight_mini", timeout=30)
+    assert r.status_code == 200
+    assert r.headers["content-type"] == "image/png"
+    spec = load_bundle(tiny_reference_bundle).tactile_spec_for("gelsight_mini")
+    assert np.array_equal(load_rgb(r.content, spec), spec.reference)  # type: ignore[arg-type]
+    missing = httpx.get(f"{server.url}/model/sensors/digit", timeout=30)
+    assert missing.status_code == 404
+    assert missing.json()["error"]["code"] == "unknown_sensor"
+    (tmp_path / "v.jpg").write_bytes(pair[0])
+    (tmp_path / "t.png").write_bytes(pair[1])
+
+    def cli(*extra: str) -> dict:  # type: ignore[type-arg]
+        out = subprocess.run([sys.executable, "-m", "service.client", "kserve-body", str(tmp_path / "v.jpg"),
+                              str(tmp_path / "t.png"), "--url", server.url, "--sensor", "gelsight_mini", *extra],
+                             cwd=ROOT, capture_output=True, text=True, check=True, timeout=120)
+        return json.loads(out.stdout)  # type: ignore[no-any-return]
+
+    assert cli() == cli("--sensor-frame", str(mini))
 
 
 @pytest.mark.parametrize(("sensor", "code"), [("digit", "unknown_sensor"), ("a b", "invalid_request")])

@@ -28,8 +28,26 @@ def b64(data: bytes) -> str:
     return base64.b64encode(data).decode()
 
 
-def independent_preprocess(data: bytes, entry: dict, preprocess: dict) -> np.ndarray:  # type: ignore[type-arg]
-    """What a client who reads only manifest.json does; deliberately not service.preprocess."""
+def independent_preprocess(data: bytes, entry: dict, preprocess: dict,  # type: ignore[type-arg]
+                           reference: bytes | None = None) -> np.ndarray:
+    """What a client who reads only manifest.json does; deliberately not service.preprocess. With
+    `reference` (a model fed difference frames: the sensor's no-contact frame, decoded alike) the
+    difference is normalised."""
+    img = independent_rgb(data, entry, preprocess)
+    if reference is not None:
+        img = img - independent_rgb(reference, entry, preprocess)
+    img = (img / 255.0 - np.array(entry["mean"], np.float32)) / np.array(entry["std"], np.float32)
+    return img.transpose(2, 0, 1)[None].astype(np.float32)
+
+
+def trained_frame(bundle: Path, manifest: dict) -> bytes | None:  # type: ignore[type-arg]
+    """The training sensor's no-contact frame, for a model fed difference frames; else None."""
+    reference = manifest["preprocess"].get("tactile_reference")
+    return (bundle / reference["frames"][reference["trained_on"]]).read_bytes() if reference else None
+
+
+def independent_rgb(data: bytes, entry: dict, preprocess: dict) -> np.ndarray:  # type: ignore[type-arg]
+    """Decoded (as preprocess.decode says), RGB, resized with INTER_AREA: float32 on 0-255."""
     h, w = entry["size"]
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if preprocess.get("decode") == "jpeg-dct-scaled" and data[:3] == b"\xff\xd8\xff":
@@ -39,9 +57,7 @@ def independent_preprocess(data: bytes, entry: dict, preprocess: dict) -> np.nda
                 1: cv2.IMREAD_COLOR}[factor]
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-    img = (img - np.array(entry["mean"], np.float32)) / np.array(entry["std"], np.float32)
-    return img.transpose(2, 0, 1)[None]
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
 
 
 def softmax(x: np.ndarray) -> np.ndarray:
@@ -99,7 +115,8 @@ def test_default_engine_agrees_with_onnxruntime_run_independently(shared_server:
     session = ort.InferenceSession(str(shipped_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     for v, t in pairs:
         feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
-                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"])}
+                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"],
+                                              trained_frame(shipped_bundle, manifest))}
         ref = dict(zip(["embedding", "category_logits"], session.run(["embedding", "category_logits"], feeds),
                        strict=True))
         got = client.predict(v, t, include_embedding=True).results[0]
@@ -119,7 +136,8 @@ def test_service_equals_onnxruntime_run_independently(fp32_server: ServerProcess
     client = VitapesClient(shared_server.url)
     for v, t in pairs:
         feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
-                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"])}
+                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"],
+                                              trained_frame(shipped_bundle, manifest))}
         ref = dict(zip(names, session.run(names, feeds), strict=True))
         got = client.predict(v, t, top_k=100, include_embedding=True).results[0]
         emb = ref["embedding"][0] / np.linalg.norm(ref["embedding"][0])
@@ -152,7 +170,8 @@ def test_tritonclient_matches_predict(shared_server: ServerProcess, shipped_bund
     assert [i["name"] for i in meta["inputs"]] == ["visual", "tactile"]
     v, t = pairs[0]
     feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
-             "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"])}
+             "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"],
+                                              trained_frame(shipped_bundle, manifest))}
     inputs = []
     for key, arr in feeds.items():
         inp = tc.InferInput(key, list(arr.shape), "FP32")

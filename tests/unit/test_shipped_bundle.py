@@ -55,7 +55,9 @@ def test_shipped_bundle_holds_its_card_on_each_sensor(shipped_bundle: Path,
     def run(sensor: str, split: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
         items = read_split(fresh_both_sensors[sensor], split)
         v, t = load_pairs(fresh_both_sensors[sensor], items, size, cache=False, progress=False)
-        return runner.run(v, t), labels_of(items)["category"]
+        # a model fed difference frames takes each sensor's frames against that sensor's no-contact frame
+        spec = bundle.tactile_spec_for(sensor) if bundle.manifest.preprocess.tactile_reference else None
+        return runner.run(v, t, tactile=spec), labels_of(items)["category"]
 
     refs, ref_labels = run("gelsight", "train")
     measured = {}
