@@ -5,7 +5,9 @@ plus `index.json` describing where each came from. Two kinds:
 
 - `synth-*`: a camera frame and a GelSight frame from the project's generator (model_export.synth);
 - `taxim-*`: a generator camera frame with a genuine GelSight frame shipped by the `taxim` package
-  (its calibration data pack: real presses of the sensor, no camera frames exist for them).
+  (its calibration data pack: real presses of the sensor, no camera frames exist for them);
+- `*-mini`: a generator pair whose touch the GelSight Mini renders (its index entry names the
+  `sensor`, which a request sends for a model fed difference frames).
 
 Frames are downsized to 320x240 (the model resizes to 224x224 anyway) so that all pairs together
 stay a few hundred KB. Same command, same files.
@@ -30,6 +32,7 @@ JPEG_QUALITY = 85
 SEED = 11
 SYNTH_PAIRS = 3
 TAXIM_FRAMES = (3, 7)  # press frames of taxim's gelsight data pack (frame 0 is the no-contact background)
+MINI_OF = "Glass"  # the synth pair whose touch is also rendered by the GelSight Mini
 
 
 def _small(img_bgr: np.ndarray) -> np.ndarray:
@@ -43,9 +46,10 @@ def _write_pair(out: Path, name: str, visual: np.ndarray, tactile: np.ndarray) -
     cv2.imwrite(str(folder / "tactile.png"), _small(tactile), [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
-def _synth_pairs(work: Path) -> list[tuple[str, np.ndarray, np.ndarray]]:
+def _synth_pairs(work: Path, sensor: str = "gelsight") -> list[tuple[str, np.ndarray, np.ndarray]]:
     """(category, visual, tactile) of generator pairs, one per category, first categories first."""
-    generate(work, n=SYNTH_PAIRS * 2, seed=SEED, contacts=1, test_fraction=0.0, workers=1, progress=False)
+    generate(work, n=SYNTH_PAIRS * 2, seed=SEED, sensor=sensor, contacts=1, test_fraction=0.0, workers=1,
+             progress=False)
     chosen: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for line in (work / "train.txt").read_text().splitlines():
         rel, material = line.rsplit(",", 1)
@@ -63,7 +67,8 @@ def make_examples(out: Path) -> list[dict[str, Any]]:
     """Write the example pairs and `index.json` under `out` (replacing earlier ones); returns the index."""
     index: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        synth = _synth_pairs(Path(tmp))
+        synth = _synth_pairs(Path(tmp) / "gelsight")
+        mini = {c: (v, t) for c, v, t in _synth_pairs(Path(tmp) / "mini", "gelsight_mini")}
     for old in out.glob("*/visual.jpg"):
         shutil.rmtree(old.parent)
     for category, visual, tactile in synth:
@@ -80,6 +85,11 @@ def make_examples(out: Path) -> list[dict[str, Any]]:
                       "visual": f"generator (model_export.synth), the camera frame of synth-"
                                 f"{category.lower().replace(' ', '-')}",
                       "tactile": f"genuine GelSight frame {frame} of taxim's calib/gelsight/dataPack.npz"})
+    name = f"synth-{MINI_OF.lower()}-mini"
+    _write_pair(out, name, *mini[MINI_OF])
+    index.append({"name": name, "label": MINI_OF, "visual": "generator (model_export.synth)",
+                  "tactile": "generator (model_export.synth), GelSight Mini: the same touch as "
+                             f"synth-{MINI_OF.lower()}", "sensor": "gelsight_mini"})
     for entry in index:
         entry.update({"files": {"visual": f"{entry['name']}/visual.jpg", "tactile": f"{entry['name']}/tactile.png"}})
     (out / "index.json").write_text(json.dumps(index, indent=2) + "\n")

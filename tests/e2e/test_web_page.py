@@ -100,6 +100,32 @@ def test_the_example_pair_gives_predictions_and_matches(shared_server: ServerPro
     assert page.is_hidden("#error")
 
 
+def test_an_example_of_another_sensor_selects_it_and_predicts_with_it(shared_server: ServerProcess,
+                                                                      offline: Offline) -> None:
+    """The shipped model is fed difference frames: the page offers its sensors, the training one
+    first; the GelSight Mini example selects gelsight_mini, and the answer is the API's with it."""
+    page = offline.page
+    page.goto(f"{shared_server.url}/")
+    page.wait_for_selector("#sensor-option:not([hidden])", timeout=WAIT_MS)
+    model = httpx.get(f"{shared_server.url}/model", timeout=10).json()
+    options = page.eval_on_selector_all("#sensor option", "os => os.map(o => o.value)")
+    assert options[0] == model["preprocess"]["tactile_reference"]["trained_on"]
+    assert sorted(options) == model["sensors"]
+    page.wait_for_selector("#example option[value='5']", state="attached", timeout=WAIT_MS)
+    page.select_option("#example", label="synth-glass-mini (Glass)")
+    page.click("#use-example")
+    page.wait_for_selector(".drop[data-field='tactile'].filled", timeout=WAIT_MS)
+    assert page.input_value("#sensor") == "gelsight_mini"
+    with page.expect_request(f"{shared_server.url}/predict") as request:
+        page.click("#predict")
+    assert b'name="sensor"\r\n\r\ngelsight_mini' in (request.value.post_data_buffer or b"")
+    page.wait_for_selector(".head[data-head='category'] .bar", timeout=WAIT_MS)
+    with VitapesClient(shared_server.url) as client:
+        expected = client.predict(*_example("synth-glass-mini"), sensor="gelsight_mini").results[0]
+    shown = page.eval_on_selector_all(".head[data-head='category'] .bar-label", "els => els.map(e => e.textContent)")
+    assert shown == [p.label for p in expected.predictions["category"]]
+
+
 def test_a_gif_shows_the_servers_error(shared_server: ServerProcess, offline: Offline,
                                        gelsight_frames: np.ndarray) -> None:
     page = offline.page

@@ -123,6 +123,10 @@ async function useExample() {
     const blob = await r.blob();
     setImage(field, new File([blob], `${ex.name}/${path.split("/").pop()}`, { type: blob.type }));
   }
+  // an example taken by another sensor says which; the select offers it for a model fed difference frames
+  const select = $("#sensor");
+  const wanted = ex.sensor || (select.options[0] || {}).value;
+  if (wanted && [...select.options].some((o) => o.value === wanted)) select.value = wanted;
 }
 
 function updateButton() {
