@@ -44,7 +44,7 @@ from service.schemas import (
     ReferencesAdded,
     ReferencesList,
 )
-from service.sensors import encode_frame, with_frames_from
+from service.sensors import SENSOR_NAME_PATTERN, encode_frame, with_frames_from
 from service.settings import Settings, cores_available
 from service.state import AppState, Loaded
 
@@ -262,8 +262,8 @@ def _ops_routes(app: FastAPI, state: AppState) -> None:
 
     @app.get("/model/sensors/{name}", tags=["model"], response_class=Response,
              responses={200: {"content": {"image/png": {}}, "description": "the no-contact frame"},
-                        404: err[404], 503: err[503]})
-    async def sensor_frame(name: str) -> Response:
+                        404: err[404], 422: err[422], 503: err[503]})
+    async def sensor_frame(name: Annotated[str, Path(pattern=SENSOR_NAME_PATTERN)]) -> Response:
         """A sensor's no-contact frame as the model subtracts it: PNG at the tactile input size (for
         clients that preprocess themselves, such as KServe v2's)."""
         bundle = state.require().bundle

@@ -36,6 +36,16 @@ def test_committed_examples_are_small_real_pairs() -> None:
     assert total < 600_000  # a few hundred KB in all
 
 
+def test_an_example_of_another_sensor_names_one_the_shipped_model_holds() -> None:
+    from service.bundle import load_bundle
+    from service.settings import DEFAULT_MODEL_DIR
+
+    sensors = load_bundle(DEFAULT_MODEL_DIR).sensors
+    named = [e["sensor"] for e in json.loads((EXAMPLES / "index.json").read_text()) if "sensor" in e]
+    assert named == ["gelsight_mini"]
+    assert set(named) <= set(sensors)
+
+
 def test_taxim_examples_hold_the_genuine_frames() -> None:
     frames = real_frames("gelsight")
     for folder in EXAMPLES.glob("taxim-press-*"):
