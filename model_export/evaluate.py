@@ -115,12 +115,13 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
     if "category" in heads and (split := top1_by_feel(out[heads["category"]], test.labels["category"],
                                                       test.label_names["category"])) is not None:
         report["category_top1_by_feel"] = split
-    ref = _load(data, "train", bundle)
-    refs = runner.run(ref.visual_or_blank(), ref.tactile, tactile=tactile_spec_of(bundle, ref.sensor))[emb_name]
-    r_labels = ref.labels[primary]
+    ref = _load(data, "train", bundle)  # zero-shot references; none in a set of queries only (test fraction 1)
     report["zero_shot_head"] = primary
     report["zero_shot_references"] = len(ref)
-    report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], test.labels[primary], refs, r_labels)
+    if len(ref):
+        refs = runner.run(ref.visual_or_blank(), ref.tactile, tactile=tactile_spec_of(bundle, ref.sensor))[emb_name]
+        r_labels = ref.labels[primary]
+        report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], test.labels[primary], refs, r_labels)
     report[f"tactile_masking_{primary}_top1"] = {  # p = 0 is the unmasked pass above
         f"{p:.1f}": report[f"{primary}_top1"] if p == 0 else
         top1(runner.run(v, test.tactile, mask_fraction=p, seed=1, tactile=test_tactile)[heads[primary]],
@@ -131,7 +132,8 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
         c_out = runner.run(cross.visual_or_blank(), cross.tactile, tactile=tactile_spec_of(bundle, cross.sensor))
         report["cross_sensor_data"] = str(cross_data)
         report[f"cross_sensor_{primary}_top1"] = top1(c_out[heads[primary]], cross.labels[primary])
-        report["zero_shot_top1_cross_sensor"] = zero_shot(c_out[emb_name], cross.labels[primary], refs, r_labels)
+        if len(ref):
+            report["zero_shot_top1_cross_sensor"] = zero_shot(c_out[emb_name], cross.labels[primary], refs, r_labels)
     report["manifest_metrics"] = {k: round(v, 4) for k, v in report.items()
                                   if isinstance(v, float) and (k.endswith("top1") or "zero_shot" in k)}
     return report

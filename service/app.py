@@ -44,7 +44,7 @@ from service.schemas import (
     ReferencesAdded,
     ReferencesList,
 )
-from service.sensors import SENSOR_NAME_PATTERN, encode_frame, with_frames_from
+from service.sensors import FRAME_SUFFIXES, SENSOR_NAME_PATTERN, encode_frame, with_frames_from
 from service.settings import Settings, cores_available
 from service.state import AppState, Loaded
 
@@ -289,11 +289,34 @@ def _pair_bodies(spec: dict[str, Any]) -> list[dict[str, Any]]:
     return bodies
 
 
-def _sensor_field(spec: dict[str, Any], taken: bool) -> None:
-    """`sensor` exists only for a bundle fed difference frames (preprocess.tactile_reference)."""
-    if not taken:
-        for body in _pair_bodies(spec):
-            body["properties"].pop("sensor", None)
+def _sensor_field(spec: dict[str, Any], sensors: list[str]) -> None:
+    """`sensor` exists only for a bundle fed difference frames (preprocess.tactile_reference), and
+    takes the names of the sensors it serves: JSON's may also be null, a form's is a plain string."""
+    bodies = _pair_bodies(spec)
+    for i, body in enumerate(bodies):
+        prop = body["properties"].pop("sensor", None)
+        if not sensors or prop is None:
+            continue
+        if i < 2:  # ImagePair, ReferenceIn
+            body["properties"]["sensor"] = {**prop, "anyOf": [{"type": "string", "enum": sensors}, {"type": "null"}]}
+        else:
+            body["properties"]["sensor"] = {"type": "string", "enum": sensors, "description": prop["description"]}
+    frame = spec["paths"].get("/model/sensors/{name}", {}).get("get")
+    if frame is not None and sensors:
+        frame["parameters"][0]["schema"]["enum"] = sensors
+
+
+def served_sensors(settings: Settings) -> list[str]:
+    """The sensor names a request may send: the bundle's frames and VITAPES_SENSOR_FRAMES' files
+    (read from the manifest and the folder's file names: the schema is served before any model loads)."""
+    reference = read_manifest(settings.model_dir).preprocess.tactile_reference
+    if reference is None:
+        return []
+    names = set(reference.frames)
+    folder = settings.sensor_frames
+    if folder is not None and folder.is_dir():
+        names |= {f.stem for f in folder.iterdir() if f.suffix.lower() in FRAME_SUFFIXES}
+    return sorted(names)
 
 
 def _second_tactile_frame(spec: dict[str, Any], required: bool) -> None:
@@ -329,7 +352,7 @@ def _attach_openapi(app: FastAPI, settings: Settings) -> None:
             schemas[model.__name__]["properties"]["pairs"]["maxItems"] = settings.max_pairs_per_request
         manifest = read_manifest(settings.model_dir)
         _second_tactile_frame(spec, manifest.architecture.tactile_channels == 6)
-        _sensor_field(spec, manifest.preprocess.tactile_reference is not None)
+        _sensor_field(spec, served_sensors(settings))
         app.openapi_schema = spec
         return spec
 
