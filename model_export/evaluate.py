@@ -78,6 +78,11 @@ def zero_shot(queries: np.ndarray, q_labels: np.ndarray, refs: np.ndarray, r_lab
     return float((r_labels[nearest] == q_labels).mean())
 
 
+def top1_by_label(logits: np.ndarray, labels: np.ndarray, names: list[str]) -> dict[str, float]:
+    """Top-1 among the pairs of each label that the test split holds."""
+    return {names[c]: top1(logits[labels == c], labels[labels == c]) for c in np.unique(labels)}
+
+
 def top1_by_feel(logits: np.ndarray, labels: np.ndarray, names: list[str]) -> dict[str, float] | None:
     """Category top-1 on the generator's categories whose feel has a twin (a material that feels
     the same: touch alone cannot tell them apart; on `synth --located-touch` data only where the
@@ -115,6 +120,8 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
     if "category" in heads and (split := top1_by_feel(out[heads["category"]], test.labels["category"],
                                                       test.label_names["category"])) is not None:
         report["category_top1_by_feel"] = split
+    report[f"{primary}_top1_by_label"] = top1_by_label(out[heads[primary]], test.labels[primary],
+                                                       test.label_names[primary])
     ref = _load(data, "train", bundle)  # zero-shot references; none in a set of queries only (test fraction 1)
     report["zero_shot_head"] = primary
     report["zero_shot_references"] = len(ref)

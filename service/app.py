@@ -44,7 +44,7 @@ from service.schemas import (
     ReferencesAdded,
     ReferencesList,
 )
-from service.sensors import FRAME_SUFFIXES, SENSOR_NAME_PATTERN, encode_frame, with_frames_from
+from service.sensors import SENSOR_NAME_PATTERN, encode_frame, frame_files, with_frames_from
 from service.settings import Settings, cores_available
 from service.state import AppState, Loaded
 
@@ -277,30 +277,35 @@ def _model_ref(loaded: Loaded) -> dict[str, str]:
     return {"name": loaded.bundle.name, "version": loaded.bundle.manifest.version}
 
 
-def _pair_bodies(spec: dict[str, Any]) -> list[dict[str, Any]]:
-    """The schemas that describe one pair: JSON's ImagePair and ReferenceIn, and each multipart form."""
+def _json_pair_bodies(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    """JSON's schemas of one pair: ImagePair and ReferenceIn."""
     schemas = spec["components"]["schemas"]
-    bodies = [schemas["ImagePair"], schemas["ReferenceIn"]]
+    return [schemas["ImagePair"], schemas["ReferenceIn"]]
+
+
+def _form_bodies(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each multipart form's schema (one pair as files and text fields)."""
+    forms = []
     for item in spec["paths"].values():
         for operation in item.values():
             form = operation.get("requestBody", {}).get("content", {}).get("multipart/form-data")
             if form is not None:
-                bodies.append(form["schema"])
-    return bodies
+                forms.append(form["schema"])
+    return forms
 
 
 def _sensor_field(spec: dict[str, Any], sensors: list[str]) -> None:
     """`sensor` exists only for a bundle fed difference frames (preprocess.tactile_reference), and
     takes the names of the sensors it serves: JSON's may also be null, a form's is a plain string."""
-    bodies = _pair_bodies(spec)
-    for i, body in enumerate(bodies):
-        prop = body["properties"].pop("sensor", None)
-        if not sensors or prop is None:
-            continue
-        if i < 2:  # ImagePair, ReferenceIn
-            body["properties"]["sensor"] = {**prop, "anyOf": [{"type": "string", "enum": sensors}, {"type": "null"}]}
-        else:
-            body["properties"]["sensor"] = {"type": "string", "enum": sensors, "description": prop["description"]}
+    named = {"type": "string", "enum": sensors}
+    for body in _json_pair_bodies(spec):
+        prop = body["properties"].pop("sensor")
+        if sensors:
+            body["properties"]["sensor"] = {**prop, "anyOf": [named, {"type": "null"}]}
+    for body in _form_bodies(spec):
+        prop = body["properties"].pop("sensor")
+        if sensors:
+            body["properties"]["sensor"] = {**named, "description": prop["description"]}
     frame = spec["paths"].get("/model/sensors/{name}", {}).get("get")
     if frame is not None and sensors:
         frame["parameters"][0]["schema"]["enum"] = sensors
@@ -312,17 +317,15 @@ def served_sensors(settings: Settings) -> list[str]:
     reference = read_manifest(settings.model_dir).preprocess.tactile_reference
     if reference is None:
         return []
-    names = set(reference.frames)
     folder = settings.sensor_frames
-    if folder is not None and folder.is_dir():
-        names |= {f.stem for f in folder.iterdir() if f.suffix.lower() in FRAME_SUFFIXES}
-    return sorted(names)
+    extra = {f.stem for f in frame_files(folder)} if folder is not None else set()
+    return sorted(set(reference.frames) | extra)
 
 
 def _second_tactile_frame(spec: dict[str, Any], required: bool) -> None:
     """`tactile_b` is required by a bundle with 6 tactile channels and refused by any other: the
     served schema says which, for the bundle it serves (the field's description says why)."""
-    for body in _pair_bodies(spec):
+    for body in _json_pair_bodies(spec) + _form_bodies(spec):
         if required:
             prop = body["properties"]["tactile_b"]
             if "anyOf" in prop:  # the model's `str | None`: here a string it must be

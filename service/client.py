@@ -99,6 +99,7 @@ def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair],
     in `sensor_frames` (the bundle's sensors/ folder holds its own), by name: the pair's `sensor`,
     else the training sensor's (`preprocess.tactile_reference.trained_on`)."""
     preprocess = model_info.get("preprocess", {})
+    references: dict[str, np.ndarray] = {}  # each sensor's frame, decoded once for all pairs
     tensors: dict[str, list[Any]] = {}
     for pair in pairs:
         rows: dict[str, list[Any]] = {}  # per ONNX input, this pair's images in channel order
@@ -109,8 +110,10 @@ def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair],
             spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]),
                              preprocess.get("decode", "full"))
             if field == "tactile" and preprocess.get("tactile_reference"):
-                spec = spec.with_reference(_sensor_frame(preprocess["tactile_reference"], pair.sensor,
-                                                         sensor_frames or {}, spec))
+                name = pair.sensor or preprocess["tactile_reference"]["trained_on"]
+                if name not in references:
+                    references[name] = _sensor_frame(name, sensor_frames or {}, spec)
+                spec = spec.with_reference(references[name])
             rows.setdefault(entry["onnx_name"], []).append(preprocess_image(_read(image), spec))
         for name, images in rows.items():  # a 6-channel `tactile` stacks tactile and tactile_b
             tensors.setdefault(name, []).append(np.concatenate(images, axis=0))
@@ -123,12 +126,10 @@ def _read(image: Image) -> bytes:
     return image if isinstance(image, bytes) else Path(image).read_bytes()
 
 
-def _sensor_frame(reference: dict[str, Any], sensor: str | None, frames: Mapping[str, Image],
-                  spec: InputSpec) -> np.ndarray:
-    name = sensor or reference["trained_on"]
+def _sensor_frame(name: str, frames: Mapping[str, Image], spec: InputSpec) -> np.ndarray:
     if name not in frames:
         raise ValueError(f"this model subtracts each sensor's no-contact frame: pass sensor_frames={{{name!r}: "
-                         "image}} (the bundle's sensors/ folder holds the ones it was exported with)")
+                         "image}} (client.sensor_frame(name) fetches it from the server)")
     return load_rgb(_read(frames[name]), spec)
 
 

@@ -57,6 +57,9 @@ class Preprocessor:
 
     def __init__(self, bundle: Bundle, limits: ImageLimits, threads: int = 2) -> None:
         self.bundle = bundle
+        # Built once: a request's pair looks its sensor's spec up (None: the training sensor's).
+        self.tactile_specs: dict[str | None, InputSpec] = {None: bundle.tactile_spec}
+        self.tactile_specs.update({name: bundle.tactile_spec_for(name) for name in bundle.sensors})
         self.specs = {"visual": bundle.visual_spec, "tactile": bundle.tactile_spec}
         if bundle.tactile_b_spec is not None:
             self.specs["tactile_b"] = bundle.tactile_b_spec
@@ -79,10 +82,13 @@ class Preprocessor:
                                      "tactile channels (one sensor); send only 'tactile'")
 
     def _tactile_spec(self, sensor: str | None, where: str) -> InputSpec:
+        if sensor in self.tactile_specs:
+            return self.tactile_specs[sensor]
         try:
-            return self.bundle.tactile_spec_for(sensor)
+            self.bundle.tactile_spec_for(sensor)  # raises, saying which sensors there are
         except UnknownSensor as exc:
             raise UnknownSensor(f"{where}.sensor: {exc.message}") from None
+        raise AssertionError(f"sensor {sensor!r} has a frame but no spec")  # tactile_specs holds them all
 
     def _one(self, data: bytes, modality: str, index: int, sensor: str | None) -> np.ndarray:
         spec = self._tactile_spec(sensor, f"pairs[{index}]") if modality == "tactile" else self.specs[modality]

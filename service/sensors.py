@@ -51,14 +51,17 @@ def encode_frame(frame: np.ndarray) -> bytes:
     return png.tobytes()
 
 
+def frame_files(folder: Path) -> list[Path]:
+    """The `<name>.png|.jpg|.jpeg` files in `folder`, sorted; their stems are the sensors' names."""
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in FRAME_SUFFIXES) if folder.is_dir() else []
+
+
 def frames_in(folder: Path, spec: InputSpec) -> dict[str, np.ndarray]:
     """Every `<name>.png|.jpg` in `folder`, by sensor name (the file's stem)."""
     if not folder.is_dir():
         raise BundleError(f"VITAPES_SENSOR_FRAMES={folder}: not a folder")
     frames = {}
-    for path in sorted(folder.iterdir()):
-        if path.suffix.lower() not in FRAME_SUFFIXES:
-            continue
+    for path in frame_files(folder):
         if not re.fullmatch(SENSOR_NAME_PATTERN, path.stem):
             raise BundleError(f"{path}: a sensor's name (the file's stem) must match {SENSOR_NAME_PATTERN}")
         frames[path.stem] = load_frame(path, spec)

@@ -10,7 +10,6 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import httpx
 import numpy as np
 import onnxruntime as ort
@@ -20,24 +19,11 @@ from model_export.synth import real_frames, write_no_contact_frame
 from service.bundle import load_bundle
 from service.client import Pair, VitapesClient, kserve_body
 from service.preprocess import load_rgb
-from tests.helpers import ROOT, ServerProcess, encode
+from tests.helpers import ROOT, ServerProcess, encode, independent_preprocess
 
 
 def b64(data: bytes) -> str:
     return base64.b64encode(data).decode()
-
-
-def independent_input(data: bytes, entry: dict, reference: bytes | None = None) -> np.ndarray:  # type: ignore[type-arg]
-    """A client that reads only manifest.json: decode, RGB, INTER_AREA, minus the no-contact frame
-    (decoded the same way), /255, normalise. Deliberately not service.preprocess."""
-    def rgb(raw: bytes) -> np.ndarray:
-        img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-        img = cv2.resize(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), tuple(entry["size"])[::-1], interpolation=cv2.INTER_AREA)
-        return img.astype(np.float32)
-
-    x = rgb(data) - (rgb(reference) if reference is not None else 0.0)
-    x = (x / 255.0 - np.array(entry["mean"], np.float32)) / np.array(entry["std"], np.float32)
-    return x.transpose(2, 0, 1)[None].astype(np.float32)
 
 
 @pytest.fixture(scope="module")
@@ -83,8 +69,9 @@ def test_each_sensor_is_taken_against_its_own_frame(server: ServerProcess, tiny_
               for s, f in manifest["preprocess"]["tactile_reference"]["frames"].items()}
     with VitapesClient(server.url) as client:
         for sensor, frame in [(None, frames["gelsight"]), ("gelsight_mini", frames["gelsight_mini"])]:
-            feeds = {"visual": independent_input(visual, manifest["inputs"]["visual"]),
-                     "tactile": independent_input(tactile, manifest["inputs"]["tactile"], frame)}
+            feeds = {"visual": independent_preprocess(visual, manifest["inputs"]["visual"], manifest["preprocess"]),
+                     "tactile": independent_preprocess(tactile, manifest["inputs"]["tactile"],
+                                                       manifest["preprocess"], frame)}
             want = session.run(["embedding"], feeds)[0][0]
             got = client.embed(visual, tactile, sensor=sensor).embeddings[0]
             np.testing.assert_allclose(got, want / np.linalg.norm(want), atol=1e-4)

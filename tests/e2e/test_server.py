@@ -14,50 +14,17 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import cv2
 import httpx
 import numpy as np
 import onnxruntime as ort
 import pytest
 
 from service.client import Pair, Reference, VitapesClient, VitapesError
-from tests.helpers import ROOT, ServerProcess, encode
+from tests.helpers import ROOT, ServerProcess, encode, independent_preprocess, trained_frame
 
 
 def b64(data: bytes) -> str:
     return base64.b64encode(data).decode()
-
-
-def independent_preprocess(data: bytes, entry: dict, preprocess: dict,  # type: ignore[type-arg]
-                           reference: bytes | None = None) -> np.ndarray:
-    """What a client who reads only manifest.json does; deliberately not service.preprocess. With
-    `reference` (a model fed difference frames: the sensor's no-contact frame, decoded alike) the
-    difference is normalised."""
-    img = independent_rgb(data, entry, preprocess)
-    if reference is not None:
-        img = img - independent_rgb(reference, entry, preprocess)
-    img = (img / 255.0 - np.array(entry["mean"], np.float32)) / np.array(entry["std"], np.float32)
-    return img.transpose(2, 0, 1)[None].astype(np.float32)
-
-
-def trained_frame(bundle: Path, manifest: dict) -> bytes | None:  # type: ignore[type-arg]
-    """The training sensor's no-contact frame, for a model fed difference frames; else None."""
-    reference = manifest["preprocess"].get("tactile_reference")
-    return (bundle / reference["frames"][reference["trained_on"]]).read_bytes() if reference else None
-
-
-def independent_rgb(data: bytes, entry: dict, preprocess: dict) -> np.ndarray:  # type: ignore[type-arg]
-    """Decoded (as preprocess.decode says), RGB, resized with INTER_AREA: float32 on 0-255."""
-    h, w = entry["size"]
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if preprocess.get("decode") == "jpeg-dct-scaled" and data[:3] == b"\xff\xd8\xff":
-        # the README's rule: the largest of 8, 4, 2 by which the JPEG still covers the input in both axes
-        factor = next((f for f in (8, 4, 2) if img.shape[1] >= f * w and img.shape[0] >= f * h), 1)
-        flag = {8: cv2.IMREAD_REDUCED_COLOR_8, 4: cv2.IMREAD_REDUCED_COLOR_4, 2: cv2.IMREAD_REDUCED_COLOR_2,
-                1: cv2.IMREAD_COLOR}[factor]
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
-    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
 
 
 def softmax(x: np.ndarray) -> np.ndarray:
