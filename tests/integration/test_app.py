@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -69,6 +70,14 @@ async def test_multipart_equals_json(settings_for: Callable[..., Settings], real
 
 def _bad_pair(pair: dict[str, str], **change: str) -> dict[str, Any]:
     return {"pairs": [{**pair, **change}]}
+
+
+async def _until(condition: Callable[[], bool], timeout_s: float = 10.0) -> None:
+    """Wait for the batcher to reach a state, so that a test orders its requests without racing."""
+    end = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < end, "the batcher never reached the state this test waits for"
+        await asyncio.sleep(0.005)
 
 
 async def _expect(client: Any, status: int, code: str, **request: Any) -> dict[str, Any]:
@@ -141,11 +150,12 @@ async def test_error_table(settings_for: Callable[..., Settings], pair_json: dic
 async def test_queue_full_is_503_with_retry_after(settings_for: Callable[..., Settings],
                                                   pair_json: dict[str, str]) -> None:
     settings = settings_for(max_batch_size=1, max_queue_pairs=1, max_pairs_per_request=1)
-    async with running_app(settings, slow_ms=300) as (client, _):
+    async with running_app(settings, slow_ms=300) as (client, state):
+        batcher = state.loaded.batcher
         first = asyncio.ensure_future(client.post("/predict", json={"pairs": [pair_json]}))
-        await asyncio.sleep(0.1)
+        await _until(lambda: batcher.in_flight == 1)
         second = asyncio.ensure_future(client.post("/predict", json={"pairs": [pair_json]}))
-        await asyncio.sleep(0.1)
+        await _until(lambda: batcher.queued_requests + batcher.reserved_pairs == 1)
         headers = await _expect(client, 503, "queue_full", json={"pairs": [pair_json]})
         assert int(headers["retry-after"]) >= 1
         assert (await first).status_code == 200
@@ -156,7 +166,7 @@ async def test_deadline_passed_is_504_and_not_computed(settings_for: Callable[..
                                                        pair_json: dict[str, str]) -> None:
     async with running_app(settings_for(max_batch_size=1, max_pairs_per_request=1), slow_ms=400) as (client, state):
         first = asyncio.ensure_future(client.post("/predict", json={"pairs": [pair_json]}))
-        await asyncio.sleep(0.1)
+        await _until(lambda: state.loaded.batcher.in_flight == 1)  # the second must wait behind the first
         await _expect(client, 504, "deadline_exceeded", json={"pairs": [pair_json]},
                       headers={"X-Request-Timeout-Ms": "100"})
         assert (await first).status_code == 200
@@ -223,10 +233,11 @@ async def test_kserve_goes_through_the_same_admission_and_path(settings_for: Cal
                              "outputs": [{"name": "embedding"}]}).encode()
         binary = {"content": header + blob + blob, "headers": {"Inference-Header-Content-Length": str(len(header))}}
         url = f"/v2/models/{bundle.name}/infer"
+        batcher = state.loaded.batcher
         first = asyncio.ensure_future(client.post("/predict", json={"pairs": [pair_json]}))
-        await asyncio.sleep(0.1)
+        await _until(lambda: batcher.in_flight == 1)
         second = asyncio.ensure_future(client.post("/predict", json={"pairs": [pair_json]}))
-        await asyncio.sleep(0.1)
+        await _until(lambda: batcher.queued_requests + batcher.reserved_pairs == 1)
         await _expect(client, 503, "queue_full", url=url, **binary)  # refused as /predict is, not parsed
         assert (await first).status_code == 200
         assert (await second).status_code == 200
