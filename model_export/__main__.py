@@ -93,6 +93,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                         init=Path(args.init) if args.init else None, tactile_sensors=args.tactile_sensors,
                         augment=args.augment, init_heads=args.init_heads, sensor_aug=args.sensor_aug,
                         save_every=args.save_every, sensor=args.sensor or "",
+                        tied_geometry={"auto": None, "yes": True, "no": False}[args.tied_geometry],
                         tactile_reference=Path(args.tactile_reference) if args.tactile_reference else None)
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
@@ -127,6 +128,10 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--augment", type=float, default=1.0,
                    help="augmentation strength (crop, flip, rotation, brightness; tactile at half); 0: none, "
                    "for tasks where an object's size or a contact's extent is the signal (grasps)")
+    p.add_argument("--tied-geometry", choices=["auto", "yes", "no"], default="auto",
+                   help="one crop, flip and rotation per pair for both streams (yes), or independent draws "
+                   "(no); auto: yes for `synth --located-touch` data, where a camera location and a "
+                   "tactile location correspond")
     p.add_argument("--tactile-sensors", type=int, choices=[0, 1, 2], default=0,
                    help="grasp data: 2 stacks both jaws (6 channels), 1 uses jaw A only; 0: the data's own")
     p.add_argument("--init-heads", action="store_true",

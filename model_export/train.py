@@ -1,7 +1,8 @@
 """Training: supervised multi-task (category, hardness, texture), MAE pretraining, linear probe.
 
 Recipe after the paper (AdamW, weight decay 0.1, cosine schedule with linear warm-up, augmentations
-drawn independently for the two streams), bf16 autocast on CPU (oneDNN uses AMX), safetensors
+drawn independently for the two streams, or one geometry for both where positions correspond
+across the two: `tied_geometry`), bf16 autocast on CPU (oneDNN uses AMX), safetensors
 checkpoints with a JSON sidecar, resumable from the last checkpoint in the run folder.
 """
 
@@ -23,7 +24,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from model_export.config import ViTaPEsConfig
-from model_export.data.samples import PairSet, load_set, normalise_stacked
+from model_export.data.samples import PairSet, data_is_located, load_set, normalise_stacked
 from model_export.model import ViTaPEs
 from service.preprocess import InputSpec, load_rgb, normalise_batch
 
@@ -55,6 +56,10 @@ class TrainOptions:
     augment: float = 1.0  # strength of the augmentations (tactile at half); 0 = none, where scale is the signal
     init_heads: bool = False  # fine-tuning: also take the heads from `init` where names and shapes match
     sensor_aug: float = 0.0  # probability per pair of a random sensor look for the tactile frame
+    # One crop, flip and rotation per pair for both streams, where a camera location and a tactile
+    # location correspond (`synth --located-touch`): independent flips would mirror the contact
+    # against the camera view in half the pairs. None = the data's synth.json decides.
+    tied_geometry: bool | None = None
     # The training sensor's no-contact frame (an image file): tactile frames are fed as the difference
     # frame - reference (service/preprocess.py); `sensor` names it (default: the data's synth.json).
     tactile_reference: Path | None = None
@@ -77,24 +82,35 @@ def lr_at(step: int, opts: TrainOptions) -> float:
     return opts.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
-def augment(x: torch.Tensor, gen: torch.Generator, strength: float = 1.0) -> torch.Tensor:
+def augment(x: torch.Tensor, gen: torch.Generator, strength: float = 1.0,
+            geometry: torch.Tensor | None = None) -> torch.Tensor:
     """Random resized crop, flip, small rotation, brightness/contrast: (B, C, H, W) -> same.
 
-    Parameters are drawn per sample; called once per stream, so the two streams get independent draws.
-    """
+    Parameters are drawn per sample; called once per stream, so the two streams get independent
+    draws, unless `geometry` (`draw_geometry`'s) is given: then that warp, and only the photometric
+    draws are this call's."""
     B = x.shape[0]
     u = torch.rand(B, 6, generator=gen)
-    scale = 1.0 - 0.3 * strength * u[:, 0]  # crop 70-100% of the side
-    angle = (u[:, 1] - 0.5) * 0.5 * strength  # +-0.25 rad
-    flip = torch.where(u[:, 2] < 0.5, -1.0, 1.0)
-    tx, ty = (u[:, 3] - 0.5) * (1 - scale) * 2, (u[:, 4] - 0.5) * (1 - scale) * 2
-    cos, sin = torch.cos(angle) * scale, torch.sin(angle) * scale
-    theta = torch.stack([torch.stack([cos * flip, -sin, tx], 1), torch.stack([sin * flip, cos, ty], 1)], 1)
+    theta = geometry if geometry is not None else _geometry_from(u, strength)
     grid = F.affine_grid(theta, list(x.shape), align_corners=False)
     x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
     gain = 1 + (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength
     bias = (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength
     return x * gain + bias
+
+
+def draw_geometry(batch: int, gen: torch.Generator, strength: float = 1.0) -> torch.Tensor:
+    """One affine warp per sample (B, 2, 3) in normalised coordinates, for `augment(geometry=)`."""
+    return _geometry_from(torch.rand(batch, 6, generator=gen), strength)
+
+
+def _geometry_from(u: torch.Tensor, strength: float) -> torch.Tensor:
+    scale = 1.0 - 0.3 * strength * u[:, 0]  # crop 70-100% of the side
+    angle = (u[:, 1] - 0.5) * 0.5 * strength  # +-0.25 rad
+    flip = torch.where(u[:, 2] < 0.5, -1.0, 1.0)
+    tx, ty = (u[:, 3] - 0.5) * (1 - scale) * 2, (u[:, 4] - 0.5) * (1 - scale) * 2
+    cos, sin = torch.cos(angle) * scale, torch.sin(angle) * scale
+    return torch.stack([torch.stack([cos * flip, -sin, tx], 1), torch.stack([sin * flip, cos, ty], 1)], 1)
 
 
 def background_estimate(tactile_u8: np.ndarray, spec: InputSpec, max_frames: int = 256,
@@ -188,12 +204,17 @@ def reference_augment(t: torch.Tensor, spec: InputSpec, gen: torch.Generator, p:
 def augment_pair(v: torch.Tensor, t: torch.Tensor, background: torch.Tensor | None, tactile: InputSpec,
                  gen: torch.Generator, opts: TrainOptions) -> tuple[torch.Tensor, torch.Tensor]:
     """A batch's augmentations: the sensor look first (a background, where there is one, is aligned
-    with the frame only before the geometric augmentation), then each stream's own draws."""
+    with the frame only before the geometric augmentation), then each stream's own draws (with
+    `opts.tied_geometry`, one warp for both: the camera's, which keeps the contact where the
+    camera sees the touched point)."""
     if background is not None:
         t = sensor_augment(t, background, tactile, gen, opts.sensor_aug)
     elif opts.sensor_aug > 0:  # difference frames (--tactile-reference)
         t = reference_augment(t, tactile, gen, opts.sensor_aug)
-    if opts.augment > 0:
+    if opts.augment > 0 and opts.tied_geometry:
+        warp = draw_geometry(v.shape[0], gen, opts.augment)
+        v, t = augment(v, gen, opts.augment, warp), augment(t, gen, 0.5 * opts.augment, warp)
+    elif opts.augment > 0:
         v, t = augment(v, gen, opts.augment), augment(t, gen, strength=0.5 * opts.augment)
     return v, t
 
@@ -256,6 +277,16 @@ def supervised_loss(model: ViTaPEs, v: torch.Tensor, t: torch.Tensor,
     return total, {"loss": total.item(), "acc": acc}
 
 
+def resolve_tied_geometry(opts: TrainOptions) -> TrainOptions:
+    """`tied_geometry` None -> whether the data's synth.json says located touch."""
+    if opts.tied_geometry is not None:
+        return opts
+    tied = data_is_located(opts.data)
+    if tied:
+        logger.info("located-touch data (synth.json): one crop, flip and rotation per pair for both streams")
+    return dataclasses.replace(opts, tied_geometry=tied)
+
+
 def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     """Run (or resume) training; returns the path of the final checkpoint (without suffix)."""
     from tqdm import tqdm
@@ -270,6 +301,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     if opts.tactile_reference is not None:
         specs, reference = with_tactile_reference(specs, data, opts)
     cfg = fit_to_data(cfg, data)
+    opts = resolve_tied_geometry(opts)
     batches = PairBatches(data.visual_or_blank(), data.tactile, data.labels, specs, opts.batch_size, opts.seed)
     module: nn.Module
     if opts.mode == "mae":

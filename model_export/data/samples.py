@@ -131,6 +131,13 @@ def data_sensor(root: Path) -> str | None:
     return str(json.loads(meta.read_text())["sensor"]) if meta.is_file() else None
 
 
+def data_is_located(root: Path) -> bool:
+    """Whether a synthetic data set ties a camera location to a tactile location
+    (`synth --located-touch`; its synth.json)."""
+    meta = root / "synth.json"
+    return bool(json.loads(meta.read_text()).get("located_touch", False)) if meta.is_file() else False
+
+
 def tactile_spec_of(bundle: Bundle, sensor: str | None) -> InputSpec:
     """How `bundle` preprocesses tactile frames of `sensor` (a PairSet's, or `data_sensor`'s): for a
     model fed difference frames, against that sensor's no-contact frame (the training sensor's

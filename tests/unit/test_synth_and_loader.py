@@ -143,3 +143,32 @@ def test_located_touch_puts_the_contact_where_the_camera_sees_the_touched_surfac
     assert np.array_equal(tactile, again[1])
     left, right = visual[:, :100].astype(float), visual[:, -100:].astype(float)
     assert abs(left.mean() - right.mean()) + abs(left.std() - right.std()) > 1  # two surfaces side by side
+
+
+def test_located_data_trains_with_one_warp_for_both_streams(tmp_path: Path) -> None:
+    """On located-touch data an independent flip would put the contact on the other side of the
+    camera view in half the pairs, and the twin categories could not be learned."""
+    import json
+
+    import torch
+
+    from model_export.config import preset
+    from model_export.train import TrainOptions, augment_pair, resolve_tied_geometry, specs_for
+
+    (tmp_path / "synth.json").write_text(json.dumps({"sensor": "gelsight", "located_touch": True}))
+    assert resolve_tied_geometry(TrainOptions(data=tmp_path, out=tmp_path)).tied_geometry is True
+    assert resolve_tied_geometry(TrainOptions(data=tmp_path / "none", out=tmp_path)).tied_geometry is False
+    assert resolve_tied_geometry(TrainOptions(data=tmp_path, out=tmp_path, tied_geometry=False)).tied_geometry is False
+
+    spot = torch.zeros(64, 3, 32, 32)
+    spot[:, :, 8:12, 4:8] = 5.0  # a bright patch on the left, in both streams
+    specs = specs_for(preset("tiny"))
+
+    def sides_agree(tied: bool) -> torch.Tensor:
+        opts = TrainOptions(data=tmp_path, out=tmp_path, tied_geometry=tied)
+        v, t = augment_pair(spot.clone(), spot.clone(), None, specs[1], torch.Generator().manual_seed(0), opts)
+        return (v[:, 0, :, :16].sum((1, 2)) > v[:, 0, :, 16:].sum((1, 2))) == \
+            (t[:, 0, :, :16].sum((1, 2)) > t[:, 0, :, 16:].sum((1, 2)))
+
+    assert bool(sides_agree(tied=True).all())
+    assert not bool(sides_agree(tied=False).all())  # independent flips: some pairs disagree
