@@ -45,7 +45,10 @@ ARMS = (
 )
 
 COLUMNS = (  # (header, key in evaluate's report)
-    ("category", "category_top1"), ("hardness", "hardness_top1"), ("texture", "texture_top1"),
+    ("category", "category_top1"),
+    # On located-touch data only where the contact sits tells a twin-feel category (evaluate.top1_by_feel).
+    ("category, the 8 twin-feel categories", "twins"), ("category, the 12 others", "others"),
+    ("hardness", "hardness_top1"), ("texture", "texture_top1"),
     ("zero-shot same sensor", "zero_shot_top1_same_sensor"),
     ("zero-shot cross sensor", "zero_shot_top1_cross_sensor"),
     ("category, 40% tactile masked", "mask_0.4"), ("category, 100% tactile masked", "mask_1.0"),
@@ -107,6 +110,7 @@ def row_values(report: dict[str, Any]) -> dict[str, float]:
     masked = report["tactile_masking_category_top1"]
     values = {k: float(report[k]) for _, k in COLUMNS if k in report}
     values["mask_0.4"], values["mask_1.0"] = float(masked["0.4"]), float(masked["1.0"])
+    values.update({k: float(v) for k, v in report.get("category_top1_by_feel", {}).items()})
     return values
 
 
@@ -118,9 +122,11 @@ def table(recipe: Recipe, results: dict[tuple[str, int], dict[str, float]]) -> s
         runs = [results[(arm.name, s)] for s in recipe.seeds if (arm.name, s) in results]
         cells = []
         for _, key in COLUMNS:
-            vals = [100 * r[key] for r in runs]
-            if not vals:
+            vals = [100 * r[key] for r in runs if key in r]
+            if not runs:
                 cells.append("not run")
+            elif not vals:
+                cells.append("-")  # a report from before this column
             elif len(vals) == 1:
                 cells.append(f"{vals[0]:.1f}")
             else:

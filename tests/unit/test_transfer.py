@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_export.ablate import ARMS, Recipe, arm_config, init_energy, table
+from model_export.ablate import ARMS, Recipe, arm_config, init_energy, row_values, table
 from model_export.from_onnx import checkpoint_from_bundle, load_bundle_model, parity_with_onnx
 from model_export.train import TACTILE_SPEC, background_estimate, load_checkpoint, sensor_augment
 from service.preprocess import InputSpec, normalise_batch
@@ -99,10 +99,13 @@ def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
            "zero_shot_top1_same_sensor": 0.8, "zero_shot_top1_cross_sensor": 0.6,
            "mask_0.4": 0.85, "mask_1.0": 0.5}
     text = table(recipe, {(ARMS[0].name, 0): row, (ARMS[0].name, 1): {**row, "category_top1": 0.8}})
-    assert "| both learned (reference) | 2/2 | 85.0 (80.0-90.0) |" in text
-    assert text.count("not run") == 7 * (len(ARMS) - 1)
+    assert "| both learned (reference) | 2/2 | 85.0 (80.0-90.0) | - | - |" in text  # no twin split in row
+    assert text.count("not run") == 9 * (len(ARMS) - 1)
     assert len({recipe.slug(a) for a in ARMS}) == len(ARMS)
     assert recipe.commands(ARMS[5], 1)[0][-2:] == ["--seed", "1"]
+    located = row_values({"category_top1": 0.7, "category_top1_by_feel": {"twins": 0.5, "others": 0.83},
+                          "tactile_masking_category_top1": {"0.4": 0.6, "1.0": 0.2}})
+    assert "| both learned (reference) | 1/2 | 70.0 | 50.0 | 83.0 |" in table(recipe, {(ARMS[0].name, 0): located})
 
 
 def test_init_energy_shows_fixed_tables_swamping_the_tokens() -> None:
