@@ -90,8 +90,7 @@ def augment(x: torch.Tensor, gen: torch.Generator, strength: float = 1.0,
     draws, unless `geometry` (`draw_geometry`'s) is given: then that warp, and only the photometric
     draws are this call's."""
     B = x.shape[0]
-    u = torch.rand(B, 6, generator=gen)
-    theta = geometry if geometry is not None else _geometry_from(u, strength)
+    theta = geometry if geometry is not None else draw_geometry(B, gen, strength)
     grid = F.affine_grid(theta, list(x.shape), align_corners=False)
     x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
     gain = 1 + (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength
@@ -101,10 +100,7 @@ def augment(x: torch.Tensor, gen: torch.Generator, strength: float = 1.0,
 
 def draw_geometry(batch: int, gen: torch.Generator, strength: float = 1.0) -> torch.Tensor:
     """One affine warp per sample (B, 2, 3) in normalised coordinates, for `augment(geometry=)`."""
-    return _geometry_from(torch.rand(batch, 6, generator=gen), strength)
-
-
-def _geometry_from(u: torch.Tensor, strength: float) -> torch.Tensor:
+    u = torch.rand(batch, 6, generator=gen)
     scale = 1.0 - 0.3 * strength * u[:, 0]  # crop 70-100% of the side
     angle = (u[:, 1] - 0.5) * 0.5 * strength  # +-0.25 rad
     flip = torch.where(u[:, 2] < 0.5, -1.0, 1.0)
