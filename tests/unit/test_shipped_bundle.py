@@ -17,7 +17,8 @@ from service.bundle import load_bundle
 # 800 fresh pairs of 200 unseen instances (seed 4244); pairs of one instance are alike, so the
 # instances set the error: about 2 points at 92%, and 7 points is over 3 of them. A set of 200 pairs
 # (50 instances, seed 4242) was too small to tell: 1.0.0 scored 88.5% category there and 1.1.0
-# 85.5%, against 94.4% and 92.1% here (the card's 500 evaluation pairs: 94.8% and 95.2%).
+# 85.5%, against 94.4% and 92.1% here (the card's 500 evaluation pairs: 94.8% and 95.2%; 1.1.1:
+# 93.5% here, 95.6% there).
 MARGIN = 0.07
 # Zero-shot against 200 fresh references (10 per category; the card's figures use 500) finds fewer
 # near neighbours: 1.0.0 measured 80.0% here against the card's 91.2% same-sensor (and 68.5% against
