@@ -23,7 +23,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     stats = generate(Path(args.out), n=args.n, seed=args.seed, sensor=args.sensor,
                      contacts=args.contacts, test_fraction=args.test_fraction, workers=args.workers,
-                     located=args.located_touch)
+                     located=args.located_touch, layout=args.located_layout)
     print(json.dumps(stats))
     return 0
 
@@ -44,6 +44,10 @@ def add_synth(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
                    help="material task: the camera shows the touched surface beside a distractor, and the "
                         "contact sits where the camera sees the touched one (ties camera and tactile "
                         "locations; see model_export/synth.py)")
+    p.add_argument("--located-layout", choices=["jittered", "halves"], default="jittered",
+                   help="with --located-touch: jittered puts the seam at 40-60%% of the width and the contact "
+                        "at least 4%% clear of it; halves puts the seam in the middle and the contact at "
+                        "30-40%% or 60-70%% (synth.LOCATED_LAYOUTS)")
     p.set_defaults(func=cmd_synth)
 
 

@@ -15,6 +15,7 @@ feels the same where the material table has one (Glass/Metal, Plastic/Tile, Leat
 Brick/Gravel), split by a vertical line; the gel's contact is centred at the touched point's
 place in the camera frame (both in normalised coordinates). Which of the two looks is the label
 then follows only from where the contact sits: a model must align positions across modalities.
+`LOCATED_LAYOUTS` says where the seam and the contact may fall.
 """
 
 from __future__ import annotations
@@ -337,10 +338,29 @@ def plan_samples(n: int, seed: int, contacts: int) -> list[Sample]:
     return samples
 
 
-def render_sample(sample: Sample, sensor: str, located: bool = False) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class LocatedLayout:
+    """Where located touch puts the seam between the two surfaces and the contact (fractions of the width)."""
+
+    seam: tuple[float, float]  # the range the seam is drawn from
+    gap: float  # the contact centre's least distance from the seam
+
+
+LOCATED_LAYOUTS = {
+    # The first located data: the seam anywhere in 40-60% of the width, the contact at least 4% clear
+    # of it, so on a 6x6 patch grid the contact and the seam often share a patch column.
+    "jittered": LocatedLayout(seam=(0.4, 0.6), gap=0.04),
+    # The seam in the middle and the contact at 30-40% or 60-70%: which half was touched is plain on
+    # any grid with an even number of columns; what is left to learn is the alignment itself.
+    "halves": LocatedLayout(seam=(0.5, 0.5), gap=0.1),
+}
+
+
+def render_sample(sample: Sample, sensor: str, located: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """One pair; `located` a LOCATED_LAYOUTS name for located touch, "" for independent views."""
     rng = np.random.default_rng([sample.instance.seed, sample.contact])
     if located:
-        return render_located(sample, sensor, rng)
+        return render_located(sample, sensor, rng, LOCATED_LAYOUTS[located])
     visual = render_visual(sample.instance, rng)
     tactile = render_tactile(sample.instance, rng, sensor)
     return visual, tactile
@@ -354,16 +374,17 @@ def distractor_of(material: int, rng: np.random.Generator) -> int:
     return int(rng.choice(others))
 
 
-def render_located(sample: Sample, sensor: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def render_located(sample: Sample, sensor: str, rng: np.random.Generator,
+                   layout: LocatedLayout = LOCATED_LAYOUTS["jittered"]) -> tuple[np.ndarray, np.ndarray]:
     """The touched surface and a distractor side by side; the contact sits where the camera sees
     the touched surface (module docstring)."""
     inst = sample.instance
     other = make_instance(distractor_of(inst.material, rng), inst.key, int(rng.integers(2**31)))
     h, w = VISUAL_HW
-    split = rng.uniform(0.4, 0.6)  # of the width
+    split = rng.uniform(*layout.seam)  # of the width
     touched_left = bool(rng.integers(2))
     # The touched point: inside the touched side, clear of the split, in the gel's central box.
-    lo, hi = (0.3, split - 0.04) if touched_left else (split + 0.04, 0.7)
+    lo, hi = (0.3, split - layout.gap) if touched_left else (split + layout.gap, 0.7)
     centre = (float(rng.uniform(0.3, 0.7)), float(rng.uniform(lo, hi)))
     mine, theirs = render_visual(inst, rng), render_visual(other, rng)
     left = np.arange(w) < int(split * w)
@@ -373,7 +394,7 @@ def render_located(sample: Sample, sensor: str, rng: np.random.Generator) -> tup
     return visual, tactile
 
 
-def _write_sample(args: tuple[Sample, str, str, bool]) -> None:
+def _write_sample(args: tuple[Sample, str, str, str]) -> None:
     sample, sensor, out, located = args
     visual, tactile = render_sample(sample, sensor, located)
     root = Path(out) / sample.instance.key
@@ -398,19 +419,22 @@ def write_split_files(out: Path, samples: list[Sample], test_fraction: float, se
 
 def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: int = 8,
              test_fraction: float = 0.2, workers: int = 2, progress: bool = True,
-             located: bool = False) -> dict[str, float]:
-    """Write n pairs under `out` in the Touch-and-Go layout; returns timing figures."""
+             located: bool = False, layout: str = "jittered") -> dict[str, float]:
+    """Write n pairs under `out` in the Touch-and-Go layout; returns timing figures. `located`:
+    located touch, its seam and contact placed by LOCATED_LAYOUTS[layout]."""
     import time
 
     from tqdm import tqdm
 
     load_calib(sensor)  # fail fast on a bad sensor name
+    if layout not in LOCATED_LAYOUTS:
+        raise ValueError(f"unknown located layout {layout!r}; known: {', '.join(LOCATED_LAYOUTS)}")
     samples = plan_samples(n, seed, contacts)
     for key in {s.instance.key for s in samples}:
         (out / key / "video_frame").mkdir(parents=True, exist_ok=True)
         (out / key / "gelsight_frame").mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    jobs = [(s, sensor, str(out), located) for s in samples]
+    jobs = [(s, sensor, str(out), layout if located else "") for s in samples]
     # spawn, not fork: forking a parent whose torch/OpenMP threads are running can deadlock the child
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=cv2.setNumThreads,
@@ -421,7 +445,7 @@ def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: i
     elapsed = time.perf_counter() - start
     write_split_files(out, samples, test_fraction, seed)
     meta = {"n": n, "seed": seed, "sensor": sensor, "contacts": contacts, "test_fraction": test_fraction,
-            "located_touch": located,
+            "located_touch": located, **({"located_layout": layout} if located else {}),
             "generator": "model_export.synth", "hardness": [hardness_of(i) for i in range(len(CATEGORIES))]}
     (out / "synth.json").write_text(json.dumps(meta, indent=2))
     return {"pairs": n, "seconds": elapsed, "pairs_per_s": n / elapsed}

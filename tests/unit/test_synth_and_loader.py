@@ -172,3 +172,16 @@ def test_located_data_trains_with_one_warp_for_both_streams(tmp_path: Path) -> N
 
     assert bool(sides_agree(tied=True).all())
     assert not bool(sides_agree(tied=False).all())  # independent flips: some pairs disagree
+
+
+def test_halves_layout_keeps_the_contact_clear_of_a_middle_seam() -> None:
+    from model_export.synth import LOCATED_LAYOUTS, render_located
+
+    halves = LOCATED_LAYOUTS["halves"]
+    for i, sample in enumerate(plan_samples(6, seed=5, contacts=1)):
+        visual, _ = render_located(sample, "gelsight", np.random.default_rng(i), halves)
+        assert (visual[:, 160] == 40).all()  # the grey seam line at 50% of 320 px
+    default = render_located(plan_samples(1, seed=4, contacts=1)[0], "gelsight", np.random.default_rng(2))
+    again = render_located(plan_samples(1, seed=4, contacts=1)[0], "gelsight", np.random.default_rng(2),
+                           LOCATED_LAYOUTS["jittered"])
+    assert np.array_equal(default[0], again[0])  # the default layout is the data already generated
