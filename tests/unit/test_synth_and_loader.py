@@ -184,4 +184,4 @@ def test_halves_layout_keeps_the_contact_clear_of_a_middle_seam() -> None:
     default = render_located(plan_samples(1, seed=4, contacts=1)[0], "gelsight", np.random.default_rng(2))
     again = render_located(plan_samples(1, seed=4, contacts=1)[0], "gelsight", np.random.default_rng(2),
                            LOCATED_LAYOUTS["jittered"])
-    assert np.array_equal(default[0], again[0])  # the default layout is the data already generated
+    assert np.array_equal(default[0], again[0])  # the default layout is jittered
