@@ -4,12 +4,17 @@
 2. service p50 at concurrency 1 / raw engine latency at batch 1;
 3. behaviour at 4x saturation (open loop): p99 of accepted requests, share of 503s, other errors.
 Raw figures come from the same engine as the server's (runtime, precision, model file, threads; read
-from its /model), built in this process by service.engines, measured before and after the HTTP load
-(the mean of both is used). During the saturation level the server's CPU time is read per thread
-group from /proc (bench.threadcpu: engine, decode, event loop, parse), which shows where the cores
-went when the service falls short of its engine.
+from its /model), built by service.engines in a child process. The host's speed drifts (a shared
+machine: the raw engine has moved from 51 to 88 pairs/s within one run), so figures 1 and 2 are
+taken in `--rounds` interleaved rounds, raw engine, then the HTTP levels, then the raw engine again
+(each raw measurement closes one round and opens the next): each round's ratio is its HTTP figure
+against the mean of the raw figures on either side, and the report gives the median over rounds
+(and every round, with how far its two raw figures are apart). During each saturation level the
+server's CPU time is read per thread group from /proc (bench.threadcpu: engine, decode, event loop,
+parse), which shows where the cores went when the service falls short of its engine.
 
-    python -m bench.saturation --url http://127.0.0.1:8000 --bundle models/vitapes-tag-synth --out out/saturation
+    python -m bench.saturation --url http://127.0.0.1:8000 --bundle models/vitapes-tag-synth --rounds 3 \
+        --out out/saturation
 """
 
 from __future__ import annotations
@@ -82,6 +87,25 @@ def http_level(url: str, images: str, out: Path, extra: list[str]) -> dict[str, 
     return level
 
 
+def round_figures(raw_before: dict[str, float], raw_after: dict[str, float], c1: dict[str, Any],
+                  sat: dict[str, Any], cpu: dict[str, float] | None) -> dict[str, Any]:
+    """One round: the HTTP levels against the mean of the raw engine measured just before and after."""
+    before, after = raw_before["max_batch_pairs_per_s"], raw_after["max_batch_pairs_per_s"]
+    raw_pps, raw_b1 = (before + after) / 2, (raw_before["batch1_ms"] + raw_after["batch1_ms"]) / 2
+    return {"raw_pairs_per_s": [round(before, 2), round(after, 2)],
+            "raw_drift": round(abs(before - after) / raw_pps, 3),  # how far the host moved within the round
+            "service_pairs_per_s": sat["pairs_per_s"], "saturation_ratio": round(sat["pairs_per_s"] / raw_pps, 3),
+            "saturation_p50_ms": sat["latency_ms"]["p50"], "saturation_p99_ms": sat["latency_ms"]["p99"],
+            "server_cpu_core_percent": cpu,
+            "raw_batch1_ms": [round(raw_before["batch1_ms"], 2), round(raw_after["batch1_ms"], 2)],
+            "service_c1_p50_ms": c1["latency_ms"]["p50"],
+            "concurrency_1_gap_ms": round(c1["latency_ms"]["p50"] - raw_b1, 2)}
+
+
+def _median(rounds: list[dict[str, Any]], key: str) -> float:
+    return round(float(np.median([r[key] for r in rounds])), 3)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.saturation", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -89,44 +113,46 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bundle", required=True, help="the bundle the server serves")
     p.add_argument("--images", default="data/eval_gelsight")
     p.add_argument("--threads", type=int, default=2, help="as the server's VITAPES_INTRA_OP_THREADS")
-    p.add_argument("--duration", type=float, default=15.0)
+    p.add_argument("--duration", type=float, default=15.0, help="seconds per HTTP level")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds of raw engine and HTTP levels")
     p.add_argument("--saturation-concurrency", type=int, default=32)
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--out", default="out/saturation")
     args = p.parse_args(argv)
     if not loadtest.is_loopback(args.url):
         p.error("bench.saturation loads loopback servers only")
+    if args.rounds < 1:
+        p.error("--rounds must be at least 1")
     out = Path(args.out)
     model = httpx.get(f"{args.url}/model", timeout=10).json()
     stats = httpx.get(f"{args.url}/stats", timeout=10).json()
     engine, max_batch = model["engine"], int(stats["engine"]["max_batch_size"])
     timeout_ms = float(stats["engine"]["request_timeout_ms"])
 
-    raw_before = raw_engine(Path(args.bundle), engine, args.threads, Path(args.images), max_batch, args.repeats)
-    c1 = http_level(args.url, args.images, out / "c1", ["--concurrency", "1", "--duration", str(args.duration)])
-    cpu = ServerCpu(args.url, start_after_s=3.0, seconds=max(1.0, args.duration - 2.0))
-    sat = http_level(args.url, args.images, out / "saturation",
-                     ["--concurrency", str(args.saturation_concurrency), "--duration", str(args.duration)])
-    cpu.join()
-    overload_rate = 4 * sat["requests_per_s"]
+    def raw() -> dict[str, float]:
+        return raw_engine(Path(args.bundle), engine, args.threads, Path(args.images), max_batch, args.repeats)
+
+    raws, rounds = [raw()], []
+    for r in range(args.rounds):
+        c1 = http_level(args.url, args.images, out / f"round{r}" / "c1",
+                        ["--concurrency", "1", "--duration", str(args.duration)])
+        cpu = ServerCpu(args.url, start_after_s=3.0, seconds=max(1.0, args.duration - 2.0))
+        sat = http_level(args.url, args.images, out / f"round{r}" / "saturation",
+                         ["--concurrency", str(args.saturation_concurrency), "--duration", str(args.duration)])
+        cpu.join()
+        raws.append(raw())
+        rounds.append(round_figures(raws[-2], raws[-1], c1, sat, cpu.shares))
+    sat_rate = float(np.median([r["service_pairs_per_s"] for r in rounds]))
+    overload_rate = 4 * sat_rate  # one pair per request
     over = http_level(args.url, args.images, out / "overload",
                       ["--concurrency", "", "--rates", f"{overload_rate:.2f}", "--duration", str(args.duration),
                        "--warmup", "0"])
-    raw_after = raw_engine(Path(args.bundle), engine, args.threads, Path(args.images), max_batch, args.repeats)
-
-    raw_pps = (raw_before["max_batch_pairs_per_s"] + raw_after["max_batch_pairs_per_s"]) / 2
-    raw_b1 = (raw_before["batch1_ms"] + raw_after["batch1_ms"]) / 2
     non_503 = {k: v for k, v in over["errors"].items() if k != "503"}
     report = {
         "url": args.url, "engine": f"{engine['runtime']} {engine['precision']}", "threads": args.threads,
-        "max_batch": max_batch,
-        "raw": {"before": raw_before, "after": raw_after},
-        "saturation": {"service_pairs_per_s": sat["pairs_per_s"], "raw_pairs_per_s": round(raw_pps, 2),
-                       "ratio": round(sat["pairs_per_s"] / raw_pps, 3), "concurrency": args.saturation_concurrency,
-                       "p50_ms": sat["latency_ms"]["p50"], "p99_ms": sat["latency_ms"]["p99"],
-                       "server_cpu_core_percent": cpu.shares},
-        "concurrency_1": {"service_p50_ms": c1["latency_ms"]["p50"], "raw_batch1_ms": round(raw_b1, 2),
-                          "ratio": round(c1["latency_ms"]["p50"] / raw_b1, 3)},
+        "max_batch": max_batch, "concurrency": args.saturation_concurrency, "rounds": rounds,
+        "saturation_ratio_median": _median(rounds, "saturation_ratio"),
+        "concurrency_1_gap_ms_median": _median(rounds, "concurrency_1_gap_ms"),
         "overload": {"offered_requests_per_s": round(overload_rate, 2), "accepted_p99_ms": over["latency_ms"]["p99"],
                      "deadline_ms": timeout_ms, "share_503": over["errors"].get("503", 0) / max(1, over["requests"]),
                      "other_errors": non_503, "accepted_pairs_per_s": over["pairs_per_s"],

@@ -98,6 +98,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                         augment=args.augment, init_heads=args.init_heads, sensor_aug=args.sensor_aug,
                         save_every=args.save_every, sensor=args.sensor or "",
                         tied_geometry={"auto": None, "yes": True, "no": False}[args.tied_geometry],
+                        twins_first=args.twins_first,
                         tactile_reference=Path(args.tactile_reference) if args.tactile_reference else None)
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
@@ -136,6 +137,9 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
                    help="one crop, flip and rotation per pair for both streams (yes), or independent draws "
                    "(no); auto: yes for `synth --located-touch` data, where a camera location and a "
                    "tactile location correspond")
+    p.add_argument("--twins-first", type=int, default=0, metavar="STEPS",
+                   help="a curriculum for `synth --located-touch` data: the first STEPS steps draw only the "
+                   "categories whose feel has a twin, where only the contact's place gives the label")
     p.add_argument("--tactile-sensors", type=int, choices=[0, 1, 2], default=0,
                    help="grasp data: 2 stacks both jaws (6 channels), 1 uses jaw A only; 0: the data's own")
     p.add_argument("--init-heads", action="store_true",
@@ -209,18 +213,25 @@ def add_quantize(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
 def cmd_decode_check(args: argparse.Namespace) -> int:
     from model_export.decode_check import decode_check
 
-    report = decode_check(Path(args.bundle), Path(args.data), args.pairs, apply=args.apply)
+    report = decode_check(Path(args.bundle), Path(args.data), args.pairs, apply=args.apply,
+                          decode=args.decode, resize=args.resize)
     print(json.dumps(report, indent=2))
     return 1 if report["failures"] else 0
 
 
 def add_decode_check(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("decode-check", help="measure decoding large JPEGs at reduced DCT scale against full "
-                       "decoding; --apply declares it in the manifest if it passes the accuracy gate")
+    from service.preprocess import DECODES, RESIZES
+
+    p = sub.add_parser("decode-check", help="measure a faster decoding (large JPEGs at reduced DCT scale, a "
+                       "bilinear resize) against the training's; --apply declares it in the manifest if it "
+                       "passes the accuracy gate")
     p.add_argument("--bundle", required=True)
     p.add_argument("--data", required=True, help="Touch-and-Go style folder; its test split is measured")
     p.add_argument("--pairs", type=int, default=500, help="test pairs, spread over the categories")
-    p.add_argument("--apply", action="store_true", help="write preprocess.decode and the check if it passes")
+    p.add_argument("--decode", choices=DECODES, default="jpeg-dct-scaled", help="the decoding to serve")
+    p.add_argument("--resize", choices=sorted(RESIZES), default="cv2.INTER_AREA", help="the resize to serve")
+    p.add_argument("--apply", action="store_true",
+                   help="write preprocess.decode, preprocess.resize and the check if it passes")
     p.set_defaults(func=cmd_decode_check)
 
 
@@ -309,7 +320,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     recipe = Recipe(data=args.data, eval_data=args.eval_data, cross_data=args.cross_data, out=args.out,
                     preset=args.preset, img_size=args.img_size, steps=args.steps,
                     batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
-                    seeds=tuple(int(s) for s in args.seeds.split(",")))
+                    twins_first=args.twins_first, seeds=tuple(int(s) for s in args.seeds.split(",")))
     if args.init_energy:
         print(init_energy(recipe))
         return 0
@@ -330,6 +341,7 @@ def add_ablate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--warmup-steps", type=int, default=100)
+    p.add_argument("--twins-first", type=int, default=0, metavar="STEPS", help="train's --twins-first, every arm")
     p.add_argument("--seeds", default="0,1", help="comma-separated")
     p.add_argument("--only", help="comma-separated arm slugs to run (others are reported if done)")
     p.add_argument("--init-energy", action="store_true", help="train nothing: print each arm's joint-sequence "

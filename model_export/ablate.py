@@ -67,6 +67,7 @@ class Recipe:
     batch_size: int = 32
     lr: float = 5e-4
     warmup_steps: int = 100
+    twins_first: int = 0  # train --twins-first (a curriculum for located data); 0: none
     seeds: tuple[int, ...] = (0, 1)
 
     def slug(self, arm: Arm) -> str:
@@ -79,7 +80,8 @@ class Recipe:
             [*py, "train", "--data", self.data, "--out", str(run), "--preset", self.preset,
              "--img-size", str(self.img_size), *arm.flags, "--steps", str(self.steps),
              "--batch-size", str(self.batch_size), "--lr", str(self.lr),
-             "--warmup-steps", str(self.warmup_steps), "--seed", str(seed)],
+             "--warmup-steps", str(self.warmup_steps), "--seed", str(seed),
+             *(("--twins-first", str(self.twins_first)) if self.twins_first else ())],
             [*py, "export", "--checkpoint", str(run / "final.safetensors"), "--out", str(run / "bundle"),
              "--name", f"ablation-{self.slug(arm)}-s{seed}"],
             [*py, "evaluate", "--bundle", str(run / "bundle"), "--data", self.eval_data,

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from model_export.data.samples import DataError, PairSet, load_set, normalise_stacked, tactile_spec_of
-from model_export.materials import CATEGORIES
+from model_export.materials import CATEGORY_NAMES, TWIN_FEEL_IDS
 from service.bundle import Bundle, load_bundle
 from service.engines.base import Engine
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
@@ -87,10 +87,9 @@ def top1_by_feel(logits: np.ndarray, labels: np.ndarray, names: list[str]) -> di
     """Category top-1 on the generator's categories whose feel has a twin (a material that feels
     the same: touch alone cannot tell them apart; on `synth --located-touch` data only where the
     contact sits can) and on the others; None where the labels are not the generator's categories."""
-    if names != [c[0] for c in CATEGORIES]:
+    if tuple(names) != CATEGORY_NAMES:
         return None
-    twins = [i for i, (_, _, feel) in enumerate(CATEGORIES) if sum(c[2] == feel for c in CATEGORIES) > 1]
-    mask = np.isin(labels, twins)
+    mask = np.isin(labels, TWIN_FEEL_IDS)
     return {"twins": top1(logits[mask], labels[mask]), "others": top1(logits[~mask], labels[~mask])}
 
 

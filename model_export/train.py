@@ -25,6 +25,7 @@ from torch import nn
 
 from model_export.config import ViTaPEsConfig
 from model_export.data.samples import PairSet, data_is_located, load_set, normalise_stacked
+from model_export.materials import CATEGORY_NAMES, TWIN_FEEL_IDS
 from model_export.model import ViTaPEs
 from service.preprocess import InputSpec, load_rgb, normalise_batch
 
@@ -60,6 +61,10 @@ class TrainOptions:
     # location correspond (`synth --located-touch`): independent flips would mirror the contact
     # against the camera view in half the pairs. None = the data's synth.json decides.
     tied_geometry: bool | None = None
+    # A curriculum for located data: the first `twins_first` steps draw only pairs of the categories
+    # whose feel has a twin (materials.TWIN_FEEL_IDS), where only the contact's place gives the label,
+    # so the alignment is all there is to learn; the other categories would otherwise take the budget.
+    twins_first: int = 0
     # The training sensor's no-contact frame (an image file): tactile frames are fed as the difference
     # frame - reference (service/preprocess.py); `sensor` names it (default: the data's synth.json).
     tactile_reference: Path | None = None
@@ -219,15 +224,17 @@ class PairBatches:
     """Shuffled mini-batches of normalised tensors from uint8 arrays held in memory."""
 
     def __init__(self, visual: np.ndarray, tactile: np.ndarray, labels: dict[str, np.ndarray],
-                 specs: tuple[InputSpec, InputSpec], batch_size: int, seed: int) -> None:
+                 specs: tuple[InputSpec, InputSpec], batch_size: int, seed: int,
+                 pool: np.ndarray | None = None) -> None:
         self.visual, self.tactile, self.labels = visual, tactile, labels
         self.specs, self.batch_size = specs, batch_size
         self.rng = np.random.default_rng(seed)
+        self.pool = np.arange(len(visual)) if pool is None else pool  # the pairs drawn from
         self.order = np.empty(0, np.int64)
 
     def next(self) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         if len(self.order) < self.batch_size:
-            self.order = np.concatenate([self.order, self.rng.permutation(len(self.visual))])
+            self.order = np.concatenate([self.order, self.rng.permutation(self.pool)])
         idx, self.order = self.order[: self.batch_size], self.order[self.batch_size:]
         v = torch.from_numpy(normalise_batch(self.visual[idx], self.specs[0]))
         t = torch.from_numpy(normalise_stacked(self.tactile[idx], self.specs[1]))
@@ -299,6 +306,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     cfg = fit_to_data(cfg, data)
     opts = resolve_tied_geometry(opts)
     batches = PairBatches(data.visual_or_blank(), data.tactile, data.labels, specs, opts.batch_size, opts.seed)
+    twin_batches = twin_pairs(data, specs, opts) if opts.twins_first > 0 else None
     module: nn.Module
     if opts.mode == "mae":
         module = mae.MaskedAutoencoder(cfg, **opts.extra)
@@ -327,7 +335,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     for step in bar:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, opts)
-        v, t, y = batches.next()
+        v, t, y = (twin_batches if twin_batches is not None and step < opts.twins_first else batches).next()
         v, t = augment_pair(v, t, background, specs[1], gen, opts)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=opts.bf16):
             if opts.mode == "mae":
@@ -357,6 +365,18 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     save_checkpoint(final, module, {**meta, "step": done,
                                     "elapsed_s": elapsed_before + time.perf_counter() - t0})
     return final
+
+
+def twin_pairs(data: PairSet, specs: tuple[InputSpec, InputSpec], opts: TrainOptions) -> PairBatches:
+    """Batches of only the twin-feel categories' pairs (`TrainOptions.twins_first`)."""
+    if tuple(data.label_names.get("category", ())) != CATEGORY_NAMES:
+        raise ValueError("--twins-first needs the generator's 20 categories (`synth` data)")
+    pool = np.flatnonzero(np.isin(data.labels["category"], TWIN_FEEL_IDS))
+    if len(pool) < opts.batch_size:
+        raise ValueError(f"--twins-first: {opts.data} has {len(pool)} pairs of twin-feel categories, "
+                         f"fewer than a batch ({opts.batch_size})")
+    return PairBatches(data.visual_or_blank(), data.tactile, data.labels, specs, opts.batch_size,
+                       opts.seed + 1, pool=pool)
 
 
 def with_tactile_reference(specs: tuple[InputSpec, InputSpec], data: PairSet,

@@ -137,15 +137,19 @@ class PrecisionCheck(_Schema):
 
 
 class DecodeCheck(_Schema):
-    """Decoding JPEG frames at reduced DCT scale against decoding them in full, both through ONNX
-    Runtime fp32 on `pairs` evaluation pairs: the precisions' gate, with full decoding the reference."""
+    """The served decoding (`decode`, `resize`: JPEG frames at reduced DCT scale, a bilinear resize)
+    against the training's (every pixel, INTER_AREA), both through ONNX Runtime fp32 on `pairs`
+    evaluation pairs: the precisions' gate, with the training's decoding the reference."""
 
     pairs: int = Field(gt=0)
     data: str
+    # what was measured; the defaults are what checks written before `resize` existed measured
+    decode: Literal["full", "jpeg-dct-scaled"] = "jpeg-dct-scaled"
+    resize: Literal["cv2.INTER_AREA", "cv2.INTER_LINEAR"] = "cv2.INTER_AREA"
     top1_agreement: dict[str, float]  # per head: share of pairs with the same top-1 label
     min_cosine: float  # smallest cosine between the two decodings' embeddings
-    accuracy: dict[str, float]  # per head, top-1 against the labels, scaled decoding
-    full_decode_accuracy: dict[str, float]
+    accuracy: dict[str, float]  # per head, top-1 against the labels, the served decoding
+    full_decode_accuracy: dict[str, float]  # the same with the training's decoding
 
     def failures(self, gate: Gate = GATE) -> list[str]:
         return gate_failures(self.top1_agreement, self.min_cosine, self.accuracy, self.full_decode_accuracy,
@@ -188,21 +192,27 @@ class TactileReference(_Schema):
 class Preprocess(_Schema):
     color: Literal["RGB"]
     scale: Literal["1/255"]
-    resize: Literal["cv2.INTER_AREA"]
-    # "jpeg-dct-scaled": large JPEGs decoded at reduced DCT scale (service.preprocess), allowed only
-    # with the passing check that `python -m model_export decode-check --apply` writes.
+    # Training decodes every pixel and resizes with INTER_AREA. "jpeg-dct-scaled" (large JPEGs decoded
+    # at reduced DCT scale) and "cv2.INTER_LINEAR" (service.preprocess) are allowed only with the
+    # passing check of exactly that pair that `python -m model_export decode-check --apply` writes.
+    resize: Literal["cv2.INTER_AREA", "cv2.INTER_LINEAR"]
     decode: Literal["full", "jpeg-dct-scaled"] = "full"
     decode_check: DecodeCheck | None = None
     tactile_reference: TactileReference | None = None
 
     @model_validator(mode="after")
-    def _scaled_decoding_is_checked(self) -> Preprocess:
-        if self.decode == "jpeg-dct-scaled":
-            if self.decode_check is None:
-                raise ValueError("'jpeg-dct-scaled' needs 'decode_check'; "
-                                 "`python -m model_export decode-check --apply` measures it")
-            if failures := self.decode_check.failures():
-                raise ValueError(f"'decode_check' misses the accuracy gate: {'; '.join(failures)}")
+    def _served_decoding_is_checked(self) -> Preprocess:
+        if (self.decode, self.resize) == ("full", "cv2.INTER_AREA"):
+            return self
+        served = f"decode {self.decode!r} with resize {self.resize!r}"
+        if self.decode_check is None:
+            raise ValueError(f"{served} needs 'decode_check'; "
+                             "`python -m model_export decode-check --apply` measures it")
+        if (self.decode_check.decode, self.decode_check.resize) != (self.decode, self.resize):
+            raise ValueError(f"{served}: 'decode_check' measured decode {self.decode_check.decode!r} with "
+                             f"resize {self.decode_check.resize!r}; run decode-check for what is declared")
+        if failures := self.decode_check.failures():
+            raise ValueError(f"'decode_check' misses the accuracy gate: {'; '.join(failures)}")
         return self
 
 
@@ -269,7 +279,7 @@ class Bundle:
 
     @property
     def visual_spec(self) -> InputSpec:
-        return _spec(self.manifest.inputs.visual, self.manifest.preprocess.decode)
+        return _spec(self.manifest.inputs.visual, self.manifest.preprocess)
 
     @property
     def tactile_spec(self) -> InputSpec:
@@ -279,7 +289,7 @@ class Bundle:
     def tactile_spec_for(self, sensor: str | None) -> InputSpec:
         """The tactile spec for frames from `sensor` (None: the training sensor). Raises UnknownSensor
         for a name the bundle holds no frame for, or any name when the model takes no sensor frames."""
-        spec = _spec(self.manifest.inputs.tactile, self.manifest.preprocess.decode)
+        spec = _spec(self.manifest.inputs.tactile, self.manifest.preprocess)
         reference = self.manifest.preprocess.tactile_reference
         if reference is None:
             if sensor is not None:
@@ -301,7 +311,7 @@ class Bundle:
     @property
     def tactile_b_spec(self) -> InputSpec | None:
         entry = self.manifest.inputs.tactile_b
-        return _spec(entry, self.manifest.preprocess.decode) if entry is not None else None
+        return _spec(entry, self.manifest.preprocess) if entry is not None else None
 
     @property
     def pair_fields(self) -> tuple[str, ...]:
@@ -319,8 +329,9 @@ class Bundle:
         return info
 
 
-def _spec(entry: InputEntry, decode: str) -> InputSpec:
-    return InputSpec(tuple(entry.size), tuple(entry.mean), tuple(entry.std), decode)  # type: ignore[arg-type]
+def _spec(entry: InputEntry, preprocess: Preprocess) -> InputSpec:
+    return InputSpec(tuple(entry.size), tuple(entry.mean), tuple(entry.std),  # type: ignore[arg-type]
+                     preprocess.decode, preprocess.resize)
 
 
 def sha256_of(path: Path) -> str:
@@ -474,5 +485,5 @@ def load_sensor_frames(folder: Path, manifest: Manifest) -> dict[str, np.ndarray
     reference = manifest.preprocess.tactile_reference
     if reference is None:
         return {}
-    spec = _spec(manifest.inputs.tactile, manifest.preprocess.decode)
+    spec = _spec(manifest.inputs.tactile, manifest.preprocess)
     return {name: load_frame(folder / file, spec) for name, file in reference.frames.items()}

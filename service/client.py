@@ -108,7 +108,7 @@ def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair],
             if image is None or entry is None:
                 continue
             spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]),
-                             preprocess.get("decode", "full"))
+                             preprocess.get("decode", "full"), preprocess.get("resize", "cv2.INTER_AREA"))
             if field == "tactile" and preprocess.get("tactile_reference"):
                 name = pair.sensor or preprocess["tactile_reference"]["trained_on"]
                 if name not in references:

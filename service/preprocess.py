@@ -2,13 +2,16 @@
 
 Pipeline: bytes -> sniff format -> read the declared size from the header (Pillow's lazy open;
 limits are enforced before any full decode, so a decompression bomb costs nothing) -> cv2 decode -> 8-bit RGB ->
-resize (cv2.INTER_AREA) -> float32 CHW scaled to [0, 1] and normalised by the manifest's mean/std.
+resize (cv2.INTER_AREA, what training uses) -> float32 CHW scaled to [0, 1] and normalised by the manifest's
+mean/std.
 
 A bundle whose manifest says `preprocess.decode: "jpeg-dct-scaled"` (and carries the passing check
 that `python -m model_export decode-check` measured) has a JPEG at least twice its input size in
 both axes decoded at 1/2, 1/4 or 1/8 scale inside libjpeg's DCT, the smallest that still covers the
 input, before the same resize: a 640x480 GelSight frame for a 224x224 input then takes 2.3 ms to
 decode and resize instead of 3.8 (`python -m bench.decode`). The default, "full", decodes every pixel.
+Likewise `preprocess.resize: "cv2.INTER_LINEAR"` (checked by the same command) resizes bilinearly:
+0.2 ms instead of 1.0 ms for a 320x240 frame to 224x224, where INTER_AREA's fractional-ratio path is slow.
 
 A spec with a `reference` (a tactile sensor's no-contact frame, decoded and resized the same way)
 normalises the difference frame - reference instead of the frame: what remains is the contact's
@@ -36,6 +39,7 @@ class InputSpec:
     mean: tuple[float, float, float]  # per RGB channel, on [0, 1]-scaled pixels
     std: tuple[float, float, float]
     decode: str = "full"  # or "jpeg-dct-scaled" (module docstring): the manifest's preprocess.decode
+    resize: str = "cv2.INTER_AREA"  # or "cv2.INTER_LINEAR" (module docstring): preprocess.resize
     # (H, W, 3) uint8 no-contact frame at `size`, subtracted before normalising (module docstring);
     # mean and std then describe the difference on the [0, 1] scale.
     reference: np.ndarray | None = field(default=None, compare=False, repr=False)
@@ -50,14 +54,16 @@ class InputSpec:
         if reference is not None and (reference.dtype != np.uint8 or reference.shape != (*self.size, 3)):
             raise ValueError(f"a reference frame must be {self.size[0]}x{self.size[1]}x3 uint8, "
                              f"not {reference.shape} {reference.dtype}")
-        return InputSpec(self.size, self.mean, self.std, self.decode, reference)
+        return InputSpec(self.size, self.mean, self.std, self.decode, self.resize, reference)
 
     def describe(self) -> dict[str, object]:
         """The JSON-able fields (the reference frame is kept as a file, not inline)."""
-        return {"size": list(self.size), "mean": list(self.mean), "std": list(self.std), "decode": self.decode}
+        return {"size": list(self.size), "mean": list(self.mean), "std": list(self.std), "decode": self.decode,
+                "resize": self.resize}
 
 
 DECODES = ("full", "jpeg-dct-scaled")
+RESIZES = {"cv2.INTER_AREA": cv2.INTER_AREA, "cv2.INTER_LINEAR": cv2.INTER_LINEAR}  # the manifest's names
 # libjpeg's scaled decodes, largest reduction first. IMREAD_REDUCED_* implies IMREAD_COLOR, which
 # would rotate by the EXIF orientation; the full decode (IMREAD_UNCHANGED) does not, nor may these.
 _REDUCED_READS = {factor: flag | cv2.IMREAD_IGNORE_ORIENTATION for factor, flag in (
@@ -172,12 +178,12 @@ def _looks_truncated(data: bytes, fmt: str) -> bool:
     return fmt == "jpeg" and b"\xff\xd9" not in data[-16:]
 
 
-def resize_rgb(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(H, W, 3) uint8 -> (size[0], size[1], 3) uint8 with cv2.INTER_AREA (the manifest's resize)."""
+def resize_rgb(img: np.ndarray, size: tuple[int, int], method: str = "cv2.INTER_AREA") -> np.ndarray:
+    """(H, W, 3) uint8 -> (size[0], size[1], 3) uint8 by `method`, one of RESIZES (the manifest's resize)."""
     height, width = size
     if img.shape[:2] == (height, width):
         return img
-    return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    return cv2.resize(img, (width, height), interpolation=RESIZES[method])
 
 
 def normalise(img: np.ndarray, spec: InputSpec) -> np.ndarray:
@@ -187,12 +193,12 @@ def normalise(img: np.ndarray, spec: InputSpec) -> np.ndarray:
 
 
 def load_rgb(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:
-    """Encoded bytes -> (H, W, 3) uint8 RGB at `spec.size`, decoded as `spec.decode` says."""
-    return resize_rgb(decode_image(data, limits, spec.decode_fit), spec.size)
+    """Encoded bytes -> (H, W, 3) uint8 RGB at `spec.size`, decoded and resized as `spec` says."""
+    return resize_rgb(decode_image(data, limits, spec.decode_fit), spec.size, spec.resize)
 
 
 def preprocess_image(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:
-    """Encoded bytes -> model-ready (3, H, W) float32 tensor, decoded as `spec.decode` says."""
+    """Encoded bytes -> model-ready (3, H, W) float32 tensor, decoded and resized as `spec` says."""
     return normalise(load_rgb(data, spec, limits), spec)
 
 

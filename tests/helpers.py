@@ -122,7 +122,7 @@ def trained_frame(bundle: Path, manifest: dict) -> bytes | None:  # type: ignore
 
 
 def independent_rgb(data: bytes, entry: dict, preprocess: dict) -> np.ndarray:  # type: ignore[type-arg]
-    """Decoded (as preprocess.decode says), RGB, resized with INTER_AREA: float32 on 0-255."""
+    """Decoded and resized as preprocess.decode and .resize say, RGB: float32 on 0-255."""
     h, w = entry["size"]
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if preprocess.get("decode") == "jpeg-dct-scaled" and data[:3] == b"\xff\xd8\xff":
@@ -132,4 +132,5 @@ def independent_rgb(data: bytes, entry: dict, preprocess: dict) -> np.ndarray:  
                 1: cv2.IMREAD_COLOR}[factor]
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    interpolation = {"cv2.INTER_AREA": cv2.INTER_AREA, "cv2.INTER_LINEAR": cv2.INTER_LINEAR}[preprocess["resize"]]
+    return cv2.resize(img, (w, h), interpolation=interpolation).astype(np.float32)

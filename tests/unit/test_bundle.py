@@ -122,6 +122,11 @@ CHECK = {"pairs": 40, "data": "test split", "top1_agreement": {"category": 1.0},
     ({"decode": "jpeg-dct-scaled", "decode_check": {**CHECK, "accuracy": {"category": 0.8}}},
      "points below full decoding"),
     ({"decode": "half"}, "preprocess.decode"),
+    ({"resize": "cv2.INTER_LINEAR"}, "needs 'decode_check'"),
+    # a check of the scaled decode alone (what older checks measured) does not cover a bilinear resize
+    ({"decode": "jpeg-dct-scaled", "resize": "cv2.INTER_LINEAR", "decode_check": CHECK},
+     "'decode_check' measured decode 'jpeg-dct-scaled' with resize 'cv2.INTER_AREA'"),
+    ({"resize": "cv2.INTER_CUBIC"}, "preprocess.resize"),
 ])
 def test_scaled_decoding_needs_a_passing_check(bundle_copy: Path, preprocess: dict, message: str) -> None:  # type: ignore[type-arg]
     edit_manifest(bundle_copy, lambda m: m["preprocess"].update(preprocess))
@@ -134,3 +139,11 @@ def test_a_checked_scaled_decode_reaches_the_input_specs(bundle_copy: Path) -> N
     edit_manifest(bundle_copy, lambda m: m["preprocess"].update(decode="jpeg-dct-scaled", decode_check=CHECK))
     bundle = load_bundle(bundle_copy)
     assert bundle.visual_spec.decode == bundle.tactile_spec.decode == "jpeg-dct-scaled"
+    assert bundle.visual_spec.resize == bundle.tactile_spec.resize == "cv2.INTER_AREA"
+
+
+def test_a_checked_bilinear_resize_reaches_the_input_specs(bundle_copy: Path) -> None:
+    check = {**CHECK, "decode": "full", "resize": "cv2.INTER_LINEAR"}
+    edit_manifest(bundle_copy, lambda m: m["preprocess"].update(resize="cv2.INTER_LINEAR", decode_check=check))
+    bundle = load_bundle(bundle_copy)
+    assert (bundle.tactile_spec.decode, bundle.tactile_spec.resize) == ("full", "cv2.INTER_LINEAR")

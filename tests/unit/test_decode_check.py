@@ -1,4 +1,4 @@
-"""`model_export decode-check`: scaled JPEG decoding measured against full decoding, declared only on a pass."""
+"""`model_export decode-check`: a faster decoding measured against the training's, declared only on a pass."""
 
 from __future__ import annotations
 
@@ -28,3 +28,15 @@ def test_the_check_is_measured_and_declared_only_when_it_passes(tiny_bundle: Pat
     want = "jpeg-dct-scaled" if report["applied"] else "full"
     assert manifest["preprocess"].get("decode", "full") == want
     assert load_bundle(bundle).tactile_spec.decode == want
+
+
+def test_a_bilinear_resize_is_checked_and_declared_with_the_decode(tiny_bundle: Path, synth_dir: Path,
+                                                                   tmp_path: Path) -> None:
+    bundle = tmp_path / "b"
+    shutil.copytree(tiny_bundle, bundle)
+    report = decode_check(bundle, synth_dir, decode="full", resize="cv2.INTER_LINEAR", apply=True)
+    assert (report["check"]["decode"], report["check"]["resize"]) == ("full", "cv2.INTER_LINEAR")
+    assert report["check"]["min_cosine"] < 1.0  # another filter: the embeddings moved, a little or more
+    spec = load_bundle(bundle).tactile_spec
+    assert report["applied"] == (not report["failures"])
+    assert spec.resize == ("cv2.INTER_LINEAR" if report["applied"] else "cv2.INTER_AREA")

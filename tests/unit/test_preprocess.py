@@ -16,6 +16,7 @@ from service.preprocess import (
     dct_reduction,
     declared_size,
     decode_image,
+    load_rgb,
     normalise,
     normalise_batch,
     preprocess_image,
@@ -163,3 +164,14 @@ def test_scaled_decoding_is_close_to_full_decoding_of_a_genuine_frame(gelsight_f
     assert 0 < pixel_error.mean() < 1.5  # not the same decode, but within a grey level on average
     png = encode(frame[:, :, ::-1], ".png")
     assert decode_image(png, fit=(224, 224)).shape == (480, 640, 3)  # only JPEG scales in its DCT
+
+
+def test_bilinear_resize_is_close_to_area_on_a_genuine_frame(gelsight_frames: np.ndarray) -> None:
+    frame = gelsight_frames[3]  # 480x640 RGB
+    png = encode(frame[:, :, ::-1], ".png")
+    linear = InputSpec(SPEC.size, SPEC.mean, SPEC.std, resize="cv2.INTER_LINEAR")
+    area, bilinear = load_rgb(png, SPEC), load_rgb(png, linear)
+    assert area.shape == bilinear.shape == (224, 224, 3)
+    error = np.abs(area.astype(np.int16) - bilinear.astype(np.int16))
+    assert 0 < error.mean() < 3  # another filter (so not the same pixels), within a few grey levels
+    assert load_rgb(encode(area[:, :, ::-1], ".png"), linear).tobytes() == area.tobytes()  # at size: no resize

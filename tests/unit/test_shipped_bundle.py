@@ -114,11 +114,12 @@ def test_every_verified_precision_meets_the_gate_on_fresh_pairs(shipped_bundle: 
 
 
 @pytest.mark.slow
-def test_the_declared_scaled_decode_meets_the_gate_on_fresh_pairs(shipped_bundle: Path, fresh_test_set: Path) -> None:
-    from model_export.decode_check import SCALED, check_decode
+def test_the_declared_decoding_meets_the_gate_on_fresh_pairs(shipped_bundle: Path, fresh_test_set: Path) -> None:
+    from model_export.decode_check import LINEAR, SCALED, check_decode
 
     bundle = load_bundle(shipped_bundle)
-    assert bundle.manifest.preprocess.decode == SCALED  # the card's "Decoding" section
-    check, _ = check_decode(bundle, fresh_test_set, limit=200, others=False)
+    served = (bundle.manifest.preprocess.decode, bundle.manifest.preprocess.resize)
+    assert served == (SCALED, LINEAR)  # the card's "Decoding" section
+    check, _ = check_decode(bundle, fresh_test_set, limit=200, others=False, decode=SCALED, resize=LINEAR)
     assert check.pairs == 200
     assert not check.failures(), check

@@ -185,3 +185,25 @@ def test_halves_layout_keeps_the_contact_clear_of_a_middle_seam() -> None:
     again = render_located(plan_samples(1, seed=4, contacts=1)[0], "gelsight", np.random.default_rng(2),
                            LOCATED_LAYOUTS["jittered"])
     assert np.array_equal(default[0], again[0])  # the default layout is jittered
+
+
+def test_twins_first_draws_only_the_twin_feel_categories(tmp_path: Path) -> None:
+    from model_export.config import preset
+    from model_export.data.samples import PairSet
+    from model_export.materials import CATEGORY_NAMES, TWIN_FEEL_IDS
+    from model_export.train import TrainOptions, specs_for, twin_pairs
+
+    n = 200
+    categories = np.arange(n) % len(CATEGORY_NAMES)
+    frames = np.zeros((n, 32, 32, 3), np.uint8)
+    data = PairSet([str(i) for i in range(n)], [str(i) for i in range(n)], frames, frames,
+                   {"category": categories}, {"category": list(CATEGORY_NAMES)})
+    specs = specs_for(preset("tiny"))
+    batches = twin_pairs(data, specs, TrainOptions(data=tmp_path, out=tmp_path, batch_size=16, twins_first=10))
+    drawn = np.concatenate([batches.next()[2]["category"].numpy() for _ in range(20)])
+    assert set(drawn) == set(TWIN_FEEL_IDS)  # every twin category, and nothing else
+    assert len(TWIN_FEEL_IDS) == 8
+
+    renamed = PairSet(data.ids, data.groups, frames, frames, data.labels, {"category": [f"c{i}" for i in range(20)]})
+    with pytest.raises(ValueError, match="needs the generator's 20 categories"):
+        twin_pairs(renamed, specs, TrainOptions(data=tmp_path, out=tmp_path, twins_first=10))
