@@ -5,7 +5,7 @@
 3. behaviour at 4x saturation (open loop): p99 of accepted requests, share of 503s, other errors.
 Raw figures come from the same engine as the server's (runtime, precision, model file, threads; read
 from its /model), built by service.engines in a child process. The host's speed drifts (a shared
-machine: the raw engine has moved from 51 to 88 pairs/s within one run), so figures 1 and 2 are
+machine: the raw engine has moved from 51 to 74 pairs/s within one run), so figures 1 and 2 are
 taken in `--rounds` interleaved rounds, raw engine, then the HTTP levels, then the raw engine again
 (each raw measurement closes one round and opens the next): each round's ratio is its HTTP figure
 against the mean of the raw figures on either side, and the report gives the median over rounds
