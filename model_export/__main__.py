@@ -19,11 +19,13 @@ def cmd_synth(args: argparse.Namespace) -> int:
                                          per_object=args.contacts, test_fraction=args.test_fraction,
                                          workers=args.workers)))
         return 0
+    from model_export.materials import TWIN_FEEL_IDS
     from model_export.synth import generate
 
     stats = generate(Path(args.out), n=args.n, seed=args.seed, sensor=args.sensor,
                      contacts=args.contacts, test_fraction=args.test_fraction, workers=args.workers,
-                     located=args.located_touch, layout=args.located_layout)
+                     located=args.located_touch, layout=args.located_layout,
+                     materials=TWIN_FEEL_IDS if args.twins_only else None)
     print(json.dumps(stats))
     return 0
 
@@ -44,10 +46,14 @@ def add_synth(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
                    help="material task: the camera shows the touched surface beside a distractor, and the "
                         "contact sits where the camera sees the touched one (ties camera and tactile "
                         "locations; see model_export/synth.py)")
-    p.add_argument("--located-layout", choices=["jittered", "halves"], default="jittered",
+    p.add_argument("--located-layout", choices=["jittered", "halves", "halves-left"], default="jittered",
                    help="with --located-touch: jittered puts the seam at 40-60%% of the width and the contact "
                         "at least 4%% clear of it; halves puts the seam in the middle and the contact at "
-                        "30-40%% or 60-70%% (synth.LOCATED_LAYOUTS)")
+                        "30-40%% or 60-70%%; halves-left as halves with the touched surface always on the "
+                        "left (a curriculum's first stage; synth.LOCATED_LAYOUTS)")
+    p.add_argument("--twins-only", action="store_true",
+                   help="material task: only the 8 categories whose feel has a twin (materials.TWIN_FEEL_IDS), "
+                        "where on located data only the contact's place gives the label")
     p.set_defaults(func=cmd_synth)
 
 
@@ -320,7 +326,10 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     recipe = Recipe(data=args.data, eval_data=args.eval_data, cross_data=args.cross_data, out=args.out,
                     preset=args.preset, img_size=args.img_size, steps=args.steps,
                     batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
-                    twins_first=args.twins_first, seeds=tuple(int(s) for s in args.seeds.split(",")))
+                    twins_first=args.twins_first, first_stage_data=args.first_stage_data or "",
+                    first_stage_steps=args.first_stage_steps, seeds=tuple(int(s) for s in args.seeds.split(",")))
+    if bool(recipe.first_stage_data) != (recipe.first_stage_steps > 0):
+        raise SystemExit("ablate: --first-stage-data and --first-stage-steps go together")
     if args.init_energy:
         print(init_energy(recipe))
         return 0
@@ -342,6 +351,11 @@ def add_ablate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--warmup-steps", type=int, default=100)
     p.add_argument("--twins-first", type=int, default=0, metavar="STEPS", help="train's --twins-first, every arm")
+    p.add_argument("--first-stage-data", metavar="DATA",
+                   help="a two-stage curriculum: every arm first trains --first-stage-steps on DATA without "
+                        "augmentation (e.g. `synth --located-layout halves-left`), then the recipe from "
+                        "those weights")
+    p.add_argument("--first-stage-steps", type=int, default=0, metavar="STEPS")
     p.add_argument("--seeds", default="0,1", help="comma-separated")
     p.add_argument("--only", help="comma-separated arm slugs to run (others are reported if done)")
     p.add_argument("--init-energy", action="store_true", help="train nothing: print each arm's joint-sequence "

@@ -68,6 +68,12 @@ class Recipe:
     lr: float = 5e-4
     warmup_steps: int = 100
     twins_first: int = 0  # train --twins-first (a curriculum for located data); 0: none
+    # A two-stage curriculum for located data: first this many steps on `first_stage_data` (e.g.
+    # `synth --located-layout halves-left`, where vision with a position code learns the label
+    # alone), without augmentation, whose flip would undo that data's fixed side; then the recipe
+    # above from those weights (heads included). "" and 0: none.
+    first_stage_data: str = ""
+    first_stage_steps: int = 0
     seeds: tuple[int, ...] = (0, 1)
 
     def slug(self, arm: Arm) -> str:
@@ -76,11 +82,15 @@ class Recipe:
     def commands(self, arm: Arm, seed: int) -> list[list[str]]:
         run = Path(self.out) / f"{self.slug(arm)}-s{seed}"
         py = [sys.executable, "-m", "model_export"]
+        shared = ["--preset", self.preset, "--img-size", str(self.img_size), *arm.flags,
+                  "--batch-size", str(self.batch_size), "--lr", str(self.lr),
+                  "--warmup-steps", str(self.warmup_steps), "--seed", str(seed)]
+        first_stage = [[*py, "train", "--data", self.first_stage_data, "--out", str(run / "stage1"), *shared,
+                        "--steps", str(self.first_stage_steps), "--augment", "0"]] if self.first_stage_steps else []
+        init = ("--init", str(run / "stage1" / "final.safetensors"), "--init-heads") if first_stage else ()
         return [
-            [*py, "train", "--data", self.data, "--out", str(run), "--preset", self.preset,
-             "--img-size", str(self.img_size), *arm.flags, "--steps", str(self.steps),
-             "--batch-size", str(self.batch_size), "--lr", str(self.lr),
-             "--warmup-steps", str(self.warmup_steps), "--seed", str(seed),
+            *first_stage,
+            [*py, "train", "--data", self.data, "--out", str(run), *shared, "--steps", str(self.steps), *init,
              *(("--twins-first", str(self.twins_first)) if self.twins_first else ())],
             [*py, "export", "--checkpoint", str(run / "final.safetensors"), "--out", str(run / "bundle"),
              "--name", f"ablation-{self.slug(arm)}-s{seed}"],

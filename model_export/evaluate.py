@@ -90,7 +90,8 @@ def top1_by_feel(logits: np.ndarray, labels: np.ndarray, names: list[str]) -> di
     if tuple(names) != CATEGORY_NAMES:
         return None
     mask = np.isin(labels, TWIN_FEEL_IDS)
-    return {"twins": top1(logits[mask], labels[mask]), "others": top1(logits[~mask], labels[~mask])}
+    parts = {"twins": mask, "others": ~mask}
+    return {name: top1(logits[m], labels[m]) for name, m in parts.items() if m.any()}  # `synth --twins-only`: no others
 
 
 def _load(root: Path, split: str, bundle: Bundle) -> PairSet:

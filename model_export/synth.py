@@ -324,12 +324,13 @@ def instance_key(seed: int, index: int) -> str:
     return stamp.strftime("%Y%m%d_%H%M%S")
 
 
-def plan_samples(n: int, seed: int, contacts: int) -> list[Sample]:
-    """n pairs over all 20 materials, `contacts` touches per instance, instances round-robin."""
+def plan_samples(n: int, seed: int, contacts: int, materials: tuple[int, ...] | None = None) -> list[Sample]:
+    """n pairs over `materials` (default all 20), `contacts` touches per instance, instances round-robin."""
+    materials = materials or tuple(range(len(CATEGORIES)))
     samples = []
     n_instances = math.ceil(n / contacts)
     for i in range(n_instances):
-        material = i % len(CATEGORIES)
+        material = materials[i % len(materials)]
         inst = make_instance(material, instance_key(seed, i), seed * 1_000_003 + i)
         for c in range(contacts):
             if len(samples) == n:
@@ -344,6 +345,7 @@ class LocatedLayout:
 
     seam: tuple[float, float]  # the range the seam is drawn from
     gap: float  # the contact centre's least distance from the seam
+    touched_left_only: bool = False  # a curriculum's first stage: the touched surface always on the left
 
 
 LOCATED_LAYOUTS = {
@@ -353,6 +355,11 @@ LOCATED_LAYOUTS = {
     # The seam in the middle and the contact at 30-40% or 60-70%: which half was touched is plain on
     # any grid with an even number of columns; what is left to learn is the alignment itself.
     "halves": LocatedLayout(seam=(0.5, 0.5), gap=0.1),
+    # halves with the touched surface (and so the contact) always on the left: the label is the left
+    # look, which vision with a position code can learn alone. A first stage that breaks the
+    # exclusive-or of `halves` (models/ABLATIONS.md, "A two-stage curriculum"); train it without the
+    # mirroring flip (`train --augment 0`), which would move the touched surface to the right.
+    "halves-left": LocatedLayout(seam=(0.5, 0.5), gap=0.1, touched_left_only=True),
 }
 
 
@@ -382,7 +389,7 @@ def render_located(sample: Sample, sensor: str, rng: np.random.Generator,
     other = make_instance(distractor_of(inst.material, rng), inst.key, int(rng.integers(2**31)))
     h, w = VISUAL_HW
     split = rng.uniform(*layout.seam)  # of the width
-    touched_left = bool(rng.integers(2))
+    touched_left = bool(rng.integers(2)) or layout.touched_left_only  # drawn either way: same stream
     # The touched point: inside the touched side, clear of the split, in the gel's central box.
     lo, hi = (0.3, split - layout.gap) if touched_left else (split + layout.gap, 0.7)
     centre = (float(rng.uniform(0.3, 0.7)), float(rng.uniform(lo, hi)))
@@ -419,9 +426,11 @@ def write_split_files(out: Path, samples: list[Sample], test_fraction: float, se
 
 def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: int = 8,
              test_fraction: float = 0.2, workers: int = 2, progress: bool = True,
-             located: bool = False, layout: str = "jittered") -> dict[str, float]:
+             located: bool = False, layout: str = "jittered",
+             materials: tuple[int, ...] | None = None) -> dict[str, float]:
     """Write n pairs under `out` in the Touch-and-Go layout; returns timing figures. `located`:
-    located touch, its seam and contact placed by LOCATED_LAYOUTS[layout]."""
+    located touch, its seam and contact placed by LOCATED_LAYOUTS[layout]; `materials`: category ids
+    to draw instances of (default all)."""
     import time
 
     from tqdm import tqdm
@@ -429,7 +438,7 @@ def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: i
     load_calib(sensor)  # fail fast on a bad sensor name
     if layout not in LOCATED_LAYOUTS:
         raise ValueError(f"unknown located layout {layout!r}; known: {', '.join(LOCATED_LAYOUTS)}")
-    samples = plan_samples(n, seed, contacts)
+    samples = plan_samples(n, seed, contacts, materials)
     for key in {s.instance.key for s in samples}:
         (out / key / "video_frame").mkdir(parents=True, exist_ok=True)
         (out / key / "gelsight_frame").mkdir(parents=True, exist_ok=True)
@@ -446,6 +455,7 @@ def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: i
     write_split_files(out, samples, test_fraction, seed)
     meta = {"n": n, "seed": seed, "sensor": sensor, "contacts": contacts, "test_fraction": test_fraction,
             "located_touch": located, **({"located_layout": layout} if located else {}),
+            **({"materials": list(materials)} if materials else {}),
             "generator": "model_export.synth", "hardness": [hardness_of(i) for i in range(len(CATEGORIES))]}
     (out / "synth.json").write_text(json.dumps(meta, indent=2))
     return {"pairs": n, "seconds": elapsed, "pairs_per_s": n / elapsed}

@@ -187,6 +187,39 @@ def test_halves_layout_keeps_the_contact_clear_of_a_middle_seam() -> None:
     assert np.array_equal(default[0], again[0])  # the default layout is jittered
 
 
+def test_halves_left_layout_always_touches_the_left_surface(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The curriculum's first stage: the same pairs as `halves`, with the touched surface (and so the
+    contact) moved to the left where `halves` drew the right."""
+    from model_export import synth
+
+    centres: list[tuple[float, float]] = []
+    render_tactile = synth.render_tactile
+
+    def recording(inst: synth.Instance, rng: np.random.Generator, sensor: str,
+                  centre: tuple[float, float] | None = None) -> np.ndarray:
+        assert centre is not None
+        centres.append(centre)
+        return render_tactile(inst, rng, sensor, centre)
+
+    monkeypatch.setattr(synth, "render_tactile", recording)
+    moved = 0
+    for i, sample in enumerate(plan_samples(6, seed=5, contacts=1)):
+        either = synth.render_located(sample, "gelsight", np.random.default_rng(i), synth.LOCATED_LAYOUTS["halves"])
+        left = synth.render_located(sample, "gelsight", np.random.default_rng(i),
+                                    synth.LOCATED_LAYOUTS["halves-left"])
+        assert 0.3 <= centres[-1][1] <= 0.4  # the contact in the left half, 10% clear of the seam
+        assert (left[0][:, 160] == 40).all()  # the seam stays in the middle
+        moved += not np.array_equal(either[0], left[0])
+    assert 0 < moved < 6  # halves drew the right side for some of these pairs, the left for others
+
+
+def test_twins_only_plans_instances_of_the_twin_feel_categories_round_robin() -> None:
+    from model_export.materials import TWIN_FEEL_IDS
+
+    samples = plan_samples(32, seed=3, contacts=2, materials=TWIN_FEEL_IDS)
+    assert [s.instance.material for s in samples[::2]] == [*TWIN_FEEL_IDS, *TWIN_FEEL_IDS]
+
+
 def test_twins_first_draws_only_the_twin_feel_categories(tmp_path: Path) -> None:
     from model_export.config import preset
     from model_export.data.samples import PairSet

@@ -102,10 +102,23 @@ def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
     assert "| both learned (reference) | 2/2 | 85.0 (80.0-90.0) | - | - |" in text  # no twin split in row
     assert text.count("not run") == 9 * (len(ARMS) - 1)
     assert len({recipe.slug(a) for a in ARMS}) == len(ARMS)
-    assert recipe.commands(ARMS[5], 1)[0][-2:] == ["--seed", "1"]
+    train = recipe.commands(ARMS[5], 1)[0]
+    assert train[train.index("--seed") + 1] == "1" and "--init" not in train
     located = row_values({"category_top1": 0.7, "category_top1_by_feel": {"twins": 0.5, "others": 0.83},
                           "tactile_masking_category_top1": {"0.4": 0.6, "1.0": 0.2}})
     assert "| both learned (reference) | 1/2 | 70.0 | 50.0 | 83.0 |" in table(recipe, {(ARMS[0].name, 0): located})
+
+
+def test_a_two_stage_curriculum_trains_the_first_stage_unaugmented_then_starts_from_it() -> None:
+    recipe = Recipe(data="d", eval_data="e", cross_data="c", out="o", first_stage_data="left",
+                    first_stage_steps=300)
+    first, second, export, _ = recipe.commands(ARMS[3], 0)
+    assert first[first.index("--data") + 1] == "left" and first[first.index("--out") + 1] == "o/neither-s0/stage1"
+    assert first[first.index("--steps") + 1] == "300" and first[first.index("--augment") + 1] == "0"
+    assert first[first.index("--local-pe") + 1] == second[second.index("--local-pe") + 1] == "none"  # the arm's
+    assert second[second.index("--init") + 1] == "o/neither-s0/stage1/final.safetensors"
+    assert "--init-heads" in second and "--augment" not in second  # the recipe's own augmentation
+    assert second[second.index("--data") + 1] == "d" and export[3] == "export"
 
 
 def test_init_energy_shows_fixed_tables_swamping_the_tokens() -> None:
