@@ -327,7 +327,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
                     preset=args.preset, img_size=args.img_size, steps=args.steps,
                     batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                     twins_first=args.twins_first, first_stage_data=args.first_stage_data or "",
-                    first_stage_steps=args.first_stage_steps, seeds=tuple(int(s) for s in args.seeds.split(",")))
+                    first_stage_steps=args.first_stage_steps, threads=args.threads, seeds=tuple(int(s) for s in args.seeds.split(",")))
     if bool(recipe.first_stage_data) != (recipe.first_stage_steps > 0):
         raise SystemExit("ablate: --first-stage-data and --first-stage-steps go together")
     if args.init_energy:
@@ -356,6 +356,7 @@ def add_ablate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
                         "augmentation (e.g. `synth --located-layout halves-left`), then the recipe from "
                         "those weights")
     p.add_argument("--first-stage-steps", type=int, default=0, metavar="STEPS")
+    p.add_argument("--threads", type=int, default=2, help="train's --threads (1: two ablate processes side by side)")
     p.add_argument("--seeds", default="0,1", help="comma-separated")
     p.add_argument("--only", help="comma-separated arm slugs to run (others are reported if done)")
     p.add_argument("--init-energy", action="store_true", help="train nothing: print each arm's joint-sequence "

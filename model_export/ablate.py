@@ -74,6 +74,7 @@ class Recipe:
     # above from those weights (heads included). "" and 0: none.
     first_stage_data: str = ""
     first_stage_steps: int = 0
+    threads: int = 2  # train --threads: 1 lets two ablate processes share a 2-core machine
     seeds: tuple[int, ...] = (0, 1)
 
     def slug(self, arm: Arm) -> str:
@@ -84,7 +85,7 @@ class Recipe:
         py = [sys.executable, "-m", "model_export"]
         shared = ["--preset", self.preset, "--img-size", str(self.img_size), *arm.flags,
                   "--batch-size", str(self.batch_size), "--lr", str(self.lr),
-                  "--warmup-steps", str(self.warmup_steps), "--seed", str(seed)]
+                  "--warmup-steps", str(self.warmup_steps), "--seed", str(seed), "--threads", str(self.threads)]
         first_stage = [[*py, "train", "--data", self.first_stage_data, "--out", str(run / "stage1"), *shared,
                         "--steps", str(self.first_stage_steps), "--augment", "0"]] if self.first_stage_steps else []
         init = ("--init", str(run / "stage1" / "final.safetensors"), "--init-heads") if first_stage else ()

@@ -104,6 +104,7 @@ def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
     assert len({recipe.slug(a) for a in ARMS}) == len(ARMS)
     train = recipe.commands(ARMS[5], 1)[0]
     assert train[train.index("--seed") + 1] == "1" and "--init" not in train
+    assert train[train.index("--threads") + 1] == "2"
     located = row_values({"category_top1": 0.7, "category_top1_by_feel": {"twins": 0.5, "others": 0.83},
                           "tactile_masking_category_top1": {"0.4": 0.6, "1.0": 0.2}})
     assert "| both learned (reference) | 1/2 | 70.0 | 50.0 | 83.0 |" in table(recipe, {(ARMS[0].name, 0): located})
