@@ -321,17 +321,21 @@ def add_from_onnx(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
-    from model_export.ablate import Recipe, ablate, init_energy
+    from model_export.ablate import Recipe, ablate, curves_table, init_energy
 
     recipe = Recipe(data=args.data, eval_data=args.eval_data, cross_data=args.cross_data, out=args.out,
                     preset=args.preset, img_size=args.img_size, steps=args.steps,
                     batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
                     twins_first=args.twins_first, first_stage_data=args.first_stage_data or "",
-                    first_stage_steps=args.first_stage_steps, threads=args.threads, seeds=tuple(int(s) for s in args.seeds.split(",")))
+                    first_stage_steps=args.first_stage_steps, threads=args.threads,
+                    seeds=tuple(int(s) for s in args.seeds.split(",")))
     if bool(recipe.first_stage_data) != (recipe.first_stage_steps > 0):
         raise SystemExit("ablate: --first-stage-data and --first-stage-steps go together")
     if args.init_energy:
         print(init_energy(recipe))
+        return 0
+    if args.curves:
+        print(curves_table(Path(args.out)))
         return 0
     path = ablate(recipe, only=args.only.split(",") if args.only else None)
     print(path.read_text())
@@ -361,6 +365,8 @@ def add_ablate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--only", help="comma-separated arm slugs to run (others are reported if done)")
     p.add_argument("--init-energy", action="store_true", help="train nothing: print each arm's joint-sequence "
                    "RMS and input-dependent energy share at initialisation")
+    p.add_argument("--curves", action="store_true", help="train nothing: print each run's training-batch "
+                   "accuracy (the last 200 steps, and when it first reached 90%%) from its log.txt")
     p.set_defaults(func=cmd_ablate)
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import shlex
 import subprocess
 import sys
@@ -175,6 +176,34 @@ def init_energy(recipe: Recipe, batch: int = 16, seed: int = 0) -> str:
             x = model.fuse(model.embed_visual(visual), model.embed_tactile(tactile))
         energy = float(x.pow(2).mean())
         lines.append(f"| {arm.name} | {energy ** 0.5:.3f} | {float(x.var(0).mean()) / energy:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def training_curves(log_text: str, window: int = 10, reach: float = 0.9) -> list[tuple[int, float, int | None]]:
+    """Per training in an arm's log.txt (a curriculum's stage 1 and 2): (steps, mean training-batch
+    accuracy over its last `window` logged steps, the first logged step whose trailing `window`-mean
+    reaches `reach`, None if none). `train` logs one batch's accuracy every 20 steps."""
+    runs: list[list[tuple[int, float]]] = []
+    for step, acc in re.findall(r"train: step (\d+) loss \S+ acc (\S+)", log_text):
+        if not runs or int(step) <= runs[-1][-1][0]:  # the step count restarts: the next training
+            runs.append([])
+        runs[-1].append((int(step), float(acc)))
+    curves = []
+    for points in runs:
+        means = [sum(a for _, a in points[max(0, i + 1 - window): i + 1]) / min(window, i + 1)
+                 for i in range(len(points))]
+        first = next((points[i][0] for i in range(window - 1, len(points)) if means[i] >= reach), None)
+        curves.append((points[-1][0], means[-1], first))
+    return curves
+
+
+def curves_table(out: Path) -> str:
+    """Markdown: the training curves of each run under `out`, finished or not (`ablate --curves`)."""
+    lines = ["| run | training | steps | training-batch accuracy, last 200 steps | first step at 90% (200-step mean) |",
+             "|---|---|---|---|---|"]
+    for log in sorted(out.glob("*/log.txt")):
+        for i, (steps, last, first) in enumerate(training_curves(log.read_text(errors="replace")), 1):
+            lines.append(f"| {log.parent.name} | {i} | {steps} | {100 * last:.1f} | {first or 'never'} |")
     return "\n".join(lines) + "\n"
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_export.ablate import ARMS, Recipe, arm_config, init_energy, row_values, table
+from model_export.ablate import ARMS, Recipe, arm_config, init_energy, row_values, table, training_curves
 from model_export.from_onnx import checkpoint_from_bundle, load_bundle_model, parity_with_onnx
 from model_export.train import TACTILE_SPEC, background_estimate, load_checkpoint, sensor_augment
 from service.preprocess import InputSpec, normalise_batch
@@ -103,7 +103,8 @@ def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
     assert text.count("not run") == 9 * (len(ARMS) - 1)
     assert len({recipe.slug(a) for a in ARMS}) == len(ARMS)
     train = recipe.commands(ARMS[5], 1)[0]
-    assert train[train.index("--seed") + 1] == "1" and "--init" not in train
+    assert train[train.index("--seed") + 1] == "1"
+    assert "--init" not in train
     assert train[train.index("--threads") + 1] == "2"
     located = row_values({"category_top1": 0.7, "category_top1_by_feel": {"twins": 0.5, "others": 0.83},
                           "tactile_masking_category_top1": {"0.4": 0.6, "1.0": 0.2}})
@@ -114,12 +115,27 @@ def test_a_two_stage_curriculum_trains_the_first_stage_unaugmented_then_starts_f
     recipe = Recipe(data="d", eval_data="e", cross_data="c", out="o", first_stage_data="left",
                     first_stage_steps=300)
     first, second, export, _ = recipe.commands(ARMS[3], 0)
-    assert first[first.index("--data") + 1] == "left" and first[first.index("--out") + 1] == "o/neither-s0/stage1"
-    assert first[first.index("--steps") + 1] == "300" and first[first.index("--augment") + 1] == "0"
+    assert first[first.index("--data") + 1] == "left"
+    assert first[first.index("--out") + 1] == "o/neither-s0/stage1"
+    assert first[first.index("--steps") + 1] == "300"
+    assert first[first.index("--augment") + 1] == "0"
     assert first[first.index("--local-pe") + 1] == second[second.index("--local-pe") + 1] == "none"  # the arm's
     assert second[second.index("--init") + 1] == "o/neither-s0/stage1/final.safetensors"
-    assert "--init-heads" in second and "--augment" not in second  # the recipe's own augmentation
-    assert second[second.index("--data") + 1] == "d" and export[3] == "export"
+    assert "--init-heads" in second
+    assert "--augment" not in second
+    assert second[second.index("--data") + 1] == "d"
+    assert export[3] == "export"
+
+
+def test_training_curves_split_a_curriculum_log_into_its_stages() -> None:
+    def line(step: int, acc: float) -> str:
+        return f"2026-12-18 11:24:46,422 INFO model_export.train: step {step} loss 0.1 acc {acc:.3f} lr 1e-04\n"
+
+    stage1 = "".join(line(20 * i, 0.5 if i < 5 else 1.0) for i in range(1, 21))
+    stage2 = "".join(line(20 * i, 0.5) for i in range(1, 31))
+    (first, second) = training_curves("supervised: 5%|\r" + stage1 + "export ...\n" + stage2, window=4)
+    assert first == (400, 1.0, 160)  # the 4-step mean first reaches 90% at the 8th logged step
+    assert second == (600, 0.5, None)
 
 
 def test_init_energy_shows_fixed_tables_swamping_the_tokens() -> None:
