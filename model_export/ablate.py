@@ -198,12 +198,27 @@ def training_curves(log_text: str, window: int = 10, reach: float = 0.9) -> list
 
 
 def curves_table(out: Path) -> str:
-    """Markdown: the training curves of each run under `out`, finished or not (`ablate --curves`)."""
-    lines = ["| run | training | steps | training-batch accuracy, last 200 steps | first step at 90% (200-step mean) |",
-             "|---|---|---|---|---|"]
+    """Markdown, a row per run under `out` (`ablate --curves`): its training-batch accuracy per
+    training (a curriculum's first stage, then the recipe's) and, once evaluated, its test category
+    top-1 on the twin-feel categories (all categories where the data has no twin split), with and
+    without touch."""
+    lines = ["| run | first stage: training batches, last 200 steps | training: first step at 90% (200-step mean) "
+             "| training: batches, last 200 steps | test category (twins) | the same, 100% tactile masked |",
+             "|---|---|---|---|---|---|"]
     for log in sorted(out.glob("*/log.txt")):
-        for i, (steps, last, first) in enumerate(training_curves(log.read_text(errors="replace")), 1):
-            lines.append(f"| {log.parent.name} | {i} | {steps} | {100 * last:.1f} | {first or 'never'} |")
+        curves = training_curves(log.read_text(errors="replace"))
+        if not curves:
+            continue
+        first_stage = f"{100 * curves[0][1]:.1f}" if len(curves) > 1 else "-"
+        steps, last, first = curves[-1]
+        test = ["not evaluated"] * 2
+        if (log.parent / "eval.json").exists():
+            report = json.loads((log.parent / "eval.json").read_text())
+            top1 = report.get("category_top1_by_feel", {}).get("twins", report["category_top1"])
+            masked = report["tactile_masking_category_top1"]["1.0"]  # all categories; twins-only data: the twins
+            test = [f"{100 * top1:.1f}", f"{100 * masked:.1f}"]
+        lines.append(f"| {log.parent.name} | {first_stage} | {first or 'never'} (of {steps}) | {100 * last:.1f} | "
+                     + " | ".join(test) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from model_export.ablate import ARMS, Recipe, arm_config, init_energy, row_values, table, training_curves
+from model_export.ablate import ARMS, Recipe, arm_config, curves_table, init_energy, row_values, table, training_curves
 from model_export.from_onnx import checkpoint_from_bundle, load_bundle_model, parity_with_onnx
 from model_export.train import TACTILE_SPEC, background_estimate, load_checkpoint, sensor_augment
 from service.preprocess import InputSpec, normalise_batch
@@ -136,6 +137,19 @@ def test_training_curves_split_a_curriculum_log_into_its_stages() -> None:
     (first, second) = training_curves("supervised: 5%|\r" + stage1 + "export ...\n" + stage2, window=4)
     assert first == (400, 1.0, 160)  # the 4-step mean first reaches 90% at the 8th logged step
     assert second == (600, 0.5, None)
+
+
+def test_curves_table_reports_each_run_with_its_test_figures(tmp_path: Path) -> None:
+    def line(step: int, acc: float) -> str:
+        return f"2026-12-18 11:24:46,422 INFO model_export.train: step {step} loss 0.1 acc {acc:.3f} lr 1e-04\n"
+
+    run = tmp_path / "neither-s0"
+    run.mkdir()
+    (run / "log.txt").write_text("".join(line(20 * i, 0.875) for i in range(1, 41))
+                                 + "".join(line(20 * i, 1.0) for i in range(1, 301)))
+    (run / "eval.json").write_text(json.dumps({"category_top1": 0.9, "category_top1_by_feel": {"twins": 0.998},
+                                               "tactile_masking_category_top1": {"1.0": 0.477}}))
+    assert "| neither-s0 | 87.5 | 200 (of 6000) | 100.0 | 99.8 | 47.7 |" in curves_table(tmp_path)
 
 
 def test_init_energy_shows_fixed_tables_swamping_the_tokens() -> None:
