@@ -12,6 +12,8 @@ from pathlib import Path
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
+    if args.task == "grasp" and (args.twins_only or args.located_touch):
+        raise SystemExit("synth: --twins-only and --located-touch are options of --task material")
     if args.task == "grasp":
         from model_export.grasp_synth import generate_grasps
 
@@ -365,8 +367,9 @@ def add_ablate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--only", help="comma-separated arm slugs to run (others are reported if done)")
     p.add_argument("--init-energy", action="store_true", help="train nothing: print each arm's joint-sequence "
                    "RMS and input-dependent energy share at initialisation")
-    p.add_argument("--curves", action="store_true", help="train nothing: print each run's training-batch "
-                   "accuracy (the last 200 steps, and when it first reached 90%%) from its log.txt")
+    p.add_argument("--curves", action="store_true", help="train nothing: print a row per run under --out, its "
+                   "training-batch accuracy per stage (log.txt: the last 200 steps, the first step at 90%%) "
+                   "and its test category top-1 with and without touch (eval.json)")
     p.set_defaults(func=cmd_ablate)
 
 

@@ -357,7 +357,7 @@ LOCATED_LAYOUTS = {
     "halves": LocatedLayout(seam=(0.5, 0.5), gap=0.1),
     # halves with the touched surface (and so the contact) always on the left: the label is the left
     # look, which vision with a position code can learn alone. A first stage that breaks the
-    # exclusive-or of `halves` (models/ABLATIONS.md, "A two-stage curriculum"); train it without the
+    # exclusive-or of `halves` (models/ABLATIONS.md, "a two-stage curriculum"); train it without the
     # mirroring flip (`train --augment 0`), which would move the touched surface to the right.
     "halves-left": LocatedLayout(seam=(0.5, 0.5), gap=0.1, touched_left_only=True),
 }
