@@ -128,25 +128,24 @@ def test_a_two_stage_curriculum_trains_the_first_stage_unaugmented_then_starts_f
     assert export[3] == "export"
 
 
-def test_training_curves_split_a_curriculum_log_into_its_stages() -> None:
-    def line(step: int, acc: float) -> str:
-        return f"2026-12-18 11:24:46,422 INFO model_export.train: step {step} loss 0.1 acc {acc:.3f} lr 1e-04\n"
+def train_log_line(step: int, acc: float) -> str:
+    """One of the progress lines `train` logs every 20 steps."""
+    return f"2026-12-18 11:24:46,422 INFO model_export.train: step {step} loss 0.1 acc {acc:.3f} lr 1e-04\n"
 
-    stage1 = "".join(line(20 * i, 0.5 if i < 5 else 1.0) for i in range(1, 21))
-    stage2 = "".join(line(20 * i, 0.5) for i in range(1, 31))
+
+def test_training_curves_split_a_curriculum_log_into_its_stages() -> None:
+    stage1 = "".join(train_log_line(20 * i, 0.5 if i < 5 else 1.0) for i in range(1, 21))
+    stage2 = "".join(train_log_line(20 * i, 0.5) for i in range(1, 31))
     (first, second) = training_curves("supervised: 5%|\r" + stage1 + "export ...\n" + stage2, window=4)
     assert first == (400, 1.0, 160)  # the 4-step mean first reaches 90% at the 8th logged step
     assert second == (600, 0.5, None)
 
 
 def test_curves_table_reports_each_run_with_its_test_figures(tmp_path: Path) -> None:
-    def line(step: int, acc: float) -> str:
-        return f"2026-12-18 11:24:46,422 INFO model_export.train: step {step} loss 0.1 acc {acc:.3f} lr 1e-04\n"
-
     run = tmp_path / "neither-s0"
     run.mkdir()
-    (run / "log.txt").write_text("".join(line(20 * i, 0.875) for i in range(1, 41))
-                                 + "".join(line(20 * i, 1.0) for i in range(1, 301)))
+    (run / "log.txt").write_text("".join(train_log_line(20 * i, 0.875) for i in range(1, 41))
+                                 + "".join(train_log_line(20 * i, 1.0) for i in range(1, 301)))
     (run / "eval.json").write_text(json.dumps({"category_top1": 0.9, "category_top1_by_feel": {"twins": 0.998},
                                                "tactile_masking_category_top1": {"1.0": 0.477}}))
     assert "| neither-s0 | 87.5 | 200 (of 6000) | 100.0 | 99.8 | 47.7 |" in curves_table(tmp_path)
