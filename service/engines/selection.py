@@ -20,12 +20,25 @@ from service.settings import Settings
 
 logger = logging.getLogger(__name__)
 
-# Fastest first on a CPU (this machine, batch 8: openvino int8 > openvino bf16 > onnxruntime int8 >
-# onnxruntime fp32, the reference); openvino fp32 last, reached only with VITAPES_RUNTIME=openvino.
-# On a GPU onnxruntime's CUDA/TensorRT providers.
-CPU_RANKING = (("openvino", "int8"), ("openvino", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32"),
-               ("openvino", "fp32"))
+# Fastest first, per CPU class (measured: README, Performance). With int8 or bf16 hardware
+# (AMX, VNNI), OpenVINO's int8 and bf16 lead; on an AVX2-only CPU OpenVINO's int8 ran slower than
+# ONNX Runtime fp32 and ONNX Runtime's int8 led. openvino fp32 comes last, reached only with
+# VITAPES_RUNTIME=openvino, since onnxruntime fp32 (the reference) always runs. On a GPU
+# onnxruntime's CUDA/TensorRT providers.
+INT8_HARDWARE = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+BF16_HARDWARE = frozenset({"amx_bf16", "avx512_bf16"})
+ACCELERATED_RANKING = (("openvino", "int8"), ("openvino", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32"),
+                       ("openvino", "fp32"))
+AVX2_RANKING = (("onnxruntime", "int8"), ("onnxruntime", "fp32"), ("openvino", "int8"), ("openvino", "bf16"),
+                ("openvino", "fp32"))
 GPU_RANKING = (("onnxruntime", "fp32"),)
+
+
+def ranking(flags: set[str], gpu: bool) -> tuple[tuple[str, str], ...]:
+    """The order `auto` tries the combinations in, for a GPU or for a CPU with these flags."""
+    if gpu:
+        return GPU_RANKING
+    return ACCELERATED_RANKING if flags & (INT8_HARDWARE | BF16_HARDWARE) else AVX2_RANKING
 
 
 @dataclass(frozen=True)
@@ -52,13 +65,14 @@ def _cpu_flags() -> set[str]:
     return set()
 
 
-def hardware_supports(precision: str, flags: set[str]) -> bool:
-    """int8 pays with VNNI or AMX-INT8, bf16 with AMX-BF16 or AVX-512 BF16; fp32 always."""
-    if precision == "int8":
-        return bool(flags & {"avx512_vnni", "avx_vnni", "amx_int8"})
-    if precision == "bf16":
-        return bool(flags & {"amx_bf16", "avx512_bf16"})
-    return True
+def cpu_cannot_run(precision: str, flags: set[str]) -> str | None:
+    """Why this CPU cannot run the precision at all, or None. Only impossibility prunes here: int8
+    runs on every CPU the runtimes run on (ONNX Runtime's u8s8 kernels need no VNNI); whether it
+    pays is for the ranking and the measurement. bf16 without bf16 instructions would be OpenVINO
+    running fp32 under the bf16 name."""
+    if precision == "bf16" and not flags & BF16_HARDWARE:
+        return "this CPU has no bf16 instructions (OpenVINO would run fp32)"
+    return None
 
 
 def runnable(runtime: str, precision: str, bundle: Bundle) -> str | None:
@@ -88,14 +102,13 @@ def _gpu_available(settings: Settings) -> bool:
 def _auto(settings: Settings, bundle: Bundle) -> Choice:
     flags = _cpu_flags()
     gpu = _gpu_available(settings)
-    ranking = GPU_RANKING if gpu else CPU_RANKING
     skipped: list[str] = []
-    for runtime, precision in ranking:
+    for runtime, precision in ranking(flags, gpu):
         if settings.runtime not in ("auto", runtime) or settings.precision not in ("auto", precision):
             continue
         why = runnable(runtime, precision, bundle)
-        if why is None and not gpu and not hardware_supports(precision, flags):
-            why = f"this CPU has no {precision} instructions"
+        if why is None and not gpu:
+            why = cpu_cannot_run(precision, flags)
         if why is None and not bundle.verified(runtime, precision):
             why = f"the bundle does not mark {runtime} {precision} as verified (accuracy gate)"
         if why is None:

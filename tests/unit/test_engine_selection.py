@@ -78,13 +78,37 @@ def test_auto_respects_a_pinned_runtime_or_precision(bundle: Bundle) -> None:
     assert choose(settings(precision="fp32"), b).runtime == "onnxruntime"
 
 
-def test_a_cpu_without_int8_or_bf16_instructions_gets_fp32(bundle: Bundle, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(selection, "_cpu_flags", lambda: {"avx2"})
+AMX = {"avx2", "avx512f", "avx512_vnni", "amx_int8", "amx_bf16"}
+VNNI_ONLY = {"avx2", "avx_vnni"}
+AVX2_ONLY = {"avx2", "fma"}
+
+
+@pytest.mark.parametrize(("flags", "want"), [
+    (AMX, ("openvino", "int8")),
+    (VNNI_ONLY, ("openvino", "int8")),
+    (AVX2_ONLY, ("onnxruntime", "int8")),
+])
+def test_the_ranking_follows_the_cpu_class(bundle: Bundle, monkeypatch: pytest.MonkeyPatch, flags: set[str],
+                                           want: tuple[str, str]) -> None:
+    monkeypatch.setattr(selection, "_cpu_flags", lambda: flags)
+    b = with_precisions(bundle, int8=PrecisionEntry(file="model.int8.onnx", method="m",
+                                                    checks=[check("openvino"), check("onnxruntime")]),
+                        bf16=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]))
+    assert (choose(settings(), b).runtime, choose(settings(), b).precision) == want
+
+
+def test_int8_runs_without_vnni_and_bf16_needs_its_instructions(bundle: Bundle,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(selection, "_cpu_flags", lambda: AVX2_ONLY)
     b = with_precisions(bundle, int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[check("openvino")]),
                         bf16=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]))
-    choice = choose(settings(), b)
-    assert (choice.runtime, choice.precision) == ("onnxruntime", "fp32")
-    assert "this CPU has no int8 instructions" in choice.reason
+    auto = choose(settings(), b)
+    assert (auto.runtime, auto.precision) == ("onnxruntime", "fp32")  # ahead of openvino int8 on AVX2
+    assert "instructions" not in auto.reason
+    pinned = choose(settings(precision="int8"), b)
+    assert (pinned.runtime, pinned.precision, pinned.verified) == ("openvino", "int8", True)
+    with pytest.raises(ValueError, match="no bf16 instructions"):
+        choose(settings(precision="bf16"), b)
 
 
 def test_impossible_explicit_choices_are_refused(bundle: Bundle) -> None:
