@@ -33,7 +33,7 @@ test-fast: $(VENV)/.setup-dev
 
 lint: $(VENV)/.setup-dev
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/mypy service bench
+	$(VENV)/bin/mypy service vitapes_bundle bench
 
 openapi: $(VENV)/.setup-runtime
 	$(PY) -m service.openapi_dump openapi.json

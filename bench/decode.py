@@ -1,6 +1,6 @@
 """What the service's preprocessing costs per image, on one core: decode, resize, normalise.
 
-The work the service does outside the engine for every pair (service.preprocess, exactly as
+The work the service does outside the engine for every pair (vitapes_bundle.preprocess, exactly as
 served: one OpenCV thread per decoding thread), timed stage by stage over real image pairs.
 
     python -m bench.decode --images data/eval_gelsight --bundle models/vitapes-tag-synth \
@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from bench.payloads import EXAMPLES, find_pairs
-from service.bundle import load_bundle
-from service.preprocess import DECODES, RESIZES, InputSpec, decode_image, normalise, resize_rgb
+from vitapes_bundle.bundle import load_bundle
+from vitapes_bundle.preprocess import DECODES, RESIZES, InputSpec, decode_image, normalise, resize_rgb
 
 
 def _median_ms(fn: Callable[[Any], Any], items: list[Any], repeats: int) -> float:

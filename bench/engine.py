@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 
 from bench.payloads import find_pairs
-from service.bundle import Bundle, load_bundle
 from service.engines.base import Engine
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
 from service.engines.selection import openvino_installed
-from service.preprocess import preprocess_image
+from vitapes_bundle.bundle import Bundle, load_bundle
+from vitapes_bundle.preprocess import preprocess_image
 
 Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray]]
 CPU = ["CPUExecutionProvider"]

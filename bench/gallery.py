@@ -36,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from service.bundle import References
 from service.gallery.search import Match, Snapshot, apply_change, empty_references
+from vitapes_bundle.bundle import References
 
 
 def rss_mib() -> float:

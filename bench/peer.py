@@ -46,10 +46,10 @@ def create_peer_app(bundle_dir: Path, threads: int) -> Any:
     service's own engine class, without its batcher)."""
     from fastapi import FastAPI
 
-    from service.bundle import load_bundle
     from service.engines.onnxruntime_engine import OnnxRuntimeEngine
-    from service.pipeline import softmax
-    from service.preprocess import preprocess_image
+    from vitapes_bundle.bundle import load_bundle
+    from vitapes_bundle.outputs import softmax
+    from vitapes_bundle.preprocess import preprocess_image
 
     bundle = load_bundle(bundle_dir)
     engine = OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads)

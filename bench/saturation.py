@@ -35,9 +35,9 @@ import numpy as np
 
 from bench import loadtest, threadcpu
 from bench.engine import engine_runner, real_inputs, time_interleaved
-from service.bundle import load_bundle
 from service.engines import open_engine
 from service.settings import Settings
+from vitapes_bundle.bundle import load_bundle
 
 
 def raw_engine(bundle_dir: Path, engine: dict[str, Any], threads: int, images: Path, max_batch: int,

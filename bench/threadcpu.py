@@ -1,6 +1,6 @@
 """How a loopback server's CPU time is shared between its threads, from /proc (Linux only).
 
-The service names its threads at the OS level (service/threads.py): `infer_N` (the engine call),
+The service names its threads at the OS level (service/serving/threads.py): `infer_N` (the engine call),
 `decode_N`, `parse_N`; the main thread runs the event loop; the rest, unnamed, are the runtime's
 own worker threads (OpenVINO's or ONNX Runtime's pool), counted with the engine.
 

@@ -18,6 +18,7 @@ ENV PATH=/opt/venv/bin:$PATH \
 
 WORKDIR /app
 COPY pyproject.toml README.md ./
+COPY vitapes_bundle ./vitapes_bundle
 COPY service ./service
 RUN python3 -m venv /opt/venv \
  && pip install ${PIP_CERT:+--cert "$PIP_CERT"} . \

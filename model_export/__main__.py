@@ -228,7 +228,7 @@ def cmd_decode_check(args: argparse.Namespace) -> int:
 
 
 def add_decode_check(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from service.preprocess import DECODES, RESIZES
+    from vitapes_bundle.preprocess import DECODES, RESIZES
 
     p = sub.add_parser("decode-check", help="measure a faster decoding (large JPEGs at reduced DCT scale, a "
                        "bilinear resize) against the training's; --apply declares it in the manifest if it "
@@ -264,7 +264,7 @@ def add_export(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
 def cmd_references(args: argparse.Namespace) -> int:
     from model_export.export import write_references
     from model_export.references import build_references, unsealed_bundle
-    from service.bundle import load_bundle, write_manifest
+    from vitapes_bundle.bundle import load_bundle, write_manifest
 
     folder = Path(args.bundle)
     manifest = json.loads((folder / "manifest.json").read_text())

@@ -1,11 +1,11 @@
 """Whether a bundle may decode its frames faster than training did: measured, then declared.
 
 `python -m model_export decode-check --bundle B --data D [--decode X] [--resize Y] [--apply]`
-preprocesses the test split of D twice through the service's own code (service.preprocess): as the
+preprocesses the test split of D twice through the service's own code (vitapes_bundle.preprocess): as the
 model was trained (every pixel decoded, "full", then cv2.INTER_AREA) and as it would be served
 (default "jpeg-dct-scaled": libjpeg's 1/2, 1/4 or 1/8 decode that still covers the model's input;
 `--resize cv2.INTER_LINEAR`: a bilinear resize). Both run through ONNX Runtime fp32 and are
-compared on the precisions' gate (service.bundle.GATE: top-1 agreement, minimum embedding cosine,
+compared on the precisions' gate (vitapes_bundle.bundle.GATE: top-1 agreement, minimum embedding cosine,
 accuracy). With --apply, and only if the gate passes, manifest.json gets `preprocess.decode`,
 `preprocess.resize` and the check.
 """
@@ -24,10 +24,10 @@ import numpy as np
 from model_export.data.samples import data_sensor, tactile_spec_of
 from model_export.data.tag import TagItem, labels_of, read_split
 from model_export.quantize import INT8_FILE, compare, engines_to_check, run_engine, spread
-from service.bundle import MANIFEST, Bundle, DecodeCheck, PrecisionCheck, load_bundle, write_manifest
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
-from service.preprocess import InputSpec, preprocess_image
-from service.sensors import load_frame
+from vitapes_bundle.bundle import MANIFEST, Bundle, DecodeCheck, PrecisionCheck, load_bundle, write_manifest
+from vitapes_bundle.preprocess import InputSpec, preprocess_image
+from vitapes_bundle.sensors import load_frame
 
 logger = logging.getLogger(__name__)
 
@@ -38,7 +38,7 @@ TRAINED = ("full", AREA)  # how training decodes: the check's reference
 
 def tactile_spec_as(bundle: Bundle, sensor: str | None, decode: str, resize: str) -> InputSpec:
     """`bundle`'s tactile spec for `sensor`, decoding as given; a no-contact frame is re-read the same
-    way, as the service reads it under that manifest (service.bundle.load_sensor_frames)."""
+    way, as the service reads it under that manifest (vitapes_bundle.bundle.load_sensor_frames)."""
     spec = replace(tactile_spec_of(bundle, sensor), decode=decode, resize=resize)
     reference = bundle.manifest.preprocess.tactile_reference
     if spec.reference is None or reference is None:

@@ -20,11 +20,11 @@ import numpy as np
 
 from model_export.data.samples import DataError, PairSet, load_set, normalise_stacked, tactile_spec_of
 from model_export.materials import CATEGORY_NAMES, TWIN_FEEL_IDS
-from service.bundle import Bundle, load_bundle
 from service.engines.base import Engine
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
-from service.pipeline import l2_normalise
-from service.preprocess import InputSpec, normalise_batch
+from vitapes_bundle.bundle import Bundle, load_bundle
+from vitapes_bundle.outputs import l2_normalise
+from vitapes_bundle.preprocess import InputSpec, normalise_batch
 
 logger = logging.getLogger(__name__)
 

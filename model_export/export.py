@@ -3,7 +3,7 @@
 Steps: torch -> model.onnx (opset 17, dynamic batch, one self-contained file) -> onnx.checker (full
 check) -> parity against torch at batch 1, 3 and 8 (max abs difference <= 1e-4) -> references.npz
 from a labelled set, embedded with the exported ONNX model itself -> manifest.json with sha256 sums
--> MODEL_CARD.md -> service.bundle.load_bundle() as the final gate.
+-> MODEL_CARD.md -> vitapes_bundle.bundle.load_bundle() as the final gate.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import onnxruntime as ort
 import torch
 
 from model_export.model import ViTaPEs
-from service.bundle import FORMAT, Bundle, Manifest, load_bundle, write_manifest
-from service.pipeline import l2_normalise
+from vitapes_bundle.bundle import FORMAT, Bundle, Manifest, load_bundle, write_manifest
+from vitapes_bundle.outputs import l2_normalise
 
 logger = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ def check_parity(diffs: dict[str, float]) -> None:
 
 def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
                  metrics: dict[str, float], sensor_frames: dict[str, str] | None = None) -> dict[str, Any]:
-    """The manifest without its file sums, validated by the service's own schema (service.bundle).
+    """The manifest without its file sums, validated by the service's own schema (vitapes_bundle.bundle).
     sensor_frames: sensor name -> its no-contact frame's file in the bundle, for a model trained on
     difference frames (the checkpoint's `inputs.tactile.reference_sensor` names the training one)."""
     cfg = model.cfg

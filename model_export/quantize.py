@@ -2,7 +2,7 @@
 
 `quantize_bundle` (the `quantize` verb; `export --calib-data` calls it too):
 1. calibration: real training-distribution pairs (the data's train split), preprocessed exactly as
-   the service does (service.preprocess);
+   the service does (vitapes_bundle.preprocess);
 2. post-training static quantisation of model.onnx to a QDQ ONNX file that both runtimes read:
    NNCF (default; transformer-aware: it keeps the softmax/LayerNorm/GELU inputs in float) or ONNX
    Runtime's quantize_static (MatMuls only, u8 activations x s8 weights, the form MLAS runs on AMX);
@@ -30,9 +30,9 @@ import onnx
 
 from model_export.data.samples import data_sensor, tactile_spec_of
 from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
-from service.bundle import MANIFEST, Bundle, PrecisionCheck, load_bundle, write_manifest
 from service.engines.base import Engine
-from service.preprocess import normalise_batch
+from vitapes_bundle.bundle import MANIFEST, Bundle, PrecisionCheck, load_bundle, write_manifest
+from vitapes_bundle.preprocess import normalise_batch
 
 logger = logging.getLogger(__name__)
 

@@ -1,5 +1,5 @@
 """The zero-shot reference gallery: embeddings of labelled pairs, computed with the bundle's own
-ONNX model on images preprocessed by service.preprocess, so they match what the service computes.
+ONNX model on images preprocessed by vitapes_bundle.preprocess, so they match what the service computes.
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 
 from model_export.data.samples import PairSet, load_set, normalise_stacked, tactile_spec_of
-from service.bundle import Bundle, Manifest, References, load_sensor_frames
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
-from service.pipeline import l2_normalise
-from service.preprocess import normalise_batch
+from vitapes_bundle.bundle import Bundle, Manifest, References, load_sensor_frames
+from vitapes_bundle.outputs import l2_normalise
+from vitapes_bundle.preprocess import normalise_batch
 
 
 def pick_references(data: PairSet, head: str, per_class: int) -> list[int]:

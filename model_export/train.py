@@ -27,7 +27,7 @@ from model_export.config import ViTaPEsConfig
 from model_export.data.samples import PairSet, data_is_located, load_set, normalise_stacked
 from model_export.materials import CATEGORY_NAMES, TWIN_FEEL_IDS
 from model_export.model import ViTaPEs
-from service.preprocess import InputSpec, load_rgb, normalise_batch
+from vitapes_bundle.preprocess import InputSpec, load_rgb, normalise_batch
 
 logger = logging.getLogger(__name__)
 
@@ -66,7 +66,7 @@ class TrainOptions:
     # so the alignment is all there is to learn; the other categories would otherwise take the budget.
     twins_first: int = 0
     # The training sensor's no-contact frame (an image file): tactile frames are fed as the difference
-    # frame - reference (service/preprocess.py); `sensor` names it (default: the data's synth.json).
+    # frame - reference (vitapes_bundle/preprocess.py); `sensor` names it (default: the data's synth.json).
     tactile_reference: Path | None = None
     sensor: str = ""
     progress: bool = True

@@ -18,20 +18,11 @@ from fastapi.openapi.utils import get_openapi
 from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel
 
-from service import http_errors, kserve, web
-from service.admission import MemoryBudget
-from service.batcher import DynamicBatcher
-from service.bundle import load_bundle, read_manifest
-from service.engines import open_engine
-from service.errors import Forbidden, NoSensorFrame, Unauthorized, UnsupportedMediaType
-from service.gallery import open_gallery
-from service.metrics import Metrics
-from service.middleware import RequestGuard
-from service.parsing import IMAGE_FIELDS, content_type, form_options, read_json_pairs, read_pairs
-from service.pipeline import Preprocessor, RawPair, l2_normalise, postprocess
-from service.preprocess import ImageLimits
-from service.request_path import Computed, RequestPath, Work
-from service.schemas import (
+from service import web
+from service.api import http_errors, kserve
+from service.api.middleware import RequestGuard
+from service.api.parsing import IMAGE_FIELDS, content_type, form_options, read_json_pairs, read_pairs
+from service.api.schemas import (
     REFERENCE_ID_PATTERN,
     TACTILE_B,
     EmbedRequest,
@@ -44,9 +35,20 @@ from service.schemas import (
     ReferencesAdded,
     ReferencesList,
 )
-from service.sensors import SENSOR_NAME_PATTERN, encode_frame, frame_files, with_frames_from
+from service.engines import open_engine
+from service.errors import Forbidden, NoSensorFrame, Unauthorized, UnsupportedMediaType
+from service.gallery import open_gallery
+from service.serving.admission import MemoryBudget
+from service.serving.batcher import DynamicBatcher
+from service.serving.metrics import Metrics
+from service.serving.pipeline import Preprocessor, RawPair, postprocess
+from service.serving.request_path import Computed, RequestPath, Work
+from service.serving.state import AppState, Loaded
 from service.settings import Settings, cores_available
-from service.state import AppState, Loaded
+from vitapes_bundle.bundle import load_bundle, read_manifest
+from vitapes_bundle.outputs import l2_normalise
+from vitapes_bundle.preprocess import ImageLimits
+from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, encode_frame, frame_files, with_frames_from
 
 logger = logging.getLogger(__name__)
 

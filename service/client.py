@@ -30,8 +30,8 @@ import httpx
 import numpy as np
 from pydantic import BaseModel
 
-from service.preprocess import InputSpec, load_rgb, preprocess_image
-from service.schemas import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
+from service.api.schemas import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
+from vitapes_bundle.preprocess import InputSpec, load_rgb, preprocess_image
 
 __all__ = ["AsyncVitapesClient", "Image", "Pair", "Reference", "VitapesClient", "VitapesError", "kserve_body",
            "predict_body"]

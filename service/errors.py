@@ -1,57 +1,70 @@
-"""Domain exceptions. They know nothing of HTTP; service/http_errors.py maps them to status codes."""
+"""Domain exceptions of the service. They know nothing of HTTP; service/api/http_errors.py maps
+them to status codes. The format's own (a bad image, an unknown sensor, a malformed bundle) live in
+vitapes_bundle.errors and are named here too, so that the service has one place to import them from."""
 
 from __future__ import annotations
 
+from vitapes_bundle.errors import (
+    BadImage,
+    BundleError,
+    DomainError,
+    ImageTooLarge,
+    UnknownSensor,
+    UnsupportedImage,
+)
 
-class ServiceError(Exception):
-    """Base class: `code` is a stable machine-readable string, the message says what to fix."""
+__all__ = [
+    "BadImage",
+    "BadTensor",
+    "BundleError",
+    "ClientGone",
+    "DeadlineExceeded",
+    "DomainError",
+    "EngineFailed",
+    "EngineTimeout",
+    "Forbidden",
+    "GalleryUnavailable",
+    "ImageTooLarge",
+    "InvalidRequest",
+    "NoSensorFrame",
+    "NotReady",
+    "PayloadTooLarge",
+    "QueueFull",
+    "ReferenceConflict",
+    "RequestTimeout",
+    "ServerBusy",
+    "StorageFull",
+    "TooManyPairs",
+    "Unauthorized",
+    "UnknownModel",
+    "UnknownReference",
+    "UnknownSensor",
+    "UnsupportedImage",
+    "UnsupportedMediaType",
+]
 
-    code = "error"
 
-    def __init__(self, message: str) -> None:
-        super().__init__(message)
-        self.message = message
-
-
-class BadImage(ServiceError):
-    code = "bad_image"
-
-
-class UnsupportedImage(ServiceError):
-    code = "unsupported_image"
-
-
-class ImageTooLarge(ServiceError):
-    code = "image_too_large"
-
-
-class PayloadTooLarge(ServiceError):
+class PayloadTooLarge(DomainError):
     code = "payload_too_large"
 
 
-class UnsupportedMediaType(ServiceError):
+class UnsupportedMediaType(DomainError):
     code = "unsupported_media_type"
 
 
-class TooManyPairs(ServiceError):
+class TooManyPairs(DomainError):
     code = "too_many_pairs"
-
-
-class UnknownSensor(ServiceError):
-    """A request names a tactile sensor the model holds no no-contact frame for."""
-
-    code = "unknown_sensor"
 
 
 class NoSensorFrame(UnknownSensor):
     """GET /model/sensors/{name} of a sensor the model holds no frame for (a path: 404)."""
 
 
-class BadTensor(ServiceError):
+class BadTensor(DomainError):
     code = "bad_tensor"
 
 
-class QueueFull(ServiceError):
+class QueueFull(DomainError):
     code = "queue_full"
 
     def __init__(self, message: str, retry_after_s: float = 1.0) -> None:
@@ -59,15 +72,15 @@ class QueueFull(ServiceError):
         self.retry_after_s = retry_after_s
 
 
-class DeadlineExceeded(ServiceError):
+class DeadlineExceeded(DomainError):
     code = "deadline_exceeded"
 
 
-class NotReady(ServiceError):
+class NotReady(DomainError):
     code = "not_ready"
 
 
-class EngineFailed(ServiceError):
+class EngineFailed(DomainError):
     code = "engine_failed"
 
 
@@ -77,62 +90,56 @@ class EngineTimeout(EngineFailed):
     code = "engine_timeout"
 
 
-class ServerBusy(ServiceError):
+class ServerBusy(DomainError):
     """The memory budget for request bodies in flight has no room for this one now."""
 
     code = "server_busy"
 
 
-class RequestTimeout(ServiceError):
+class RequestTimeout(DomainError):
     """The request body did not arrive within the body-read timeout."""
 
     code = "request_timeout"
 
 
-class StorageFull(ServiceError):
+class StorageFull(DomainError):
     """The disk is full (ENOSPC, EDQUOT): a persistent write was abandoned, the old file kept."""
 
     code = "insufficient_storage"
 
 
-class InvalidRequest(ServiceError):
+class InvalidRequest(DomainError):
     """The request does not match the schema (422), found after the schema's own pass: a long image
     string that is not base64, a multipart field of the wrong type."""
 
     code = "invalid_request"
 
 
-class ReferenceConflict(ServiceError):
+class ReferenceConflict(DomainError):
     code = "reference_conflict"
 
 
-class GalleryUnavailable(ServiceError):
+class GalleryUnavailable(DomainError):
     """The shared gallery's database cannot be reached; predictions go on with what is known."""
 
     code = "gallery_unavailable"
 
 
-class UnknownReference(ServiceError):
+class UnknownReference(DomainError):
     code = "unknown_reference"
 
 
-class UnknownModel(ServiceError):
+class UnknownModel(DomainError):
     code = "unknown_model"
 
 
-class Unauthorized(ServiceError):
+class Unauthorized(DomainError):
     code = "unauthorized"
 
 
-class Forbidden(ServiceError):
+class Forbidden(DomainError):
     code = "forbidden"
 
 
 class ClientGone(Exception):
     """The client disconnected before its request was dispatched; nobody reads the answer."""
-
-
-class BundleError(ServiceError):
-    """A model bundle is malformed: the message names the file and the field."""
-
-    code = "bad_bundle"

@@ -19,9 +19,9 @@ import uvicorn
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from service.app import create_app
-from service.log_limit import RateLimitFilter
+from service.serving.log_limit import RateLimitFilter
+from service.serving.state import AppState
 from service.settings import Settings
-from service.state import AppState
 
 logger = logging.getLogger(__name__)
 

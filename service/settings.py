@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.admission import cgroup_memory_limit, default_budget
+from service.serving.admission import cgroup_memory_limit, default_budget
 
 logger = logging.getLogger(__name__)
 

@@ -51,7 +51,7 @@ def tiny_reference_bundle(tmp_path_factory: pytest.TempPathFactory, tiny_bundle:
     """The tiny bundle declaring difference frames: trained on "gelsight", genuine no-contact frames
     of GelSight and GelSight Mini in sensors/ (a random model: for the plumbing, not for accuracy)."""
     from model_export.synth import write_no_contact_frame
-    from service.bundle import sha256_of
+    from vitapes_bundle.bundle import sha256_of
 
     out = tmp_path_factory.mktemp("bundles") / "tiny-diff"
     shutil.copytree(tiny_bundle, out)

@@ -105,7 +105,7 @@ def wait_for(check: Callable[[], bool], timeout: float) -> bool:
 def independent_preprocess(data: bytes, entry: dict, preprocess: dict,  # type: ignore[type-arg]
                            reference: bytes | None = None) -> np.ndarray:
     """What a client who reads only manifest.json does; deliberately not
-    service.preprocess. With
+    vitapes_bundle.preprocess. With
     `reference` (a model fed difference frames: the sensor's no-contact frame, decoded alike) the
     difference is normalised."""
     img = independent_rgb(data, entry, preprocess)

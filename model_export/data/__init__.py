@@ -1,1 +1,1 @@
-"""Data loaders. Every image goes through service.preprocess, the code the service runs."""
+"""Data loaders. Every image goes through vitapes_bundle.preprocess, the code the service runs."""

@@ -17,11 +17,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from service.errors import BadImage
-from service.preprocess import ImageLimits, InputSpec, decode_image, normalise_batch, resize_rgb
+from vitapes_bundle.errors import BadImage
+from vitapes_bundle.preprocess import ImageLimits, InputSpec, decode_image, normalise_batch, resize_rgb
 
 if TYPE_CHECKING:
-    from service.bundle import Bundle
+    from vitapes_bundle.bundle import Bundle
 
 LIMITS = ImageLimits(max_bytes=64 * 1024 * 1024, max_pixels=100_000_000)
 

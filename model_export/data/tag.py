@@ -18,7 +18,7 @@ import numpy as np
 
 from model_export.data.samples import PairSet
 from model_export.materials import HARDNESS_LABELS, TEXTURE_LABELS, hardness_of
-from service.preprocess import ImageLimits, decode_image, resize_rgb
+from vitapes_bundle.preprocess import ImageLimits, decode_image, resize_rgb
 
 logger = logging.getLogger(__name__)
 

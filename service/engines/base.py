@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from service.bundle import Bundle
+from vitapes_bundle.bundle import Bundle
 
 
 class Engine(abc.ABC):

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from service.bundle import Bundle
 from service.engines.base import Engine
+from vitapes_bundle.bundle import Bundle
 
 logger = logging.getLogger(__name__)
 

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 import openvino as ov
 
-from service.bundle import Bundle
 from service.engines.base import Engine
+from vitapes_bundle.bundle import Bundle
 
 logger = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 `auto` walks a ranking, fastest first on this kind of hardware (measured: README, Performance), and
 takes the first combination that this process can run and that the bundle marks as verified, i.e.
-whose measured agreement with ONNX Runtime fp32 meets the accuracy gate (service.bundle.GATE).
+whose measured agreement with ONNX Runtime fp32 meets the accuracy gate (vitapes_bundle.bundle.GATE).
 fp32 on ONNX Runtime is the reference and always allowed. An explicit runtime/precision is honoured
 even when unverified (with a warning); an impossible one is refused with a message that says why.
 """
@@ -14,9 +14,9 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-from service.bundle import Bundle
 from service.engines.base import Engine
 from service.settings import Settings
+from vitapes_bundle.bundle import Bundle
 
 logger = logging.getLogger(__name__)
 

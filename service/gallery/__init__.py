@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from service.bundle import Bundle
 from service.gallery.file_store import FileStore, write_npz_atomic
 from service.gallery.gallery import Gallery
 from service.gallery.search import Match
 from service.gallery.store import GalleryUnavailable, ReferenceConflict, Store
 from service.settings import Settings
+from vitapes_bundle.bundle import Bundle
 
 __all__ = ["FileStore", "Gallery", "GalleryUnavailable", "Match", "ReferenceConflict", "Store",
            "open_gallery", "write_npz_atomic"]

@@ -12,11 +12,11 @@ import logging
 import sys
 from pathlib import Path
 
-from service.bundle import load_bundle
 from service.gallery.file_store import FileStore, read_npz
 from service.gallery.postgres import PostgresStore, connect
 from service.gallery.schema import ensure_schema
 from service.settings import Settings
+from vitapes_bundle.bundle import load_bundle
 
 logger = logging.getLogger(__name__)
 

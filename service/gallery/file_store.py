@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from service.bundle import References
 from service.errors import BundleError, StorageFull, UnknownReference
 from service.gallery.search import Match, apply_change, empty_references
 from service.gallery.store import ReferenceConflict
+from vitapes_bundle.bundle import References
 
 __all__ = ["FileStore", "read_npz", "write_npz_atomic"]
 

@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from service.bundle import References
 from service.gallery.search import Match, Snapshot, best_of, empty_references
 from service.gallery.store import GalleryUnavailable, ReferenceConflict, Store
 from service.settings import Settings
+from vitapes_bundle.bundle import References
 
 __all__ = ["DEFAULT_ANN_THRESHOLD", "Gallery"]
 

@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 import psycopg
 
-from service.bundle import References
 from service.errors import UnknownReference
 from service.gallery import ann
 from service.gallery.schema import ensure_schema
 from service.gallery.search import Match, apply_change, empty_references
 from service.gallery.store import GalleryUnavailable, ReferenceConflict
+from vitapes_bundle.bundle import References
 
 __all__ = ["CHANNEL", "PostgresStore", "connect"]
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.bundle import References
+from vitapes_bundle.bundle import References
 
 __all__ = ["Match", "Snapshot", "apply_change", "best_of", "empty_references"]
 

@@ -12,9 +12,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from service.bundle import References
 from service.errors import GalleryUnavailable, ReferenceConflict
 from service.gallery.search import Match
+from vitapes_bundle.bundle import References
 
 __all__ = ["GalleryUnavailable", "ReferenceConflict", "Store"]  # the errors live in service.errors
 

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from service.bundle import load_bundle
 from service.client import VitapesClient
 from service.engines import choose
 from service.settings import Settings
 from tests.helpers import ROOT, ServerProcess
+from vitapes_bundle.bundle import load_bundle
 
 pytestmark = pytest.mark.slow
 

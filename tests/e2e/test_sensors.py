@@ -16,10 +16,10 @@ import onnxruntime as ort
 import pytest
 
 from model_export.synth import real_frames, write_no_contact_frame
-from service.bundle import load_bundle
 from service.client import Pair, VitapesClient, kserve_body
-from service.preprocess import load_rgb
 from tests.helpers import ROOT, ServerProcess, encode, independent_preprocess
+from vitapes_bundle.bundle import load_bundle
+from vitapes_bundle.preprocess import load_rgb
 
 
 def b64(data: bytes) -> str:

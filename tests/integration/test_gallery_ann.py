@@ -16,7 +16,6 @@ import numpy as np
 import psycopg
 import pytest
 
-from service.bundle import References
 from service.gallery import Gallery
 from service.gallery.ann import index_name, prepare
 from service.gallery.postgres import PostgresStore
@@ -25,6 +24,7 @@ from service.settings import Settings
 from tests.helpers import wait_for
 from tests.integration.conftest import running_app
 from tests.support.postgres import PostgresServer
+from vitapes_bundle.bundle import References
 
 DIM = 384  # the shipped model's width: the index is built for it
 KEY = ("m", "1")

@@ -15,13 +15,13 @@ import numpy as np
 import psycopg
 import pytest
 
-from service.bundle import References, load_bundle
 from service.errors import UnknownReference
 from service.gallery import FileStore, Gallery, GalleryUnavailable, ReferenceConflict
 from service.gallery.postgres import PostgresStore
 from service.gallery.schema import SCHEMA_VERSION, ensure_schema
 from tests.helpers import ROOT, wait_for
 from tests.support.postgres import PostgresServer
+from vitapes_bundle.bundle import References, load_bundle
 
 DIM = 8
 

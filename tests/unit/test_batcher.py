@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from service.batcher import BatchStats, DynamicBatcher
 from service.errors import DeadlineExceeded, EngineFailed, NotReady, QueueFull
+from service.serving.batcher import BatchStats, DynamicBatcher
 
 
 class FakeEngine:

@@ -1,4 +1,6 @@
-"""Architecture rules: the service never imports torch or model_export; openapi.json does not drift."""
+"""Architecture rules: the service never imports torch or model_export; the bundle format imports
+neither the service nor torch; model_export uses of the service only the engines it times;
+openapi.json does not drift."""
 
 from __future__ import annotations
 
@@ -23,6 +25,36 @@ def test_service_never_imports_torch_or_model_export() -> None:
         assert "from torch" not in text, path
         # a message may name the `python -m model_export` command; an import may not
         assert not re.search(r"^\s*(from|import)\s+model_export", text, re.M), path
+
+
+def _imports(folder: Path) -> dict[Path, list[str]]:
+    """Each module's imported module names (absolute imports only: the project uses no relative ones)."""
+    found = {}
+    for path in folder.rglob("*.py"):
+        found[path] = re.findall(r"^\s*(?:from\s+([\w.]+)\s+import|import\s+([\w.]+))", path.read_text(), re.M)
+    return {p: [a or b for a, b in names] for p, names in found.items()}
+
+
+def test_the_bundle_format_imports_neither_the_service_nor_torch() -> None:
+    for path, names in _imports(ROOT / "vitapes_bundle").items():
+        bad = [n for n in names if n.split(".")[0] in ("service", "model_export", "bench", "torch")]
+        assert not bad, f"{path}: {bad}"
+
+
+def test_model_export_uses_of_the_service_only_its_engines() -> None:
+    for path, names in _imports(ROOT / "model_export").items():
+        bad = [n for n in names if n.split(".")[0] == "service" and not n.startswith("service.engines")]
+        assert not bad, f"{path}: {bad}"
+
+
+def test_the_service_layers_do_not_import_upwards() -> None:
+    """serving/, engines/ and gallery/ never import the HTTP layer (api/) or the app that composes them.
+    (serving/ still takes the ASGI request itself, to watch for a client that leaves and read its
+    deadline header: that is the one HTTP type below api/.)"""
+    for layer in ("serving", "engines", "gallery"):
+        for path, names in _imports(ROOT / "service" / layer).items():
+            bad = [n for n in names if n.startswith(("service.api", "service.app", "service.server"))]
+            assert not bad, f"{path}: {bad}"
 
 
 def test_openapi_json_is_generated_from_the_app() -> None:

@@ -1,4 +1,4 @@
-"""service.bundle refuses every kind of broken bundle with a message naming the file and field."""
+"""vitapes_bundle.bundle refuses every kind of broken bundle with a message naming the file and field."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.bundle import load_bundle, sha256_of
 from service.errors import BundleError
+from vitapes_bundle.bundle import load_bundle, sha256_of
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from model_export.data.tag import read_split
 from model_export.decode_check import decode_check
-from service.bundle import load_bundle
+from vitapes_bundle.bundle import load_bundle
 
 
 def test_the_check_is_measured_and_declared_only_when_it_passes(tiny_bundle: Path, synth_dir: Path,

@@ -9,10 +9,10 @@ from typing import Any
 
 import pytest
 
-from service.bundle import Bundle, PrecisionCheck, PrecisionEntry, load_bundle
 from service.engines import selection
 from service.engines.selection import choose
 from service.settings import Settings
+from vitapes_bundle.bundle import Bundle, PrecisionCheck, PrecisionEntry, load_bundle
 
 
 def check(runtime: str, agreement: float = 1.0, cosine: float = 0.999, drop: float = 0.0) -> PrecisionCheck:

@@ -37,8 +37,8 @@ def test_committed_examples_are_small_real_pairs() -> None:
 
 
 def test_an_example_of_another_sensor_names_one_the_shipped_model_holds() -> None:
-    from service.bundle import load_bundle
     from service.settings import DEFAULT_MODEL_DIR
+    from vitapes_bundle.bundle import load_bundle
 
     sensors = load_bundle(DEFAULT_MODEL_DIR).sensors
     named = [e["sensor"] for e in json.loads((EXAMPLES / "index.json").read_text()) if "sensor" in e]

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.bundle import References
 from service.errors import UnknownReference
 from service.gallery import FileStore, Gallery, ReferenceConflict
 from service.gallery.search import Snapshot, apply_change, empty_references
+from vitapes_bundle.bundle import References
 
 
 def file_gallery(bundled: References, data_dir: Path) -> Gallery:
@@ -92,7 +92,7 @@ WRITER = textwrap.dedent("""
     import sys
     import numpy as np
     from pathlib import Path
-    from service.bundle import References
+    from vitapes_bundle.bundle import References
     from service.gallery import FileStore, Gallery
     refs = References(np.eye(1, 64, dtype=np.float32), np.array(["seed"]), np.array(["S"]))
     g = Gallery(refs, FileStore(Path(sys.argv[1]), "m", 64))

@@ -1,5 +1,5 @@
 """Mutated real image files through the decoder path: every outcome is a tensor or a client error
-(a ServiceError the API answers with a 4xx), never another exception and never a 5xx.
+(a DomainError the API answers with a 4xx), never another exception and never a 5xx.
 
 The seeds are real files: a synthetic camera JPEG and genuine GelSight frames (taxim's) as PNG,
 JPEG, WebP and BMP. Mutations flip, overwrite, insert and cut bytes, biased towards the headers
@@ -17,10 +17,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from starlette.testclient import TestClient
 
-from service.errors import ServiceError
-from service.http_errors import STATUS
-from service.preprocess import ImageLimits, InputSpec, preprocess_image
+from service.api.http_errors import STATUS
+from service.errors import DomainError
 from tests.helpers import encode
+from vitapes_bundle.preprocess import ImageLimits, InputSpec, preprocess_image
 
 SPEC = InputSpec(size=(224, 224), mean=(0.5, 0.5, 0.5), std=(0.25, 0.25, 0.25))
 LIMITS = ImageLimits(max_bytes=2 * 1024 * 1024, max_pixels=4_000_000)
@@ -68,8 +68,8 @@ def test_mutated_images_give_a_tensor_or_a_client_error(seeds: list[bytes], data
     mutated = apply(seeds[index], edits)
     try:
         tensor = preprocess_image(mutated, SPEC, LIMITS)
-    except ServiceError as exc:
-        refused: ServiceError | None = exc
+    except DomainError as exc:
+        refused: DomainError | None = exc
     else:
         refused = None
     if refused is not None:

@@ -10,13 +10,13 @@ from typing import Any
 import pytest
 from fastapi.exceptions import RequestValidationError
 
-from service.json_lift import _string_literals, lift_long_strings
-from service.parsing import json_images
-from service.schemas import PredictRequest, ReferencesAdd
+from service.api.json_lift import _string_literals, lift_long_strings
+from service.api.parsing import json_images
+from service.api.schemas import PredictRequest, ReferencesAdd
 
 
 def _json_images(body: bytes, model: type, items: str) -> tuple[Any, list[tuple[Any, Any]]]:
-    """service.parsing.json_images with each item's images as (visual, tactile)."""
+    """service.api.parsing.json_images with each item's images as (visual, tactile)."""
     req, images = json_images(body, model, items)
     return req, [(it["visual"], it["tactile"]) for it in images]
 
@@ -80,7 +80,7 @@ def test_schema_errors_are_the_same_with_lifted_strings() -> None:
 
 
 def test_a_data_url_view_is_stripped_before_decoding() -> None:
-    from service.pipeline import b64_image
+    from service.serving.pipeline import b64_image
 
     data = os.urandom(80_000)
     body = json.dumps({"pairs": [{"visual": "data:image/png;base64," + base64.b64encode(data).decode(),
@@ -92,7 +92,7 @@ def test_a_data_url_view_is_stripped_before_decoding() -> None:
 
 
 def test_a_body_of_many_strings_is_left_to_the_schema() -> None:
-    from service.json_lift import MAX_LITERALS
+    from service.api.json_lift import MAX_LITERALS
 
     v, t = images()
     body = json.dumps({"pairs": [{"visual": v, "tactile": t}], "junk": [""] * (MAX_LITERALS + 1)}).encode()

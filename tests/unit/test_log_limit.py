@@ -6,8 +6,8 @@ import logging
 
 import pytest
 
-from service import log_limit
-from service.log_limit import RateLimitFilter
+from service.serving import log_limit
+from service.serving.log_limit import RateLimitFilter
 
 
 def record(msg: str, *args: object, name: str = "x") -> logging.LogRecord:

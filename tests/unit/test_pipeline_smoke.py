@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from model_export.__main__ import main as cli
-from service.bundle import load_bundle
+from vitapes_bundle.bundle import load_bundle
 
 
 @pytest.mark.slow

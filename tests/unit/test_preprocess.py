@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from service.errors import BadImage, ImageTooLarge, UnsupportedImage
-from service.preprocess import (
+from tests.helpers import encode
+from vitapes_bundle.preprocess import (
     ImageLimits,
     InputSpec,
     dct_reduction,
@@ -22,7 +23,6 @@ from service.preprocess import (
     preprocess_image,
     sniff_format,
 )
-from tests.helpers import encode
 
 SPEC = InputSpec((224, 224), (0.5, 0.4, 0.3), (0.2, 0.25, 0.3))
 

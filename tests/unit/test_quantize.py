@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from model_export.quantize import FLOAT_PATTERN, INT8_FILE, quantize_bundle
-from service.bundle import load_bundle, sha256_of
 from service.engines import open_engine
 from service.errors import BundleError
 from service.settings import Settings
+from vitapes_bundle.bundle import load_bundle, sha256_of
 
 pytestmark = pytest.mark.slow
 

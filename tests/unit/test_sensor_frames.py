@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from model_export.synth import real_frames, write_no_contact_frame
-from service.bundle import Bundle, load_bundle, sha256_of
 from service.errors import BundleError, UnknownSensor
-from service.preprocess import InputSpec, load_rgb, normalise_batch, preprocess_image
-from service.sensors import frames_in, with_frames_from
+from vitapes_bundle.bundle import Bundle, load_bundle, sha256_of
+from vitapes_bundle.preprocess import InputSpec, load_rgb, normalise_batch, preprocess_image
+from vitapes_bundle.sensors import frames_in, with_frames_from
 
 SPEC = InputSpec((32, 32), (0.01, -0.02, 0.0), (0.05, 0.04, 0.06))
 

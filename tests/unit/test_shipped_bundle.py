@@ -12,7 +12,7 @@ import pytest
 from model_export.data.tag import labels_of, load_pairs, read_split
 from model_export.evaluate import BundleRunner, top1, zero_shot
 from model_export.synth import generate
-from service.bundle import load_bundle
+from vitapes_bundle.bundle import load_bundle
 
 # 800 fresh pairs of 200 unseen instances (seed 4244); pairs of one instance are alike, so the
 # instances set the error: about 2 points at 92%, and 7 points is over 3 of them. A set of 200 pairs

@@ -10,10 +10,10 @@ import pytest
 from model_export.data.samples import load_set
 from model_export.evaluate import BundleRunner, top1
 from model_export.grasp_synth import generate_grasps
-from service.bundle import load_bundle
 from service.engines.selection import choose
 from service.settings import Settings
 from tests.helpers import ROOT
+from vitapes_bundle.bundle import load_bundle
 
 BUNDLE = ROOT / "models" / "vitapes-grasp-synth"
 MARGIN = 0.07  # 240 fresh grasps of 240 new objects: about 3 standard errors at 87.5% accuracy

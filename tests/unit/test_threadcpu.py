@@ -1,4 +1,4 @@
-"""OS-level thread names (service/threads.py) and the per-thread CPU reading that relies on them."""
+"""OS-level thread names (service/serving/threads.py) and the per-thread CPU reading that relies on them."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import threading
 from pathlib import Path
 
 from bench import threadcpu
-from service.threads import name_os_thread
+from service.serving.threads import name_os_thread
 
 
 def test_a_named_thread_shows_its_name_to_the_os_and_its_cpu_is_grouped() -> None:

@@ -12,7 +12,7 @@ import torch
 from model_export.ablate import ARMS, Recipe, arm_config, curves_table, init_energy, row_values, table, training_curves
 from model_export.from_onnx import checkpoint_from_bundle, load_bundle_model, parity_with_onnx
 from model_export.train import TACTILE_SPEC, background_estimate, load_checkpoint, sensor_augment
-from service.preprocess import InputSpec, normalise_batch
+from vitapes_bundle.preprocess import InputSpec, normalise_batch
 
 
 @pytest.fixture(scope="module")

@@ -20,11 +20,11 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from service.errors import BundleError, ServiceError
-from service.preprocess import InputSpec, load_rgb
+from vitapes_bundle.errors import BundleError, DomainError
+from vitapes_bundle.preprocess import InputSpec, load_rgb
 
-if TYPE_CHECKING:  # service.bundle imports this module
-    from service.bundle import Bundle
+if TYPE_CHECKING:  # vitapes_bundle.bundle imports this module
+    from vitapes_bundle.bundle import Bundle
 
 logger = logging.getLogger(__name__)
 
@@ -39,7 +39,7 @@ def load_frame(path: Path, spec: InputSpec) -> np.ndarray:
         return load_rgb(path.read_bytes(), spec)
     except OSError as exc:
         raise BundleError(f"{path}: cannot read the sensor frame ({exc.strerror})") from None
-    except ServiceError as exc:
+    except DomainError as exc:
         raise BundleError(f"{path}: not a usable sensor frame: {exc.message}") from None
 
 

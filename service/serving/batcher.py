@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.errors import DeadlineExceeded, EngineFailed, EngineTimeout, NotReady, QueueFull
-from service.threads import name_os_thread
+from service.serving.threads import name_os_thread
 
 logger = logging.getLogger(__name__)
 

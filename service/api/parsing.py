@@ -1,8 +1,8 @@
 """Request bodies -> the validated request and each pair's encoded image bytes.
 
 JSON carries base64 images in a list (`pairs`, or `items` for references); multipart carries one
-pair as files. Nothing here decodes pixels: that comes after admission (service.request_path).
-The rules are the schema's (service.schemas), for both content types: a multipart text field is
+pair as files. Nothing here decodes pixels: that comes after admission (service.serving.request_path).
+The rules are the schema's (service.api.schemas), for both content types: a multipart text field is
 read as its JSON literal and validated strictly, so `include_embedding=0` is refused as it would
 be in JSON.
 """
@@ -20,11 +20,11 @@ from pydantic import BaseModel, ValidationError
 from starlette.datastructures import FormData, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service.api.json_lift import lift_long_strings
+from service.api.offload import read_body, run_sized
+from service.api.schemas import ImagePair
 from service.errors import ImageTooLarge, InvalidRequest, TooManyPairs, UnsupportedMediaType
-from service.json_lift import lift_long_strings
-from service.offload import read_body, run_sized
-from service.pipeline import RawPair, b64_image
-from service.schemas import ImagePair
+from service.serving.pipeline import RawPair, b64_image
 from service.settings import Settings
 
 # The image fields of one pair, in the order RawPair takes them; `tactile_b` (the second sensor of

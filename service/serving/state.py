@@ -5,15 +5,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from service.admission import MemoryBudget
-from service.batcher import DynamicBatcher
-from service.bundle import Bundle
 from service.engines import Choice, Engine
 from service.errors import NotReady
 from service.gallery import Gallery
-from service.metrics import Metrics
-from service.pipeline import Preprocessor
+from service.serving.admission import MemoryBudget
+from service.serving.batcher import DynamicBatcher
+from service.serving.metrics import Metrics
+from service.serving.pipeline import Preprocessor
 from service.settings import Settings
+from vitapes_bundle.bundle import Bundle
 
 
 @dataclass

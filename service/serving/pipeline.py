@@ -13,11 +13,12 @@ from typing import Any
 import numpy as np
 import pybase64
 
-from service.bundle import Bundle
-from service.errors import BadImage, ImageTooLarge, InvalidRequest, ServiceError, UnknownSensor
+from service.errors import BadImage, DomainError, ImageTooLarge, InvalidRequest, UnknownSensor
 from service.gallery import Gallery
-from service.preprocess import ImageLimits, InputSpec, preprocess_image
-from service.threads import lower_priority
+from service.serving.threads import lower_priority
+from vitapes_bundle.bundle import Bundle
+from vitapes_bundle.outputs import l2_normalise, softmax
+from vitapes_bundle.preprocess import ImageLimits, InputSpec, preprocess_image
 
 
 @dataclass(frozen=True)
@@ -25,7 +26,7 @@ class RawPair:
     visual: bytes
     tactile: bytes
     tactile_b: bytes | None = None  # the second tactile sensor (jaw B): bundles with 6 tactile channels
-    sensor: str | None = None  # whose no-contact frame `tactile` is taken against (service/sensors.py)
+    sensor: str | None = None  # whose no-contact frame `tactile` is taken against (vitapes_bundle/sensors.py)
 
 
 def b64_image(text: str | memoryview, where: str, max_bytes: int) -> bytes:
@@ -94,7 +95,7 @@ class Preprocessor:
         spec = self._tactile_spec(sensor, f"pairs[{index}]") if modality == "tactile" else self.specs[modality]
         try:
             return preprocess_image(data, spec, self.limits)
-        except ServiceError as exc:
+        except DomainError as exc:
             raise type(exc)(f"pairs[{index}].{modality}: {exc.message}") from None
         except Exception as exc:  # cv2 can raise on pathological files: still the client's input
             raise BadImage(f"pairs[{index}].{modality}: could not decode the image ({type(exc).__name__})") from None
@@ -115,18 +116,6 @@ class Preprocessor:
 
     def close(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)
-
-
-def softmax(logits: np.ndarray) -> np.ndarray:
-    e: np.ndarray = np.exp(logits - logits.max(axis=-1, keepdims=True))
-    out: np.ndarray = e / e.sum(axis=-1, keepdims=True)
-    return out
-
-
-def l2_normalise(x: np.ndarray) -> np.ndarray:
-    norm: np.ndarray = np.linalg.norm(x, axis=-1, keepdims=True)
-    out: np.ndarray = x / norm.clip(min=1e-12)
-    return out
 
 
 def postprocess(bundle: Bundle, gallery: Gallery, outputs: dict[str, np.ndarray], top_k: int,

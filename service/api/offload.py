@@ -18,7 +18,7 @@ from typing import TypeVar
 
 from starlette.requests import Request
 
-from service.threads import name_os_thread
+from service.serving.threads import name_os_thread
 
 T = TypeVar("T")
 

@@ -17,11 +17,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from service import errors
-from service.schemas import ErrorResponse
+from service.api.schemas import ErrorResponse
 
 logger = logging.getLogger(__name__)
 
-STATUS: dict[type[errors.ServiceError], int] = {
+STATUS: dict[type[errors.DomainError], int] = {
     errors.BadImage: 400,
     errors.BadTensor: 400,
     errors.UnsupportedImage: 400,
@@ -74,7 +74,7 @@ def error_response(status: int, code: str, message: str, headers: dict[str, str]
 
 
 def _service_error(_: Request, exc: Exception) -> Response:
-    assert isinstance(exc, errors.ServiceError)
+    assert isinstance(exc, errors.DomainError)
     status = next((s for cls, s in STATUS.items() if isinstance(exc, cls)), 500)
     headers = None
     if isinstance(exc, errors.QueueFull):
@@ -135,7 +135,7 @@ def _client_gone(_: Request, __: Exception) -> Response:
 
 def install(app: FastAPI) -> None:
     app.add_exception_handler(errors.ClientGone, _client_gone)
-    app.add_exception_handler(errors.ServiceError, _service_error)
+    app.add_exception_handler(errors.DomainError, _service_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(Exception, _unexpected)

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 from fastapi import Request
 
-from service.batcher import BatchResult
-from service.dispatch import request_timeout_s, submit
-from service.state import AppState, Loaded
+from service.serving.batcher import BatchResult
+from service.serving.dispatch import request_timeout_s, submit
+from service.serving.state import AppState, Loaded
 
 Decode = Callable[[int, int], Awaitable[dict[str, np.ndarray]]]
 

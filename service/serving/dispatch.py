@@ -9,8 +9,8 @@ import numpy as np
 from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 
-from service.batcher import BatchResult, DynamicBatcher, Reservation
 from service.errors import ClientGone
+from service.serving.batcher import BatchResult, DynamicBatcher, Reservation
 from service.settings import Settings
 
 TIMEOUT_HEADER = "x-request-timeout-ms"

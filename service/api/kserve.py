@@ -13,14 +13,14 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from service.bundle import Manifest
+from service.api.http_errors import ERROR_RESPONSES
+from service.api.offload import read_body, run_sized
+from service.api.parsing import body_errors
+from service.api.schemas import JsonInt
 from service.errors import BadTensor, TooManyPairs, UnknownModel
-from service.http_errors import ERROR_RESPONSES
-from service.offload import read_body, run_sized
-from service.parsing import body_errors
-from service.request_path import RequestPath, Work
-from service.schemas import JsonInt
-from service.state import AppState, Loaded
+from service.serving.request_path import RequestPath, Work
+from service.serving.state import AppState, Loaded
+from vitapes_bundle.bundle import Manifest
 
 BINARY_HEADER = "inference-header-content-length"
 DTYPES = {"FP32": np.float32}

@@ -11,7 +11,7 @@ import numpy as np
 from prometheus_client import CollectorRegistry, Gauge, Histogram, generate_latest
 from prometheus_client import Counter as PromCounter
 
-from service.batcher import BatchStats
+from service.serving.batcher import BatchStats
 
 WINDOWS_S = (10, 60)
 LATENCY_SAMPLES = 4096  # percentiles over the most recent requests

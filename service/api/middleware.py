@@ -13,11 +13,11 @@ import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
-from service.admission import BODY_MEMORY_FACTOR, MemoryBudget
+from service.api.http_errors import error_body
 from service.errors import PayloadTooLarge, RequestTimeout, ServerBusy
-from service.http_errors import error_body
-from service.metrics import Metrics
-from service.state import AppState
+from service.serving.admission import BODY_MEMORY_FACTOR, MemoryBudget
+from service.serving.metrics import Metrics
+from service.serving.state import AppState
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]

@@ -1,7 +1,7 @@
 """The model bundle (format "vitapes-bundle/1"): load, verify, and describe it.
 
 A bundle folder holds manifest.json, model.onnx, references.npz and MODEL_CARD.md, and, for a model
-fed difference frames, sensors/<name>.png: each sensor's no-contact frame (service/sensors.py).
+fed difference frames, sensors/<name>.png: each sensor's no-contact frame (vitapes_bundle/sensors.py).
 Loading checks the manifest's schema, the sha256 sum of every listed file, the ONNX graph's input
 and output names and shapes against the manifest, the reference gallery's arrays and the sensor
 frames. Any mismatch raises BundleError with a message naming the file and the field. The exporter
@@ -23,9 +23,9 @@ import numpy as np
 import onnx
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from service.errors import BundleError, UnknownSensor
-from service.preprocess import InputSpec
-from service.sensors import SENSOR_NAME_PATTERN, load_frame
+from vitapes_bundle.errors import BundleError, UnknownSensor
+from vitapes_bundle.preprocess import InputSpec
+from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, load_frame
 
 logger = logging.getLogger(__name__)
 
@@ -172,7 +172,7 @@ def gate_failures(top1_agreement: dict[str, float], min_cosine: float, accuracy:
 
 
 class TactileReference(_Schema):
-    """Tactile frames are fed minus their sensor's no-contact frame (service/preprocess.py): the
+    """Tactile frames are fed minus their sensor's no-contact frame (vitapes_bundle/preprocess.py): the
     frames the bundle holds, by sensor name, and the one training subtracted (the default)."""
 
     mode: Literal["subtract"] = "subtract"
@@ -193,7 +193,7 @@ class Preprocess(_Schema):
     color: Literal["RGB"]
     scale: Literal["1/255"]
     # Training decodes every pixel and resizes with INTER_AREA. "jpeg-dct-scaled" (large JPEGs decoded
-    # at reduced DCT scale) and "cv2.INTER_LINEAR" (service.preprocess) are allowed only with the
+    # at reduced DCT scale) and "cv2.INTER_LINEAR" (vitapes_bundle.preprocess) are allowed only with the
     # passing check of exactly that pair that `python -m model_export decode-check --apply` writes.
     resize: Literal["cv2.INTER_AREA", "cv2.INTER_LINEAR"]
     decode: Literal["full", "jpeg-dct-scaled"] = "full"
@@ -249,7 +249,7 @@ class Bundle:
     path: Path
     manifest: Manifest
     references: References
-    # Each sensor's no-contact frame at the tactile input size (service/sensors.py); empty for a
+    # Each sensor's no-contact frame at the tactile input size (vitapes_bundle/sensors.py); empty for a
     # bundle fed the frames themselves.
     sensor_frames: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 

@@ -16,7 +16,7 @@ Likewise `preprocess.resize: "cv2.INTER_LINEAR"` (checked by the same command) r
 A spec with a `reference` (a tactile sensor's no-contact frame, decoded and resized the same way)
 normalises the difference frame - reference instead of the frame: what remains is the contact's
 signal, without the sensor's own background (gel colour, illumination, vignette). The manifest's
-`preprocess.tactile_reference` says so, and which sensors' frames the bundle holds (service/sensors.py).
+`preprocess.tactile_reference` says so, and which sensors' frames the bundle holds (vitapes_bundle/sensors.py).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from service.errors import BadImage, ImageTooLarge, UnsupportedImage
+from vitapes_bundle.errors import BadImage, ImageTooLarge, UnsupportedImage
 
 
 @dataclass(frozen=True)
