@@ -20,17 +20,19 @@ from vitapes_bundle.bundle import Bundle
 
 logger = logging.getLogger(__name__)
 
-# Fastest first, per CPU class (measured: README, Performance). With int8 or bf16 hardware
-# (AMX, VNNI), OpenVINO's int8 and bf16 lead; on an AVX2-only CPU OpenVINO's int8 ran slower than
-# ONNX Runtime fp32 and ONNX Runtime's int8 led. openvino fp32 comes last, reached only with
-# VITAPES_RUNTIME=openvino, since onnxruntime fp32 (the reference) always runs. On a GPU
-# onnxruntime's CUDA/TensorRT providers.
+# Fastest first, per CPU class (measured: docs/performance.md). With int8 or bf16 hardware (AMX,
+# VNNI), OpenVINO's int8 and bf16 lead. On an AVX2-only CPU (AMD EPYC Zen 3) ONNX Runtime fp32 ran
+# close to the cores' FMA peak and the bundle's int8 QDQ model gained only 1.16x at the max batch
+# (nothing at batch 1), with its accuracy gate measured on another CPU: fp32 leads there, and
+# OpenVINO fp32 ran ahead of OpenVINO int8. openvino fp32 comes last where onnxruntime fp32 (the
+# reference, which always runs) is ahead of it: it is then reached only with VITAPES_RUNTIME=openvino.
+# On a GPU onnxruntime's CUDA/TensorRT providers.
 INT8_HARDWARE = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 BF16_HARDWARE = frozenset({"amx_bf16", "avx512_bf16"})
 ACCELERATED_RANKING = (("openvino", "int8"), ("openvino", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32"),
                        ("openvino", "fp32"))
-AVX2_RANKING = (("onnxruntime", "int8"), ("onnxruntime", "fp32"), ("openvino", "int8"), ("openvino", "bf16"),
-                ("openvino", "fp32"))
+AVX2_RANKING = (("onnxruntime", "fp32"), ("onnxruntime", "int8"), ("openvino", "fp32"), ("openvino", "int8"),
+                ("openvino", "bf16"))
 GPU_RANKING = (("onnxruntime", "fp32"),)
 
 

@@ -86,7 +86,7 @@ AVX2_ONLY = {"avx2", "fma"}
 @pytest.mark.parametrize(("flags", "want"), [
     (AMX, ("openvino", "int8")),
     (VNNI_ONLY, ("openvino", "int8")),
-    (AVX2_ONLY, ("onnxruntime", "int8")),
+    (AVX2_ONLY, ("onnxruntime", "fp32")),
 ])
 def test_the_ranking_follows_the_cpu_class(bundle: Bundle, monkeypatch: pytest.MonkeyPatch, flags: set[str],
                                            want: tuple[str, str]) -> None:
