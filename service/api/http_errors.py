@@ -100,15 +100,16 @@ def _validation_error(_: Request, exc: Exception) -> Response:
     return error_response(422, "invalid_request", "; ".join(parts) or "the request is invalid")
 
 
+HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS")
+
+
 def allowed_methods(request: Request) -> list[str]:
     """Every method some route takes at this path. Starlette's 405 names only those of the first
-    route that matched the path (GET /references, not POST /references too)."""
-    methods: set[str] = set()
-    for route in request.app.router.routes:
-        match, _ = route.matches({**request.scope, "method": "\x00"})  # a method no route takes
-        if match is Match.PARTIAL:
-            methods |= getattr(route, "methods", None) or set()
-    return sorted(methods)
+    route that matched the path (GET /references, not POST /references too). Each method is tried
+    against the routes (`matches`, which routers included with `include_router` answer too)."""
+    routes = request.app.router.routes
+    return [m for m in HTTP_METHODS
+            if any(route.matches({**request.scope, "method": m})[0] is Match.FULL for route in routes)]
 
 
 def _http_error(request: Request, exc: Exception) -> Response:

@@ -9,11 +9,13 @@ be in JSON.
 
 from __future__ import annotations
 
+import binascii
 import contextlib
 import json
 from collections.abc import AsyncIterator
 from typing import Any
 
+import pybase64
 from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
@@ -24,7 +26,7 @@ from service.api.json_lift import lift_long_strings
 from service.api.offload import read_body, run_sized
 from service.api.schemas import ImagePair
 from service.errors import ImageTooLarge, InvalidRequest, TooManyPairs, UnsupportedMediaType
-from service.serving.pipeline import RawPair, b64_image
+from service.serving.pipeline import RawPair
 from service.settings import Settings
 
 # The image fields of one pair, in the order RawPair takes them; `tactile_b` (the second sensor of
@@ -38,6 +40,30 @@ PAIR_TEXT_FIELDS = ("sensor",)
 _PLACEHOLDER = dict.fromkeys(IMAGE_FIELDS, "AAAA")
 
 Images = dict[str, str | memoryview]
+
+
+def b64_image(text: str | memoryview, where: str, max_bytes: int) -> bytes:
+    """base64 (optionally a data: URL), as text or as a view of the request body's bytes -> bytes;
+    the size limit is checked before decoding. Not base64 is a schema violation (422, as the
+    schema's pattern says); it gets here only for strings too long for the schema's pass."""
+    text = _strip_data_url(text)
+    if len(text) * 3 // 4 > max_bytes + 3:
+        raise ImageTooLarge(f"{where}: image is about {len(text) * 3 // 4} bytes; the limit is {max_bytes}")
+    try:
+        data = pybase64.b64decode(text, validate=True)  # SIMD: ~2 ms for 13 MB (the stdlib: ~50 ms)
+    except (binascii.Error, ValueError):
+        raise InvalidRequest(f"{where}: not valid base64 (padded, standard alphabet)") from None
+    if not data:
+        raise InvalidRequest(f"{where}: the image string is empty")
+    return data
+
+
+def _strip_data_url(text: str | memoryview) -> str | memoryview:
+    if isinstance(text, str):
+        return text.partition(",")[2] if text.startswith("data:") else text
+    head = bytes(text[:256])  # "data:image/png;base64," and the like are short
+    comma = head.find(b",")
+    return text[comma + 1:] if head.startswith(b"data:") and comma >= 0 else text
 
 
 def content_type(request: Request) -> str:

@@ -9,7 +9,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 from vitapes_bundle.sensors import SENSOR_NAME_PATTERN
 
 # Padded standard base64 with at least one quantum, optionally behind a data: URL prefix: what
-# service.serving.pipeline.b64_image decodes. Strings too long for the schema's pass (service.api.json_lift)
+# service.api.parsing.b64_image decodes. Strings too long for the schema's pass (service.api.json_lift)
 # are checked by that decoder instead, with the same 422.
 BASE64_PATTERN = r"^(?:data:[^,]*,)?(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[A-Za-z0-9+/]{3}=|[A-Za-z0-9+/]{4})$"
 

@@ -5,15 +5,13 @@ postprocess (softmax, top-k labels, gallery matches). Images are decoded off the
 from __future__ import annotations
 
 import asyncio
-import binascii
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pybase64
 
-from service.errors import BadImage, DomainError, ImageTooLarge, InvalidRequest, UnknownSensor
+from service.errors import BadImage, DomainError, InvalidRequest, UnknownSensor
 from service.gallery import Gallery
 from service.serving.threads import lower_priority
 from vitapes_bundle.bundle import Bundle
@@ -27,30 +25,6 @@ class RawPair:
     tactile: bytes
     tactile_b: bytes | None = None  # the second tactile sensor (jaw B): bundles with 6 tactile channels
     sensor: str | None = None  # whose no-contact frame `tactile` is taken against (vitapes_bundle/sensors.py)
-
-
-def b64_image(text: str | memoryview, where: str, max_bytes: int) -> bytes:
-    """base64 (optionally a data: URL), as text or as a view of the request body's bytes -> bytes;
-    the size limit is checked before decoding. Not base64 is a schema violation (422, as the
-    schema's pattern says); it gets here only for strings too long for the schema's pass."""
-    text = _strip_data_url(text)
-    if len(text) * 3 // 4 > max_bytes + 3:
-        raise ImageTooLarge(f"{where}: image is about {len(text) * 3 // 4} bytes; the limit is {max_bytes}")
-    try:
-        data = pybase64.b64decode(text, validate=True)  # SIMD: ~2 ms for 13 MB (the stdlib: ~50 ms)
-    except (binascii.Error, ValueError):
-        raise InvalidRequest(f"{where}: not valid base64 (padded, standard alphabet)") from None
-    if not data:
-        raise InvalidRequest(f"{where}: the image string is empty")
-    return data
-
-
-def _strip_data_url(text: str | memoryview) -> str | memoryview:
-    if isinstance(text, str):
-        return text.partition(",")[2] if text.startswith("data:") else text
-    head = bytes(text[:256])  # "data:image/png;base64," and the like are short
-    comma = head.find(b",")
-    return text[comma + 1:] if head.startswith(b"data:") and comma >= 0 else text
 
 
 class Preprocessor:

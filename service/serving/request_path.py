@@ -18,6 +18,7 @@ from fastapi import Request
 
 from service.serving.batcher import BatchResult
 from service.serving.dispatch import request_timeout_s, submit
+from service.serving.pipeline import RawPair
 from service.serving.state import AppState, Loaded
 
 Decode = Callable[[int, int], Awaitable[dict[str, np.ndarray]]]
@@ -84,3 +85,11 @@ class RequestPath:
         self.state.metrics.observe_served(endpoint, computed.pairs, total_ms)
         return {"queue_ms": round(r.queue_ms, 3), "inference_ms": round(r.inference_ms, 3),
                 "total_ms": round(total_ms, 3), "batch_size": r.batch_size}
+
+
+def image_work(loaded: Loaded, pairs: list[RawPair]) -> Work:
+    """The work of encoded image pairs: decoded (in the decode pool) only once admitted."""
+    async def decode(start: int, stop: int) -> dict[str, np.ndarray]:
+        return await loaded.preprocessor.tensors(pairs[start:stop])
+
+    return Work(len(pairs), decode)

@@ -25,6 +25,10 @@ class Loaded:
     gallery: Gallery
     preprocessor: Preprocessor
 
+    def model_ref(self) -> dict[str, str]:
+        """The model that computed an answer, as every answer names it."""
+        return {"name": self.bundle.name, "version": self.bundle.manifest.version}
+
     def engine_info(self) -> dict[str, Any]:
         """The engine in use and why it was chosen (for /model and /stats)."""
         check = self.bundle.check(self.choice.runtime, self.choice.precision)

@@ -80,7 +80,7 @@ def test_schema_errors_are_the_same_with_lifted_strings() -> None:
 
 
 def test_a_data_url_view_is_stripped_before_decoding() -> None:
-    from service.serving.pipeline import b64_image
+    from service.api.parsing import b64_image
 
     data = os.urandom(80_000)
     body = json.dumps({"pairs": [{"visual": "data:image/png;base64," + base64.b64encode(data).decode(),

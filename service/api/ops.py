@@ -1,0 +1,84 @@
+"""What operators and clients read about the running service: health, /stats, /metrics, /model
+and a sensor's no-contact frame."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Path, Response
+from prometheus_client import CONTENT_TYPE_LATEST
+
+from service.api import http_errors
+from service.api.schemas import Health
+from service.errors import NoSensorFrame
+from service.serving.state import AppState
+from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, encode_frame
+
+
+def router(state: AppState) -> APIRouter:
+    r = APIRouter()
+    settings, err = state.settings, http_errors.ERROR_RESPONSES
+
+    @r.get("/health/live", response_model=Health, tags=["health"])
+    async def live() -> Any:
+        """The process is up (it may still be loading)."""
+        return {"status": "live"}
+
+    @r.get("/health/ready", response_model=Health, responses={503: err[503]}, tags=["health"])
+    async def ready() -> Any:
+        """200 once the model is loaded and warmed up; 503 before that, while draining, and while an
+        engine call that passed the watchdog has not returned. The detail says whether the gallery
+        store is ok or degraded (predictions go on with known references)."""
+        loaded = state.require_ready()
+        return {"status": "ready", "detail": {"gallery": loaded.gallery.status()}}
+
+    @r.get("/stats", tags=["observability"])
+    async def stats() -> dict[str, Any]:
+        """Measured throughput (pairs/s, requests/s over 10 s, 60 s, since start), batch sizes,
+        latency percentiles (queue, inference, end to end) and engine info."""
+        loaded = state.loaded
+        engine = loaded.engine_info() if loaded else {}
+        if loaded:
+            engine.update({"max_batch_size": settings.max_batch_size, "max_delay_ms": settings.max_delay_ms,
+                           "max_queue_pairs": settings.max_queue_pairs,
+                           "request_timeout_ms": settings.request_timeout_ms,
+                           "workers": settings.engine_workers, "warmup_ms": state.warmup_ms,
+                           "cancelled_requests": loaded.batcher.cancelled,
+                           "expired_requests": loaded.batcher.expired,
+                           "watchdog_timeouts": loaded.batcher.watchdog_timeouts,
+                           "abandoned_calls": loaded.batcher.abandoned_calls})
+        budget = state.budget
+        admission = {"budget_bytes": budget.total, "in_flight_bytes": budget.used,
+                     "refused_requests": budget.refused} if budget else {}
+        q = loaded.batcher if loaded else None
+        snap = state.metrics.snapshot(q.queued_pairs if q else 0, q.queued_requests if q else 0, engine)
+        gallery = loaded.gallery.status() if loaded else None
+        return {"ready": state.ready and not state.draining, "admission": admission, **snap, "gallery": gallery}
+
+    @r.get("/metrics", tags=["observability"], response_class=Response,
+             responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}})
+    async def metrics() -> Response:
+        """Prometheus text exposition."""
+        q = state.loaded.batcher.queued_pairs if state.loaded else 0
+        return Response(state.metrics.prometheus(q), media_type=CONTENT_TYPE_LATEST)
+
+    @r.get("/model", tags=["model"], responses={503: err[503]})
+    async def model_info() -> dict[str, Any]:
+        """The bundle manifest's public part, plus the engine and batching in use."""
+        loaded = state.require()
+        return {**loaded.bundle.public_info(), "engine": loaded.engine_info(),
+                "references": len(loaded.gallery), "sensors": list(loaded.bundle.sensors)}
+
+    @r.get("/model/sensors/{name}", tags=["model"], response_class=Response,
+             responses={200: {"content": {"image/png": {}}, "description": "the no-contact frame"},
+                        404: err[404], 422: err[422], 503: err[503]})
+    async def sensor_frame(name: Annotated[str, Path(pattern=SENSOR_NAME_PATTERN)]) -> Response:
+        """A sensor's no-contact frame as the model subtracts it: PNG at the tactile input size (for
+        clients that preprocess themselves, such as KServe v2's)."""
+        bundle = state.require().bundle
+        if name not in bundle.sensor_frames:
+            known = ", ".join(bundle.sensors) or "none: this model takes tactile frames as they are"
+            raise NoSensorFrame(f"no no-contact frame for sensor {name!r}; the model holds {known}")
+        return Response(encode_frame(bundle.sensor_frames[name]), media_type="image/png")
+
+    return r

@@ -1,0 +1,58 @@
+"""The zero-shot gallery: GET, POST /references and DELETE /references/{id}."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Path, Request, Response
+
+from service.api import http_errors
+from service.api.auth import check_key
+from service.api.openapi import body_schema
+from service.api.parsing import content_type, read_json_pairs
+from service.api.schemas import REFERENCE_ID_PATTERN, ReferencesAdd, ReferencesAdded, ReferencesList
+from service.errors import UnsupportedMediaType
+from service.serving.request_path import RequestPath, image_work
+from service.serving.state import AppState
+from vitapes_bundle.outputs import l2_normalise
+
+
+def router(state: AppState, path: RequestPath) -> APIRouter:
+    r = APIRouter()
+    settings, err = state.settings, http_errors.ERROR_RESPONSES
+
+    @r.get("/references", response_model=ReferencesList, tags=["references"])
+    async def list_references() -> Any:
+        """The zero-shot gallery: bundled references and those registered at run time."""
+        loaded = state.require()
+        items = loaded.gallery.items()
+        return {"model": loaded.model_ref(), "count": len(items), "items": items}
+
+    @r.post("/references", response_model=ReferencesAdded, status_code=201, responses=err,
+              tags=["references"], openapi_extra=body_schema(ReferencesAdd, multipart=False))
+    async def add_references(request: Request) -> Any:
+        """Register labelled pairs, all or none (persisted in the gallery store); needs the API key if set."""
+        check_key(request, settings)
+        loaded, started = path.admit()
+        if content_type(request) != "application/json":
+            raise UnsupportedMediaType("POST /references takes application/json")
+        pairs, req = await read_json_pairs(request, settings, ReferencesAdd, items="items")
+        loaded.gallery.require_writable()
+        done = await path.compute(request, loaded, image_work(loaded, pairs), started, chunk=settings.max_batch_size)
+        emb = l2_normalise(done.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
+        await asyncio.to_thread(loaded.gallery.add, [it.id for it in req.items],
+                                [it.label for it in req.items], emb)
+        path.served("/references", done)
+        return {"added": [it.id for it in req.items], "count": len(loaded.gallery)}
+
+    @r.delete("/references/{ref_id:path}", status_code=204, responses=err, tags=["references"])
+    async def delete_reference(request: Request, ref_id: Annotated[str, Path(pattern=REFERENCE_ID_PATTERN,
+                                                                             max_length=200)]) -> Response:
+        """Remove a run-time reference; needs the API key if set."""
+        check_key(request, settings)
+        loaded = state.require()
+        await asyncio.to_thread(loaded.gallery.delete, ref_id)
+        return Response(status_code=204)
+
+    return r
