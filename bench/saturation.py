@@ -1,4 +1,4 @@
-"""The service against its own engine, in one run: the README's three performance figures.
+"""The service against its own engine, in one run: the three service figures of docs/performance.md.
 
 1. service pairs/s at saturation (closed loop, high concurrency) / raw engine pairs/s at max batch;
 2. service p50 at concurrency 1 / raw engine latency at batch 1;

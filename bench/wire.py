@@ -3,7 +3,7 @@ streams, each request's bytes built once, the response's status, headers and bod
 
 Why not the project's client (httpx): on this 2-core machine the load generator shares the cores
 with the server it measures, and httpx with pydantic response models costs about 3 ms of CPU per
-request (`python -m bench.wire --compare 200`; the README's Performance section). Every millisecond the generator
+request (`python -m bench.wire --compare 200`; docs/performance.md). Every millisecond the generator
 spends is taken from the engine, and under overload an open-loop generator that falls behind its
 schedule counts its own backlog as server latency. This client costs about 0.4 ms per request,
 parsing the answer's JSON included; correctness of the API is the job of service/client.py and the tests, not of this.

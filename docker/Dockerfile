@@ -26,7 +26,7 @@ RUN python3 -m venv /opt/venv \
 COPY models ./models
 COPY examples ./examples
 
-# Settings come from the environment (see the README); these are the container's defaults.
+# Settings come from the environment (see docs/deploy.md); these are the container's defaults.
 # VITAPES_MAX_INFLIGHT_BYTES is left unset: the memory budget for request bodies then derives from
 # the container's cgroup memory limit (the limit less 768 MiB for the runtime).
 ENV VITAPES_HOST=0.0.0.0 \

@@ -36,7 +36,7 @@ services:
       VITAPES_MAX_DELAY_MS: "5"
       VITAPES_DRAIN_S: "20"
       VITAPES_GALLERY_URL: postgresql://vitapes:${VITAPES_DB_PASSWORD:-change-me}@postgres:5432/vitapes
-      VITAPES_GALLERY_ANN_THRESHOLD: "50000"   # from here on: pgvector's HNSW index (README, gallery)
+      VITAPES_GALLERY_ANN_THRESHOLD: "50000"   # from here on: pgvector's HNSW index (docs/gallery.md)
       # VITAPES_API_KEY: "change-me"   # protects POST/DELETE /references
     depends_on:
       postgres:

@@ -41,7 +41,7 @@ METHODS = ("nncf", "ort-static")
 # Kept in float: the patch-embedding Convs (their input is the normalised image, whose calibrated
 # range clips the brightest and darkest pixels of unseen pairs) and the token-wise stem g (after the
 # LeakyReLU). Quantising them cost a minimum embedding cosine of 0.26 on the evaluation pairs; in
-# float the minimum is 0.9995, for about 5% of the model's FLOPs (measured: README, Performance).
+# float the minimum is 0.9995, for about 5% of the model's FLOPs (measured: docs/performance.md).
 FLOAT_PATTERN = r".*(/patch_[a-z]+/|/stem/).*"
 
 

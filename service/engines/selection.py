@@ -1,6 +1,6 @@
 """Which runtime and precision to serve: the settings, the bundle's verified precisions, this machine.
 
-`auto` walks a ranking, fastest first on this kind of hardware (measured: README, Performance), and
+`auto` walks a ranking, fastest first on this kind of hardware (measured: docs/performance.md), and
 takes the first combination that this process can run and that the bundle marks as verified, i.e.
 whose measured agreement with ONNX Runtime fp32 meets the accuracy gate (vitapes_bundle.bundle.GATE).
 fp32 on ONNX Runtime is the reference and always allowed. An explicit runtime/precision is honoured

@@ -23,7 +23,7 @@ __all__ = ["DEFAULT_ANN_THRESHOLD", "Gallery"]
 
 logger = logging.getLogger(__name__)
 
-# Where the HNSW index starts to beat the matrix product (README, gallery Scale): the setting's default.
+# Where the HNSW index starts to beat the matrix product (docs/gallery.md, Scale): the setting's default.
 DEFAULT_ANN_THRESHOLD: int = Settings.model_fields["gallery_ann_threshold"].default
 
 

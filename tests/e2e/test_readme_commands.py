@@ -1,4 +1,5 @@
-"""The README's API commands, run as they are written (curl, the example pairs) against a real server."""
+"""The documented commands, run as they are written against a real server: the README's curl and
+client example, and docs/api.md's API commands (curl, the example pairs)."""
 
 from __future__ import annotations
 
@@ -11,15 +12,19 @@ from pathlib import Path
 from tests.helpers import ROOT, ServerProcess
 
 
-def readme_api_block() -> str:
-    readme = (ROOT / "README.md").read_text()
-    section = readme.split("## The HTTP API", 1)[1]
-    return section.split("```bash\n", 1)[1].split("```", 1)[0]
+def api_doc_block() -> str:
+    """The first bash block of docs/api.md: every endpoint, one command each."""
+    doc = (ROOT / "docs" / "api.md").read_text()
+    return doc.split("```bash\n", 1)[1].split("```", 1)[0]
 
 
-def test_every_api_command_of_the_readme_succeeds(start_server: Callable[..., ServerProcess], tmp_path: Path) -> None:
+def readme_curl_block() -> str:
+    return (ROOT / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
+
+
+def test_every_api_command_of_the_api_doc_succeeds(start_server: Callable[..., ServerProcess], tmp_path: Path) -> None:
     server = start_server(VITAPES_API_KEY="readme-key")  # the gallery commands send $VITAPES_API_KEY
-    block = readme_api_block()
+    block = api_doc_block()
     assert "URL=http://127.0.0.1:8000" in block
     assert "examples/" in block
     script = (block.replace("URL=http://127.0.0.1:8000", f"URL={server.url}")
@@ -50,3 +55,14 @@ def test_the_client_example_of_the_readme_runs(shared_server: ServerProcess) -> 
     assert lines[0].startswith("Glass ")  # the shipped model on the generator's glass pair
     assert lines[2] == "lab/glass-1"  # the reference just registered is the nearest match
     assert lines[-1].startswith("400 unsupported_image pairs[0].tactile: GIF")
+
+
+def test_the_curl_of_the_readme_answers_predictions(shared_server: ServerProcess) -> None:
+    block = readme_curl_block()
+    assert "http://127.0.0.1:8000" in block
+    script = "set -euo pipefail\n" + block.replace("http://127.0.0.1:8000", shared_server.url).replace(
+        "curl -s ", "curl -fsS ")
+    result = subprocess.run(["bash", "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert '"predictions"' in result.stdout
+    assert '"label":"Glass"' in result.stdout

@@ -79,12 +79,16 @@ def test_openapi_documents_every_endpoint_and_both_content_types() -> None:
     assert "PredictRequest" in spec["components"]["schemas"]
 
 
-def test_readme_documents_every_setting_and_starts_with_the_two_commands() -> None:
+def test_the_docs_document_every_setting_and_the_readme_starts_with_the_two_commands() -> None:
     from service.settings import Settings
 
-    readme = (ROOT / "README.md").read_text()
+    deploy = (ROOT / "docs" / "deploy.md").read_text()
     for name in Settings.model_fields:
-        assert f"`VITAPES_{name.upper()}`" in readme, name
+        assert f"`VITAPES_{name.upper()}`" in deploy, name
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250, "the README is the front door: the rest goes to docs/"
+    for link in re.findall(r"\]\((docs/[\w.]+)\)", readme):
+        assert (ROOT / link).is_file(), link
     first_block = readme.split("```")[1]
     assert first_block.strip().splitlines()[0].startswith("make serve")
     assert first_block.strip().splitlines()[1].startswith("make test")
