@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: setup setup-runtime serve test test-fast lint openapi bench container-test clean
+.PHONY: setup setup-runtime serve test test-fast lint format openapi bench container-test clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -33,7 +33,12 @@ test-fast: $(VENV)/.setup-dev
 
 lint: $(VENV)/.setup-dev
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy service vitapes_bundle bench
+
+format: $(VENV)/.setup-dev
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
 
 openapi: $(VENV)/.setup-runtime
 	$(PY) -m service.openapi_dump openapi.json

@@ -41,15 +41,20 @@ def stages(images: list[bytes], spec: InputSpec, repeats: int) -> dict[str, Any]
     fit = spec.decode_fit
     decoded = [decode_image(b, fit=fit) for b in images]
     resized = [resize_rgb(img, spec.size, spec.resize) for img in decoded]
-    return {"decode": spec.decode, "resize": spec.resize, "size": list(decoded[0].shape[:2]),
-            "decode_ms": _median_ms(lambda b: decode_image(b, fit=fit), images, repeats),
-            "resize_ms": _median_ms(lambda img: resize_rgb(img, spec.size, spec.resize), decoded, repeats),
-            "normalise_ms": _median_ms(lambda img: normalise(img, spec), resized, repeats)}
+    return {
+        "decode": spec.decode,
+        "resize": spec.resize,
+        "size": list(decoded[0].shape[:2]),
+        "decode_ms": _median_ms(lambda b: decode_image(b, fit=fit), images, repeats),
+        "resize_ms": _median_ms(lambda img: resize_rgb(img, spec.size, spec.resize), decoded, repeats),
+        "normalise_ms": _median_ms(lambda img: normalise(img, spec), resized, repeats),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.decode", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bench.decode", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--images", default=None, help="folder of pairs (default: examples/)")
     p.add_argument("--bundle", default="models/vitapes-tag-synth")
     p.add_argument("--pairs", type=int, default=40)
@@ -63,8 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     decode = args.decode or bundle.manifest.preprocess.decode
     resize = args.resize or bundle.manifest.preprocess.resize
     visual = stages([v for v, _ in pairs], replace(bundle.visual_spec, decode=decode, resize=resize), args.repeats)
-    tactile = stages([t for _, t in pairs], replace(bundle.tactile_spec, decode=decode, resize=resize),
-                     args.repeats)
+    tactile = stages([t for _, t in pairs], replace(bundle.tactile_spec, decode=decode, resize=resize), args.repeats)
     per_pair = sum(s[k] for s in (visual, tactile) for k in ("decode_ms", "resize_ms", "normalise_ms"))
     report = {"pairs": len(pairs), "visual": visual, "tactile": tactile, "per_pair_ms": round(per_pair, 3)}
     sys.stdout.write(json.dumps(report) + "\n")

@@ -72,12 +72,15 @@ def service_runners(bundle: Bundle, threads: int, max_batch: int, explore: bool)
             path = int8 if precision == "int8" else bundle.model_path
             if path is not None:
                 runners[f"openvino {precision}"] = engine_runner(
-                    OpenVinoEngine(bundle, path, precision, threads, max_batch))
+                    OpenVinoEngine(bundle, path, precision, threads, max_batch)
+                )
         if explore and int8:
             runners["openvino int8, dynamic shapes"] = engine_runner(
-                OpenVinoEngine(bundle, int8, "int8", threads, max_batch, static_shapes=False))
+                OpenVinoEngine(bundle, int8, "int8", threads, max_batch, static_shapes=False)
+            )
             runners["openvino int8, THROUGHPUT 2 streams, 2 batches in flight"] = concurrent_runner(
-                OpenVinoEngine(bundle, int8, "int8", threads, max_batch, streams=2), 2)
+                OpenVinoEngine(bundle, int8, "int8", threads, max_batch, streams=2), 2
+            )
     return runners
 
 
@@ -91,11 +94,13 @@ def gpu_runners(bundle: Bundle) -> dict[str, Runner]:
     runners = {"onnxruntime fp32": engine_runner(OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", CPU, 0))}
     if "CUDAExecutionProvider" in have:
         runners["onnxruntime CUDA fp32"] = engine_runner(
-            OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CUDAExecutionProvider", *CPU]))
+            OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CUDAExecutionProvider", *CPU])
+        )
     if "TensorrtExecutionProvider" in have:
         for precision in ("fp32", "fp16"):
             runners[f"onnxruntime TensorRT {precision}"] = engine_runner(
-                OnnxRuntimeEngine(bundle, bundle.model_path, precision, ["TensorrtExecutionProvider", *CPU]))
+                OnnxRuntimeEngine(bundle, bundle.model_path, precision, ["TensorrtExecutionProvider", *CPU])
+            )
     return runners
 
 
@@ -120,14 +125,17 @@ def torch_runners(bundle: Bundle, threads: int, checkpoint: Path | None) -> dict
     else:
         model, tag = _random_model(bundle), ", random weights"
     model.eval()
-    names = {"embedding": bundle.manifest.outputs.embedding.onnx_name,
-             **{h.name: h.onnx_name for h in bundle.manifest.outputs.heads}}
+    names = {
+        "embedding": bundle.manifest.outputs.embedding.onnx_name,
+        **{h.name: h.onnx_name for h in bundle.manifest.outputs.heads},
+    }
 
     def make(bf16: bool) -> Runner:
         def run(v: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
             with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 out = model(torch.from_numpy(v), torch.from_numpy(t))
             return {names[k]: x.float().numpy() for k, x in out.items()}
+
         return run
 
     return {f"pytorch eager fp32{tag}": make(False), f"pytorch bf16 autocast{tag}": make(True)}
@@ -139,8 +147,17 @@ def _random_model(bundle: Bundle) -> Any:
 
     a = bundle.manifest.architecture
     heads = tuple((h.name, len(h.labels)) for h in bundle.manifest.outputs.heads)
-    return ViTaPEs(ViTaPEsConfig(img_size=a.img_size, patch_size=a.patch_size, embed_dim=a.embed_dim, depth=a.depth,
-                                 num_heads=a.num_heads, stem_hidden=a.stem_hidden, heads=heads))
+    return ViTaPEs(
+        ViTaPEsConfig(
+            img_size=a.img_size,
+            patch_size=a.patch_size,
+            embed_dim=a.embed_dim,
+            depth=a.depth,
+            num_heads=a.num_heads,
+            stem_hidden=a.stem_hidden,
+            heads=heads,
+        )
+    )
 
 
 def real_inputs(bundle: Bundle, images: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -150,15 +167,16 @@ def real_inputs(bundle: Bundle, images: Path, n: int) -> tuple[np.ndarray, np.nd
     return v, t
 
 
-def time_interleaved(runners: dict[str, Runner], v: np.ndarray, t: np.ndarray, batches: list[int],
-                     repeats: int) -> dict[tuple[str, int], list[float]]:
+def time_interleaved(
+    runners: dict[str, Runner], v: np.ndarray, t: np.ndarray, batches: list[int], repeats: int
+) -> dict[tuple[str, int], list[float]]:
     """Seconds per call; the order rotates each round so drift hits every engine alike."""
     times: dict[tuple[str, int], list[float]] = {(e, b): [] for e in runners for b in batches}
     keys = list(times)
     for name, b in keys:  # warm-up: allocations and kernel selection
         runners[name](v[:b], t[:b])
     for r in range(repeats):
-        for name, b in keys[r % len(keys):] + keys[:r % len(keys)]:
+        for name, b in keys[r % len(keys) :] + keys[: r % len(keys)]:
             start = time.perf_counter()
             runners[name](v[:b], t[:b])
             times[(name, b)].append(time.perf_counter() - start)
@@ -178,7 +196,7 @@ def agreement(reference: dict[str, np.ndarray], other: dict[str, np.ndarray], em
 
 
 def _all_outputs(runner: Runner, v: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
-    outs = [runner(v[i:i + 8], t[i:i + 8]) for i in range(0, len(v), 8)]
+    outs = [runner(v[i : i + 8], t[i : i + 8]) for i in range(0, len(v), 8)]
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
@@ -186,12 +204,25 @@ def flops_per_pair(bundle: Bundle) -> float:
     from model_export.config import ViTaPEsConfig
 
     a = bundle.manifest.architecture
-    return ViTaPEsConfig(img_size=a.img_size, patch_size=a.patch_size, embed_dim=a.embed_dim, depth=a.depth,
-                         num_heads=a.num_heads, stem_hidden=a.stem_hidden).flops_per_pair()
+    return ViTaPEsConfig(
+        img_size=a.img_size,
+        patch_size=a.patch_size,
+        embed_dim=a.embed_dim,
+        depth=a.depth,
+        num_heads=a.num_heads,
+        stem_hidden=a.stem_hidden,
+    ).flops_per_pair()
 
 
-def run_all(runners: dict[str, Runner], bundle: Bundle, v: np.ndarray, t: np.ndarray,
-            batches: list[int], repeats: int, per_call: dict[str, int]) -> list[dict[str, Any]]:
+def run_all(
+    runners: dict[str, Runner],
+    bundle: Bundle,
+    v: np.ndarray,
+    t: np.ndarray,
+    batches: list[int],
+    repeats: int,
+    per_call: dict[str, int],
+) -> list[dict[str, Any]]:
     flops = flops_per_pair(bundle)
     times = time_interleaved(runners, v, t, batches, repeats)
     emb = bundle.manifest.outputs.embedding.onnx_name
@@ -202,9 +233,16 @@ def run_all(runners: dict[str, Runner], bundle: Bundle, v: np.ndarray, t: np.nda
         for b in batches:
             median = float(np.median(times[(name, b)]))
             pairs = b * per_call.get(name, 1)
-            rows.append({"engine": name, "batch": b, "pairs_per_s": round(pairs / median, 2),
-                         "p50_ms": round(median * 1000, 2), "gflop_per_s": round(flops * pairs / median / 1e9, 1),
-                         **agree})
+            rows.append(
+                {
+                    "engine": name,
+                    "batch": b,
+                    "pairs_per_s": round(pairs / median, 2),
+                    "p50_ms": round(median * 1000, 2),
+                    "gflop_per_s": round(flops * pairs / median / 1e9, 1),
+                    **agree,
+                }
+            )
     base = {int(r["batch"]): float(r["pairs_per_s"]) for r in rows if r["engine"] == "onnxruntime fp32"}
     for r in rows:
         r["vs_onnxruntime_fp32"] = round(float(r["pairs_per_s"]) / base[int(r["batch"])], 2)
@@ -212,18 +250,24 @@ def run_all(runners: dict[str, Runner], bundle: Bundle, v: np.ndarray, t: np.nda
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    lines = ["| engine | batch | pairs/s | x ORT fp32 | p50 ms | GFLOP/s | category top-1 agreement "
-             "| min embedding cosine |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| engine | batch | pairs/s | x ORT fp32 | p50 ms | GFLOP/s | category top-1 agreement "
+        "| min embedding cosine |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['engine']} | {r['batch']} | {r['pairs_per_s']} | {r['vs_onnxruntime_fp32']} | "
-                     f"{r['p50_ms']} | {r['gflop_per_s']} | {r.get('category_logits_top1_agreement', '-')} | "
-                     f"{r.get('min_embedding_cosine', '-')} |")
+        lines.append(
+            f"| {r['engine']} | {r['batch']} | {r['pairs_per_s']} | {r['vs_onnxruntime_fp32']} | "
+            f"{r['p50_ms']} | {r['gflop_per_s']} | {r.get('category_logits_top1_agreement', '-')} | "
+            f"{r.get('min_embedding_cosine', '-')} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.engine", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bench.engine", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--bundle", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--checkpoint", help="training checkpoint of the same weights, for the PyTorch rows")
@@ -246,8 +290,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = run_all(runners, bundle, v, t, batches, args.repeats, per_call)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    report = {"bundle": args.bundle, "threads": args.threads, "repeats": args.repeats, "rows": rows,
-              "gflop_per_pair": round(flops_per_pair(bundle) / 1e9, 2)}
+    report = {
+        "bundle": args.bundle,
+        "threads": args.threads,
+        "repeats": args.repeats,
+        "rows": rows,
+        "gflop_per_pair": round(flops_per_pair(bundle) / 1e9, 2),
+    }
     (out / "engine.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "engine.md").write_text(markdown(rows))
     sys.stdout.write(markdown(rows))

@@ -53,7 +53,7 @@ def unit_rows(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
     out = np.empty((n, dim), np.float32)
     for start in range(0, n, 65536):  # in chunks: no float64 copy of the whole matrix
         block = rng.standard_normal((min(65536, n - start), dim), dtype=np.float32)
-        out[start:start + len(block)] = block / np.linalg.norm(block, axis=1, keepdims=True)
+        out[start : start + len(block)] = block / np.linalg.norm(block, axis=1, keepdims=True)
     return out
 
 
@@ -65,7 +65,7 @@ def clustered_rows(rng: np.random.Generator, n: int, dim: int, per_cluster: int 
     for start in range(0, n, 65536):
         rows = np.arange(start, min(start + 65536, n))
         block = centres[rows // per_cluster] + rng.standard_normal((len(rows), dim), dtype=np.float32) * 0.06
-        out[start:start + len(rows)] = block / np.linalg.norm(block, axis=1, keepdims=True)
+        out[start : start + len(rows)] = block / np.linalg.norm(block, axis=1, keepdims=True)
     return out
 
 
@@ -81,14 +81,19 @@ def per_query_ms(snap: Snapshot, queries: np.ndarray, k: int, repeats: int) -> f
 
 def measure(n: int, dim: int, k: int, repeats: int, rng: np.random.Generator) -> dict[str, Any]:
     before = rss_mib()
-    runtime = References(unit_rows(rng, n, dim), np.array([f"r{i}" for i in range(n)], object),
-                         np.array(["L"] * n, object))
+    runtime = References(
+        unit_rows(rng, n, dim), np.array([f"r{i}" for i in range(n)], object), np.array(["L"] * n, object)
+    )
     bundled = empty_references(dim)
     snap = Snapshot.of(bundled, runtime)
     built = rss_mib()
     queries = unit_rows(rng, 8, dim)
-    row: dict[str, Any] = {"references": n, "dim": dim, "matrix_mib": round(runtime.embeddings.nbytes / 2**20, 1),
-                           "rss_growth_mib": round(built - before, 1)}
+    row: dict[str, Any] = {
+        "references": n,
+        "dim": dim,
+        "matrix_mib": round(runtime.embeddings.nbytes / 2**20, 1),
+        "rss_growth_mib": round(built - before, 1),
+    }
     row["search_ms_per_query_batch1"] = round(per_query_ms(snap, queries[:1], k, repeats), 3)
     row["search_ms_per_query_batch8"] = round(per_query_ms(snap, queries, k, repeats), 3)
     t = time.perf_counter()
@@ -119,10 +124,14 @@ def store_plain(url: str, key: tuple[str, str], embeddings: np.ndarray) -> None:
         ensure_schema(conn)
         conn.execute("DELETE FROM vitapes_references WHERE model_name = %s AND model_version = %s", key)
         conn.execute("DELETE FROM vitapes_galleries WHERE model_name = %s AND model_version = %s", key)
-        conn.execute("INSERT INTO vitapes_galleries (model_name, model_version, dim, version) VALUES (%s, %s, %s, 1)",
-                     (*key, embeddings.shape[1]))
-        with conn.cursor().copy("COPY vitapes_references (model_name, model_version, id, label, embedding, version) "
-                                "FROM STDIN (FORMAT BINARY)") as copy:
+        conn.execute(
+            "INSERT INTO vitapes_galleries (model_name, model_version, dim, version) VALUES (%s, %s, %s, 1)",
+            (*key, embeddings.shape[1]),
+        )
+        with conn.cursor().copy(
+            "COPY vitapes_references (model_name, model_version, id, label, embedding, version) "
+            "FROM STDIN (FORMAT BINARY)"
+        ) as copy:
             copy.set_types(["text", "text", "text", "text", "bytea", "int8"])
             for i, row in enumerate(embeddings):
                 copy.write_row((*key, f"r{i}", "L", row.astype("<f4").tobytes(), 1))
@@ -143,12 +152,27 @@ def interleaved(snap: Snapshot, searcher: Any, queries: np.ndarray, k: int) -> d
         recall.append(len({m.id for m in got} & {m.id for m in want}) / len(want))
         top1.append(bool(got) and got[0].id == want[0].id)
     exact, index = statistics.median(exact_ms), statistics.median(index_ms)
-    return {"exact_ms": round(exact, 3), "hnsw_ms": round(index, 3), "exact_over_hnsw": round(exact / index, 1),
-            f"recall_at_{k}": round(float(np.mean(recall)), 4), "top1_agreement": round(float(np.mean(top1)), 4)}
+    return {
+        "exact_ms": round(exact, 3),
+        "hnsw_ms": round(index, 3),
+        "exact_over_hnsw": round(exact / index, 1),
+        f"recall_at_{k}": round(float(np.mean(recall)), 4),
+        "top1_agreement": round(float(np.mean(top1)), 4),
+    }
 
 
-def measure_ann(url: str, n: int, data: str, dim: int, k: int, n_queries: int, efs: list[int],
-                maintenance_mem: str, reuse: bool, rng: np.random.Generator) -> list[dict[str, Any]]:
+def measure_ann(
+    url: str,
+    n: int,
+    data: str,
+    dim: int,
+    k: int,
+    n_queries: int,
+    efs: list[int],
+    maintenance_mem: str,
+    reuse: bool,
+    rng: np.random.Generator,
+) -> list[dict[str, Any]]:
     from service.gallery import ann
     from service.gallery.postgres import connect
 
@@ -166,17 +190,29 @@ def measure_ann(url: str, n: int, data: str, dim: int, k: int, n_queries: int, e
         setup_s = None if reuse else round(time.perf_counter() - t, 1)
     if not status.available:
         raise SystemExit(f"no HNSW index: {status.detail}")
-    snap = Snapshot.of(empty_references(dim), References(emb, np.array([f"r{i}" for i in range(n)], object),
-                                                         np.array(["L"] * n, object)))
+    snap = Snapshot.of(
+        empty_references(dim),
+        References(emb, np.array([f"r{i}" for i in range(n)], object), np.array(["L"] * n, object)),
+    )
     queries = {"near": near(rng, emb, n_queries), "random": unit_rows(rng, n_queries, dim)}
     rows = []
     for ef in efs:
         searcher = ann.Searcher(lambda: connect(url), key, dim, ef)
         try:
             for kind, q in queries.items():
-                rows.append({"references": n, "data": data, "dim": dim, "k": k, "ef_search": ef, "queries": kind,
-                             "stored_s": stored_s, "index_setup_s": setup_s,
-                             **interleaved(snap, searcher, q, k)})
+                rows.append(
+                    {
+                        "references": n,
+                        "data": data,
+                        "dim": dim,
+                        "k": k,
+                        "ef_search": ef,
+                        "queries": kind,
+                        "stored_s": stored_s,
+                        "index_setup_s": setup_s,
+                        **interleaved(snap, searcher, q, k),
+                    }
+                )
                 print(json.dumps(rows[-1]), flush=True)
         finally:
             searcher.close()
@@ -184,8 +220,9 @@ def measure_ann(url: str, n: int, data: str, dim: int, k: int, n_queries: int, e
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.gallery", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bench.gallery", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--sizes", default="10000,100000,1000000", help="reference counts, comma-separated")
     p.add_argument("--dim", type=int, default=384)
     p.add_argument("--k", type=int, default=5, help="matches per query (/predict's default)")
@@ -196,15 +233,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default="clustered,random", help="with --ann: reference sets, comma-separated")
     p.add_argument("--ef", default="40,100", help="with --ann: hnsw.ef_search values, comma-separated")
     p.add_argument("--maintenance-mem", default="3GB", help="with --ann: maintenance_work_mem for the build")
-    p.add_argument("--reuse", action="store_true", help="with --ann: search the galleries an earlier run with "
-                   "the same --sizes and --data stored (the same seed makes the same references)")
+    p.add_argument(
+        "--reuse",
+        action="store_true",
+        help="with --ann: search the galleries an earlier run with "
+        "the same --sizes and --data stored (the same seed makes the same references)",
+    )
     args = p.parse_args(argv)
     rng = np.random.default_rng(0)
     if args.ann:
         efs = [int(e) for e in args.ef.split(",")]
-        ann_rows = [row for n in args.sizes.split(",") for data in args.data.split(",") for row in
-                    measure_ann(args.ann, int(n), data, args.dim, args.k, args.queries, efs, args.maintenance_mem,
-                                args.reuse, rng)]
+        ann_rows = [
+            row
+            for n in args.sizes.split(",")
+            for data in args.data.split(",")
+            for row in measure_ann(
+                args.ann, int(n), data, args.dim, args.k, args.queries, efs, args.maintenance_mem, args.reuse, rng
+            )
+        ]
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "gallery_ann.json").write_text(json.dumps(ann_rows, indent=2) + "\n")
         return 0

@@ -109,15 +109,18 @@ class Progress:
         elapsed = now - self.start
         ok = sum(1 for s in samples if s.status == 200)
         shown = min(elapsed, self.duration)
-        sys.stderr.write(f"\r{self.label}: {shown:5.1f}/{self.duration:.0f}s  requests {len(samples)}"
-                         f"  ok {ok}  errors {len(samples) - ok}  {ok / max(elapsed, 1e-9):7.1f} req/s ")
+        sys.stderr.write(
+            f"\r{self.label}: {shown:5.1f}/{self.duration:.0f}s  requests {len(samples)}"
+            f"  ok {ok}  errors {len(samples) - ok}  {ok / max(elapsed, 1e-9):7.1f} req/s "
+        )
         sys.stderr.flush()
         if force:
             sys.stderr.write("\n")
 
 
-async def closed_loop(pool: Pool, bodies: list[bytes], pairs: int, concurrency: int,
-                      duration: float, progress: bool, timeout_s: float) -> list[Sample]:
+async def closed_loop(
+    pool: Pool, bodies: list[bytes], pairs: int, concurrency: int, duration: float, progress: bool, timeout_s: float
+) -> list[Sample]:
     samples: list[Sample] = []
     t0 = time.perf_counter()
     end = t0 + duration
@@ -135,8 +138,16 @@ async def closed_loop(pool: Pool, bodies: list[bytes], pairs: int, concurrency: 
     return samples
 
 
-async def open_loop(pool: Pool, bodies: list[bytes], pairs: int, rate: float, duration: float,
-                    progress: bool, timeout_s: float, seed: int = 0) -> list[Sample]:
+async def open_loop(
+    pool: Pool,
+    bodies: list[bytes],
+    pairs: int,
+    rate: float,
+    duration: float,
+    progress: bool,
+    timeout_s: float,
+    seed: int = 0,
+) -> list[Sample]:
     rng = random.Random(seed)
     samples: list[Sample] = []
     tasks: set[asyncio.Task[None]] = set()
@@ -176,18 +187,30 @@ def summarise(level: Level) -> dict[str, Any]:
         if s.status != 200:
             errors[str(s.status)] = errors.get(str(s.status), 0) + 1
     return {
-        "mode": level.mode, "target": level.target, "duration_s": level.duration_s,
-        "requests": len(level.samples), "ok": len(ok),
+        "mode": level.mode,
+        "target": level.target,
+        "duration_s": level.duration_s,
+        "requests": len(level.samples),
+        "ok": len(ok),
         "requests_per_s": round(len(ok) / level.duration_s, 3),
         "pairs_per_s": round(sum(s.pairs for s in ok) / level.duration_s, 3),
-        "latency_ms": {"p50": pct(lat, 50), "p90": pct(lat, 90), "p95": pct(lat, 95), "p99": pct(lat, 99),
-                       "max": round(max(lat), 3) if lat else 0.0},
-        "errors": errors, "error_share": round(1 - len(ok) / len(level.samples), 4) if level.samples else 0.0,
-        "server": {"queue_ms_p50": pct([s.queue_ms for s in ok], 50), "queue_ms_p99": pct([s.queue_ms for s in ok], 99),
-                   "inference_ms_p50": pct([s.inference_ms for s in ok], 50),
-                   "total_ms_p50": pct([s.server_total_ms for s in ok], 50),
-                   "batch_size_mean": round(float(np.mean([s.batch_size for s in ok])), 3) if ok else 0.0,
-                   "stats": level.server_stats},
+        "latency_ms": {
+            "p50": pct(lat, 50),
+            "p90": pct(lat, 90),
+            "p95": pct(lat, 95),
+            "p99": pct(lat, 99),
+            "max": round(max(lat), 3) if lat else 0.0,
+        },
+        "errors": errors,
+        "error_share": round(1 - len(ok) / len(level.samples), 4) if level.samples else 0.0,
+        "server": {
+            "queue_ms_p50": pct([s.queue_ms for s in ok], 50),
+            "queue_ms_p99": pct([s.queue_ms for s in ok], 99),
+            "inference_ms_p50": pct([s.inference_ms for s in ok], 50),
+            "total_ms_p50": pct([s.server_total_ms for s in ok], 50),
+            "batch_size_mean": round(float(np.mean([s.batch_size for s in ok])), 3) if ok else 0.0,
+            "stats": level.server_stats,
+        },
     }
 
 
@@ -209,21 +232,36 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
         plan = [("closed", float(c)) for c in args.concurrency] + [("open", r) for r in args.rates]
         for mode, target in plan:
             if mode == "closed":
-                samples = await closed_loop(pool, raws, args.pairs_per_request, int(target), args.duration,
-                                            not args.quiet, args.timeout)
+                samples = await closed_loop(
+                    pool, raws, args.pairs_per_request, int(target), args.duration, not args.quiet, args.timeout
+                )
             else:
-                samples = await open_loop(pool, raws, args.pairs_per_request, target, args.duration,
-                                          not args.quiet, args.timeout)
+                samples = await open_loop(
+                    pool, raws, args.pairs_per_request, target, args.duration, not args.quiet, args.timeout
+                )
             stats = await client.stats()
-            levels.append(Level(mode, target, args.duration, samples,
-                                {"latency": stats.get("latency"), "batches": stats.get("batches"),
-                                 "throughput": stats.get("throughput")}))
+            levels.append(
+                Level(
+                    mode,
+                    target,
+                    args.duration,
+                    samples,
+                    {
+                        "latency": stats.get("latency"),
+                        "batches": stats.get("batches"),
+                        "throughput": stats.get("throughput"),
+                    },
+                )
+            )
             if args.pause > 0:
                 await asyncio.sleep(args.pause)
     pool.close()
-    return {"url": args.url, "model": {"name": model.get("name"), "version": model.get("version"),
-                                       "engine": model.get("engine")},
-            "pairs_per_request": args.pairs_per_request, "levels": [summarise(level) for level in levels]}
+    return {
+        "url": args.url,
+        "model": {"name": model.get("name"), "version": model.get("version"), "engine": model.get("engine")},
+        "pairs_per_request": args.pairs_per_request,
+        "levels": [summarise(level) for level in levels],
+    }
 
 
 def write_outputs(report: dict[str, Any], out: Path) -> list[Path]:
@@ -232,14 +270,46 @@ def write_outputs(report: dict[str, Any], out: Path) -> list[Path]:
     paths[0].write_text(json.dumps(report, indent=2) + "\n")
     with paths[1].open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["mode", "target", "requests", "ok", "requests_per_s", "pairs_per_s", "p50_ms", "p90_ms", "p95_ms",
-                    "p99_ms", "error_share", "errors", "server_queue_ms_p50", "server_inference_ms_p50",
-                    "batch_size_mean"])
+        w.writerow(
+            [
+                "mode",
+                "target",
+                "requests",
+                "ok",
+                "requests_per_s",
+                "pairs_per_s",
+                "p50_ms",
+                "p90_ms",
+                "p95_ms",
+                "p99_ms",
+                "error_share",
+                "errors",
+                "server_queue_ms_p50",
+                "server_inference_ms_p50",
+                "batch_size_mean",
+            ]
+        )
         for lv in report["levels"]:
             lat, srv = lv["latency_ms"], lv["server"]
-            w.writerow([lv["mode"], lv["target"], lv["requests"], lv["ok"], lv["requests_per_s"], lv["pairs_per_s"],
-                        lat["p50"], lat["p90"], lat["p95"], lat["p99"], lv["error_share"], json.dumps(lv["errors"]),
-                        srv["queue_ms_p50"], srv["inference_ms_p50"], srv["batch_size_mean"]])
+            w.writerow(
+                [
+                    lv["mode"],
+                    lv["target"],
+                    lv["requests"],
+                    lv["ok"],
+                    lv["requests_per_s"],
+                    lv["pairs_per_s"],
+                    lat["p50"],
+                    lat["p90"],
+                    lat["p95"],
+                    lat["p99"],
+                    lv["error_share"],
+                    json.dumps(lv["errors"]),
+                    srv["queue_ms_p50"],
+                    srv["inference_ms_p50"],
+                    srv["batch_size_mean"],
+                ]
+            )
     png = plot(report, out / "loadtest.png")
     return paths + ([png] if png else [])
 
@@ -263,8 +333,9 @@ def plot(report: dict[str, Any], path: Path) -> Path | None:
         for q in ("p50", "p99"):
             axes[1].plot(xs, [x["latency_ms"][q] for x in lv], marker, label=f"{mode} {q}")
     axes[0].set(xlabel="concurrency (closed) / offered requests per s (open)", ylabel="pairs/s", title="throughput")
-    axes[1].set(xlabel="concurrency (closed) / offered requests per s (open)", ylabel="ms", title="latency",
-                yscale="log")
+    axes[1].set(
+        xlabel="concurrency (closed) / offered requests per s (open)", ylabel="ms", title="latency", yscale="log"
+    )
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend()
@@ -276,8 +347,9 @@ def plot(report: dict[str, Any], path: Path) -> Path | None:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m bench.loadtest", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bench.loadtest", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--url", default="http://127.0.0.1:8000")
     p.add_argument("--concurrency", default="1,8,32", help="closed-loop levels, comma-separated ('' for none)")
     p.add_argument("--rates", default="", help="open-loop Poisson arrival rates in requests/s, comma-separated")
@@ -285,8 +357,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--warmup", type=float, default=2.0, help="seconds of unmeasured load first")
     p.add_argument("--pause", type=float, default=0.5, help="seconds between levels")
     p.add_argument("--pairs-per-request", type=int, default=1)
-    p.add_argument("--images", default=None,
-                   help="folder of image pairs (Touch-and-Go layout, or like examples/); default: examples/")
+    p.add_argument(
+        "--images",
+        default=None,
+        help="folder of image pairs (Touch-and-Go layout, or like examples/); default: examples/",
+    )
     p.add_argument("--timeout", type=float, default=60.0, help="client timeout per request, s")
     p.add_argument("--out", default="out/loadtest")
     p.add_argument("--allow-remote", action="store_true", help="permit a target that is not loopback")
@@ -311,9 +386,11 @@ def main(argv: list[str] | None = None) -> int:
     paths = write_outputs(report, Path(args.out))
     for lv in report["levels"]:
         lat = lv["latency_ms"]
-        print(f"{lv['mode']:6} {lv['target']:>7g}  {lv['pairs_per_s']:8.2f} pairs/s  "
-              f"{lv['requests_per_s']:8.2f} req/s  "
-              f"p50 {lat['p50']:8.1f} ms  p99 {lat['p99']:8.1f} ms  errors {lv['errors'] or '-'}")
+        print(
+            f"{lv['mode']:6} {lv['target']:>7g}  {lv['pairs_per_s']:8.2f} pairs/s  "
+            f"{lv['requests_per_s']:8.2f} req/s  "
+            f"p50 {lat['p50']:8.1f} ms  p99 {lat['p99']:8.1f} ms  errors {lv['errors'] or '-'}"
+        )
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
 

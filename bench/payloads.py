@@ -25,9 +25,11 @@ def find_pairs(folder: Path, limit: int = 64) -> list[tuple[bytes, bytes]]:
     """(visual, tactile) file bytes of the pairs under `folder`, at most `limit`."""
     pairs = [(v.read_bytes(), t.read_bytes()) for v, t in _layout_pairs(folder)[:limit]]
     if not pairs:
-        raise SystemExit(f"no image pairs under {folder} (want */video_frame/X with */gelsight_frame/X, or "
-                         f"*/visual.jpg with */tactile.png as in examples/); make some with: "
-                         f"python -m model_export synth --out {folder} --n 64")
+        raise SystemExit(
+            f"no image pairs under {folder} (want */video_frame/X with */gelsight_frame/X, or "
+            f"*/visual.jpg with */tactile.png as in examples/); make some with: "
+            f"python -m model_export synth --out {folder} --n 64"
+        )
     return pairs
 
 

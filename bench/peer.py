@@ -69,14 +69,22 @@ def create_peer_app(bundle_dir: Path, threads: int) -> Any:
             preds = {}
             for h in heads:
                 probs = softmax(outs[h.onnx_name][b])
-                preds[h.name] = [{"label": h.labels[j], "score": float(probs[j])}
-                                 for j in np.argsort(-probs)[:body.top_k]]
+                preds[h.name] = [
+                    {"label": h.labels[j], "score": float(probs[j])} for j in np.argsort(-probs)[: body.top_k]
+                ]
             results.append({"predictions": preds, "matches": []})
         # The same response shape as ours (no gallery, no queue), so the same client reads both.
-        timing = {"queue_ms": 0.0, "inference_ms": inference_ms, "batch_size": len(v),
-                  "total_ms": (time.perf_counter() - started) * 1000}
-        return {"model": {"name": bundle.name, "version": bundle.manifest.version}, "results": results,
-                "timing": timing}
+        timing = {
+            "queue_ms": 0.0,
+            "inference_ms": inference_ms,
+            "batch_size": len(v),
+            "total_ms": (time.perf_counter() - started) * 1000,
+        }
+        return {
+            "model": {"name": bundle.name, "version": bundle.manifest.version},
+            "results": results,
+            "timing": timing,
+        }
 
     @app.get("/health/ready")
     def ready() -> dict[str, str]:
@@ -84,8 +92,11 @@ def create_peer_app(bundle_dir: Path, threads: int) -> Any:
 
     @app.get("/model")
     def model() -> dict[str, Any]:
-        return {"name": bundle.name, "version": bundle.manifest.version,
-                "engine": {"runtime": "onnxruntime", "precision": "fp32", "batching": "none (per request)"}}
+        return {
+            "name": bundle.name,
+            "version": bundle.manifest.version,
+            "engine": {"runtime": "onnxruntime", "precision": "fp32", "batching": "none (per request)"},
+        }
 
     @app.get("/stats")
     def stats() -> dict[str, Any]:
@@ -102,8 +113,22 @@ def free_port() -> int:
 
 def start_peer(bundle: str, threads: int) -> tuple[subprocess.Popen[bytes], str]:
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "bench.peer", "serve", "--bundle", bundle, "--port", str(port),
-                             "--threads", str(threads)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bench.peer",
+            "serve",
+            "--bundle",
+            bundle,
+            "--port",
+            str(port),
+            "--threads",
+            str(threads),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     url = f"http://127.0.0.1:{port}"
     if loadtest.wait_ready(url, 60):
         return proc, url
@@ -112,8 +137,21 @@ def start_peer(bundle: str, threads: int) -> tuple[subprocess.Popen[bytes], str]
 
 
 def level(url: str, images: str, concurrency: int, duration: float, out: Path) -> dict[str, Any]:
-    args = loadtest.parse_args(["--url", url, "--images", images, "--concurrency", str(concurrency),
-                                "--duration", str(duration), "--out", str(out), "--quiet"])
+    args = loadtest.parse_args(
+        [
+            "--url",
+            url,
+            "--images",
+            images,
+            "--concurrency",
+            str(concurrency),
+            "--duration",
+            str(duration),
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     report = asyncio.run(loadtest.run(args))
     result: dict[str, Any] = report["levels"][0]
     return result
@@ -132,33 +170,51 @@ def compare(args: argparse.Namespace) -> dict[str, Any]:
             for name, result in (("ours", ours), ("peer", peer)):
                 if not result["ok"]:
                     raise SystemExit(f"{name} answered no request with 200 at {c} clients: {result['errors']}")
-            rows.append({"concurrency": c, "ours_pairs_per_s": ours["pairs_per_s"],
-                         "peer_pairs_per_s": peer["pairs_per_s"],
-                         "ratio": round(ours["pairs_per_s"] / max(peer["pairs_per_s"], 1e-9), 2),
-                         "ours_p50_ms": ours["latency_ms"]["p50"], "peer_p50_ms": peer["latency_ms"]["p50"],
-                         "ours_p99_ms": ours["latency_ms"]["p99"], "peer_p99_ms": peer["latency_ms"]["p99"],
-                         "ours_errors": ours["errors"], "peer_errors": peer["errors"]})
+            rows.append(
+                {
+                    "concurrency": c,
+                    "ours_pairs_per_s": ours["pairs_per_s"],
+                    "peer_pairs_per_s": peer["pairs_per_s"],
+                    "ratio": round(ours["pairs_per_s"] / max(peer["pairs_per_s"], 1e-9), 2),
+                    "ours_p50_ms": ours["latency_ms"]["p50"],
+                    "peer_p50_ms": peer["latency_ms"]["p50"],
+                    "ours_p99_ms": ours["latency_ms"]["p99"],
+                    "peer_p99_ms": peer["latency_ms"]["p99"],
+                    "ours_errors": ours["errors"],
+                    "peer_errors": peer["errors"],
+                }
+            )
             sys.stderr.write(f"concurrency {c}: ours {ours['pairs_per_s']} pairs/s, peer {peer['pairs_per_s']}\n")
     finally:
         proc.terminate()
         proc.wait(timeout=20)
-    return {"ours": args.url, "ours_engine": {k: ours_engine.get(k) for k in ("runtime", "precision", "reason")},
-            "peer": "plain FastAPI, onnxruntime fp32 session once per request", "threads": args.threads,
-            "duration_s": args.duration, "rows": rows}
+    return {
+        "ours": args.url,
+        "ours_engine": {k: ours_engine.get(k) for k in ("runtime", "precision", "reason")},
+        "peer": "plain FastAPI, onnxruntime fp32 session once per request",
+        "threads": args.threads,
+        "duration_s": args.duration,
+        "rows": rows,
+    }
 
 
 def markdown(report: dict[str, Any]) -> str:
-    lines = ["| clients | ours pairs/s | peer pairs/s | ours/peer | ours p50 / p99 ms | peer p50 / p99 ms |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| clients | ours pairs/s | peer pairs/s | ours/peer | ours p50 / p99 ms | peer p50 / p99 ms |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in report["rows"]:
-        lines.append(f"| {r['concurrency']} | {r['ours_pairs_per_s']} | {r['peer_pairs_per_s']} | **{r['ratio']}x** | "
-                     f"{r['ours_p50_ms']} / {r['ours_p99_ms']} | {r['peer_p50_ms']} / {r['peer_p99_ms']} |")
+        lines.append(
+            f"| {r['concurrency']} | {r['ours_pairs_per_s']} | {r['peer_pairs_per_s']} | **{r['ratio']}x** | "
+            f"{r['ours_p50_ms']} / {r['ours_p99_ms']} | {r['peer_p50_ms']} / {r['peer_p99_ms']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.peer", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bench.peer", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = p.add_subparsers(dest="verb", required=True)
     s = sub.add_parser("serve", help="run the plain per-request server")
     c = sub.add_parser("compare", help="ours against the plain server, side by side")
@@ -175,8 +231,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.verb == "serve":
         import uvicorn
 
-        uvicorn.run(create_peer_app(Path(args.bundle), args.threads), host="127.0.0.1", port=args.port,
-                    log_level="warning")
+        uvicorn.run(
+            create_peer_app(Path(args.bundle), args.threads), host="127.0.0.1", port=args.port, log_level="warning"
+        )
         return 0
     report = compare(args)
     out = Path(args.out)

@@ -40,8 +40,9 @@ from service.settings import Settings
 from vitapes_bundle.bundle import load_bundle
 
 
-def raw_engine(bundle_dir: Path, engine: dict[str, Any], threads: int, images: Path, max_batch: int,
-               repeats: int) -> dict[str, float]:
+def raw_engine(
+    bundle_dir: Path, engine: dict[str, Any], threads: int, images: Path, max_batch: int, repeats: int
+) -> dict[str, float]:
     """The raw engine in a child process: its runtime threads (OpenVINO's stay alive and poll) must not
     compete with the server while the HTTP levels run."""
     ctx = multiprocessing.get_context("spawn")
@@ -49,12 +50,20 @@ def raw_engine(bundle_dir: Path, engine: dict[str, Any], threads: int, images: P
         return pool.submit(_raw_engine, bundle_dir, engine, threads, images, max_batch, repeats).result()
 
 
-def _raw_engine(bundle_dir: Path, engine: dict[str, Any], threads: int, images: Path, max_batch: int,
-                repeats: int) -> dict[str, float]:
+def _raw_engine(
+    bundle_dir: Path, engine: dict[str, Any], threads: int, images: Path, max_batch: int, repeats: int
+) -> dict[str, float]:
     bundle = load_bundle(bundle_dir)
-    settings = Settings(model_dir=bundle_dir, runtime=engine["runtime"], precision=engine["precision"],
-                        intra_op_threads=threads, max_batch_size=max_batch, max_pairs_per_request=max_batch,
-                        max_queue_pairs=max(64, max_batch), engine_workers=int(engine.get("streams", 1)))
+    settings = Settings(
+        model_dir=bundle_dir,
+        runtime=engine["runtime"],
+        precision=engine["precision"],
+        intra_op_threads=threads,
+        max_batch_size=max_batch,
+        max_pairs_per_request=max_batch,
+        max_queue_pairs=max(64, max_batch),
+        engine_workers=int(engine.get("streams", 1)),
+    )
     runner = engine_runner(open_engine(settings, bundle)[0])
     v, t = real_inputs(bundle, images, max_batch)
     times = time_interleaved({"raw": runner}, v, t, sorted({1, max_batch}), repeats)
@@ -87,19 +96,28 @@ def http_level(url: str, images: str, out: Path, extra: list[str]) -> dict[str, 
     return level
 
 
-def round_figures(raw_before: dict[str, float], raw_after: dict[str, float], c1: dict[str, Any],
-                  sat: dict[str, Any], cpu: dict[str, float] | None) -> dict[str, Any]:
+def round_figures(
+    raw_before: dict[str, float],
+    raw_after: dict[str, float],
+    c1: dict[str, Any],
+    sat: dict[str, Any],
+    cpu: dict[str, float] | None,
+) -> dict[str, Any]:
     """One round: the HTTP levels against the mean of the raw engine measured just before and after."""
     before, after = raw_before["max_batch_pairs_per_s"], raw_after["max_batch_pairs_per_s"]
     raw_pps, raw_b1 = (before + after) / 2, (raw_before["batch1_ms"] + raw_after["batch1_ms"]) / 2
-    return {"raw_pairs_per_s": [round(before, 2), round(after, 2)],
-            "raw_drift": round(abs(before - after) / raw_pps, 3),  # how far the host moved within the round
-            "service_pairs_per_s": sat["pairs_per_s"], "saturation_ratio": round(sat["pairs_per_s"] / raw_pps, 3),
-            "saturation_p50_ms": sat["latency_ms"]["p50"], "saturation_p99_ms": sat["latency_ms"]["p99"],
-            "server_cpu_core_percent": cpu,
-            "raw_batch1_ms": [round(raw_before["batch1_ms"], 2), round(raw_after["batch1_ms"], 2)],
-            "service_c1_p50_ms": c1["latency_ms"]["p50"],
-            "concurrency_1_gap_ms": round(c1["latency_ms"]["p50"] - raw_b1, 2)}
+    return {
+        "raw_pairs_per_s": [round(before, 2), round(after, 2)],
+        "raw_drift": round(abs(before - after) / raw_pps, 3),  # how far the host moved within the round
+        "service_pairs_per_s": sat["pairs_per_s"],
+        "saturation_ratio": round(sat["pairs_per_s"] / raw_pps, 3),
+        "saturation_p50_ms": sat["latency_ms"]["p50"],
+        "saturation_p99_ms": sat["latency_ms"]["p99"],
+        "server_cpu_core_percent": cpu,
+        "raw_batch1_ms": [round(raw_before["batch1_ms"], 2), round(raw_after["batch1_ms"], 2)],
+        "service_c1_p50_ms": c1["latency_ms"]["p50"],
+        "concurrency_1_gap_ms": round(c1["latency_ms"]["p50"] - raw_b1, 2),
+    }
 
 
 def _median(rounds: list[dict[str, Any]], key: str) -> float:
@@ -107,8 +125,9 @@ def _median(rounds: list[dict[str, Any]], key: str) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.saturation", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bench.saturation", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--url", default="http://127.0.0.1:8000")
     p.add_argument("--bundle", required=True, help="the bundle the server serves")
     p.add_argument("--images", default="data/eval_gelsight")
@@ -134,29 +153,46 @@ def main(argv: list[str] | None = None) -> int:
 
     raws, rounds = [raw()], []
     for r in range(args.rounds):
-        c1 = http_level(args.url, args.images, out / f"round{r}" / "c1",
-                        ["--concurrency", "1", "--duration", str(args.duration)])
+        c1 = http_level(
+            args.url, args.images, out / f"round{r}" / "c1", ["--concurrency", "1", "--duration", str(args.duration)]
+        )
         cpu = ServerCpu(args.url, start_after_s=3.0, seconds=max(1.0, args.duration - 2.0))
-        sat = http_level(args.url, args.images, out / f"round{r}" / "saturation",
-                         ["--concurrency", str(args.saturation_concurrency), "--duration", str(args.duration)])
+        sat = http_level(
+            args.url,
+            args.images,
+            out / f"round{r}" / "saturation",
+            ["--concurrency", str(args.saturation_concurrency), "--duration", str(args.duration)],
+        )
         cpu.join()
         raws.append(raw())
         rounds.append(round_figures(raws[-2], raws[-1], c1, sat, cpu.shares))
     sat_rate = float(np.median([r["service_pairs_per_s"] for r in rounds]))
     overload_rate = 4 * sat_rate  # one pair per request
-    over = http_level(args.url, args.images, out / "overload",
-                      ["--concurrency", "", "--rates", f"{overload_rate:.2f}", "--duration", str(args.duration),
-                       "--warmup", "0"])
+    over = http_level(
+        args.url,
+        args.images,
+        out / "overload",
+        ["--concurrency", "", "--rates", f"{overload_rate:.2f}", "--duration", str(args.duration), "--warmup", "0"],
+    )
     non_503 = {k: v for k, v in over["errors"].items() if k != "503"}
     report = {
-        "url": args.url, "engine": f"{engine['runtime']} {engine['precision']}", "threads": args.threads,
-        "max_batch": max_batch, "concurrency": args.saturation_concurrency, "rounds": rounds,
+        "url": args.url,
+        "engine": f"{engine['runtime']} {engine['precision']}",
+        "threads": args.threads,
+        "max_batch": max_batch,
+        "concurrency": args.saturation_concurrency,
+        "rounds": rounds,
         "saturation_ratio_median": _median(rounds, "saturation_ratio"),
         "concurrency_1_gap_ms_median": _median(rounds, "concurrency_1_gap_ms"),
-        "overload": {"offered_requests_per_s": round(overload_rate, 2), "accepted_p99_ms": over["latency_ms"]["p99"],
-                     "deadline_ms": timeout_ms, "share_503": over["errors"].get("503", 0) / max(1, over["requests"]),
-                     "other_errors": non_503, "accepted_pairs_per_s": over["pairs_per_s"],
-                     "requests": over["requests"]},
+        "overload": {
+            "offered_requests_per_s": round(overload_rate, 2),
+            "accepted_p99_ms": over["latency_ms"]["p99"],
+            "deadline_ms": timeout_ms,
+            "share_503": over["errors"].get("503", 0) / max(1, over["requests"]),
+            "other_errors": non_503,
+            "accepted_pairs_per_s": over["pairs_per_s"],
+            "requests": over["requests"],
+        },
     }
     out.mkdir(parents=True, exist_ok=True)
     (out / "saturation.json").write_text(json.dumps(report, indent=2) + "\n")

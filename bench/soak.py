@@ -60,8 +60,10 @@ def b64(data: bytes) -> str:
 
 def build_corpus(pairs: list[tuple[bytes, bytes]]) -> Corpus:
     v, t = pairs[0]
-    gif = b"GIF89a\x01\x00\x01\x00\x80\x00\x00\x00\x00\x00\xff\xff\xff!\xf9\x04\x01\x00\x00\x00\x00,\x00\x00" \
-          b"\x00\x00\x01\x00\x01\x00\x00\x02\x02D\x01\x00;"
+    gif = (
+        b"GIF89a\x01\x00\x01\x00\x80\x00\x00\x00\x00\x00\xff\xff\xff!\xf9\x04\x01\x00\x00\x00\x00,\x00\x00"
+        b"\x00\x00\x01\x00\x01\x00\x00\x02\x02D\x01\x00;"
+    )
 
     def body(visual: str, tactile: str, n: int = 1) -> bytes:
         return json.dumps({"pairs": [{"visual": visual, "tactile": tactile}] * n}).encode()
@@ -70,17 +72,23 @@ def build_corpus(pairs: list[tuple[bytes, bytes]]) -> Corpus:
     if tactile is None:
         raise SystemExit("the first tactile file is not a decodable image")
     big = cv2.imencode(".png", cv2.resize(tactile, (1920, 1680)), [cv2.IMWRITE_PNG_COMPRESSION, 0])[1].tobytes()
-    bad = [("application/json", body("not base64!", b64(t))),
-           ("application/json", body(b64(b"plain text, not an image" * 10), b64(t))),
-           ("application/json", body(b64(v[: len(v) // 2]), b64(t))),  # truncated JPEG
-           ("application/json", body(b64(gif), b64(t))),
-           ("application/json", b'{"pairs": [{"visual": '),
-           ("application/json", b'{"pairs": []}'),
-           ("text/plain", b"hello"),
-           ("application/json", json.dumps({"pairs": [{"visual": b64(v)}]}).encode())]
-    return Corpus(valid=[body(b64(a), b64(b)) for a, b in pairs], multipart=pairs, bad=bad,
-                  large=json.dumps({"pairs": [{"visual": b64(big), "tactile": b64(big)}] * 2}).encode(),
-                  pairs_over_limit=body(b64(v), b64(t), n=9))
+    bad = [
+        ("application/json", body("not base64!", b64(t))),
+        ("application/json", body(b64(b"plain text, not an image" * 10), b64(t))),
+        ("application/json", body(b64(v[: len(v) // 2]), b64(t))),  # truncated JPEG
+        ("application/json", body(b64(gif), b64(t))),
+        ("application/json", b'{"pairs": [{"visual": '),
+        ("application/json", b'{"pairs": []}'),
+        ("text/plain", b"hello"),
+        ("application/json", json.dumps({"pairs": [{"visual": b64(v)}]}).encode()),
+    ]
+    return Corpus(
+        valid=[body(b64(a), b64(b)) for a, b in pairs],
+        multipart=pairs,
+        bad=bad,
+        large=json.dumps({"pairs": [{"visual": b64(big), "tactile": b64(big)}] * 2}).encode(),
+        pairs_over_limit=body(b64(v), b64(t), n=9),
+    )
 
 
 @dataclass
@@ -123,16 +131,21 @@ class Traffic:
     def oversize(self) -> str:
         choice = random.random()
         if choice < 0.4:  # over the body limit: refused from Content-Length
-            return self._raw(b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-                             b"Content-Length: 999999999\r\n\r\n", read=True)
+            return self._raw(
+                b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                b"Content-Length: 999999999\r\n\r\n",
+                read=True,
+            )
         if choice < 0.6:
             return self._post(self.corpus.pairs_over_limit, "application/json")
         return self._post(self.corpus.large, "application/json")
 
     def disconnect(self) -> str:
         body = random.choice(self.corpus.valid)
-        head = (b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-                + f"Content-Length: {len(body)}\r\n\r\n".encode())
+        head = (
+            b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            + f"Content-Length: {len(body)}\r\n\r\n".encode()
+        )
         if random.random() < 0.5:
             return self._raw(head + body[: len(body) // 2], read=False)  # mid-body
         return self._raw(head + body, read=False)  # before the answer
@@ -156,8 +169,13 @@ class Traffic:
             return type(exc).__name__
 
 
-MIX: list[tuple[str, float]] = [("valid", 0.55), ("multipart", 0.1), ("bad", 0.2), ("oversize", 0.05),
-                                ("disconnect", 0.1)]
+MIX: list[tuple[str, float]] = [
+    ("valid", 0.55),
+    ("multipart", 0.1),
+    ("bad", 0.2),
+    ("oversize", 0.05),
+    ("disconnect", 0.1),
+]
 
 
 def worker(traffic: Traffic, record: Record, stop: threading.Event) -> None:
@@ -192,16 +210,24 @@ def pct(values: list[float], q: float) -> float:
 def summarise(record: Record, duration: float, warmup_s: float, ready: bool) -> dict[str, Any]:
     after = [b for t, b in record.rss if t >= warmup_s]
     base = float(np.median(after[: max(1, len(after) // 10)])) if after else 0.0
-    end = float(np.median(after[-max(1, len(after) // 10):])) if after else 0.0
-    unexpected = {kind: {s: n for s, n in c.items() if s.isdigit() and not (int(s) in ACCEPTED or 400 <= int(s) < 500)}
-                  for kind, c in record.statuses.items()}
+    end = float(np.median(after[-max(1, len(after) // 10) :])) if after else 0.0
+    unexpected = {
+        kind: {s: n for s, n in c.items() if s.isdigit() and not (int(s) in ACCEPTED or 400 <= int(s) < 500)}
+        for kind, c in record.statuses.items()
+    }
     return {
-        "duration_s": duration, "warmup_s": warmup_s, "ready_at_end": ready,
+        "duration_s": duration,
+        "warmup_s": warmup_s,
+        "ready_at_end": ready,
         "statuses": {k: dict(c) for k, c in record.statuses.items()},
         "unexpected_statuses": {k: v for k, v in unexpected.items() if v},
-        "latency_ms": {k: {"p50": pct(v, 50), "p90": pct(v, 90), "p99": pct(v, 99), "n": len(v)}
-                       for k, v in record.latencies.items() if k != "burst"},
-        "rss_after_warmup_mib": round(base / 2**20, 1), "rss_end_mib": round(end / 2**20, 1),
+        "latency_ms": {
+            k: {"p50": pct(v, 50), "p90": pct(v, 90), "p99": pct(v, 99), "n": len(v)}
+            for k, v in record.latencies.items()
+            if k != "burst"
+        },
+        "rss_after_warmup_mib": round(base / 2**20, 1),
+        "rss_end_mib": round(end / 2**20, 1),
         "rss_growth_pct": round((end - base) / base * 100, 2) if base else None,
         "rss_peak_mib": round(max((b for _, b in record.rss), default=0) / 2**20, 1),
         "rss_over_time": record.rss,
@@ -230,7 +256,8 @@ def run(args: argparse.Namespace, url: str, pid: int) -> dict[str, Any]:
         threads: list[tuple[Callable[..., None], tuple[Any, ...]]] = [
             *((worker, (traffic, record, stop)) for _ in range(args.workers)),
             (bursts, (traffic, record, stop, args.burst_every, args.burst_clients)),
-            (sample_rss, (pid, record, stop, t0))]
+            (sample_rss, (pid, record, stop, t0)),
+        ]
         running = [threading.Thread(target=fn, args=a, daemon=True) for fn, a in threads]
         for th in running:
             th.start()
@@ -244,8 +271,9 @@ def run(args: argparse.Namespace, url: str, pid: int) -> dict[str, Any]:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m bench.soak", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bench.soak", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--serve", action="store_true", help="start `python -m service` (VITAPES_* from the environment)")
     p.add_argument("--port", type=int, default=8765, help="port for --serve")
     p.add_argument("--url", default="http://127.0.0.1:8000", help="a running server (without --serve)")
@@ -282,9 +310,11 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "soak.json").write_text(json.dumps(report, indent=1))
-    print(f"{args.duration:g} s: RSS after warm-up {report['rss_after_warmup_mib']} MiB, at the end "
-          f"{report['rss_end_mib']} MiB ({report['rss_growth_pct']}%), peak {report['rss_peak_mib']} MiB; "
-          f"ready at the end: {report['ready_at_end']}; unexpected statuses: {report['unexpected_statuses'] or 'none'}")
+    print(
+        f"{args.duration:g} s: RSS after warm-up {report['rss_after_warmup_mib']} MiB, at the end "
+        f"{report['rss_end_mib']} MiB ({report['rss_growth_pct']}%), peak {report['rss_peak_mib']} MiB; "
+        f"ready at the end: {report['ready_at_end']}; unexpected statuses: {report['unexpected_statuses'] or 'none'}"
+    )
     for kind, counts in report["statuses"].items():
         lat = report["latency_ms"].get(kind, {})
         print(f"  {kind:10} {dict(counts)}  p50 {lat.get('p50', '-')} ms  p99 {lat.get('p99', '-')} ms")

@@ -38,8 +38,10 @@ class _NothingBack(Exception):
 
 
 def request_bytes(host: str, path: str, body: bytes, content_type: str = "application/json") -> bytes:
-    head = (f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: {content_type}\r\n"
-            f"Content-Length: {len(body)}\r\nAccept: application/json\r\n\r\n")
+    head = (
+        f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: {content_type}\r\n"
+        f"Content-Length: {len(body)}\r\nAccept: application/json\r\n\r\n"
+    )
     return head.encode("ascii") + body
 
 
@@ -165,8 +167,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from bench.payloads import EXAMPLES, find_pairs, predict_bodies
 
-    p = argparse.ArgumentParser(prog="python -m bench.wire", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m bench.wire", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--url", default="http://127.0.0.1:8000")
     p.add_argument("--images", default=None)
     p.add_argument("--compare", type=int, default=200, help="requests per client, interleaved")

@@ -17,45 +17,80 @@ def cmd_synth(args: argparse.Namespace) -> int:
     if args.task == "grasp":
         from model_export.grasp_synth import generate_grasps
 
-        print(json.dumps(generate_grasps(Path(args.out), n=args.n, seed=args.seed, sensor=args.sensor,
-                                         per_object=args.contacts, test_fraction=args.test_fraction,
-                                         workers=args.workers)))
+        print(
+            json.dumps(
+                generate_grasps(
+                    Path(args.out),
+                    n=args.n,
+                    seed=args.seed,
+                    sensor=args.sensor,
+                    per_object=args.contacts,
+                    test_fraction=args.test_fraction,
+                    workers=args.workers,
+                )
+            )
+        )
         return 0
     from model_export.materials import TWIN_FEEL_IDS
     from model_export.synth import generate
 
-    stats = generate(Path(args.out), n=args.n, seed=args.seed, sensor=args.sensor,
-                     contacts=args.contacts, test_fraction=args.test_fraction, workers=args.workers,
-                     located=args.located_touch, layout=args.located_layout,
-                     materials=TWIN_FEEL_IDS if args.twins_only else None)
+    stats = generate(
+        Path(args.out),
+        n=args.n,
+        seed=args.seed,
+        sensor=args.sensor,
+        contacts=args.contacts,
+        test_fraction=args.test_fraction,
+        workers=args.workers,
+        located=args.located_touch,
+        layout=args.located_layout,
+        materials=TWIN_FEEL_IDS if args.twins_only else None,
+    )
     print(json.dumps(stats))
     return 0
 
 
 def add_synth(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("synth", help="generate a synthetic visuotactile data set (Touch-and-Go layout; "
-                       "--task grasp: robot grasps in the Calandra layout)")
+    p = sub.add_parser(
+        "synth",
+        help="generate a synthetic visuotactile data set (Touch-and-Go layout; "
+        "--task grasp: robot grasps in the Calandra layout)",
+    )
     p.add_argument("--out", required=True, help="folder to write")
     p.add_argument("--n", type=int, required=True, help="number of visual/tactile pairs")
     p.add_argument("--seed", type=int, default=0, help="seeds instances and contacts; same seed, same files")
     p.add_argument("--sensor", choices=["gelsight", "gelsight_mini"], default="gelsight")
-    p.add_argument("--task", choices=["material", "grasp"], default="material",
-                   help="material: Touch-and-Go pairs; grasp: a camera frame and two GelSight jaws per grasp")
+    p.add_argument(
+        "--task",
+        choices=["material", "grasp"],
+        default="material",
+        help="material: Touch-and-Go pairs; grasp: a camera frame and two GelSight jaws per grasp",
+    )
     p.add_argument("--contacts", type=int, default=8, help="touches (grasps) per object instance")
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of instances in test.txt")
     p.add_argument("--workers", type=int, default=2, help="processes")
-    p.add_argument("--located-touch", action="store_true",
-                   help="material task: the camera shows the touched surface beside a distractor, and the "
-                        "contact sits where the camera sees the touched one (ties camera and tactile "
-                        "locations; see model_export/synth.py)")
-    p.add_argument("--located-layout", choices=["jittered", "halves", "halves-left"], default="jittered",
-                   help="with --located-touch: jittered puts the seam at 40-60%% of the width and the contact "
-                        "at least 4%% clear of it; halves puts the seam in the middle and the contact at "
-                        "30-40%% or 60-70%%; halves-left as halves with the touched surface always on the "
-                        "left (a curriculum's first stage; synth.LOCATED_LAYOUTS)")
-    p.add_argument("--twins-only", action="store_true",
-                   help="material task: only the 8 categories whose feel has a twin (materials.TWIN_FEEL_IDS), "
-                        "where on located data only the contact's place gives the label")
+    p.add_argument(
+        "--located-touch",
+        action="store_true",
+        help="material task: the camera shows the touched surface beside a distractor, and the "
+        "contact sits where the camera sees the touched one (ties camera and tactile "
+        "locations; see model_export/synth.py)",
+    )
+    p.add_argument(
+        "--located-layout",
+        choices=["jittered", "halves", "halves-left"],
+        default="jittered",
+        help="with --located-touch: jittered puts the seam at 40-60%% of the width and the contact "
+        "at least 4%% clear of it; halves puts the seam in the middle and the contact at "
+        "30-40%% or 60-70%%; halves-left as halves with the touched surface always on the "
+        "left (a curriculum's first stage; synth.LOCATED_LAYOUTS)",
+    )
+    p.add_argument(
+        "--twins-only",
+        action="store_true",
+        help="material task: only the 8 categories whose feel has a twin (materials.TWIN_FEEL_IDS), "
+        "where on located data only the contact's place gives the label",
+    )
     p.set_defaults(func=cmd_synth)
 
 
@@ -68,8 +103,11 @@ def cmd_no_contact_frame(args: argparse.Namespace) -> int:
 
 
 def add_no_contact_frame(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("no-contact-frame", help="write a sensor's genuine no-contact frame (taxim's), the "
-                       "reference that --tactile-reference and a bundle's sensors/ subtract")
+    p = sub.add_parser(
+        "no-contact-frame",
+        help="write a sensor's genuine no-contact frame (taxim's), the "
+        "reference that --tactile-reference and a bundle's sensors/ subtract",
+    )
     p.add_argument("--sensor", choices=["gelsight", "gelsight_mini"], required=True)
     p.add_argument("--out", required=True, help="image file to write (.png keeps it lossless)")
     p.set_defaults(func=cmd_no_contact_frame)
@@ -93,21 +131,43 @@ def cmd_train(args: argparse.Namespace) -> int:
     from model_export.config import preset
     from model_export.train import TrainOptions, train
 
-    overrides = {k: v for k, v in {"img_size": args.img_size, "modalities": args.modalities,
-                                   "local_pe": args.local_pe, "global_pe": args.global_pe,
-                                   "stem": args.stem, "sinusoid_scale": args.sinusoid_scale}.items()
-                 if v is not None}
+    overrides = {
+        k: v
+        for k, v in {
+            "img_size": args.img_size,
+            "modalities": args.modalities,
+            "local_pe": args.local_pe,
+            "global_pe": args.global_pe,
+            "stem": args.stem,
+            "sinusoid_scale": args.sinusoid_scale,
+        }.items()
+        if v is not None
+    }
     cfg = preset(args.preset, **overrides)
-    opts = TrainOptions(data=Path(args.data), out=Path(args.out), mode=args.mode.replace("-", "_"),
-                        steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                        weight_decay=args.weight_decay, warmup_steps=args.warmup_steps, seed=args.seed,
-                        bf16=not args.no_bf16, threads=args.threads, max_minutes=args.max_minutes,
-                        init=Path(args.init) if args.init else None, tactile_sensors=args.tactile_sensors,
-                        augment=args.augment, init_heads=args.init_heads, sensor_aug=args.sensor_aug,
-                        save_every=args.save_every, sensor=args.sensor or "",
-                        tied_geometry={"auto": None, "yes": True, "no": False}[args.tied_geometry],
-                        twins_first=args.twins_first,
-                        tactile_reference=Path(args.tactile_reference) if args.tactile_reference else None)
+    opts = TrainOptions(
+        data=Path(args.data),
+        out=Path(args.out),
+        mode=args.mode.replace("-", "_"),
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        warmup_steps=args.warmup_steps,
+        seed=args.seed,
+        bf16=not args.no_bf16,
+        threads=args.threads,
+        max_minutes=args.max_minutes,
+        init=Path(args.init) if args.init else None,
+        tactile_sensors=args.tactile_sensors,
+        augment=args.augment,
+        init_heads=args.init_heads,
+        sensor_aug=args.sensor_aug,
+        save_every=args.save_every,
+        sensor=args.sensor or "",
+        tied_geometry={"auto": None, "yes": True, "no": False}[args.tied_geometry],
+        twins_first=args.twins_first,
+        tactile_reference=Path(args.tactile_reference) if args.tactile_reference else None,
+    )
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
     return 0
@@ -115,12 +175,16 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("train", help="train ViTaPEs (supervised, MAE pretraining, or linear probe)")
-    p.add_argument("--data", required=True, help="data folder: Touch-and-Go, Calandra grasp (*.h5), "
-                   "ObjectFolder Real or YCB-Slide layout (detected)")
+    p.add_argument(
+        "--data",
+        required=True,
+        help="data folder: Touch-and-Go, Calandra grasp (*.h5), ObjectFolder Real or YCB-Slide layout (detected)",
+    )
     p.add_argument("--out", required=True, help="run folder: checkpoints last.* and final.*; resumes")
     p.add_argument("--mode", choices=["supervised", "mae", "linear-probe"], default="supervised")
-    p.add_argument("--preset", default="supervised",
-                   help="minimal | moderate | balanced | extended | supervised | compact | tiny")
+    p.add_argument(
+        "--preset", default="supervised", help="minimal | moderate | balanced | extended | supervised | compact | tiny"
+    )
     p.add_argument("--img-size", type=int, help="override the preset's image size")
     p.add_argument("--modalities", choices=["both", "visual", "tactile"])
     p.add_argument("--local-pe", choices=["learned", "sinusoidal", "none"])
@@ -136,28 +200,60 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-minutes", type=float, default=0.0, help="stop (and save) after this long")
     p.add_argument("--no-bf16", action="store_true", help="train in fp32 instead of bf16 autocast")
-    p.add_argument("--init", help="checkpoint to initialise the encoder from (linear probe, fine-tuning; "
-                   "a 3-channel tactile encoder is inflated to 6 channels for two sensors)")
-    p.add_argument("--augment", type=float, default=1.0,
-                   help="augmentation strength (crop, flip, rotation, brightness; tactile at half); 0: none, "
-                   "for tasks where an object's size or a contact's extent is the signal (grasps)")
-    p.add_argument("--tied-geometry", choices=["auto", "yes", "no"], default="auto",
-                   help="one crop, flip and rotation per pair for both streams (yes), or independent draws "
-                   "(no); auto: yes for `synth --located-touch` data, where a camera location and a "
-                   "tactile location correspond")
-    p.add_argument("--twins-first", type=int, default=0, metavar="STEPS",
-                   help="a curriculum for `synth --located-touch` data: the first STEPS steps draw only the "
-                   "categories whose feel has a twin, where only the contact's place gives the label")
-    p.add_argument("--tactile-sensors", type=int, choices=[0, 1, 2], default=0,
-                   help="grasp data: 2 stacks both jaws (6 channels), 1 uses jaw A only; 0: the data's own")
-    p.add_argument("--init-heads", action="store_true",
-                   help="fine-tuning: take the heads from --init too (where names and shapes match)")
-    p.add_argument("--sensor-aug", type=float, default=0.0, metavar="P",
-                   help="probability per pair of a random sensor look for the tactile frame (other "
-                   "background and colour response; see train.sensor_augment)")
-    p.add_argument("--tactile-reference", metavar="IMAGE",
-                   help="the training sensor's no-contact frame: tactile frames are fed as frame minus it "
-                   "(`no-contact-frame` writes taxim's); --sensor-aug then varies the colour response only")
+    p.add_argument(
+        "--init",
+        help="checkpoint to initialise the encoder from (linear probe, fine-tuning; "
+        "a 3-channel tactile encoder is inflated to 6 channels for two sensors)",
+    )
+    p.add_argument(
+        "--augment",
+        type=float,
+        default=1.0,
+        help="augmentation strength (crop, flip, rotation, brightness; tactile at half); 0: none, "
+        "for tasks where an object's size or a contact's extent is the signal (grasps)",
+    )
+    p.add_argument(
+        "--tied-geometry",
+        choices=["auto", "yes", "no"],
+        default="auto",
+        help="one crop, flip and rotation per pair for both streams (yes), or independent draws "
+        "(no); auto: yes for `synth --located-touch` data, where a camera location and a "
+        "tactile location correspond",
+    )
+    p.add_argument(
+        "--twins-first",
+        type=int,
+        default=0,
+        metavar="STEPS",
+        help="a curriculum for `synth --located-touch` data: the first STEPS steps draw only the "
+        "categories whose feel has a twin, where only the contact's place gives the label",
+    )
+    p.add_argument(
+        "--tactile-sensors",
+        type=int,
+        choices=[0, 1, 2],
+        default=0,
+        help="grasp data: 2 stacks both jaws (6 channels), 1 uses jaw A only; 0: the data's own",
+    )
+    p.add_argument(
+        "--init-heads",
+        action="store_true",
+        help="fine-tuning: take the heads from --init too (where names and shapes match)",
+    )
+    p.add_argument(
+        "--sensor-aug",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="probability per pair of a random sensor look for the tactile frame (other "
+        "background and colour response; see train.sensor_augment)",
+    )
+    p.add_argument(
+        "--tactile-reference",
+        metavar="IMAGE",
+        help="the training sensor's no-contact frame: tactile frames are fed as frame minus it "
+        "(`no-contact-frame` writes taxim's); --sensor-aug then varies the colour response only",
+    )
     p.add_argument("--sensor", help="the name of --tactile-reference's sensor (default: the data's synth.json)")
     p.add_argument("--save-every", type=int, default=200, help="steps between resumable checkpoints")
     p.set_defaults(func=cmd_train)
@@ -182,10 +278,19 @@ def cmd_export(args: argparse.Namespace) -> int:
     metrics = json.loads(Path(args.metrics).read_text()).get("manifest_metrics", {}) if args.metrics else {}
     card = Path(args.card).read_text() if args.card else None
     frames = copy_sensor_frames(meta, Path(args.checkpoint).parent, _sensor_frame_args(args.sensor_frame), out)
-    _, report = export_bundle(model, meta, out, name=args.name or out.name, version=args.version,
-                              references_data=Path(args.references_data) if args.references_data else None,
-                              references_split=args.references_split, per_class=args.per_class,
-                              metrics=metrics, card=card, sensor_frames=frames)
+    _, report = export_bundle(
+        model,
+        meta,
+        out,
+        name=args.name or out.name,
+        version=args.version,
+        references_data=Path(args.references_data) if args.references_data else None,
+        references_split=args.references_split,
+        per_class=args.per_class,
+        metrics=metrics,
+        card=card,
+        sensor_frames=frames,
+    )
     if args.calib_data:
         report["quantize"] = _quantize(out, args.calib_data, args.eval_data, args.method)
     print(json.dumps(report, indent=2))
@@ -199,10 +304,12 @@ def _quantize(bundle: Path, data: str, eval_data: str | None, method: str) -> di
 
 
 def add_quantize_options(p: argparse.ArgumentParser, data_flag: str, required: bool) -> None:
-    p.add_argument(data_flag, required=required,
-                   help="Touch-and-Go style folder: its train split calibrates the int8 model")
-    p.add_argument("--eval-data", help="folder whose test split measures the accuracy gate (default: the "
-                   "calibration folder)")
+    p.add_argument(
+        data_flag, required=required, help="Touch-and-Go style folder: its train split calibrates the int8 model"
+    )
+    p.add_argument(
+        "--eval-data", help="folder whose test split measures the accuracy gate (default: the calibration folder)"
+    )
     p.add_argument("--method", choices=["nncf", "ort-static"], default="nncf")
 
 
@@ -221,8 +328,9 @@ def add_quantize(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
 def cmd_decode_check(args: argparse.Namespace) -> int:
     from model_export.decode_check import decode_check
 
-    report = decode_check(Path(args.bundle), Path(args.data), args.pairs, apply=args.apply,
-                          decode=args.decode, resize=args.resize)
+    report = decode_check(
+        Path(args.bundle), Path(args.data), args.pairs, apply=args.apply, decode=args.decode, resize=args.resize
+    )
     print(json.dumps(report, indent=2))
     return 1 if report["failures"] else 0
 
@@ -230,16 +338,20 @@ def cmd_decode_check(args: argparse.Namespace) -> int:
 def add_decode_check(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     from vitapes_bundle.preprocess import DECODES, RESIZES
 
-    p = sub.add_parser("decode-check", help="measure a faster decoding (large JPEGs at reduced DCT scale, a "
-                       "bilinear resize) against the training's; --apply declares it in the manifest if it "
-                       "passes the accuracy gate")
+    p = sub.add_parser(
+        "decode-check",
+        help="measure a faster decoding (large JPEGs at reduced DCT scale, a "
+        "bilinear resize) against the training's; --apply declares it in the manifest if it "
+        "passes the accuracy gate",
+    )
     p.add_argument("--bundle", required=True)
     p.add_argument("--data", required=True, help="Touch-and-Go style folder; its test split is measured")
     p.add_argument("--pairs", type=int, default=500, help="test pairs, spread over the categories")
     p.add_argument("--decode", choices=DECODES, default="jpeg-dct-scaled", help="the decoding to serve")
     p.add_argument("--resize", choices=sorted(RESIZES), default="cv2.INTER_AREA", help="the resize to serve")
-    p.add_argument("--apply", action="store_true",
-                   help="write preprocess.decode, preprocess.resize and the check if it passes")
+    p.add_argument(
+        "--apply", action="store_true", help="write preprocess.decode, preprocess.resize and the check if it passes"
+    )
     p.set_defaults(func=cmd_decode_check)
 
 
@@ -254,9 +366,14 @@ def add_export(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--per-class", type=int, default=4, help="references per category")
     p.add_argument("--metrics", help="evaluate --json output; its manifest_metrics go into the manifest")
     p.add_argument("--card", help="MODEL_CARD.md to include")
-    p.add_argument("--sensor-frame", action="append", default=[], metavar="NAME=IMAGE",
-                   help="a model trained on difference frames (train --tactile-reference): another sensor's "
-                   "no-contact frame for the bundle's sensors/ (repeatable; the training sensor's comes along)")
+    p.add_argument(
+        "--sensor-frame",
+        action="append",
+        default=[],
+        metavar="NAME=IMAGE",
+        help="a model trained on difference frames (train --tactile-reference): another sensor's "
+        "no-contact frame for the bundle's sensors/ (repeatable; the training sensor's comes along)",
+    )
     add_quantize_options(p, "--calib-data", required=False)
     p.set_defaults(func=cmd_export)
 
@@ -268,8 +385,7 @@ def cmd_references(args: argparse.Namespace) -> int:
 
     folder = Path(args.bundle)
     manifest = json.loads((folder / "manifest.json").read_text())
-    emb, ids, labels = build_references(unsealed_bundle(folder, manifest), Path(args.data), args.split,
-                                        args.per_class)
+    emb, ids, labels = build_references(unsealed_bundle(folder, manifest), Path(args.data), args.split, args.per_class)
     write_references(folder / "references.npz", emb, ids, labels)
     write_manifest(folder, manifest)
     load_bundle(folder)
@@ -289,8 +405,12 @@ def add_references(sub: argparse._SubParsersAction) -> None:  # type: ignore[typ
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from model_export.evaluate import evaluate, write_report
 
-    report = evaluate(Path(args.bundle), Path(args.data), Path(args.cross_data) if args.cross_data else None,
-                      mask_fractions=tuple(float(p) for p in args.mask_fractions.split(",")))
+    report = evaluate(
+        Path(args.bundle),
+        Path(args.data),
+        Path(args.cross_data) if args.cross_data else None,
+        mask_fractions=tuple(float(p) for p in args.mask_fractions.split(",")),
+    )
     if args.json:
         write_report(report, Path(args.json))
     print(json.dumps(report, indent=2))
@@ -303,8 +423,11 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     p.add_argument("--data", required=True, help="folder with test.txt (queries) and train.txt (references)")
     p.add_argument("--cross-data", help="the same contacts rendered by another sensor")
     p.add_argument("--json", help="write the report here")
-    p.add_argument("--mask-fractions", default="0,0.2,0.4,0.6,0.8,1.0",
-                   help="comma-separated fractions of tactile patches blanked for the masking curve")
+    p.add_argument(
+        "--mask-fractions",
+        default="0,0.2,0.4,0.6,0.8,1.0",
+        help="comma-separated fractions of tactile patches blanked for the masking curve",
+    )
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -325,12 +448,23 @@ def add_from_onnx(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
 def cmd_ablate(args: argparse.Namespace) -> int:
     from model_export.ablate import Recipe, ablate, curves_table, init_energy
 
-    recipe = Recipe(data=args.data, eval_data=args.eval_data, cross_data=args.cross_data, out=args.out,
-                    preset=args.preset, img_size=args.img_size, steps=args.steps,
-                    batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
-                    twins_first=args.twins_first, first_stage_data=args.first_stage_data or "",
-                    first_stage_steps=args.first_stage_steps, threads=args.threads,
-                    seeds=tuple(int(s) for s in args.seeds.split(",")))
+    recipe = Recipe(
+        data=args.data,
+        eval_data=args.eval_data,
+        cross_data=args.cross_data,
+        out=args.out,
+        preset=args.preset,
+        img_size=args.img_size,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        warmup_steps=args.warmup_steps,
+        twins_first=args.twins_first,
+        first_stage_data=args.first_stage_data or "",
+        first_stage_steps=args.first_stage_steps,
+        threads=args.threads,
+        seeds=tuple(int(s) for s in args.seeds.split(",")),
+    )
     if bool(recipe.first_stage_data) != (recipe.first_stage_steps > 0):
         raise SystemExit("ablate: --first-stage-data and --first-stage-steps go together")
     if args.init_energy:
@@ -357,19 +491,29 @@ def add_ablate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--warmup-steps", type=int, default=100)
     p.add_argument("--twins-first", type=int, default=0, metavar="STEPS", help="train's --twins-first, every arm")
-    p.add_argument("--first-stage-data", metavar="DATA",
-                   help="a two-stage curriculum: every arm first trains --first-stage-steps on DATA without "
-                        "augmentation (e.g. `synth --located-layout halves-left`), then the recipe from "
-                        "those weights")
+    p.add_argument(
+        "--first-stage-data",
+        metavar="DATA",
+        help="a two-stage curriculum: every arm first trains --first-stage-steps on DATA without "
+        "augmentation (e.g. `synth --located-layout halves-left`), then the recipe from "
+        "those weights",
+    )
     p.add_argument("--first-stage-steps", type=int, default=0, metavar="STEPS")
     p.add_argument("--threads", type=int, default=2, help="train's --threads (1: two ablate processes side by side)")
     p.add_argument("--seeds", default="0,1", help="comma-separated")
     p.add_argument("--only", help="comma-separated arm slugs to run (others are reported if done)")
-    p.add_argument("--init-energy", action="store_true", help="train nothing: print each arm's joint-sequence "
-                   "RMS and input-dependent energy share at initialisation")
-    p.add_argument("--curves", action="store_true", help="train nothing: print a row per run under --out, its "
-                   "training-batch accuracy per stage (log.txt: the last 200 steps, the first step at 90%%) "
-                   "and its test category top-1 with and without touch (eval.json)")
+    p.add_argument(
+        "--init-energy",
+        action="store_true",
+        help="train nothing: print each arm's joint-sequence RMS and input-dependent energy share at initialisation",
+    )
+    p.add_argument(
+        "--curves",
+        action="store_true",
+        help="train nothing: print a row per run under --out, its "
+        "training-batch accuracy per stage (log.txt: the last 200 steps, the first step at 90%%) "
+        "and its test category top-1 with and without touch (eval.json)",
+    )
     p.set_defaults(func=cmd_ablate)
 
 
@@ -383,8 +527,19 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-VERBS = [add_synth, add_no_contact_frame, add_examples, add_train, add_export, add_quantize, add_decode_check,
-         add_references, add_evaluate, add_from_onnx, add_ablate]
+VERBS = [
+    add_synth,
+    add_no_contact_frame,
+    add_examples,
+    add_train,
+    add_export,
+    add_quantize,
+    add_decode_check,
+    add_references,
+    add_evaluate,
+    add_from_onnx,
+    add_ablate,
+]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -41,18 +41,24 @@ ARMS = (
     Arm("no g", ("--stem", "none"), "3-5 below"),
     # Not one of the paper's arms: the sinusoidal arm at the learned tables' initial scale, to tell
     # a PE's kind from its amplitude (models/ABLATIONS.md).
-    Arm("sinusoidal scaled (x0.028)", ("--local-pe", "sinusoidal", "--global-pe", "sinusoidal",
-                                      "--sinusoid-scale", "0.028"), "-"),
+    Arm(
+        "sinusoidal scaled (x0.028)",
+        ("--local-pe", "sinusoidal", "--global-pe", "sinusoidal", "--sinusoid-scale", "0.028"),
+        "-",
+    ),
 )
 
 COLUMNS = (  # (header, key in evaluate's report)
     ("category", "category_top1"),
     # On located-touch data only where the contact sits tells a twin-feel category (evaluate.top1_by_feel).
-    ("category, the 8 twin-feel categories", "twins"), ("category, the 12 others", "others"),
-    ("hardness", "hardness_top1"), ("texture", "texture_top1"),
+    ("category, the 8 twin-feel categories", "twins"),
+    ("category, the 12 others", "others"),
+    ("hardness", "hardness_top1"),
+    ("texture", "texture_top1"),
     ("zero-shot same sensor", "zero_shot_top1_same_sensor"),
     ("zero-shot cross sensor", "zero_shot_top1_cross_sensor"),
-    ("category, 40% tactile masked", "mask_0.4"), ("category, 100% tactile masked", "mask_1.0"),
+    ("category, 40% tactile masked", "mask_0.4"),
+    ("category, 100% tactile masked", "mask_1.0"),
 )
 
 
@@ -84,21 +90,82 @@ class Recipe:
     def commands(self, arm: Arm, seed: int) -> list[list[str]]:
         run = Path(self.out) / f"{self.slug(arm)}-s{seed}"
         py = [sys.executable, "-m", "model_export"]
-        shared = ["--preset", self.preset, "--img-size", str(self.img_size), *arm.flags,
-                  "--batch-size", str(self.batch_size), "--lr", str(self.lr),
-                  "--warmup-steps", str(self.warmup_steps), "--seed", str(seed), "--threads", str(self.threads)]
-        first_stage = [[*py, "train", "--data", self.first_stage_data, "--out", str(run / "stage1"), *shared,
-                        "--steps", str(self.first_stage_steps), "--augment", "0"]] if self.first_stage_steps else []
+        shared = [
+            "--preset",
+            self.preset,
+            "--img-size",
+            str(self.img_size),
+            *arm.flags,
+            "--batch-size",
+            str(self.batch_size),
+            "--lr",
+            str(self.lr),
+            "--warmup-steps",
+            str(self.warmup_steps),
+            "--seed",
+            str(seed),
+            "--threads",
+            str(self.threads),
+        ]
+        first_stage = (
+            [
+                [
+                    *py,
+                    "train",
+                    "--data",
+                    self.first_stage_data,
+                    "--out",
+                    str(run / "stage1"),
+                    *shared,
+                    "--steps",
+                    str(self.first_stage_steps),
+                    "--augment",
+                    "0",
+                ]
+            ]
+            if self.first_stage_steps
+            else []
+        )
         init = ("--init", str(run / "stage1" / "final.safetensors"), "--init-heads") if first_stage else ()
         return [
             *first_stage,
-            [*py, "train", "--data", self.data, "--out", str(run), *shared, "--steps", str(self.steps), *init,
-             *(("--twins-first", str(self.twins_first)) if self.twins_first else ())],
-            [*py, "export", "--checkpoint", str(run / "final.safetensors"), "--out", str(run / "bundle"),
-             "--name", f"ablation-{self.slug(arm)}-s{seed}"],
-            [*py, "evaluate", "--bundle", str(run / "bundle"), "--data", self.eval_data,
-             "--cross-data", self.cross_data, "--json", str(run / "eval.json"),
-             "--mask-fractions", "0,0.4,1.0"],
+            [
+                *py,
+                "train",
+                "--data",
+                self.data,
+                "--out",
+                str(run),
+                *shared,
+                "--steps",
+                str(self.steps),
+                *init,
+                *(("--twins-first", str(self.twins_first)) if self.twins_first else ()),
+            ],
+            [
+                *py,
+                "export",
+                "--checkpoint",
+                str(run / "final.safetensors"),
+                "--out",
+                str(run / "bundle"),
+                "--name",
+                f"ablation-{self.slug(arm)}-s{seed}",
+            ],
+            [
+                *py,
+                "evaluate",
+                "--bundle",
+                str(run / "bundle"),
+                "--data",
+                self.eval_data,
+                "--cross-data",
+                self.cross_data,
+                "--json",
+                str(run / "eval.json"),
+                "--mask-fractions",
+                "0,0.4,1.0",
+            ],
         ]
 
 
@@ -145,16 +212,14 @@ def table(recipe: Recipe, results: dict[tuple[str, int], dict[str, float]]) -> s
                 cells.append(f"{vals[0]:.1f}")
             else:
                 cells.append(f"{sum(vals) / len(vals):.1f} ({min(vals):.1f}-{max(vals):.1f})")
-        lines.append(f"| {arm.name} | {len(runs)}/{len(recipe.seeds)} | " + " | ".join(cells)
-                     + f" | {arm.paper} |")
+        lines.append(f"| {arm.name} | {len(runs)}/{len(recipe.seeds)} | " + " | ".join(cells) + f" | {arm.paper} |")
     return "\n".join(lines) + "\n"
 
 
 def arm_config(arm: Arm) -> dict[str, Any]:
     """The arm's train flags as ViTaPEsConfig overrides ("--local-pe none" -> local_pe="none")."""
     pairs = zip(arm.flags[0::2], arm.flags[1::2], strict=True)
-    return {flag[2:].replace("-", "_"): float(value) if flag == "--sinusoid-scale" else value
-            for flag, value in pairs}
+    return {flag[2:].replace("-", "_"): float(value) if flag == "--sinusoid-scale" else value for flag, value in pairs}
 
 
 def init_energy(recipe: Recipe, batch: int = 16, seed: int = 0) -> str:
@@ -175,7 +240,7 @@ def init_energy(recipe: Recipe, batch: int = 16, seed: int = 0) -> str:
         with torch.no_grad():
             x = model.fuse(model.embed_visual(visual), model.embed_tactile(tactile))
         energy = float(x.pow(2).mean())
-        lines.append(f"| {arm.name} | {energy ** 0.5:.3f} | {float(x.var(0).mean()) / energy:.3f} |")
+        lines.append(f"| {arm.name} | {energy**0.5:.3f} | {float(x.var(0).mean()) / energy:.3f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -190,8 +255,9 @@ def training_curves(log_text: str, window: int = 10, reach: float = 0.9) -> list
         runs[-1].append((int(step), float(acc)))
     curves = []
     for points in runs:
-        means = [sum(a for _, a in points[max(0, i + 1 - window): i + 1]) / min(window, i + 1)
-                 for i in range(len(points))]
+        means = [
+            sum(a for _, a in points[max(0, i + 1 - window) : i + 1]) / min(window, i + 1) for i in range(len(points))
+        ]
         first = next((points[i][0] for i in range(window - 1, len(points)) if means[i] >= reach), None)
         curves.append((points[-1][0], means[-1], first))
     return curves
@@ -202,9 +268,11 @@ def curves_table(out: Path) -> str:
     training (a curriculum's first stage, then the recipe's) and, once evaluated, its test category
     top-1 on the twin-feel categories (all categories where the data has no twin split), with and
     without touch."""
-    lines = ["| run | first stage: training batches, last 200 steps | training: first step at 90% (200-step mean) "
-             "| training: batches, last 200 steps | test category (twins) | the same, 100% tactile masked |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| run | first stage: training batches, last 200 steps | training: first step at 90% (200-step mean) "
+        "| training: batches, last 200 steps | test category (twins) | the same, 100% tactile masked |",
+        "|---|---|---|---|---|---|",
+    ]
     for log in sorted(out.glob("*/log.txt")):
         curves = training_curves(log.read_text(errors="replace"))
         if not curves:
@@ -217,8 +285,11 @@ def curves_table(out: Path) -> str:
             top1 = report.get("category_top1_by_feel", {}).get("twins", report["category_top1"])
             masked = report["tactile_masking_category_top1"]["1.0"]  # all categories; twins-only data: the twins
             test = [f"{100 * top1:.1f}", f"{100 * masked:.1f}"]
-        lines.append(f"| {log.parent.name} | {first_stage} | {first or 'never'} (of {steps}) | {100 * last:.1f} | "
-                     + " | ".join(test) + " |")
+        lines.append(
+            f"| {log.parent.name} | {first_stage} | {first or 'never'} (of {steps}) | {100 * last:.1f} | "
+            + " | ".join(test)
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 

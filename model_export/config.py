@@ -80,8 +80,12 @@ class ViTaPEsConfig:
         """Approximate forward FLOPs (2 x multiply-adds) of one pair: patch embeddings, stem, encoder."""
         D, T, n = self.embed_dim, self.num_tokens, self.patches_per_modality
         patch = 2 * n * D * self.patch_size**2 * (self.visual_channels + self.tactile_channels)
-        stem = {"nonlinear": 4 * T * D * self.stem_hidden, "pe_after": 4 * T * D * self.stem_hidden,
-                "linear": 2 * T * D * D, "none": 0}[self.stem]
+        stem = {
+            "nonlinear": 4 * T * D * self.stem_hidden,
+            "pe_after": 4 * T * D * self.stem_hidden,
+            "linear": 2 * T * D * D,
+            "none": 0,
+        }[self.stem]
         per_block = 2 * T * (4 * D * D + 2 * D * int(D * self.mlp_ratio)) + 4 * T * T * D
         return float(patch + stem + self.depth * per_block)
 
@@ -128,8 +132,14 @@ def compact(**kw: Any) -> ViTaPEsConfig:
 
 def tiny(**kw: Any) -> ViTaPEsConfig:
     """For tests and CI smoke runs only: seconds, not hours."""
-    base: dict[str, Any] = {"img_size": 32, "patch_size": 8, "embed_dim": 32, "depth": 2, "num_heads": 2,
-                            "stem_hidden": 64}
+    base: dict[str, Any] = {
+        "img_size": 32,
+        "patch_size": 8,
+        "embed_dim": 32,
+        "depth": 2,
+        "num_heads": 2,
+        "stem_hidden": 64,
+    }
     base.update(kw)
     return ViTaPEsConfig(preset="tiny", **base)
 

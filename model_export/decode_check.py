@@ -47,26 +47,40 @@ def tactile_spec_as(bundle: Bundle, sensor: str | None, decode: str, resize: str
     return spec.with_reference(load_frame(frame, spec.with_reference(None)))
 
 
-def feeds(bundle: Bundle, root: Path, items: list[TagItem], decode: str, resize: str,
-          batch: int = 8) -> list[dict[str, np.ndarray]]:
+def feeds(
+    bundle: Bundle, root: Path, items: list[TagItem], decode: str, resize: str, batch: int = 8
+) -> list[dict[str, np.ndarray]]:
     """The pairs preprocessed as the service would with `decode` and `resize`, as ONNX input batches."""
     visual = replace(bundle.visual_spec, decode=decode, resize=resize)
     tactile = tactile_spec_as(bundle, data_sensor(root), decode, resize)
 
     def one(item: TagItem) -> tuple[np.ndarray, np.ndarray]:
-        return (preprocess_image(item.visual_path(root).read_bytes(), visual),
-                preprocess_image(item.tactile_path(root).read_bytes(), tactile))
+        return (
+            preprocess_image(item.visual_path(root).read_bytes(), visual),
+            preprocess_image(item.tactile_path(root).read_bytes(), tactile),
+        )
 
     with ThreadPoolExecutor(max_workers=2) as pool:  # cv2 releases the GIL while decoding
         pairs = list(pool.map(one, items))
     names = bundle.manifest.inputs
-    return [{names.visual.onnx_name: np.stack([v for v, _ in pairs[i:i + batch]]),
-             names.tactile.onnx_name: np.stack([t for _, t in pairs[i:i + batch]])}
-            for i in range(0, len(pairs), batch)]
+    return [
+        {
+            names.visual.onnx_name: np.stack([v for v, _ in pairs[i : i + batch]]),
+            names.tactile.onnx_name: np.stack([t for _, t in pairs[i : i + batch]]),
+        }
+        for i in range(0, len(pairs), batch)
+    ]
 
 
-def check_decode(bundle: Bundle, data: Path, limit: int = 500, threads: int = 2, others: bool = True,
-                 decode: str = SCALED, resize: str = AREA) -> tuple[DecodeCheck, dict[str, PrecisionCheck]]:
+def check_decode(
+    bundle: Bundle,
+    data: Path,
+    limit: int = 500,
+    threads: int = 2,
+    others: bool = True,
+    decode: str = SCALED,
+    resize: str = AREA,
+) -> tuple[DecodeCheck, dict[str, PrecisionCheck]]:
     """The gate for serving `decode` and `resize` on ONNX Runtime fp32; and, for the report only,
     every other precision the bundle has, fed frames so decoded, against ONNX Runtime fp32 fed them
     as in training (what the service serves after the change, against what the model card's figures
@@ -81,31 +95,47 @@ def check_decode(bundle: Bundle, data: Path, limit: int = 500, threads: int = 2,
     int8 = bundle.path / INT8_FILE if INT8_FILE in bundle.manifest.files else None
     engines = engines_to_check(bundle, int8, threads) if others else {}
     fp32 = engines.pop(("onnxruntime", "fp32"), None) or OnnxRuntimeEngine(
-        bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads)
+        bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads
+    )
     full = run_engine(fp32, feeds(bundle, data, items, *TRAINED))
     found = compare(bundle, full, run_engine(fp32, scaled_feeds), labels, "onnxruntime", where)
-    check = DecodeCheck(pairs=found.pairs, data=found.data, decode=decode, resize=resize,
-                        top1_agreement=found.top1_agreement,
-                        min_cosine=found.min_cosine, accuracy=found.accuracy,
-                        full_decode_accuracy=found.fp32_accuracy)
-    measured = {f"{runtime} {precision}": compare(bundle, full, run_engine(engine, scaled_feeds), labels,
-                                                  runtime, where)
-                for (runtime, precision), engine in engines.items()}
+    check = DecodeCheck(
+        pairs=found.pairs,
+        data=found.data,
+        decode=decode,
+        resize=resize,
+        top1_agreement=found.top1_agreement,
+        min_cosine=found.min_cosine,
+        accuracy=found.accuracy,
+        full_decode_accuracy=found.fp32_accuracy,
+    )
+    measured = {
+        f"{runtime} {precision}": compare(bundle, full, run_engine(engine, scaled_feeds), labels, runtime, where)
+        for (runtime, precision), engine in engines.items()
+    }
     return check, measured
 
 
-def decode_check(bundle_dir: Path, data: Path, limit: int = 500, apply: bool = False,
-                 decode: str = SCALED, resize: str = AREA) -> dict[str, Any]:
+def decode_check(
+    bundle_dir: Path, data: Path, limit: int = 500, apply: bool = False, decode: str = SCALED, resize: str = AREA
+) -> dict[str, Any]:
     """Measure the check; with `apply` and a pass, declare `decode` and `resize` in the manifest."""
     bundle = load_bundle(bundle_dir)
     sizes = {name: spec.size for name, spec in (("visual", bundle.visual_spec), ("tactile", bundle.tactile_spec))}
     check, others = check_decode(bundle, data, limit, decode=decode, resize=resize)
     failures = check.failures()
-    on_others = {k: {**c.model_dump(exclude={"runtime", "data", "pairs"}), "gate": c.failures() or "passes"}
-                 for k, c in others.items()}
-    report: dict[str, Any] = {"bundle": str(bundle_dir), "input_sizes": sizes, "check": check.model_dump(),
-                              "failures": failures, "applied": False,
-                              "served_decoding_on_other_engines_against_trained_fp32": on_others}
+    on_others = {
+        k: {**c.model_dump(exclude={"runtime", "data", "pairs"}), "gate": c.failures() or "passes"}
+        for k, c in others.items()
+    }
+    report: dict[str, Any] = {
+        "bundle": str(bundle_dir),
+        "input_sizes": sizes,
+        "check": check.model_dump(),
+        "failures": failures,
+        "applied": False,
+        "served_decoding_on_other_engines_against_trained_fp32": on_others,
+    }
     if apply and not failures:
         manifest = json.loads((bundle_dir / MANIFEST).read_text())
         manifest["preprocess"].update(decode=decode, resize=resize, decode_check=check.model_dump())

@@ -37,16 +37,23 @@ class BundleRunner:
         self.engine = engine or OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads)
         self.names = self.engine.output_names
 
-    def run(self, visual_u8: np.ndarray, tactile_u8: np.ndarray, mask_fraction: float = 0.0,
-            seed: int = 0, batch: int = 16, tactile: InputSpec | None = None) -> dict[str, np.ndarray]:
+    def run(
+        self,
+        visual_u8: np.ndarray,
+        tactile_u8: np.ndarray,
+        mask_fraction: float = 0.0,
+        seed: int = 0,
+        batch: int = 16,
+        tactile: InputSpec | None = None,
+    ) -> dict[str, np.ndarray]:
         """uint8 (N, H, W, 3) pairs -> outputs by ONNX name (embedding L2-normalised). tactile: the
         tactile frames' spec (`tactile_spec_of` the data), else the bundle's training sensor's."""
         tactile = tactile or self.bundle.tactile_spec
         rng = np.random.default_rng(seed)
         outs: dict[str, list[np.ndarray]] = {n: [] for n in self.names}
         for start in range(0, len(visual_u8), batch):
-            v = normalise_batch(visual_u8[start:start + batch], self.bundle.visual_spec)
-            t = normalise_stacked(tactile_u8[start:start + batch], tactile)
+            v = normalise_batch(visual_u8[start : start + batch], self.bundle.visual_spec)
+            t = normalise_stacked(tactile_u8[start : start + batch], tactile)
             if mask_fraction > 0:
                 t = mask_patches(t, self.bundle.manifest.architecture.patch_size, mask_fraction, rng)
             for name, value in self.engine.infer({"visual": v, "tactile": t}).items():
@@ -65,7 +72,7 @@ def mask_patches(x: np.ndarray, patch: int, fraction: float, rng: np.random.Gene
     for b in range(B):
         for idx in rng.choice(gh * gw, size=n, replace=False):
             r, c = divmod(int(idx), gw)
-            x[b, :, r * patch:(r + 1) * patch, c * patch:(c + 1) * patch] = 0.0
+            x[b, :, r * patch : (r + 1) * patch, c * patch : (c + 1) * patch] = 0.0
     return x
 
 
@@ -102,8 +109,9 @@ def _load(root: Path, split: str, bundle: Bundle) -> PairSet:
     return data
 
 
-def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
-             mask_fractions: tuple[float, ...] = MASK_FRACTIONS) -> dict[str, Any]:
+def evaluate(
+    bundle_dir: Path, data: Path, cross_data: Path | None = None, mask_fractions: tuple[float, ...] = MASK_FRACTIONS
+) -> dict[str, Any]:
     """Top-1 per head, zero-shot and tactile masking on the primary (first) head of the bundle."""
     bundle = load_bundle(bundle_dir)
     runner = BundleRunner(bundle)
@@ -117,11 +125,15 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
     report: dict[str, Any] = {"bundle": str(bundle_dir), "data": str(data), "test_pairs": len(test)}
     for head, onnx_name in heads.items():
         report[f"{head}_top1"] = top1(out[onnx_name], test.labels[head])
-    if "category" in heads and (split := top1_by_feel(out[heads["category"]], test.labels["category"],
-                                                      test.label_names["category"])) is not None:
+    if (
+        "category" in heads
+        and (split := top1_by_feel(out[heads["category"]], test.labels["category"], test.label_names["category"]))
+        is not None
+    ):
         report["category_top1_by_feel"] = split
-    report[f"{primary}_top1_by_label"] = top1_by_label(out[heads[primary]], test.labels[primary],
-                                                       test.label_names[primary])
+    report[f"{primary}_top1_by_label"] = top1_by_label(
+        out[heads[primary]], test.labels[primary], test.label_names[primary]
+    )
     ref = _load(data, "train", bundle)  # zero-shot references; none in a set of queries only (test fraction 1)
     report["zero_shot_head"] = primary
     report["zero_shot_references"] = len(ref)
@@ -130,10 +142,14 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
         r_labels = ref.labels[primary]
         report["zero_shot_top1_same_sensor"] = zero_shot(out[emb_name], test.labels[primary], refs, r_labels)
     report[f"tactile_masking_{primary}_top1"] = {  # p = 0 is the unmasked pass above
-        f"{p:.1f}": report[f"{primary}_top1"] if p == 0 else
-        top1(runner.run(v, test.tactile, mask_fraction=p, seed=1, tactile=test_tactile)[heads[primary]],
-             test.labels[primary])
-        for p in mask_fractions}
+        f"{p:.1f}": report[f"{primary}_top1"]
+        if p == 0
+        else top1(
+            runner.run(v, test.tactile, mask_fraction=p, seed=1, tactile=test_tactile)[heads[primary]],
+            test.labels[primary],
+        )
+        for p in mask_fractions
+    }
     if cross_data is not None:
         cross = _load(cross_data, "test", bundle)
         c_out = runner.run(cross.visual_or_blank(), cross.tactile, tactile=tactile_spec_of(bundle, cross.sensor))
@@ -141,8 +157,9 @@ def evaluate(bundle_dir: Path, data: Path, cross_data: Path | None = None,
         report[f"cross_sensor_{primary}_top1"] = top1(c_out[heads[primary]], cross.labels[primary])
         if len(ref):
             report["zero_shot_top1_cross_sensor"] = zero_shot(c_out[emb_name], cross.labels[primary], refs, r_labels)
-    report["manifest_metrics"] = {k: round(v, 4) for k, v in report.items()
-                                  if isinstance(v, float) and (k.endswith("top1") or "zero_shot" in k)}
+    report["manifest_metrics"] = {
+        k: round(v, 4) for k, v in report.items() if isinstance(v, float) and (k.endswith("top1") or "zero_shot" in k)
+    }
     return report
 
 

@@ -48,8 +48,9 @@ def _write_pair(out: Path, name: str, visual: np.ndarray, tactile: np.ndarray) -
 
 def _synth_pairs(work: Path, sensor: str = "gelsight") -> list[tuple[str, np.ndarray, np.ndarray]]:
     """(category, visual, tactile) of generator pairs, one per category, first categories first."""
-    generate(work, n=SYNTH_PAIRS * 2, seed=SEED, sensor=sensor, contacts=1, test_fraction=0.0, workers=1,
-             progress=False)
+    generate(
+        work, n=SYNTH_PAIRS * 2, seed=SEED, sensor=sensor, contacts=1, test_fraction=0.0, workers=1, progress=False
+    )
     chosen: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for line in (work / "train.txt").read_text().splitlines():
         rel, material = line.rsplit(",", 1)
@@ -74,22 +75,39 @@ def make_examples(out: Path) -> list[dict[str, Any]]:
     for category, visual, tactile in synth:
         name = f"synth-{category.lower().replace(' ', '-')}"
         _write_pair(out, name, visual, tactile)
-        index.append({"name": name, "label": category, "visual": "generator (model_export.synth)",
-                      "tactile": "generator (model_export.synth), GelSight"})
+        index.append(
+            {
+                "name": name,
+                "label": category,
+                "visual": "generator (model_export.synth)",
+                "tactile": "generator (model_export.synth), GelSight",
+            }
+        )
     frames = real_frames("gelsight")
     for k, frame in enumerate(TAXIM_FRAMES):
         category, visual, _ = synth[k % len(synth)]
         name = f"taxim-press-{frame}"
         _write_pair(out, name, visual, frames[frame])
-        index.append({"name": name, "label": None,
-                      "visual": f"generator (model_export.synth), the camera frame of synth-"
-                                f"{category.lower().replace(' ', '-')}",
-                      "tactile": f"genuine GelSight frame {frame} of taxim's calib/gelsight/dataPack.npz"})
+        index.append(
+            {
+                "name": name,
+                "label": None,
+                "visual": f"generator (model_export.synth), the camera frame of synth-"
+                f"{category.lower().replace(' ', '-')}",
+                "tactile": f"genuine GelSight frame {frame} of taxim's calib/gelsight/dataPack.npz",
+            }
+        )
     name = f"synth-{MINI_OF.lower()}-mini"
     _write_pair(out, name, *mini[MINI_OF])
-    index.append({"name": name, "label": MINI_OF, "visual": "generator (model_export.synth)",
-                  "tactile": "generator (model_export.synth), GelSight Mini: the same touch as "
-                             f"synth-{MINI_OF.lower()}", "sensor": "gelsight_mini"})
+    index.append(
+        {
+            "name": name,
+            "label": MINI_OF,
+            "visual": "generator (model_export.synth)",
+            "tactile": f"generator (model_export.synth), GelSight Mini: the same touch as synth-{MINI_OF.lower()}",
+            "sensor": "gelsight_mini",
+        }
+    )
     for entry in index:
         entry.update({"files": {"visual": f"{entry['name']}/visual.jpg", "tactile": f"{entry['name']}/tactile.png"}})
     (out / "index.json").write_text(json.dumps(index, indent=2) + "\n")

@@ -63,8 +63,16 @@ def export_onnx(model: ViTaPEs, path: Path) -> float:
     dynamic = {n: {0: "batch"} for n in ["visual", "tactile", *names]}
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
-        torch.onnx.export(_OnnxWrapper(model), example, str(path), input_names=["visual", "tactile"],
-                          output_names=names, dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
+        torch.onnx.export(
+            _OnnxWrapper(model),
+            example,
+            str(path),
+            input_names=["visual", "tactile"],
+            output_names=names,
+            dynamic_axes=dynamic,
+            opset_version=OPSET,
+            dynamo=False,
+        )
     proto = onnx.load(str(path))
     _fix_output_widths(proto, model)
     onnx.save(proto, str(path))
@@ -78,8 +86,10 @@ def _fix_output_widths(proto: onnx.ModelProto, model: ViTaPEs) -> None:
     """Write each output's width into the graph. The TorchScript exporter leaves it symbolic where
     no layer fixes it (with stem "none" the embedding comes straight from a Gather), and the
     service refuses a bundle whose output shapes disagree with its manifest."""
-    widths = {"embedding": model.cfg.embed_dim,
-              **{f"{name}_logits": layer.out_features for name, layer in model.heads.items()}}
+    widths = {
+        "embedding": model.cfg.embed_dim,
+        **{f"{name}_logits": layer.out_features for name, layer in model.heads.items()},
+    }
     for output in proto.graph.output:
         dim = output.type.tensor_type.shape.dim[1]
         if dim.HasField("dim_param"):
@@ -87,8 +97,9 @@ def _fix_output_widths(proto: onnx.ModelProto, model: ViTaPEs) -> None:
         dim.dim_value = widths[output.name]
 
 
-def parity(model: ViTaPEs, onnx_path: Path, batches: tuple[int, ...] = PARITY_BATCHES,
-           seed: int = 0) -> dict[str, float]:
+def parity(
+    model: ViTaPEs, onnx_path: Path, batches: tuple[int, ...] = PARITY_BATCHES, seed: int = 0
+) -> dict[str, float]:
     """Max abs difference between torch and ONNX Runtime per output, over the given batch sizes."""
     cfg = model.cfg
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
@@ -111,36 +122,72 @@ def check_parity(diffs: dict[str, float]) -> None:
         raise RuntimeError(f"ONNX Runtime differs from torch by more than {PARITY_TOLERANCE}: {bad}")
 
 
-def manifest_for(model: ViTaPEs, meta: dict[str, Any], name: str, version: str,
-                 metrics: dict[str, float], sensor_frames: dict[str, str] | None = None) -> dict[str, Any]:
+def manifest_for(
+    model: ViTaPEs,
+    meta: dict[str, Any],
+    name: str,
+    version: str,
+    metrics: dict[str, float],
+    sensor_frames: dict[str, str] | None = None,
+) -> dict[str, Any]:
     """The manifest without its file sums, validated by the service's own schema (vitapes_bundle.bundle).
     sensor_frames: sensor name -> its no-contact frame's file in the bundle, for a model trained on
     difference frames (the checkpoint's `inputs.tactile.reference_sensor` names the training one)."""
     cfg = model.cfg
     labels = meta["labels"]
-    inputs = {m: {"onnx_name": m, "size": list(meta["inputs"][m]["size"]),
-                  "mean": list(meta["inputs"][m]["mean"]), "std": list(meta["inputs"][m]["std"])}
-              for m in ("visual", "tactile")}
+    inputs = {
+        m: {
+            "onnx_name": m,
+            "size": list(meta["inputs"][m]["size"]),
+            "mean": list(meta["inputs"][m]["mean"]),
+            "std": list(meta["inputs"][m]["std"]),
+        }
+        for m in ("visual", "tactile")
+    }
     if cfg.tactile_channels == 6:  # two sensors: the second frame fills channels 3-5 of the same input
         inputs["tactile"]["channels"] = [0, 3]
         inputs["tactile_b"] = {**inputs["tactile"], "channels": [3, 6]}
-    manifest = Manifest.model_validate({
-        "format": FORMAT, "name": name, "version": version,
-        "architecture": {"preset": cfg.preset, "img_size": cfg.img_size, "patch_size": cfg.patch_size,
-                         "embed_dim": cfg.embed_dim, "depth": cfg.depth, "num_heads": cfg.num_heads,
-                         "stem_hidden": cfg.stem_hidden, "cls_token": True, "local_pe": cfg.local_pe,
-                         "global_pe": cfg.global_pe, "stem": cfg.stem, "modalities": cfg.modalities,
-                         "tactile_channels": cfg.tactile_channels, "sinusoid_scale": cfg.sinusoid_scale},
-        "inputs": inputs,
-        "preprocess": {"color": "RGB", "scale": "1/255", "resize": "cv2.INTER_AREA",
-                       **tactile_reference_entry(meta, sensor_frames or {})},
-        "outputs": {"embedding": {"onnx_name": "embedding", "dim": cfg.embed_dim},
-                    "heads": [{"name": h, "onnx_name": f"{h}_logits", "labels": list(labels[h])}
-                              for h, _ in cfg.heads]},
-        "files": {},
-        "training": {"data": meta.get("data", "unknown"), "metrics": metrics,
-                     "steps": meta.get("step"), "train_seconds": round(float(meta.get("elapsed_s", 0)), 1)},
-    })
+    manifest = Manifest.model_validate(
+        {
+            "format": FORMAT,
+            "name": name,
+            "version": version,
+            "architecture": {
+                "preset": cfg.preset,
+                "img_size": cfg.img_size,
+                "patch_size": cfg.patch_size,
+                "embed_dim": cfg.embed_dim,
+                "depth": cfg.depth,
+                "num_heads": cfg.num_heads,
+                "stem_hidden": cfg.stem_hidden,
+                "cls_token": True,
+                "local_pe": cfg.local_pe,
+                "global_pe": cfg.global_pe,
+                "stem": cfg.stem,
+                "modalities": cfg.modalities,
+                "tactile_channels": cfg.tactile_channels,
+                "sinusoid_scale": cfg.sinusoid_scale,
+            },
+            "inputs": inputs,
+            "preprocess": {
+                "color": "RGB",
+                "scale": "1/255",
+                "resize": "cv2.INTER_AREA",
+                **tactile_reference_entry(meta, sensor_frames or {}),
+            },
+            "outputs": {
+                "embedding": {"onnx_name": "embedding", "dim": cfg.embed_dim},
+                "heads": [{"name": h, "onnx_name": f"{h}_logits", "labels": list(labels[h])} for h, _ in cfg.heads],
+            },
+            "files": {},
+            "training": {
+                "data": meta.get("data", "unknown"),
+                "metrics": metrics,
+                "steps": meta.get("step"),
+                "train_seconds": round(float(meta.get("elapsed_s", 0)), 1),
+            },
+        }
+    )
     return manifest.model_dump(mode="json")
 
 
@@ -149,14 +196,15 @@ def tactile_reference_entry(meta: dict[str, Any], sensor_frames: dict[str, str])
     trained_on = meta["inputs"]["tactile"].get("reference_sensor")
     if trained_on is None:
         if sensor_frames:
-            raise ValueError("--sensor-frame: this checkpoint was trained on tactile frames as they are "
-                             "(no --tactile-reference); it takes no sensor frames")
+            raise ValueError(
+                "--sensor-frame: this checkpoint was trained on tactile frames as they are "
+                "(no --tactile-reference); it takes no sensor frames"
+            )
         return {}
     return {"tactile_reference": {"mode": "subtract", "trained_on": trained_on, "frames": sensor_frames}}
 
 
-def copy_sensor_frames(meta: dict[str, Any], checkpoint_dir: Path, extra: dict[str, Path],
-                       out: Path) -> dict[str, str]:
+def copy_sensor_frames(meta: dict[str, Any], checkpoint_dir: Path, extra: dict[str, Path], out: Path) -> dict[str, str]:
     """Copy the training sensor's no-contact frame (kept beside the checkpoint) and `extra` ones into
     `out`/sensors/ -> sensor name -> file in the bundle."""
     tactile = meta["inputs"]["tactile"]
@@ -164,8 +212,10 @@ def copy_sensor_frames(meta: dict[str, Any], checkpoint_dir: Path, extra: dict[s
     if "reference_sensor" in tactile:
         trained_on = tactile["reference_sensor"]
         if trained_on in frames:
-            raise ValueError(f"--sensor-frame {trained_on}: that is the training sensor, whose frame the "
-                             "checkpoint brings; a unit of your own goes in VITAPES_SENSOR_FRAMES at serving")
+            raise ValueError(
+                f"--sensor-frame {trained_on}: that is the training sensor, whose frame the "
+                "checkpoint brings; a unit of your own goes in VITAPES_SENSOR_FRAMES at serving"
+            )
         frames[trained_on] = checkpoint_dir / tactile["reference_file"]
     written = {}
     for sensor, source in sorted(frames.items()):
@@ -183,11 +233,19 @@ def write_references(path: Path, embeddings: np.ndarray, ids: list[str], labels:
     np.savez(path, embeddings=emb, ids=np.array(ids, dtype=str), labels=np.array(labels, dtype=str))
 
 
-def export_bundle(model: ViTaPEs, meta: dict[str, Any], out: Path, name: str, version: str,
-                  references_data: Path | None = None, references_split: str = "test",
-                  per_class: int = 4, metrics: dict[str, float] | None = None,
-                  card: str | None = None, sensor_frames: dict[str, str] | None = None
-                  ) -> tuple[Bundle, dict[str, Any]]:
+def export_bundle(
+    model: ViTaPEs,
+    meta: dict[str, Any],
+    out: Path,
+    name: str,
+    version: str,
+    references_data: Path | None = None,
+    references_split: str = "test",
+    per_class: int = 4,
+    metrics: dict[str, float] | None = None,
+    card: str | None = None,
+    sensor_frames: dict[str, str] | None = None,
+) -> tuple[Bundle, dict[str, Any]]:
     """Export, check, and write a complete bundle to `out`; returns the loaded bundle and a report.
     sensor_frames: as `copy_sensor_frames` wrote them into `out`."""
     from model_export.references import build_references, unsealed_bundle
@@ -199,17 +257,23 @@ def export_bundle(model: ViTaPEs, meta: dict[str, Any], out: Path, name: str, ve
     logger.info("exported %s in %.1fs; parity %s", out / "model.onnx", seconds, diffs)
     manifest = manifest_for(model, meta, name, version, metrics or {}, sensor_frames)
     if references_data is not None:
-        emb, ids, labels = build_references(unsealed_bundle(out, manifest), references_data,
-                                            references_split, per_class)
+        emb, ids, labels = build_references(
+            unsealed_bundle(out, manifest), references_data, references_split, per_class
+        )
     else:
         emb, ids, labels = np.zeros((0, model.cfg.embed_dim), np.float32), [], []
     write_references(out / "references.npz", emb, ids, labels)
     if card is not None:
         (out / "MODEL_CARD.md").write_text(card)
     elif not (out / "MODEL_CARD.md").exists():
-        (out / "MODEL_CARD.md").write_text(f"# {name} {version}\n\nExported from a checkpoint; "
-                                           "no evaluation recorded yet.\n")
+        (out / "MODEL_CARD.md").write_text(
+            f"# {name} {version}\n\nExported from a checkpoint; no evaluation recorded yet.\n"
+        )
     write_manifest(out, manifest)
     bundle = load_bundle(out)
-    return bundle, {"export_seconds": round(seconds, 2), "parity_max_abs": diffs,
-                    "onnx_bytes": (out / "model.onnx").stat().st_size, "references": len(ids)}
+    return bundle, {
+        "export_seconds": round(seconds, 2),
+        "parity_max_abs": diffs,
+        "onnx_bytes": (out / "model.onnx").stat().st_size,
+        "references": len(ids),
+    }

@@ -39,7 +39,7 @@ def onnx_state_dict(proto: onnx.ModelProto) -> dict[str, torch.Tensor]:
     for node in proto.graph.node:
         for name in node.input:
             consumers.setdefault(name, []).append(node)
-    state = {k[len(PREFIX):]: torch.from_numpy(v.copy()) for k, v in inits.items() if k.startswith(PREFIX)}
+    state = {k[len(PREFIX) :]: torch.from_numpy(v.copy()) for k, v in inits.items() if k.startswith(PREFIX)}
     for node in proto.graph.node:
         if node.op_type != "MatMul" or node.input[1] not in inits or node.input[1].startswith(PREFIX):
             continue
@@ -47,15 +47,28 @@ def onnx_state_dict(proto: onnx.ModelProto) -> dict[str, torch.Tensor]:
         biases = [i for n in adds for i in n.input if i.startswith(PREFIX) and i.endswith(".bias")]
         if len(biases) != 1:
             raise ValueError(f"cannot name the weight {node.input[1]}: its MatMul feeds biases {biases}")
-        weight = biases[0][len(PREFIX):-len(".bias")] + ".weight"
+        weight = biases[0][len(PREFIX) : -len(".bias")] + ".weight"
         state[weight] = torch.from_numpy(inits[node.input[1]].T.copy())
     return state
 
 
 def config_of(architecture: dict[str, Any], heads: list[dict[str, Any]]) -> ViTaPEsConfig:
     """The manifest's architecture and heads -> the model configuration."""
-    keys = ("preset", "img_size", "patch_size", "embed_dim", "depth", "num_heads", "stem_hidden",
-            "local_pe", "global_pe", "stem", "modalities", "tactile_channels", "sinusoid_scale")
+    keys = (
+        "preset",
+        "img_size",
+        "patch_size",
+        "embed_dim",
+        "depth",
+        "num_heads",
+        "stem_hidden",
+        "local_pe",
+        "global_pe",
+        "stem",
+        "modalities",
+        "tactile_channels",
+        "sinusoid_scale",
+    )
     fields = {k: architecture[k] for k in keys if k in architecture}
     return ViTaPEsConfig(**fields, heads=tuple((h["name"], len(h["labels"])) for h in heads))
 
@@ -68,8 +81,10 @@ def load_bundle_model(bundle: Path) -> tuple[ViTaPEs, dict[str, Any]]:
     state = onnx_state_dict(onnx.load(str(bundle / "model.onnx")))
     expected = set(model.state_dict())
     if set(state) != expected:
-        raise ValueError(f"{bundle / 'model.onnx'}: weights do not match the manifest's architecture "
-                         f"(missing {sorted(expected - set(state))[:3]}, extra {sorted(set(state) - expected)[:3]})")
+        raise ValueError(
+            f"{bundle / 'model.onnx'}: weights do not match the manifest's architecture "
+            f"(missing {sorted(expected - set(state))[:3]}, extra {sorted(set(state) - expected)[:3]})"
+        )
     model.load_state_dict(state)
     return model.eval(), manifest
 
@@ -83,8 +98,13 @@ def parity_with_onnx(model: ViTaPEs, onnx_path: Path, batch: int = 3, seed: int 
     with torch.no_grad():
         out = model(v, t)
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    got = dict(zip([o.name for o in session.get_outputs()],
-                   session.run(None, {"visual": v.numpy(), "tactile": t.numpy()}), strict=True))
+    got = dict(
+        zip(
+            [o.name for o in session.get_outputs()],
+            session.run(None, {"visual": v.numpy(), "tactile": t.numpy()}),
+            strict=True,
+        )
+    )
     ref = {"embedding": out["embedding"], **{f"{h}_logits": out[h] for h in model.heads}}
     return max(float(np.abs(ref[name].numpy() - got[name]).max()) for name in ref)
 
@@ -96,23 +116,36 @@ def checkpoint_from_bundle(bundle: Path, out: Path) -> dict[str, Any]:
     model, manifest = load_bundle_model(bundle)
     diff = parity_with_onnx(model, bundle / "model.onnx")
     if diff > PARITY_TOLERANCE:
-        raise RuntimeError(f"rebuilt model differs from {bundle / 'model.onnx'} by {diff:.2e} "
-                           f"(> {PARITY_TOLERANCE})")
-    inputs = {m: {"size": list(manifest["inputs"][m]["size"]), "mean": list(manifest["inputs"][m]["mean"]),
-                  "std": list(manifest["inputs"][m]["std"])} for m in ("visual", "tactile")}
+        raise RuntimeError(f"rebuilt model differs from {bundle / 'model.onnx'} by {diff:.2e} (> {PARITY_TOLERANCE})")
+    inputs = {
+        m: {
+            "size": list(manifest["inputs"][m]["size"]),
+            "mean": list(manifest["inputs"][m]["mean"]),
+            "std": list(manifest["inputs"][m]["std"]),
+        }
+        for m in ("visual", "tactile")
+    }
     if reference := manifest["preprocess"].get("tactile_reference"):  # difference frames: keep the frame
         frame = bundle / reference["frames"][reference["trained_on"]]
         copy = out.parent / f"{out.name}.tactile_reference_{reference['trained_on']}{frame.suffix}"
         out.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(frame, copy)
         inputs["tactile"].update(reference_sensor=reference["trained_on"], reference_file=copy.name)
-    meta = {"config": model.cfg.to_dict(), "mode": "supervised",
-            "data": manifest.get("training", {}).get("data", "unknown"),
-            "labels": {h["name"]: h["labels"] for h in manifest["outputs"]["heads"]},
-            "inputs": inputs, "step": manifest.get("training", {}).get("steps", 0),
-            "source": {"bundle": str(bundle), "version": manifest["version"],
-                       "model.onnx sha256": manifest["files"]["model.onnx"]["sha256"]}}
+    meta = {
+        "config": model.cfg.to_dict(),
+        "mode": "supervised",
+        "data": manifest.get("training", {}).get("data", "unknown"),
+        "labels": {h["name"]: h["labels"] for h in manifest["outputs"]["heads"]},
+        "inputs": inputs,
+        "step": manifest.get("training", {}).get("steps", 0),
+        "source": {
+            "bundle": str(bundle),
+            "version": manifest["version"],
+            "model.onnx sha256": manifest["files"]["model.onnx"]["sha256"],
+        },
+    }
     save_checkpoint(out, model, meta)
-    logger.info("wrote %s from %s %s; max abs difference to ONNX Runtime %.2e", out, manifest["name"],
-                manifest["version"], diff)
+    logger.info(
+        "wrote %s from %s %s; max abs difference to ONNX Runtime %.2e", out, manifest["name"], manifest["version"], diff
+    )
     return {"checkpoint": str(out.with_suffix(".safetensors")), "parity_max_abs": diff}

@@ -62,13 +62,41 @@ logger = logging.getLogger(__name__)
 
 G = 9.81
 # Coulomb friction of the material's surface against the gel's skin, by feel.
-FRICTION = {"flat": 0.35, "orange": 0.5, "fine_grain": 0.75, "bumps": 0.6, "coarse_grain": 0.8,
-            "rubber": 1.1, "weave_fine": 0.6, "weave_coarse": 0.7, "soil": 0.55, "sand": 0.65,
-            "grass": 0.5, "leaf": 0.45, "wood": 0.5, "bark": 0.85, "cells": 0.6, "hatch": 0.55}
+FRICTION = {
+    "flat": 0.35,
+    "orange": 0.5,
+    "fine_grain": 0.75,
+    "bumps": 0.6,
+    "coarse_grain": 0.8,
+    "rubber": 1.1,
+    "weave_fine": 0.6,
+    "weave_coarse": 0.7,
+    "soil": 0.55,
+    "sand": 0.65,
+    "grass": 0.5,
+    "leaf": 0.45,
+    "wood": 0.5,
+    "bark": 0.85,
+    "cells": 0.6,
+    "hatch": 0.55,
+}
 # Density in g/cm^3 of a hollow or solid object of the material, by look (shared looks, shared rho).
-DENSITY = {"grey_speckle": 1.8, "plastic": 0.7, "glass": 1.2, "wood": 1.0, "metal": 2.0, "brick": 1.8,
-           "tile": 1.6, "leather": 0.6, "fabric": 0.3, "paper": 0.4, "soil": 1.4, "green": 0.3,
-           "gravel": 1.8, "other": 0.8}
+DENSITY = {
+    "grey_speckle": 1.8,
+    "plastic": 0.7,
+    "glass": 1.2,
+    "wood": 1.0,
+    "metal": 2.0,
+    "brick": 1.8,
+    "tile": 1.6,
+    "leather": 0.6,
+    "fabric": 0.3,
+    "paper": 0.4,
+    "soil": 1.4,
+    "green": 0.3,
+    "gravel": 1.8,
+    "other": 0.8,
+}
 PX_PER_MM = 1.6  # camera scale at the table
 FORCE_N = (1.5, 10.0)  # per-jaw normal force: the range of the patch model below
 GENTLE_N, FIRM_N = (1.5, 3.0), (6.0, 10.0)  # the two force settings, log-uniform within each
@@ -116,9 +144,19 @@ def draw_grasp(material: int, rng: np.random.Generator) -> Grasp:
     offset = rng.uniform(*(CENTRED if rng.random() < 0.5 else OFF_CENTRE)) * length
     patch = patch_radius(force)
     ratio = mass * G / (2 * friction * force)
-    return Grasp(material, float(length), float(height), float(density), float(mass), float(friction),
-                 float(force), float(offset), float(patch), float(ratio),
-                 holds(mass, friction, force, offset, patch))
+    return Grasp(
+        material,
+        float(length),
+        float(height),
+        float(density),
+        float(mass),
+        float(friction),
+        float(force),
+        float(offset),
+        float(patch),
+        float(ratio),
+        holds(mass, friction, force, offset, patch),
+    )
 
 
 # -- rendering --------------------------------------------------------------------------------
@@ -128,13 +166,13 @@ def render_camera(grasp: Grasp, texture_bgr: np.ndarray, side: int, rng: np.rand
     `side` is +1/-1: which side of the centre the fingers close on. -> (240, 320, 3) uint8 BGR."""
     h, w = VISUAL_HW
     img = np.full((h, w, 3), rng.uniform(0.55, 0.75), np.float32)
-    img[int(h * 0.8):] *= 0.8  # table edge
+    img[int(h * 0.8) :] *= 0.8  # table edge
     img += rng.standard_normal((h, w, 1)).astype(np.float32) * 0.01
     obj_w, obj_h = int(grasp.length_mm * PX_PER_MM), int(grasp.height_mm * PX_PER_MM)
     cx = int(w / 2 + rng.uniform(-20, 20))
     x0, y1 = cx - obj_w // 2, int(h * 0.8)
     y0 = y1 - obj_h
-    img[y0:y1, max(x0, 0):min(x0 + obj_w, w)] = texture_bgr[y0:y1, max(x0, 0):min(x0 + obj_w, w)] / 255.0
+    img[y0:y1, max(x0, 0) : min(x0 + obj_w, w)] = texture_bgr[y0:y1, max(x0, 0) : min(x0 + obj_w, w)] / 255.0
     cv2.rectangle(img, (x0, y0), (x0 + obj_w, y1), (0.1, 0.1, 0.1), 1)
     gx = int(cx + side * grasp.offset_mm * PX_PER_MM)
     finger = 14
@@ -163,8 +201,9 @@ def jaw_deformation(grasp: Grasp, rng: np.random.Generator, h: int, w: int, pixm
     return cv2.GaussianBlur(pressed, (0, 0), 1.5)
 
 
-def sheared_markers(shape: tuple[int, int], deform: np.ndarray, shear_px: float,
-                    rng: np.random.Generator) -> np.ndarray:
+def sheared_markers(
+    shape: tuple[int, int], deform: np.ndarray, shear_px: float, rng: np.random.Generator
+) -> np.ndarray:
     """Marker dots on a grid; inside the contact they move down by the shear (the weight's pull)."""
     H, W = shape
     weight = cv2.GaussianBlur((deform > 1e-4).astype(np.float32), (0, 0), 8.0)
@@ -206,8 +245,14 @@ def plan_objects(n: int, seed: int, per_object: int) -> list[ObjectPlan]:
     for i in range(count):
         k = min(per_object, n - i * per_object)
         material = i % len(CATEGORIES)
-        plans.append(ObjectPlan(f"obj{seed:03d}_{i:04d}_{CATEGORIES[material][0].lower().replace(' ', '_')}",
-                                material, seed * 1_000_003 + i, k))
+        plans.append(
+            ObjectPlan(
+                f"obj{seed:03d}_{i:04d}_{CATEGORIES[material][0].lower().replace(' ', '_')}",
+                material,
+                seed * 1_000_003 + i,
+                k,
+            )
+        )
     return plans
 
 
@@ -246,13 +291,15 @@ def sense_only_accuracy(rows: list[dict[str, object]], seed: int = 0, k: int = 1
     A k-nearest-neighbour vote on the quantities a sense observes (logs, standardised; the material
     must match), fitted on one half of the grasps and measured on the other. An estimate of what a
     perfect reader of that sense could reach on this physics, not of a trained model."""
-    seen = {"vision_only": ("length_mm", "height_mm", "offset_mm"),
-            "touch_only": ("force_n", "load_ratio"),
-            "vision_and_touch": ("length_mm", "height_mm", "offset_mm", "force_n")}
+    seen = {
+        "vision_only": ("length_mm", "height_mm", "offset_mm"),
+        "touch_only": ("force_n", "load_ratio"),
+        "vision_and_touch": ("length_mm", "height_mm", "offset_mm", "force_n"),
+    }
     y = np.array([bool(r["success"]) for r in rows])
     material = np.array([int(r["material"]) for r in rows])  # type: ignore[call-overload]
     order = np.random.default_rng(seed).permutation(len(rows))
-    fit, held = order[: len(rows) // 2], order[len(rows) // 2:]
+    fit, held = order[: len(rows) // 2], order[len(rows) // 2 :]
     out = {"success_rate": float(y.mean())}
     for sense, keys in seen.items():
         x = np.log(np.array([[float(r[key]) for key in keys] for r in rows]) + 1e-3)  # type: ignore[arg-type]
@@ -274,8 +321,16 @@ def write_splits(out: Path, rows: list[dict[str, object]], test_fraction: float,
         (out / f"{split}.txt").write_text("".join(f"{i}\n" for i in ids))
 
 
-def generate_grasps(out: Path, n: int, seed: int, sensor: str = "gelsight", per_object: int = 8,
-                    test_fraction: float = 0.2, workers: int = 2, progress: bool = True) -> dict[str, object]:
+def generate_grasps(
+    out: Path,
+    n: int,
+    seed: int,
+    sensor: str = "gelsight",
+    per_object: int = 8,
+    test_fraction: float = 0.2,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict[str, object]:
     """Write n grasps under `out` in the Calandra layout; returns timing and the design's figures."""
     import time
 
@@ -287,16 +342,28 @@ def generate_grasps(out: Path, n: int, seed: int, sensor: str = "gelsight", per_
     start = time.perf_counter()
     rows: list[dict[str, object]] = []
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=cv2.setNumThreads,
-                             initargs=(1,)) as pool:
-        for part in tqdm(pool.map(_write_object, [(p, sensor, str(out)) for p in plans]), total=len(plans),
-                         disable=not progress, desc=f"synth grasp {sensor}", unit="object"):
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=context, initializer=cv2.setNumThreads, initargs=(1,)
+    ) as pool:
+        for part in tqdm(
+            pool.map(_write_object, [(p, sensor, str(out)) for p in plans]),
+            total=len(plans),
+            disable=not progress,
+            desc=f"synth grasp {sensor}",
+            unit="object",
+        ):
             rows.extend(part)
     elapsed = time.perf_counter() - start
     write_splits(out, rows, test_fraction, seed)
-    design = {"n": n, "seed": seed, "sensor": sensor, "per_object": per_object,
-              "generator": "model_export.grasp_synth", "rule": "m g (1 + 1.5 d / a) <= 2 mu N",
-              "sense_only_accuracy": sense_only_accuracy(rows)}
+    design = {
+        "n": n,
+        "seed": seed,
+        "sensor": sensor,
+        "per_object": per_object,
+        "generator": "model_export.grasp_synth",
+        "rule": "m g (1 + 1.5 d / a) <= 2 mu N",
+        "sense_only_accuracy": sense_only_accuracy(rows),
+    }
     (out / "design.json").write_text(json.dumps(design, indent=2) + "\n")
     (out / "grasps.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     return {"grasps": n, "seconds": elapsed, "grasps_per_s": n / elapsed, **design["sense_only_accuracy"]}

@@ -35,8 +35,14 @@ def random_masking(x: torch.Tensor, mask_ratio: float) -> tuple[torch.Tensor, to
 
 
 class MaskedAutoencoder(nn.Module):
-    def __init__(self, cfg: ViTaPEsConfig, mask_ratio: float = 0.75, decoder_dim: int = 192,
-                 decoder_depth: int = 2, decoder_heads: int = 3) -> None:
+    def __init__(
+        self,
+        cfg: ViTaPEsConfig,
+        mask_ratio: float = 0.75,
+        decoder_dim: int = 192,
+        decoder_depth: int = 2,
+        decoder_heads: int = 3,
+    ) -> None:
         super().__init__()
         if cfg.modalities != "both":
             raise ValueError("MAE pretraining reconstructs both modalities: use modalities='both'")
@@ -46,8 +52,7 @@ class MaskedAutoencoder(nn.Module):
         self.decoder_embed = nn.Linear(cfg.embed_dim, decoder_dim)
         self.mask_token = nn.Parameter(torch.zeros(1, 1, decoder_dim))
         self.decoder_pe = nn.Parameter(torch.zeros(1, 1 + 2 * n, decoder_dim))
-        self.decoder = nn.Sequential(*[Block(decoder_dim, decoder_heads, 4.0, 0.0)
-                                       for _ in range(decoder_depth)])
+        self.decoder = nn.Sequential(*[Block(decoder_dim, decoder_heads, 4.0, 0.0) for _ in range(decoder_depth)])
         self.decoder_norm = nn.LayerNorm(decoder_dim, eps=1e-6)
         p = cfg.patch_size
         self.predict_visual = nn.Linear(decoder_dim, p * p * cfg.visual_channels)
@@ -55,16 +60,16 @@ class MaskedAutoencoder(nn.Module):
         nn.init.trunc_normal_(self.mask_token, std=0.02)
         nn.init.trunc_normal_(self.decoder_pe, std=0.02)
 
-    def forward_encoder(self, visual: torch.Tensor, tactile: torch.Tensor
-                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward_encoder(
+        self, visual: torch.Tensor, tactile: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         enc = self.encoder
         x = enc.fuse(enc.embed_visual(visual), enc.embed_tactile(tactile))  # (B, 1+N, D)
         kept, mask, ids_restore = random_masking(x[:, 1:], self.mask_ratio)
         latent = enc.encode(torch.cat([x[:, :1], kept], dim=1))  # (B, 1+K, D)
         return latent, mask, ids_restore
 
-    def forward_decoder(self, latent: torch.Tensor, ids_restore: torch.Tensor
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward_decoder(self, latent: torch.Tensor, ids_restore: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.decoder_embed(latent)
         B, N = ids_restore.shape
         masks = self.mask_token.expand(B, N + 1 - x.shape[1], -1)
@@ -72,7 +77,7 @@ class MaskedAutoencoder(nn.Module):
         tokens = torch.gather(tokens, 1, ids_restore[..., None].expand(-1, -1, x.shape[2]))
         x = self.decoder_norm(self.decoder(torch.cat([x[:, :1], tokens], dim=1) + self.decoder_pe))
         n = self.cfg.patches_per_modality
-        return self.predict_visual(x[:, 1:1 + n]), self.predict_tactile(x[:, 1 + n:])
+        return self.predict_visual(x[:, 1 : 1 + n]), self.predict_tactile(x[:, 1 + n :])
 
     def forward(self, visual: torch.Tensor, tactile: torch.Tensor) -> torch.Tensor:
         """Mean squared error on masked patches, each target patch normalised (MAE's norm_pix_loss)."""

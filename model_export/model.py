@@ -24,8 +24,9 @@ def sincos_2d(grid: int, dim: int) -> torch.Tensor:
     """Fixed 2-D sine-cosine PE (MAE style) for a grid x grid patch layout -> (grid*grid, dim)."""
     if dim % 4:
         raise ValueError("sinusoidal 2-D PE needs embed_dim divisible by 4")
-    ys, xs = torch.meshgrid(torch.arange(grid, dtype=torch.float32),
-                            torch.arange(grid, dtype=torch.float32), indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(grid, dtype=torch.float32), torch.arange(grid, dtype=torch.float32), indexing="ij"
+    )
     return torch.cat([sincos_1d(ys.flatten(), dim // 2), sincos_1d(xs.flatten(), dim // 2)], dim=1)
 
 
@@ -76,9 +77,11 @@ class PatchEmbed(nn.Module):
 def make_stem(cfg: ViTaPEsConfig) -> nn.Module:
     """The token-wise projection g applied to the joint sequence."""
     if cfg.stem in ("nonlinear", "pe_after"):
-        return nn.Sequential(nn.Linear(cfg.embed_dim, cfg.stem_hidden),
-                             nn.LeakyReLU(cfg.leaky_slope),
-                             nn.Linear(cfg.stem_hidden, cfg.embed_dim))
+        return nn.Sequential(
+            nn.Linear(cfg.embed_dim, cfg.stem_hidden),
+            nn.LeakyReLU(cfg.leaky_slope),
+            nn.Linear(cfg.stem_hidden, cfg.embed_dim),
+        )
     if cfg.stem == "linear":
         return nn.Linear(cfg.embed_dim, cfg.embed_dim)
     return nn.Identity()
@@ -118,8 +121,9 @@ class Block(nn.Module):
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)
         self.attn = Attention(dim, heads, dropout)
         self.norm2 = nn.LayerNorm(dim, eps=1e-6)
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout),
-                                 nn.Linear(hidden, dim), nn.Dropout(dropout))
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim), nn.Dropout(dropout)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.attn(self.norm1(x))
@@ -138,11 +142,13 @@ class ViTaPEs(nn.Module):
         self.pe_tactile = PositionalEncoding(cfg.local_pe, n, D, local_sin)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, D))
         self.stem = make_stem(cfg)
-        global_sin = (cfg.sinusoid_scale * sincos_1d(torch.arange(cfg.num_tokens, dtype=torch.float32), D)
-                      if cfg.global_pe == "sinusoidal" else None)
+        global_sin = (
+            cfg.sinusoid_scale * sincos_1d(torch.arange(cfg.num_tokens, dtype=torch.float32), D)
+            if cfg.global_pe == "sinusoidal"
+            else None
+        )
         self.pe_global = PositionalEncoding(cfg.global_pe, cfg.num_tokens, D, global_sin)
-        self.blocks = nn.Sequential(*[Block(D, cfg.num_heads, cfg.mlp_ratio, cfg.dropout)
-                                      for _ in range(cfg.depth)])
+        self.blocks = nn.Sequential(*[Block(D, cfg.num_heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(D, eps=1e-6)
         self.heads = nn.ModuleDict({name: nn.Linear(D, k) for name, k in cfg.heads})
         self._init_weights()
@@ -178,10 +184,12 @@ class ViTaPEs(nn.Module):
         x = self.stem(torch.cat([cls, *streams], dim=1))  # (B, 1+N, D)
         if self.cfg.stem == "pe_after":
             zero_cls = torch.zeros_like(x[:, :1])
-            local = {"both": [self.pe_visual.table, self.pe_tactile.table],
-                     "visual": [self.pe_visual.table], "tactile": [self.pe_tactile.table]}
-            x = x + torch.cat([zero_cls, *(t.expand(x.shape[0], -1, -1)
-                                           for t in local[self.cfg.modalities])], dim=1)
+            local = {
+                "both": [self.pe_visual.table, self.pe_tactile.table],
+                "visual": [self.pe_visual.table],
+                "tactile": [self.pe_tactile.table],
+            }
+            x = x + torch.cat([zero_cls, *(t.expand(x.shape[0], -1, -1) for t in local[self.cfg.modalities])], dim=1)
         return self.pe_global(x)
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:

@@ -57,8 +57,9 @@ def spread(items: list[TagItem], limit: int) -> list[TagItem]:
     return out[:limit]
 
 
-def feeds_of(bundle: Bundle, data: Path, split: str, limit: int, batch: int = 8
-             ) -> tuple[list[dict[str, np.ndarray]], dict[str, np.ndarray]]:
+def feeds_of(
+    bundle: Bundle, data: Path, split: str, limit: int, batch: int = 8
+) -> tuple[list[dict[str, np.ndarray]], dict[str, np.ndarray]]:
     """Preprocessed batches of a split (`limit` pairs spread over the categories) as
     {graph input name: (B,C,H,W)}, and the labels per head."""
     items = spread(read_split(data, split), limit)
@@ -67,9 +68,13 @@ def feeds_of(bundle: Bundle, data: Path, split: str, limit: int, batch: int = 8
     v, t = load_pairs(data, items, bundle.visual_spec.size)
     tactile = tactile_spec_of(bundle, data_sensor(data))
     names = bundle.manifest.inputs
-    feeds = [{names.visual.onnx_name: normalise_batch(v[i:i + batch], bundle.visual_spec),
-              names.tactile.onnx_name: normalise_batch(t[i:i + batch], tactile)}
-             for i in range(0, len(items), batch)]
+    feeds = [
+        {
+            names.visual.onnx_name: normalise_batch(v[i : i + batch], bundle.visual_spec),
+            names.tactile.onnx_name: normalise_batch(t[i : i + batch], tactile),
+        }
+        for i in range(0, len(items), batch)
+    ]
     return feeds, labels_of(items)
 
 
@@ -77,7 +82,7 @@ def _single_pairs(feeds: list[dict[str, np.ndarray]]) -> Iterator[dict[str, np.n
     for batch in feeds:
         n = len(next(iter(batch.values())))
         for i in range(n):
-            yield {k: v[i:i + 1] for k, v in batch.items()}
+            yield {k: v[i : i + 1] for k, v in batch.items()}
 
 
 def quantize_nncf(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]) -> None:
@@ -86,8 +91,13 @@ def quantize_nncf(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]) -> N
     logging.getLogger("nncf").setLevel(logging.WARNING)  # it logs every node it leaves in float
     samples = list(_single_pairs(calib))
     model = onnx.load(str(src))
-    quantized = nncf.quantize(model, nncf.Dataset(samples), model_type=nncf.ModelType.TRANSFORMER,
-                              subset_size=len(samples), ignored_scope=nncf.IgnoredScope(patterns=[FLOAT_PATTERN]))
+    quantized = nncf.quantize(
+        model,
+        nncf.Dataset(samples),
+        model_type=nncf.ModelType.TRANSFORMER,
+        subset_size=len(samples),
+        ignored_scope=nncf.IgnoredScope(patterns=[FLOAT_PATTERN]),
+    )
     onnx.save(quantized, str(dst))
 
 
@@ -101,11 +111,20 @@ def quantize_ort_static(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]
         def get_next(self) -> dict[str, np.ndarray] | None:
             return next(self._it, None)
 
-    keep_float = [n.name for n in onnx.load(str(src), load_external_data=False).graph.node
-                  if re.fullmatch(FLOAT_PATTERN, n.name)]
-    quantize_static(str(src), str(dst), Reader(), quant_format=QuantFormat.QDQ, op_types_to_quantize=["MatMul"],
-                    nodes_to_exclude=keep_float, per_channel=True, activation_type=QuantType.QUInt8,
-                    weight_type=QuantType.QInt8)
+    keep_float = [
+        n.name for n in onnx.load(str(src), load_external_data=False).graph.node if re.fullmatch(FLOAT_PATTERN, n.name)
+    ]
+    quantize_static(
+        str(src),
+        str(dst),
+        Reader(),
+        quant_format=QuantFormat.QDQ,
+        op_types_to_quantize=["MatMul"],
+        nodes_to_exclude=keep_float,
+        per_channel=True,
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+    )
 
 
 def run_engine(engine: Engine, feeds: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -115,8 +134,14 @@ def run_engine(engine: Engine, feeds: list[dict[str, np.ndarray]]) -> dict[str, 
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
-def compare(bundle: Bundle, reference: dict[str, np.ndarray], other: dict[str, np.ndarray],
-            labels: dict[str, np.ndarray], runtime: str, data: str) -> PrecisionCheck:
+def compare(
+    bundle: Bundle,
+    reference: dict[str, np.ndarray],
+    other: dict[str, np.ndarray],
+    labels: dict[str, np.ndarray],
+    runtime: str,
+    data: str,
+) -> PrecisionCheck:
     m = bundle.manifest
     a, b = reference[m.outputs.embedding.onnx_name], other[m.outputs.embedding.onnx_name]
     cos = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)).clip(min=1e-12)
@@ -127,8 +152,15 @@ def compare(bundle: Bundle, reference: dict[str, np.ndarray], other: dict[str, n
         if h.name in labels:
             acc[h.name] = round(float((top == labels[h.name]).mean()), 4)
             ref_acc[h.name] = round(float((ref_top == labels[h.name]).mean()), 4)
-    return PrecisionCheck(runtime=runtime, pairs=len(a), data=data, top1_agreement=agree,  # type: ignore[arg-type]
-                          min_cosine=round(float(cos.min()), 5), accuracy=acc, fp32_accuracy=ref_acc)
+    return PrecisionCheck(
+        runtime=runtime,
+        pairs=len(a),
+        data=data,
+        top1_agreement=agree,  # type: ignore[arg-type]
+        min_cosine=round(float(cos.min()), 5),
+        accuracy=acc,
+        fp32_accuracy=ref_acc,
+    )
 
 
 def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> dict[tuple[str, str], Engine]:
@@ -139,7 +171,8 @@ def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> di
 
     cpu = ["CPUExecutionProvider"]
     wanted: dict[tuple[str, str], Any] = {
-        ("onnxruntime", "fp32"): lambda: OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", cpu, threads)}
+        ("onnxruntime", "fp32"): lambda: OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", cpu, threads)
+    }
     if int8_path is not None:
         wanted[("onnxruntime", "int8")] = lambda: OnnxRuntimeEngine(bundle, int8_path, "int8", cpu, threads)
     if openvino_installed():
@@ -158,23 +191,37 @@ def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> di
     return engines
 
 
-def check_precisions(bundle: Bundle, int8_path: Path | None, eval_data: Path, limit: int,
-                     threads: int) -> dict[tuple[str, str], PrecisionCheck]:
+def check_precisions(
+    bundle: Bundle, int8_path: Path | None, eval_data: Path, limit: int, threads: int
+) -> dict[tuple[str, str], PrecisionCheck]:
     feeds, labels = feeds_of(bundle, eval_data, "test", limit)
     engines = engines_to_check(bundle, int8_path, threads)
     reference = run_engine(engines.pop(("onnxruntime", "fp32")), feeds)
     checks = {}
     for (runtime, precision), engine in engines.items():
         start = time.perf_counter()
-        checks[(runtime, precision)] = compare(bundle, reference, run_engine(engine, feeds), labels, runtime,
-                                               f"{eval_data} test split")
-        logger.info("%s %s: %s (%.1fs)", runtime, precision, checks[(runtime, precision)].failures() or "passes",
-                    time.perf_counter() - start)
+        checks[(runtime, precision)] = compare(
+            bundle, reference, run_engine(engine, feeds), labels, runtime, f"{eval_data} test split"
+        )
+        logger.info(
+            "%s %s: %s (%.1fs)",
+            runtime,
+            precision,
+            checks[(runtime, precision)].failures() or "passes",
+            time.perf_counter() - start,
+        )
     return checks
 
 
-def quantize_bundle(bundle_dir: Path, data: Path, eval_data: Path | None = None, method: str = "nncf",
-                    calib_pairs: int = 300, eval_pairs: int = 500, threads: int = 0) -> dict[str, Any]:
+def quantize_bundle(
+    bundle_dir: Path,
+    data: Path,
+    eval_data: Path | None = None,
+    method: str = "nncf",
+    calib_pairs: int = 300,
+    eval_pairs: int = 500,
+    threads: int = 0,
+) -> dict[str, Any]:
     """Write model.int8.onnx into the bundle and its gate results into manifest.json; returns a report."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}")
@@ -192,16 +239,33 @@ def quantize_bundle(bundle_dir: Path, data: Path, eval_data: Path | None = None,
     describe = f"{method} post-training static quantisation (QDQ), {n_calib} calibration pairs from {data} train split"
     manifest = json.loads((bundle_dir / MANIFEST).read_text())
     manifest["precisions"] = {
-        "int8": {"file": INT8_FILE, "method": describe,
-                 "checks": [c.model_dump() for (_, p), c in checks.items() if p == "int8"]},
-        **{p: {"file": "model.onnx", "method": f"{p} as a runtime mode of model.onnx",
-               "checks": [c.model_dump() for (_, q), c in checks.items() if q == p]}
-           for p in ("fp32", "bf16") if any(q == p for _, q in checks)},
+        "int8": {
+            "file": INT8_FILE,
+            "method": describe,
+            "checks": [c.model_dump() for (_, p), c in checks.items() if p == "int8"],
+        },
+        **{
+            p: {
+                "file": "model.onnx",
+                "method": f"{p} as a runtime mode of model.onnx",
+                "checks": [c.model_dump() for (_, q), c in checks.items() if q == p],
+            }
+            for p in ("fp32", "bf16")
+            if any(q == p for _, q in checks)
+        },
     }
     write_manifest(bundle_dir, manifest)
     load_bundle(bundle_dir)
-    return {"method": method, "quantize_seconds": round(seconds, 1), "calibration_pairs": n_calib,
-            "int8_bytes": (bundle_dir / INT8_FILE).stat().st_size,
-            "checks": {f"{r} {p}": {**c.model_dump(include={"top1_agreement", "min_cosine", "accuracy",
-                                                             "fp32_accuracy"}), "failures": c.failures()}
-                       for (r, p), c in checks.items()}}
+    return {
+        "method": method,
+        "quantize_seconds": round(seconds, 1),
+        "calibration_pairs": n_calib,
+        "int8_bytes": (bundle_dir / INT8_FILE).stat().st_size,
+        "checks": {
+            f"{r} {p}": {
+                **c.model_dump(include={"top1_agreement", "min_cosine", "accuracy", "fp32_accuracy"}),
+                "failures": c.failures(),
+            }
+            for (r, p), c in checks.items()
+        },
+    }

@@ -38,8 +38,8 @@ def embed_set(bundle: Bundle, data: PairSet, batch: int = 8, threads: int = 2) -
     tactile = tactile_spec_of(bundle, data.sensor)
     out = []
     for start in range(0, len(data), batch):
-        v = normalise_batch(visual[start:start + batch], bundle.visual_spec)
-        t = normalise_stacked(data.tactile[start:start + batch], tactile)
+        v = normalise_batch(visual[start : start + batch], bundle.visual_spec)
+        t = normalise_stacked(data.tactile[start : start + batch], tactile)
         out.append(engine.infer({"visual": v, "tactile": t})[name])
     emb = np.concatenate(out) if out else np.zeros((0, bundle.embedding_dim), np.float32)
     return l2_normalise(emb).astype(np.float32)
@@ -62,6 +62,8 @@ def build_references(bundle: Bundle, root: Path, split: str, per_class: int) -> 
     chosen = pick_references(data, head, per_class)
     emb = embed_set(bundle, data.subset(np.array(chosen, np.int64)))
     labels = [names[int(data.labels[head][i])] for i in chosen]
-    ids = [f"{label.lower().replace(' ', '_')}/{data.ids[i].removesuffix('.jpg')}"
-           for label, i in zip(labels, chosen, strict=True)]
+    ids = [
+        f"{label.lower().replace(' ', '_')}/{data.ids[i].removesuffix('.jpg')}"
+        for label, i in zip(labels, chosen, strict=True)
+    ]
     return emb, ids, labels

@@ -65,8 +65,9 @@ def load_calib(sensor: str) -> SensorCalib:
         coeffs = np.stack([poly["grad_r"], poly["grad_g"], poly["grad_b"]]).astype(np.float32) / 255.0
     H, W = background.shape[:2]
     h, w = H // WORK_DIV, W // WORK_DIV
-    yy, xx = np.meshgrid(np.arange(h, dtype=np.float32) * WORK_DIV,
-                         np.arange(w, dtype=np.float32) * WORK_DIV, indexing="ij")
+    yy, xx = np.meshgrid(
+        np.arange(h, dtype=np.float32) * WORK_DIV, np.arange(w, dtype=np.float32) * WORK_DIV, indexing="ij"
+    )
     features = np.stack([xx * xx, yy * yy, xx * yy, xx, yy, np.ones_like(xx)], axis=-1)
     return SensorCalib(background, coeffs, float(params["sensor"]["pixmm"]), features)
 
@@ -84,8 +85,7 @@ def smooth_noise(rng: np.random.Generator, hw: tuple[int, int], period: float) -
     """Band-limited noise, unit std, features about `period` pixels wide."""
     h, w = hw
     gh, gw = max(2, int(h / max(period, 1.0) * 2) + 2), max(2, int(w / max(period, 1.0) * 2) + 2)
-    field = cv2.resize(rng.standard_normal((gh, gw)).astype(np.float32), (w, h),
-                       interpolation=cv2.INTER_CUBIC)
+    field = cv2.resize(rng.standard_normal((gh, gw)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
     return (field - field.mean()) / (field.std() + 1e-6)
 
 
@@ -169,8 +169,16 @@ def make_instance(material: int, key: str, seed: int) -> Instance:
     else:
         rgb = np.clip(rgb + rng.normal(0, look.hue_jitter, 3), 0.02, 0.98)
     radius = rng.uniform(6, 14) if hard else rng.uniform(14, 30)
-    return Instance(material, key, seed, tuple(float(c) for c in rgb), float(rng.uniform(0.75, 1.35)),
-                    float(rng.uniform(0.8, 1.25)), float(rng.uniform(0.75, 1.3)), float(radius))
+    return Instance(
+        material,
+        key,
+        seed,
+        tuple(float(c) for c in rgb),
+        float(rng.uniform(0.75, 1.35)),
+        float(rng.uniform(0.8, 1.25)),
+        float(rng.uniform(0.75, 1.3)),
+        float(radius),
+    )
 
 
 def render_visual(inst: Instance, rng: np.random.Generator) -> np.ndarray:
@@ -180,8 +188,9 @@ def render_visual(inst: Instance, rng: np.random.Generator) -> np.ndarray:
     scale = inst.look_scale * rng.uniform(0.8, 1.25)
     height = pattern_field(look.pattern, rng, (side, side), look.period_px * scale)
     detail = smooth_noise(rng, (side, side), 3.0)
-    albedo = np.asarray(inst.rgb, np.float32)[None, None] * (
-        1 + look.contrast * (0.6 * height + 0.15 * detail))[..., None]
+    albedo = (
+        np.asarray(inst.rgb, np.float32)[None, None] * (1 + look.contrast * (0.6 * height + 0.15 * detail))[..., None]
+    )
     gy, gx = np.gradient(cv2.GaussianBlur(height, (0, 0), 1.0) * look.relief * 4)
     light = rng.normal(size=3) * np.array([1, 1, 0.3]) + np.array([0, 0, 1.5])
     light /= np.linalg.norm(light)
@@ -203,8 +212,10 @@ def camera_warp(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     h, w = VISUAL_HW
     margin = side * 0.12
     jitter = rng.uniform(-margin, margin, (4, 2)).astype(np.float32)
-    inner = np.float32([[margin, margin], [side - margin, margin],
-                        [side - margin, side - margin], [margin, side - margin]]) + jitter * 0.8
+    inner = (
+        np.float32([[margin, margin], [side - margin, margin], [side - margin, side - margin], [margin, side - margin]])
+        + jitter * 0.8
+    )
     angle = rng.uniform(0, 2 * math.pi)
     centre = np.float32([side / 2, side / 2])
     rot = np.float32([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
@@ -214,8 +225,9 @@ def camera_warp(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return cv2.warpPerspective(img, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
-def gel_deformation(inst: Instance, rng: np.random.Generator, calib: SensorCalib,
-                    centre: tuple[float, float] | None = None) -> np.ndarray:
+def gel_deformation(
+    inst: Instance, rng: np.random.Generator, calib: SensorCalib, centre: tuple[float, float] | None = None
+) -> np.ndarray:
     """Gel indentation in mm at work resolution: the object's surface pressed into the gel, centred
     at `centre` (y, x in [0, 1] of the frame) or at random near the middle."""
     feel = FEELS[CATEGORIES[inst.material][2]]
@@ -278,8 +290,9 @@ def marker_shading(shape: tuple[int, int], deform_mm: np.ndarray, rng: np.random
     return mask
 
 
-def render_tactile(inst: Instance, rng: np.random.Generator, sensor: str,
-                   centre: tuple[float, float] | None = None) -> np.ndarray:
+def render_tactile(
+    inst: Instance, rng: np.random.Generator, sensor: str, centre: tuple[float, float] | None = None
+) -> np.ndarray:
     """A GelSight frame of one contact -> (480, 640, 3) uint8, channel order as the sensor's files."""
     calib = load_calib(sensor)
     deform = gel_deformation(inst, rng, calib, centre)
@@ -381,8 +394,9 @@ def distractor_of(material: int, rng: np.random.Generator) -> int:
     return int(rng.choice(others))
 
 
-def render_located(sample: Sample, sensor: str, rng: np.random.Generator,
-                   layout: LocatedLayout = LOCATED_LAYOUTS["jittered"]) -> tuple[np.ndarray, np.ndarray]:
+def render_located(
+    sample: Sample, sensor: str, rng: np.random.Generator, layout: LocatedLayout = LOCATED_LAYOUTS["jittered"]
+) -> tuple[np.ndarray, np.ndarray]:
     """The touched surface and a distractor side by side; the contact sits where the camera sees
     the touched surface (module docstring)."""
     inst = sample.instance
@@ -413,21 +427,33 @@ def write_split_files(out: Path, samples: list[Sample], test_fraction: float, se
     """train/test split by instance (no object appears in both), plus rough labels and class names."""
     keys = sorted({s.instance.key for s in samples})
     rng = np.random.default_rng(seed + 17)
-    test_keys = set(rng.choice(keys, size=int(round(len(keys) * test_fraction)), replace=False).tolist()) \
-        if test_fraction > 0 else set()
+    test_keys = (
+        set(rng.choice(keys, size=int(round(len(keys) * test_fraction)), replace=False).tolist())
+        if test_fraction > 0
+        else set()
+    )
     for split in ("train", "test"):
         chosen = [s for s in samples if (s.instance.key in test_keys) == (split == "test")]
         (out / f"{split}.txt").write_text("".join(f"{s.rel_path},{s.instance.material}\n" for s in chosen))
         (out / f"{split}_rough.txt").write_text(
-            "".join(f"{s.rel_path},{texture_of(s.instance.material)}\n" for s in chosen))
-    (out / "category_reference.txt").write_text(
-        "".join(f"{name}: {i}\n" for i, (name, _, _) in enumerate(CATEGORIES)))
+            "".join(f"{s.rel_path},{texture_of(s.instance.material)}\n" for s in chosen)
+        )
+    (out / "category_reference.txt").write_text("".join(f"{name}: {i}\n" for i, (name, _, _) in enumerate(CATEGORIES)))
 
 
-def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: int = 8,
-             test_fraction: float = 0.2, workers: int = 2, progress: bool = True,
-             located: bool = False, layout: str = "jittered",
-             materials: tuple[int, ...] | None = None) -> dict[str, float]:
+def generate(
+    out: Path,
+    n: int,
+    seed: int,
+    sensor: str = "gelsight",
+    contacts: int = 8,
+    test_fraction: float = 0.2,
+    workers: int = 2,
+    progress: bool = True,
+    located: bool = False,
+    layout: str = "jittered",
+    materials: tuple[int, ...] | None = None,
+) -> dict[str, float]:
     """Write n pairs under `out` in the Touch-and-Go layout; returns timing figures. `located`:
     located touch, its seam and contact placed by LOCATED_LAYOUTS[layout]; `materials`: category ids
     to draw instances of (default all)."""
@@ -446,16 +472,30 @@ def generate(out: Path, n: int, seed: int, sensor: str = "gelsight", contacts: i
     jobs = [(s, sensor, str(out), layout if located else "") for s in samples]
     # spawn, not fork: forking a parent whose torch/OpenMP threads are running can deadlock the child
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=cv2.setNumThreads,
-                             initargs=(1,)) as pool:
-        for _ in tqdm(pool.map(_write_sample, jobs, chunksize=8), total=len(jobs), disable=not progress,
-                      desc=f"synth {sensor}", unit="pair"):
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=context, initializer=cv2.setNumThreads, initargs=(1,)
+    ) as pool:
+        for _ in tqdm(
+            pool.map(_write_sample, jobs, chunksize=8),
+            total=len(jobs),
+            disable=not progress,
+            desc=f"synth {sensor}",
+            unit="pair",
+        ):
             pass
     elapsed = time.perf_counter() - start
     write_split_files(out, samples, test_fraction, seed)
-    meta = {"n": n, "seed": seed, "sensor": sensor, "contacts": contacts, "test_fraction": test_fraction,
-            "located_touch": located, **({"located_layout": layout} if located else {}),
-            **({"materials": list(materials)} if materials else {}),
-            "generator": "model_export.synth", "hardness": [hardness_of(i) for i in range(len(CATEGORIES))]}
+    meta = {
+        "n": n,
+        "seed": seed,
+        "sensor": sensor,
+        "contacts": contacts,
+        "test_fraction": test_fraction,
+        "located_touch": located,
+        **({"located_layout": layout} if located else {}),
+        **({"materials": list(materials)} if materials else {}),
+        "generator": "model_export.synth",
+        "hardness": [hardness_of(i) for i in range(len(CATEGORIES))],
+    }
     (out / "synth.json").write_text(json.dumps(meta, indent=2))
     return {"pairs": n, "seconds": elapsed, "pairs_per_s": n / elapsed}

@@ -75,8 +75,7 @@ class TrainOptions:
 
 def specs_for(cfg: ViTaPEsConfig) -> tuple[InputSpec, InputSpec]:
     size = (cfg.img_size, cfg.img_size)
-    return (InputSpec(size, VISUAL_SPEC.mean, VISUAL_SPEC.std),
-            InputSpec(size, TACTILE_SPEC.mean, TACTILE_SPEC.std))
+    return (InputSpec(size, VISUAL_SPEC.mean, VISUAL_SPEC.std), InputSpec(size, TACTILE_SPEC.mean, TACTILE_SPEC.std))
 
 
 def lr_at(step: int, opts: TrainOptions) -> float:
@@ -87,8 +86,9 @@ def lr_at(step: int, opts: TrainOptions) -> float:
     return opts.lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
-def augment(x: torch.Tensor, gen: torch.Generator, strength: float = 1.0,
-            geometry: torch.Tensor | None = None) -> torch.Tensor:
+def augment(
+    x: torch.Tensor, gen: torch.Generator, strength: float = 1.0, geometry: torch.Tensor | None = None
+) -> torch.Tensor:
     """Random resized crop, flip, small rotation, brightness/contrast: (B, C, H, W) -> same.
 
     Parameters are drawn per sample; called once per stream, so the two streams get independent
@@ -114,8 +114,7 @@ def draw_geometry(batch: int, gen: torch.Generator, strength: float = 1.0) -> to
     return torch.stack([torch.stack([cos * flip, -sin, tx], 1), torch.stack([sin * flip, cos, ty], 1)], 1)
 
 
-def background_estimate(tactile_u8: np.ndarray, spec: InputSpec, max_frames: int = 256,
-                        seed: int = 0) -> torch.Tensor:
+def background_estimate(tactile_u8: np.ndarray, spec: InputSpec, max_frames: int = 256, seed: int = 0) -> torch.Tensor:
     """The sensor's no-contact frame, estimated as the per-pixel median of training frames.
 
     Contacts fall at different places in different frames, so the median keeps the background
@@ -126,8 +125,9 @@ def background_estimate(tactile_u8: np.ndarray, spec: InputSpec, max_frames: int
     return torch.from_numpy(normalise_batch(median[None], spec))
 
 
-def reference_spec(tactile_u8: np.ndarray, reference: np.ndarray, spec: InputSpec, max_frames: int = 512,
-                   seed: int = 0) -> InputSpec:
+def reference_spec(
+    tactile_u8: np.ndarray, reference: np.ndarray, spec: InputSpec, max_frames: int = 512, seed: int = 0
+) -> InputSpec:
     """`spec` subtracting `reference`, with the mean and std of the difference (on the [0, 1] scale)
     measured per channel over up to `max_frames` training frames, so the model's inputs stay standardised."""
     rng = np.random.default_rng(seed)
@@ -144,8 +144,9 @@ def smooth_field(batch: int, hw: tuple[int, int], gen: torch.Generator, cells: i
     return F.interpolate(coarse, size=hw, mode="bicubic", align_corners=True)
 
 
-def sensor_augment(t: torch.Tensor, background: torch.Tensor, spec: InputSpec, gen: torch.Generator,
-                   p: float) -> torch.Tensor:
+def sensor_augment(
+    t: torch.Tensor, background: torch.Tensor, spec: InputSpec, gen: torch.Generator, p: float
+) -> torch.Tensor:
     """A random other sensor's look for a fraction p of normalised tactile frames (B, 3, H, W).
 
     Two sensors built alike differ in their no-contact frame (the gel's colour and illumination,
@@ -167,8 +168,9 @@ def sensor_augment(t: torch.Tensor, background: torch.Tensor, spec: InputSpec, g
     return chosen * new + (1 - chosen) * t
 
 
-def random_colour_response(signal: torch.Tensor, gen: torch.Generator, cross_talk: float = 0.4,
-                           permute: bool = False) -> torch.Tensor:
+def random_colour_response(
+    signal: torch.Tensor, gen: torch.Generator, cross_talk: float = 0.4, permute: bool = False
+) -> torch.Tensor:
     """A (B, 3, H, W) colour signal through a random 3x3 response per sample: per-channel gains
     log-uniform over 0.5-3x, cross-talk between channels up to `cross_talk` of a gain (either sign),
     and with `permute` the channels in a random order (another sensor's LEDs placed otherwise)."""
@@ -202,8 +204,14 @@ def reference_augment(t: torch.Tensor, spec: InputSpec, gen: torch.Generator, p:
     return chosen * new + (1 - chosen) * t
 
 
-def augment_pair(v: torch.Tensor, t: torch.Tensor, background: torch.Tensor | None, tactile: InputSpec,
-                 gen: torch.Generator, opts: TrainOptions) -> tuple[torch.Tensor, torch.Tensor]:
+def augment_pair(
+    v: torch.Tensor,
+    t: torch.Tensor,
+    background: torch.Tensor | None,
+    tactile: InputSpec,
+    gen: torch.Generator,
+    opts: TrainOptions,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A batch's augmentations: the sensor look first (a background, where there is one, is aligned
     with the frame only before the geometric augmentation), then each stream's own draws (with
     `opts.tied_geometry`, one warp for both: the camera's, which keeps the contact where the
@@ -223,9 +231,16 @@ def augment_pair(v: torch.Tensor, t: torch.Tensor, background: torch.Tensor | No
 class PairBatches:
     """Shuffled mini-batches of normalised tensors from uint8 arrays held in memory."""
 
-    def __init__(self, visual: np.ndarray, tactile: np.ndarray, labels: dict[str, np.ndarray],
-                 specs: tuple[InputSpec, InputSpec], batch_size: int, seed: int,
-                 pool: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        visual: np.ndarray,
+        tactile: np.ndarray,
+        labels: dict[str, np.ndarray],
+        specs: tuple[InputSpec, InputSpec],
+        batch_size: int,
+        seed: int,
+        pool: np.ndarray | None = None,
+    ) -> None:
         self.visual, self.tactile, self.labels = visual, tactile, labels
         self.specs, self.batch_size = specs, batch_size
         self.rng = np.random.default_rng(seed)
@@ -235,15 +250,16 @@ class PairBatches:
     def next(self) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         if len(self.order) < self.batch_size:
             self.order = np.concatenate([self.order, self.rng.permutation(self.pool)])
-        idx, self.order = self.order[: self.batch_size], self.order[self.batch_size:]
+        idx, self.order = self.order[: self.batch_size], self.order[self.batch_size :]
         v = torch.from_numpy(normalise_batch(self.visual[idx], self.specs[0]))
         t = torch.from_numpy(normalise_stacked(self.tactile[idx], self.specs[1]))
         return v, t, {k: torch.from_numpy(a[idx]) for k, a in self.labels.items()}
 
 
 # -- checkpoints ------------------------------------------------------------------------------
-def save_checkpoint(path: Path, model: nn.Module, meta: dict[str, Any],
-                    optimizer: torch.optim.Optimizer | None = None) -> None:
+def save_checkpoint(
+    path: Path, model: nn.Module, meta: dict[str, Any], optimizer: torch.optim.Optimizer | None = None
+) -> None:
     """`<path>.safetensors` (weights) + `<path>.json` (config, labels, step) [+ `<path>.optim.pt`]."""
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
@@ -260,17 +276,19 @@ def load_checkpoint(path: Path) -> tuple[ViTaPEs, dict[str, Any]]:
     model = ViTaPEs(ViTaPEsConfig.from_dict(meta["config"]))
     state = load_file(str(path.with_suffix(".safetensors")))
     if meta.get("mode") == "mae":  # keep the encoder, drop the reconstruction decoder
-        state = {k[len("encoder."):]: v for k, v in state.items() if k.startswith("encoder.")}
+        state = {k[len("encoder.") :]: v for k, v in state.items() if k.startswith("encoder.")}
     missing, unexpected = model.load_state_dict(state, strict=False)
     if unexpected or [m for m in missing if not m.startswith("heads.")]:
-        raise ValueError(f"{path}: checkpoint does not match its config (missing {missing[:3]}, "
-                         f"unexpected {unexpected[:3]})")
+        raise ValueError(
+            f"{path}: checkpoint does not match its config (missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
     return model.eval(), meta
 
 
 # -- the loop ---------------------------------------------------------------------------------
-def supervised_loss(model: ViTaPEs, v: torch.Tensor, t: torch.Tensor,
-                    y: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+def supervised_loss(
+    model: ViTaPEs, v: torch.Tensor, t: torch.Tensor, y: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, dict[str, float]]:
     out = model(v, t)
     losses = {name: F.cross_entropy(out[name].float(), y[name]) for name in model.heads}
     total = sum(HEAD_WEIGHTS.get(n, 1.0) * loss for n, loss in losses.items())
@@ -316,10 +334,14 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
             transfer_encoder(module, load_checkpoint(opts.init)[0], heads=opts.init_heads)
     params = trainable_parameters(module, opts.mode)
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay, betas=(0.9, 0.95))
-    meta = {"config": cfg.to_dict(), "mode": opts.mode, "data": str(opts.data),
-            "labels": {head: data.label_names[head] for head, _ in cfg.heads},
-            "inputs": {"visual": specs[0].describe(), "tactile": {**specs[1].describe(), **reference}},
-            "options": {k: str(v) for k, v in opts.__dict__.items()}}
+    meta = {
+        "config": cfg.to_dict(),
+        "mode": opts.mode,
+        "data": str(opts.data),
+        "labels": {head: data.label_names[head] for head, _ in cfg.heads},
+        "inputs": {"visual": specs[0].describe(), "tactile": {**specs[1].describe(), **reference}},
+        "options": {k: str(v) for k, v in opts.__dict__.items()},
+    }
     if opts.sensor_aug > 0 and data.tactile.shape[-1] != 3:
         raise ValueError("--sensor-aug needs one 3-channel tactile frame per pair")
     background = None
@@ -329,8 +351,14 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     gen = torch.Generator().manual_seed(opts.seed + start_step)
     module.train()
     t0 = time.perf_counter()
-    bar = tqdm(range(start_step, opts.steps), initial=start_step, total=opts.steps, desc=opts.mode,
-               unit="step", disable=not opts.progress)
+    bar = tqdm(
+        range(start_step, opts.steps),
+        initial=start_step,
+        total=opts.steps,
+        desc=opts.mode,
+        unit="step",
+        disable=not opts.progress,
+    )
     done = start_step  # steps completed
     for step in bar:
         for group in optimizer.param_groups:
@@ -349,21 +377,28 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
         optimizer.step()
         done = step + 1
         elapsed = elapsed_before + time.perf_counter() - t0
-        bar.set_postfix(loss=f"{stats['loss']:.3f}", acc=f"{stats.get('acc', 0):.2f}",
-                        pairs_s=f"{(step + 1 - start_step) * opts.batch_size / (time.perf_counter() - t0):.1f}")
+        bar.set_postfix(
+            loss=f"{stats['loss']:.3f}",
+            acc=f"{stats.get('acc', 0):.2f}",
+            pairs_s=f"{(step + 1 - start_step) * opts.batch_size / (time.perf_counter() - t0):.1f}",
+        )
         if (step + 1) % 20 == 0:
-            logger.info("step %d loss %.4f acc %.3f lr %.2e elapsed %.0fs", step + 1, stats["loss"],
-                        stats.get("acc", 0.0), lr_at(step, opts), elapsed)
+            logger.info(
+                "step %d loss %.4f acc %.3f lr %.2e elapsed %.0fs",
+                step + 1,
+                stats["loss"],
+                stats.get("acc", 0.0),
+                lr_at(step, opts),
+                elapsed,
+            )
         out_of_time = opts.max_minutes > 0 and elapsed > opts.max_minutes * 60
         if (step + 1) % opts.save_every == 0 or step + 1 == opts.steps or out_of_time:
-            save_checkpoint(opts.out / "last", module, {**meta, "step": step + 1, "elapsed_s": elapsed},
-                            optimizer)
+            save_checkpoint(opts.out / "last", module, {**meta, "step": step + 1, "elapsed_s": elapsed}, optimizer)
         if out_of_time:
             logger.warning("wall-clock budget of %.0f min reached at step %d", opts.max_minutes, step + 1)
             break
     final = opts.out / "final"
-    save_checkpoint(final, module, {**meta, "step": done,
-                                    "elapsed_s": elapsed_before + time.perf_counter() - t0})
+    save_checkpoint(final, module, {**meta, "step": done, "elapsed_s": elapsed_before + time.perf_counter() - t0})
     return final
 
 
@@ -373,14 +408,18 @@ def twin_pairs(data: PairSet, specs: tuple[InputSpec, InputSpec], opts: TrainOpt
         raise ValueError("--twins-first needs the generator's 20 categories (`synth` data)")
     pool = np.flatnonzero(np.isin(data.labels["category"], TWIN_FEEL_IDS))
     if len(pool) < opts.batch_size:
-        raise ValueError(f"--twins-first: {opts.data} has {len(pool)} pairs of twin-feel categories, "
-                         f"fewer than a batch ({opts.batch_size})")
-    return PairBatches(data.visual_or_blank(), data.tactile, data.labels, specs, opts.batch_size,
-                       opts.seed + 1, pool=pool)
+        raise ValueError(
+            f"--twins-first: {opts.data} has {len(pool)} pairs of twin-feel categories, "
+            f"fewer than a batch ({opts.batch_size})"
+        )
+    return PairBatches(
+        data.visual_or_blank(), data.tactile, data.labels, specs, opts.batch_size, opts.seed + 1, pool=pool
+    )
 
 
-def with_tactile_reference(specs: tuple[InputSpec, InputSpec], data: PairSet,
-                           opts: TrainOptions) -> tuple[tuple[InputSpec, InputSpec], dict[str, str]]:
+def with_tactile_reference(
+    specs: tuple[InputSpec, InputSpec], data: PairSet, opts: TrainOptions
+) -> tuple[tuple[InputSpec, InputSpec], dict[str, str]]:
     """The specs with the tactile one subtracting the training sensor's no-contact frame, and what the
     checkpoint records of it. The frame's file is copied into the run folder, where export finds it."""
     assert opts.tactile_reference is not None
@@ -393,8 +432,13 @@ def with_tactile_reference(specs: tuple[InputSpec, InputSpec], data: PairSet,
     copy = opts.out / f"tactile_reference_{sensor}{opts.tactile_reference.suffix.lower()}"
     copy.write_bytes(raw)
     spec = reference_spec(data.tactile, frame, specs[1], seed=opts.seed)
-    logger.info("tactile frames minus %s's no-contact frame %s: mean %s std %s", sensor,
-                opts.tactile_reference, spec.mean, spec.std)
+    logger.info(
+        "tactile frames minus %s's no-contact frame %s: mean %s std %s",
+        sensor,
+        opts.tactile_reference,
+        spec.mean,
+        spec.std,
+    )
     return (specs[0], spec), {"reference_sensor": sensor, "reference_file": copy.name}
 
 
@@ -415,8 +459,11 @@ def transfer_encoder(module: ViTaPEs, encoder: ViTaPEs, heads: bool = False) -> 
     A 3-channel tactile patch embedding is inflated to 6 channels for two stacked sensors: the
     weights are split over the two frames (halved), so two identical frames embed as one did."""
     own = module.state_dict()
-    state = {k: v for k, v in encoder.state_dict().items() if not k.startswith("heads.")
-             or (heads and k in own and own[k].shape == v.shape)}
+    state = {
+        k: v
+        for k, v in encoder.state_dict().items()
+        if not k.startswith("heads.") or (heads and k in own and own[k].shape == v.shape)
+    }
     key = "patch_tactile.proj.weight"
     want = module.state_dict()[key].shape
     if key in state and state[key].shape != want:

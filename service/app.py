@@ -39,10 +39,15 @@ def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float
     warm = engine.warm_up(list(range(1, settings.max_batch_size + 1))) if settings.warmup else {}
     gallery = open_gallery(settings, bundle)
     limits = ImageLimits(settings.max_image_bytes, settings.max_image_pixels)
-    batcher = DynamicBatcher(engine.infer, max_batch_size=settings.max_batch_size,
-                             max_delay_ms=settings.max_delay_ms, max_queue_pairs=settings.max_queue_pairs,
-                             workers=settings.engine_workers, engine_timeout_s=settings.engine_timeout_s,
-                             on_batch=metrics.observe_batch)
+    batcher = DynamicBatcher(
+        engine.infer,
+        max_batch_size=settings.max_batch_size,
+        max_delay_ms=settings.max_delay_ms,
+        max_queue_pairs=settings.max_queue_pairs,
+        workers=settings.engine_workers,
+        engine_timeout_s=settings.engine_timeout_s,
+        on_batch=metrics.observe_batch,
+    )
     decode_threads = settings.decode_threads or cores_available()
     return Loaded(bundle, engine, choice, batcher, gallery, Preprocessor(bundle, limits, decode_threads)), warm
 
@@ -54,8 +59,12 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     loaded, warm = await asyncio.to_thread(_load, state.settings, state.metrics)
     await loaded.batcher.start()
     state.loaded, state.warmup_ms, state.ready = loaded, warm, True
-    logger.info("ready: %s %s, warm-up %s ms", loaded.bundle.name, loaded.bundle.manifest.version,
-                {k: round(v, 1) for k, v in warm.items()})
+    logger.info(
+        "ready: %s %s, warm-up %s ms",
+        loaded.bundle.name,
+        loaded.bundle.manifest.version,
+        {k: round(v, 1) for k, v in warm.items()},
+    )
     try:
         yield
     finally:
@@ -69,10 +78,15 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 def create_app(settings: Settings) -> FastAPI:
     # No ORJSONResponse: with a response model FastAPI serialises straight to JSON bytes in pydantic-core
     # (Rust), which FastAPI documents as faster, and it deprecates ORJSONResponse.
-    app = FastAPI(title="ViTaPEs visuotactile inference", version="1.0.0", lifespan=lifespan,
-                  docs_url=None, redoc_url=None,  # served offline by service.web
-                  description="Embeddings, class predictions and zero-shot matches for visual + "
-                              "tactile image pairs, with dynamic batching and measured throughput.")
+    app = FastAPI(
+        title="ViTaPEs visuotactile inference",
+        version="1.0.0",
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,  # served offline by service.web
+        description="Embeddings, class predictions and zero-shot matches for visual + "
+        "tactile image pairs, with dynamic batching and measured throughput.",
+    )
     state = AppState(settings, Metrics(settings.max_batch_size))
     app.state.vitapes = state
     http_errors.install(app)

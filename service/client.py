@@ -33,8 +33,16 @@ from pydantic import BaseModel
 from service.api.schemas import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
 from vitapes_bundle.preprocess import InputSpec, load_rgb, preprocess_image
 
-__all__ = ["AsyncVitapesClient", "Image", "Pair", "Reference", "VitapesClient", "VitapesError", "kserve_body",
-           "predict_body"]
+__all__ = [
+    "AsyncVitapesClient",
+    "Image",
+    "Pair",
+    "Reference",
+    "VitapesClient",
+    "VitapesError",
+    "kserve_body",
+    "predict_body",
+]
 
 Image = bytes | str | os.PathLike[str]  # encoded image bytes, or the path of an image file
 Response = TypeVar("Response", bound=BaseModel)
@@ -88,12 +96,19 @@ def _pair_json(pair: Pair | Reference) -> dict[str, str]:
 
 def predict_body(pairs: Sequence[Pair], top_k: int = 3, matches: int = 5, include_embedding: bool = False) -> bytes:
     """The JSON body of POST /predict for `pairs` (encode once, send many times: load generators)."""
-    return json.dumps({"pairs": [_pair_json(p) for p in pairs], "top_k": top_k, "matches": matches,
-                       "include_embedding": include_embedding}).encode()
+    return json.dumps(
+        {
+            "pairs": [_pair_json(p) for p in pairs],
+            "top_k": top_k,
+            "matches": matches,
+            "include_embedding": include_embedding,
+        }
+    ).encode()
 
 
-def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair],
-                sensor_frames: Mapping[str, Image] | None = None) -> dict[str, Any]:
+def kserve_body(
+    model_info: dict[str, Any], pairs: Sequence[Pair], sensor_frames: Mapping[str, Image] | None = None
+) -> dict[str, Any]:
     """A KServe v2 infer request (JSON tensors) of `pairs`, preprocessed here as GET /model's `inputs`
     and `preprocess` say. A model fed difference frames needs each pair's sensor's no-contact frame
     in `sensor_frames` (the bundle's sensors/ folder holds its own), by name: the pair's `sensor`,
@@ -107,8 +122,13 @@ def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair],
             image, entry = getattr(pair, field), model_info["inputs"].get(field)
             if image is None or entry is None:
                 continue
-            spec = InputSpec(tuple(entry["size"]), tuple(entry["mean"]), tuple(entry["std"]),
-                             preprocess.get("decode", "full"), preprocess.get("resize", "cv2.INTER_AREA"))
+            spec = InputSpec(
+                tuple(entry["size"]),
+                tuple(entry["mean"]),
+                tuple(entry["std"]),
+                preprocess.get("decode", "full"),
+                preprocess.get("resize", "cv2.INTER_AREA"),
+            )
             if field == "tactile" and preprocess.get("tactile_reference"):
                 name = pair.sensor or preprocess["tactile_reference"]["trained_on"]
                 if name not in references:
@@ -117,9 +137,17 @@ def kserve_body(model_info: dict[str, Any], pairs: Sequence[Pair],
             rows.setdefault(entry["onnx_name"], []).append(preprocess_image(_read(image), spec))
         for name, images in rows.items():  # a 6-channel `tactile` stacks tactile and tactile_b
             tensors.setdefault(name, []).append(np.concatenate(images, axis=0))
-    return {"inputs": [{"name": name, "shape": [len(arrays), *arrays[0].shape], "datatype": "FP32",
-                        "data": [round(float(x), 6) for a in arrays for x in a.ravel()]}
-                       for name, arrays in tensors.items()]}
+    return {
+        "inputs": [
+            {
+                "name": name,
+                "shape": [len(arrays), *arrays[0].shape],
+                "datatype": "FP32",
+                "data": [round(float(x), 6) for a in arrays for x in a.ravel()],
+            }
+            for name, arrays in tensors.items()
+        ]
+    }
 
 
 def _read(image: Image) -> bytes:
@@ -128,8 +156,10 @@ def _read(image: Image) -> bytes:
 
 def _sensor_frame(name: str, frames: Mapping[str, Image], spec: InputSpec) -> np.ndarray:
     if name not in frames:
-        raise ValueError(f"this model subtracts each sensor's no-contact frame: pass sensor_frames={{{name!r}: "
-                         "image}} (client.sensor_frame(name) fetches it from the server)")
+        raise ValueError(
+            f"this model subtracts each sensor's no-contact frame: pass sensor_frames={{{name!r}: "
+            "image}} (client.sensor_frame(name) fetches it from the server)"
+        )
     return load_rgb(_read(frames[name]), spec)
 
 
@@ -150,8 +180,9 @@ def _error(response: httpx.Response) -> VitapesError:
     except (ValueError, KeyError, TypeError):
         pass
     retry = response.headers.get("retry-after")
-    return VitapesError(response.status_code, code, message,
-                        float(retry) if retry and retry.replace(".", "", 1).isdigit() else None)
+    return VitapesError(
+        response.status_code, code, message, float(retry) if retry and retry.replace(".", "", 1).isdigit() else None
+    )
 
 
 def _checked(response: httpx.Response) -> httpx.Response:
@@ -181,8 +212,14 @@ class VitapesClient:
     """Blocking client. `timeout_s` is httpx's per-request timeout; `timeout_ms` on a call asks the
     server for a shorter deadline (header X-Request-Timeout-Ms; past it: 504 deadline_exceeded)."""
 
-    def __init__(self, url: str = DEFAULT_URL, *, api_key: str | None = None, timeout_s: float = 60.0,
-                 http: httpx.Client | None = None) -> None:
+    def __init__(
+        self,
+        url: str = DEFAULT_URL,
+        *,
+        api_key: str | None = None,
+        timeout_s: float = 60.0,
+        http: httpx.Client | None = None,
+    ) -> None:
         self.api_key = api_key
         self.http = http or httpx.Client(base_url=url, timeout=timeout_s)
 
@@ -195,15 +232,36 @@ class VitapesClient:
     def close(self) -> None:
         self.http.close()
 
-    def predict(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None, sensor: str | None = None,
-                top_k: int = 3, matches: int = 5, include_embedding: bool = False, timeout_ms: float | None = None
-                ) -> PredictResponse:
+    def predict(
+        self,
+        visual: Image,
+        tactile: Image,
+        *,
+        tactile_b: Image | None = None,
+        sensor: str | None = None,
+        top_k: int = 3,
+        matches: int = 5,
+        include_embedding: bool = False,
+        timeout_ms: float | None = None,
+    ) -> PredictResponse:
         """Predictions, nearest references (and optionally the embedding) of one pair."""
-        return self.predict_pairs(_one(visual, tactile, tactile_b, sensor), top_k=top_k, matches=matches,
-                                  include_embedding=include_embedding, timeout_ms=timeout_ms)
+        return self.predict_pairs(
+            _one(visual, tactile, tactile_b, sensor),
+            top_k=top_k,
+            matches=matches,
+            include_embedding=include_embedding,
+            timeout_ms=timeout_ms,
+        )
 
-    def predict_pairs(self, pairs: Sequence[Pair], *, top_k: int = 3, matches: int = 5,
-                      include_embedding: bool = False, timeout_ms: float | None = None) -> PredictResponse:
+    def predict_pairs(
+        self,
+        pairs: Sequence[Pair],
+        *,
+        top_k: int = 3,
+        matches: int = 5,
+        include_embedding: bool = False,
+        timeout_ms: float | None = None,
+    ) -> PredictResponse:
         """Several pairs in one request (at most the server's VITAPES_MAX_PAIRS_PER_REQUEST)."""
         return self.predict_encoded(predict_body(pairs, top_k, matches, include_embedding), timeout_ms=timeout_ms)
 
@@ -212,8 +270,15 @@ class VitapesClient:
         r = self.http.post("/predict", content=body, headers=_headers(None, timeout_ms, json_body=True))
         return _parse(r, PredictResponse)
 
-    def embed(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None,
-              sensor: str | None = None, timeout_ms: float | None = None) -> EmbedResponse:
+    def embed(
+        self,
+        visual: Image,
+        tactile: Image,
+        *,
+        tactile_b: Image | None = None,
+        sensor: str | None = None,
+        timeout_ms: float | None = None,
+    ) -> EmbedResponse:
         """The L2-normalised embedding of one pair (`.embeddings[0]`)."""
         return self.embed_pairs(_one(visual, tactile, tactile_b, sensor), timeout_ms=timeout_ms)
 
@@ -227,8 +292,9 @@ class VitapesClient:
 
     def add_references(self, items: Sequence[Reference], *, timeout_ms: float | None = None) -> ReferencesAdded:
         """Register labelled pairs, all or none (409 reference_conflict for an id already there)."""
-        r = self.http.post("/references", content=_references_body(items),
-                           headers=_headers(self.api_key, timeout_ms, json_body=True))
+        r = self.http.post(
+            "/references", content=_references_body(items), headers=_headers(self.api_key, timeout_ms, json_body=True)
+        )
         return _parse(r, ReferencesAdded)
 
     def delete_reference(self, ref_id: str) -> None:
@@ -257,52 +323,87 @@ class VitapesClient:
 class AsyncVitapesClient:
     """The same calls as VitapesClient, awaitable (one httpx.AsyncClient, its connections pooled)."""
 
-    def __init__(self, url: str = DEFAULT_URL, *, api_key: str | None = None, timeout_s: float = 60.0,
-                 http: httpx.AsyncClient | None = None) -> None:
+    def __init__(
+        self,
+        url: str = DEFAULT_URL,
+        *,
+        api_key: str | None = None,
+        timeout_s: float = 60.0,
+        http: httpx.AsyncClient | None = None,
+    ) -> None:
         self.api_key = api_key
         self.http = http or httpx.AsyncClient(base_url=url, timeout=timeout_s)
 
     async def __aenter__(self) -> Self:
         return self
 
-    async def __aexit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                        tb: TracebackType | None) -> None:
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         await self.aclose()
 
     async def aclose(self) -> None:
         await self.http.aclose()
 
-    async def predict(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None,
-                      sensor: str | None = None, top_k: int = 3, matches: int = 5, include_embedding: bool = False,
-                      timeout_ms: float | None = None) -> PredictResponse:
-        return await self.predict_pairs(_one(visual, tactile, tactile_b, sensor), top_k=top_k, matches=matches,
-                                        include_embedding=include_embedding, timeout_ms=timeout_ms)
+    async def predict(
+        self,
+        visual: Image,
+        tactile: Image,
+        *,
+        tactile_b: Image | None = None,
+        sensor: str | None = None,
+        top_k: int = 3,
+        matches: int = 5,
+        include_embedding: bool = False,
+        timeout_ms: float | None = None,
+    ) -> PredictResponse:
+        return await self.predict_pairs(
+            _one(visual, tactile, tactile_b, sensor),
+            top_k=top_k,
+            matches=matches,
+            include_embedding=include_embedding,
+            timeout_ms=timeout_ms,
+        )
 
-    async def predict_pairs(self, pairs: Sequence[Pair], *, top_k: int = 3, matches: int = 5,
-                            include_embedding: bool = False, timeout_ms: float | None = None) -> PredictResponse:
-        return await self.predict_encoded(predict_body(pairs, top_k, matches, include_embedding),
-                                          timeout_ms=timeout_ms)
+    async def predict_pairs(
+        self,
+        pairs: Sequence[Pair],
+        *,
+        top_k: int = 3,
+        matches: int = 5,
+        include_embedding: bool = False,
+        timeout_ms: float | None = None,
+    ) -> PredictResponse:
+        return await self.predict_encoded(predict_body(pairs, top_k, matches, include_embedding), timeout_ms=timeout_ms)
 
     async def predict_encoded(self, body: bytes, *, timeout_ms: float | None = None) -> PredictResponse:
         r = await self.http.post("/predict", content=body, headers=_headers(None, timeout_ms, json_body=True))
         return _parse(r, PredictResponse)
 
-    async def embed(self, visual: Image, tactile: Image, *, tactile_b: Image | None = None,
-                    sensor: str | None = None, timeout_ms: float | None = None) -> EmbedResponse:
+    async def embed(
+        self,
+        visual: Image,
+        tactile: Image,
+        *,
+        tactile_b: Image | None = None,
+        sensor: str | None = None,
+        timeout_ms: float | None = None,
+    ) -> EmbedResponse:
         return await self.embed_pairs(_one(visual, tactile, tactile_b, sensor), timeout_ms=timeout_ms)
 
     async def embed_pairs(self, pairs: Sequence[Pair], *, timeout_ms: float | None = None) -> EmbedResponse:
-        r = await self.http.post("/embed", content=_embed_body(pairs),
-                                 headers=_headers(None, timeout_ms, json_body=True))
+        r = await self.http.post(
+            "/embed", content=_embed_body(pairs), headers=_headers(None, timeout_ms, json_body=True)
+        )
         return _parse(r, EmbedResponse)
 
     async def references(self) -> ReferencesList:
         return _parse(await self.http.get("/references"), ReferencesList)
 
-    async def add_references(self, items: Sequence[Reference], *, timeout_ms: float | None = None
-                             ) -> ReferencesAdded:
-        r = await self.http.post("/references", content=_references_body(items),
-                                 headers=_headers(self.api_key, timeout_ms, json_body=True))
+    async def add_references(self, items: Sequence[Reference], *, timeout_ms: float | None = None) -> ReferencesAdded:
+        r = await self.http.post(
+            "/references", content=_references_body(items), headers=_headers(self.api_key, timeout_ms, json_body=True)
+        )
         return _parse(r, ReferencesAdded)
 
     async def delete_reference(self, ref_id: str) -> None:
@@ -324,8 +425,9 @@ class AsyncVitapesClient:
         return _checked(await self.http.get(f"/model/sensors/{quote(name, safe='')}")).content
 
 
-def _cli_sensor_frames(client: VitapesClient, info: dict[str, Any], sensor: str | None,
-                       frame: str | None) -> dict[str, Image] | None:
+def _cli_sensor_frames(
+    client: VitapesClient, info: dict[str, Any], sensor: str | None, frame: str | None
+) -> dict[str, Image] | None:
     """The no-contact frame a model fed difference frames needs: the file given, else the server's."""
     reference = info.get("preprocess", {}).get("tactile_reference")
     if not reference:
@@ -344,8 +446,11 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--tactile-b", default=None, help="the second tactile image of a 6-channel bundle")
     k.add_argument("--url", default=DEFAULT_URL, help="the server whose /model gives the preprocessing")
     k.add_argument("--sensor", help="the tactile sensor's name, for a model fed difference frames")
-    k.add_argument("--sensor-frame", metavar="IMAGE", help="that sensor's no-contact frame (default: the "
-                   "server's, GET /model/sensors/NAME)")
+    k.add_argument(
+        "--sensor-frame",
+        metavar="IMAGE",
+        help="that sensor's no-contact frame (default: the server's, GET /model/sensors/NAME)",
+    )
     args = p.parse_args(argv)
     with VitapesClient(args.url) as client:
         info = client.model()

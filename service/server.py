@@ -28,8 +28,12 @@ logger = logging.getLogger(__name__)
 
 class JsonFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
-        entry = {"ts": round(record.created, 3), "level": record.levelname.lower(), "logger": record.name,
-                 "message": record.getMessage()}
+        entry = {
+            "ts": round(record.created, 3),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
         if record.exc_info:
             entry["exc"] = self.formatException(record.exc_info)
         return json.dumps(entry)
@@ -66,8 +70,9 @@ class IdleTimeoutHttpTools(HttpToolsProtocol):
 
     def _arm_idle_timer(self) -> None:
         if self.timeout_keep_alive_task is None and not self.transport.is_closing():
-            self.timeout_keep_alive_task = self.loop.call_later(self.timeout_keep_alive,
-                                                                self.timeout_keep_alive_handler)
+            self.timeout_keep_alive_task = self.loop.call_later(
+                self.timeout_keep_alive, self.timeout_keep_alive_handler
+            )
 
 
 class DrainingServer(uvicorn.Server):
@@ -102,9 +107,17 @@ def serve(settings: Settings) -> int:
     configure_logging(settings)
     app = create_app(settings)
     # limit_concurrency: beyond that many open connections uvicorn answers 503 and closes.
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_config=None, http=IdleTimeoutHttpTools,
-                            timeout_graceful_shutdown=max(1, int(settings.drain_s)), access_log=False,
-                            limit_concurrency=settings.max_connections, timeout_keep_alive=settings.keep_alive_s)
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_config=None,
+        http=IdleTimeoutHttpTools,
+        timeout_graceful_shutdown=max(1, int(settings.drain_s)),
+        access_log=False,
+        limit_concurrency=settings.max_connections,
+        timeout_keep_alive=settings.keep_alive_s,
+    )
     server = DrainingServer(config, app.state.vitapes)
     server.run()
     return 0 if server.started else 1

@@ -37,44 +37,77 @@ class Settings(BaseSettings):
     max_image_bytes: int = Field(10 * 1024 * 1024, ge=1, description="encoded bytes per image")
     max_image_pixels: int = Field(40_000_000, ge=1, description="declared width x height per image")
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1, description="request body bytes at most")
-    max_inflight_bytes: int = Field(0, ge=0, description="memory for request bodies in flight (each charged "
-                                    "3x its length); 0 = the cgroup memory limit less 768 MiB, or 512 MiB "
-                                    "without a limit")
-    body_timeout_s: float = Field(30.0, gt=0, description="the whole request body must arrive within this; "
-                                  "else 408")
+    max_inflight_bytes: int = Field(
+        0,
+        ge=0,
+        description="memory for request bodies in flight (each charged "
+        "3x its length); 0 = the cgroup memory limit less 768 MiB, or 512 MiB "
+        "without a limit",
+    )
+    body_timeout_s: float = Field(30.0, gt=0, description="the whole request body must arrive within this; else 408")
     keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections are closed after this")
     max_connections: int = Field(1024, ge=1, description="open connections at most; beyond: 503 and close")
-    engine_timeout_s: float = Field(30.0, gt=0, description="an engine call that takes longer fails its batch "
-                                    "(watchdog)")
+    engine_timeout_s: float = Field(
+        30.0, gt=0, description="an engine call that takes longer fails its batch (watchdog)"
+    )
     runtime: Literal["auto", "onnxruntime", "openvino"] = Field(
-        "auto", description="inference runtime; auto: the fastest verified runtime/precision on this machine")
+        "auto", description="inference runtime; auto: the fastest verified runtime/precision on this machine"
+    )
     precision: Literal["auto", "fp32", "bf16", "int8", "fp16"] = Field(
-        "auto", description="model precision; int8 is the bundle's quantised model, bf16 an OpenVINO mode, "
-        "fp16 a TensorRT mode; auto: the fastest the bundle marks as verified")
+        "auto",
+        description="model precision; int8 is the bundle's quantised model, bf16 an OpenVINO mode, "
+        "fp16 a TensorRT mode; auto: the fastest the bundle marks as verified",
+    )
     variant: Literal["fp32", "int8"] | None = Field(
-        None, description="deprecated old name of VITAPES_PRECISION", deprecated=True)
-    providers: str = Field("auto", description="ONNX Runtime execution providers, comma-separated, "
-                           "or 'auto' (TensorRT/CUDA when this build has them, else CPU)")
+        None, description="deprecated old name of VITAPES_PRECISION", deprecated=True
+    )
+    providers: str = Field(
+        "auto",
+        description="ONNX Runtime execution providers, comma-separated, "
+        "or 'auto' (TensorRT/CUDA when this build has them, else CPU)",
+    )
     intra_op_threads: int = Field(0, ge=0, description="engine threads; 0 = the runtime's default (all cores)")
     engine_workers: int = Field(1, ge=1, description="batches computed concurrently (OpenVINO: streams)")
     decode_threads: int = Field(0, ge=0, description="image decoding threads; 0 = the cores given to the process")
-    sensor_frames: Path | None = Field(None, description="folder of tactile sensors' no-contact frames "
-                                       "(<name>.png or .jpg) for a model fed difference frames: adds sensors a "
-                                       "request may name, or replaces a bundled frame with this unit's own")
+    sensor_frames: Path | None = Field(
+        None,
+        description="folder of tactile sensors' no-contact frames "
+        "(<name>.png or .jpg) for a model fed difference frames: adds sensors a "
+        "request may name, or replaces a bundled frame with this unit's own",
+    )
     data_dir: Path = Field(Path("var"), description="run-time references")
-    examples_dir: Path = Field(REPO_ROOT / "examples", description="example image pairs the web page at / "
-                               "offers (served under /examples/); none offered when the folder is missing")
-    gallery_url: SecretStr | None = Field(None, description="postgresql://... : run-time references in a "
-                                          "database every replica shares; unset: a file under data_dir")
-    gallery_resync_s: float = Field(1.0, gt=0, le=60, description="with gallery_url, how often each replica "
-                                    "checks the gallery version besides LISTEN/NOTIFY")
-    gallery_ann_threshold: int = Field(50_000, ge=1, description="with gallery_url on a database with "
-                                       "pgvector: from this many run-time references on, nearest references "
-                                       "come from its HNSW index; below it, and without pgvector, the exact "
-                                       "search in memory")
-    gallery_ann_ef_search: int = Field(100, ge=1, le=1000, description="pgvector's hnsw.ef_search for those "
-                                       "searches (at least the matches asked for): higher is slower, with "
-                                       "better recall")
+    examples_dir: Path = Field(
+        REPO_ROOT / "examples",
+        description="example image pairs the web page at / "
+        "offers (served under /examples/); none offered when the folder is missing",
+    )
+    gallery_url: SecretStr | None = Field(
+        None,
+        description="postgresql://... : run-time references in a "
+        "database every replica shares; unset: a file under data_dir",
+    )
+    gallery_resync_s: float = Field(
+        1.0,
+        gt=0,
+        le=60,
+        description="with gallery_url, how often each replica checks the gallery version besides LISTEN/NOTIFY",
+    )
+    gallery_ann_threshold: int = Field(
+        50_000,
+        ge=1,
+        description="with gallery_url on a database with "
+        "pgvector: from this many run-time references on, nearest references "
+        "come from its HNSW index; below it, and without pgvector, the exact "
+        "search in memory",
+    )
+    gallery_ann_ef_search: int = Field(
+        100,
+        ge=1,
+        le=1000,
+        description="pgvector's hnsw.ef_search for those "
+        "searches (at least the matches asked for): higher is slower, with "
+        "better recall",
+    )
     api_key: SecretStr | None = Field(None, description="bearer key required for reference mutations")
     drain_s: float = Field(10.0, ge=0, description="on SIGTERM, time allowed to finish queued work")
     warmup: bool = Field(True, description="run the engine at every batch size up to the max before ready")
@@ -100,8 +133,9 @@ class Settings(BaseSettings):
     @model_validator(mode="after")
     def _limits_agree(self) -> Settings:
         if self.max_pairs_per_request > self.max_batch_size:
-            raise ValueError("max_pairs_per_request must be <= max_batch_size (a request's pairs "
-                             "stay together in one batch)")
+            raise ValueError(
+                "max_pairs_per_request must be <= max_batch_size (a request's pairs stay together in one batch)"
+            )
         if self.max_queue_pairs < self.max_batch_size:
             raise ValueError("max_queue_pairs must be >= max_batch_size")
         url = self.gallery_url.get_secret_value() if self.gallery_url else None

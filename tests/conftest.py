@@ -38,9 +38,15 @@ def tiny_bundle(tmp_path_factory: pytest.TempPathFactory, synth_dir: Path) -> Pa
     torch.manual_seed(0)
     model = ViTaPEs(tiny())
     specs = specs_for(model.cfg)
-    meta = {"labels": {"category": [f"class{i}" for i in range(20)], "hardness": ["hard", "soft"],
-                       "texture": ["smooth", "rough"]},
-            "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__}, "data": "random init"}
+    meta = {
+        "labels": {
+            "category": [f"class{i}" for i in range(20)],
+            "hardness": ["hard", "soft"],
+            "texture": ["smooth", "rough"],
+        },
+        "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__},
+        "data": "random init",
+    }
     out = tmp_path_factory.mktemp("bundles") / "tiny-test"
     export_bundle(model, meta, out, name="tiny-test", version="0.0.1", references_data=synth_dir, per_class=1)
     return out
@@ -88,8 +94,11 @@ def tiny_grasp_bundle(tmp_path_factory: pytest.TempPathFactory, grasp_dir: Path)
     torch.manual_seed(1)
     model = ViTaPEs(tiny(tactile_channels=6, heads=(("grasp", 2),)))
     specs = specs_for(model.cfg)
-    meta = {"labels": {"grasp": ["success", "failure"]}, "data": "random init",
-            "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__}}
+    meta = {
+        "labels": {"grasp": ["success", "failure"]},
+        "data": "random init",
+        "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__},
+    }
     out = tmp_path_factory.mktemp("bundles") / "tiny-grasp"
     export_bundle(model, meta, out, name="tiny-grasp", version="0.0.1", references_data=grasp_dir, per_class=2)
     return out

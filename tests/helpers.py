@@ -60,8 +60,9 @@ class ServerProcess:
         full_env = {**os.environ, "VITAPES_HOST": "127.0.0.1", "VITAPES_PORT": str(self.port), **env}
         self.log_path = log
         self._log = log.open("wb")
-        self.proc = subprocess.Popen([python, "-m", "service"], cwd=ROOT, env=full_env,
-                                     stdout=self._log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(
+            [python, "-m", "service"], cwd=ROOT, env=full_env, stdout=self._log, stderr=subprocess.STDOUT
+        )
 
     def wait_ready(self, timeout: float = 90.0) -> None:
         end = time.monotonic() + timeout
@@ -102,8 +103,12 @@ def wait_for(check: Callable[[], bool], timeout: float) -> bool:
     return check()
 
 
-def independent_preprocess(data: bytes, entry: dict, preprocess: dict,  # type: ignore[type-arg]
-                           reference: bytes | None = None) -> np.ndarray:
+def independent_preprocess(
+    data: bytes,
+    entry: dict,
+    preprocess: dict,  # type: ignore[type-arg]
+    reference: bytes | None = None,
+) -> np.ndarray:
     """What a client who reads only manifest.json does; deliberately not
     vitapes_bundle.preprocess. With
     `reference` (a model fed difference frames: the sensor's no-contact frame, decoded alike) the
@@ -128,8 +133,12 @@ def independent_rgb(data: bytes, entry: dict, preprocess: dict) -> np.ndarray:  
     if preprocess.get("decode") == "jpeg-dct-scaled" and data[:3] == b"\xff\xd8\xff":
         # the README's rule: the largest of 8, 4, 2 by which the JPEG still covers the input in both axes
         factor = next((f for f in (8, 4, 2) if img.shape[1] >= f * w and img.shape[0] >= f * h), 1)
-        flag = {8: cv2.IMREAD_REDUCED_COLOR_8, 4: cv2.IMREAD_REDUCED_COLOR_4, 2: cv2.IMREAD_REDUCED_COLOR_2,
-                1: cv2.IMREAD_COLOR}[factor]
+        flag = {
+            8: cv2.IMREAD_REDUCED_COLOR_8,
+            4: cv2.IMREAD_REDUCED_COLOR_4,
+            2: cv2.IMREAD_REDUCED_COLOR_2,
+            1: cv2.IMREAD_COLOR,
+        }[factor]
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     interpolation = {"cv2.INTER_AREA": cv2.INTER_AREA, "cv2.INTER_LINEAR": cv2.INTER_LINEAR}[preprocess["resize"]]

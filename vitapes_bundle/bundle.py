@@ -152,12 +152,19 @@ class DecodeCheck(_Schema):
     full_decode_accuracy: dict[str, float]  # the same with the training's decoding
 
     def failures(self, gate: Gate = GATE) -> list[str]:
-        return gate_failures(self.top1_agreement, self.min_cosine, self.accuracy, self.full_decode_accuracy,
-                             "full decoding", gate)
+        return gate_failures(
+            self.top1_agreement, self.min_cosine, self.accuracy, self.full_decode_accuracy, "full decoding", gate
+        )
 
 
-def gate_failures(top1_agreement: dict[str, float], min_cosine: float, accuracy: dict[str, float],
-                  reference_accuracy: dict[str, float], reference: str, gate: Gate = GATE) -> list[str]:
+def gate_failures(
+    top1_agreement: dict[str, float],
+    min_cosine: float,
+    accuracy: dict[str, float],
+    reference_accuracy: dict[str, float],
+    reference: str,
+    gate: Gate = GATE,
+) -> list[str]:
     """What misses `gate` (empty: passed) against `reference`, judged on the primary (first) head."""
     head = next(iter(top1_agreement))
     out = []
@@ -206,11 +213,14 @@ class Preprocess(_Schema):
             return self
         served = f"decode {self.decode!r} with resize {self.resize!r}"
         if self.decode_check is None:
-            raise ValueError(f"{served} needs 'decode_check'; "
-                             "`python -m model_export decode-check --apply` measures it")
+            raise ValueError(
+                f"{served} needs 'decode_check'; `python -m model_export decode-check --apply` measures it"
+            )
         if (self.decode_check.decode, self.decode_check.resize) != (self.decode, self.resize):
-            raise ValueError(f"{served}: 'decode_check' measured decode {self.decode_check.decode!r} with "
-                             f"resize {self.decode_check.resize!r}; run decode-check for what is declared")
+            raise ValueError(
+                f"{served}: 'decode_check' measured decode {self.decode_check.decode!r} with "
+                f"resize {self.decode_check.resize!r}; run decode-check for what is declared"
+            )
         if failures := self.decode_check.failures():
             raise ValueError(f"'decode_check' misses the accuracy gate: {'; '.join(failures)}")
         return self
@@ -293,14 +303,18 @@ class Bundle:
         reference = self.manifest.preprocess.tactile_reference
         if reference is None:
             if sensor is not None:
-                raise UnknownSensor(f"sensor {sensor!r}: this model takes tactile frames as they are "
-                                    "(no 'preprocess.tactile_reference'); leave 'sensor' out")
+                raise UnknownSensor(
+                    f"sensor {sensor!r}: this model takes tactile frames as they are "
+                    "(no 'preprocess.tactile_reference'); leave 'sensor' out"
+                )
             return spec
         name = reference.trained_on if sensor is None else sensor
         if name not in self.sensor_frames:
-            raise UnknownSensor(f"unknown sensor {name!r}: this model holds no-contact frames for "
-                                f"{', '.join(sorted(self.sensor_frames))}; add yours as <name>.png to the "
-                                "folder VITAPES_SENSOR_FRAMES names")
+            raise UnknownSensor(
+                f"unknown sensor {name!r}: this model holds no-contact frames for "
+                f"{', '.join(sorted(self.sensor_frames))}; add yours as <name>.png to the "
+                "folder VITAPES_SENSOR_FRAMES names"
+            )
         return spec.with_reference(self.sensor_frames[name])
 
     @property
@@ -330,8 +344,7 @@ class Bundle:
 
 
 def _spec(entry: InputEntry, preprocess: Preprocess) -> InputSpec:
-    return InputSpec(tuple(entry.size), tuple(entry.mean), tuple(entry.std),  # type: ignore[arg-type]
-                     preprocess.decode, preprocess.resize)
+    return InputSpec(entry.size, entry.mean, entry.std, preprocess.decode, preprocess.resize)
 
 
 def sha256_of(path: Path) -> str:
@@ -379,17 +392,22 @@ def verify_files(folder: Path, manifest: Manifest) -> None:
             raise BundleError(f"{path}: listed in manifest.json 'files' but not found")
         actual = sha256_of(path)
         if actual != entry.sha256:
-            raise BundleError(f"{path}: sha256 {actual} does not match manifest.json "
-                              f"'files.{name}.sha256' {entry.sha256}")
+            raise BundleError(
+                f"{path}: sha256 {actual} does not match manifest.json 'files.{name}.sha256' {entry.sha256}"
+            )
     for precision, p in manifest.precisions.items():
         if p.file not in manifest.files:
-            raise BundleError(f"{folder / MANIFEST}: 'precisions.{precision}.file' {p.file!r} is not listed "
-                              "in 'files' (every model file needs its sha256)")
+            raise BundleError(
+                f"{folder / MANIFEST}: 'precisions.{precision}.file' {p.file!r} is not listed "
+                "in 'files' (every model file needs its sha256)"
+            )
     reference = manifest.preprocess.tactile_reference
-    for sensor, file in (reference.frames.items() if reference else ()):
+    for sensor, file in reference.frames.items() if reference else ():
         if file not in manifest.files:
-            raise BundleError(f"{folder / MANIFEST}: 'preprocess.tactile_reference.frames.{sensor}' {file!r} "
-                              "is not listed in 'files' (every frame needs its sha256)")
+            raise BundleError(
+                f"{folder / MANIFEST}: 'preprocess.tactile_reference.frames.{sensor}' {file!r} "
+                "is not listed in 'files' (every frame needs its sha256)"
+            )
 
 
 def verify_inputs(folder: Path, manifest: Manifest) -> None:
@@ -401,13 +419,17 @@ def verify_inputs(folder: Path, manifest: Manifest) -> None:
     if channels not in (3, 6):
         raise BundleError(f"{where}: 'architecture.tactile_channels' is {channels}; want 3 (one sensor) or 6 (two)")
     if channels == 6 and b is None:
-        raise BundleError(f"{where}: 'architecture.tactile_channels' is 6 but 'inputs.tactile_b' is missing "
-                          "(two sensors need both tactile inputs)")
+        raise BundleError(
+            f"{where}: 'architecture.tactile_channels' is 6 but 'inputs.tactile_b' is missing "
+            "(two sensors need both tactile inputs)"
+        )
     if channels == 3 and b is not None:
         raise BundleError(f"{where}: 'inputs.tactile_b' is given but 'architecture.tactile_channels' is 3")
     if tuple(t.channels) != (0, 3) or (b is not None and (tuple(b.channels) != (3, 6) or b.onnx_name != t.onnx_name)):
-        raise BundleError(f"{where}: 'inputs.tactile.channels' must be [0, 3] and 'inputs.tactile_b' must fill "
-                          "channels [3, 6] of the same ONNX input")
+        raise BundleError(
+            f"{where}: 'inputs.tactile.channels' must be [0, 3] and 'inputs.tactile_b' must fill "
+            "channels [3, 6] of the same ONNX input"
+        )
     if tuple(manifest.inputs.visual.channels) != (0, 3):
         raise BundleError(f"{where}: 'inputs.visual.channels' must be [0, 3]")
 
@@ -425,25 +447,32 @@ def verify_onnx(path: Path, manifest: Manifest) -> None:
     for modality in ("visual", "tactile"):
         entry: InputEntry = getattr(manifest.inputs, modality)
         if entry.onnx_name not in inputs:
-            raise BundleError(f"{path}: has no input '{entry.onnx_name}' "
-                              f"(manifest.json 'inputs.{modality}.onnx_name'); inputs are {sorted(inputs)}")
+            raise BundleError(
+                f"{path}: has no input '{entry.onnx_name}' "
+                f"(manifest.json 'inputs.{modality}.onnx_name'); inputs are {sorted(inputs)}"
+            )
         dims = inputs[entry.onnx_name]
         want_c = manifest.architecture.tactile_channels if modality == "tactile" else 3
         if len(dims) == 4 and isinstance(dims[1], int) and dims[1] != want_c:
-            raise BundleError(f"{path}: input '{entry.onnx_name}' has {dims[1]} channels; manifest.json "
-                              f"declares {want_c} ('architecture.tactile_channels' for tactile)")
+            raise BundleError(
+                f"{path}: input '{entry.onnx_name}' has {dims[1]} channels; manifest.json "
+                f"declares {want_c} ('architecture.tactile_channels' for tactile)"
+            )
         if len(dims) != 4 or dims[2:] != list(entry.size) or isinstance(dims[0], int):
-            raise BundleError(f"{path}: input '{entry.onnx_name}' has shape {dims}; manifest.json "
-                              f"'inputs.{modality}.size' wants [batch, C, {entry.size[0]}, {entry.size[1]}]"
-                              " with a dynamic batch")
+            raise BundleError(
+                f"{path}: input '{entry.onnx_name}' has shape {dims}; manifest.json "
+                f"'inputs.{modality}.size' wants [batch, C, {entry.size[0]}, {entry.size[1]}]"
+                " with a dynamic batch"
+            )
     wanted = [(manifest.outputs.embedding.onnx_name, manifest.outputs.embedding.dim, "outputs.embedding")]
     wanted += [(h.onnx_name, len(h.labels), f"outputs.heads[{h.name}]") for h in manifest.outputs.heads]
     for name, width, field in wanted:
         if name not in outputs:
             raise BundleError(f"{path}: has no output '{name}' (manifest.json '{field}.onnx_name')")
         if len(outputs[name]) != 2 or outputs[name][1] != width:
-            raise BundleError(f"{path}: output '{name}' has shape {outputs[name]}; manifest.json "
-                              f"'{field}' implies [batch, {width}]")
+            raise BundleError(
+                f"{path}: output '{name}' has shape {outputs[name]}; manifest.json '{field}' implies [batch, {width}]"
+            )
 
 
 def load_references(path: Path, dim: int) -> References:
@@ -475,8 +504,13 @@ def load_bundle(folder: str | Path) -> Bundle:
         verify_onnx(folder / model_file, manifest)
     refs = load_references(folder / "references.npz", manifest.outputs.embedding.dim)
     frames = load_sensor_frames(folder, manifest)
-    logger.info("bundle %s %s verified (%d references, sensor frames: %s)", manifest.name, manifest.version,
-                len(refs.ids), ", ".join(frames) or "none")
+    logger.info(
+        "bundle %s %s verified (%d references, sensor frames: %s)",
+        manifest.name,
+        manifest.version,
+        len(refs.ids),
+        ", ".join(frames) or "none",
+    )
     return Bundle(folder, manifest, refs, frames)
 
 

@@ -52,22 +52,35 @@ class InputSpec:
     def with_reference(self, reference: np.ndarray | None) -> InputSpec:
         """This spec subtracting `reference` (checked to be (H, W, 3) uint8 at `size`), or not (None)."""
         if reference is not None and (reference.dtype != np.uint8 or reference.shape != (*self.size, 3)):
-            raise ValueError(f"a reference frame must be {self.size[0]}x{self.size[1]}x3 uint8, "
-                             f"not {reference.shape} {reference.dtype}")
+            raise ValueError(
+                f"a reference frame must be {self.size[0]}x{self.size[1]}x3 uint8, "
+                f"not {reference.shape} {reference.dtype}"
+            )
         return InputSpec(self.size, self.mean, self.std, self.decode, self.resize, reference)
 
     def describe(self) -> dict[str, object]:
         """The JSON-able fields (the reference frame is kept as a file, not inline)."""
-        return {"size": list(self.size), "mean": list(self.mean), "std": list(self.std), "decode": self.decode,
-                "resize": self.resize}
+        return {
+            "size": list(self.size),
+            "mean": list(self.mean),
+            "std": list(self.std),
+            "decode": self.decode,
+            "resize": self.resize,
+        }
 
 
 DECODES = ("full", "jpeg-dct-scaled")
 RESIZES = {"cv2.INTER_AREA": cv2.INTER_AREA, "cv2.INTER_LINEAR": cv2.INTER_LINEAR}  # the manifest's names
 # libjpeg's scaled decodes, largest reduction first. IMREAD_REDUCED_* implies IMREAD_COLOR, which
 # would rotate by the EXIF orientation; the full decode (IMREAD_UNCHANGED) does not, nor may these.
-_REDUCED_READS = {factor: flag | cv2.IMREAD_IGNORE_ORIENTATION for factor, flag in (
-    (8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))}
+_REDUCED_READS = {
+    factor: flag | cv2.IMREAD_IGNORE_ORIENTATION
+    for factor, flag in (
+        (8, cv2.IMREAD_REDUCED_COLOR_8),
+        (4, cv2.IMREAD_REDUCED_COLOR_4),
+        (2, cv2.IMREAD_REDUCED_COLOR_2),
+    )
+}
 
 
 @dataclass(frozen=True)
@@ -139,8 +152,7 @@ def dct_reduction(width: int, height: int, fit: tuple[int, int]) -> int:
     return 1
 
 
-def decode_image(data: bytes, limits: ImageLimits | None = None,
-                 fit: tuple[int, int] | None = None) -> np.ndarray:
+def decode_image(data: bytes, limits: ImageLimits | None = None, fit: tuple[int, int] | None = None) -> np.ndarray:
     """Encoded bytes -> (H, W, 3) uint8 RGB. Raises BadImage, UnsupportedImage or ImageTooLarge.
 
     fit: (height, width) the image will be resized to; given, a large JPEG is decoded at reduced
@@ -156,8 +168,7 @@ def decode_image(data: bytes, limits: ImageLimits | None = None,
         raise BadImage(f"{fmt} header declares an empty image ({width}x{height})")
     if width * height > limits.max_pixels:
         raise ImageTooLarge(
-            f"{fmt} declares {width}x{height} = {width * height} pixels; "
-            f"the limit is {limits.max_pixels} pixels"
+            f"{fmt} declares {width}x{height} = {width * height} pixels; the limit is {limits.max_pixels} pixels"
         )
     flags = cv2.IMREAD_UNCHANGED
     if fit is not None and fmt == "jpeg":

@@ -75,8 +75,10 @@ def with_frames_from(bundle: Bundle, folder: Path | None) -> Bundle:
     if folder is None:
         return bundle
     if bundle.manifest.preprocess.tactile_reference is None:
-        raise BundleError(f"VITAPES_SENSOR_FRAMES={folder}: model {bundle.name} takes tactile frames as they "
-                          "are (no 'preprocess.tactile_reference'); unset it")
+        raise BundleError(
+            f"VITAPES_SENSOR_FRAMES={folder}: model {bundle.name} takes tactile frames as they "
+            "are (no 'preprocess.tactile_reference'); unset it"
+        )
     extra = frames_in(folder, bundle.tactile_spec_for(None))
     for name in sorted(extra.keys() & bundle.sensor_frames.keys()):
         logger.info("sensor %s: the no-contact frame in %s replaces the bundled one", name, folder)

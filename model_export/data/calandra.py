@@ -32,8 +32,9 @@ def _grasps(path: Path, f: Any) -> list[tuple[str, Any]]:
         return [(path.name, f)]
     found = [(f"{path.name}/{k}", f[k]) for k in f if isinstance(f[k], h5py.Group) and LABEL in f[k]]
     if not found:
-        raise DataError(f"{path}: no grasp found: neither the file nor any of its groups has '{LABEL}' "
-                        f"(keys: {sorted(f)[:8]})")
+        raise DataError(
+            f"{path}: no grasp found: neither the file nor any of its groups has '{LABEL}' (keys: {sorted(f)[:8]})"
+        )
     return sorted(found, key=lambda kv: _natural(kv[0]))
 
 
@@ -52,8 +53,10 @@ def _image(group: Any, key: str, where: str, size: tuple[int, int]) -> np.ndarra
         import cv2
 
         return cv2.resize(arr, (size[1], size[0]), interpolation=cv2.INTER_AREA)
-    raise DataError(f"{where}: '{key}' is {arr.dtype} {arr.shape}; want an (H, W, 3) uint8 RGB image "
-                    "or the encoded bytes of one (1-D uint8)")
+    raise DataError(
+        f"{where}: '{key}' is {arr.dtype} {arr.shape}; want an (H, W, 3) uint8 RGB image "
+        "or the encoded bytes of one (1-D uint8)"
+    )
 
 
 def _label(group: Any, where: str) -> int:
@@ -92,13 +95,25 @@ def load(root: Path, split: str, size: tuple[int, int], sensors: int = 2, cache:
     cache_file = _cache_path(root, files, split, size, sensors)
     if cache and cache_file.exists():
         with np.load(cache_file, allow_pickle=False) as d:
-            return PairSet(d["ids"].tolist(), d["groups"].tolist(), d["visual"], d["tactile"],
-                           {"grasp": d["grasp"]}, {"grasp": list(GRASP_LABELS)})
+            return PairSet(
+                d["ids"].tolist(),
+                d["groups"].tolist(),
+                d["visual"],
+                d["tactile"],
+                {"grasp": d["grasp"]},
+                {"grasp": list(GRASP_LABELS)},
+            )
     data = _read(root, files, split, size, sensors)
     if cache:  # written aside and renamed: concurrent readers never see half a file
         tmp = cache_file.with_name(f"{cache_file.stem}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, ids=np.array(data.ids), groups=np.array(data.groups), visual=data.visual,
-                 tactile=data.tactile, grasp=data.labels["grasp"])
+        np.savez(
+            tmp,
+            ids=np.array(data.ids),
+            groups=np.array(data.groups),
+            visual=data.visual,
+            tactile=data.tactile,
+            grasp=data.labels["grasp"],
+        )
         os.replace(tmp, cache_file)
     return data
 
@@ -120,7 +135,7 @@ def _read(root: Path, files: list[Path], split: str, size: tuple[int, int], sens
                 chosen = (sid in wanted) if wanted is not None else (held_out(sid) == (split == "test"))
                 if not chosen:
                     continue
-                where = f"{path}" + (sid[len(path.name):] or "")
+                where = f"{path}" + (sid[len(path.name) :] or "")
                 jaws = [_image(group, k, where, size) for k in (JAW_A, JAW_B)[:sensors]]
                 visual.append(_image(group, CAMERA, where, size))
                 tactile.append(np.concatenate(jaws, axis=-1))
@@ -129,9 +144,16 @@ def _read(root: Path, files: list[Path], split: str, size: tuple[int, int], sens
                 name = f.attrs.get("object_name", path.stem)
                 groups.append(name.decode() if isinstance(name, bytes) else str(name))
     if wanted is not None and (missing := wanted - set(ids)):
-        raise DataError(f"{root / f'{split}.txt'}: {len(missing)} ids not found in the .h5 files, "
-                        f"e.g. {sorted(missing)[0]}")
+        raise DataError(
+            f"{root / f'{split}.txt'}: {len(missing)} ids not found in the .h5 files, e.g. {sorted(missing)[0]}"
+        )
     if not ids:
         raise DataError(f"{root}: the {split} split holds no grasps")
-    return PairSet(ids, groups, np.stack(visual), np.stack(tactile), {"grasp": np.array(labels, np.int64)},
-                   {"grasp": list(GRASP_LABELS)})
+    return PairSet(
+        ids,
+        groups,
+        np.stack(visual),
+        np.stack(tactile),
+        {"grasp": np.array(labels, np.int64)},
+        {"grasp": list(GRASP_LABELS)},
+    )

@@ -39,8 +39,10 @@ def load(root: Path, split: str, size: tuple[int, int]) -> PairSet:
             if not gel:
                 raise DataError(f"{touch / 'gelsight'}: no .png/.jpg GelSight frames")
             if len(cam) != len(gel):
-                raise DataError(f"{touch / 'cam'}: {len(cam)} camera frames for {len(gel)} GelSight frames; "
-                                "want one per GelSight frame")
+                raise DataError(
+                    f"{touch / 'cam'}: {len(cam)} camera frames for {len(gel)} GelSight frames; "
+                    "want one per GelSight frame"
+                )
             if held_out(f"{obj.name}/{trial.name}") != (split == "test"):
                 continue
             for g, c in zip(gel, cam, strict=True):
@@ -51,5 +53,6 @@ def load(root: Path, split: str, size: tuple[int, int]) -> PairSet:
                 labels.append(cls)
     if not ids:
         raise DataError(f"{root}: the {split} split holds no frames")
-    return PairSet(ids, groups, np.stack(visual), np.stack(tactile), {"object": np.array(labels, np.int64)},
-                   {"object": names})
+    return PairSet(
+        ids, groups, np.stack(visual), np.stack(tactile), {"object": np.array(labels, np.int64)}, {"object": names}
+    )

@@ -56,9 +56,15 @@ class PairSet:
         return int(self.tactile.shape[-1])
 
     def subset(self, index: np.ndarray) -> PairSet:
-        return PairSet([self.ids[i] for i in index], [self.groups[i] for i in index],
-                       None if self.visual is None else self.visual[index], self.tactile[index],
-                       {k: v[index] for k, v in self.labels.items()}, self.label_names, self.sensor)
+        return PairSet(
+            [self.ids[i] for i in index],
+            [self.groups[i] for i in index],
+            None if self.visual is None else self.visual[index],
+            self.tactile[index],
+            {k: v[index] for k, v in self.labels.items()},
+            self.label_names,
+            self.sensor,
+        )
 
     def visual_or_blank(self) -> np.ndarray:
         """The camera frames, or mid-grey frames where the layout has none."""
@@ -102,8 +108,10 @@ def detect(root: Path) -> str:
         return "ycb_slide"
     if any(root.glob("*/tactile_data")):
         return "objectfolder"
-    raise DataError(f"{root}: no known layout (Touch-and-Go category_reference.txt, Calandra *.h5, "
-                    "ObjectFolder <obj>/tactile_data/, or YCB-Slide real/<obj>/dataset_*/)")
+    raise DataError(
+        f"{root}: no known layout (Touch-and-Go category_reference.txt, Calandra *.h5, "
+        "ObjectFolder <obj>/tactile_data/, or YCB-Slide real/<obj>/dataset_*/)"
+    )
 
 
 def load_set(root: Path, split: str, size: tuple[int, int], tactile_sensors: int = 0) -> PairSet:
@@ -118,8 +126,7 @@ def load_set(root: Path, split: str, size: tuple[int, int], tactile_sensors: int
         return calandra.load(root, split, size, sensors=tactile_sensors or 2)
     if tactile_sensors > 1:
         raise DataError(f"{root}: a {layout} layout has one tactile sensor; {tactile_sensors} were asked for")
-    loaders: dict[str, Loader] = {"tag": tag.load, "objectfolder": objectfolder.load,
-                                  "ycb_slide": ycb_slide.load}
+    loaders: dict[str, Loader] = {"tag": tag.load, "objectfolder": objectfolder.load, "ycb_slide": ycb_slide.load}
     data = loaders[layout](root, split, size)
     data.sensor = data_sensor(root)
     return data
@@ -151,5 +158,6 @@ def normalise_stacked(imgs: np.ndarray, spec: InputSpec) -> np.ndarray:
     """(B, H, W, 3k) uint8, k sensors stacked -> (B, 3k, H, W) float32, each sensor's frame by `spec`.
 
     The service does the same per image and concatenates (a pair's `tactile` then `tactile_b`)."""
-    return np.concatenate([normalise_batch(np.ascontiguousarray(imgs[..., c:c + 3]), spec)
-                           for c in range(0, imgs.shape[-1], 3)], axis=1)
+    return np.concatenate(
+        [normalise_batch(np.ascontiguousarray(imgs[..., c : c + 3]), spec) for c in range(0, imgs.shape[-1], 3)], axis=1
+    )

@@ -66,8 +66,7 @@ def read_category_names(root: Path) -> list[str]:
     return [name for _, name in sorted(pairs)]
 
 
-def read_split(root: Path, split: str,
-               hardness: Callable[[int], int] = hardness_of) -> list[TagItem]:
+def read_split(root: Path, split: str, hardness: Callable[[int], int] = hardness_of) -> list[TagItem]:
     """Items of `<split>.txt` with rough labels from `<split>_rough.txt` (missing -> error)."""
     split_file = root / f"{split}.txt"
     if not split_file.exists():
@@ -86,8 +85,9 @@ def load_image(path: Path, size: tuple[int, int]) -> np.ndarray:
     return resize_rgb(decode_image(path.read_bytes(), limits), size)
 
 
-def load_pairs(root: Path, items: list[TagItem], size: tuple[int, int],
-               cache: bool = True, progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def load_pairs(
+    root: Path, items: list[TagItem], size: tuple[int, int], cache: bool = True, progress: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """All pairs as uint8 arrays (N, H, W, 3) visual and tactile; cached beside the data as .npy."""
     from tqdm import tqdm
 
@@ -104,24 +104,31 @@ def load_pairs(root: Path, items: list[TagItem], size: tuple[int, int],
         tactile[i] = load_image(items[i].tactile_path(root), size)
 
     with ThreadPoolExecutor(max_workers=2) as pool:  # cv2 releases the GIL while decoding
-        list(tqdm(pool.map(one, range(len(items))), total=len(items), desc=f"load {root.name}",
-                  unit="pair", disable=not progress))
+        list(
+            tqdm(
+                pool.map(one, range(len(items))),
+                total=len(items),
+                desc=f"load {root.name}",
+                unit="pair",
+                disable=not progress,
+            )
+        )
     if cache:
         np.savez(cache_file, visual=visual, tactile=tactile)
     return visual, tactile
 
 
 def labels_of(items: list[TagItem]) -> dict[str, np.ndarray]:
-    return {"category": np.array([i.category for i in items], np.int64),
-            "hardness": np.array([i.hardness for i in items], np.int64),
-            "texture": np.array([i.texture for i in items], np.int64)}
+    return {
+        "category": np.array([i.category for i in items], np.int64),
+        "hardness": np.array([i.hardness for i in items], np.int64),
+        "texture": np.array([i.texture for i in items], np.int64),
+    }
 
 
 def load(root: Path, split: str, size: tuple[int, int]) -> PairSet:
     """The split as the `PairSet` the trainer and the evaluator use (heads category, hardness, texture)."""
     items = read_split(root, split)
     visual, tactile = load_pairs(root, items, size, progress=False)
-    names = {"category": read_category_names(root), "hardness": list(HARDNESS_LABELS),
-             "texture": list(TEXTURE_LABELS)}
-    return PairSet([i.rel_path for i in items], [i.instance for i in items], visual, tactile, labels_of(items),
-                   names)
+    names = {"category": read_category_names(root), "hardness": list(HARDNESS_LABELS), "texture": list(TEXTURE_LABELS)}
+    return PairSet([i.rel_path for i in items], [i.instance for i in items], visual, tactile, labels_of(items), names)

@@ -48,5 +48,11 @@ def load(root: Path, split: str, size: tuple[int, int]) -> PairSet:
                 labels.append(cls)
     if not ids:
         raise DataError(f"{real}: the {split} split holds no frames")
-    return PairSet(ids, groups, None, np.stack(tactile), {"object": np.array(labels, np.int64)},
-                   {"object": [p.name for p in objects]})
+    return PairSet(
+        ids,
+        groups,
+        None,
+        np.stack(tactile),
+        {"object": np.array(labels, np.int64)},
+        {"object": [p.name for p in objects]},
+    )

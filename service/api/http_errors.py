@@ -52,14 +52,19 @@ STATUS: dict[type[errors.DomainError], int] = {
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in {
-        400: "undecodable or unsupported image, or bad tensor", 401: "missing API key",
-        403: "wrong API key", 404: "unknown reference or model", 408: "body not received in time",
+        400: "undecodable or unsupported image, or bad tensor",
+        401: "missing API key",
+        403: "wrong API key",
+        404: "unknown reference or model",
+        408: "body not received in time",
         409: "reference id conflict",
-        413: "body, image or pair count over the limit", 415: "wrong content type",
+        413: "body, image or pair count over the limit",
+        415: "wrong content type",
         422: "request does not match the schema",
         503: "queue full or memory budget busy (Retry-After), engine watchdog, not ready, or gallery "
-             "database unreachable",
-        504: "deadline passed before the request was computed", 507: "disk full; nothing was changed",
+        "database unreachable",
+        504: "deadline passed before the request was computed",
+        507: "disk full; nothing was changed",
     }.items()
 }
 
@@ -85,8 +90,10 @@ def _service_error(_: Request, exc: Exception) -> Response:
         headers = {"Connection": "close"}  # the rest of the body may still come: this stream is done
     elif isinstance(exc, errors.Unauthorized):
         headers = {"WWW-Authenticate": "Bearer"}
-    if status >= 500 and not isinstance(exc, errors.QueueFull | errors.ServerBusy | errors.NotReady
-                                        | errors.DeadlineExceeded | errors.GalleryUnavailable):
+    if status >= 500 and not isinstance(
+        exc,
+        errors.QueueFull | errors.ServerBusy | errors.NotReady | errors.DeadlineExceeded | errors.GalleryUnavailable,
+    ):
         logger.error("%s: %s", exc.code, exc.message)
     return error_response(status, exc.code, exc.message, headers)
 
@@ -108,8 +115,11 @@ def allowed_methods(request: Request) -> list[str]:
     route that matched the path (GET /references, not POST /references too). Each method is tried
     against the routes (`matches`, which routers included with `include_router` answer too)."""
     routes = request.app.router.routes
-    return [m for m in HTTP_METHODS
-            if any(route.matches({**request.scope, "method": m})[0] is Match.FULL for route in routes)]
+    return [
+        m
+        for m in HTTP_METHODS
+        if any(route.matches({**request.scope, "method": m})[0] is Match.FULL for route in routes)
+    ]
 
 
 def _http_error(request: Request, exc: Exception) -> Response:

@@ -27,24 +27,39 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         pairs, req = await read_pairs(request, settings, model)
         return loaded, req, await path.compute(request, loaded, image_work(loaded, pairs), started)
 
-    @r.post("/predict", response_model=PredictResponse, responses=err, tags=["inference"],
-              openapi_extra=body_schema(PredictRequest, multipart=True))
+    @r.post(
+        "/predict",
+        response_model=PredictResponse,
+        responses=err,
+        tags=["inference"],
+        openapi_extra=body_schema(PredictRequest, multipart=True),
+    )
     async def predict(request: Request) -> Any:
         """Class predictions per head, nearest references, and optionally the embedding."""
         loaded, req, done = await run_model(request, PredictRequest)
         # Off the event loop: the gallery search is a matrix product linear in its size, or a query
         # to the database's index.
-        results = await asyncio.to_thread(postprocess, loaded.bundle, loaded.gallery, done.outputs, req.top_k,
-                                          req.matches, req.include_embedding)
+        results = await asyncio.to_thread(
+            postprocess, loaded.bundle, loaded.gallery, done.outputs, req.top_k, req.matches, req.include_embedding
+        )
         return {"model": loaded.model_ref(), "results": results, "timing": path.served("/predict", done)}
 
-    @r.post("/embed", response_model=EmbedResponse, responses=err, tags=["inference"],
-              openapi_extra=body_schema(EmbedRequest, multipart=True))
+    @r.post(
+        "/embed",
+        response_model=EmbedResponse,
+        responses=err,
+        tags=["inference"],
+        openapi_extra=body_schema(EmbedRequest, multipart=True),
+    )
     async def embed(request: Request) -> Any:
         """L2-normalised embeddings of the pairs."""
         loaded, _, done = await run_model(request, EmbedRequest)
         emb = l2_normalise(done.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
-        return {"model": loaded.model_ref(), "dim": int(emb.shape[1]), "embeddings": emb.tolist(),
-                "timing": path.served("/embed", done)}
+        return {
+            "model": loaded.model_ref(),
+            "dim": int(emb.shape[1]),
+            "embeddings": emb.tolist(),
+            "timing": path.served("/embed", done),
+        }
 
     return r

@@ -52,7 +52,7 @@ def lift_long_strings(body: bytes | bytearray, min_chars: int = LIFT_MIN_CHARS) 
             continue
         token = f"{prefix}{len(lifted.strings):08d}"
         out += [body[pos:start], b'"', token.encode(), b'"']
-        lifted.strings[token] = view[start + 1:end]
+        lifted.strings[token] = view[start + 1 : end]
         pos = end + 1
     if not lifted.strings:
         return None

@@ -76,8 +76,9 @@ def channels_of(m: Manifest, modality: str) -> int:
     return m.architecture.tactile_channels if modality == "tactile" else 3
 
 
-def plan_inputs(loaded: Loaded, req: InferRequest, offset: int, body_len: int, max_pairs: int
-                ) -> tuple[int, list[TensorSource]]:
+def plan_inputs(
+    loaded: Loaded, req: InferRequest, offset: int, body_len: int, max_pairs: int
+) -> tuple[int, list[TensorSource]]:
     """Check names, datatypes, shapes and binary sizes against the model, without touching values
     -> the batch size and where each input's values are. Cheap: it runs before admission."""
     m = loaded.bundle.manifest
@@ -89,12 +90,16 @@ def plan_inputs(loaded: Loaded, req: InferRequest, offset: int, body_len: int, m
     for modality, entry in (("visual", m.inputs.visual), ("tactile", m.inputs.tactile)):
         t = by_name.get(entry.onnx_name)
         if t is None:
-            raise BadTensor(f"input '{entry.onnx_name}' is missing; the model takes "
-                            f"'{m.inputs.visual.onnx_name}' and '{m.inputs.tactile.onnx_name}'")
+            raise BadTensor(
+                f"input '{entry.onnx_name}' is missing; the model takes "
+                f"'{m.inputs.visual.onnx_name}' and '{m.inputs.tactile.onnx_name}'"
+            )
         want = [channels_of(m, modality), *entry.size]
         if len(t.shape) != 4 or t.shape[1:] != want or t.shape[0] < 1:
-            raise BadTensor(f"input '{t.name}' has shape {t.shape}; want [B, {want[0]}, {want[1]}, {want[2]}] "
-                            "(preprocessed as /model's manifest says)")
+            raise BadTensor(
+                f"input '{t.name}' has shape {t.shape}; want [B, {want[0]}, {want[1]}, {want[2]}] "
+                "(preprocessed as /model's manifest says)"
+            )
         batch.add(t.shape[0])
         sources.append(TensorSource(modality, t, None))
     if len(batch) != 1:
@@ -109,8 +114,7 @@ def plan_inputs(loaded: Loaded, req: InferRequest, offset: int, body_len: int, m
     return count, _binary_ranges(req, sources, offset, body_len)
 
 
-def _binary_ranges(req: InferRequest, sources: list[TensorSource], offset: int, body_len: int
-                   ) -> list[TensorSource]:
+def _binary_ranges(req: InferRequest, sources: list[TensorSource], offset: int, body_len: int) -> list[TensorSource]:
     """Binary tensors follow the JSON header in the order of `inputs`, unused ones included."""
     ranges = {}
     for t in req.inputs:
@@ -136,7 +140,7 @@ def decode_inputs(body: bytes | bytearray, sources: list[TensorSource]) -> dict[
     for s in sources:
         t = s.tensor
         if s.binary is not None:
-            arr = np.frombuffer(body[s.binary[0]:s.binary[1]], dtype="<f4").reshape(t.shape)
+            arr = np.frombuffer(body[s.binary[0] : s.binary[1]], dtype="<f4").reshape(t.shape)
         else:
             try:
                 arr = np.asarray(t.data, dtype=np.float32).reshape(t.shape)
@@ -172,8 +176,11 @@ def encode_response(model: str, version: str, req: InferRequest, outputs: dict[s
     header = json.dumps(head).encode()
     if not blobs:
         return Response(header, media_type="application/json")
-    return Response(header + b"".join(blobs), media_type="application/octet-stream",
-                    headers={"Inference-Header-Content-Length": str(len(header))})
+    return Response(
+        header + b"".join(blobs),
+        media_type="application/octet-stream",
+        headers={"Inference-Header-Content-Length": str(len(header))},
+    )
 
 
 def router(state: AppState, path: RequestPath) -> APIRouter:
@@ -201,21 +208,35 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     @r.get("/models/{name}", responses=ERROR_RESPONSES)
     async def model_metadata(name: str) -> dict[str, Any]:
         m = model_for(name).bundle.manifest
-        inputs = [{"name": e.onnx_name, "datatype": "FP32", "shape": [-1, channels_of(m, modality), *e.size]}
-                  for modality, e in (("visual", m.inputs.visual), ("tactile", m.inputs.tactile))]
+        inputs = [
+            {"name": e.onnx_name, "datatype": "FP32", "shape": [-1, channels_of(m, modality), *e.size]}
+            for modality, e in (("visual", m.inputs.visual), ("tactile", m.inputs.tactile))
+        ]
         outputs = [{"name": m.outputs.embedding.onnx_name, "datatype": "FP32", "shape": [-1, m.outputs.embedding.dim]}]
         outputs += [{"name": h.onnx_name, "datatype": "FP32", "shape": [-1, len(h.labels)]} for h in m.outputs.heads]
-        return {"name": m.name, "versions": [m.version], "platform": "onnxruntime_onnx",
-                "inputs": inputs, "outputs": outputs}
+        return {
+            "name": m.name,
+            "versions": [m.version],
+            "platform": "onnxruntime_onnx",
+            "inputs": inputs,
+            "outputs": outputs,
+        }
 
     @r.get("/models/{name}/ready", responses=ERROR_RESPONSES)
     async def model_ready(name: str) -> dict[str, Any]:
         model_for(name)
         return {"name": name, "ready": True}
 
-    @r.post("/models/{name}/infer", responses=ERROR_RESPONSES, openapi_extra={"requestBody": {
-                "required": True, "content": {
-                    "application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}}}}})
+    @r.post(
+        "/models/{name}/infer",
+        responses=ERROR_RESPONSES,
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}}},
+            }
+        },
+    )
     async def infer(name: str, request: Request) -> Response:
         """FP32 tensors `visual` and `tactile` [B, 3, H, W], preprocessed as /model says -> the
         embedding and the logits of each head. Triton's binary tensor extension is accepted too

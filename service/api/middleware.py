@@ -33,8 +33,10 @@ def _too_large_message(limit: int) -> str:
 
 
 def _busy_message(budget: MemoryBudget) -> str:
-    return (f"requests in flight hold {budget.used} of the {budget.total} bytes of memory allowed for "
-            "request bodies; retry shortly")
+    return (
+        f"requests in flight hold {budget.used} of the {budget.total} bytes of memory allowed for "
+        "request bodies; retry shortly"
+    )
 
 
 class BodyReader:
@@ -42,8 +44,9 @@ class BodyReader:
     length, the memory budget; the whole body against the read deadline. After the body is complete
     receive() only waits for a disconnect, with no deadline."""
 
-    def __init__(self, receive: Receive, max_body_bytes: int, budget: MemoryBudget, charge_stream: bool,
-                 timeout_s: float) -> None:
+    def __init__(
+        self, receive: Receive, max_body_bytes: int, budget: MemoryBudget, charge_stream: bool, timeout_s: float
+    ) -> None:
         self._receive, self._max, self._budget = receive, max_body_bytes, budget
         self._charge_stream, self._timeout_s = charge_stream, timeout_s
         self._deadline = time.monotonic() + timeout_s
@@ -58,8 +61,9 @@ class BodyReader:
             message = await asyncio.wait_for(self._receive(), max(0.0, self._deadline - time.monotonic()))
         except TimeoutError:
             self.done = True
-            raise RequestTimeout(f"the request body did not arrive within {self._timeout_s:g} s of its headers; "
-                                 "send it without pauses") from None
+            raise RequestTimeout(
+                f"the request body did not arrive within {self._timeout_s:g} s of its headers; send it without pauses"
+            ) from None
         if message["type"] != "http.request":
             self.done = True
             return message
@@ -101,9 +105,13 @@ class RequestGuard:
         if charge is None:
             self._count(scope, status["code"])
             return
-        reader = BodyReader(receive, self.max_body_bytes, self.budget,
-                            charge_stream=declared is None and b"transfer-encoding" in headers,
-                            timeout_s=self.body_timeout_s)
+        reader = BodyReader(
+            receive,
+            self.max_body_bytes,
+            self.budget,
+            charge_stream=declared is None and b"transfer-encoding" in headers,
+            timeout_s=self.body_timeout_s,
+        )
 
         async def tracking_send(message: Message) -> None:
             if message["type"] == "http.response.start":
@@ -125,14 +133,26 @@ class RequestGuard:
             return None
         charge = (declared or 0) * BODY_MEMORY_FACTOR
         if charge > self.budget.total:  # could never be admitted: retrying would not help
-            await _answer(send, status, 413, "payload_too_large", f"a body of {declared} bytes needs about "
-                          f"{charge} bytes of memory; this service allows {self.budget.total} for bodies in flight")
+            await _answer(
+                send,
+                status,
+                413,
+                "payload_too_large",
+                f"a body of {declared} bytes needs about "
+                f"{charge} bytes of memory; this service allows {self.budget.total} for bodies in flight",
+            )
             return None
         if charge and not self.budget.try_charge(charge):
             # At once, before the body is read. The connection is closed after the answer; clients
             # still sending (httpx, curl) read the 503 when their write fails.
-            await _answer(send, status, 503, "server_busy", _busy_message(self.budget),
-                          extra=[(b"retry-after", str(BUSY_RETRY_AFTER_S).encode())])
+            await _answer(
+                send,
+                status,
+                503,
+                "server_busy",
+                _busy_message(self.budget),
+                extra=[(b"retry-after", str(BUSY_RETRY_AFTER_S).encode())],
+            )
             return None
         return charge
 
@@ -147,11 +167,26 @@ def _content_length(headers: dict[bytes, bytes]) -> int | None:
     return int(raw) if raw is not None and raw.isdigit() else None
 
 
-async def _answer(send: Send, status: dict[str, Any], code: int, error: str, message: str,
-                  extra: list[tuple[bytes, bytes]] | None = None) -> None:
+async def _answer(
+    send: Send,
+    status: dict[str, Any],
+    code: int,
+    error: str,
+    message: str,
+    extra: list[tuple[bytes, bytes]] | None = None,
+) -> None:
     body = error_body(error, message)
     status["code"] = code
-    await send({"type": "http.response.start", "status": code,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                            (b"connection", b"close"), *(extra or [])]})
+    await send(
+        {
+            "type": "http.response.start",
+            "status": code,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+                (b"connection", b"close"),
+                *(extra or []),
+            ],
+        }
+    )
     await send({"type": "http.response.body", "body": body})

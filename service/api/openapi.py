@@ -29,8 +29,14 @@ def body_schema(model: type[BaseModel], multipart: bool) -> dict[str, Any]:
         props["sensor"] = ImagePair.model_json_schema()["properties"]["sensor"]
         options = model.model_json_schema()["properties"]
         props.update({k: options[k] for k in form_options(model)})
-        content["multipart/form-data"] = {"schema": {"type": "object", "required": list(IMAGE_FIELDS),
-                                                     "properties": props, "additionalProperties": False}}
+        content["multipart/form-data"] = {
+            "schema": {
+                "type": "object",
+                "required": list(IMAGE_FIELDS),
+                "properties": props,
+                "additionalProperties": False,
+            }
+        }
     return {"requestBody": {"required": True, "content": content}}
 
 
@@ -100,8 +106,7 @@ def attach_openapi(app: FastAPI, settings: Settings) -> None:
     def openapi() -> dict[str, Any]:
         if app.openapi_schema:
             return app.openapi_schema
-        spec = get_openapi(title=app.title, version=app.version, description=app.description,
-                           routes=app.routes)
+        spec = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
         schemas = spec.setdefault("components", {}).setdefault("schemas", {})
         for model in extra:
             full = model.model_json_schema(ref_template="#/components/schemas/{model}")

@@ -39,24 +39,37 @@ def router(state: AppState) -> APIRouter:
         loaded = state.loaded
         engine = loaded.engine_info() if loaded else {}
         if loaded:
-            engine.update({"max_batch_size": settings.max_batch_size, "max_delay_ms": settings.max_delay_ms,
-                           "max_queue_pairs": settings.max_queue_pairs,
-                           "request_timeout_ms": settings.request_timeout_ms,
-                           "workers": settings.engine_workers, "warmup_ms": state.warmup_ms,
-                           "cancelled_requests": loaded.batcher.cancelled,
-                           "expired_requests": loaded.batcher.expired,
-                           "watchdog_timeouts": loaded.batcher.watchdog_timeouts,
-                           "abandoned_calls": loaded.batcher.abandoned_calls})
+            engine.update(
+                {
+                    "max_batch_size": settings.max_batch_size,
+                    "max_delay_ms": settings.max_delay_ms,
+                    "max_queue_pairs": settings.max_queue_pairs,
+                    "request_timeout_ms": settings.request_timeout_ms,
+                    "workers": settings.engine_workers,
+                    "warmup_ms": state.warmup_ms,
+                    "cancelled_requests": loaded.batcher.cancelled,
+                    "expired_requests": loaded.batcher.expired,
+                    "watchdog_timeouts": loaded.batcher.watchdog_timeouts,
+                    "abandoned_calls": loaded.batcher.abandoned_calls,
+                }
+            )
         budget = state.budget
-        admission = {"budget_bytes": budget.total, "in_flight_bytes": budget.used,
-                     "refused_requests": budget.refused} if budget else {}
+        admission = (
+            {"budget_bytes": budget.total, "in_flight_bytes": budget.used, "refused_requests": budget.refused}
+            if budget
+            else {}
+        )
         q = loaded.batcher if loaded else None
         snap = state.metrics.snapshot(q.queued_pairs if q else 0, q.queued_requests if q else 0, engine)
         gallery = loaded.gallery.status() if loaded else None
         return {"ready": state.ready and not state.draining, "admission": admission, **snap, "gallery": gallery}
 
-    @r.get("/metrics", tags=["observability"], response_class=Response,
-             responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}})
+    @r.get(
+        "/metrics",
+        tags=["observability"],
+        response_class=Response,
+        responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}},
+    )
     async def metrics() -> Response:
         """Prometheus text exposition."""
         q = state.loaded.batcher.queued_pairs if state.loaded else 0
@@ -66,12 +79,24 @@ def router(state: AppState) -> APIRouter:
     async def model_info() -> dict[str, Any]:
         """The bundle manifest's public part, plus the engine and batching in use."""
         loaded = state.require()
-        return {**loaded.bundle.public_info(), "engine": loaded.engine_info(),
-                "references": len(loaded.gallery), "sensors": list(loaded.bundle.sensors)}
+        return {
+            **loaded.bundle.public_info(),
+            "engine": loaded.engine_info(),
+            "references": len(loaded.gallery),
+            "sensors": list(loaded.bundle.sensors),
+        }
 
-    @r.get("/model/sensors/{name}", tags=["model"], response_class=Response,
-             responses={200: {"content": {"image/png": {}}, "description": "the no-contact frame"},
-                        404: err[404], 422: err[422], 503: err[503]})
+    @r.get(
+        "/model/sensors/{name}",
+        tags=["model"],
+        response_class=Response,
+        responses={
+            200: {"content": {"image/png": {}}, "description": "the no-contact frame"},
+            404: err[404],
+            422: err[422],
+            503: err[503],
+        },
+    )
     async def sensor_frame(name: Annotated[str, Path(pattern=SENSOR_NAME_PATTERN)]) -> Response:
         """A sensor's no-contact frame as the model subtracts it: PNG at the tactile input size (for
         clients that preprocess themselves, such as KServe v2's)."""

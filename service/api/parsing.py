@@ -63,7 +63,7 @@ def _strip_data_url(text: str | memoryview) -> str | memoryview:
         return text.partition(",")[2] if text.startswith("data:") else text
     head = bytes(text[:256])  # "data:image/png;base64," and the like are short
     comma = head.find(b",")
-    return text[comma + 1:] if head.startswith(b"data:") and comma >= 0 else text
+    return text[comma + 1 :] if head.startswith(b"data:") and comma >= 0 else text
 
 
 def content_type(request: Request) -> str:
@@ -99,16 +99,20 @@ def _given(item: Any) -> tuple[str, ...]:
     return IMAGE_FIELDS + tuple(f for f in OPTIONAL_IMAGE_FIELDS if getattr(item, f, None) is not None)
 
 
-def decode_items(images: list[Images], items: str, max_bytes: int,
-                 sensors: list[str | None] | None = None) -> list[RawPair]:
+def decode_items(
+    images: list[Images], items: str, max_bytes: int, sensors: list[str | None] | None = None
+) -> list[RawPair]:
     """base64 -> bytes per image; errors name the item and field (`pairs[1].tactile`)."""
     sensors = sensors or [None] * len(images)
-    return [RawPair(**{f: b64_image(s, f"{items}[{i}].{f}", max_bytes) for f, s in it.items()}, sensor=sensor)
-            for i, (it, sensor) in enumerate(zip(images, sensors, strict=True))]
+    return [
+        RawPair(**{f: b64_image(s, f"{items}[{i}].{f}", max_bytes) for f, s in it.items()}, sensor=sensor)
+        for i, (it, sensor) in enumerate(zip(images, sensors, strict=True))
+    ]
 
 
-def json_pairs(body: bytearray, model: type[BaseModel], items: str, settings: Settings,
-               max_pairs: int | None) -> tuple[list[RawPair], Any]:
+def json_pairs(
+    body: bytearray, model: type[BaseModel], items: str, settings: Settings, max_pairs: int | None
+) -> tuple[list[RawPair], Any]:
     """Validate, check the pair count, then base64-decode (in the parsing thread for large bodies)."""
     req, images = json_images(body, model, items)
     if max_pairs is not None and len(images) > max_pairs:
@@ -117,8 +121,9 @@ def json_pairs(body: bytearray, model: type[BaseModel], items: str, settings: Se
     return decode_items(images, items, settings.max_image_bytes, sensors), req
 
 
-async def read_json_pairs(request: Request, settings: Settings, model: type[BaseModel], items: str = "pairs",
-                          max_pairs: int | None = None) -> tuple[list[RawPair], Any]:
+async def read_json_pairs(
+    request: Request, settings: Settings, model: type[BaseModel], items: str = "pairs", max_pairs: int | None = None
+) -> tuple[list[RawPair], Any]:
     body = await read_body(request)
     return await run_sized(len(body), json_pairs, body, model, items, settings, max_pairs)
 
@@ -126,8 +131,9 @@ async def read_json_pairs(request: Request, settings: Settings, model: type[Base
 async def _form_file(form: Any, name: str, limit: int) -> bytes:
     item = form.get(name)
     if not isinstance(item, UploadFile):
-        raise RequestValidationError([{"loc": ("body", name), "msg": "Field required (a file part)",
-                                       "type": "missing"}])
+        raise RequestValidationError(
+            [{"loc": ("body", name), "msg": "Field required (a file part)", "type": "missing"}]
+        )
     data = await item.read(limit + 1)
     if len(data) > limit:
         raise ImageTooLarge(f"pairs[0].{name}: image is over the limit of {limit} bytes")
@@ -192,11 +198,13 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
             known = IMAGE_FIELDS + OPTIONAL_IMAGE_FIELDS + PAIR_TEXT_FIELDS + form_options(model)
             unknown = sorted(set(form) - set(known))
             if unknown:
-                raise InvalidRequest(f"multipart field {unknown[0]!r} is not one of this endpoint's: "
-                                     f"{', '.join(known)}")
+                raise InvalidRequest(
+                    f"multipart field {unknown[0]!r} is not one of this endpoint's: {', '.join(known)}"
+                )
             present = IMAGE_FIELDS + tuple(f for f in OPTIONAL_IMAGE_FIELDS if f in form)
             files = {f: await _form_file(form, f, settings.max_image_bytes) for f in present}
             fields = {k: v for k, v in form.items() if isinstance(v, str)}
         return [RawPair(**files, sensor=form_sensor(fields))], form_request(model, fields)
-    raise UnsupportedMediaType(f"content type {ctype or '(none)'!r} is not supported; send "
-                               "application/json or multipart/form-data")
+    raise UnsupportedMediaType(
+        f"content type {ctype or '(none)'!r} is not supported; send application/json or multipart/form-data"
+    )

@@ -29,8 +29,14 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         items = loaded.gallery.items()
         return {"model": loaded.model_ref(), "count": len(items), "items": items}
 
-    @r.post("/references", response_model=ReferencesAdded, status_code=201, responses=err,
-              tags=["references"], openapi_extra=body_schema(ReferencesAdd, multipart=False))
+    @r.post(
+        "/references",
+        response_model=ReferencesAdded,
+        status_code=201,
+        responses=err,
+        tags=["references"],
+        openapi_extra=body_schema(ReferencesAdd, multipart=False),
+    )
     async def add_references(request: Request) -> Any:
         """Register labelled pairs, all or none (persisted in the gallery store); needs the API key if set."""
         check_key(request, settings)
@@ -41,14 +47,14 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         loaded.gallery.require_writable()
         done = await path.compute(request, loaded, image_work(loaded, pairs), started, chunk=settings.max_batch_size)
         emb = l2_normalise(done.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
-        await asyncio.to_thread(loaded.gallery.add, [it.id for it in req.items],
-                                [it.label for it in req.items], emb)
+        await asyncio.to_thread(loaded.gallery.add, [it.id for it in req.items], [it.label for it in req.items], emb)
         path.served("/references", done)
         return {"added": [it.id for it in req.items], "count": len(loaded.gallery)}
 
     @r.delete("/references/{ref_id:path}", status_code=204, responses=err, tags=["references"])
-    async def delete_reference(request: Request, ref_id: Annotated[str, Path(pattern=REFERENCE_ID_PATTERN,
-                                                                             max_length=200)]) -> Response:
+    async def delete_reference(
+        request: Request, ref_id: Annotated[str, Path(pattern=REFERENCE_ID_PATTERN, max_length=200)]
+    ) -> Response:
         """Remove a run-time reference; needs the API key if set."""
         check_key(request, settings)
         loaded = state.require()

@@ -16,8 +16,9 @@ BASE64_PATTERN = r"^(?:data:[^,]*,)?(?:[A-Za-z0-9+/]{4})*(?:[A-Za-z0-9+/]{2}==|[
 
 REFERENCE_ID_PATTERN = r"^[A-Za-z0-9._:/-]+$"  # bundled ids are paths such as leather/20220602_005339/0010087000
 # An 8x8 two-colour PNG: the example of every image field, so "Try it out" in /docs gets an answer.
-EXAMPLE_PNG = ("iVBORw0KGgoAAAANSUhEUgAAAAgAAAAICAIAAABLbSncAAAAG0lEQVQI12M8UaHBgA0wMeAApEsw2mw5QWs7AMWnAy/"
-               "xXE19AAAAAElFTkSuQmCC")
+EXAMPLE_PNG = (
+    "iVBORw0KGgoAAAANSUhEUgAAAAgAAAAICAIAAABLbSncAAAAG0lEQVQI12M8UaHBgA0wMeAApEsw2mw5QWs7AMWnAy/xXE19AAAAAElFTkSuQmCC"
+)
 # Request bodies are validated strictly, as JSON Schema reads them: 0 is not a boolean, "3" not an
 # integer; but 3.0 is an integer (JsonInt).
 REQUEST = ConfigDict(extra="forbid", strict=True)
@@ -31,17 +32,26 @@ JsonInt = Annotated[int, Strict(), BeforeValidator(_integral_float)]
 
 
 def base64_image(what: str) -> Any:
-    return Field(min_length=4, pattern=BASE64_PATTERN, examples=[EXAMPLE_PNG],
-                 description=f"base64 of an encoded JPEG/PNG/WebP/BMP {what} (a data: URL prefix is allowed)")
+    return Field(
+        min_length=4,
+        pattern=BASE64_PATTERN,
+        examples=[EXAMPLE_PNG],
+        description=f"base64 of an encoded JPEG/PNG/WebP/BMP {what} (a data: URL prefix is allowed)",
+    )
 
-TACTILE_B = ("base64 of the second tactile sensor's image (e.g. a gripper's jaw B); required exactly when "
-             "the model declares 6 tactile channels (GET /model: architecture.tactile_channels, inputs.tactile_b), "
-             "refused otherwise")
+
+TACTILE_B = (
+    "base64 of the second tactile sensor's image (e.g. a gripper's jaw B); required exactly when "
+    "the model declares 6 tactile channels (GET /model: architecture.tactile_channels, inputs.tactile_b), "
+    "refused otherwise"
+)
 
 
-SENSOR = ("the tactile sensor that took `tactile`, for a model fed difference frames (GET /model: "
-          "preprocess.tactile_reference): its no-contact frame is subtracted (GET /model: sensors lists the "
-          "names); left out, the sensor the model was trained on. Refused by a model that takes frames as they are")
+SENSOR = (
+    "the tactile sensor that took `tactile`, for a model fed difference frames (GET /model: "
+    "preprocess.tactile_reference): its no-contact frame is subtracted (GET /model: sensors lists the "
+    "names); left out, the sensor the model was trained on. Refused by a model that takes frames as they are"
+)
 SENSOR_FIELD = Field(None, pattern=SENSOR_NAME_PATTERN, description=SENSOR, examples=["gelsight_mini"])
 
 

@@ -45,7 +45,6 @@ class Engine(abc.ABC):
         timings = {}
         for b in batch_sizes:
             start = time.perf_counter()
-            self.infer({"visual": np.zeros((b, 3, *v), np.float32),
-                        "tactile": np.zeros((b, channels, *t), np.float32)})
+            self.infer({"visual": np.zeros((b, 3, *v), np.float32), "tactile": np.zeros((b, channels, *t), np.float32)})
             timings[b] = (time.perf_counter() - start) * 1000
         return timings

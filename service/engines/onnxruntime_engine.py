@@ -35,8 +35,7 @@ def resolve_providers(requested: str) -> list[str]:
     names = [ALIASES.get(p.strip().lower(), p.strip()) for p in requested.split(",") if p.strip()]
     missing = [n for n in names if n not in available]
     if missing:
-        raise ValueError(f"execution providers {missing} are not in this onnxruntime build "
-                         f"(available: {available})")
+        raise ValueError(f"execution providers {missing} are not in this onnxruntime build (available: {available})")
     return names if "CPUExecutionProvider" in names else [*names, "CPUExecutionProvider"]
 
 
@@ -46,15 +45,19 @@ def _provider_options(providers: list[str], precision: str) -> list[tuple[str, d
     for p in providers:
         opts: dict[str, Any] = {}
         if p == "TensorrtExecutionProvider":
-            opts = {"trt_fp16_enable": precision == "fp16", "trt_engine_cache_enable": True,
-                    "trt_engine_cache_path": os.path.join(tempfile.gettempdir(), "vitapes-trt")}
+            opts = {
+                "trt_fp16_enable": precision == "fp16",
+                "trt_engine_cache_enable": True,
+                "trt_engine_cache_path": os.path.join(tempfile.gettempdir(), "vitapes-trt"),
+            }
         out.append((p, opts))
     return out
 
 
 class OnnxRuntimeEngine(Engine):
-    def __init__(self, bundle: Bundle, model_path: Path, precision: str, providers: list[str],
-                 threads: int = 0) -> None:
+    def __init__(
+        self, bundle: Bundle, model_path: Path, precision: str, providers: list[str], threads: int = 0
+    ) -> None:
         super().__init__(bundle, model_path, precision)
         if precision == "bf16":
             raise ValueError("onnxruntime has no bf16 path on the CPU; use VITAPES_RUNTIME=openvino for bf16")
@@ -67,18 +70,29 @@ class OnnxRuntimeEngine(Engine):
         if threads:
             options.intra_op_num_threads = threads
         start = time.perf_counter()
-        self.session = ort.InferenceSession(str(model_path), sess_options=options,
-                                            providers=_provider_options(providers, precision))
+        self.session = ort.InferenceSession(
+            str(model_path), sess_options=options, providers=_provider_options(providers, precision)
+        )
         self.load_seconds = time.perf_counter() - start
         self.threads = threads or os.cpu_count() or 1
-        logger.info("onnxruntime: %s (%s) on %s in %.2fs", model_path.name, precision,
-                    self.session.get_providers(), self.load_seconds)
+        logger.info(
+            "onnxruntime: %s (%s) on %s in %.2fs",
+            model_path.name,
+            precision,
+            self.session.get_providers(),
+            self.load_seconds,
+        )
 
     def _run(self, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         return list(self.session.run(self.output_names, feeds))
 
     def info(self) -> dict[str, Any]:
-        return {"runtime": "onnxruntime", "version": ort.__version__, "precision": self.precision,
-                "device": "GPU" if self.session.get_providers()[0] in GPU_ORDER else "CPU",
-                "providers": self.session.get_providers(), "threads": self.threads,
-                "model_file": self.model_path.name}
+        return {
+            "runtime": "onnxruntime",
+            "version": ort.__version__,
+            "precision": self.precision,
+            "device": "GPU" if self.session.get_providers()[0] in GPU_ORDER else "CPU",
+            "providers": self.session.get_providers(),
+            "threads": self.threads,
+            "model_file": self.model_path.name,
+        }

@@ -47,8 +47,16 @@ class _Compiled:
 
 
 class OpenVinoEngine(Engine):
-    def __init__(self, bundle: Bundle, model_path: Path, precision: str, threads: int = 0,
-                 max_batch: int = 8, streams: int = 1, static_shapes: bool = True) -> None:
+    def __init__(
+        self,
+        bundle: Bundle,
+        model_path: Path,
+        precision: str,
+        threads: int = 0,
+        max_batch: int = 8,
+        streams: int = 1,
+        static_shapes: bool = True,
+    ) -> None:
         super().__init__(bundle, model_path, precision)
         if precision not in HINT_PRECISION:
             raise ValueError(f"openvino serves fp32, bf16 or int8, not {precision!r}")
@@ -67,11 +75,15 @@ class OpenVinoEngine(Engine):
         self._static: dict[int, _Compiled] = {}
         if static_shapes:
             for b in sorted({1, max_batch}):
-                self._static[b] = _Compiled(core.compile_model(self._reshaped(model, b), "CPU", self.config),
-                                            streams)
+                self._static[b] = _Compiled(core.compile_model(self._reshaped(model, b), "CPU", self.config), streams)
         self.load_seconds = time.perf_counter() - start
-        logger.info("openvino: %s (%s, %s) in %.2fs", model_path.name, precision,
-                    f"static batch {sorted(self._static)}" if static_shapes else "dynamic batch", self.load_seconds)
+        logger.info(
+            "openvino: %s (%s, %s) in %.2fs",
+            model_path.name,
+            precision,
+            f"static batch {sorted(self._static)}" if static_shapes else "dynamic batch",
+            self.load_seconds,
+        )
 
     def _reshaped(self, model: ov.Model, batch: int) -> ov.Model:
         clone = model.clone()
@@ -87,9 +99,16 @@ class OpenVinoEngine(Engine):
         return self._static.get(batch, self._dynamic).run(feeds, self.output_names)
 
     def info(self) -> dict[str, Any]:
-        return {"runtime": "openvino", "version": ov.get_version(), "precision": self.precision,
-                "device": "CPU", "threads": self.threads or "all", "streams": self.streams,
-                "performance_hint": self.config["PERFORMANCE_HINT"],
-                "inference_precision": self.config["INFERENCE_PRECISION_HINT"],
-                "shapes": f"static {sorted(self._static)}, dynamic otherwise" if self._static else "dynamic",
-                "model_file": self.model_path.name, "load_seconds": round(self.load_seconds, 2)}
+        return {
+            "runtime": "openvino",
+            "version": ov.get_version(),
+            "precision": self.precision,
+            "device": "CPU",
+            "threads": self.threads or "all",
+            "streams": self.streams,
+            "performance_hint": self.config["PERFORMANCE_HINT"],
+            "inference_precision": self.config["INFERENCE_PRECISION_HINT"],
+            "shapes": f"static {sorted(self._static)}, dynamic otherwise" if self._static else "dynamic",
+            "model_file": self.model_path.name,
+            "load_seconds": round(self.load_seconds, 2),
+        }

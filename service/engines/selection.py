@@ -29,10 +29,20 @@ logger = logging.getLogger(__name__)
 # On a GPU onnxruntime's CUDA/TensorRT providers.
 INT8_HARDWARE = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 BF16_HARDWARE = frozenset({"amx_bf16", "avx512_bf16"})
-ACCELERATED_RANKING = (("openvino", "int8"), ("openvino", "bf16"), ("onnxruntime", "int8"), ("onnxruntime", "fp32"),
-                       ("openvino", "fp32"))
-AVX2_RANKING = (("onnxruntime", "fp32"), ("onnxruntime", "int8"), ("openvino", "fp32"), ("openvino", "int8"),
-                ("openvino", "bf16"))
+ACCELERATED_RANKING = (
+    ("openvino", "int8"),
+    ("openvino", "bf16"),
+    ("onnxruntime", "int8"),
+    ("onnxruntime", "fp32"),
+    ("openvino", "fp32"),
+)
+AVX2_RANKING = (
+    ("onnxruntime", "fp32"),
+    ("onnxruntime", "int8"),
+    ("openvino", "fp32"),
+    ("openvino", "int8"),
+    ("openvino", "bf16"),
+)
 GPU_RANKING = (("onnxruntime", "fp32"),)
 
 
@@ -90,8 +100,10 @@ def runnable(runtime: str, precision: str, bundle: Bundle) -> str | None:
             return "fp16 is served by onnxruntime's TensorRT provider (a GPU build of onnxruntime)"
         return None
     if precision == "int8" and precision not in bundle.manifest.precisions:
-        return (f"the bundle has no {precision} model (make one with: python -m model_export quantize "
-                f"--bundle {bundle.path} --data DIR)")
+        return (
+            f"the bundle has no {precision} model (make one with: python -m model_export quantize "
+            f"--bundle {bundle.path} --data DIR)"
+        )
     return None
 
 
@@ -116,11 +128,18 @@ def _auto(settings: Settings, bundle: Bundle) -> Choice:
         if why is None:
             where = "a GPU provider is present" if gpu else "CPU"
             skip = f"; skipped: {'; '.join(skipped)}" if skipped else ""
-            return Choice(runtime, precision, bundle.file_for(precision), True,
-                          f"auto: fastest verified combination on this machine ({where}){skip}")
+            return Choice(
+                runtime,
+                precision,
+                bundle.file_for(precision),
+                True,
+                f"auto: fastest verified combination on this machine ({where}){skip}",
+            )
         skipped.append(f"{runtime} {precision}: {why}")
-    raise ValueError(f"no engine fits VITAPES_RUNTIME={settings.runtime} VITAPES_PRECISION={settings.precision}: "
-                     + "; ".join(skipped))
+    raise ValueError(
+        f"no engine fits VITAPES_RUNTIME={settings.runtime} VITAPES_PRECISION={settings.precision}: "
+        + "; ".join(skipped)
+    )
 
 
 def choose(settings: Settings, bundle: Bundle) -> Choice:
@@ -134,8 +153,9 @@ def choose(settings: Settings, bundle: Bundle) -> Choice:
     verified = runtime == "onnxruntime" and precision == "fp32" or bundle.verified(runtime, precision)
     if not verified:
         logger.warning("serving %s %s although the bundle does not mark it as verified", runtime, precision)
-    return Choice(runtime, precision, bundle.file_for(precision), verified,
-                  "set by VITAPES_RUNTIME and VITAPES_PRECISION")
+    return Choice(
+        runtime, precision, bundle.file_for(precision), verified, "set by VITAPES_RUNTIME and VITAPES_PRECISION"
+    )
 
 
 def open_engine(settings: Settings, bundle: Bundle) -> tuple[Engine, Choice]:
@@ -144,12 +164,23 @@ def open_engine(settings: Settings, bundle: Bundle) -> tuple[Engine, Choice]:
     if choice.runtime == "openvino":
         from service.engines.openvino_engine import OpenVinoEngine
 
-        engine = OpenVinoEngine(bundle, choice.model_path, choice.precision, settings.intra_op_threads,
-                                settings.max_batch_size, streams=settings.engine_workers)
+        engine = OpenVinoEngine(
+            bundle,
+            choice.model_path,
+            choice.precision,
+            settings.intra_op_threads,
+            settings.max_batch_size,
+            streams=settings.engine_workers,
+        )
     else:
         from service.engines.onnxruntime_engine import OnnxRuntimeEngine, resolve_providers
 
-        engine = OnnxRuntimeEngine(bundle, choice.model_path, choice.precision,
-                                   resolve_providers(settings.providers), settings.intra_op_threads)
+        engine = OnnxRuntimeEngine(
+            bundle,
+            choice.model_path,
+            choice.precision,
+            resolve_providers(settings.providers),
+            settings.intra_op_threads,
+        )
     logger.info("engine: %s %s (%s)", choice.runtime, choice.precision, choice.reason)
     return engine, choice

@@ -9,8 +9,16 @@ from service.gallery.store import GalleryUnavailable, ReferenceConflict, Store
 from service.settings import Settings
 from vitapes_bundle.bundle import Bundle
 
-__all__ = ["FileStore", "Gallery", "GalleryUnavailable", "Match", "ReferenceConflict", "Store",
-           "open_gallery", "write_npz_atomic"]
+__all__ = [
+    "FileStore",
+    "Gallery",
+    "GalleryUnavailable",
+    "Match",
+    "ReferenceConflict",
+    "Store",
+    "open_gallery",
+    "write_npz_atomic",
+]
 
 
 def open_store(settings: Settings, bundle: Bundle) -> Store:
@@ -19,8 +27,14 @@ def open_store(settings: Settings, bundle: Bundle) -> Store:
         return FileStore(settings.data_dir, bundle.name, dim)
     from service.gallery.postgres import PostgresStore  # psycopg is needed only for this backend
 
-    return PostgresStore(settings.gallery_url.get_secret_value(), bundle.name, bundle.manifest.version, dim,
-                         resync_s=settings.gallery_resync_s, ann_ef_search=settings.gallery_ann_ef_search)
+    return PostgresStore(
+        settings.gallery_url.get_secret_value(),
+        bundle.name,
+        bundle.manifest.version,
+        dim,
+        resync_s=settings.gallery_resync_s,
+        ann_ef_search=settings.gallery_ann_ef_search,
+    )
 
 
 def open_gallery(settings: Settings, bundle: Bundle) -> Gallery:

@@ -60,8 +60,14 @@ def migrate(url: str, model_dir: Path, data_dir: Path) -> dict[str, object]:
         added = store.import_missing(refs)
     finally:
         store.close()
-    return {"model": bundle.name, "version": bundle.manifest.version, "file": str(path),
-            "in_file": len(refs.ids), "added": added, "already_there": len(refs.ids) - added}
+    return {
+        "model": bundle.name,
+        "version": bundle.manifest.version,
+        "file": str(path),
+        "in_file": len(refs.ids),
+        "added": added,
+        "already_there": len(refs.ids) - added,
+    }
 
 
 if __name__ == "__main__":

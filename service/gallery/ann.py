@@ -33,8 +33,7 @@ from psycopg.types import TypeInfo
 
 from service.gallery.search import Match
 
-__all__ = ["MIN_PGVECTOR", "UNCHECKED", "AnnStatus", "Searcher", "Vector", "index_name", "prepare",
-           "register_vector"]
+__all__ = ["MIN_PGVECTOR", "UNCHECKED", "AnnStatus", "Searcher", "Vector", "index_name", "prepare", "register_vector"]
 
 logger = logging.getLogger(__name__)
 
@@ -119,9 +118,11 @@ def prepare(conn: psycopg.Connection[Any], key: tuple[str, str], dim: int) -> An
             # Once marked, every writer stores the vector: only a gallery marked now (or a column
             # re-made empty, as DROP EXTENSION ... CASCADE leaves it) has rows to fill.
             filled = _fill_vectors(conn, key, dim) if column_added or not was_marked else 0
-            conn.execute(sql.SQL("CREATE INDEX IF NOT EXISTS {} ON vitapes_references USING hnsw (({}) "
-                                 "vector_cosine_ops) WHERE {}").format(sql.Identifier(name), _vector_expr(dim),
-                                                                        _gallery(key)))
+            conn.execute(
+                sql.SQL(
+                    "CREATE INDEX IF NOT EXISTS {} ON vitapes_references USING hnsw (({}) vector_cosine_ops) WHERE {}"
+                ).format(sql.Identifier(name), _vector_expr(dim), _gallery(key))
+            )
             if filled:
                 conn.execute("ANALYZE vitapes_references")  # the planner's view of the gallery's size
     except _Unavailable as exc:
@@ -140,15 +141,18 @@ def _create_extension(conn: psycopg.Connection[Any]) -> str:
     """CREATE EXTENSION IF NOT EXISTS vector; its version, or _Unavailable with the reason."""
     row = conn.execute("SELECT installed_version FROM pg_available_extensions WHERE name = 'vector'").fetchone()
     if row is None:
-        raise _Unavailable("the database server has no pgvector (extension 'vector' is not installed "
-                           "there); use a server with pgvector >= 0.5 for the HNSW index")
+        raise _Unavailable(
+            "the database server has no pgvector (extension 'vector' is not installed "
+            "there); use a server with pgvector >= 0.5 for the HNSW index"
+        )
     if row[0] is None:
         try:
             with conn.transaction():  # a savepoint: a refusal must not abort the outer transaction
                 conn.execute("CREATE EXTENSION IF NOT EXISTS vector")
         except psycopg.errors.InsufficientPrivilege:
-            raise _Unavailable("this database user may not CREATE EXTENSION vector; run it once as "
-                               "a superuser (or the database owner)") from None
+            raise _Unavailable(
+                "this database user may not CREATE EXTENSION vector; run it once as a superuser (or the database owner)"
+            ) from None
     found = conn.execute("SELECT extversion FROM pg_extension WHERE extname = 'vector'").fetchone()
     assert found is not None  # created just above
     version = str(found[0])
@@ -165,8 +169,10 @@ def _version_tuple(version: str) -> tuple[int, ...]:
 
 def _add_column(conn: psycopg.Connection[Any]) -> bool:
     """Add the `vector` copy of the embeddings; True if it was not there before."""
-    there = conn.execute("SELECT 1 FROM pg_attribute WHERE attrelid = 'vitapes_references'::regclass "
-                         "AND attname = 'embedding_vec' AND NOT attisdropped").fetchone()
+    there = conn.execute(
+        "SELECT 1 FROM pg_attribute WHERE attrelid = 'vitapes_references'::regclass "
+        "AND attname = 'embedding_vec' AND NOT attisdropped"
+    ).fetchone()
     if there is None:
         conn.execute("ALTER TABLE vitapes_references ADD COLUMN embedding_vec vector")
     return there is None
@@ -175,10 +181,13 @@ def _add_column(conn: psycopg.Connection[Any]) -> bool:
 def _mark_gallery(conn: psycopg.Connection[Any], key: tuple[str, str], dim: int) -> bool:
     """Mark the gallery `ann`; True if it already was. The row lock waits for its writers in
     flight and holds off new ones until this transaction commits."""
-    conn.execute("INSERT INTO vitapes_galleries (model_name, model_version, dim) VALUES (%s, %s, %s) "
-                 "ON CONFLICT DO NOTHING", (*key, dim))
-    row = conn.execute("SELECT dim, ann FROM vitapes_galleries WHERE model_name = %s AND model_version = %s "
-                       "FOR UPDATE", key).fetchone()
+    conn.execute(
+        "INSERT INTO vitapes_galleries (model_name, model_version, dim) VALUES (%s, %s, %s) ON CONFLICT DO NOTHING",
+        (*key, dim),
+    )
+    row = conn.execute(
+        "SELECT dim, ann FROM vitapes_galleries WHERE model_name = %s AND model_version = %s FOR UPDATE", key
+    ).fetchone()
     assert row is not None  # inserted just above
     if int(row[0]) != dim:
         raise _Unavailable(f"the database's gallery holds {row[0]}-d embeddings, this model makes {dim}-d ones")
@@ -190,10 +199,14 @@ def _mark_gallery(conn: psycopg.Connection[Any], key: tuple[str, str], dim: int)
 def _fill_vectors(conn: psycopg.Connection[Any], key: tuple[str, str], dim: int) -> int:
     """Give every row of the gallery stored without a vector (before pgvector was there) its copy."""
     # In id order from where the last batch ended (the primary key's order): one pass over the rows.
-    select = sql.SQL("SELECT id, embedding FROM vitapes_references WHERE {} AND id > %s AND embedding_vec IS NULL "
-                     "ORDER BY id LIMIT {}").format(_gallery(key), sql.Literal(_FILL_ROWS))
-    update = sql.SQL("UPDATE vitapes_references r SET embedding_vec = t.v FROM unnest(%s::text[], %b::vector[]) "
-                     "AS t(i, v) WHERE r.id = t.i AND {}").format(_gallery(key))
+    select = sql.SQL(
+        "SELECT id, embedding FROM vitapes_references WHERE {} AND id > %s AND embedding_vec IS NULL "
+        "ORDER BY id LIMIT {}"
+    ).format(_gallery(key), sql.Literal(_FILL_ROWS))
+    update = sql.SQL(
+        "UPDATE vitapes_references r SET embedding_vec = t.v FROM unnest(%s::text[], %b::vector[]) "
+        "AS t(i, v) WHERE r.id = t.i AND {}"
+    ).format(_gallery(key))
     filled, last = 0, ""
     while rows := conn.execute(select, (last,)).fetchall():
         emb = np.frombuffer(b"".join(r[1] for r in rows), "<f4").reshape(len(rows), dim)
@@ -206,14 +219,17 @@ class Searcher:
     """The k nearest run-time references of one gallery through its HNSW index, on a connection
     of its own (opened on first use, dropped on any error). Searches take turns on it."""
 
-    def __init__(self, connect: Callable[[], psycopg.Connection[Any]], key: tuple[str, str], dim: int,
-                 ef_search: int) -> None:
+    def __init__(
+        self, connect: Callable[[], psycopg.Connection[Any]], key: tuple[str, str], dim: int, ef_search: int
+    ) -> None:
         if ef_search < 1:
             raise ValueError("ef_search must be >= 1")
         self._connect, self._ef_search = connect, ef_search
         distance = sql.SQL("{} <=> %b").format(_vector_expr(dim))
-        self._query = sql.SQL("SELECT id, label, 1 - d FROM (SELECT id, label, {} AS d FROM vitapes_references "
-                              "WHERE {} ORDER BY d LIMIT %s) AS nearest").format(distance, _gallery(key))
+        self._query = sql.SQL(
+            "SELECT id, label, 1 - d FROM (SELECT id, label, {} AS d FROM vitapes_references "
+            "WHERE {} ORDER BY d LIMIT %s) AS nearest"
+        ).format(distance, _gallery(key))
         self._lock = threading.Lock()
         self._conn: psycopg.Connection[Any] | None = None
         self._ef_set = 0  # the hnsw.ef_search this connection has
@@ -224,8 +240,13 @@ class Searcher:
         with self._lock:
             try:
                 conn = self._connection(k)
-                return [[Match(str(i), str(lab), float(s)) for i, lab, s in
-                         conn.execute(self._query, (Vector(q), k)).fetchall()] for q in queries]
+                return [
+                    [
+                        Match(str(i), str(lab), float(s))
+                        for i, lab, s in conn.execute(self._query, (Vector(q), k)).fetchall()
+                    ]
+                    for q in queries
+                ]
             except BaseException:
                 self.close_unlocked()
                 raise

@@ -50,8 +50,10 @@ class FileStore:
             known = set(self._refs.ids.tolist())
             taken = [i for i in ids if i in known]
             if taken:
-                raise ReferenceConflict(f"reference id {taken[0]!r} is already registered; DELETE "
-                                        f"/references/{taken[0]} first to replace it")
+                raise ReferenceConflict(
+                    f"reference id {taken[0]!r} is already registered; DELETE "
+                    f"/references/{taken[0]} first to replace it"
+                )
             added = References(embeddings.astype(np.float32), np.array(ids, str), np.array(labels, str))
             self._commit(apply_change(self._refs, (), added))
 
@@ -64,8 +66,12 @@ class FileStore:
     def _commit(self, refs: References) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # str arrays on disk: object arrays would need pickle to load
-        write_npz_atomic(self.path, embeddings=refs.embeddings, ids=np.array(refs.ids.tolist(), str),
-                         labels=np.array(refs.labels.tolist(), str))
+        write_npz_atomic(
+            self.path,
+            embeddings=refs.embeddings,
+            ids=np.array(refs.ids.tolist(), str),
+            labels=np.array(refs.labels.tolist(), str),
+        )
         self._refs = refs
         self._on_change()
 
@@ -73,8 +79,12 @@ class FileStore:
         return None  # no index: the Gallery's exact search in memory is the search
 
     def status(self) -> dict[str, Any]:
-        return {"backend": self.backend, "status": "ok", "runtime_references": len(self._refs.ids),
-                "ann": {"available": False, "detail": "the file store searches in memory (exact)"}}
+        return {
+            "backend": self.backend,
+            "status": "ok",
+            "runtime_references": len(self._refs.ids),
+            "ann": {"available": False, "detail": "the file store searches in memory (exact)"},
+        }
 
     def close(self) -> None:
         pass
@@ -86,14 +96,17 @@ def read_npz(path: Path, dim: int) -> References:
         return empty_references(dim)
     try:
         with np.load(path, allow_pickle=False) as data:
-            refs = References(data["embeddings"].astype(np.float32), data["ids"].astype(str),
-                              data["labels"].astype(str))
+            refs = References(
+                data["embeddings"].astype(np.float32), data["ids"].astype(str), data["labels"].astype(str)
+            )
     except Exception as exc:  # a corrupt store must not stop the service from serving
         logger.error("ignoring unreadable run-time references %s: %s", path, exc)
         return empty_references(dim)
     if refs.embeddings.ndim != 2 or refs.embeddings.shape[1] != dim:
-        raise BundleError(f"{path}: embeddings of shape {refs.embeddings.shape} do not fit this model "
-                          f"(dim {dim}); move the file away to start afresh")
+        raise BundleError(
+            f"{path}: embeddings of shape {refs.embeddings.shape} do not fit this model "
+            f"(dim {dim}); move the file away to start afresh"
+        )
     return refs
 
 
@@ -108,8 +121,10 @@ def write_npz_atomic(path: Path, **arrays: Any) -> None:
         if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
         logger.error("disk full writing %s: %s", path, exc)
-        raise StorageFull(f"the disk holding {path.parent} is full; nothing was changed. Free space "
-                          "(or delete run-time references) and retry") from None
+        raise StorageFull(
+            f"the disk holding {path.parent} is full; nothing was changed. Free space "
+            "(or delete run-time references) and retry"
+        ) from None
 
 
 def _write_npz_atomic(path: Path, **arrays: Any) -> None:

@@ -60,18 +60,20 @@ class Gallery:
         return snapshot.search(embeddings, k)
 
     def search_mode(self) -> str:
-        """"hnsw" when searches go to the store's index, else "exact" (in memory)."""
+        """ "hnsw" when searches go to the store's index, else "exact" (in memory)."""
         store = self._store.status()
-        uses_index = (len(self._snapshot.runtime.ids) >= self.ann_threshold and store["status"] == "ok"
-                      and store["ann"]["available"])
+        uses_index = (
+            len(self._snapshot.runtime.ids) >= self.ann_threshold
+            and store["status"] == "ok"
+            and store["ann"]["available"]
+        )
         return "hnsw" if uses_index else "exact"
 
     def add(self, ids: list[str], labels: list[str], embeddings: np.ndarray) -> None:
         """Register run-time references, all or none; bundled and registered ids cannot be reused."""
         taken = [i for i in ids if i in self._bundled_ids]
         if taken:
-            raise ReferenceConflict(f"reference id {taken[0]!r} belongs to the bundled gallery; "
-                                    "choose another id")
+            raise ReferenceConflict(f"reference id {taken[0]!r} belongs to the bundled gallery; choose another id")
         if len(set(ids)) != len(ids):
             raise ReferenceConflict("reference ids in one request must be unique")
         self._store.insert(ids, labels, embeddings.astype(np.float32))
@@ -80,18 +82,25 @@ class Gallery:
         """GalleryUnavailable now, before a registration spends inference on a write that cannot land."""
         status = self._store.status()
         if status["status"] != "ok":
-            raise GalleryUnavailable(f"the gallery store is {status['status']} ({status.get('error')}); "
-                                     "retry when /health/ready shows the gallery ok")
+            raise GalleryUnavailable(
+                f"the gallery store is {status['status']} ({status.get('error')}); "
+                "retry when /health/ready shows the gallery ok"
+            )
 
     def delete(self, ref_id: str) -> None:
         if ref_id in self._bundled_ids:
-            raise ReferenceConflict(f"reference {ref_id!r} is part of the model bundle and cannot be "
-                                    "deleted; only run-time references can")
+            raise ReferenceConflict(
+                f"reference {ref_id!r} is part of the model bundle and cannot be deleted; only run-time references can"
+            )
         self._store.delete(ref_id)
 
     def status(self) -> dict[str, Any]:
-        return {**self._store.status(), "bundled_references": len(self._bundled.ids),
-                "search": self.search_mode(), "ann_threshold": self.ann_threshold}
+        return {
+            **self._store.status(),
+            "bundled_references": len(self._bundled.ids),
+            "search": self.search_mode(),
+            "ann_threshold": self.ann_threshold,
+        }
 
     def close(self) -> None:
         self._store.close()

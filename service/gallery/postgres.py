@@ -36,20 +36,31 @@ CHANNEL = "vitapes_gallery"
 # Faults the database or network cause (server gone, restart, timeout): the store turns degraded.
 _UNREACHABLE = (psycopg.OperationalError, psycopg.InterfaceError)
 _KEY = "model_name = %s AND model_version = %s"
-_INSERT = ("INSERT INTO vitapes_references (model_name, model_version, id, label, embedding, version) "
-           "SELECT %s, %s, i, l, e, %s FROM unnest(%s::text[], %s::text[], %s::bytea[]) AS t(i, l, e) "
-           "ON CONFLICT DO NOTHING RETURNING id")
+_INSERT = (
+    "INSERT INTO vitapes_references (model_name, model_version, id, label, embedding, version) "
+    "SELECT %s, %s, i, l, e, %s FROM unnest(%s::text[], %s::text[], %s::bytea[]) AS t(i, l, e) "
+    "ON CONFLICT DO NOTHING RETURNING id"
+)
 _INSERT_WITH_VECTOR = (
     "INSERT INTO vitapes_references (model_name, model_version, id, label, embedding, version, embedding_vec) "
     "SELECT %s, %s, i, l, e, %s, v FROM unnest(%s::text[], %s::text[], %s::bytea[], %b::vector[]) "
-    "AS t(i, l, e, v) ON CONFLICT DO NOTHING RETURNING id")
+    "AS t(i, l, e, v) ON CONFLICT DO NOTHING RETURNING id"
+)
 
 
 def connect(url: str, application_name: str = "vitapes-gallery") -> psycopg.Connection[Any]:
     """An autocommit connection that notices a dead server within seconds (keepalives, timeouts);
     named for pg_stat_activity."""
-    conn = psycopg.connect(url, autocommit=True, connect_timeout=3, keepalives=1, keepalives_idle=5,
-                           keepalives_interval=2, keepalives_count=2, application_name=application_name)
+    conn = psycopg.connect(
+        url,
+        autocommit=True,
+        connect_timeout=3,
+        keepalives=1,
+        keepalives_idle=5,
+        keepalives_interval=2,
+        keepalives_count=2,
+        application_name=application_name,
+    )
     conn.execute("SET statement_timeout = 10000")
     return conn
 
@@ -57,8 +68,16 @@ def connect(url: str, application_name: str = "vitapes-gallery") -> psycopg.Conn
 class PostgresStore:
     backend = "postgresql"
 
-    def __init__(self, url: str, model_name: str, model_version: str, dim: int, resync_s: float = 1.0,
-                 retry_s: float = 1.0, ann_ef_search: int = 100) -> None:
+    def __init__(
+        self,
+        url: str,
+        model_name: str,
+        model_version: str,
+        dim: int,
+        resync_s: float = 1.0,
+        retry_s: float = 1.0,
+        ann_ef_search: int = 100,
+    ) -> None:
         self.dim = dim
         self._url = url
         self._key = (model_name, model_version)
@@ -166,19 +185,28 @@ class PostgresStore:
 
     def _changes_since(self, conn: psycopg.Connection[Any], since: int) -> tuple[References, list[str]]:
         cur = conn.cursor(binary=True)
-        rows = cur.execute(f"SELECT id, label, embedding FROM vitapes_references WHERE {_KEY} AND version > %s "
-                           "ORDER BY version, id", (*self._key, since)).fetchall()
-        deleted = [r[0] for r in conn.execute(f"SELECT id FROM vitapes_deletions WHERE {_KEY} AND version > %s",
-                                              (*self._key, since))]
+        rows = cur.execute(
+            f"SELECT id, label, embedding FROM vitapes_references WHERE {_KEY} AND version > %s ORDER BY version, id",
+            (*self._key, since),
+        ).fetchall()
+        deleted = [
+            r[0]
+            for r in conn.execute(
+                f"SELECT id FROM vitapes_deletions WHERE {_KEY} AND version > %s", (*self._key, since)
+            )
+        ]
         emb = np.frombuffer(b"".join(r[2] for r in rows), "<f4").reshape(len(rows), self.dim)
-        added = References(emb.astype(np.float32), np.array([r[0] for r in rows], object),
-                           np.array([r[1] for r in rows], object))
+        added = References(
+            emb.astype(np.float32), np.array([r[0] for r in rows], object), np.array([r[1] for r in rows], object)
+        )
         return added, deleted
 
     def _check_dim(self, dim: int) -> None:
         if dim != self.dim:
-            raise GalleryUnavailable(f"the database's gallery for {self._key[0]} {self._key[1]} holds {dim}-d "
-                                     f"embeddings but this model makes {self.dim}-d ones")
+            raise GalleryUnavailable(
+                f"the database's gallery for {self._key[0]} {self._key[1]} holds {dim}-d "
+                f"embeddings but this model makes {self.dim}-d ones"
+            )
 
     def nearest(self, queries: np.ndarray, k: int) -> list[list[Match]] | None:
         """(B, D) -> the k nearest run-time references per row from the HNSW index; None when there
@@ -188,8 +216,10 @@ class PostgresStore:
         try:
             return self._searcher.search(queries, k)
         except psycopg.Error as exc:
-            logger.warning("gallery: index search failed, searching exactly in memory: %s",
-                           str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            logger.warning(
+                "gallery: index search failed, searching exactly in memory: %s",
+                str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__,
+            )
             return None
 
     # -- writing -----------------------------------------------------------------------------------
@@ -199,8 +229,10 @@ class PostgresStore:
                 inserted = self._insert_rows(conn, ids, labels, embeddings)
                 taken = [i for i in ids if i not in inserted]
                 if taken:  # raising inside the transaction rolls the whole batch back
-                    raise ReferenceConflict(f"reference id {taken[0]!r} is already registered; DELETE "
-                                            f"/references/{taken[0]} first to replace it")
+                    raise ReferenceConflict(
+                        f"reference id {taken[0]!r} is already registered; DELETE "
+                        f"/references/{taken[0]} first to replace it"
+                    )
 
         self._write(write)
 
@@ -217,15 +249,17 @@ class PostgresStore:
         self._write(write)
         return len(added)
 
-    def _insert_rows(self, conn: psycopg.Connection[Any], ids: list[str], labels: list[str],
-                     embeddings: np.ndarray) -> set[str]:
+    def _insert_rows(
+        self, conn: psycopg.Connection[Any], ids: list[str], labels: list[str], embeddings: np.ndarray
+    ) -> set[str]:
         """Insert the ids not stored yet (inside the caller's transaction); the set of those inserted.
         A gallery marked `ann` gets the pgvector copy of each embedding in the same row."""
         version, indexed = self._bump(conn)
         blobs = [np.ascontiguousarray(row, "<f4").tobytes() for row in embeddings]
         if indexed and ann.register_vector(conn):
-            done = conn.execute(_INSERT_WITH_VECTOR, (*self._key, version, ids, labels, blobs,
-                                                      [ann.Vector(row) for row in embeddings])).fetchall()
+            done = conn.execute(
+                _INSERT_WITH_VECTOR, (*self._key, version, ids, labels, blobs, [ann.Vector(row) for row in embeddings])
+            ).fetchall()
         else:
             done = conn.execute(_INSERT, (*self._key, version, ids, labels, blobs)).fetchall()
         conn.execute(f"DELETE FROM vitapes_deletions WHERE {_KEY} AND id = ANY(%s)", (*self._key, ids))
@@ -236,13 +270,17 @@ class PostgresStore:
         def write(conn: psycopg.Connection[Any]) -> None:
             with conn.transaction():
                 version, _ = self._bump(conn)
-                gone = conn.execute(f"DELETE FROM vitapes_references WHERE {_KEY} AND id = %s RETURNING id",
-                                    (*self._key, ref_id)).fetchone()
+                gone = conn.execute(
+                    f"DELETE FROM vitapes_references WHERE {_KEY} AND id = %s RETURNING id", (*self._key, ref_id)
+                ).fetchone()
                 if gone is None:
                     raise UnknownReference(f"no reference with id {ref_id!r}")
-                conn.execute("INSERT INTO vitapes_deletions (model_name, model_version, id, version) "
-                             "VALUES (%s, %s, %s, %s) ON CONFLICT (model_name, model_version, id) "
-                             "DO UPDATE SET version = EXCLUDED.version", (*self._key, ref_id, version))
+                conn.execute(
+                    "INSERT INTO vitapes_deletions (model_name, model_version, id, version) "
+                    "VALUES (%s, %s, %s, %s) ON CONFLICT (model_name, model_version, id) "
+                    "DO UPDATE SET version = EXCLUDED.version",
+                    (*self._key, ref_id, version),
+                )
                 conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, "/".join(self._key)))
 
         self._write(write)
@@ -250,10 +288,13 @@ class PostgresStore:
     def _bump(self, conn: psycopg.Connection[Any]) -> tuple[int, bool]:
         """The next gallery version, and whether the gallery is marked `ann`; its row lock is held
         until commit, serialising this gallery's writers (and ann.prepare)."""
-        conn.execute("INSERT INTO vitapes_galleries (model_name, model_version, dim) VALUES (%s, %s, %s) "
-                     "ON CONFLICT DO NOTHING", (*self._key, self.dim))
-        row = conn.execute(f"UPDATE vitapes_galleries SET version = version + 1 WHERE {_KEY} "
-                           "RETURNING version, dim, ann", self._key).fetchone()
+        conn.execute(
+            "INSERT INTO vitapes_galleries (model_name, model_version, dim) VALUES (%s, %s, %s) ON CONFLICT DO NOTHING",
+            (*self._key, self.dim),
+        )
+        row = conn.execute(
+            f"UPDATE vitapes_galleries SET version = version + 1 WHERE {_KEY} RETURNING version, dim, ann", self._key
+        ).fetchone()
         assert row is not None  # inserted just above
         self._check_dim(int(row[1]))
         return int(row[0]), bool(row[2])
@@ -270,8 +311,10 @@ class PostgresStore:
             except _UNREACHABLE as exc:
                 self._drop_writer()
                 self._degraded(exc)
-                raise GalleryUnavailable("the shared gallery database cannot be reached, so the change was not "
-                                         "confirmed; retry when /health/ready shows the gallery ok") from None
+                raise GalleryUnavailable(
+                    "the shared gallery database cannot be reached, so the change was not "
+                    "confirmed; retry when /health/ready shows the gallery ok"
+                ) from None
             try:  # read our own write before answering; the follower would get it within resync_s anyway
                 self._sync(self._writer)
             except _UNREACHABLE as exc:
@@ -299,6 +342,12 @@ class PostgresStore:
 
     def status(self) -> dict[str, Any]:
         age = None if self._synced_at is None else round(time.monotonic() - self._synced_at, 3)
-        return {"backend": self.backend, "status": "ok" if self._error is None else "degraded",
-                "error": self._error, "version": self._version, "runtime_references": len(self._refs.ids),
-                "last_sync_s_ago": age, "ann": self._ann.as_dict()}
+        return {
+            "backend": self.backend,
+            "status": "ok" if self._error is None else "degraded",
+            "error": self._error,
+            "version": self._version,
+            "runtime_references": len(self._refs.ids),
+            "last_sync_s_ago": age,
+            "ann": self._ann.as_dict(),
+        }

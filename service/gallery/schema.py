@@ -48,17 +48,24 @@ def ensure_schema(conn: Any) -> int:
     """Bring the database to SCHEMA_VERSION (idempotent, safe with concurrent callers); return it."""
     with conn.transaction():
         conn.execute("SELECT pg_advisory_xact_lock(%s)", (_LOCK_KEY,))
-        conn.execute("CREATE TABLE IF NOT EXISTS vitapes_schema (one boolean PRIMARY KEY DEFAULT true CHECK (one), "
-                     "version integer NOT NULL)")
+        conn.execute(
+            "CREATE TABLE IF NOT EXISTS vitapes_schema (one boolean PRIMARY KEY DEFAULT true CHECK (one), "
+            "version integer NOT NULL)"
+        )
         row = conn.execute("SELECT version FROM vitapes_schema").fetchone()
         current = int(row[0]) if row else 0
         if current > SCHEMA_VERSION:
-            raise GalleryUnavailable(f"the gallery database has schema version {current}, newer than this "
-                                     f"service's {SCHEMA_VERSION}; upgrade the service")
+            raise GalleryUnavailable(
+                f"the gallery database has schema version {current}, newer than this "
+                f"service's {SCHEMA_VERSION}; upgrade the service"
+            )
         for version in range(current + 1, SCHEMA_VERSION + 1):
             logger.info("gallery schema: migrating to version %d", version)
             for statement in _MIGRATIONS[version]:
                 conn.execute(statement)
-        conn.execute("INSERT INTO vitapes_schema (version) VALUES (%s) ON CONFLICT (one) DO UPDATE SET "
-                     "version = EXCLUDED.version", (SCHEMA_VERSION,))
+        conn.execute(
+            "INSERT INTO vitapes_schema (version) VALUES (%s) ON CONFLICT (one) DO UPDATE SET "
+            "version = EXCLUDED.version",
+            (SCHEMA_VERSION,),
+        )
     return SCHEMA_VERSION

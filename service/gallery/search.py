@@ -38,9 +38,11 @@ def apply_change(current: References, deleted: Iterable[str], added: References)
     if not len(added.ids):
         return current
     # Object arrays: a fixed-width str array would spend the longest id's width on every row.
-    return References(np.concatenate([current.embeddings, added.embeddings.astype(np.float32)]),
-                      np.concatenate([current.ids.astype(object), added.ids.astype(object)]),
-                      np.concatenate([current.labels.astype(object), added.labels.astype(object)]))
+    return References(
+        np.concatenate([current.embeddings, added.embeddings.astype(np.float32)]),
+        np.concatenate([current.ids.astype(object), added.ids.astype(object)]),
+        np.concatenate([current.labels.astype(object), added.labels.astype(object)]),
+    )
 
 
 def best_of(a: list[list[Match]], b: list[list[Match]], k: int) -> list[list[Match]]:
@@ -93,6 +95,8 @@ class Snapshot:
         return [[Match(*self._entry(int(j)), float(sims[b, j])) for j in row] for b, row in enumerate(top)]
 
     def items(self) -> list[dict[str, str]]:
-        return [{"id": str(i), "label": str(lab), "source": source}
-                for part, source in ((self.bundled, "bundled"), (self.runtime, "runtime"))
-                for i, lab in zip(part.ids.tolist(), part.labels.tolist(), strict=True)]
+        return [
+            {"id": str(i), "label": str(lab), "source": source}
+            for part, source in ((self.bundled, "bundled"), (self.runtime, "runtime"))
+            for i, lab in zip(part.ids.tolist(), part.labels.tolist(), strict=True)
+        ]

@@ -23,8 +23,10 @@ BODY_MEMORY_FACTOR = 3
 RUNTIME_RESERVE_BYTES = 768 * 1024 * 1024
 MIN_BUDGET_BYTES = 128 * 1024 * 1024
 NO_CGROUP_BUDGET_BYTES = 512 * 1024 * 1024
-CGROUP_LIMIT_FILES = (Path("/sys/fs/cgroup/memory.max"),  # cgroup v2
-                      Path("/sys/fs/cgroup/memory/memory.limit_in_bytes"))  # cgroup v1
+CGROUP_LIMIT_FILES = (
+    Path("/sys/fs/cgroup/memory.max"),  # cgroup v2
+    Path("/sys/fs/cgroup/memory/memory.limit_in_bytes"),
+)  # cgroup v1
 NO_LIMIT_ABOVE = 1 << 60  # cgroup v1 writes "no limit" as a number near 2**63
 
 

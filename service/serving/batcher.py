@@ -79,9 +79,17 @@ class _Pending:
 
 
 class DynamicBatcher:
-    def __init__(self, infer: InferFn, *, max_batch_size: int = 8, max_delay_ms: float = 5.0,
-                 max_queue_pairs: int = 64, workers: int = 1, engine_timeout_s: float | None = None,
-                 on_batch: Callable[[BatchStats], None] | None = None) -> None:
+    def __init__(
+        self,
+        infer: InferFn,
+        *,
+        max_batch_size: int = 8,
+        max_delay_ms: float = 5.0,
+        max_queue_pairs: int = 64,
+        workers: int = 1,
+        engine_timeout_s: float | None = None,
+        on_batch: Callable[[BatchStats], None] | None = None,
+    ) -> None:
         if max_batch_size < 1:
             raise ValueError("max_batch_size must be >= 1")
         if max_delay_ms < 0:
@@ -116,8 +124,7 @@ class DynamicBatcher:
     async def start(self) -> None:
         self._executor = self._new_executor()
         self._accepting = True
-        self._tasks = [asyncio.create_task(self._worker(i), name=f"batcher-{i}")
-                       for i in range(self.workers)]
+        self._tasks = [asyncio.create_task(self._worker(i), name=f"batcher-{i}") for i in range(self.workers)]
 
     async def stop(self, drain_s: float = 10.0) -> None:
         """Refuse new work, let queued and in-flight work finish within drain_s, then stop."""
@@ -160,8 +167,10 @@ class DynamicBatcher:
         if not self._accepting:
             raise NotReady("the service is not accepting work (starting up or shutting down)")
         if self._queued_pairs + self._reserved + pairs > self.max_queue_pairs:
-            raise QueueFull(f"the queue holds {self._queued_pairs + self._reserved} of {self.max_queue_pairs} "
-                            "pairs; retry shortly", retry_after_s=max(1.0, self.max_delay_s * 4))
+            raise QueueFull(
+                f"the queue holds {self._queued_pairs + self._reserved} of {self.max_queue_pairs} pairs; retry shortly",
+                retry_after_s=max(1.0, self.max_delay_s * 4),
+            )
         self._reserved += pairs
         return Reservation(self, pairs)
 
@@ -288,7 +297,7 @@ class DynamicBatcher:
         inference_ms = (time.monotonic() - started) * 1000
         offset = 0
         for p, q_ms in zip(batch, queue_ms, strict=True):
-            rows = {k: v[offset:offset + p.pairs] for k, v in outputs.items()}
+            rows = {k: v[offset : offset + p.pairs] for k, v in outputs.items()}
             offset += p.pairs
             if not p.future.done():
                 p.future.set_result(BatchResult(rows, q_ms, inference_ms, total))
@@ -310,15 +319,16 @@ class DynamicBatcher:
         old, self._executor = self._executor, self._new_executor()
         if old is not None:
             old.shutdown(wait=False)
-        raise EngineTimeout(f"the engine did not return within {self.engine_timeout_s:g} s for a batch of "
-                            f"{pairs} pairs (watchdog); the batch was abandoned, retry shortly")
+        raise EngineTimeout(
+            f"the engine did not return within {self.engine_timeout_s:g} s for a batch of "
+            f"{pairs} pairs (watchdog); the batch was abandoned, retry shortly"
+        )
 
     def _abandoned_call_returned(self, call: asyncio.Future[dict[str, np.ndarray]]) -> None:
         self.abandoned_calls -= 1
         if not call.cancelled():
             call.exception()  # retrieved: nobody else waits for this result
-        logger.warning("an engine call abandoned by the watchdog has returned; %d still running",
-                       self.abandoned_calls)
+        logger.warning("an engine call abandoned by the watchdog has returned; %d still running", self.abandoned_calls)
 
     def _report(self, stats: BatchStats) -> None:
         if self._on_batch is not None:
@@ -334,8 +344,9 @@ class DynamicBatcher:
 
 
 def _expired(timeout_s: float) -> DeadlineExceeded:
-    return DeadlineExceeded(f"the request's deadline of {timeout_s * 1000:.0f} ms passed while it "
-                            "was queued; it was not computed")
+    return DeadlineExceeded(
+        f"the request's deadline of {timeout_s * 1000:.0f} ms passed while it was queued; it was not computed"
+    )
 
 
 def _pair_count(inputs: Arrays) -> int:

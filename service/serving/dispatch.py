@@ -26,8 +26,15 @@ def request_timeout_s(request: Request, settings: Settings) -> float:
     except ValueError:
         value = -1
     if not value > 0:
-        raise RequestValidationError([{"loc": ("header", "X-Request-Timeout-Ms"),
-                                       "msg": "must be a positive number of milliseconds", "type": "value_error"}])
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("header", "X-Request-Timeout-Ms"),
+                    "msg": "must be a positive number of milliseconds",
+                    "type": "value_error",
+                }
+            ]
+        )
     return min(value, default) / 1000
 
 
@@ -38,8 +45,13 @@ async def _wait_disconnect(request: Request) -> None:
             return
 
 
-async def submit(request: Request, batcher: DynamicBatcher, tensors: dict[str, np.ndarray],
-                 timeout_s: float, reservation: Reservation | None = None) -> BatchResult:
+async def submit(
+    request: Request,
+    batcher: DynamicBatcher,
+    tensors: dict[str, np.ndarray],
+    timeout_s: float,
+    reservation: Reservation | None = None,
+) -> BatchResult:
     """Submit to the batcher; if the client disconnects first, withdraw the request."""
     job = asyncio.ensure_future(batcher.submit(tensors, timeout_s, reservation))
     watcher = asyncio.ensure_future(_wait_disconnect(request))

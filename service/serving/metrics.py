@@ -22,19 +22,35 @@ class Metrics:
     def __init__(self, max_batch_size: int) -> None:
         self.started = time.monotonic()
         self.registry = CollectorRegistry()
-        self.requests = PromCounter("vitapes_requests", "HTTP requests by endpoint and status",
-                                    ["endpoint", "status"], registry=self.registry)
+        self.requests = PromCounter(
+            "vitapes_requests", "HTTP requests by endpoint and status", ["endpoint", "status"], registry=self.registry
+        )
         self.pairs = PromCounter("vitapes_pairs", "Pairs computed by the engine", registry=self.registry)
-        self.batch_size = Histogram("vitapes_batch_size_pairs", "Pairs per engine call",
-                                    buckets=tuple(range(1, max_batch_size + 1)), registry=self.registry)
-        self.queue_seconds = Histogram("vitapes_queue_seconds", "Time a request waited for dispatch",
-                                       buckets=SECONDS_BUCKETS, registry=self.registry)
-        self.inference_seconds = Histogram("vitapes_inference_seconds", "Engine time per batch",
-                                           buckets=SECONDS_BUCKETS, registry=self.registry)
-        self.request_seconds = Histogram("vitapes_request_seconds", "End-to-end time of model requests",
-                                         ["endpoint"], buckets=SECONDS_BUCKETS, registry=self.registry)
-        self.queue_depth = Gauge("vitapes_queue_depth_pairs", "Pairs waiting in the batcher queue",
-                                 registry=self.registry)
+        self.batch_size = Histogram(
+            "vitapes_batch_size_pairs",
+            "Pairs per engine call",
+            buckets=tuple(range(1, max_batch_size + 1)),
+            registry=self.registry,
+        )
+        self.queue_seconds = Histogram(
+            "vitapes_queue_seconds",
+            "Time a request waited for dispatch",
+            buckets=SECONDS_BUCKETS,
+            registry=self.registry,
+        )
+        self.inference_seconds = Histogram(
+            "vitapes_inference_seconds", "Engine time per batch", buckets=SECONDS_BUCKETS, registry=self.registry
+        )
+        self.request_seconds = Histogram(
+            "vitapes_request_seconds",
+            "End-to-end time of model requests",
+            ["endpoint"],
+            buckets=SECONDS_BUCKETS,
+            registry=self.registry,
+        )
+        self.queue_depth = Gauge(
+            "vitapes_queue_depth_pairs", "Pairs waiting in the batcher queue", registry=self.registry
+        )
         self._lock = threading.Lock()
         self._events: deque[tuple[float, int]] = deque()  # (monotonic time, pairs) of served requests
         self._total_pairs = 0
@@ -80,25 +96,33 @@ class Metrics:
         with self._lock:
             events = list(self._events)
             batches = dict(sorted(self._batches.items()))
-            lat = {"queue_ms": _percentiles(self._queue_ms), "inference_ms": _percentiles(self._inference_ms),
-                   "end_to_end_ms": _percentiles(self._total_ms)}
+            lat = {
+                "queue_ms": _percentiles(self._queue_ms),
+                "inference_ms": _percentiles(self._inference_ms),
+                "end_to_end_ms": _percentiles(self._total_ms),
+            }
             totals = (self._total_pairs, self._total_requests)
         throughput = {}
         for w in WINDOWS_S:
             span = min(w, uptime) or 1e-9
             recent = [p for t, p in events if t >= now - w]
-            throughput[f"last_{w}s"] = {"pairs_per_s": round(sum(recent) / span, 3),
-                                        "requests_per_s": round(len(recent) / span, 3)}
-        throughput["since_start"] = {"pairs_per_s": round(totals[0] / max(uptime, 1e-9), 3),
-                                     "requests_per_s": round(totals[1] / max(uptime, 1e-9), 3)}
+            throughput[f"last_{w}s"] = {
+                "pairs_per_s": round(sum(recent) / span, 3),
+                "requests_per_s": round(len(recent) / span, 3),
+            }
+        throughput["since_start"] = {
+            "pairs_per_s": round(totals[0] / max(uptime, 1e-9), 3),
+            "requests_per_s": round(totals[1] / max(uptime, 1e-9), 3),
+        }
         n_batches = sum(batches.values())
         return {
             "uptime_s": round(uptime, 3),
             "totals": {"pairs": totals[0], "requests": totals[1], "batches": n_batches},
             "throughput": throughput,
-            "batches": {"histogram": {str(k): v for k, v in batches.items()},
-                        "mean_size": round(sum(k * v for k, v in batches.items()) / n_batches, 3)
-                        if n_batches else 0.0},
+            "batches": {
+                "histogram": {str(k): v for k, v in batches.items()},
+                "mean_size": round(sum(k * v for k, v in batches.items()) / n_batches, 3) if n_batches else 0.0,
+            },
             "latency": lat,
             "queue": {"pairs": queue_pairs, "requests": queue_requests},
             "engine": engine,
@@ -114,5 +138,11 @@ def _percentiles(samples: deque[float]) -> dict[str, float | int]:
         return {"count": 0, "p50": 0.0, "p90": 0.0, "p95": 0.0, "p99": 0.0, "mean": 0.0}
     arr = np.fromiter(samples, float)
     p50, p90, p95, p99 = np.percentile(arr, [50, 90, 95, 99])
-    return {"count": len(arr), "p50": round(float(p50), 3), "p90": round(float(p90), 3),
-            "p95": round(float(p95), 3), "p99": round(float(p99), 3), "mean": round(float(arr.mean()), 3)}
+    return {
+        "count": len(arr),
+        "p50": round(float(p50), 3),
+        "p90": round(float(p90), 3),
+        "p95": round(float(p95), 3),
+        "p99": round(float(p99), 3),
+        "mean": round(float(arr.mean()), 3),
+    }

@@ -50,11 +50,15 @@ class Preprocessor:
         for i, p in enumerate(pairs):
             self._tactile_spec(p.sensor, f"{item}[{i}]")
             if two and p.tactile_b is None:
-                raise InvalidRequest(f"{item}[{i}].tactile_b: field required: this model declares {self.channels} "
-                                     "tactile channels (two sensors); send the second sensor's frame as 'tactile_b'")
+                raise InvalidRequest(
+                    f"{item}[{i}].tactile_b: field required: this model declares {self.channels} "
+                    "tactile channels (two sensors); send the second sensor's frame as 'tactile_b'"
+                )
             if not two and p.tactile_b is not None:
-                raise InvalidRequest(f"{item}[{i}].tactile_b: not accepted: this model declares {self.channels} "
-                                     "tactile channels (one sensor); send only 'tactile'")
+                raise InvalidRequest(
+                    f"{item}[{i}].tactile_b: not accepted: this model declares {self.channels} "
+                    "tactile channels (one sensor); send only 'tactile'"
+                )
 
     def _tactile_spec(self, sensor: str | None, where: str) -> InputSpec:
         if sensor in self.tactile_specs:
@@ -80,8 +84,11 @@ class Preprocessor:
         self.check_fields(pairs)
         loop = asyncio.get_running_loop()
         n = len(self.fields)
-        jobs = [loop.run_in_executor(self.pool, self._one, getattr(p, m), m, i, p.sensor)
-                for i, p in enumerate(pairs) for m in self.fields]
+        jobs = [
+            loop.run_in_executor(self.pool, self._one, getattr(p, m), m, i, p.sensor)
+            for i, p in enumerate(pairs)
+            for m in self.fields
+        ]
         arrays = await asyncio.gather(*jobs)
         tactile = np.stack(arrays[1::n])
         if n == 3:
@@ -92,8 +99,9 @@ class Preprocessor:
         self.pool.shutdown(wait=False, cancel_futures=True)
 
 
-def postprocess(bundle: Bundle, gallery: Gallery, outputs: dict[str, np.ndarray], top_k: int,
-                matches: int, include_embedding: bool) -> list[dict[str, Any]]:
+def postprocess(
+    bundle: Bundle, gallery: Gallery, outputs: dict[str, np.ndarray], top_k: int, matches: int, include_embedding: bool
+) -> list[dict[str, Any]]:
     """Engine outputs of one request -> per-pair predictions, matches, and the embedding."""
     m = bundle.manifest
     emb = l2_normalise(outputs[m.outputs.embedding.onnx_name])
@@ -104,7 +112,8 @@ def postprocess(bundle: Bundle, gallery: Gallery, outputs: dict[str, np.ndarray]
         order = np.argsort(-probs, axis=1)[:, :top_k]
         for b, row in enumerate(order):
             results[b]["predictions"][head.name] = [
-                {"label": head.labels[j], "score": round(float(probs[b, j]), 6)} for j in row]
+                {"label": head.labels[j], "score": round(float(probs[b, j]), 6)} for j in row
+            ]
     for b, res in enumerate(results):
         res["matches"] = [{"id": x.id, "label": x.label, "similarity": round(x.similarity, 6)} for x in found[b]]
         if include_embedding:

@@ -57,8 +57,9 @@ class RequestPath:
         loaded.batcher.refuse_if_full()
         return loaded, started
 
-    async def compute(self, request: Request, loaded: Loaded, work: Work, started: float,
-                      chunk: int | None = None) -> Computed:
+    async def compute(
+        self, request: Request, loaded: Loaded, work: Work, started: float, chunk: int | None = None
+    ) -> Computed:
         """Reserve room, decode off the loop, submit, and wait; `chunk` pairs per submission at most
         (a registration of many references), all within the request's one deadline."""
         deadline = started + request_timeout_s(request, self.state.settings)
@@ -83,12 +84,17 @@ class RequestPath:
         r = computed.result
         total_ms = (time.monotonic() - computed.started) * 1000
         self.state.metrics.observe_served(endpoint, computed.pairs, total_ms)
-        return {"queue_ms": round(r.queue_ms, 3), "inference_ms": round(r.inference_ms, 3),
-                "total_ms": round(total_ms, 3), "batch_size": r.batch_size}
+        return {
+            "queue_ms": round(r.queue_ms, 3),
+            "inference_ms": round(r.inference_ms, 3),
+            "total_ms": round(total_ms, 3),
+            "batch_size": r.batch_size,
+        }
 
 
 def image_work(loaded: Loaded, pairs: list[RawPair]) -> Work:
     """The work of encoded image pairs: decoded (in the decode pool) only once admitted."""
+
     async def decode(start: int, stop: int) -> dict[str, np.ndarray]:
         return await loaded.preprocessor.tensors(pairs[start:stop])
 

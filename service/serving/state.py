@@ -32,11 +32,20 @@ class Loaded:
     def engine_info(self) -> dict[str, Any]:
         """The engine in use and why it was chosen (for /model and /stats)."""
         check = self.bundle.check(self.choice.runtime, self.choice.precision)
-        gate = None if check is None else {**check.model_dump(include={"top1_agreement", "min_cosine", "accuracy",
-                                                                        "fp32_accuracy", "pairs"}),
-                                           "failures": check.failures()}
-        return {**self.engine.info(), "verified": self.choice.verified, "reason": self.choice.reason,
-                "accuracy_gate": gate}
+        gate = (
+            None
+            if check is None
+            else {
+                **check.model_dump(include={"top1_agreement", "min_cosine", "accuracy", "fp32_accuracy", "pairs"}),
+                "failures": check.failures(),
+            }
+        )
+        return {
+            **self.engine.info(),
+            "verified": self.choice.verified,
+            "reason": self.choice.reason,
+            "accuracy_gate": gate,
+        }
 
 
 @dataclass
@@ -63,6 +72,7 @@ class AppState:
         engine that hangs keeps this replica out of rotation until it returns."""
         loaded = self.require()
         if loaded.batcher.abandoned_calls:
-            raise NotReady(f"{loaded.batcher.abandoned_calls} engine call(s) passed the watchdog and have not "
-                           "returned yet")
+            raise NotReady(
+                f"{loaded.batcher.abandoned_calls} engine call(s) passed the watchdog and have not returned yet"
+            )
         return loaded

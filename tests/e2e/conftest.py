@@ -14,8 +14,12 @@ def start_server(tmp_path: Path, shipped_bundle: Path) -> Iterator[Callable[...,
     started: list[ServerProcess] = []
 
     def start(wait: bool = True, **env: str) -> ServerProcess:
-        env = {"VITAPES_MODEL_DIR": str(shipped_bundle), "VITAPES_DATA_DIR": str(tmp_path / "var"),
-               "VITAPES_INTRA_OP_THREADS": "2", **env}
+        env = {
+            "VITAPES_MODEL_DIR": str(shipped_bundle),
+            "VITAPES_DATA_DIR": str(tmp_path / "var"),
+            "VITAPES_INTRA_OP_THREADS": "2",
+            **env,
+        }
         server = ServerProcess(env, tmp_path / f"server{len(started)}.log")
         started.append(server)
         if wait:
@@ -31,8 +35,10 @@ def start_server(tmp_path: Path, shipped_bundle: Path) -> Iterator[Callable[...,
 def shared_server(tmp_path_factory: pytest.TempPathFactory, shipped_bundle: Path) -> Iterator[ServerProcess]:
     """One server for the read-only e2e checks."""
     tmp = tmp_path_factory.mktemp("e2e")
-    server = ServerProcess({"VITAPES_MODEL_DIR": str(shipped_bundle), "VITAPES_DATA_DIR": str(tmp / "var"),
-                            "VITAPES_MAX_DELAY_MS": "20"}, tmp / "server.log")
+    server = ServerProcess(
+        {"VITAPES_MODEL_DIR": str(shipped_bundle), "VITAPES_DATA_DIR": str(tmp / "var"), "VITAPES_MAX_DELAY_MS": "20"},
+        tmp / "server.log",
+    )
     server.wait_ready()
     yield server
     server.stop()

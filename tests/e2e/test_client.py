@@ -60,8 +60,9 @@ async def test_async_client_makes_the_same_calls(shared_server: ServerProcess) -
     assert len(emb.embeddings) == 2
 
 
-def test_errors_carry_the_servers_status_code_and_message(shared_server: ServerProcess,
-                                                          gelsight_frames: np.ndarray) -> None:
+def test_errors_carry_the_servers_status_code_and_message(
+    shared_server: ServerProcess, gelsight_frames: np.ndarray
+) -> None:
     from PIL import Image
 
     gif = Path(shared_server.log_path).with_suffix(".gif")
@@ -101,9 +102,14 @@ def test_references_add_and_delete_with_the_api_key(start_server: Callable[..., 
 
 def test_kserve_body_reproduces_predict(shared_server: ServerProcess) -> None:
     """The CLI the README uses to make infer.json, then the KServe endpoint with it."""
-    out = subprocess.run([sys.executable, "-m", "service.client", "kserve-body", *map(str, GLASS),
-                          "--url", shared_server.url], cwd=ROOT, capture_output=True, text=True, check=True,
-                         timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "service.client", "kserve-body", *map(str, GLASS), "--url", shared_server.url],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    )
     body = json.loads(out.stdout)
     with VitapesClient(shared_server.url) as client:
         info = client.model()

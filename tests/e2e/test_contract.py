@@ -26,12 +26,39 @@ def test_schemathesis_finds_no_mismatch(start_server: Callable[..., ServerProces
     server = start_server(VITAPES_MAX_DELAY_MS="2")
     junit = tmp_path / "schemathesis.xml"
     run = subprocess.run(
-        [sys.executable, "-m", "schemathesis.cli", "--config-file", str(CONFIG), "run", f"{server.url}/openapi.json",
-         "--checks", "all", "--phases", "examples,coverage,fuzzing,stateful", "-n", str(MAX_EXAMPLES),
-         "--seed", str(SEED), "--workers", "1", "--generation-database", "none", "--no-color",
-         "--continue-on-failure", "--report", "junit", "--report-junit-path", str(junit)],
-        capture_output=True, text=True, timeout=600, check=False)
-    summary = run.stdout[run.stdout.find("FAILURES"):] if "FAILURES" in run.stdout else run.stdout[-3000:]
+        [
+            sys.executable,
+            "-m",
+            "schemathesis.cli",
+            "--config-file",
+            str(CONFIG),
+            "run",
+            f"{server.url}/openapi.json",
+            "--checks",
+            "all",
+            "--phases",
+            "examples,coverage,fuzzing,stateful",
+            "-n",
+            str(MAX_EXAMPLES),
+            "--seed",
+            str(SEED),
+            "--workers",
+            "1",
+            "--generation-database",
+            "none",
+            "--no-color",
+            "--continue-on-failure",
+            "--report",
+            "junit",
+            "--report-junit-path",
+            str(junit),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    summary = run.stdout[run.stdout.find("FAILURES") :] if "FAILURES" in run.stdout else run.stdout[-3000:]
     assert run.returncode == 0, f"schemathesis found mismatches:\n{summary}\n{run.stderr[-2000:]}"
     suites = ElementTree.parse(junit).getroot()
     cases = suites.findall(".//testcase")

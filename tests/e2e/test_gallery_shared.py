@@ -34,8 +34,14 @@ def pairs(synth_dir: Path) -> list[Pair]:
 @pytest.fixture
 def replica(start_server: Callable[..., ServerProcess]) -> Callable[[str], ServerProcess]:
     def start(url: str) -> ServerProcess:
-        return start_server(VITAPES_GALLERY_URL=url, VITAPES_API_KEY=KEY, VITAPES_GALLERY_RESYNC_S="0.5",
-                            VITAPES_WARMUP="false", VITAPES_MAX_QUEUE_PAIRS="64")
+        return start_server(
+            VITAPES_GALLERY_URL=url,
+            VITAPES_API_KEY=KEY,
+            VITAPES_GALLERY_RESYNC_S="0.5",
+            VITAPES_WARMUP="false",
+            VITAPES_MAX_QUEUE_PAIRS="64",
+        )
+
     return start
 
 
@@ -69,7 +75,6 @@ def best_match(server: ServerProcess, pair: Pair) -> str:
     return str(r.json()["results"][0]["matches"][0]["id"])
 
 
-
 def expect_error(r: httpx.Response, status: int, code: str) -> None:
     assert r.status_code == status, r.text
     assert r.json()["error"]["code"] == code, r.text
@@ -80,8 +85,9 @@ def stored_ids(url: str) -> dict[str, int]:
         return dict(conn.execute("SELECT id, count(*) FROM vitapes_references GROUP BY id").fetchall())
 
 
-def test_database_down_at_start_then_back(replica: Callable[[str], ServerProcess], own_pg: PostgresServer,
-                                          pairs: list[Pair]) -> None:
+def test_database_down_at_start_then_back(
+    replica: Callable[[str], ServerProcess], own_pg: PostgresServer, pairs: list[Pair]
+) -> None:
     server = replica(own_pg.url)  # nothing listens on that port yet
     assert gallery_status(server) == "degraded"
     stats = httpx.get(f"{server.url}/stats", timeout=10).json()
@@ -97,8 +103,9 @@ def test_database_down_at_start_then_back(replica: Callable[[str], ServerProcess
     assert best_match(server, pairs[0]) == "lab/a"
 
 
-def test_database_away_mid_run_loses_nothing_answered(replica: Callable[[str], ServerProcess],
-                                                      own_pg: PostgresServer, pairs: list[Pair]) -> None:
+def test_database_away_mid_run_loses_nothing_answered(
+    replica: Callable[[str], ServerProcess], own_pg: PostgresServer, pairs: list[Pair]
+) -> None:
     own_pg.start()
     server = replica(own_pg.url)
     assert register(server, item("lab/a", pairs[0])).status_code == 201
@@ -118,26 +125,34 @@ def _backend_blocked_in_write(conn: psycopg.Connection[Any]) -> int | None:
     row = conn.execute(
         "SELECT a.pid FROM pg_stat_activity a WHERE a.wait_event_type = 'Lock' "
         "AND a.query LIKE 'DELETE FROM vitapes_deletions%%' AND EXISTS (SELECT 1 FROM pg_locks l WHERE "
-        "l.pid = a.pid AND l.relation = 'vitapes_references'::regclass AND l.mode = 'RowExclusiveLock')").fetchone()
+        "l.pid = a.pid AND l.relation = 'vitapes_references'::regclass AND l.mode = 'RowExclusiveLock')"
+    ).fetchone()
     return None if row is None else int(row[0])
 
 
-def test_kill_9_of_a_replica_inside_a_write_keeps_all_or_nothing(replica: Callable[[str], ServerProcess],
-                                                                pg_url: str, pairs: list[Pair]) -> None:
+def test_kill_9_of_a_replica_inside_a_write_keeps_all_or_nothing(
+    replica: Callable[[str], ServerProcess], pg_url: str, pairs: list[Pair]
+) -> None:
     server = replica(pg_url)
     assert register(server, *(item(f"whole/{n}", p) for n, p in enumerate(pairs[:3]))).status_code == 201
     batch = [item(f"torn/{n}", p) for n, p in enumerate(pairs)]
     with psycopg.connect(pg_url, autocommit=True) as watch, psycopg.connect(pg_url) as holder:
         # Hold a lock the write needs after its INSERT, so the kill lands inside the transaction.
         holder.execute("LOCK TABLE vitapes_deletions IN ACCESS EXCLUSIVE MODE")
-        threading.Thread(target=lambda: httpx.post(f"{server.url}/references", json={"items": batch},
-                                                   headers=AUTH, timeout=60), daemon=True).start()
+        threading.Thread(
+            target=lambda: httpx.post(f"{server.url}/references", json={"items": batch}, headers=AUTH, timeout=60),
+            daemon=True,
+        ).start()
         assert wait_for(lambda: _backend_blocked_in_write(watch) is not None, 60.0), server.log()
         server.proc.kill()
         server.proc.wait(10)
         holder.rollback()
-        assert wait_for(lambda: watch.execute("SELECT count(*) FROM pg_stat_activity WHERE wait_event_type = 'Lock'"
-                                              ).fetchone() == (0,), 30.0)
+        assert wait_for(
+            lambda: (
+                watch.execute("SELECT count(*) FROM pg_stat_activity WHERE wait_event_type = 'Lock'").fetchone() == (0,)
+            ),
+            30.0,
+        )
     time.sleep(0.5)  # the orphaned backend reads EOF from the dead client and aborts
     stored = stored_ids(pg_url)
     assert {i for i in stored if i.startswith("whole/")} == {"whole/0", "whole/1", "whole/2"}
@@ -145,8 +160,9 @@ def test_kill_9_of_a_replica_inside_a_write_keeps_all_or_nothing(replica: Callab
 
 
 @pytest.mark.slow
-def test_two_replicas_share_one_gallery(replica: Callable[[str], ServerProcess], pg_url: str,
-                                        pairs: list[Pair]) -> None:
+def test_two_replicas_share_one_gallery(
+    replica: Callable[[str], ServerProcess], pg_url: str, pairs: list[Pair]
+) -> None:
     a, b = replica(pg_url), replica(pg_url)
     assert register(a, item("shared/1", pairs[0])).status_code == 201
     assert wait_for(lambda: "shared/1" in runtime_ids(b), 2.0)  # the bound: within 2 s
@@ -158,8 +174,9 @@ def test_two_replicas_share_one_gallery(replica: Callable[[str], ServerProcess],
     jobs = [(f"c/{n}", (a, b)[n % 2]) for n in range(180)]
     jobs += [(f"d/{n}", server) for n in range(10) for server in (a, b)]
     with ThreadPoolExecutor(16) as pool:
-        codes = list(pool.map(lambda job: (job[0], register(job[1], item(job[0], pairs[len(job[0]) % 4])).status_code),
-                              jobs))
+        codes = list(
+            pool.map(lambda job: (job[0], register(job[1], item(job[0], pairs[len(job[0]) % 4])).status_code), jobs)
+        )
     assert {code for _, code in codes} <= {201, 409}, codes
     created = [ref_id for ref_id, code in codes if code == 201]
     assert len(created) == len(set(created)) == 190  # every c/ once, and one of the two of each d/

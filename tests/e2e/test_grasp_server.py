@@ -49,8 +49,10 @@ def triples(grasp_dir: Path, gelsight_frames: np.ndarray) -> list[tuple[bytes, b
     with h5py.File(sorted(grasp_dir.glob("*.h5"))[0]) as f:
         cams = [f[k]["kinectA_rgb_during"][()].tobytes() for k in ("0", "1")]
         jaw = f["0"]["gelsightB_during"][()].tobytes()
-    return [(cams[0], encode(gelsight_frames[2], ".jpg"), encode(gelsight_frames[5], ".png")),
-            (cams[1], jaw, encode(gelsight_frames[0], ".jpg"))]
+    return [
+        (cams[0], encode(gelsight_frames[2], ".jpg"), encode(gelsight_frames[5], ".png")),
+        (cams[1], jaw, encode(gelsight_frames[0], ".jpg")),
+    ]
 
 
 def bundles() -> list[str]:
@@ -58,21 +60,30 @@ def bundles() -> list[str]:
 
 
 @pytest.fixture(scope="module", params=bundles())
-def grasp_server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
-                 ) -> Iterator[tuple[ServerProcess, Path]]:
+def grasp_server(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[tuple[ServerProcess, Path]]:
     """The fp32 reference engine serving a 6-channel bundle: the tiny random one, and the shipped one."""
     bundle = request.getfixturevalue("tiny_grasp_bundle") if request.param == "tiny" else GRASP_BUNDLE
     tmp = tmp_path_factory.mktemp("grasp-e2e")
-    server = ServerProcess({"VITAPES_MODEL_DIR": str(bundle), "VITAPES_DATA_DIR": str(tmp / "var"),
-                            "VITAPES_RUNTIME": "onnxruntime", "VITAPES_PRECISION": "fp32",
-                            "VITAPES_INTRA_OP_THREADS": "2"}, tmp / "server.log")
+    server = ServerProcess(
+        {
+            "VITAPES_MODEL_DIR": str(bundle),
+            "VITAPES_DATA_DIR": str(tmp / "var"),
+            "VITAPES_RUNTIME": "onnxruntime",
+            "VITAPES_PRECISION": "fp32",
+            "VITAPES_INTRA_OP_THREADS": "2",
+        },
+        tmp / "server.log",
+    )
     server.wait_ready()
     yield server, bundle
     server.stop()
 
 
-def test_service_equals_onnxruntime_run_independently(grasp_server: tuple[ServerProcess, Path],
-                                                      triples: list[tuple[bytes, bytes, bytes]]) -> None:
+def test_service_equals_onnxruntime_run_independently(
+    grasp_server: tuple[ServerProcess, Path], triples: list[tuple[bytes, bytes, bytes]]
+) -> None:
     server, bundle = grasp_server
     manifest = json.loads((bundle / "manifest.json").read_text())
     assert manifest["architecture"]["tactile_channels"] == 6
@@ -80,37 +91,52 @@ def test_service_equals_onnxruntime_run_independently(grasp_server: tuple[Server
     session = ort.InferenceSession(str(bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     names = ["embedding", *(h["onnx_name"] for h in manifest["outputs"]["heads"])]
     for v, ta, tb in triples:
-        feeds = {"visual": independent_tensor([v], [inputs["visual"]]),
-                 "tactile": independent_tensor([ta, tb], [inputs["tactile"], inputs["tactile_b"]])}
+        feeds = {
+            "visual": independent_tensor([v], [inputs["visual"]]),
+            "tactile": independent_tensor([ta, tb], [inputs["tactile"], inputs["tactile_b"]]),
+        }
         assert feeds["tactile"].shape[1] == 6
         ref = dict(zip(names, session.run(names, feeds), strict=True))
-        body = {"pairs": [{"visual": b64(v), "tactile": b64(ta), "tactile_b": b64(tb)}], "top_k": 100,
-                "include_embedding": True}
+        body = {
+            "pairs": [{"visual": b64(v), "tactile": b64(ta), "tactile_b": b64(tb)}],
+            "top_k": 100,
+            "include_embedding": True,
+        }
         r = httpx.post(f"{server.url}/predict", json=body, timeout=60)
         assert r.status_code == 200, r.text
         got = r.json()["results"][0]
-        np.testing.assert_allclose(got["embedding"], ref["embedding"][0] / np.linalg.norm(ref["embedding"][0]),
-                                   atol=1e-4)
+        np.testing.assert_allclose(
+            got["embedding"], ref["embedding"][0] / np.linalg.norm(ref["embedding"][0]), atol=1e-4
+        )
         for head in manifest["outputs"]["heads"]:
             served = {p["label"]: p["score"] for p in got["predictions"][head["name"]]}
-            np.testing.assert_allclose([served[lab] for lab in head["labels"]], softmax(ref[head["onnx_name"]][0]),
-                                       atol=1e-4)
+            np.testing.assert_allclose(
+                [served[lab] for lab in head["labels"]], softmax(ref[head["onnx_name"]][0]), atol=1e-4
+            )
         assert got["matches"], "the bundled references answer zero-shot matches"
-        infer = {"inputs": [{"name": k, "shape": list(a.shape), "datatype": "FP32", "data": a.ravel().tolist()}
-                            for k, a in feeds.items()]}
+        infer = {
+            "inputs": [
+                {"name": k, "shape": list(a.shape), "datatype": "FP32", "data": a.ravel().tolist()}
+                for k, a in feeds.items()
+            ]
+        }
         out = httpx.post(f"{server.url}/v2/models/{manifest['name']}/infer", json=infer, timeout=60).json()
         by_name = {o["name"]: np.array(o["data"]).reshape(o["shape"]) for o in out["outputs"]}
         for name in names:
             np.testing.assert_allclose(by_name[name], ref[name], atol=1e-4)
 
 
-def test_grasp_head_multipart_and_metadata(grasp_server: tuple[ServerProcess, Path],
-                                           triples: list[tuple[bytes, bytes, bytes]]) -> None:
+def test_grasp_head_multipart_and_metadata(
+    grasp_server: tuple[ServerProcess, Path], triples: list[tuple[bytes, bytes, bytes]]
+) -> None:
     server, bundle = grasp_server
     manifest = json.loads((bundle / "manifest.json").read_text())
     v, ta, tb = triples[0]
-    files = {"visual": ("cam.jpg", v, "image/jpeg"), "tactile": ("a.jpg", ta, "image/jpeg"),
-             "tactile_b": ("b.png", tb, "image/png")}
+    files = {
+        "visual": ("cam.jpg", v, "image/jpeg"),
+        "tactile": ("a.jpg", ta, "image/jpeg"),
+        "tactile_b": ("b.png", tb, "image/png"),
+    }
     m = httpx.post(f"{server.url}/predict", files=files, data={"top_k": "2"}, timeout=60)
     assert m.status_code == 200, m.text
     ranked = m.json()["results"][0]["predictions"]["grasp"]
@@ -129,12 +155,14 @@ def test_grasp_head_multipart_and_metadata(grasp_server: tuple[ServerProcess, Pa
     assert model["inputs"]["tactile_b"]["channels"] == [3, 6]
 
 
-def test_a_missing_second_frame_is_a_422_naming_it(grasp_server: tuple[ServerProcess, Path],
-                                                   triples: list[tuple[bytes, bytes, bytes]]) -> None:
+def test_a_missing_second_frame_is_a_422_naming_it(
+    grasp_server: tuple[ServerProcess, Path], triples: list[tuple[bytes, bytes, bytes]]
+) -> None:
     server, _ = grasp_server
     v, ta, tb = triples[0]
-    body = {"pairs": [{"visual": b64(v), "tactile": b64(ta), "tactile_b": b64(tb)},
-                      {"visual": b64(v), "tactile": b64(ta)}]}
+    body = {
+        "pairs": [{"visual": b64(v), "tactile": b64(ta), "tactile_b": b64(tb)}, {"visual": b64(v), "tactile": b64(ta)}]
+    }
     r = httpx.post(f"{server.url}/predict", json=body, timeout=60)
     assert r.status_code == 422, r.text
     assert r.json()["error"]["code"] == "invalid_request"
@@ -146,15 +174,19 @@ def test_a_missing_second_frame_is_a_422_naming_it(grasp_server: tuple[ServerPro
     assert "tactile_b" in m.json()["error"]["message"]
 
 
-def test_a_surplus_second_frame_is_a_422_on_a_one_sensor_model(shared_server: ServerProcess,
-                                                               triples: list[tuple[bytes, bytes, bytes]]) -> None:
+def test_a_surplus_second_frame_is_a_422_on_a_one_sensor_model(
+    shared_server: ServerProcess, triples: list[tuple[bytes, bytes, bytes]]
+) -> None:
     v, ta, tb = triples[0]
     body = {"pairs": [{"visual": b64(v), "tactile": b64(ta), "tactile_b": b64(tb)}]}
     r = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60)
     assert r.status_code == 422, r.text
     assert "pairs[0].tactile_b: not accepted" in r.json()["error"]["message"]
-    files = {"visual": ("cam.jpg", v, "image/jpeg"), "tactile": ("a.jpg", ta, "image/jpeg"),
-             "tactile_b": ("b.png", tb, "image/png")}
+    files = {
+        "visual": ("cam.jpg", v, "image/jpeg"),
+        "tactile": ("a.jpg", ta, "image/jpeg"),
+        "tactile_b": ("b.png", tb, "image/png"),
+    }
     m = httpx.post(f"{shared_server.url}/predict", files=files, timeout=60)
     assert m.status_code == 422, m.text
     assert "tactile_b" in m.json()["error"]["message"]
@@ -163,13 +195,17 @@ def test_a_surplus_second_frame_is_a_422_on_a_one_sensor_model(shared_server: Se
 
 
 def test_the_served_schema_says_which_tactile_frames_the_bundle_takes(
-        grasp_server: tuple[ServerProcess, Path], shared_server: ServerProcess) -> None:
+    grasp_server: tuple[ServerProcess, Path], shared_server: ServerProcess
+) -> None:
     def bodies(url: str) -> list[dict]:
         spec = httpx.get(f"{url}/openapi.json", timeout=10).json()
         schemas = spec["components"]["schemas"]
-        forms = [op["requestBody"]["content"]["multipart/form-data"]["schema"]
-                 for item in spec["paths"].values() for op in item.values()
-                 if "multipart/form-data" in op.get("requestBody", {}).get("content", {})]
+        forms = [
+            op["requestBody"]["content"]["multipart/form-data"]["schema"]
+            for item in spec["paths"].values()
+            for op in item.values()
+            if "multipart/form-data" in op.get("requestBody", {}).get("content", {})
+        ]
         assert len(forms) == 2  # /predict and /embed
         return [schemas["ImagePair"], schemas["ReferenceIn"], *forms]
 

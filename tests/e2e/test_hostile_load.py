@@ -34,8 +34,12 @@ def probing(port: int, path: str, period_s: float = 0.05) -> Iterator[list[float
     """Health probes from their own process (tests/probe.py) while the block runs; the list of
     latencies in ms is filled in when the block ends. A failed probe counts as 10 s."""
     latencies: list[float] = []
-    prober = subprocess.Popen([sys.executable, "-m", "tests.probe", str(port), path, str(period_s)], cwd=ROOT,
-                              stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    prober = subprocess.Popen(
+        [sys.executable, "-m", "tests.probe", str(port), path, str(period_s)],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+    )
     try:
         yield latencies
     finally:
@@ -53,7 +57,8 @@ def _post_json(url: str, body: bytes) -> httpx.Response:
 
 @pytest.mark.slow
 def test_forty_52_mb_bodies_stay_within_the_memory_budget_and_health_stays_fast(
-        start_server: Callable[..., ServerProcess], gelsight_frames: np.ndarray) -> None:
+    start_server: Callable[..., ServerProcess], gelsight_frames: np.ndarray
+) -> None:
     """The issue's case: 40 concurrent /predict, each two pairs of a legal 9.7 MB PNG (52 MB of JSON)."""
     server = start_server()
     png = big_png(gelsight_frames[3])
@@ -67,10 +72,12 @@ def test_forty_52_mb_bodies_stay_within_the_memory_budget_and_health_stays_fast(
     peak_kib = proc_status_kib(server.proc.pid, "VmHWM")
     codes = [r.status_code for r in answers]
     p99 = float(np.percentile(probes, 99))
-    print(f"\ncodes {sorted(codes)}; peak RSS {peak_kib / 1024:.0f} MiB = footprint {footprint_kib / 1024:.0f} MiB "
-          f"+ {(peak_kib - footprint_kib) / 1024:.0f} MiB (budget {budget / 2**20:.0f} MiB); "
-          f"/health/live p50 {np.percentile(probes, 50):.1f} ms p99 {p99:.1f} ms max {max(probes):.1f} ms "
-          f"over {len(probes)} probes")
+    print(
+        f"\ncodes {sorted(codes)}; peak RSS {peak_kib / 1024:.0f} MiB = footprint {footprint_kib / 1024:.0f} MiB "
+        f"+ {(peak_kib - footprint_kib) / 1024:.0f} MiB (budget {budget / 2**20:.0f} MiB); "
+        f"/health/live p50 {np.percentile(probes, 50):.1f} ms p99 {p99:.1f} ms max {max(probes):.1f} ms "
+        f"over {len(probes)} probes"
+    )
     assert set(codes) <= {200, 503}, codes
     assert 200 in codes
     for r in answers:
@@ -82,8 +89,9 @@ def test_forty_52_mb_bodies_stay_within_the_memory_budget_and_health_stays_fast(
     assert p99 < 100, f"/health/live p99 {p99:.1f} ms while 40 large bodies were served"
 
 
-STALLED_HEAD = (b"POST /predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
-                b"Content-Length: 1048576\r\n\r\n")
+STALLED_HEAD = (
+    b"POST /predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: 1048576\r\n\r\n"
+)
 
 
 def _open_stalled(port: int, n: int, head: bytes = STALLED_HEAD) -> list[socket.socket]:
@@ -126,7 +134,8 @@ def _first_lines_when_closed(socks: list[socket.socket], within_s: float) -> lis
 
 @pytest.mark.slow
 def test_800_stalled_uploads_are_closed_within_the_body_timeout_and_the_service_stays_ready(
-        start_server: Callable[..., ServerProcess]) -> None:
+    start_server: Callable[..., ServerProcess],
+) -> None:
     server = start_server(VITAPES_BODY_TIMEOUT_S="3", VITAPES_KEEP_ALIVE_S="2")
     pid = server.proc.pid
     fds_idle = open_fds(pid)
@@ -142,9 +151,11 @@ def test_800_stalled_uploads_are_closed_within_the_body_timeout_and_the_service_
     time.sleep(0.5)
     fds_after = open_fds(pid)
     answers = {line for line in lines if line is not None}
-    print(f"\nfds idle {fds_idle}, with 800 stalled {fds_held}, after {fds_after}; all closed after "
-          f"{closed_after_s:.1f} s; answers {answers}; {len(probes)} readiness probes, "
-          f"{sum(p >= 10_000 for p in probes)} failed")
+    print(
+        f"\nfds idle {fds_idle}, with 800 stalled {fds_held}, after {fds_after}; all closed after "
+        f"{closed_after_s:.1f} s; answers {answers}; {len(probes)} readiness probes, "
+        f"{sum(p >= 10_000 for p in probes)} failed"
+    )
     assert None not in lines, f"{lines.count(None)} of 800 stalled uploads still open"
     assert answers <= {b"HTTP/1.1 408 Request Timeout", b"HTTP/1.1 503 Service Unavailable"}
     assert b"HTTP/1.1 408 Request Timeout" in answers
@@ -171,7 +182,8 @@ def test_a_stalled_body_gets_408_request_timeout(start_server: Callable[..., Ser
 
 
 def test_connections_beyond_the_cap_get_503_and_idle_ones_are_closed(
-        start_server: Callable[..., ServerProcess]) -> None:
+    start_server: Callable[..., ServerProcess],
+) -> None:
     server = start_server(VITAPES_MAX_CONNECTIONS="20", VITAPES_BODY_TIMEOUT_S="4", VITAPES_KEEP_ALIVE_S="1")
     silent = socket.create_connection(("127.0.0.1", server.port), timeout=10)  # sends nothing at all
     half = socket.create_connection(("127.0.0.1", server.port), timeout=10)
@@ -188,11 +200,13 @@ def test_connections_beyond_the_cap_get_503_and_idle_ones_are_closed(
 
 
 def test_a_hung_engine_call_fails_its_batch_clearly_and_the_service_recovers(
-        start_server: Callable[..., ServerProcess], real_pair: tuple[bytes, bytes]) -> None:
+    start_server: Callable[..., ServerProcess], real_pair: tuple[bytes, bytes]
+) -> None:
     # 10 ms is far below what 8 pairs of this model (84 GFLOP) can take on any CPU: the call is
     # still running when the watchdog fires, as a hung one would be.
-    server = start_server(VITAPES_ENGINE_TIMEOUT_S="0.01", VITAPES_MAX_BATCH_SIZE="8",
-                          VITAPES_MAX_PAIRS_PER_REQUEST="8")
+    server = start_server(
+        VITAPES_ENGINE_TIMEOUT_S="0.01", VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8"
+    )
     v, t = real_pair
     r = httpx.post(f"{server.url}/predict", json={"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}, timeout=60)
     assert r.status_code == 503, r.text
@@ -215,8 +229,9 @@ def small_disk(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     import subprocess
 
     path = tmp_path_factory.mktemp("disk")
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(path)],
-                             capture_output=True, check=False)
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(path)], capture_output=True, check=False
+    )
     if mounted.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.decode().strip()}")
     try:
@@ -239,8 +254,9 @@ def _fill(disk: Path) -> Path:
     return filler
 
 
-def test_a_full_disk_answers_507_and_keeps_the_gallery(start_server: Callable[..., ServerProcess],
-                                                       small_disk: Path, real_pair: tuple[bytes, bytes]) -> None:
+def test_a_full_disk_answers_507_and_keeps_the_gallery(
+    start_server: Callable[..., ServerProcess], small_disk: Path, real_pair: tuple[bytes, bytes]
+) -> None:
     server = start_server(VITAPES_DATA_DIR=str(small_disk), VITAPES_API_KEY="k")
     auth = {"Authorization": "Bearer k"}
     v, t = real_pair
@@ -294,13 +310,15 @@ def test_bodies_are_charged_from_their_length_or_as_they_stream(start_server: Ca
         for _ in range(20):
             yield b" " * 100_000  # 2 MB in all, without a Content-Length
 
-    streamed = httpx.post(f"{server.url}/predict", content=chunks(), headers={"content-type": "application/json"},
-                          timeout=60)
+    streamed = httpx.post(
+        f"{server.url}/predict", content=chunks(), headers={"content-type": "application/json"}, timeout=60
+    )
     assert streamed.status_code == 503
     assert streamed.json()["error"]["code"] == "server_busy"
     assert streamed.headers["retry-after"] == "1"
-    never = httpx.post(f"{server.url}/predict", content=b" " * 2_000_000, headers={"content-type": "application/json"},
-                       timeout=60)
+    never = httpx.post(
+        f"{server.url}/predict", content=b" " * 2_000_000, headers={"content-type": "application/json"}, timeout=60
+    )
     assert never.status_code == 413  # 2 MB would need 6 MB: it could never be admitted
     assert "allows 3000000 for bodies in flight" in never.json()["error"]["message"]
     assert httpx.get(f"{server.url}/stats").json()["admission"]["in_flight_bytes"] == 0

@@ -14,8 +14,25 @@ from tests.helpers import ServerProcess
 
 def test_short_sweep_writes_a_complete_report(shared_server: ServerProcess, tmp_path: Path) -> None:
     out = tmp_path / "load"  # no --images: the pairs of examples/
-    rc = loadtest.main(["--url", shared_server.url, "--concurrency", "1,4", "--rates", "4", "--duration", "2",
-                        "--warmup", "0.5", "--pause", "0", "--out", str(out), "--quiet"])
+    rc = loadtest.main(
+        [
+            "--url",
+            shared_server.url,
+            "--concurrency",
+            "1,4",
+            "--rates",
+            "4",
+            "--duration",
+            "2",
+            "--warmup",
+            "0.5",
+            "--pause",
+            "0",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     report = json.loads((out / "loadtest.json").read_text())
     levels = report["levels"]
@@ -54,13 +71,29 @@ def test_refuses_a_remote_target() -> None:
     assert loadtest.is_loopback("http://localhost:1")
 
 
-def test_peer_compare_runs_both_servers(shared_server: ServerProcess, synth_dir: Path, tmp_path: Path,
-                                        shipped_bundle: Path) -> None:
+def test_peer_compare_runs_both_servers(
+    shared_server: ServerProcess, synth_dir: Path, tmp_path: Path, shipped_bundle: Path
+) -> None:
     from bench import peer
 
     out = tmp_path / "peer"
-    rc = peer.main(["compare", "--url", shared_server.url, "--bundle", str(shipped_bundle), "--concurrency", "2",
-                    "--duration", "2", "--images", str(synth_dir), "--out", str(out)])
+    rc = peer.main(
+        [
+            "compare",
+            "--url",
+            shared_server.url,
+            "--bundle",
+            str(shipped_bundle),
+            "--concurrency",
+            "2",
+            "--duration",
+            "2",
+            "--images",
+            str(synth_dir),
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     report = json.loads((out / "peer.json").read_text())
     (row,) = report["rows"]

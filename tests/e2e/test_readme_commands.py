@@ -27,13 +27,22 @@ def test_every_api_command_of_the_api_doc_succeeds(start_server: Callable[..., S
     block = api_doc_block()
     assert "URL=http://127.0.0.1:8000" in block
     assert "examples/" in block
-    script = (block.replace("URL=http://127.0.0.1:8000", f"URL={server.url}")
-              .replace(".venv/bin/python", sys.executable)
-              .replace("infer.json", str(tmp_path / "infer.json")))
+    script = (
+        block.replace("URL=http://127.0.0.1:8000", f"URL={server.url}")
+        .replace(".venv/bin/python", sys.executable)
+        .replace("infer.json", str(tmp_path / "infer.json"))
+    )
     # curl -f: an HTTP error status fails the command, and with it the script (set -e).
     prelude = 'set -euo pipefail\ncurl() { command curl -fsS "$@"; echo; }\n'
-    result = subprocess.run(["bash", "-c", prelude + script], cwd=ROOT, capture_output=True, text=True, timeout=300,
-                            check=False, env={**os.environ, "VITAPES_API_KEY": "readme-key"})
+    result = subprocess.run(
+        ["bash", "-c", prelude + script],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+        env={**os.environ, "VITAPES_API_KEY": "readme-key"},
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     out = result.stdout
     assert out.count('"predictions"') == 2  # /predict multipart and JSON
@@ -48,8 +57,14 @@ def test_the_client_example_of_the_readme_runs(shared_server: ServerProcess) -> 
     section = (ROOT / "README.md").read_text().split("### The Python client", 1)[1]
     code = section.split("```python\n", 1)[1].split("```", 1)[0]
     assert "http://127.0.0.1:8000" in code
-    result = subprocess.run([sys.executable, "-c", code.replace("http://127.0.0.1:8000", shared_server.url)],
-                            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+    result = subprocess.run(
+        [sys.executable, "-c", code.replace("http://127.0.0.1:8000", shared_server.url)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     lines = result.stdout.splitlines()
     assert lines[0].startswith("Glass ")  # the shipped model on the generator's glass pair
@@ -61,7 +76,8 @@ def test_the_curl_of_the_readme_answers_predictions(shared_server: ServerProcess
     block = readme_curl_block()
     assert "http://127.0.0.1:8000" in block
     script = "set -euo pipefail\n" + block.replace("http://127.0.0.1:8000", shared_server.url).replace(
-        "curl -s ", "curl -fsS ")
+        "curl -s ", "curl -fsS "
+    )
     result = subprocess.run(["bash", "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 0, result.stderr[-2000:]
     assert '"predictions"' in result.stdout

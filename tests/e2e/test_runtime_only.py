@@ -17,8 +17,13 @@ from vitapes_bundle.bundle import load_bundle
 
 pytestmark = pytest.mark.slow
 
-COMBINATIONS = [("onnxruntime", "fp32"), ("onnxruntime", "int8"), ("openvino", "fp32"), ("openvino", "bf16"),
-                ("openvino", "int8")]
+COMBINATIONS = [
+    ("onnxruntime", "fp32"),
+    ("onnxruntime", "int8"),
+    ("openvino", "fp32"),
+    ("openvino", "bf16"),
+    ("openvino", "int8"),
+]
 
 
 @pytest.fixture(scope="module")
@@ -30,9 +35,14 @@ def runtime_python(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def start(runtime_python: Path, shipped_bundle: Path, tmp: Path, **env: str) -> ServerProcess:
-    full = {"VITAPES_MODEL_DIR": str(shipped_bundle), "VITAPES_DATA_DIR": str(tmp / "var"),
-            "VITAPES_INTRA_OP_THREADS": "2", "VITAPES_MAX_BATCH_SIZE": "4", "VITAPES_MAX_PAIRS_PER_REQUEST": "4",
-            **env}
+    full = {
+        "VITAPES_MODEL_DIR": str(shipped_bundle),
+        "VITAPES_DATA_DIR": str(tmp / "var"),
+        "VITAPES_INTRA_OP_THREADS": "2",
+        "VITAPES_MAX_BATCH_SIZE": "4",
+        "VITAPES_MAX_PAIRS_PER_REQUEST": "4",
+        **env,
+    }
     server = ServerProcess(full, tmp / f"server-{'-'.join(env.values()) or 'auto'}.log", python=str(runtime_python))
     server.wait_ready(timeout=180)
     return server
@@ -51,14 +61,17 @@ def test_the_runtime_install_has_no_torch(runtime_python: Path) -> None:
 
 
 def test_the_client_and_the_page_need_only_the_runtime(runtime_python: Path) -> None:
-    code = ("import service.client, service.web; from fastapi_offline import FastAPIOffline; "
-            "assert (service.web.STATIC / 'app.js').is_file()")
+    code = (
+        "import service.client, service.web; from fastapi_offline import FastAPIOffline; "
+        "assert (service.web.STATIC / 'app.js').is_file()"
+    )
     probe = subprocess.run([str(runtime_python), "-c", code], capture_output=True, text=True, check=False)
     assert probe.returncode == 0, probe.stderr
 
 
-def test_every_runtime_and_precision_answers_without_torch(runtime_python: Path, shipped_bundle: Path,
-                                                           real_pair: tuple[bytes, bytes], tmp_path: Path) -> None:
+def test_every_runtime_and_precision_answers_without_torch(
+    runtime_python: Path, shipped_bundle: Path, real_pair: tuple[bytes, bytes], tmp_path: Path
+) -> None:
     answers = {}
     for runtime, precision in COMBINATIONS:
         server = start(runtime_python, shipped_bundle, tmp_path, VITAPES_RUNTIME=runtime, VITAPES_PRECISION=precision)
@@ -74,8 +87,9 @@ def test_every_runtime_and_precision_answers_without_torch(runtime_python: Path,
         assert label == reference, key
 
 
-def test_auto_and_the_precision_setting_alone(runtime_python: Path, shipped_bundle: Path,
-                                              real_pair: tuple[bytes, bytes], tmp_path: Path) -> None:
+def test_auto_and_the_precision_setting_alone(
+    runtime_python: Path, shipped_bundle: Path, real_pair: tuple[bytes, bytes], tmp_path: Path
+) -> None:
     expected = choose(Settings(model_dir=shipped_bundle), load_bundle(shipped_bundle))
     for env, want in (({}, (expected.runtime, expected.precision)), ({"VITAPES_PRECISION": "int8"}, None)):
         server = start(runtime_python, shipped_bundle, tmp_path, **env)

@@ -35,12 +35,20 @@ def frames_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory, tiny_reference_bundle: Path, frames_dir: Path
-           ) -> Iterator[ServerProcess]:
+def server(
+    tmp_path_factory: pytest.TempPathFactory, tiny_reference_bundle: Path, frames_dir: Path
+) -> Iterator[ServerProcess]:
     tmp = tmp_path_factory.mktemp("sensors")
-    proc = ServerProcess({"VITAPES_MODEL_DIR": str(tiny_reference_bundle), "VITAPES_DATA_DIR": str(tmp / "var"),
-                          "VITAPES_RUNTIME": "onnxruntime", "VITAPES_PRECISION": "fp32",
-                          "VITAPES_SENSOR_FRAMES": str(frames_dir)}, tmp / "server.log")
+    proc = ServerProcess(
+        {
+            "VITAPES_MODEL_DIR": str(tiny_reference_bundle),
+            "VITAPES_DATA_DIR": str(tmp / "var"),
+            "VITAPES_RUNTIME": "onnxruntime",
+            "VITAPES_PRECISION": "fp32",
+            "VITAPES_SENSOR_FRAMES": str(frames_dir),
+        },
+        tmp / "server.log",
+    )
     proc.wait_ready()
     yield proc
     proc.stop()
@@ -60,18 +68,24 @@ def test_model_lists_the_sensors_and_the_schema_offers_the_field(server: ServerP
     assert "sensor" in schema["properties"]
 
 
-def test_each_sensor_is_taken_against_its_own_frame(server: ServerProcess, tiny_reference_bundle: Path,
-                                                    pair: tuple[bytes, bytes]) -> None:
+def test_each_sensor_is_taken_against_its_own_frame(
+    server: ServerProcess, tiny_reference_bundle: Path, pair: tuple[bytes, bytes]
+) -> None:
     manifest = json.loads((tiny_reference_bundle / "manifest.json").read_text())
     session = ort.InferenceSession(str(tiny_reference_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     visual, tactile = pair
-    frames = {s: (tiny_reference_bundle / f).read_bytes()
-              for s, f in manifest["preprocess"]["tactile_reference"]["frames"].items()}
+    frames = {
+        s: (tiny_reference_bundle / f).read_bytes()
+        for s, f in manifest["preprocess"]["tactile_reference"]["frames"].items()
+    }
     with VitapesClient(server.url) as client:
         for sensor, frame in [(None, frames["gelsight"]), ("gelsight_mini", frames["gelsight_mini"])]:
-            feeds = {"visual": independent_preprocess(visual, manifest["inputs"]["visual"], manifest["preprocess"]),
-                     "tactile": independent_preprocess(tactile, manifest["inputs"]["tactile"],
-                                                       manifest["preprocess"], frame)}
+            feeds = {
+                "visual": independent_preprocess(visual, manifest["inputs"]["visual"], manifest["preprocess"]),
+                "tactile": independent_preprocess(
+                    tactile, manifest["inputs"]["tactile"], manifest["preprocess"], frame
+                ),
+            }
             want = session.run(["embedding"], feeds)[0][0]
             got = client.embed(visual, tactile, sensor=sensor).embeddings[0]
             np.testing.assert_allclose(got, want / np.linalg.norm(want), atol=1e-4)
@@ -83,14 +97,16 @@ def test_each_sensor_is_taken_against_its_own_frame(server: ServerProcess, tiny_
         assert not np.allclose(plain, mini, atol=1e-3)  # the frame subtracted matters
 
 
-def test_multipart_and_kserve_take_the_sensor_too(server: ServerProcess, tiny_reference_bundle: Path,
-                                                  pair: tuple[bytes, bytes]) -> None:
+def test_multipart_and_kserve_take_the_sensor_too(
+    server: ServerProcess, tiny_reference_bundle: Path, pair: tuple[bytes, bytes]
+) -> None:
     visual, tactile = pair
     with VitapesClient(server.url) as client:
         want = client.predict(visual, tactile, sensor="gelsight_mini", top_k=1).results[0].predictions
         files = {"visual": ("v.jpg", visual, "image/jpeg"), "tactile": ("t.png", tactile, "image/png")}
-        form = httpx.post(f"{server.url}/predict", files=files, data={"sensor": "gelsight_mini", "top_k": "1"},
-                          timeout=60)
+        form = httpx.post(
+            f"{server.url}/predict", files=files, data={"sensor": "gelsight_mini", "top_k": "1"}, timeout=60
+        )
         assert form.status_code == 200, form.text
         assert form.json()["results"][0]["predictions"]["category"][0]["label"] == want["category"][0].label
         info = client.model()
@@ -104,8 +120,9 @@ def test_multipart_and_kserve_take_the_sensor_too(server: ServerProcess, tiny_re
     assert labels[int(logits.argmax())] == want["category"][0].label
 
 
-def test_the_frames_are_served_and_the_cli_fetches_them(server: ServerProcess, tiny_reference_bundle: Path,
-                                                        pair: tuple[bytes, bytes], tmp_path: Path) -> None:
+def test_the_frames_are_served_and_the_cli_fetches_them(
+    server: ServerProcess, tiny_reference_bundle: Path, pair: tuple[bytes, bytes], tmp_path: Path
+) -> None:
     mini = tiny_reference_bundle / "sensors" / "gelsight_mini.png"
     r = httpx.get(f"{server.url}/model/sensors/gelsight_mini", timeout=30)
     assert r.status_code == 200
@@ -119,17 +136,35 @@ def test_the_frames_are_served_and_the_cli_fetches_them(server: ServerProcess, t
     (tmp_path / "t.png").write_bytes(pair[1])
 
     def cli(*extra: str) -> dict:  # type: ignore[type-arg]
-        out = subprocess.run([sys.executable, "-m", "service.client", "kserve-body", str(tmp_path / "v.jpg"),
-                              str(tmp_path / "t.png"), "--url", server.url, "--sensor", "gelsight_mini", *extra],
-                             cwd=ROOT, capture_output=True, text=True, check=True, timeout=120)
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "service.client",
+                "kserve-body",
+                str(tmp_path / "v.jpg"),
+                str(tmp_path / "t.png"),
+                "--url",
+                server.url,
+                "--sensor",
+                "gelsight_mini",
+                *extra,
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=120,
+        )
         return json.loads(out.stdout)  # type: ignore[no-any-return]
 
     assert cli() == cli("--sensor-frame", str(mini))
 
 
 @pytest.mark.parametrize(("sensor", "code"), [("digit", "unknown_sensor"), ("a b", "invalid_request")])
-def test_an_unknown_sensor_is_a_422_that_names_the_known_ones(server: ServerProcess, pair: tuple[bytes, bytes],
-                                                              sensor: str, code: str) -> None:
+def test_an_unknown_sensor_is_a_422_that_names_the_known_ones(
+    server: ServerProcess, pair: tuple[bytes, bytes], sensor: str, code: str
+) -> None:
     visual, tactile = pair
     good = {"visual": b64(visual), "tactile": b64(tactile)}
     body = {"pairs": [good, {**good, "sensor": sensor}]}
@@ -148,8 +183,11 @@ def test_an_unknown_sensor_is_a_422_that_names_the_known_ones(server: ServerProc
 
 def test_a_model_fed_plain_frames_refuses_a_sensor(shared_plain: ServerProcess, pair: tuple[bytes, bytes]) -> None:
     visual, tactile = pair
-    r = httpx.post(f"{shared_plain.url}/predict", timeout=60,
-                   json={"pairs": [{"visual": b64(visual), "tactile": b64(tactile), "sensor": "gelsight"}]})
+    r = httpx.post(
+        f"{shared_plain.url}/predict",
+        timeout=60,
+        json={"pairs": [{"visual": b64(visual), "tactile": b64(tactile), "sensor": "gelsight"}]},
+    )
     assert r.status_code == 422, r.text
     assert "takes tactile frames as they are" in r.json()["error"]["message"]
 
@@ -157,8 +195,9 @@ def test_a_model_fed_plain_frames_refuses_a_sensor(shared_plain: ServerProcess, 
 @pytest.fixture(scope="module")
 def shared_plain(tmp_path_factory: pytest.TempPathFactory, tiny_bundle: Path) -> Iterator[ServerProcess]:
     tmp = tmp_path_factory.mktemp("plain")
-    proc = ServerProcess({"VITAPES_MODEL_DIR": str(tiny_bundle), "VITAPES_DATA_DIR": str(tmp / "var")},
-                         tmp / "server.log")
+    proc = ServerProcess(
+        {"VITAPES_MODEL_DIR": str(tiny_bundle), "VITAPES_DATA_DIR": str(tmp / "var")}, tmp / "server.log"
+    )
     proc.wait_ready()
     yield proc
     proc.stop()

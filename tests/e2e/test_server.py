@@ -37,13 +37,16 @@ def pairs(synth_dir: Path, gelsight_frames: np.ndarray) -> list[tuple[bytes, byt
     """Real files: generator JPEGs, and genuine GelSight frames as JPEG and PNG tactile inputs."""
     visuals = sorted(synth_dir.glob("*/video_frame/*.jpg"))[:3]
     tactile = sorted(synth_dir.glob("*/gelsight_frame/*.jpg"))[:1]
-    return [(visuals[0].read_bytes(), tactile[0].read_bytes()),
-            (visuals[1].read_bytes(), encode(gelsight_frames[7], ".png")),
-            (visuals[2].read_bytes(), encode(gelsight_frames[0], ".jpg"))]
+    return [
+        (visuals[0].read_bytes(), tactile[0].read_bytes()),
+        (visuals[1].read_bytes(), encode(gelsight_frames[7], ".png")),
+        (visuals[2].read_bytes(), encode(gelsight_frames[0], ".jpg")),
+    ]
 
 
-def test_predict_json_and_multipart_with_real_files(shared_server: ServerProcess,
-                                                    pairs: list[tuple[bytes, bytes]]) -> None:
+def test_predict_json_and_multipart_with_real_files(
+    shared_server: ServerProcess, pairs: list[tuple[bytes, bytes]]
+) -> None:
     with VitapesClient(shared_server.url) as client:
         results = client.predict_pairs([Pair(v, t) for v, t in pairs], matches=3).results
     assert len(results) == 3
@@ -64,15 +67,23 @@ def test_predict_json_and_multipart_with_real_files(shared_server: ServerProcess
 def fp32_server(tmp_path_factory: pytest.TempPathFactory, shipped_bundle: Path) -> Iterator[ServerProcess]:
     """The reference engine (ONNX Runtime fp32), which an independent client reproduces within 1e-4."""
     tmp = tmp_path_factory.mktemp("fp32")
-    server = ServerProcess({"VITAPES_MODEL_DIR": str(shipped_bundle), "VITAPES_DATA_DIR": str(tmp / "var"),
-                            "VITAPES_RUNTIME": "onnxruntime", "VITAPES_PRECISION": "fp32"}, tmp / "server.log")
+    server = ServerProcess(
+        {
+            "VITAPES_MODEL_DIR": str(shipped_bundle),
+            "VITAPES_DATA_DIR": str(tmp / "var"),
+            "VITAPES_RUNTIME": "onnxruntime",
+            "VITAPES_PRECISION": "fp32",
+        },
+        tmp / "server.log",
+    )
     server.wait_ready()
     yield server
     server.stop()
 
 
-def test_default_engine_agrees_with_onnxruntime_run_independently(shared_server: ServerProcess, shipped_bundle: Path,
-                                                                  pairs: list[tuple[bytes, bytes]]) -> None:
+def test_default_engine_agrees_with_onnxruntime_run_independently(
+    shared_server: ServerProcess, shipped_bundle: Path, pairs: list[tuple[bytes, bytes]]
+) -> None:
     """Whatever auto serves, a client with only the manifest and model.onnx gets the same top-1 labels
     and embeddings within the manifest's accuracy gate."""
     manifest = json.loads((shipped_bundle / "manifest.json").read_text())
@@ -81,11 +92,15 @@ def test_default_engine_agrees_with_onnxruntime_run_independently(shared_server:
     assert engine["verified"] is True
     session = ort.InferenceSession(str(shipped_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     for v, t in pairs:
-        feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
-                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"],
-                                              trained_frame(shipped_bundle, manifest))}
-        ref = dict(zip(["embedding", "category_logits"], session.run(["embedding", "category_logits"], feeds),
-                       strict=True))
+        feeds = {
+            "visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
+            "tactile": independent_preprocess(
+                t, manifest["inputs"]["tactile"], manifest["preprocess"], trained_frame(shipped_bundle, manifest)
+            ),
+        }
+        ref = dict(
+            zip(["embedding", "category_logits"], session.run(["embedding", "category_logits"], feeds), strict=True)
+        )
         got = client.predict(v, t, include_embedding=True).results[0]
         emb = ref["embedding"][0] / np.linalg.norm(ref["embedding"][0])
         assert float(np.dot(got.embedding or [], emb)) >= 0.99, engine
@@ -94,17 +109,21 @@ def test_default_engine_agrees_with_onnxruntime_run_independently(shared_server:
     client.close()
 
 
-def test_service_equals_onnxruntime_run_independently(fp32_server: ServerProcess, shipped_bundle: Path,
-                                                      pairs: list[tuple[bytes, bytes]]) -> None:
+def test_service_equals_onnxruntime_run_independently(
+    fp32_server: ServerProcess, shipped_bundle: Path, pairs: list[tuple[bytes, bytes]]
+) -> None:
     shared_server = fp32_server  # the 1e-4 parity holds for the fp32 reference engine
     manifest = json.loads((shipped_bundle / "manifest.json").read_text())
     session = ort.InferenceSession(str(shipped_bundle / "model.onnx"), providers=["CPUExecutionProvider"])
     names = ["embedding", *(h["onnx_name"] for h in manifest["outputs"]["heads"])]
     client = VitapesClient(shared_server.url)
     for v, t in pairs:
-        feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
-                 "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"],
-                                              trained_frame(shipped_bundle, manifest))}
+        feeds = {
+            "visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
+            "tactile": independent_preprocess(
+                t, manifest["inputs"]["tactile"], manifest["preprocess"], trained_frame(shipped_bundle, manifest)
+            ),
+        }
         ref = dict(zip(names, session.run(names, feeds), strict=True))
         got = client.predict(v, t, top_k=100, include_embedding=True).results[0]
         emb = ref["embedding"][0] / np.linalg.norm(ref["embedding"][0])
@@ -114,8 +133,12 @@ def test_service_equals_onnxruntime_run_independently(fp32_server: ServerProcess
             served = {p.label: p.score for p in got.predictions[head["name"]]}
             np.testing.assert_allclose([served[lab] for lab in head["labels"]], probs, atol=1e-4)
         # and the raw logits through KServe v2 with the same preprocessed tensors
-        infer = {"inputs": [{"name": k, "shape": list(a.shape), "datatype": "FP32", "data": a.ravel().tolist()}
-                            for k, a in feeds.items()]}
+        infer = {
+            "inputs": [
+                {"name": k, "shape": list(a.shape), "datatype": "FP32", "data": a.ravel().tolist()}
+                for k, a in feeds.items()
+            ]
+        }
         out = httpx.post(f"{shared_server.url}/v2/models/{manifest['name']}/infer", json=infer, timeout=60).json()
         by_name = {o["name"]: np.array(o["data"]).reshape(o["shape"]) for o in out["outputs"]}
         for name in names:
@@ -123,8 +146,9 @@ def test_service_equals_onnxruntime_run_independently(fp32_server: ServerProcess
     client.close()
 
 
-def test_tritonclient_matches_predict(shared_server: ServerProcess, shipped_bundle: Path,
-                                      pairs: list[tuple[bytes, bytes]]) -> None:
+def test_tritonclient_matches_predict(
+    shared_server: ServerProcess, shipped_bundle: Path, pairs: list[tuple[bytes, bytes]]
+) -> None:
     import tritonclient.http as tc
 
     manifest = json.loads((shipped_bundle / "manifest.json").read_text())
@@ -136,16 +160,21 @@ def test_tritonclient_matches_predict(shared_server: ServerProcess, shipped_bund
     meta = client.get_model_metadata(name)
     assert [i["name"] for i in meta["inputs"]] == ["visual", "tactile"]
     v, t = pairs[0]
-    feeds = {"visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
-             "tactile": independent_preprocess(t, manifest["inputs"]["tactile"], manifest["preprocess"],
-                                              trained_frame(shipped_bundle, manifest))}
+    feeds = {
+        "visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
+        "tactile": independent_preprocess(
+            t, manifest["inputs"]["tactile"], manifest["preprocess"], trained_frame(shipped_bundle, manifest)
+        ),
+    }
     inputs = []
     for key, arr in feeds.items():
         inp = tc.InferInput(key, list(arr.shape), "FP32")
         inp.set_data_from_numpy(arr, binary_data=True)
         inputs.append(inp)
-    outputs = [tc.InferRequestedOutput("embedding", binary_data=True),
-               tc.InferRequestedOutput("category_logits", binary_data=False)]
+    outputs = [
+        tc.InferRequestedOutput("embedding", binary_data=True),
+        tc.InferRequestedOutput("category_logits", binary_data=False),
+    ]
     result = client.infer(name, inputs, outputs=outputs)
     emb = result.as_numpy("embedding")[0]
     logits = result.as_numpy("category_logits")[0]
@@ -165,16 +194,24 @@ def _post_many(url: str, body: dict, n: int) -> list[int]:  # type: ignore[type-
 
 def _raw_request_then_hang_up(port: int, body: bytes, after_s: float) -> None:
     with socket.create_connection(("127.0.0.1", port)) as s:
-        s.sendall(b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-                  + f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
+        s.sendall(
+            b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            + f"Content-Length: {len(body)}\r\n\r\n".encode()
+            + body
+        )
         time.sleep(after_s)
 
 
 def test_client_that_disconnects_before_dispatch_is_not_computed(
-        start_server: Callable[..., ServerProcess], pairs: list[tuple[bytes, bytes]]) -> None:
+    start_server: Callable[..., ServerProcess], pairs: list[tuple[bytes, bytes]]
+) -> None:
     # The slow fp32 engine: 32 pairs keep it busy for seconds (the int8 default takes about 0.6 s).
-    server = start_server(VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8",
-                          VITAPES_RUNTIME="onnxruntime", VITAPES_PRECISION="fp32")
+    server = start_server(
+        VITAPES_MAX_BATCH_SIZE="8",
+        VITAPES_MAX_PAIRS_PER_REQUEST="8",
+        VITAPES_RUNTIME="onnxruntime",
+        VITAPES_PRECISION="fp32",
+    )
     v, t = pairs[0]
     eight = {"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}
     blockers = threading.Thread(target=_post_many, args=(server.url, eight, 4))
@@ -190,12 +227,18 @@ def test_client_that_disconnects_before_dispatch_is_not_computed(
     assert stats["totals"]["pairs"] == 32  # the hung-up request's pair was never computed
 
 
-def test_sigterm_drains_in_flight_work_and_exits_0(start_server: Callable[..., ServerProcess],
-                                                   pairs: list[tuple[bytes, bytes]]) -> None:
+def test_sigterm_drains_in_flight_work_and_exits_0(
+    start_server: Callable[..., ServerProcess], pairs: list[tuple[bytes, bytes]]
+) -> None:
     # The fp32 reference engine, the slowest: 32 pairs keep it busy for seconds, long enough to see
     # the drain refuse new work while accepted work finishes (the default int8 engine would be done).
-    server = start_server(VITAPES_DRAIN_S="30", VITAPES_MAX_BATCH_SIZE="8", VITAPES_MAX_PAIRS_PER_REQUEST="8",
-                          VITAPES_RUNTIME="onnxruntime", VITAPES_PRECISION="fp32")
+    server = start_server(
+        VITAPES_DRAIN_S="30",
+        VITAPES_MAX_BATCH_SIZE="8",
+        VITAPES_MAX_PAIRS_PER_REQUEST="8",
+        VITAPES_RUNTIME="onnxruntime",
+        VITAPES_PRECISION="fp32",
+    )
     v, t = pairs[0]
     eight = {"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}
     with ThreadPoolExecutor(4) as pool:
@@ -215,8 +258,9 @@ def test_sigterm_drains_in_flight_work_and_exits_0(start_server: Callable[..., S
     assert server.proc.wait(40) == 0, server.log()
 
 
-def test_runtime_references_survive_a_restart(start_server: Callable[..., ServerProcess],
-                                              pairs: list[tuple[bytes, bytes]]) -> None:
+def test_runtime_references_survive_a_restart(
+    start_server: Callable[..., ServerProcess], pairs: list[tuple[bytes, bytes]]
+) -> None:
     v, t = pairs[2]
     first = start_server(VITAPES_API_KEY="k")
     with VitapesClient(first.url, api_key="k") as client:
@@ -236,7 +280,8 @@ def test_a_corrupted_bundle_is_refused_at_start(tmp_path: Path, shipped_bundle: 
     with (bad / "references.npz").open("ab") as f:
         f.write(b"x")
     env = {"VITAPES_MODEL_DIR": str(bad), "VITAPES_PORT": "0", "PATH": "/usr/bin:/bin"}
-    result = subprocess.run([sys.executable, "-m", "service"], cwd=ROOT, env=env, capture_output=True, text=True,
-                            timeout=120, check=False)
+    result = subprocess.run(
+        [sys.executable, "-m", "service"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120, check=False
+    )
     assert result.returncode != 0
     assert "references.npz: sha256" in result.stderr

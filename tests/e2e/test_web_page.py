@@ -92,16 +92,18 @@ def test_the_example_pair_gives_predictions_and_matches(shared_server: ServerPro
     for head, ranked in expected.predictions.items():
         shown = page.eval_on_selector_all(f".head[data-head='{head}'] .bar-label", "els => els.map(e => e.textContent)")
         assert shown == [p.label for p in ranked], head
-    rows = page.eval_on_selector_all("#matches-table tbody tr",
-                                     "rows => rows.map(r => [...r.cells].map(c => c.textContent))")
+    rows = page.eval_on_selector_all(
+        "#matches-table tbody tr", "rows => rows.map(r => [...r.cells].map(c => c.textContent))"
+    )
     assert [r[:2] for r in rows] == [[m.id, m.label] for m in expected.matches]
     assert [float(r[2]) for r in rows] == pytest.approx([m.similarity for m in expected.matches], abs=2e-3)
     assert "on the server: queue" in page.inner_text("#timing")
     assert page.is_hidden("#error")
 
 
-def test_an_example_of_another_sensor_selects_it_and_predicts_with_it(shared_server: ServerProcess,
-                                                                      offline: Offline) -> None:
+def test_an_example_of_another_sensor_selects_it_and_predicts_with_it(
+    shared_server: ServerProcess, offline: Offline
+) -> None:
     """The shipped model is fed difference frames: the page offers its sensors, the training one
     first; the GelSight Mini example selects gelsight_mini, and the answer is the API's with it."""
     page = offline.page
@@ -126,19 +128,23 @@ def test_an_example_of_another_sensor_selects_it_and_predicts_with_it(shared_ser
     assert shown == [p.label for p in expected.predictions["category"]]
 
 
-def test_a_gif_shows_the_servers_error(shared_server: ServerProcess, offline: Offline,
-                                       gelsight_frames: np.ndarray) -> None:
+def test_a_gif_shows_the_servers_error(
+    shared_server: ServerProcess, offline: Offline, gelsight_frames: np.ndarray
+) -> None:
     page = offline.page
     page.goto(f"{shared_server.url}/")
     visual, _ = _example("synth-concrete")
     page.set_input_files(".drop[data-field='visual'] input[type=file]", str(visual))
     # The tactile image is dropped on its zone, as a person would drag a file from the desktop.
     gif = list(_gif(gelsight_frames[3]))
-    transfer = page.evaluate_handle("""bytes => {
+    transfer = page.evaluate_handle(
+        """bytes => {
         const dt = new DataTransfer();
         dt.items.add(new File([new Uint8Array(bytes)], "press.gif", { type: "image/gif" }));
         return dt;
-    }""", gif)
+    }""",
+        gif,
+    )
     page.dispatch_event(".drop[data-field='tactile']", "drop", {"dataTransfer": transfer})
     page.wait_for_selector("#predict:enabled", timeout=WAIT_MS)
     assert "press.gif" in page.inner_text(".drop[data-field='tactile'] .drop-name")
@@ -152,8 +158,9 @@ def test_a_gif_shows_the_servers_error(shared_server: ServerProcess, offline: Of
 def test_the_stats_chart_follows_the_traffic(shared_server: ServerProcess, offline: Offline) -> None:
     page = offline.page
     page.goto(f"{shared_server.url}/")
-    page.wait_for_function("() => Number(document.querySelector('#throughput-chart').dataset.points) >= 2",
-                           timeout=WAIT_MS)
+    page.wait_for_function(
+        "() => Number(document.querySelector('#throughput-chart').dataset.points) >= 2", timeout=WAIT_MS
+    )
     before = int(page.get_attribute("#throughput-chart", "data-points") or 0)
     with VitapesClient(shared_server.url) as client:
         for _ in range(4):
@@ -161,10 +168,13 @@ def test_the_stats_chart_follows_the_traffic(shared_server: ServerProcess, offli
         pairs_10s = client.stats()["throughput"]["last_10s"]["pairs_per_s"]
     assert pairs_10s > 0
     # The newest point of the chart shows the traffic just sent; the latency chart has points too.
-    page.wait_for_function(f"""() => {{
+    page.wait_for_function(
+        f"""() => {{
         const chart = document.querySelector('#throughput-chart').dataset;
         return Number(chart.points) >= {before + 2} && Number(chart.last) > 0;
-    }}""", timeout=WAIT_MS)
+    }}""",
+        timeout=WAIT_MS,
+    )
     points = int(page.get_attribute("#latency-chart", "data-points") or 0)
     assert points >= 2
     assert float(page.get_attribute("#latency-chart", "data-last") or 0) > 0
@@ -185,8 +195,7 @@ def test_docs_and_redoc_render_every_operation_offline(shared_server: ServerProc
     assert page.title().endswith("ReDoc")
 
 
-def test_a_six_channel_bundle_asks_for_the_second_tactile_image(shared_server: ServerProcess,
-                                                                offline: Offline) -> None:
+def test_a_six_channel_bundle_asks_for_the_second_tactile_image(shared_server: ServerProcess, offline: Offline) -> None:
     """/model as a 6-channel bundle would answer it: the page asks for `tactile_b` and sends it."""
     page = offline.page
     model = httpx.get(f"{shared_server.url}/model", timeout=10).json()

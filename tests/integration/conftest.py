@@ -38,6 +38,7 @@ async def running_app(settings: Settings, slow_ms: float = 0.0) -> AsyncIterator
 def settings_for(tiny_bundle: Path, tmp_path: Path) -> Callable[..., Settings]:
     def make(**kw: Any) -> Settings:
         return Settings(model_dir=tiny_bundle, data_dir=tmp_path / "var", **kw)
+
     return make
 
 

@@ -50,8 +50,9 @@ def near(refs: np.ndarray, n: int, seed: int = 1) -> np.ndarray:
     return unit(picked + rng.standard_normal(picked.shape) * 0.025)
 
 
-BUNDLED = References(unit(np.random.default_rng(99).standard_normal((2, DIM))), np.array(["b0", "b1"]),
-                     np.array(["B", "B"]))
+BUNDLED = References(
+    unit(np.random.default_rng(99).standard_normal((2, DIM))), np.array(["b0", "b1"]), np.array(["B", "B"])
+)
 
 
 @pytest.fixture
@@ -72,7 +73,7 @@ def add(g: Gallery, refs: np.ndarray, start: int = 0) -> None:
     HNSW index inside its transaction, which has 10 s)."""
     for at in range(0, len(refs), 200):
         n = start + at
-        block = refs[at:at + 200]
+        block = refs[at : at + 200]
         g.add([f"r{i}" for i in range(n, n + len(block))], [f"L{i // 60}" for i in range(n, n + len(block))], block)
 
 
@@ -80,18 +81,20 @@ def index_scans(url: str) -> int:
     """How often the gallery's HNSW index was scanned (PostgreSQL's statistics: a connection's
     counts arrive when it ends, or up to 10 s after it goes idle)."""
     with psycopg.connect(url, autocommit=True) as conn:
-        row = conn.execute("SELECT idx_scan FROM pg_stat_user_indexes WHERE indexrelname = %s",
-                           (index_name(KEY),)).fetchone()
+        row = conn.execute(
+            "SELECT idx_scan FROM pg_stat_user_indexes WHERE indexrelname = %s", (index_name(KEY),)
+        ).fetchone()
     return int(row[0]) if row else 0
 
 
 def search_connections(url: str) -> int:
     """Connections the galleries opened to search the index (named in pg_stat_activity)."""
     with psycopg.connect(url, autocommit=True) as conn:
-        row = conn.execute("SELECT count(*) FROM pg_stat_activity WHERE application_name = "
-                           "'vitapes-gallery-search' AND datname = current_database()").fetchone()
+        row = conn.execute(
+            "SELECT count(*) FROM pg_stat_activity WHERE application_name = "
+            "'vitapes-gallery-search' AND datname = current_database()"
+        ).fetchone()
     return int(row[0]) if row else 0
-
 
 
 def test_hnsw_agrees_with_exact_search(galleries: Callable[..., Gallery], pgvector_url: str) -> None:
@@ -144,8 +147,9 @@ def test_the_threshold_switches_between_exact_and_hnsw(galleries: Callable[..., 
     assert wait_for(lambda: index_scans(pgvector_url) == 5, 5.0), index_scans(pgvector_url)
 
 
-def test_index_setup_is_idempotent_and_fills_rows_stored_before(galleries: Callable[..., Gallery],
-                                                                 pgvector_url: str) -> None:
+def test_index_setup_is_idempotent_and_fills_rows_stored_before(
+    galleries: Callable[..., Gallery], pgvector_url: str
+) -> None:
     refs = clustered(5, 40, seed=4)  # 200
     first = galleries(pgvector_url, 1)
     add(first, refs)
@@ -164,11 +168,14 @@ def test_index_setup_is_idempotent_and_fills_rows_stored_before(galleries: Calla
         assert ensure_schema(conn) == SCHEMA_VERSION == 2
         again = prepare(conn, KEY, DIM)
         assert again.available, again
-        indexes = conn.execute("SELECT indexname FROM pg_indexes WHERE tablename = 'vitapes_references' "
-                               "AND indexdef LIKE '%hnsw%'").fetchall()
+        indexes = conn.execute(
+            "SELECT indexname FROM pg_indexes WHERE tablename = 'vitapes_references' AND indexdef LIKE '%hnsw%'"
+        ).fetchall()
         assert indexes == [(index_name(KEY),)]
-        assert conn.execute("SELECT count(*) FROM pg_attribute WHERE attrelid = 'vitapes_references'::regclass "
-                            "AND attname = 'embedding_vec'").fetchone() == (1,)
+        assert conn.execute(
+            "SELECT count(*) FROM pg_attribute WHERE attrelid = 'vitapes_references'::regclass "
+            "AND attname = 'embedding_vec'"
+        ).fetchone() == (1,)
         assert conn.execute("SELECT count(*) FROM vitapes_references WHERE embedding_vec IS NULL").fetchone() == (0,)
         assert conn.execute("SELECT ann FROM vitapes_galleries").fetchall() == [(True,)]
     queries = near(refs, 20, seed=5)
@@ -178,8 +185,9 @@ def test_index_setup_is_idempotent_and_fills_rows_stored_before(galleries: Calla
         assert conn.execute("SELECT count(*) FROM vitapes_references WHERE embedding_vec IS NULL").fetchone() == (0,)
 
 
-def test_without_pgvector_search_stays_exact_and_says_why(galleries: Callable[..., Gallery], pg_url: str,
-                                                          caplog: pytest.LogCaptureFixture) -> None:
+def test_without_pgvector_search_stays_exact_and_says_why(
+    galleries: Callable[..., Gallery], pg_url: str, caplog: pytest.LogCaptureFixture
+) -> None:
     refs = clustered(4, 25, seed=6)
     with caplog.at_level(logging.WARNING, logger="service.gallery.postgres"):
         g = galleries(pg_url, 1)
@@ -193,8 +201,10 @@ def test_without_pgvector_search_stays_exact_and_says_why(galleries: Callable[..
     assert [r[0].id for r in g.search(refs[[0, 50, 99]], 1)] == ["r0", "r50", "r99"]
     with psycopg.connect(pg_url) as conn:  # the schema is there, with no vector column
         assert conn.execute("SELECT version FROM vitapes_schema").fetchone() == (SCHEMA_VERSION,)
-        assert conn.execute("SELECT count(*) FROM pg_attribute WHERE attrelid = 'vitapes_references'::regclass "
-                            "AND attname = 'embedding_vec'").fetchone() == (0,)
+        assert conn.execute(
+            "SELECT count(*) FROM pg_attribute WHERE attrelid = 'vitapes_references'::regclass "
+            "AND attname = 'embedding_vec'"
+        ).fetchone() == (0,)
 
 
 def test_a_database_gone_falls_back_to_exact_search(own_pgvector: PostgresServer) -> None:
@@ -217,12 +227,17 @@ def test_a_database_gone_falls_back_to_exact_search(own_pgvector: PostgresServer
         g.close()
 
 
-
-@pytest.mark.parametrize(("database", "search", "available"), [("pgvector_url", "hnsw", True),
-                                                               ("pg_url", "exact", False)])
-async def test_the_service_reports_its_search(settings_for: Callable[..., Settings], pair_json: dict[str, str],
-                                              request: pytest.FixtureRequest, database: str, search: str,
-                                              available: bool) -> None:
+@pytest.mark.parametrize(
+    ("database", "search", "available"), [("pgvector_url", "hnsw", True), ("pg_url", "exact", False)]
+)
+async def test_the_service_reports_its_search(
+    settings_for: Callable[..., Settings],
+    pair_json: dict[str, str],
+    request: pytest.FixtureRequest,
+    database: str,
+    search: str,
+    available: bool,
+) -> None:
     url = request.getfixturevalue(database)
     async with running_app(settings_for(gallery_url=url, gallery_ann_threshold=1)) as (client, _):
         r = await client.post("/references", json={"items": [{"id": "lab/cup", "label": "cup", **pair_json}]})

@@ -48,7 +48,6 @@ def replicas(pg_url: str) -> Iterator[Callable[[], Gallery]]:
         g.close()
 
 
-
 def runtime_ids(g: Gallery) -> list[str]:
     return [i["id"] for i in g.items() if i["source"] == "runtime"]
 
@@ -112,8 +111,11 @@ def test_a_missed_notification_is_caught_by_the_version_check(replicas: Callable
     with psycopg.connect(pg_url) as conn:  # a change committed without NOTIFY, as if the notice were lost
         version = conn.execute("UPDATE vitapes_galleries SET version = version + 1 RETURNING version").fetchone()
         assert version is not None
-        conn.execute("INSERT INTO vitapes_references SELECT model_name, model_version, 'quiet', 'Q', embedding, %s "
-                     "FROM vitapes_references WHERE id = 'x'", (version[0],))
+        conn.execute(
+            "INSERT INTO vitapes_references SELECT model_name, model_version, 'quiet', 'Q', embedding, %s "
+            "FROM vitapes_references WHERE id = 'x'",
+            (version[0],),
+        )
     assert wait_for(lambda: runtime_ids(a) == ["x", "quiet"], 5.0)
 
 
@@ -163,8 +165,18 @@ def test_migrate_a_file_gallery_into_postgres(pg_url: str, shipped_bundle: Path,
     store.start(lambda: None)
     emb = np.random.default_rng(5).standard_normal((3, dim)).astype(np.float32)
     store.insert(["f/1", "f/2", "f/3"], ["A", "B", "C"], emb / np.linalg.norm(emb, axis=1, keepdims=True))
-    cmd = [sys.executable, "-m", "service.gallery", "--url", pg_url, "migrate", "--model-dir", str(shipped_bundle),
-           "--data-dir", str(tmp_path)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "service.gallery",
+        "--url",
+        pg_url,
+        "migrate",
+        "--model-dir",
+        str(shipped_bundle),
+        "--data-dir",
+        str(tmp_path),
+    ]
     first = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, check=True)
     assert json.loads(first.stdout)["added"] == 3
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, check=True)

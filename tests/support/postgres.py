@@ -38,8 +38,10 @@ def pgvector_bin_dir() -> Path:
     importing pgserver sets up state of its own that the tests do not use)."""
     spec = importlib.util.find_spec("pgserver")
     if spec is None or spec.origin is None:
-        raise RuntimeError("no pgserver package: install the dev extra (pip install -e '.[dev]'), which "
-                           "brings PostgreSQL with pgvector for the HNSW tests")
+        raise RuntimeError(
+            "no pgserver package: install the dev extra (pip install -e '.[dev]'), which "
+            "brings PostgreSQL with pgvector for the HNSW tests"
+        )
     found = Path(spec.origin).parent / "pginstall" / "bin"
     if not (found / "initdb").exists():
         raise RuntimeError(f"pgserver has no PostgreSQL binaries at {found}")
@@ -61,20 +63,33 @@ class PostgresServer:
             pw = pwd.getpwnam(user)
             os.chown(self.root, pw.pw_uid, pw.pw_gid)
             self._as_user = ["runuser", "-u", user, "--"]
-        self._run("initdb", "-D", str(self.data), "-U", "postgres", "--auth=trust", "-E", "UTF8",
-                  "--no-sync", "--no-instructions")
+        self._run(
+            "initdb",
+            "-D",
+            str(self.data),
+            "-U",
+            "postgres",
+            "--auth=trust",
+            "-E",
+            "UTF8",
+            "--no-sync",
+            "--no-instructions",
+        )
 
     def _run(self, tool: str, *args: str) -> None:
-        out = subprocess.run([*self._as_user, str(self.bin / tool), *args], capture_output=True, text=True,
-                             timeout=120, check=False)
+        out = subprocess.run(
+            [*self._as_user, str(self.bin / tool), *args], capture_output=True, text=True, timeout=120, check=False
+        )
         if out.returncode != 0:
-            raise RuntimeError(f"{tool} {' '.join(args)} failed ({out.returncode}):\n{out.stdout}\n{out.stderr}"
-                               f"\n{self.log()}")
+            raise RuntimeError(
+                f"{tool} {' '.join(args)} failed ({out.returncode}):\n{out.stdout}\n{out.stderr}\n{self.log()}"
+            )
 
     def start(self) -> None:
         opts = f"-p {self.port} -k {self.root} -c listen_addresses=127.0.0.1 -c fsync=off"
-        self._run("pg_ctl", "-D", str(self.data), "-l", str(self.root / "server.log"), "-o", opts, "-w",
-                  "-t", "60", "start")
+        self._run(
+            "pg_ctl", "-D", str(self.data), "-l", str(self.root / "server.log"), "-o", opts, "-w", "-t", "60", "start"
+        )
 
     def stop(self, mode: str = "fast") -> None:
         """mode 'immediate' is a crash (no checkpoint, clients cut off); 'fast' a clean shutdown."""

@@ -14,9 +14,11 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_service_never_imports_torch_or_model_export() -> None:
-    code = ("import sys, service.app, service.server, service.__main__; "
-            "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('torch.', 'model_export'))]; "
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, service.app, service.server, service.__main__; "
+        "bad = [m for m in sys.modules if m == 'torch' or m.startswith(('torch.', 'model_export'))]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stdout + result.stderr
     for path in (ROOT / "service").rglob("*.py"):
@@ -67,9 +69,23 @@ def test_openapi_json_is_generated_from_the_app() -> None:
 def test_openapi_documents_every_endpoint_and_both_content_types() -> None:
     spec = json.loads((ROOT / "openapi.json").read_text())
     paths = spec["paths"]
-    for path in ("/predict", "/embed", "/references", "/references/{ref_id}", "/health/live", "/health/ready",
-                 "/stats", "/metrics", "/model", "/v2", "/v2/health/live", "/v2/health/ready", "/v2/models/{name}",
-                 "/v2/models/{name}/ready", "/v2/models/{name}/infer"):
+    for path in (
+        "/predict",
+        "/embed",
+        "/references",
+        "/references/{ref_id}",
+        "/health/live",
+        "/health/ready",
+        "/stats",
+        "/metrics",
+        "/model",
+        "/v2",
+        "/v2/health/live",
+        "/v2/health/ready",
+        "/v2/models/{name}",
+        "/v2/models/{name}/ready",
+        "/v2/models/{name}/infer",
+    ):
         assert path in paths, path
     body = paths["/predict"]["post"]["requestBody"]["content"]
     assert {"application/json", "multipart/form-data"} <= set(body)

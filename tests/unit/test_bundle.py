@@ -28,8 +28,10 @@ def edit_manifest(folder: Path, edit) -> None:  # type: ignore[no-untyped-def]
 
 
 def refresh_sums(folder: Path) -> None:
-    edit_manifest(folder, lambda m: m["files"].update(
-        {n: {"sha256": sha256_of(folder / n)} for n in ("model.onnx", "references.npz")}))
+    edit_manifest(
+        folder,
+        lambda m: m["files"].update({n: {"sha256": sha256_of(folder / n)} for n in ("model.onnx", "references.npz")}),
+    )
 
 
 def test_a_good_bundle_loads(tiny_bundle: Path) -> None:
@@ -54,13 +56,16 @@ def test_wrong_sha256_names_the_file(bundle_copy: Path) -> None:
         load_bundle(bundle_copy)
 
 
-@pytest.mark.parametrize(("edit", "field"), [
-    (lambda m: m.pop("outputs"), "outputs"),
-    (lambda m: m["inputs"]["visual"].pop("mean"), "inputs.visual.mean"),
-    (lambda m: m.update(format="vitapes-bundle/2"), "format"),
-    (lambda m: m["architecture"].update(embed_dim=-1), "architecture.embed_dim"),
-    (lambda m: m["files"]["model.onnx"].update(sha256="xyz"), "files.model.onnx.sha256"),
-])
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (lambda m: m.pop("outputs"), "outputs"),
+        (lambda m: m["inputs"]["visual"].pop("mean"), "inputs.visual.mean"),
+        (lambda m: m.update(format="vitapes-bundle/2"), "format"),
+        (lambda m: m["architecture"].update(embed_dim=-1), "architecture.embed_dim"),
+        (lambda m: m["files"]["model.onnx"].update(sha256="xyz"), "files.model.onnx.sha256"),
+    ],
+)
 def test_schema_errors_name_the_field(bundle_copy: Path, edit, field: str) -> None:  # type: ignore[no-untyped-def]
     edit_manifest(bundle_copy, edit)
     with pytest.raises(BundleError, match=f"manifest.json: field '{field}'"):
@@ -92,42 +97,67 @@ def test_input_size_mismatch(bundle_copy: Path) -> None:
 
 
 def test_references_must_load_without_pickle(bundle_copy: Path) -> None:
-    np.savez(bundle_copy / "references.npz", embeddings=np.ones((1, 32), np.float32) / np.sqrt(32),
-             ids=np.array([{"a": 1}], dtype=object), labels=np.array(["x"]))
+    np.savez(
+        bundle_copy / "references.npz",
+        embeddings=np.ones((1, 32), np.float32) / np.sqrt(32),
+        ids=np.array([{"a": 1}], dtype=object),
+        labels=np.array(["x"]),
+    )
     refresh_sums(bundle_copy)
     with pytest.raises(BundleError, match="allow_pickle=False"):
         load_bundle(bundle_copy)
 
 
 def test_references_wrong_dim_or_unnormalised(bundle_copy: Path) -> None:
-    np.savez(bundle_copy / "references.npz", embeddings=np.ones((2, 16), np.float32), ids=np.array(["a", "b"]),
-             labels=np.array(["x", "y"]))
+    np.savez(
+        bundle_copy / "references.npz",
+        embeddings=np.ones((2, 16), np.float32),
+        ids=np.array(["a", "b"]),
+        labels=np.array(["x", "y"]),
+    )
     refresh_sums(bundle_copy)
     with pytest.raises(BundleError, match=r"'embeddings' is float32 \(2, 16\); want float32 \[R, 32\]"):
         load_bundle(bundle_copy)
-    np.savez(bundle_copy / "references.npz", embeddings=np.ones((2, 32), np.float32), ids=np.array(["a", "b"]),
-             labels=np.array(["x", "y"]))
+    np.savez(
+        bundle_copy / "references.npz",
+        embeddings=np.ones((2, 32), np.float32),
+        ids=np.array(["a", "b"]),
+        labels=np.array(["x", "y"]),
+    )
     refresh_sums(bundle_copy)
     with pytest.raises(BundleError, match="L2-normalised"):
         load_bundle(bundle_copy)
 
 
-CHECK = {"pairs": 40, "data": "test split", "top1_agreement": {"category": 1.0}, "min_cosine": 0.999,
-         "accuracy": {"category": 0.9}, "full_decode_accuracy": {"category": 0.9}}
+CHECK = {
+    "pairs": 40,
+    "data": "test split",
+    "top1_agreement": {"category": 1.0},
+    "min_cosine": 0.999,
+    "accuracy": {"category": 0.9},
+    "full_decode_accuracy": {"category": 0.9},
+}
 
 
-@pytest.mark.parametrize(("preprocess", "message"), [
-    ({"decode": "jpeg-dct-scaled"}, "needs 'decode_check'"),
-    ({"decode": "jpeg-dct-scaled", "decode_check": {**CHECK, "min_cosine": 0.9}}, "misses the accuracy gate"),
-    ({"decode": "jpeg-dct-scaled", "decode_check": {**CHECK, "accuracy": {"category": 0.8}}},
-     "points below full decoding"),
-    ({"decode": "half"}, "preprocess.decode"),
-    ({"resize": "cv2.INTER_LINEAR"}, "needs 'decode_check'"),
-    # a check of the scaled decode alone (what older checks measured) does not cover a bilinear resize
-    ({"decode": "jpeg-dct-scaled", "resize": "cv2.INTER_LINEAR", "decode_check": CHECK},
-     "'decode_check' measured decode 'jpeg-dct-scaled' with resize 'cv2.INTER_AREA'"),
-    ({"resize": "cv2.INTER_CUBIC"}, "preprocess.resize"),
-])
+@pytest.mark.parametrize(
+    ("preprocess", "message"),
+    [
+        ({"decode": "jpeg-dct-scaled"}, "needs 'decode_check'"),
+        ({"decode": "jpeg-dct-scaled", "decode_check": {**CHECK, "min_cosine": 0.9}}, "misses the accuracy gate"),
+        (
+            {"decode": "jpeg-dct-scaled", "decode_check": {**CHECK, "accuracy": {"category": 0.8}}},
+            "points below full decoding",
+        ),
+        ({"decode": "half"}, "preprocess.decode"),
+        ({"resize": "cv2.INTER_LINEAR"}, "needs 'decode_check'"),
+        # a check of the scaled decode alone (what older checks measured) does not cover a bilinear resize
+        (
+            {"decode": "jpeg-dct-scaled", "resize": "cv2.INTER_LINEAR", "decode_check": CHECK},
+            "'decode_check' measured decode 'jpeg-dct-scaled' with resize 'cv2.INTER_AREA'",
+        ),
+        ({"resize": "cv2.INTER_CUBIC"}, "preprocess.resize"),
+    ],
+)
 def test_scaled_decoding_needs_a_passing_check(bundle_copy: Path, preprocess: dict, message: str) -> None:  # type: ignore[type-arg]
     edit_manifest(bundle_copy, lambda m: m["preprocess"].update(preprocess))
     with pytest.raises(BundleError, match=message):

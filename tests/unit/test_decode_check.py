@@ -11,8 +11,9 @@ from model_export.decode_check import decode_check
 from vitapes_bundle.bundle import load_bundle
 
 
-def test_the_check_is_measured_and_declared_only_when_it_passes(tiny_bundle: Path, synth_dir: Path,
-                                                                tmp_path: Path) -> None:
+def test_the_check_is_measured_and_declared_only_when_it_passes(
+    tiny_bundle: Path, synth_dir: Path, tmp_path: Path
+) -> None:
     bundle = tmp_path / "b"
     shutil.copytree(tiny_bundle, bundle)
     before = (bundle / "manifest.json").read_text()
@@ -30,8 +31,9 @@ def test_the_check_is_measured_and_declared_only_when_it_passes(tiny_bundle: Pat
     assert load_bundle(bundle).tactile_spec.decode == want
 
 
-def test_a_bilinear_resize_is_checked_and_declared_with_the_decode(tiny_bundle: Path, synth_dir: Path,
-                                                                   tmp_path: Path) -> None:
+def test_a_bilinear_resize_is_checked_and_declared_with_the_decode(
+    tiny_bundle: Path, synth_dir: Path, tmp_path: Path
+) -> None:
     bundle = tmp_path / "b"
     shutil.copytree(tiny_bundle, bundle)
     report = decode_check(bundle, synth_dir, decode="full", resize="cv2.INTER_LINEAR", apply=True)

@@ -16,8 +16,15 @@ from vitapes_bundle.bundle import Bundle, PrecisionCheck, PrecisionEntry, load_b
 
 
 def check(runtime: str, agreement: float = 1.0, cosine: float = 0.999, drop: float = 0.0) -> PrecisionCheck:
-    return PrecisionCheck(runtime=runtime, pairs=500, data="test", top1_agreement={"category": agreement},  # type: ignore[arg-type]
-                          min_cosine=cosine, accuracy={"category": 0.9 - drop}, fp32_accuracy={"category": 0.9})
+    return PrecisionCheck(
+        runtime=runtime,
+        pairs=500,
+        data="test",
+        top1_agreement={"category": agreement},  # type: ignore[arg-type]
+        min_cosine=cosine,
+        accuracy={"category": 0.9 - drop},
+        fp32_accuracy={"category": 0.9},
+    )
 
 
 def with_precisions(bundle: Bundle, **entries: Any) -> Bundle:
@@ -49,31 +56,41 @@ def test_auto_without_verified_precisions_serves_onnxruntime_fp32(bundle: Bundle
 
 
 def test_auto_takes_the_fastest_verified(bundle: Bundle) -> None:
-    b = with_precisions(bundle, int8=PrecisionEntry(file="model.int8.onnx", method="m",
-                                                    checks=[check("openvino"), check("onnxruntime")]))
+    b = with_precisions(
+        bundle,
+        int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[check("openvino"), check("onnxruntime")]),
+    )
     choice = choose(settings(), b)
     assert (choice.runtime, choice.precision) == ("openvino", "int8")
     assert choice.model_path == b.path / "model.int8.onnx"
 
 
-@pytest.mark.parametrize(("failing", "says"), [
-    ({"agreement": 0.98}, "category top-1 agreement"),
-    ({"cosine": 0.95}, "min embedding cosine"),
-    ({"drop": 0.01}, "points below fp32"),
-])
+@pytest.mark.parametrize(
+    ("failing", "says"),
+    [
+        ({"agreement": 0.98}, "category top-1 agreement"),
+        ({"cosine": 0.95}, "min embedding cosine"),
+        ({"drop": 0.01}, "points below fp32"),
+    ],
+)
 def test_a_precision_that_misses_the_gate_is_not_chosen(bundle: Bundle, failing: dict[str, float], says: str) -> None:
     bad = check("openvino", **failing)
     assert any(says in f for f in bad.failures())
-    b = with_precisions(bundle, int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[bad]),
-                        bf16=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]))
+    b = with_precisions(
+        bundle,
+        int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[bad]),
+        bf16=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]),
+    )
     choice = choose(settings(), b)
     assert (choice.runtime, choice.precision) == ("openvino", "bf16")
     assert "does not mark openvino int8 as verified" in choice.reason
 
 
 def test_auto_respects_a_pinned_runtime_or_precision(bundle: Bundle) -> None:
-    b = with_precisions(bundle, int8=PrecisionEntry(file="model.int8.onnx", method="m",
-                                                    checks=[check("openvino"), check("onnxruntime")]))
+    b = with_precisions(
+        bundle,
+        int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[check("openvino"), check("onnxruntime")]),
+    )
     assert choose(settings(runtime="onnxruntime"), b).precision == "int8"
     assert choose(settings(precision="fp32"), b).runtime == "onnxruntime"
 
@@ -83,25 +100,35 @@ VNNI_ONLY = {"avx2", "avx_vnni"}
 AVX2_ONLY = {"avx2", "fma"}
 
 
-@pytest.mark.parametrize(("flags", "want"), [
-    (AMX, ("openvino", "int8")),
-    (VNNI_ONLY, ("openvino", "int8")),
-    (AVX2_ONLY, ("onnxruntime", "fp32")),
-])
-def test_the_ranking_follows_the_cpu_class(bundle: Bundle, monkeypatch: pytest.MonkeyPatch, flags: set[str],
-                                           want: tuple[str, str]) -> None:
+@pytest.mark.parametrize(
+    ("flags", "want"),
+    [
+        (AMX, ("openvino", "int8")),
+        (VNNI_ONLY, ("openvino", "int8")),
+        (AVX2_ONLY, ("onnxruntime", "fp32")),
+    ],
+)
+def test_the_ranking_follows_the_cpu_class(
+    bundle: Bundle, monkeypatch: pytest.MonkeyPatch, flags: set[str], want: tuple[str, str]
+) -> None:
     monkeypatch.setattr(selection, "_cpu_flags", lambda: flags)
-    b = with_precisions(bundle, int8=PrecisionEntry(file="model.int8.onnx", method="m",
-                                                    checks=[check("openvino"), check("onnxruntime")]),
-                        bf16=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]))
+    b = with_precisions(
+        bundle,
+        int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[check("openvino"), check("onnxruntime")]),
+        bf16=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]),
+    )
     assert (choose(settings(), b).runtime, choose(settings(), b).precision) == want
 
 
-def test_int8_runs_without_vnni_and_bf16_needs_its_instructions(bundle: Bundle,
-                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+def test_int8_runs_without_vnni_and_bf16_needs_its_instructions(
+    bundle: Bundle, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setattr(selection, "_cpu_flags", lambda: AVX2_ONLY)
-    b = with_precisions(bundle, int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[check("openvino")]),
-                        bf16=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]))
+    b = with_precisions(
+        bundle,
+        int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[check("openvino")]),
+        bf16=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]),
+    )
     auto = choose(settings(), b)
     assert (auto.runtime, auto.precision) == ("onnxruntime", "fp32")  # ahead of openvino int8 on AVX2
     assert "instructions" not in auto.reason

@@ -24,8 +24,7 @@ def test_export_is_checked_dynamic_and_matches_torch(tmp_path: Path) -> None:
     onnx.checker.check_model(proto, full_check=True)
     assert max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")) >= 17
     assert [i.name for i in proto.graph.input] == ["visual", "tactile"]
-    assert [o.name for o in proto.graph.output] == ["embedding", "category_logits", "hardness_logits",
-                                                    "texture_logits"]
+    assert [o.name for o in proto.graph.output] == ["embedding", "category_logits", "hardness_logits", "texture_logits"]
     assert proto.graph.input[0].type.tensor_type.shape.dim[0].dim_param  # dynamic batch
     assert list(tmp_path.iterdir()) == [path]  # no external-data file
     diffs = parity(model, path, batches=(1, 3, 8))
@@ -47,8 +46,14 @@ def test_batch_rows_are_independent_in_onnx(tmp_path: Path) -> None:
 def test_bundle_manifest_is_complete(tiny_bundle: Path) -> None:
     m = json.loads((tiny_bundle / "manifest.json").read_text())
     assert m["format"] == "vitapes-bundle/1"
-    assert m["preprocess"] == {"color": "RGB", "scale": "1/255", "resize": "cv2.INTER_AREA", "decode": "full",
-                               "decode_check": None, "tactile_reference": None}
+    assert m["preprocess"] == {
+        "color": "RGB",
+        "scale": "1/255",
+        "resize": "cv2.INTER_AREA",
+        "decode": "full",
+        "decode_check": None,
+        "tactile_reference": None,
+    }
     assert [h["name"] for h in m["outputs"]["heads"]] == ["category", "hardness", "texture"]
     assert set(m["files"]) == {"model.onnx", "references.npz"}
     assert (tiny_bundle / "MODEL_CARD.md").exists()

@@ -69,12 +69,13 @@ def test_search_top_k_matches_a_full_sort() -> None:
     rng = np.random.default_rng(3)
     refs = rng.standard_normal((500, 16)).astype(np.float32)
     refs /= np.linalg.norm(refs, axis=1, keepdims=True)
-    snap = Snapshot.of(References(refs, np.array([f"r{i}" for i in range(500)]), np.array(["L"] * 500)),
-                       empty_references(16))
+    snap = Snapshot.of(
+        References(refs, np.array([f"r{i}" for i in range(500)]), np.array(["L"] * 500)), empty_references(16)
+    )
     queries = refs[:4] + 0.1 * rng.standard_normal((4, 16)).astype(np.float32)
     for k in (1, 7, 500, 900):
         found = snap.search(queries, k)
-        expected = np.argsort(-(queries @ refs.T), axis=1)[:, :min(k, 500)]
+        expected = np.argsort(-(queries @ refs.T), axis=1)[:, : min(k, 500)]
         assert [[m.id for m in row] for row in found] == [[f"r{j}" for j in row] for row in expected]
 
 
@@ -135,8 +136,9 @@ def test_gallery_url_must_be_postgresql(tmp_path: Path) -> None:
     assert "p@db" not in repr(Settings(gallery_url="postgresql://u:p@db:5432/x"))  # a secret: never logged
 
 
-def test_a_full_disk_keeps_the_previous_file_and_the_served_gallery(bundled: References, tmp_path: Path,
-                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_full_disk_keeps_the_previous_file_and_the_served_gallery(
+    bundled: References, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import errno
 
     from service.errors import StorageFull

@@ -80,7 +80,8 @@ def test_calandra_loader_stacks_both_jaws(tmp_path: Path, gelsight_frames: np.nd
 
 
 def test_calandra_loader_without_split_files_uses_a_stable_80_20_split(
-        tmp_path: Path, gelsight_frames: np.ndarray, camera_jpeg: bytes) -> None:
+    tmp_path: Path, gelsight_frames: np.ndarray, camera_jpeg: bytes
+) -> None:
     calandra_tree(tmp_path, gelsight_frames, camera_jpeg)
     for name in ("train.txt", "test.txt"):
         (tmp_path / name).unlink()
@@ -93,16 +94,30 @@ def test_calandra_loader_without_split_files_uses_a_stable_80_20_split(
     assert 0.15 < np.mean([held_out(f"grasp{k}.h5") for k in range(2000)]) < 0.25
 
 
-@pytest.mark.parametrize(("damage", "message"), [
-    (lambda g: g.__delitem__("gelsightB_during"), "mug.h5/0: 'gelsightB_during' is missing"),
-    (lambda g: (g.__delitem__("gelsightA_during"), g.__setitem__("gelsightA_during", np.zeros((4, 4), np.float32))),
-     "mug.h5/0: 'gelsightA_during' is float32 (4, 4)"),
-    (lambda g: (g.__delitem__("gelsightA_during"), g.__setitem__("gelsightA_during", np.arange(64, dtype=np.uint8))),
-     "mug.h5/0/gelsightA_during: not a readable image"),
-    (lambda g: (g.__delitem__("is_gripping"), g.__setitem__("is_gripping", np.int8(3))), "'is_gripping' is 3"),
-])
-def test_calandra_loader_names_the_file_and_the_fault(tmp_path: Path, gelsight_frames: np.ndarray,
-                                                      camera_jpeg: bytes, damage, message: str) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda g: g.__delitem__("gelsightB_during"), "mug.h5/0: 'gelsightB_during' is missing"),
+        (
+            lambda g: (
+                g.__delitem__("gelsightA_during"),
+                g.__setitem__("gelsightA_during", np.zeros((4, 4), np.float32)),
+            ),
+            "mug.h5/0: 'gelsightA_during' is float32 (4, 4)",
+        ),
+        (
+            lambda g: (
+                g.__delitem__("gelsightA_during"),
+                g.__setitem__("gelsightA_during", np.arange(64, dtype=np.uint8)),
+            ),
+            "mug.h5/0/gelsightA_during: not a readable image",
+        ),
+        (lambda g: (g.__delitem__("is_gripping"), g.__setitem__("is_gripping", np.int8(3))), "'is_gripping' is 3"),
+    ],
+)
+def test_calandra_loader_names_the_file_and_the_fault(
+    tmp_path: Path, gelsight_frames: np.ndarray, camera_jpeg: bytes, damage, message: str
+) -> None:  # type: ignore[no-untyped-def]
     calandra_tree(tmp_path, gelsight_frames, camera_jpeg)
     with h5py.File(tmp_path / "mug.h5", "a") as f:
         damage(f["0"])
@@ -110,8 +125,7 @@ def test_calandra_loader_names_the_file_and_the_fault(tmp_path: Path, gelsight_f
         load_set(tmp_path, "train", SIZE)
 
 
-def test_calandra_loader_refuses_unknown_files(tmp_path: Path, gelsight_frames: np.ndarray,
-                                               camera_jpeg: bytes) -> None:
+def test_calandra_loader_refuses_unknown_files(tmp_path: Path, gelsight_frames: np.ndarray, camera_jpeg: bytes) -> None:
     calandra_tree(tmp_path, gelsight_frames, camera_jpeg)
     (tmp_path / "notes.h5").write_bytes(b"not hdf5 at all")
     with pytest.raises(DataError, match="notes.h5: not a readable HDF5 file"):
@@ -139,13 +153,15 @@ def objectfolder_tree(root: Path, frames: np.ndarray, camera: bytes) -> None:
                 (touch / "cam" / f"{k:04d}.png").write_bytes(camera)
 
 
-def test_objectfolder_loader_uses_the_object_as_the_class(tmp_path: Path, gelsight_frames: np.ndarray,
-                                                          camera_jpeg: bytes) -> None:
+def test_objectfolder_loader_uses_the_object_as_the_class(
+    tmp_path: Path, gelsight_frames: np.ndarray, camera_jpeg: bytes
+) -> None:
     objectfolder_tree(tmp_path, gelsight_frames, camera_jpeg)
     assert detect(tmp_path) == "objectfolder"
     sets = [load_set(tmp_path, split, SIZE) for split in ("train", "test")]
     assert sorted(i for s in sets for i in s.ids) == sorted(
-        f"{o}/{t}/{k:04d}.png" for o in ("1", "12") for t in range(4) for k in range(2))
+        f"{o}/{t}/{k:04d}.png" for o in ("1", "12") for t in range(4) for k in range(2)
+    )
     for s in sets:
         assert s.label_names == {"object": ["1", "12"]}
         assert s.tactile.shape[1:] == (*SIZE, 3)
@@ -154,8 +170,9 @@ def test_objectfolder_loader_uses_the_object_as_the_class(tmp_path: Path, gelsig
         assert not set(s.groups) & set(sets[1 - sets.index(s)].groups)  # a trial is in one split
 
 
-def test_objectfolder_loader_names_a_trial_without_camera_frames(tmp_path: Path, gelsight_frames: np.ndarray,
-                                                                 camera_jpeg: bytes) -> None:
+def test_objectfolder_loader_names_a_trial_without_camera_frames(
+    tmp_path: Path, gelsight_frames: np.ndarray, camera_jpeg: bytes
+) -> None:
     objectfolder_tree(tmp_path, gelsight_frames, camera_jpeg)
     (tmp_path / "12" / "tactile_data" / "2" / "0" / "cam" / "0001.png").unlink()
     with pytest.raises(DataError, match=r"12/tactile_data/2/0/cam: 1 camera frames for 2 GelSight frames"):

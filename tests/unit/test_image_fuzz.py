@@ -29,8 +29,13 @@ LIMITS = ImageLimits(max_bytes=2 * 1024 * 1024, max_pixels=4_000_000)
 @pytest.fixture(scope="module")
 def seeds(synth_dir: Path, gelsight_frames: np.ndarray) -> list[bytes]:
     frame = gelsight_frames[3][::2, ::2]  # 240x320: keeps each decode short
-    return [next(synth_dir.glob("*/video_frame/*.jpg")).read_bytes(), encode(frame, ".png"),
-            encode(frame, ".jpg"), encode(frame, ".webp"), encode(frame, ".bmp")]
+    return [
+        next(synth_dir.glob("*/video_frame/*.jpg")).read_bytes(),
+        encode(frame, ".png"),
+        encode(frame, ".jpg"),
+        encode(frame, ".webp"),
+        encode(frame, ".bmp"),
+    ]
 
 
 @st.composite
@@ -39,9 +44,17 @@ def mutation(draw: st.DrawFn, n: int) -> tuple[int, list[tuple[str, int, bytes]]
     index = draw(st.integers(0, n - 1))
     near_head = st.integers(0, 96)
     anywhere = st.floats(0, 1)
-    edits = draw(st.lists(st.tuples(st.sampled_from(["flip", "set", "insert", "cut"]),
-                                    st.one_of(near_head, anywhere.map(lambda f: -1 - int(f * 1e9))),
-                                    st.binary(min_size=1, max_size=8)), min_size=1, max_size=4))
+    edits = draw(
+        st.lists(
+            st.tuples(
+                st.sampled_from(["flip", "set", "insert", "cut"]),
+                st.one_of(near_head, anywhere.map(lambda f: -1 - int(f * 1e9))),
+                st.binary(min_size=1, max_size=8),
+            ),
+            min_size=1,
+            max_size=4,
+        )
+    )
     return index, edits
 
 
@@ -53,7 +66,7 @@ def apply(data: bytes, edits: list[tuple[str, int, bytes]]) -> bytes:
         if kind == "flip" and at < len(buf):
             buf[at] ^= chunk[0] or 0xFF
         elif kind == "set":
-            buf[at:at + len(chunk)] = chunk
+            buf[at : at + len(chunk)] = chunk
         elif kind == "insert":
             buf[at:at] = chunk
         else:
@@ -93,16 +106,21 @@ def http_client(tiny_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     from service.app import create_app
     from service.settings import Settings
 
-    config = Settings(model_dir=tiny_bundle, data_dir=tmp_path_factory.mktemp("var"),
-                      max_image_bytes=LIMITS.max_bytes, max_image_pixels=LIMITS.max_pixels)
+    config = Settings(
+        model_dir=tiny_bundle,
+        data_dir=tmp_path_factory.mktemp("var"),
+        max_image_bytes=LIMITS.max_bytes,
+        max_image_pixels=LIMITS.max_pixels,
+    )
     with TestClient(create_app(config), raise_server_exceptions=False) as client:
         yield client
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
-def test_mutated_images_over_http_get_200_or_a_4xx(http_client: TestClient, seeds: list[bytes],
-                                                    data: st.DataObject) -> None:
+def test_mutated_images_over_http_get_200_or_a_4xx(
+    http_client: TestClient, seeds: list[bytes], data: st.DataObject
+) -> None:
     index, edits = data.draw(mutation(len(seeds)))
     mutated = apply(seeds[index], edits)
     files = {"visual": ("v", mutated), "tactile": ("t", seeds[1])}

@@ -22,12 +22,12 @@ def _json_images(body: bytes, model: type, items: str) -> tuple[Any, list[tuple[
 
 
 def literals(body: bytes) -> list[bytes]:
-    return [body[s + 1:e] for s, e in _string_literals(body)]
+    return [body[s + 1 : e] for s, e in _string_literals(body)]
 
 
 def test_string_literals_respect_escapes() -> None:
-    body = json.dumps({"a": 'x"y\\', "b\\\\": "\\\"", "c": ""}).encode()
-    assert [json.loads(b'"' + lit + b'"') for lit in literals(body)] == ["a", 'x"y\\', "b\\\\", "\\\"", "c", ""]
+    body = json.dumps({"a": 'x"y\\', "b\\\\": '\\"', "c": ""}).encode()
+    assert [json.loads(b'"' + lit + b'"') for lit in literals(body)] == ["a", 'x"y\\', "b\\\\", '\\"', "c", ""]
     assert literals(b'{"open": "never closed') == [b"open"]
 
 
@@ -35,8 +35,9 @@ def images(n: int = 2, size: int = 100_000) -> list[str]:
     return [base64.b64encode(os.urandom(size)).decode() for _ in range(n)]
 
 
-def parse(body: dict[str, Any], model: type = PredictRequest, items: str = "pairs"
-          ) -> tuple[Any, list[tuple[Any, Any]]]:
+def parse(
+    body: dict[str, Any], model: type = PredictRequest, items: str = "pairs"
+) -> tuple[Any, list[tuple[Any, Any]]]:
     return _json_images(json.dumps(body).encode(), model, items)
 
 
@@ -49,8 +50,9 @@ def test_long_strings_are_lifted_and_given_back_as_views() -> None:
     assert len(lifted.strings) == 2
     req, got = _json_images(body, PredictRequest, "pairs")
     assert req.top_k == 7
-    assert [tuple(bytes(x) if isinstance(x, memoryview) else x for x in pair) for pair in got] == \
-        [(v.encode(), t.encode())]
+    assert [tuple(bytes(x) if isinstance(x, memoryview) else x for x in pair) for pair in got] == [
+        (v.encode(), t.encode())
+    ]
     assert all(isinstance(x, memoryview) for x in got[0])
 
 
@@ -83,8 +85,16 @@ def test_a_data_url_view_is_stripped_before_decoding() -> None:
     from service.api.parsing import b64_image
 
     data = os.urandom(80_000)
-    body = json.dumps({"pairs": [{"visual": "data:image/png;base64," + base64.b64encode(data).decode(),
-                                  "tactile": base64.b64encode(data).decode()}]}).encode()
+    body = json.dumps(
+        {
+            "pairs": [
+                {
+                    "visual": "data:image/png;base64," + base64.b64encode(data).decode(),
+                    "tactile": base64.b64encode(data).decode(),
+                }
+            ]
+        }
+    ).encode()
     _, got = _json_images(body, PredictRequest, "pairs")
     assert isinstance(got[0][0], memoryview)
     assert b64_image(got[0][0], "pairs[0].visual", 10**6) == data

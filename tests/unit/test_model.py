@@ -49,7 +49,13 @@ def test_config_validation() -> None:
 def test_supervised_default_is_the_papers_architecture() -> None:
     cfg = config.supervised()
     assert (cfg.embed_dim, cfg.depth, cfg.num_heads, cfg.img_size, cfg.patch_size, cfg.stem_hidden) == (
-        384, 6, 6, 224, 16, 768)
+        384,
+        6,
+        6,
+        224,
+        16,
+        768,
+    )
     assert cfg.num_tokens == 1 + 196 + 196
 
 
@@ -80,8 +86,8 @@ def test_local_pe_enters_before_g_and_global_pe_after_g() -> None:
     # The stem's input is [CLS; patches + local PE] ...
     raw_v = model.patch_visual(v)
     raw_t = model.patch_tactile(t)
-    torch.testing.assert_close(seen["stem_in"][:, 1:1 + n], raw_v + model.pe_visual.table)
-    torch.testing.assert_close(seen["stem_in"][:, 1 + n:], raw_t + model.pe_tactile.table)
+    torch.testing.assert_close(seen["stem_in"][:, 1 : 1 + n], raw_v + model.pe_visual.table)
+    torch.testing.assert_close(seen["stem_in"][:, 1 + n :], raw_t + model.pe_tactile.table)
     # ... and the encoder's input is g(...) + global PE.
     torch.testing.assert_close(seen["enc_in"], seen["stem_out"] + model.pe_global.table)
 
@@ -93,7 +99,7 @@ def test_pe_after_g_ablation_moves_the_local_pe() -> None:
     v, t = torch.randn(1, 3, 32, 32), torch.randn(1, 3, 32, 32)
     model(v, t)
     n = model.cfg.patches_per_modality
-    torch.testing.assert_close(seen["stem_in"][:, 1:1 + n], model.patch_visual(v))
+    torch.testing.assert_close(seen["stem_in"][:, 1 : 1 + n], model.patch_visual(v))
     local = torch.cat([torch.zeros(1, 1, 32), model.pe_visual.table, model.pe_tactile.table], dim=1)
     torch.testing.assert_close(seen["enc_in"], seen["stem_out"] + local + model.pe_global.table)
 
@@ -101,8 +107,8 @@ def test_pe_after_g_ablation_moves_the_local_pe() -> None:
 def _swap_visual_patches(v: torch.Tensor, p: int, a: tuple[int, int], b: tuple[int, int]) -> torch.Tensor:
     out = v.clone()
     (ya, xa), (yb, xb) = a, b
-    out[..., ya * p:(ya + 1) * p, xa * p:(xa + 1) * p] = v[..., yb * p:(yb + 1) * p, xb * p:(xb + 1) * p]
-    out[..., yb * p:(yb + 1) * p, xb * p:(xb + 1) * p] = v[..., ya * p:(ya + 1) * p, xa * p:(xa + 1) * p]
+    out[..., ya * p : (ya + 1) * p, xa * p : (xa + 1) * p] = v[..., yb * p : (yb + 1) * p, xb * p : (xb + 1) * p]
+    out[..., yb * p : (yb + 1) * p, xb * p : (xb + 1) * p] = v[..., ya * p : (ya + 1) * p, xa * p : (xa + 1) * p]
     return out
 
 
@@ -171,8 +177,11 @@ def test_single_modality_ablation_ignores_the_other_stream(modalities: str) -> N
     v, t = torch.randn(1, 3, 32, 32), torch.randn(1, 3, 32, 32)
     with torch.no_grad():
         a = model(v, t)["embedding"]
-        b = model(v, torch.randn_like(t))["embedding"] if modalities == "visual" else model(torch.randn_like(v), t)[
-            "embedding"]
+        b = (
+            model(v, torch.randn_like(t))["embedding"]
+            if modalities == "visual"
+            else model(torch.randn_like(v), t)["embedding"]
+        )
     torch.testing.assert_close(a, b)
     assert model.cfg.num_tokens == 1 + 16
 

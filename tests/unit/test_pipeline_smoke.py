@@ -17,16 +17,39 @@ from vitapes_bundle.bundle import load_bundle
 @pytest.mark.slow
 def test_tiny_train_export_evaluate(synth_dir: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
-    common = ["--data", str(synth_dir), "--out", str(run), "--preset", "tiny", "--batch-size", "8",
-              "--warmup-steps", "2", "--threads", "1"]
+    common = [
+        "--data",
+        str(synth_dir),
+        "--out",
+        str(run),
+        "--preset",
+        "tiny",
+        "--batch-size",
+        "8",
+        "--warmup-steps",
+        "2",
+        "--threads",
+        "1",
+    ]
     cli(["train", *common, "--steps", "4"])
     assert (run / "last.safetensors").exists()
     assert (run / "final.safetensors").exists()
     cli(["train", *common, "--steps", "6"])  # resumes from last.* at step 4
     assert json.loads((run / "final.json").read_text())["step"] == 6
     bundle_dir = tmp_path / "bundle"
-    cli(["export", "--checkpoint", str(run / "final.safetensors"), "--out", str(bundle_dir),
-         "--references-data", str(synth_dir), "--per-class", "1"])
+    cli(
+        [
+            "export",
+            "--checkpoint",
+            str(run / "final.safetensors"),
+            "--out",
+            str(bundle_dir),
+            "--references-data",
+            str(synth_dir),
+            "--per-class",
+            "1",
+        ]
+    )
     bundle = load_bundle(bundle_dir)
     assert bundle.manifest.architecture.preset == "tiny"
     assert len(bundle.references.ids) > 0
@@ -56,14 +79,36 @@ def test_the_feel_split_names_the_generators_eight_twin_categories() -> None:
 
 @pytest.mark.slow
 def test_mae_and_linear_probe_modes_run(synth_dir: Path, tmp_path: Path) -> None:
-    common = ["--data", str(synth_dir), "--preset", "tiny", "--batch-size", "8", "--warmup-steps", "1",
-              "--threads", "1", "--steps", "2"]
+    common = [
+        "--data",
+        str(synth_dir),
+        "--preset",
+        "tiny",
+        "--batch-size",
+        "8",
+        "--warmup-steps",
+        "1",
+        "--threads",
+        "1",
+        "--steps",
+        "2",
+    ]
     cli(["train", *common, "--out", str(tmp_path / "sup")])
     assert json.loads((tmp_path / "sup" / "final.json").read_text())["step"] == 2
     cli(["train", *common, "--out", str(tmp_path / "mae"), "--mode", "mae"])
     # the paper's SSL protocol: MAE-pretrained encoder, frozen, plus linear heads
-    cli(["train", *common, "--out", str(tmp_path / "probe"), "--mode", "linear-probe",
-         "--init", str(tmp_path / "mae" / "final.safetensors")])
+    cli(
+        [
+            "train",
+            *common,
+            "--out",
+            str(tmp_path / "probe"),
+            "--mode",
+            "linear-probe",
+            "--init",
+            str(tmp_path / "mae" / "final.safetensors"),
+        ]
+    )
     from model_export.train import load_checkpoint
 
     probe, _ = load_checkpoint(tmp_path / "probe" / "final")

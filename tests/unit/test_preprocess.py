@@ -94,12 +94,15 @@ def test_truncated_jpeg(rgb: np.ndarray) -> None:
         decode_image(data[:40])
 
 
-@pytest.mark.parametrize(("data", "name"), [
-    (b"GIF89a\x01\x00\x01\x00\x00\x00\x00;", "GIF"),
-    (b"II*\x00\x08\x00\x00\x00" + b"\x00" * 16, "TIFF"),
-    (b'<?xml version="1.0"?><svg xmlns="http://www.w3.org/2000/svg"/>', "SVG"),
-    (b'<svg width="10" height="10"></svg>', "SVG"),
-])
+@pytest.mark.parametrize(
+    ("data", "name"),
+    [
+        (b"GIF89a\x01\x00\x01\x00\x00\x00\x00;", "GIF"),
+        (b"II*\x00\x08\x00\x00\x00" + b"\x00" * 16, "TIFF"),
+        (b'<?xml version="1.0"?><svg xmlns="http://www.w3.org/2000/svg"/>', "SVG"),
+        (b'<svg width="10" height="10"></svg>', "SVG"),
+    ],
+)
 def test_unsupported_formats_are_named(data: bytes, name: str) -> None:
     with pytest.raises(UnsupportedImage, match=name):
         decode_image(data)
@@ -113,8 +116,10 @@ def test_byte_limit(rgb: np.ndarray) -> None:
 
 def png_bomb(width: int, height: int) -> bytes:
     """A few-KB PNG whose header declares width x height grey pixels (all zeros, deflated)."""
+
     def chunk(kind: bytes, payload: bytes) -> bytes:
         return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
     compressor = zlib.compressobj(9)
     row = b"\x00" * (width + 1)
@@ -139,13 +144,16 @@ def test_jpeg_header_size_without_decoding(rgb: np.ndarray) -> None:
         decode_image(data, ImageLimits(max_pixels=500_000))
 
 
-@pytest.mark.parametrize(("size", "fit", "factor"), [
-    ((640, 480), (224, 224), 2),  # a GelSight frame for the default model
-    ((640, 480), (64, 64), 4),
-    ((4000, 3000), (224, 224), 8),
-    ((320, 240), (224, 224), 1),  # the camera frame: already close to the input
-    ((640, 200), (224, 224), 1),  # one axis too short
-])
+@pytest.mark.parametrize(
+    ("size", "fit", "factor"),
+    [
+        ((640, 480), (224, 224), 2),  # a GelSight frame for the default model
+        ((640, 480), (64, 64), 4),
+        ((4000, 3000), (224, 224), 8),
+        ((320, 240), (224, 224), 1),  # the camera frame: already close to the input
+        ((640, 200), (224, 224), 1),  # one axis too short
+    ],
+)
 def test_dct_reduction_never_goes_below_the_input(size: tuple[int, int], fit: tuple[int, int], factor: int) -> None:
     assert dct_reduction(*size, fit) == factor
 

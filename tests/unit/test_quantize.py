@@ -67,16 +67,24 @@ def test_a_tampered_int8_file_is_refused(int8_bundle: tuple[Path, dict], tmp_pat
         load_bundle(copy)
 
 
-@pytest.mark.parametrize(("runtime", "precision"), [("onnxruntime", "int8"), ("openvino", "int8"),
-                                                    ("openvino", "bf16"), ("openvino", "fp32")])
+@pytest.mark.parametrize(
+    ("runtime", "precision"),
+    [("onnxruntime", "int8"), ("openvino", "int8"), ("openvino", "bf16"), ("openvino", "fp32")],
+)
 def test_each_engine_agrees_with_fp32(int8_bundle: tuple[Path, dict], runtime: str, precision: str) -> None:
     bundle = load_bundle(int8_bundle[0])
     rng = np.random.default_rng(0)
-    inputs = {"visual": rng.standard_normal((3, 3, 32, 32)).astype(np.float32),
-              "tactile": rng.standard_normal((3, 3, 32, 32)).astype(np.float32)}
+    inputs = {
+        "visual": rng.standard_normal((3, 3, 32, 32)).astype(np.float32),
+        "tactile": rng.standard_normal((3, 3, 32, 32)).astype(np.float32),
+    }
     fp32, _ = open_engine(Settings(model_dir=bundle.path, runtime="onnxruntime", precision="fp32"), bundle)
-    engine, choice = open_engine(Settings(model_dir=bundle.path, runtime=runtime, precision=precision,
-                                          max_batch_size=4, max_pairs_per_request=4), bundle)
+    engine, choice = open_engine(
+        Settings(
+            model_dir=bundle.path, runtime=runtime, precision=precision, max_batch_size=4, max_pairs_per_request=4
+        ),
+        bundle,
+    )
     assert (choice.runtime, choice.precision) == (runtime, precision)
     a, b = fp32.infer(inputs)["embedding"], engine.infer(inputs)["embedding"]
     assert b.shape == a.shape == (3, 32)

@@ -82,11 +82,17 @@ def _edit(folder: Path, edit) -> None:  # type: ignore[no-untyped-def]
     (folder / "manifest.json").write_text(json.dumps(manifest))
 
 
-@pytest.mark.parametrize(("edit", "message"), [
-    (lambda m: m["files"].pop("sensors/gelsight_mini.png"), "frames.gelsight_mini' .* not listed in 'files'"),
-    (lambda m: m["preprocess"]["tactile_reference"].update(trained_on="digit"), "'trained_on' 'digit' has no entry"),
-    (lambda m: m["preprocess"]["tactile_reference"]["frames"].update({"a b": "x.png"}), "must match"),
-])
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda m: m["files"].pop("sensors/gelsight_mini.png"), "frames.gelsight_mini' .* not listed in 'files'"),
+        (
+            lambda m: m["preprocess"]["tactile_reference"].update(trained_on="digit"),
+            "'trained_on' 'digit' has no entry",
+        ),
+        (lambda m: m["preprocess"]["tactile_reference"]["frames"].update({"a b": "x.png"}), "must match"),
+    ],
+)
 def test_a_broken_reference_entry_names_the_field(reference_bundle: Path, edit, message: str) -> None:  # type: ignore[no-untyped-def]
     _edit(reference_bundle, edit)
     with pytest.raises(BundleError, match=message):
@@ -95,8 +101,12 @@ def test_a_broken_reference_entry_names_the_field(reference_bundle: Path, edit, 
 
 def test_a_frame_that_is_not_an_image_is_refused(reference_bundle: Path) -> None:
     (reference_bundle / "sensors" / "gelsight_mini.png").write_bytes(b"not an image")
-    _edit(reference_bundle, lambda m: m["files"].update(
-        {"sensors/gelsight_mini.png": {"sha256": sha256_of(reference_bundle / "sensors" / "gelsight_mini.png")}}))
+    _edit(
+        reference_bundle,
+        lambda m: m["files"].update(
+            {"sensors/gelsight_mini.png": {"sha256": sha256_of(reference_bundle / "sensors" / "gelsight_mini.png")}}
+        ),
+    )
     with pytest.raises(BundleError, match="gelsight_mini.png: not a usable sensor frame"):
         load_bundle(reference_bundle)
 
@@ -129,8 +139,17 @@ def test_training_on_difference_frames_exports_a_bundle_with_its_frames(synth_di
 
     write_no_contact_frame("gelsight", tmp_path / "gelsight.png")
     write_no_contact_frame("gelsight_mini", tmp_path / "mini.png")
-    opts = TrainOptions(data=synth_dir, out=tmp_path / "run", steps=2, batch_size=4, warmup_steps=1,
-                        save_every=1, progress=False, tactile_reference=tmp_path / "gelsight.png", sensor_aug=0.5)
+    opts = TrainOptions(
+        data=synth_dir,
+        out=tmp_path / "run",
+        steps=2,
+        batch_size=4,
+        warmup_steps=1,
+        save_every=1,
+        progress=False,
+        tactile_reference=tmp_path / "gelsight.png",
+        sensor_aug=0.5,
+    )
     final = train(tiny(), opts)
     model, meta = load_checkpoint(final.with_suffix(".safetensors"))
     tactile = meta["inputs"]["tactile"]

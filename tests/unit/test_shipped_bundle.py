@@ -41,14 +41,16 @@ def fresh_both_sensors(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Pa
     folders = {}
     for sensor in ("gelsight", "gelsight_mini"):
         folders[sensor] = tmp_path_factory.mktemp(sensor)
-        generate(folders[sensor], n=400, seed=4243, sensor=sensor, contacts=4, test_fraction=0.5,
-                 workers=2, progress=False)
+        generate(
+            folders[sensor], n=400, seed=4243, sensor=sensor, contacts=4, test_fraction=0.5, workers=2, progress=False
+        )
     return folders
 
 
 @pytest.mark.slow
-def test_shipped_bundle_holds_its_card_on_each_sensor(shipped_bundle: Path,
-                                                      fresh_both_sensors: dict[str, Path]) -> None:
+def test_shipped_bundle_holds_its_card_on_each_sensor(
+    shipped_bundle: Path, fresh_both_sensors: dict[str, Path]
+) -> None:
     """Trained on GelSight frames only: same-sensor and GelSight Mini figures both hold on pairs of
     instances the model never saw, within the stated margins of the manifest's (the card's) figures."""
     bundle = load_bundle(shipped_bundle)
@@ -67,8 +69,9 @@ def test_shipped_bundle_holds_its_card_on_each_sensor(shipped_bundle: Path,
     refs, ref_labels = run("gelsight", "train")
     measured = {}
     for sensor, (head_key, zs_key) in {
-            "gelsight": ("category_top1", "zero_shot_top1_same_sensor"),
-            "gelsight_mini": ("cross_sensor_category_top1", "zero_shot_top1_cross_sensor")}.items():
+        "gelsight": ("category_top1", "zero_shot_top1_same_sensor"),
+        "gelsight_mini": ("cross_sensor_category_top1", "zero_shot_top1_cross_sensor"),
+    }.items():
         out, labels = run(sensor, "test")
         measured[head_key] = top1(out[category], labels)
         measured[zs_key] = zero_shot(out[emb], labels, refs[emb], ref_labels)
@@ -93,8 +96,13 @@ def test_shipped_bundle_scores_within_margin_of_its_card(shipped_bundle: Path, f
 def test_model_card_reports_the_manifest_metrics(shipped_bundle: Path) -> None:
     metrics = json.loads((shipped_bundle / "manifest.json").read_text())["training"]["metrics"]
     card = (shipped_bundle / "MODEL_CARD.md").read_text()
-    for key in ("category_top1", "hardness_top1", "texture_top1", "zero_shot_top1_same_sensor",
-                "zero_shot_top1_cross_sensor"):
+    for key in (
+        "category_top1",
+        "hardness_top1",
+        "texture_top1",
+        "zero_shot_top1_same_sensor",
+        "zero_shot_top1_cross_sensor",
+    ):
         shown = f"{100 * metrics[key]:.1f}"
         assert re.search(rf"\b{re.escape(shown)}\b", card), f"{key} = {shown}% is not in MODEL_CARD.md"
     assert np.isfinite(list(metrics.values())).all()

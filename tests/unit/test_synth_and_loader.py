@@ -167,8 +167,9 @@ def test_located_data_trains_with_one_warp_for_both_streams(tmp_path: Path) -> N
     def sides_agree(tied: bool) -> torch.Tensor:
         opts = TrainOptions(data=tmp_path, out=tmp_path, tied_geometry=tied)
         v, t = augment_pair(spot.clone(), spot.clone(), None, specs[1], torch.Generator().manual_seed(0), opts)
-        return (v[:, 0, :, :16].sum((1, 2)) > v[:, 0, :, 16:].sum((1, 2))) == \
-            (t[:, 0, :, :16].sum((1, 2)) > t[:, 0, :, 16:].sum((1, 2)))
+        return (v[:, 0, :, :16].sum((1, 2)) > v[:, 0, :, 16:].sum((1, 2))) == (
+            t[:, 0, :, :16].sum((1, 2)) > t[:, 0, :, 16:].sum((1, 2))
+        )
 
     assert bool(sides_agree(tied=True).all())
     assert not bool(sides_agree(tied=False).all())  # independent flips: some pairs disagree
@@ -182,8 +183,9 @@ def test_halves_layout_keeps_the_contact_clear_of_a_middle_seam() -> None:
         visual, _ = render_located(sample, "gelsight", np.random.default_rng(i), halves)
         assert (visual[:, 160] == 40).all()  # the grey seam line at 50% of 320 px
     default = render_located(plan_samples(1, seed=4, contacts=1)[0], "gelsight", np.random.default_rng(2))
-    again = render_located(plan_samples(1, seed=4, contacts=1)[0], "gelsight", np.random.default_rng(2),
-                           LOCATED_LAYOUTS["jittered"])
+    again = render_located(
+        plan_samples(1, seed=4, contacts=1)[0], "gelsight", np.random.default_rng(2), LOCATED_LAYOUTS["jittered"]
+    )
     assert np.array_equal(default[0], again[0])  # the default layout is jittered
 
 
@@ -195,8 +197,9 @@ def test_halves_left_layout_always_touches_the_left_surface(monkeypatch: pytest.
     centres: list[tuple[float, float]] = []
     render_tactile = synth.render_tactile
 
-    def recording(inst: synth.Instance, rng: np.random.Generator, sensor: str,
-                  centre: tuple[float, float] | None = None) -> np.ndarray:
+    def recording(
+        inst: synth.Instance, rng: np.random.Generator, sensor: str, centre: tuple[float, float] | None = None
+    ) -> np.ndarray:
         assert centre is not None
         centres.append(centre)
         return render_tactile(inst, rng, sensor, centre)
@@ -205,8 +208,7 @@ def test_halves_left_layout_always_touches_the_left_surface(monkeypatch: pytest.
     moved = 0
     for i, sample in enumerate(plan_samples(6, seed=5, contacts=1)):
         either = synth.render_located(sample, "gelsight", np.random.default_rng(i), synth.LOCATED_LAYOUTS["halves"])
-        left = synth.render_located(sample, "gelsight", np.random.default_rng(i),
-                                    synth.LOCATED_LAYOUTS["halves-left"])
+        left = synth.render_located(sample, "gelsight", np.random.default_rng(i), synth.LOCATED_LAYOUTS["halves-left"])
         assert 0.3 <= centres[-1][1] <= 0.4  # the contact in the left half, 10% clear of the seam
         assert (left[0][:, 160] == 40).all()  # the seam stays in the middle
         moved += not np.array_equal(either[0], left[0])
@@ -229,8 +231,14 @@ def test_twins_first_draws_only_the_twin_feel_categories(tmp_path: Path) -> None
     n = 200
     categories = np.arange(n) % len(CATEGORY_NAMES)
     frames = np.zeros((n, 32, 32, 3), np.uint8)
-    data = PairSet([str(i) for i in range(n)], [str(i) for i in range(n)], frames, frames,
-                   {"category": categories}, {"category": list(CATEGORY_NAMES)})
+    data = PairSet(
+        [str(i) for i in range(n)],
+        [str(i) for i in range(n)],
+        frames,
+        frames,
+        {"category": categories},
+        {"category": list(CATEGORY_NAMES)},
+    )
     specs = specs_for(preset("tiny"))
     batches = twin_pairs(data, specs, TrainOptions(data=tmp_path, out=tmp_path, batch_size=16, twins_first=10))
     drawn = np.concatenate([batches.next()[2]["category"].numpy() for _ in range(20)])

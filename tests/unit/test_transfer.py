@@ -30,9 +30,15 @@ def trained_like_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.05)
     specs = specs_for(model.cfg)
-    meta = {"labels": {"category": [f"class{i}" for i in range(20)], "hardness": ["hard", "soft"],
-                       "texture": ["smooth", "rough"]},
-            "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__}, "data": "random"}
+    meta = {
+        "labels": {
+            "category": [f"class{i}" for i in range(20)],
+            "hardness": ["hard", "soft"],
+            "texture": ["smooth", "rough"],
+        },
+        "inputs": {"visual": specs[0].__dict__, "tactile": specs[1].__dict__},
+        "data": "random",
+    }
     out = tmp_path_factory.mktemp("bundles") / "tiny-trained"
     export_bundle(model, meta, out, name="tiny-trained", version="0.0.2")
     return out
@@ -96,9 +102,15 @@ def test_sensor_augment_changes_the_look_but_keeps_shape_and_range() -> None:
 
 def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
     recipe = Recipe(data="d", eval_data="e", cross_data="c", out="o")
-    row = {"category_top1": 0.9, "hardness_top1": 0.95, "texture_top1": 0.97,
-           "zero_shot_top1_same_sensor": 0.8, "zero_shot_top1_cross_sensor": 0.6,
-           "mask_0.4": 0.85, "mask_1.0": 0.5}
+    row = {
+        "category_top1": 0.9,
+        "hardness_top1": 0.95,
+        "texture_top1": 0.97,
+        "zero_shot_top1_same_sensor": 0.8,
+        "zero_shot_top1_cross_sensor": 0.6,
+        "mask_0.4": 0.85,
+        "mask_1.0": 0.5,
+    }
     text = table(recipe, {(ARMS[0].name, 0): row, (ARMS[0].name, 1): {**row, "category_top1": 0.8}})
     assert "| both learned (reference) | 2/2 | 85.0 (80.0-90.0) | - | - |" in text  # no twin split in row
     assert text.count("not run") == 9 * (len(ARMS) - 1)
@@ -107,14 +119,18 @@ def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
     assert train[train.index("--seed") + 1] == "1"
     assert "--init" not in train
     assert train[train.index("--threads") + 1] == "2"
-    located = row_values({"category_top1": 0.7, "category_top1_by_feel": {"twins": 0.5, "others": 0.83},
-                          "tactile_masking_category_top1": {"0.4": 0.6, "1.0": 0.2}})
+    located = row_values(
+        {
+            "category_top1": 0.7,
+            "category_top1_by_feel": {"twins": 0.5, "others": 0.83},
+            "tactile_masking_category_top1": {"0.4": 0.6, "1.0": 0.2},
+        }
+    )
     assert "| both learned (reference) | 1/2 | 70.0 | 50.0 | 83.0 |" in table(recipe, {(ARMS[0].name, 0): located})
 
 
 def test_a_two_stage_curriculum_trains_the_first_stage_unaugmented_then_starts_from_it() -> None:
-    recipe = Recipe(data="d", eval_data="e", cross_data="c", out="o", first_stage_data="left",
-                    first_stage_steps=300)
+    recipe = Recipe(data="d", eval_data="e", cross_data="c", out="o", first_stage_data="left", first_stage_steps=300)
     first, second, export, _ = recipe.commands(ARMS[3], 0)
     assert first[first.index("--data") + 1] == "left"
     assert first[first.index("--out") + 1] == "o/neither-s0/stage1"
@@ -144,18 +160,30 @@ def test_training_curves_split_a_curriculum_log_into_its_stages() -> None:
 def test_curves_table_reports_each_run_with_its_test_figures(tmp_path: Path) -> None:
     run = tmp_path / "neither-s0"
     run.mkdir()
-    (run / "log.txt").write_text("".join(train_log_line(20 * i, 0.875) for i in range(1, 41))
-                                 + "".join(train_log_line(20 * i, 1.0) for i in range(1, 301)))
-    (run / "eval.json").write_text(json.dumps({"category_top1": 0.9, "category_top1_by_feel": {"twins": 0.998},
-                                               "tactile_masking_category_top1": {"1.0": 0.477}}))
+    (run / "log.txt").write_text(
+        "".join(train_log_line(20 * i, 0.875) for i in range(1, 41))
+        + "".join(train_log_line(20 * i, 1.0) for i in range(1, 301))
+    )
+    (run / "eval.json").write_text(
+        json.dumps(
+            {
+                "category_top1": 0.9,
+                "category_top1_by_feel": {"twins": 0.998},
+                "tactile_masking_category_top1": {"1.0": 0.477},
+            }
+        )
+    )
     assert "| neither-s0 | 87.5 | 200 (of 6000) | 100.0 | 99.8 | 47.7 |" in curves_table(tmp_path)
 
 
 def test_init_energy_shows_fixed_tables_swamping_the_tokens() -> None:
     assert arm_config(ARMS[-1]) == {"local_pe": "sinusoidal", "global_pe": "sinusoidal", "sinusoid_scale": 0.028}
-    rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:]
-            for line in init_energy(Recipe(data="d", eval_data="e", cross_data="c", out="o", preset="tiny",
-                                           img_size=32)).splitlines()[2:]}
+    rows = {
+        line.split(" | ")[0].strip("| "): line.split(" | ")[1:]
+        for line in init_energy(
+            Recipe(data="d", eval_data="e", cross_data="c", out="o", preset="tiny", img_size=32)
+        ).splitlines()[2:]
+    }
     assert set(rows) == {a.name for a in ARMS}
     share = {name: float(cells[1].strip(" |")) for name, cells in rows.items()}
     assert share["sinusoidal local and global"] < 0.1 < share["both learned (reference)"]  # amplitude-1 tables
