@@ -66,6 +66,11 @@ class Settings(BaseSettings):
         description="ONNX Runtime execution providers, comma-separated, "
         "or 'auto' (TensorRT/CUDA when this build has them, else CPU)",
     )
+    engine_probe: Literal["auto", "cached", "always", "off"] = Field(
+        "auto",
+        description="auto: time the candidate engines at start-up unless this machine's measurements are "
+        "cached in data_dir; cached: only use cached ones; always: time them at every start; off: the ranking",
+    )
     intra_op_threads: int = Field(0, ge=0, description="engine threads; 0 = the runtime's default (all cores)")
     engine_workers: int = Field(1, ge=1, description="batches computed concurrently (OpenVINO: streams)")
     decode_threads: int = Field(0, ge=0, description="image decoding threads; 0 = the cores given to the process")

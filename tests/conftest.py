@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import uuid
 from collections.abc import Iterator
@@ -14,6 +15,11 @@ import pytest
 from service.settings import DEFAULT_MODEL_DIR
 from tests.helpers import encode
 from tests.support.postgres import PostgresServer, pgvector_bin_dir
+
+# The engine probe times every candidate engine when a server starts (seconds each), and the tests
+# start dozens of servers with fresh data dirs: they serve the ranking's choice unless a test asks
+# for the probe (tests/e2e/test_engine_probe.py, tests/unit/test_engine_probe.py).
+os.environ.setdefault("VITAPES_ENGINE_PROBE", "off")
 
 
 @pytest.fixture(scope="session")

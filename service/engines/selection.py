@@ -1,10 +1,12 @@
 """Which runtime and precision to serve: the settings, the bundle's verified precisions, this machine.
 
-`auto` walks a ranking, fastest first on this kind of hardware (measured: docs/performance.md), and
-takes the first combination that this process can run and that the bundle marks as verified, i.e.
+`auto` serves a combination that this process can run and that the bundle marks as verified, i.e.
 whose measured agreement with ONNX Runtime fp32 meets the accuracy gate (vitapes_bundle.bundle.GATE).
-fp32 on ONNX Runtime is the reference and always allowed. An explicit runtime/precision is honoured
-even when unverified (with a warning); an impossible one is refused with a message that says why.
+Which of them: the fastest measured on this machine (service.engines.probe; VITAPES_ENGINE_PROBE),
+or, where nothing is measured, the first of a ranking per CPU class. CPU flags only prune what
+cannot run. fp32 on ONNX Runtime is the reference and always allowed. An explicit runtime/precision
+is honoured even when unverified (with a warning); an impossible one is refused with a message that
+says why.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from service.engines.base import Engine
+from service.engines.probe import CACHE_FILE, Measurement, cache_key, pick, probe, read_cache, write_cache
 from service.settings import Settings
 from vitapes_bundle.bundle import Bundle
 
@@ -60,6 +63,7 @@ class Choice:
     model_path: Path
     verified: bool
     reason: str
+    measurements: tuple[Measurement, ...] = ()  # the probe's table, when auto measured
 
 
 def openvino_installed() -> bool:
@@ -113,9 +117,12 @@ def _gpu_available(settings: Settings) -> bool:
     return settings.providers.strip().lower() != "cpu" and bool(gpu_providers())
 
 
-def _auto(settings: Settings, bundle: Bundle) -> Choice:
+def candidates(settings: Settings, bundle: Bundle) -> tuple[list[tuple[str, str]], list[str], bool]:
+    """What `auto` may serve, in ranking order; why each other combination was skipped; whether a
+    GPU provider decides."""
     flags = _cpu_flags()
     gpu = _gpu_available(settings)
+    found: list[tuple[str, str]] = []
     skipped: list[str] = []
     for runtime, precision in ranking(flags, gpu):
         if settings.runtime not in ("auto", runtime) or settings.precision not in ("auto", precision):
@@ -126,26 +133,35 @@ def _auto(settings: Settings, bundle: Bundle) -> Choice:
         if why is None and not bundle.verified(runtime, precision):
             why = f"the bundle does not mark {runtime} {precision} as verified (accuracy gate)"
         if why is None:
-            where = "a GPU provider is present" if gpu else "CPU"
-            skip = f"; skipped: {'; '.join(skipped)}" if skipped else ""
-            return Choice(
-                runtime,
-                precision,
-                bundle.file_for(precision),
-                True,
-                f"auto: fastest verified combination on this machine ({where}){skip}",
-            )
-        skipped.append(f"{runtime} {precision}: {why}")
-    raise ValueError(
-        f"no engine fits VITAPES_RUNTIME={settings.runtime} VITAPES_PRECISION={settings.precision}: "
-        + "; ".join(skipped)
-    )
+            found.append((runtime, precision))
+        else:
+            skipped.append(f"{runtime} {precision}: {why}")
+    if not found:
+        raise ValueError(
+            f"no engine fits VITAPES_RUNTIME={settings.runtime} VITAPES_PRECISION={settings.precision}: "
+            + "; ".join(skipped)
+        )
+    return found, skipped, gpu
 
 
-def choose(settings: Settings, bundle: Bundle) -> Choice:
-    """The runtime and precision to serve, and why."""
+def _auto(settings: Settings, bundle: Bundle, measurements: list[Measurement] | None) -> Choice:
+    found, skipped, gpu = candidates(settings, bundle)
+    skip = f"; skipped: {'; '.join(skipped)}" if skipped else ""
+    measured = [m for m in measurements or [] if (m.runtime, m.precision) in found]
+    if measured:
+        winner, why = pick(measured)
+        runtime, precision, reason = winner.runtime, winner.precision, f"auto, {why}"
+    else:
+        (runtime, precision), where = found[0], "a GPU provider is present" if gpu else "CPU"
+        reason = f"auto: first verified combination of the ranking for this machine ({where}), not measured"
+    return Choice(runtime, precision, bundle.file_for(precision), True, reason + skip, tuple(measured))
+
+
+def choose(settings: Settings, bundle: Bundle, measurements: list[Measurement] | None = None) -> Choice:
+    """The runtime and precision to serve, and why: with `measurements` (the probe's), auto serves
+    the measured winner among the combinations it may serve; without, the ranking's first."""
     if settings.runtime == "auto" or settings.precision == "auto":
-        return _auto(settings, bundle)
+        return _auto(settings, bundle, measurements)
     runtime, precision = settings.runtime, settings.precision
     why = runnable(runtime, precision, bundle)
     if why is not None:
@@ -158,29 +174,73 @@ def choose(settings: Settings, bundle: Bundle) -> Choice:
     )
 
 
-def open_engine(settings: Settings, bundle: Bundle) -> tuple[Engine, Choice]:
-    choice = choose(settings, bundle)
-    engine: Engine
-    if choice.runtime == "openvino":
+def _open(settings: Settings, bundle: Bundle, runtime: str, precision: str) -> Engine:
+    model_path = bundle.file_for(precision)
+    if runtime == "openvino":
         from service.engines.openvino_engine import OpenVinoEngine
 
-        engine = OpenVinoEngine(
+        return OpenVinoEngine(
             bundle,
-            choice.model_path,
-            choice.precision,
+            model_path,
+            precision,
             settings.intra_op_threads,
             settings.max_batch_size,
             streams=settings.engine_workers,
         )
-    else:
-        from service.engines.onnxruntime_engine import OnnxRuntimeEngine, resolve_providers
+    from service.engines.onnxruntime_engine import OnnxRuntimeEngine, resolve_providers
 
-        engine = OnnxRuntimeEngine(
-            bundle,
-            choice.model_path,
-            choice.precision,
-            resolve_providers(settings.providers),
-            settings.intra_op_threads,
-        )
+    return OnnxRuntimeEngine(
+        bundle, model_path, precision, resolve_providers(settings.providers), settings.intra_op_threads
+    )
+
+
+def _measurements(settings: Settings, bundle: Bundle) -> list[Measurement] | None:
+    """The probe's table for this machine: cached, or measured now, as VITAPES_ENGINE_PROBE says.
+    None where nothing is measured: probe off, an explicit runtime and precision, a GPU, or a
+    single candidate."""
+    if settings.engine_probe == "off" or not (settings.runtime == "auto" or settings.precision == "auto"):
+        return None
+    found, _, gpu = candidates(settings, bundle)
+    if gpu or len(found) < 2:
+        return None
+    key = cache_key(settings, bundle)
+    cached = read_cache(settings, key) if settings.engine_probe != "always" else None
+    if cached is not None and {(m.runtime, m.precision) for m in cached} >= set(found):
+        logger.info("engine probe: the cached measurements of this machine (%s)", settings.data_dir / CACHE_FILE)
+        return cached
+    if settings.engine_probe == "cached":
+        logger.info("engine probe: nothing cached for this machine and VITAPES_ENGINE_PROBE=cached: the ranking")
+        return None
+    logger.info("engine probe: timing %d combinations at batch 1 and %d", len(found), settings.max_batch_size)
+    measured = probe(found, lambda r, p: _open(settings, bundle, r, p), bundle, settings.max_batch_size)
+    write_cache(settings, key, measured)
+    return measured
+
+
+def _warn_if_measured_slower(settings: Settings, bundle: Bundle, choice: Choice) -> None:
+    """An explicit runtime and precision that this machine's cached table shows losing to another."""
+    cached = read_cache(settings, cache_key(settings, bundle))
+    mine = next((m for m in cached or [] if (m.runtime, m.precision) == (choice.runtime, choice.precision)), None)
+    if cached and mine is not None:
+        winner, _ = pick(cached)
+        if winner != mine:
+            logger.warning(
+                "serving %s %s as set, although this machine measured %s %s faster (%s against %s pairs/s at "
+                "the max batch; %s)",
+                choice.runtime,
+                choice.precision,
+                winner.runtime,
+                winner.precision,
+                winner.max_batch_pairs_per_s,
+                mine.max_batch_pairs_per_s,
+                settings.data_dir / CACHE_FILE,
+            )
+
+
+def open_engine(settings: Settings, bundle: Bundle) -> tuple[Engine, Choice]:
+    choice = choose(settings, bundle, _measurements(settings, bundle))
+    if settings.runtime != "auto" and settings.precision != "auto":
+        _warn_if_measured_slower(settings, bundle, choice)
+    engine = _open(settings, bundle, choice.runtime, choice.precision)
     logger.info("engine: %s %s (%s)", choice.runtime, choice.precision, choice.reason)
     return engine, choice

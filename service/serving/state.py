@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from service.engines import Choice, Engine
@@ -44,6 +44,7 @@ class Loaded:
             **self.engine.info(),
             "verified": self.choice.verified,
             "reason": self.choice.reason,
+            "measured": [asdict(m) for m in self.choice.measurements],
             "accuracy_gate": gate,
         }
 

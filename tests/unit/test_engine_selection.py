@@ -131,7 +131,8 @@ def test_int8_runs_without_vnni_and_bf16_needs_its_instructions(
     )
     auto = choose(settings(), b)
     assert (auto.runtime, auto.precision) == ("onnxruntime", "fp32")  # ahead of openvino int8 on AVX2
-    assert "instructions" not in auto.reason
+    assert "int8 instructions" not in auto.reason
+    assert "openvino bf16: this CPU has no bf16 instructions" in auto.reason
     pinned = choose(settings(precision="int8"), b)
     assert (pinned.runtime, pinned.precision, pinned.verified) == ("openvino", "int8", True)
     with pytest.raises(ValueError, match="no bf16 instructions"):

@@ -1,0 +1,169 @@
+"""Measuring which engine is fastest on this machine: the probe behind VITAPES_ENGINE_PROBE.
+
+`auto` opens each combination the selection left standing (runnable here, verified by the bundle),
+times it at batch 1 and at the max batch, and serves the one with the most pairs/s at the max batch
+among those whose batch-1 latency is within LATENCY_SLACK of the best batch-1 latency: a lone
+robot client is not made to wait for throughput it does not need. The table is cached in the data
+dir, keyed by what decides the figures (CPU model, cores given to the process, the bundle's model
+sums, runtime versions, batch size, threads), so a restart on the same machine skips the probe.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.engines.base import Engine
+from service.settings import Settings, cores_available
+from vitapes_bundle.bundle import Bundle
+
+logger = logging.getLogger(__name__)
+
+CACHE_FILE = "engine-probe.json"
+LATENCY_SLACK = 1.2  # batch-1 latency may be this much above the best one
+BATCH1_CALLS = 5  # timed calls per size, after one untimed call (allocation, kernel choice)
+MAX_BATCH_CALLS = 3
+
+
+@dataclass(frozen=True)
+class Measurement:
+    runtime: str
+    precision: str
+    batch1_ms: float  # median latency of one pair
+    max_batch_pairs_per_s: float  # median throughput at the max batch
+
+
+def cpu_model() -> str:
+    """The CPU's model name as /proc/cpuinfo (lscpu) says it, else what the platform says."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def runtime_versions() -> dict[str, str]:
+    import onnxruntime
+
+    versions = {"onnxruntime": onnxruntime.__version__}
+    try:
+        import openvino
+
+        versions["openvino"] = openvino.get_version()
+    except ImportError:
+        pass
+    return versions
+
+
+def cache_key(settings: Settings, bundle: Bundle) -> dict[str, Any]:
+    """Everything the measured figures depend on; a cached table is used only when all of it matches."""
+    files = bundle.manifest.files
+    models = sorted({"model.onnx", *(p.file for p in bundle.manifest.precisions.values())})
+    return {
+        "cpu": cpu_model(),
+        "cores": cores_available(),
+        "models": {name: files[name].sha256 for name in models if name in files},
+        "runtimes": runtime_versions(),
+        "max_batch_size": settings.max_batch_size,
+        "intra_op_threads": settings.intra_op_threads,
+        "engine_workers": settings.engine_workers,
+    }
+
+
+def read_cache(settings: Settings, key: dict[str, Any]) -> list[Measurement] | None:
+    path = settings.data_dir / CACHE_FILE
+    try:
+        cached = json.loads(path.read_text())
+        if cached.get("key") != key:
+            return None
+        return [Measurement(**m) for m in cached["measurements"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def write_cache(settings: Settings, key: dict[str, Any], measurements: list[Measurement]) -> None:
+    """Atomically (a crash leaves the old file or none); a read-only data dir only costs a re-probe."""
+    path = settings.data_dir / CACHE_FILE
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps({"key": key, "measurements": [asdict(m) for m in measurements]}, indent=1))
+        os.replace(tmp, path)
+    except OSError as exc:
+        logger.warning("engine probe: could not cache the measurements in %s (%s)", path, exc)
+
+
+def _inputs(bundle: Bundle, batch: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(0)
+    channels = bundle.manifest.architecture.tactile_channels
+    return {
+        "visual": rng.standard_normal((batch, 3, *bundle.visual_spec.size), dtype=np.float32),
+        "tactile": rng.standard_normal((batch, channels, *bundle.tactile_spec.size), dtype=np.float32),
+    }
+
+
+def _median_s(engine: Engine, inputs: dict[str, np.ndarray], calls: int) -> float:
+    engine.infer(inputs)  # untimed: first-call allocations and kernel choice
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        engine.infer(inputs)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def measure(engine: Engine, runtime: str, precision: str, bundle: Bundle, max_batch: int) -> Measurement:
+    batch1 = _median_s(engine, _inputs(bundle, 1), BATCH1_CALLS)
+    full = _median_s(engine, _inputs(bundle, max_batch), MAX_BATCH_CALLS)
+    return Measurement(runtime, precision, round(batch1 * 1000, 2), round(max_batch / full, 2))
+
+
+def pick(measurements: list[Measurement]) -> tuple[Measurement, str]:
+    """The winner and why: most pairs/s at the max batch, among those within the batch-1 slack."""
+    best_batch1 = min(m.batch1_ms for m in measurements)
+    eligible = [m for m in measurements if m.batch1_ms <= LATENCY_SLACK * best_batch1]
+    winner = max(eligible, key=lambda m: m.max_batch_pairs_per_s)
+    excluded = [f"{m.runtime} {m.precision}" for m in measurements if m not in eligible]
+    why = (
+        f"measured: {winner.max_batch_pairs_per_s} pairs/s at the max batch, the most among those whose "
+        f"batch-1 latency is within {LATENCY_SLACK}x of the best ({best_batch1} ms)"
+    )
+    if excluded:
+        why += f"; too slow at batch 1: {', '.join(excluded)}"
+    return winner, why
+
+
+def probe(
+    candidates: list[tuple[str, str]], open_one: Callable[[str, str], Engine], bundle: Bundle, max_batch: int
+) -> list[Measurement]:
+    """Open and time each candidate, one at a time: each engine is dropped before the next opens, so
+    the probe never holds more than one model's memory (the winner is opened again to serve)."""
+    measurements = []
+    for runtime, precision in candidates:
+        start = time.perf_counter()
+        engine = open_one(runtime, precision)
+        m = measure(engine, runtime, precision, bundle, max_batch)
+        del engine
+        logger.info(
+            "engine probe: %s %s: %.1f ms at batch 1, %.1f pairs/s at batch %d (%.1f s)",
+            runtime,
+            precision,
+            m.batch1_ms,
+            m.max_batch_pairs_per_s,
+            max_batch,
+            time.perf_counter() - start,
+        )
+        measurements.append(m)
+    return measurements

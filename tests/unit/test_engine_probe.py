@@ -1,0 +1,122 @@
+"""service.engines.probe: the winner is the fastest at the max batch within the batch-1 slack; the
+cache is used only for the machine, bundle and settings it was measured with."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from service.engines import probe, selection
+from service.engines.probe import Measurement, cache_key, pick, read_cache, write_cache
+from service.engines.selection import choose
+from service.settings import Settings
+from tests.unit.test_engine_selection import check
+from vitapes_bundle.bundle import Bundle, PrecisionEntry, load_bundle
+
+
+def m(runtime: str, precision: str, batch1_ms: float, pairs_per_s: float) -> Measurement:
+    return Measurement(runtime, precision, batch1_ms, pairs_per_s)
+
+
+def test_the_fastest_at_the_max_batch_wins_within_the_latency_slack() -> None:
+    table = [m("onnxruntime", "fp32", 80, 16.8), m("onnxruntime", "int8", 80, 19.5), m("openvino", "int8", 89, 14.7)]
+    winner, why = pick(table)
+    assert (winner.runtime, winner.precision) == ("onnxruntime", "int8")
+    assert "19.5 pairs/s" in why
+
+
+def test_a_combination_slow_at_batch_1_loses_however_fast_it_batches() -> None:
+    table = [m("onnxruntime", "fp32", 80, 16.8), m("openvino", "int8", 100, 40.0)]  # 1.25x the best latency
+    winner, why = pick(table)
+    assert (winner.runtime, winner.precision) == ("onnxruntime", "fp32")
+    assert "too slow at batch 1: openvino int8" in why
+
+
+@pytest.fixture
+def bundle(tiny_bundle: Path) -> Bundle:
+    loaded = load_bundle(tiny_bundle)
+    entry = PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")])
+    return dataclasses.replace(loaded, manifest=loaded.manifest.model_copy(update={"precisions": {"fp32": entry}}))
+
+
+@pytest.fixture(autouse=True)
+def avx2_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(selection, "_cpu_flags", lambda: {"avx2", "fma"})
+    monkeypatch.setattr(selection, "_gpu_available", lambda _: False)
+
+
+def test_choose_serves_the_measured_winner_and_shows_the_table(bundle: Bundle) -> None:
+    table = [m("onnxruntime", "fp32", 80, 16.0), m("openvino", "fp32", 82, 18.0)]
+    choice = choose(Settings(), bundle, table)
+    assert (choice.runtime, choice.precision, choice.verified) == ("openvino", "fp32", True)
+    assert choice.reason.startswith("auto, measured")
+    assert choice.measurements == tuple(table)
+    unmeasured = choose(Settings(), bundle)
+    assert (unmeasured.runtime, unmeasured.precision) == ("onnxruntime", "fp32")
+    assert "not measured" in unmeasured.reason
+
+
+def test_measurements_of_combinations_auto_may_not_serve_are_ignored(bundle: Bundle) -> None:
+    table = [m("onnxruntime", "fp32", 80, 16.0), m("openvino", "int8", 60, 40.0)]  # no int8 in this bundle
+    choice = choose(Settings(), bundle, table)
+    assert (choice.runtime, choice.precision) == ("onnxruntime", "fp32")
+
+
+def test_the_cache_holds_only_for_the_same_machine_bundle_and_settings(
+    bundle: Bundle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    settings = Settings(data_dir=tmp_path)
+    key = cache_key(settings, bundle)
+    table = [m("onnxruntime", "fp32", 80, 16.0), m("openvino", "fp32", 82, 18.0)]
+    write_cache(settings, key, table)
+    assert read_cache(settings, key) == table
+    assert (
+        read_cache(
+            Settings(data_dir=tmp_path, max_batch_size=4, max_pairs_per_request=4),
+            cache_key(Settings(max_batch_size=4, max_pairs_per_request=4), bundle),
+        )
+        is None
+    )
+    monkeypatch.setattr(probe, "cpu_model", lambda: "another CPU")
+    assert read_cache(settings, cache_key(settings, bundle)) is None
+    (tmp_path / probe.CACHE_FILE).write_text("{not json")
+    assert read_cache(settings, key) is None
+
+
+def test_open_engine_probes_once_then_reads_the_cache(
+    bundle: Bundle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    timed: list[tuple[str, str]] = []
+    speeds = {("onnxruntime", "fp32"): 16.0, ("openvino", "fp32"): 18.0}
+
+    def fake_probe(found: list[tuple[str, str]], *_: Any) -> list[Measurement]:
+        timed.extend(found)
+        return [m(r, p, 80, speeds[(r, p)]) for r, p in found]
+
+    monkeypatch.setattr(selection, "probe", fake_probe)
+    monkeypatch.setattr(selection, "_open", lambda _s, _b, r, p: (r, p))
+    for mode, probes in (("auto", 2), ("auto", 0), ("cached", 0), ("always", 2), ("off", 0)):
+        timed.clear()
+        engine, choice = selection.open_engine(Settings(data_dir=tmp_path, engine_probe=mode), bundle)
+        assert len(timed) == probes, mode
+        want = ("onnxruntime", "fp32") if mode == "off" else ("openvino", "fp32")
+        assert engine == want, mode  # type: ignore[comparison-overlap]
+    timed.clear()
+    selection.open_engine(Settings(data_dir=tmp_path / "empty", engine_probe="cached"), bundle)
+    assert timed == []  # cached and nothing cached: the ranking, no probe
+
+
+def test_an_explicit_choice_measured_slower_is_served_with_a_warning(
+    bundle: Bundle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    settings = Settings(data_dir=tmp_path, runtime="onnxruntime", precision="fp32")
+    write_cache(
+        settings, cache_key(settings, bundle), [m("onnxruntime", "fp32", 80, 16.0), m("openvino", "fp32", 82, 18.0)]
+    )
+    monkeypatch.setattr(selection, "_open", lambda _s, _b, r, p: (r, p))
+    engine, choice = selection.open_engine(settings, bundle)
+    assert engine == ("onnxruntime", "fp32")  # type: ignore[comparison-overlap]
+    assert "measured openvino fp32 faster" in caplog.text
