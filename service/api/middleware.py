@@ -4,6 +4,12 @@ Before a body is read: the body limit (413) and the memory budget (503 `server_b
 Retry-After), both from Content-Length; a body without a length is charged as it streams. While it
 is read: the body limit again, and the body-read timeout (408 `request_timeout`). After: responses
 are counted by route and status.
+
+An answer sent before the request's body was read (a refusal at admission, a full queue, a limit)
+lingers, as nginx's lingering_close does: its last chunk waits until the rest of the body has been
+read and discarded (at most the body limit, within LINGER_S). A client that writes its whole body
+before it reads (Python's urllib, requests) would otherwise see the connection reset, since a
+socket closed with unread data answers the peer's writes with a reset, and never read the answer.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 BUSY_RETRY_AFTER_S = 1
+LINGER_S = 5.0  # how long an early answer waits for the rest of a body it does not read
 
 
 def _too_large_message(limit: int) -> str:
@@ -82,6 +89,38 @@ class BodyReader:
             self.charged += cost
 
 
+async def discard_body(receive: Receive, limit_bytes: int, within_s: float = LINGER_S) -> int:
+    """Read and drop the rest of a request body: until it ends, the client leaves, `limit_bytes`
+    were read or `within_s` passed. Returns the bytes dropped."""
+    deadline, dropped = time.monotonic() + within_s, 0
+    while dropped <= limit_bytes:
+        try:
+            message = await asyncio.wait_for(receive(), deadline - time.monotonic())
+        except TimeoutError:
+            break
+        if message["type"] != "http.request":
+            break
+        dropped += len(message.get("body", b""))
+        if not message.get("more_body", False):
+            break
+    return dropped
+
+
+def lingering(send: Send, receive: Receive, body_pending: Callable[[], bool], limit_bytes: int) -> Send:
+    """`send`, but while `body_pending()` the answer's last chunk is held back until the rest of the
+    request body was discarded (discard_body): the client has written it all before the server closes."""
+
+    async def wrapped(message: Message) -> None:
+        if message["type"] == "http.response.body" and not message.get("more_body", False) and body_pending():
+            await send({**message, "more_body": True})
+            await discard_body(receive, limit_bytes)
+            await send({"type": "http.response.body", "body": b""})
+            return
+        await send(message)
+
+    return wrapped
+
+
 class RequestGuard:
     """Admission, body guarding and counting for every HTTP request; `state.requests_in_flight`
     counts the requests inside the app, so that a drain can let them finish."""
@@ -101,7 +140,8 @@ class RequestGuard:
         status = {"code": 500}
         headers = dict(scope.get("headers") or [])
         declared = _content_length(headers)
-        charge = await self._admit(declared, send, status)
+        has_body = bool(declared) or (declared is None and b"transfer-encoding" in headers)
+        charge = await self._admit(declared, lingering(send, receive, lambda: has_body, self.max_body_bytes), status)
         if charge is None:
             self._count(scope, status["code"])
             return
@@ -113,10 +153,15 @@ class RequestGuard:
             timeout_s=self.body_timeout_s,
         )
 
+        def body_pending() -> bool:
+            return has_body and not reader.done
+
+        answer = lingering(send, receive, body_pending, self.max_body_bytes)
+
         async def tracking_send(message: Message) -> None:
             if message["type"] == "http.response.start":
                 status["code"] = message["status"]
-            await send(message)
+            await answer(message)
 
         self.state.requests_in_flight += 1
         try:
@@ -143,8 +188,8 @@ class RequestGuard:
             )
             return None
         if charge and not self.budget.try_charge(charge):
-            # At once, before the body is read. The connection is closed after the answer; clients
-            # still sending (httpx, curl) read the 503 when their write fails.
+            # At once, before the body is read; the answer lingers (`lingering`) until the client
+            # has written the rest, so that every client reads it.
             await _answer(
                 send,
                 status,

@@ -14,13 +14,18 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
+import urllib.request
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
 import pytest
+import requests
 
 from tests.helpers import ROOT, ServerProcess, big_png, open_fds, proc_status_kib
 
@@ -47,19 +52,51 @@ def probing(port: int, path: str, period_s: float = 0.05) -> Iterator[list[float
         latencies.extend(json.loads(out))
 
 
-def _post_json(url: str, body: bytes) -> httpx.Response:
+@dataclass(frozen=True)
+class Answer:
+    status_code: int
+    headers: dict[str, str]  # lower-case names
+    body: bytes
+
+    def json(self) -> Any:
+        return json.loads(self.body)
+
+
+def _post_with(client: str, url: str, body: bytes) -> Answer:
+    """POST with one of three clients. urllib and requests write the whole body before they read:
+    without a lingering close they saw a reset where httpx read the early 503."""
+    headers = {"content-type": "application/json"}
+    if client == "urllib":
+        request = urllib.request.Request(url, data=body, headers=headers, method="POST")
+        try:
+            with urllib.request.urlopen(request, timeout=120) as r:
+                return Answer(r.status, {k.lower(): v for k, v in r.headers.items()}, r.read())
+        except urllib.error.HTTPError as err:
+            return Answer(err.code, {k.lower(): v for k, v in err.headers.items()}, err.read())
+    if client == "requests":
+        r = requests.post(url, data=body, headers=headers, timeout=120)
+        return Answer(r.status_code, {k.lower(): v for k, v in r.headers.items()}, r.content)
+    h = httpx.post(url, content=body, headers=headers, timeout=120)
+    return Answer(h.status_code, dict(h.headers), h.content)
+
+
+CLIENTS = ("urllib", "requests", "httpx")
+
+
+def _post_json(url: str, body: bytes, client: str = "httpx") -> Answer:
     """POST from a client thread that yields to the server under test: here both share two cores,
     where in service they would not (each of 40 clients copies its 52 MB body at once)."""
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-    return httpx.post(url, content=body, headers={"content-type": "application/json"}, timeout=120)
+    return _post_with(client, url, body)
 
 
 @pytest.mark.slow
 def test_forty_52_mb_bodies_stay_within_the_memory_budget_and_health_stays_fast(
     start_server: Callable[..., ServerProcess], gelsight_frames: np.ndarray
 ) -> None:
-    """The issue's case: 40 concurrent /predict, each two pairs of a legal 9.7 MB PNG (52 MB of JSON)."""
+    """The issue's case: 40 concurrent /predict, each two pairs of a legal 9.7 MB PNG (52 MB of JSON),
+    sent by urllib, requests and httpx in turn: each reads its answer (200 or 503), none a reset."""
     server = start_server()
     png = big_png(gelsight_frames[3])
     assert 9_500_000 < len(png) < 10 * 1024 * 1024
@@ -68,7 +105,7 @@ def test_forty_52_mb_bodies_stay_within_the_memory_budget_and_health_stays_fast(
     footprint_kib = proc_status_kib(server.proc.pid, "VmHWM")  # loaded and warmed up, before any load
     budget = httpx.get(f"{server.url}/stats").json()["admission"]["budget_bytes"]
     with probing(server.port, "/health/live", period_s=0.02) as probes, ThreadPoolExecutor(40) as pool:
-        answers = list(pool.map(lambda _: _post_json(f"{server.url}/predict", body), range(40)))
+        answers = list(pool.map(lambda i: _post_json(f"{server.url}/predict", body, CLIENTS[i % 3]), range(40)))
     peak_kib = proc_status_kib(server.proc.pid, "VmHWM")
     codes = [r.status_code for r in answers]
     p99 = float(np.percentile(probes, 99))
