@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from vitapes_bundle.errors import BundleError, UnknownSensor
 from vitapes_bundle.preprocess import InputSpec
 from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, load_frame
+from vitapes_bundle.signature import Signature, signature_of
 
 logger = logging.getLogger(__name__)
 
@@ -286,6 +287,10 @@ class Bundle:
             return True
         found = self.check(runtime, precision)
         return found is not None and not found.failures()
+
+    @property
+    def signature(self) -> Signature:
+        return signature_of(self.manifest)
 
     @property
     def visual_spec(self) -> InputSpec:

@@ -20,7 +20,6 @@ from service.api.schemas import JsonInt
 from service.errors import BadTensor, TooManyPairs, UnknownModel
 from service.serving.request_path import RequestPath, Work
 from service.serving.state import AppState, Loaded
-from vitapes_bundle.bundle import Manifest
 
 BINARY_HEADER = "inference-header-content-length"
 DTYPES = {"FP32": np.float32}
@@ -71,30 +70,23 @@ def parse_infer_header(body: bytes | bytearray, header_length: str | None) -> tu
         raise body_errors(exc) from None
 
 
-def channels_of(m: Manifest, modality: str) -> int:
-    """Channels of the ONNX input: 3 for visual; 3 or 6 (two stacked sensors) for tactile."""
-    return m.architecture.tactile_channels if modality == "tactile" else 3
-
-
 def plan_inputs(
     loaded: Loaded, req: InferRequest, offset: int, body_len: int, max_pairs: int
 ) -> tuple[int, list[TensorSource]]:
     """Check names, datatypes, shapes and binary sizes against the model, without touching values
     -> the batch size and where each input's values are. Cheap: it runs before admission."""
-    m = loaded.bundle.manifest
+    signature = loaded.bundle.signature
     by_name = {t.name: t for t in req.inputs}
     sources, batch = [], set()
     for given in req.inputs:
         if given.datatype not in DTYPES:
             raise BadTensor(f"input '{given.name}' has datatype {given.datatype}; only FP32 is accepted")
-    for modality, entry in (("visual", m.inputs.visual), ("tactile", m.inputs.tactile)):
-        t = by_name.get(entry.onnx_name)
+    for modality, entry in signature.inputs.items():
+        t = by_name.get(entry.name)
         if t is None:
-            raise BadTensor(
-                f"input '{entry.onnx_name}' is missing; the model takes "
-                f"'{m.inputs.visual.onnx_name}' and '{m.inputs.tactile.onnx_name}'"
-            )
-        want = [channels_of(m, modality), *entry.size]
+            names = " and ".join(f"'{n}'" for n in signature.input_names.values())
+            raise BadTensor(f"input '{entry.name}' is missing; the model takes {names}")
+        want = list(entry.shape)
         if len(t.shape) != 4 or t.shape[1:] != want or t.shape[0] < 1:
             raise BadTensor(
                 f"input '{t.name}' has shape {t.shape}; want [B, {want[0]}, {want[1]}, {want[2]}] "
@@ -105,7 +97,7 @@ def plan_inputs(
     if len(batch) != 1:
         raise BadTensor("inputs 'visual' and 'tactile' need the same batch size")
     count = batch.pop()
-    outputs = [m.outputs.embedding.onnx_name, *(h.onnx_name for h in m.outputs.heads)]
+    outputs = signature.output_names
     unknown = [o.name for o in req.outputs or [] if o.name not in outputs]
     if unknown:  # before computing, not after
         raise BadTensor(f"unknown output {unknown[0]!r}; outputs are {sorted(outputs)}")
@@ -207,13 +199,10 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
 
     @r.get("/models/{name}", responses=ERROR_RESPONSES)
     async def model_metadata(name: str) -> dict[str, Any]:
-        m = model_for(name).bundle.manifest
-        inputs = [
-            {"name": e.onnx_name, "datatype": "FP32", "shape": [-1, channels_of(m, modality), *e.size]}
-            for modality, e in (("visual", m.inputs.visual), ("tactile", m.inputs.tactile))
-        ]
-        outputs = [{"name": m.outputs.embedding.onnx_name, "datatype": "FP32", "shape": [-1, m.outputs.embedding.dim]}]
-        outputs += [{"name": h.onnx_name, "datatype": "FP32", "shape": [-1, len(h.labels)]} for h in m.outputs.heads]
+        bundle = model_for(name).bundle
+        m, signature = bundle.manifest, bundle.signature
+        inputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.inputs.values()]
+        outputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.outputs]
         return {
             "name": m.name,
             "versions": [m.version],

@@ -19,10 +19,10 @@ class Engine(abc.ABC):
     returns outputs by ONNX output name, each with one row per input pair."""
 
     def __init__(self, bundle: Bundle, model_path: Path, precision: str) -> None:
-        m = bundle.manifest
         self.bundle, self.model_path, self.precision = bundle, model_path, precision
-        self.input_names = {"visual": m.inputs.visual.onnx_name, "tactile": m.inputs.tactile.onnx_name}
-        self.output_names = [m.outputs.embedding.onnx_name, *(h.onnx_name for h in m.outputs.heads)]
+        self.signature = bundle.signature
+        self.input_names = self.signature.input_names
+        self.output_names = self.signature.output_names
         self.load_seconds = 0.0
 
     @abc.abstractmethod
@@ -40,11 +40,9 @@ class Engine(abc.ABC):
 
     def warm_up(self, batch_sizes: list[int]) -> dict[int, float]:
         """Run once per batch size (allocations, kernel choice, compilation); returns ms per call."""
-        v, t = self.bundle.visual_spec.size, self.bundle.tactile_spec.size
-        channels = self.bundle.manifest.architecture.tactile_channels
         timings = {}
         for b in batch_sizes:
             start = time.perf_counter()
-            self.infer({"visual": np.zeros((b, 3, *v), np.float32), "tactile": np.zeros((b, channels, *t), np.float32)})
+            self.infer({k: np.zeros((b, *t.shape), np.float32) for k, t in self.signature.inputs.items()})
             timings[b] = (time.perf_counter() - start) * 1000
         return timings

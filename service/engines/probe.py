@@ -107,11 +107,7 @@ def write_cache(settings: Settings, key: dict[str, Any], measurements: list[Meas
 
 def _inputs(bundle: Bundle, batch: int) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(0)
-    channels = bundle.manifest.architecture.tactile_channels
-    return {
-        "visual": rng.standard_normal((batch, 3, *bundle.visual_spec.size), dtype=np.float32),
-        "tactile": rng.standard_normal((batch, channels, *bundle.tactile_spec.size), dtype=np.float32),
-    }
+    return {k: rng.standard_normal((batch, *t.shape), dtype=np.float32) for k, t in bundle.signature.inputs.items()}
 
 
 def _median_s(engine: Engine, inputs: dict[str, np.ndarray], calls: int) -> float:

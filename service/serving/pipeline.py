@@ -39,7 +39,7 @@ class Preprocessor:
         if bundle.tactile_b_spec is not None:
             self.specs["tactile_b"] = bundle.tactile_b_spec
         self.fields = bundle.pair_fields
-        self.channels = bundle.manifest.architecture.tactile_channels
+        self.channels = bundle.signature.tactile_channels
         self.limits = limits
         self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="decode", initializer=lower_priority)
 
