@@ -14,6 +14,7 @@ from fastapi import FastAPI
 
 from service import web
 from service.api import http_errors, inference, kserve, ops, references
+from service.api.auth import write_mode
 from service.api.middleware import RequestGuard
 from service.api.openapi import attach_openapi
 from service.engines import open_engine
@@ -59,6 +60,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     loaded, warm = await asyncio.to_thread(_load, state.settings, state.metrics)
     await loaded.batcher.start()
     state.loaded, state.warmup_ms, state.ready = loaded, warm, True
+    logger.info("%s", write_mode(state.settings))
     logger.info(
         "ready: %s %s, warm-up %s ms",
         loaded.bundle.name,

@@ -114,6 +114,11 @@ class Settings(BaseSettings):
         "better recall",
     )
     api_key: SecretStr | None = Field(None, description="bearer key required for reference mutations")
+    open_writes: bool = Field(
+        False,
+        description="allow reference mutations without an API key on a bind beyond loopback "
+        "(by default they answer 403 there)",
+    )
     drain_s: float = Field(10.0, ge=0, description="on SIGTERM, time allowed to finish queued work")
     warmup: bool = Field(True, description="run the engine at every batch size up to the max before ready")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
