@@ -18,6 +18,7 @@ from types import FrameType
 import uvicorn
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
+from service.api.middleware import OVER_CAPACITY
 from service.app import create_app
 from service.serving.log_limit import RateLimitFilter
 from service.serving.state import AppState
@@ -67,6 +68,19 @@ class IdleTimeoutHttpTools(HttpToolsProtocol):
         super().data_received(data)
         if self.cycle is None or self.cycle.response_complete:
             self._arm_idle_timer()
+
+    def on_headers_complete(self) -> None:
+        """Beyond the connection cap (VITAPES_MAX_CONNECTIONS) uvicorn would answer its own plain-text
+        503; the request is flagged instead, and the app answers it with the service's JSON 503."""
+        limit = self.limit_concurrency
+        over = limit is not None and (len(self.connections) >= limit or len(self.tasks) >= limit)
+        if over:
+            self.scope[OVER_CAPACITY] = True  # type: ignore[literal-required]
+        self.limit_concurrency = None
+        try:
+            super().on_headers_complete()
+        finally:
+            self.limit_concurrency = limit
 
     def _arm_idle_timer(self) -> None:
         if self.timeout_keep_alive_task is None and not self.transport.is_closing():

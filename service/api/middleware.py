@@ -32,6 +32,9 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 BUSY_RETRY_AFTER_S = 1
+# Set in a request's scope by the server's protocol (service/server.py) when it arrived beyond the
+# connection cap: answered here with the service's JSON 503 rather than uvicorn's plain text.
+OVER_CAPACITY = "vitapes.over_capacity"
 LINGER_S = 5.0  # how long an early answer waits for the rest of a body it does not read
 
 
@@ -141,7 +144,20 @@ class RequestGuard:
         headers = dict(scope.get("headers") or [])
         declared = _content_length(headers)
         has_body = bool(declared) or (declared is None and b"transfer-encoding" in headers)
-        charge = await self._admit(declared, lingering(send, receive, lambda: has_body, self.max_body_bytes), status)
+        refuse = lingering(send, receive, lambda: has_body, self.max_body_bytes)
+        if scope.get(OVER_CAPACITY):
+            await _answer(
+                refuse,
+                status,
+                503,
+                "too_many_connections",
+                f"the server holds its limit of {self.state.settings.max_connections} open connections "
+                "(VITAPES_MAX_CONNECTIONS); retry shortly, or reuse a connection",
+                extra=[(b"retry-after", str(BUSY_RETRY_AFTER_S).encode())],
+            )
+            self._count(scope, status["code"])
+            return
+        charge = await self._admit(declared, refuse, status)
         if charge is None:
             self._count(scope, status["code"])
             return

@@ -236,6 +236,32 @@ def test_connections_beyond_the_cap_get_503_and_idle_ones_are_closed(
     assert httpx.get(f"{server.url}/health/ready").status_code == 200
 
 
+def _whole_answer(sock: socket.socket) -> bytes:
+    chunks = []
+    while chunk := sock.recv(65536):
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def test_beyond_the_cap_the_answer_is_the_services_json_503(start_server: Callable[..., ServerProcess]) -> None:
+    server = start_server(VITAPES_MAX_CONNECTIONS="4", VITAPES_BODY_TIMEOUT_S="20")
+    held = _open_stalled(server.port, 4)  # four requests waiting for bodies: the cap is reached
+    time.sleep(0.5)
+    late = socket.create_connection(("127.0.0.1", server.port), timeout=10)
+    late.sendall(b"GET /health/live HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+    head, _, body = _whole_answer(late).partition(b"\r\n\r\n")
+    late.close()
+    for s in held:
+        s.close()
+    assert head.startswith(b"HTTP/1.1 503 ")
+    assert b"retry-after: 1" in head.lower()
+    assert b"content-type: application/json" in head.lower()
+    error = json.loads(body)["error"]
+    assert error["code"] == "too_many_connections"
+    assert "VITAPES_MAX_CONNECTIONS" in error["message"]
+    assert httpx.get(f"{server.url}/health/ready").status_code == 200
+
+
 def test_a_hung_engine_call_fails_its_batch_clearly_and_the_service_recovers(
     start_server: Callable[..., ServerProcess], real_pair: tuple[bytes, bytes]
 ) -> None:
