@@ -21,10 +21,13 @@ from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 from service.api.middleware import OVER_CAPACITY
 from service.app import create_app
 from service.serving.log_limit import RateLimitFilter
+from service.serving.request_context import RequestIdFilter
 from service.serving.state import AppState
 from service.settings import Settings
 
 logger = logging.getLogger(__name__)
+
+ACCESS_LOG_BURST = 200  # access-log lines per 10 s at most; the rest are counted, as other floods are
 
 
 class JsonFormatter(logging.Formatter):
@@ -35,6 +38,10 @@ class JsonFormatter(logging.Formatter):
             "logger": record.name,
             "message": record.getMessage(),
         }
+        request_id = getattr(record, "request_id", "-")
+        if request_id != "-":
+            entry["request_id"] = request_id
+        entry.update(getattr(record, "access", {}))  # an access-log line's fields
         if record.exc_info:
             entry["exc"] = self.formatException(record.exc_info)
         return json.dumps(entry)
@@ -45,8 +52,10 @@ def configure_logging(settings: Settings) -> None:
     if settings.log_format == "json":
         handler.setFormatter(JsonFormatter())
     else:
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    handler.addFilter(RateLimitFilter())  # a flood of bad requests must not flood the log
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s [%(request_id)s]: %(message)s"))
+    handler.addFilter(RequestIdFilter())
+    # A flood of bad requests must not flood the log; the access log has a larger allowance.
+    handler.addFilter(RateLimitFilter(bursts={"vitapes.access": ACCESS_LOG_BURST}))
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(settings.log_level.upper())

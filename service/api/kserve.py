@@ -18,6 +18,7 @@ from service.api.offload import read_body, run_sized
 from service.api.parsing import body_errors
 from service.api.schemas import JsonInt
 from service.errors import BadTensor, TooManyPairs, UnknownModel
+from service.serving import request_context
 from service.serving.request_path import RequestPath, Work
 from service.serving.state import AppState, Loaded
 
@@ -152,8 +153,10 @@ def encode_response(model: str, version: str, req: InferRequest, outputs: dict[s
     binary_default = bool((req.parameters or {}).get("binary_data_output", False))
     flags = {o.name: bool((o.parameters or {}).get("binary_data", binary_default)) for o in req.outputs or []}
     head: dict[str, Any] = {"model_name": model, "model_version": version, "outputs": []}
-    if req.id is not None:
-        head["id"] = req.id
+    context = request_context.current()
+    request_id = req.id if req.id is not None else context.id if context is not None else None
+    if request_id is not None:
+        head["id"] = request_id  # the client's id, else the request's X-Request-ID
     blobs = []
     for name in wanted:
         arr = np.ascontiguousarray(outputs[name], dtype="<f4")

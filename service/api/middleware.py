@@ -15,14 +15,17 @@ socket closed with unread data answers the peer's writes with a reset, and never
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
 from service.api.http_errors import error_body
 from service.errors import PayloadTooLarge, RequestTimeout, ServerBusy
+from service.serving import request_context
 from service.serving.admission import BODY_MEMORY_FACTOR, MemoryBudget
 from service.serving.metrics import Metrics
+from service.serving.request_context import REQUEST_ID_HEADER, RequestContext, request_id_from
 from service.serving.state import AppState
 
 Scope = MutableMapping[str, Any]
@@ -30,6 +33,12 @@ Message = MutableMapping[str, Any]
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+# One access-log line per request. Answered requests log as "vitapes.access", which the server's
+# rate limit allows more of; error answers as "vitapes.access.error", limited like any other
+# message, so that a storm of bad requests cannot flood the log through them.
+access_logger = logging.getLogger("vitapes.access")
+error_access_logger = logging.getLogger("vitapes.access.error")
 
 BUSY_RETRY_AFTER_S = 1
 # Set in a request's scope by the server's protocol (service/server.py) when it arrived beyond the
@@ -140,8 +149,20 @@ class RequestGuard:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        status = {"code": 500}
         headers = dict(scope.get("headers") or [])
+        context, token = request_context.begin(request_id_from(headers.get(REQUEST_ID_HEADER.encode())))
+        status: dict[str, Any] = {"code": 500, "bytes_out": 0, "bytes_in": 0}
+        started = time.monotonic()
+        try:
+            await self._serve(scope, receive, _stamping(send, context.id, status), headers, status)
+        finally:
+            self._count(scope, status["code"])
+            _access_log(scope, status, context, started)
+            request_context.end(token)
+
+    async def _serve(
+        self, scope: Scope, receive: Receive, send: Send, headers: dict[bytes, bytes], status: dict[str, Any]
+    ) -> None:
         declared = _content_length(headers)
         has_body = bool(declared) or (declared is None and b"transfer-encoding" in headers)
         refuse = lingering(send, receive, lambda: has_body, self.max_body_bytes)
@@ -155,11 +176,9 @@ class RequestGuard:
                 "(VITAPES_MAX_CONNECTIONS); retry shortly, or reuse a connection",
                 extra=[(b"retry-after", str(BUSY_RETRY_AFTER_S).encode())],
             )
-            self._count(scope, status["code"])
             return
         charge = await self._admit(declared, refuse, status)
         if charge is None:
-            self._count(scope, status["code"])
             return
         reader = BodyReader(
             receive,
@@ -172,20 +191,13 @@ class RequestGuard:
         def body_pending() -> bool:
             return has_body and not reader.done
 
-        answer = lingering(send, receive, body_pending, self.max_body_bytes)
-
-        async def tracking_send(message: Message) -> None:
-            if message["type"] == "http.response.start":
-                status["code"] = message["status"]
-            await answer(message)
-
         self.state.requests_in_flight += 1
         try:
-            await self.app(scope, reader.receive, tracking_send)
+            await self.app(scope, reader.receive, lingering(send, receive, body_pending, self.max_body_bytes))
         finally:
             self.state.requests_in_flight -= 1
             self.budget.release(charge + reader.charged)
-            self._count(scope, status["code"])
+            status["bytes_in"] = reader.seen
 
     async def _admit(self, declared: int | None, send: Send, status: dict[str, Any]) -> int | None:
         """The bytes to charge for a request of this Content-Length, or None once it was refused."""
@@ -221,6 +233,45 @@ class RequestGuard:
         route = scope.get("route")
         endpoint = getattr(route, "path", None) or "unmatched"
         self.metrics.observe_request(endpoint, code)
+
+
+def _stamping(send: Send, request_id: str, status: dict[str, Any]) -> Send:
+    """`send` that puts X-Request-ID on the answer and notes its status and body bytes."""
+
+    async def stamped(message: Message) -> None:
+        if message["type"] == "http.response.start":
+            status["code"] = message["status"]
+            message = {**message, "headers": [*message.get("headers", []), (b"x-request-id", request_id.encode())]}
+        elif message["type"] == "http.response.body":
+            status["bytes_out"] += len(message.get("body", b""))
+        await send(message)
+
+    return stamped
+
+
+def _access_log(scope: Scope, status: dict[str, Any], context: RequestContext, started: float) -> None:
+    """One line per request; under JSON logging its fields are the record's own (`access`)."""
+    fields = {
+        "method": scope.get("method"),
+        "path": scope.get("path"),
+        "status": status["code"],
+        "model": context.model,
+        "pairs": context.pairs,
+        "bytes_in": status["bytes_in"],
+        "bytes_out": status["bytes_out"],
+        "queue_ms": context.queue_ms,
+        "engine_ms": context.inference_ms,
+        "total_ms": round((time.monotonic() - started) * 1000, 3),
+        "request_id": context.id,
+    }
+    (access_logger if status["code"] < 400 else error_access_logger).info(
+        "%s %s %s model=%s pairs=%d in=%d out=%d queue_ms=%s engine_ms=%s total_ms=%s",
+        *(fields[k] for k in ("method", "path", "status", "model", "pairs", "bytes_in", "bytes_out")),
+        fields["queue_ms"],
+        fields["engine_ms"],
+        fields["total_ms"],
+        extra={"access": fields},
+    )
 
 
 def _content_length(headers: dict[bytes, bytes]) -> int | None:

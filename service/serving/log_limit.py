@@ -22,9 +22,13 @@ class _Kind:
 
 
 class RateLimitFilter(logging.Filter):
-    def __init__(self, burst: int = 5, window_s: float = 10.0, max_kinds: int = 1024) -> None:
+    def __init__(
+        self, burst: int = 5, window_s: float = 10.0, max_kinds: int = 1024, bursts: dict[str, int] | None = None
+    ) -> None:
+        """`bursts`: a larger (or smaller) allowance for the records of some loggers, by name."""
         super().__init__()
         self.burst, self.window_s, self.max_kinds = burst, window_s, max_kinds
+        self.bursts = bursts or {}
         self._kinds: dict[tuple[str, int, str], _Kind] = {}
         self._lock = threading.Lock()
 
@@ -41,7 +45,7 @@ class RateLimitFilter(logging.Filter):
                 if dropped:
                     record.msg = f"{record.getMessage()} [{dropped} more like this in the previous {self.window_s:g} s]"
                     record.args = None
-            if kind.passed >= self.burst:
+            if kind.passed >= self.bursts.get(record.name, self.burst):
                 kind.dropped += 1
                 return False
             kind.passed += 1

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from fastapi import Request
 
+from service.serving import request_context
 from service.serving.batcher import BatchResult
 from service.serving.dispatch import request_timeout_s, submit
 from service.serving.pipeline import RawPair
@@ -62,6 +63,9 @@ class RequestPath:
     ) -> Computed:
         """Reserve room, decode off the loop, submit, and wait; `chunk` pairs per submission at most
         (a registration of many references), all within the request's one deadline."""
+        context = request_context.current()
+        if context is not None:
+            context.model, context.pairs = f"{loaded.bundle.name}:{loaded.bundle.manifest.version}", work.count
         deadline = started + request_timeout_s(request, self.state.settings)
         step = chunk or work.count
         parts: list[dict[str, np.ndarray]] = []
@@ -84,6 +88,9 @@ class RequestPath:
         r = computed.result
         total_ms = (time.monotonic() - computed.started) * 1000
         self.state.metrics.observe_served(endpoint, computed.pairs, total_ms)
+        context = request_context.current()
+        if context is not None:
+            context.queue_ms, context.inference_ms = round(r.queue_ms, 3), round(r.inference_ms, 3)
         return {
             "queue_ms": round(r.queue_ms, 3),
             "inference_ms": round(r.inference_ms, 3),
