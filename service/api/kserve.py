@@ -23,6 +23,7 @@ from service.serving.request_path import RequestPath, Work
 from service.serving.state import AppState, Loaded
 
 BINARY_HEADER = "inference-header-content-length"
+PLATFORMS = {"onnxruntime": "onnxruntime_onnx", "openvino": "openvino"}  # Triton's names of the backends
 DTYPES = {"FP32": np.float32}
 
 
@@ -202,14 +203,14 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
 
     @r.get("/models/{name}", responses=ERROR_RESPONSES)
     async def model_metadata(name: str) -> dict[str, Any]:
-        bundle = model_for(name).bundle
-        m, signature = bundle.manifest, bundle.signature
+        loaded = model_for(name)
+        m, signature = loaded.bundle.manifest, loaded.bundle.signature
         inputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.inputs.values()]
         outputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.outputs]
         return {
             "name": m.name,
             "versions": [m.version],
-            "platform": "onnxruntime_onnx",
+            "platform": PLATFORMS.get(loaded.choice.runtime, loaded.choice.runtime),  # the runtime serving it
             "inputs": inputs,
             "outputs": outputs,
         }

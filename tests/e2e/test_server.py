@@ -159,6 +159,8 @@ def test_tritonclient_matches_predict(
     assert client.is_model_ready(name)
     meta = client.get_model_metadata(name)
     assert [i["name"] for i in meta["inputs"]] == ["visual", "tactile"]
+    runtime = httpx.get(f"{shared_server.url}/model").json()["engine"]["runtime"]
+    assert meta["platform"] == {"onnxruntime": "onnxruntime_onnx", "openvino": "openvino"}[runtime]
     v, t = pairs[0]
     feeds = {
         "visual": independent_preprocess(v, manifest["inputs"]["visual"], manifest["preprocess"]),
