@@ -21,10 +21,18 @@ spec:
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
+        seccompProfile:
+          type: RuntimeDefault
       containers:
       - name: vitapes
         image: vitapes:latest
         imagePullPolicy: IfNotPresent
+        # Locked down: nothing but the data dir and /tmp (emptyDirs below) is writable.
+        securityContext:
+          allowPrivilegeEscalation: false
+          readOnlyRootFilesystem: true
+          capabilities:
+            drop: [ALL]
         ports:
         - name: http
           containerPort: 8000
@@ -84,9 +92,15 @@ spec:
         volumeMounts:
         - name: data
           mountPath: /data
+        - name: tmp
+          mountPath: /tmp
       volumes:
       - name: data
         emptyDir: {}
+      - name: tmp
+        emptyDir:
+          medium: Memory
+          sizeLimit: 64Mi
 ---
 apiVersion: v1
 kind: Service

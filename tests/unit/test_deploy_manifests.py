@@ -127,3 +127,21 @@ def test_memory_limit_budget_and_probe_timeouts_agree() -> None:
     assert RUNTIME_RESERVE_BYTES <= request <= limit
     for probe in ("readinessProbe", "livenessProbe", "startupProbe"):
         assert container[probe]["timeoutSeconds"] >= 2, probe
+
+
+def test_every_deployment_runs_locked_down() -> None:
+    for path, d in docs():
+        if d["kind"] != "Deployment":
+            continue
+        pod = d["spec"]["template"]["spec"]
+        assert pod["securityContext"]["runAsNonRoot"] is True, path
+        assert pod["securityContext"]["seccompProfile"] == {"type": "RuntimeDefault"}, path
+        container = pod["containers"][0]
+        sc = container["securityContext"]
+        assert sc["readOnlyRootFilesystem"] is True, path
+        assert sc["allowPrivilegeEscalation"] is False, path
+        assert sc["capabilities"]["drop"] == ["ALL"], path
+        mounts = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}
+        volumes = {v["name"]: v for v in pod["volumes"]}
+        for writable in ("/data", "/tmp"):  # what the read-only root leaves writable
+            assert "emptyDir" in volumes[mounts[writable]], (path, writable)
