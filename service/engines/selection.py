@@ -23,13 +23,11 @@ from vitapes_bundle.bundle import Bundle
 
 logger = logging.getLogger(__name__)
 
-# Fastest first, per CPU class (measured: docs/performance.md). With int8 or bf16 hardware (AMX,
-# VNNI), OpenVINO's int8 and bf16 lead. On an AVX2-only CPU (AMD EPYC Zen 3) ONNX Runtime fp32 ran
-# close to the cores' FMA peak and the bundle's int8 QDQ model gained only 1.16x at the max batch
-# (nothing at batch 1), with its accuracy gate measured on another CPU: fp32 leads there, and
-# OpenVINO fp32 ran ahead of OpenVINO int8. openvino fp32 comes last where onnxruntime fp32 (the
-# reference, which always runs) is ahead of it: it is then reached only with VITAPES_RUNTIME=openvino.
-# On a GPU onnxruntime's CUDA/TensorRT providers.
+# The order `auto` serves in where nothing is measured, per CPU class (docs/performance.md has
+# the figures): with int8 or bf16 hardware (AMX, VNNI) OpenVINO's int8 and bf16 led by far; on the
+# AVX2-only CPUs measured, int8 paid little or nothing and ONNX Runtime fp32 leads. openvino fp32
+# comes last where onnxruntime fp32 (the reference, which always runs) is ahead of it: it is then
+# reached only with VITAPES_RUNTIME=openvino. On a GPU onnxruntime's CUDA/TensorRT providers.
 INT8_HARDWARE = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 BF16_HARDWARE = frozenset({"amx_bf16", "avx512_bf16"})
 ACCELERATED_RANKING = (
