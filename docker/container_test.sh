@@ -65,7 +65,8 @@ start_image() {  # start_image LOG [-e NAME=VALUE ...]: run the image's command,
   rm -f "$MNT/tmp/server.pid" "$MNT/tmp/server.rc"
   # The server's own exit code goes to a file: buildah itself has exited non-zero (a Go trace)
   # after a clean server exit on these machines, and that is not the image's fault.
-  buildah run --isolation=chroot --network=host --user vitapes -e VITAPES_HOST=127.0.0.1 -e VITAPES_PORT="$PORT" \
+  # All capabilities dropped, as the k8s Deployment runs it (buildah run has no read-only root).
+  buildah run --isolation=chroot --network=host --user vitapes --cap-drop=ALL -e VITAPES_HOST=127.0.0.1 -e VITAPES_PORT="$PORT" \
     "$@" "$CTR" -- sh -c "$CMD & echo \$! > /tmp/server.pid; wait \$!; echo \$? > /tmp/server.rc" >"$log" 2>&1 &
   RUNNER=$!
   for _ in $(seq 1 120); do

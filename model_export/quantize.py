@@ -40,8 +40,8 @@ INT8_FILE = "model.int8.onnx"
 METHODS = ("nncf", "ort-static")
 # Kept in float: the patch-embedding Convs (their input is the normalised image, whose calibrated
 # range clips the brightest and darkest pixels of unseen pairs) and the token-wise stem g (after the
-# LeakyReLU). Quantising them cost a minimum embedding cosine of 0.26 on the evaluation pairs; in
-# float the minimum is 0.9995, for about 5% of the model's FLOPs (measured: docs/performance.md).
+# LeakyReLU). Quantised, they broke the minimum embedding cosine on the evaluation pairs; in float
+# it holds, for a small share of the model's FLOPs (models/vitapes-tag-synth/MODEL_CARD.md, Precisions).
 FLOAT_PATTERN = r".*(/patch_[a-z]+/|/stem/).*"
 
 

@@ -30,8 +30,8 @@ _PARSER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="parse", initiali
 
 
 async def read_body(request: Request) -> bytearray:
-    """The whole body, appended chunk by chunk as it arrives: a 50 MB body is never joined in one
-    copy (that alone holds the GIL for 10-20 ms)."""
+    """The whole body, appended chunk by chunk as it arrives: a large body is never joined in one
+    copy, which alone would hold the GIL for a noticeable time (docs/api.md, the event loop)."""
     body = bytearray()
     async for chunk in request.stream():
         body += chunk

@@ -50,7 +50,8 @@ def b64_image(text: str | memoryview, where: str, max_bytes: int) -> bytes:
     if len(text) * 3 // 4 > max_bytes + 3:
         raise ImageTooLarge(f"{where}: image is about {len(text) * 3 // 4} bytes; the limit is {max_bytes}")
     try:
-        data = pybase64.b64decode(text, validate=True)  # SIMD: ~2 ms for 13 MB (the stdlib: ~50 ms)
+        # SIMD: far less time with the GIL held than the stdlib's decoder (docs/api.md)
+        data = pybase64.b64decode(text, validate=True)
     except (binascii.Error, ValueError):
         raise InvalidRequest(f"{where}: not valid base64 (padded, standard alphabet)") from None
     if not data:

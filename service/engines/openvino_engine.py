@@ -2,11 +2,12 @@
 inference-precision hint (AMX or AVX-512 BF16 where the CPU has them).
 
 Static shapes for batch 1 and the max batch (compiled at start-up; OpenVINO plans memory and picks
-kernels per shape: +8% over a dynamic-shape model at both sizes, measured), with a dynamic-shape
-model for the sizes between. Only those two: every static model costs about 50 MB of memory (all
-of 1..8 took the idle service from 320 to 750 MB), and a lone client (batch 1) and saturation (max
-batch) are where the speed matters. Each compiled model keeps a small pool of infer requests so that several engine
-workers can run batches at once (with the THROUGHPUT hint, on separate streams).
+kernels per shape, which ran faster than a dynamic-shape model at both sizes: docs/performance.md),
+with a dynamic-shape model for the sizes between. Only those two: every static model costs memory
+(one per batch size would several-fold the idle service's), and a lone client (batch 1) and
+saturation (max batch) are where the speed matters. Each compiled model keeps a small pool of infer
+requests so that several engine workers can run batches at once (with the THROUGHPUT hint, on
+separate streams).
 """
 
 from __future__ import annotations

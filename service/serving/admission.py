@@ -15,11 +15,11 @@ from pathlib import Path
 logger = logging.getLogger(__name__)
 
 # Peak bytes of memory per body byte while a JSON request is parsed and decoded: the body, its
-# base64 strings, the decoded image bytes and the decoded pixels overlap (measured: about 2.7 with
-# 9.7 MB PNGs; rounded up).
+# base64 strings, the decoded image bytes and the decoded pixels overlap (the measured factor is in
+# docs/api.md, "Memory budget"; this rounds it up).
 BODY_MEMORY_FACTOR = 3
 # What the process needs besides request bodies: the model, ONNX Runtime's arenas at the largest
-# batch, Python and the libraries (measured RSS of a warmed-up idle server: about 0.45 GiB).
+# batch, Python and the libraries, with room to spare over a warmed-up idle server's RSS.
 RUNTIME_RESERVE_BYTES = 768 * 1024 * 1024
 MIN_BUDGET_BYTES = 128 * 1024 * 1024
 NO_CGROUP_BUDGET_BYTES = 512 * 1024 * 1024
