@@ -27,6 +27,7 @@ from service.settings import Settings
 
 logger = logging.getLogger(__name__)
 
+LAST_ANSWERS_S = 0.5  # after the listener closes, for the answers of requests already received
 ACCESS_LOG_BURST = 200  # access-log lines per 10 s at most; the rest are counted, as other floods are
 
 
@@ -121,7 +122,14 @@ class DrainingServer(uvicorn.Server):
         while self.state.requests_in_flight and time.monotonic() < end:
             await asyncio.sleep(0.01)
         await loaded.batcher.stop(max(0.0, end - time.monotonic()))
-        await asyncio.sleep(0.05)  # let finished requests write their responses
+        # Stop accepting before the connections close: a client that was told `Connection: close`
+        # and connects again is refused, instead of having its next request reset mid-way when
+        # uvicorn closes the connections. Requests already received still get their answers.
+        for listener in self.servers:
+            listener.close()
+        grace_end = time.monotonic() + LAST_ANSWERS_S
+        while time.monotonic() < grace_end:
+            await asyncio.sleep(0.05)  # let the last answers (503 while draining) be written
         logger.info("drained; shutting down")
         self.should_exit = True  # not handle_exit: uvicorn would re-raise the signal (exit 143)
 

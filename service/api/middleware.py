@@ -154,7 +154,8 @@ class RequestGuard:
         status: dict[str, Any] = {"code": 500, "bytes_out": 0, "bytes_in": 0}
         started = time.monotonic()
         try:
-            await self._serve(scope, receive, _stamping(send, context.id, status), headers, status)
+            stamped = _stamping(send, context.id, status, lambda: self.state.draining)
+            await self._serve(scope, receive, stamped, headers, status)
         finally:
             self._count(scope, status["code"])
             _access_log(scope, status, context, started)
@@ -235,13 +236,18 @@ class RequestGuard:
         self.metrics.observe_request(endpoint, code)
 
 
-def _stamping(send: Send, request_id: str, status: dict[str, Any]) -> Send:
-    """`send` that puts X-Request-ID on the answer and notes its status and body bytes."""
+def _stamping(send: Send, request_id: str, status: dict[str, Any], draining: Callable[[], bool]) -> Send:
+    """`send` that puts X-Request-ID on the answer and notes its status and body bytes. While the
+    service drains, every answer also says `Connection: close`, so that a keep-alive client does not
+    send its next request on a connection that is about to close."""
 
     async def stamped(message: Message) -> None:
         if message["type"] == "http.response.start":
             status["code"] = message["status"]
-            message = {**message, "headers": [*message.get("headers", []), (b"x-request-id", request_id.encode())]}
+            headers = [*message.get("headers", []), (b"x-request-id", request_id.encode())]
+            if draining():
+                headers = [(k, v) for k, v in headers if k.lower() != b"connection"] + [(b"connection", b"close")]
+            message = {**message, "headers": headers}
         elif message["type"] == "http.response.body":
             status["bytes_out"] += len(message.get("body", b""))
         await send(message)

@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -287,3 +288,46 @@ def test_a_corrupted_bundle_is_refused_at_start(tmp_path: Path, shipped_bundle: 
     )
     assert result.returncode != 0
     assert "references.npz: sha256" in result.stderr
+
+
+def _client_loop(url: str, body: dict[str, Any], until: float) -> list[str]:
+    """One keep-alive client posting until the server is gone: each outcome by kind."""
+    outcomes = []
+    with httpx.Client(timeout=60) as client:
+        while time.monotonic() < until:
+            try:
+                r = client.post(f"{url}/predict", json=body)
+            except httpx.ConnectError:
+                outcomes.append("refused")  # the listener is closed: the drain is over
+                break
+            except httpx.TransportError as exc:
+                outcomes.append(f"reset: {type(exc).__name__}")
+                continue
+            closes = r.headers.get("connection", "").lower() == "close"
+            outcomes.append(f"{r.status_code}{' close' if closes else ''}")
+            time.sleep(0.02)  # a robot's loop, not a flood: 50 requests/s at most per client
+    return outcomes
+
+
+def test_sigterm_under_load_answers_every_client_and_resets_none(
+    start_server: Callable[..., ServerProcess], pairs: list[tuple[bytes, bytes]]
+) -> None:
+    server = start_server(VITAPES_DRAIN_S="20", VITAPES_MAX_BATCH_SIZE="4", VITAPES_MAX_PAIRS_PER_REQUEST="4")
+    v, t = pairs[0]
+    body = {"pairs": [{"visual": b64(v), "tactile": b64(t)}]}
+    until = time.monotonic() + 60
+    with ThreadPoolExecutor(8) as pool:
+        loops = [pool.submit(_client_loop, server.url, body, until) for _ in range(8)]
+        time.sleep(3)
+        server.proc.send_signal(signal.SIGTERM)
+        outcomes = [o for f in loops for o in f.result()]
+    assert server.proc.wait(40) == 0, server.log()
+    # A connection still in the kernel's accept queue when the listener closes is reset by the
+    # kernel, not by the service: with 8 clients reconnecting after each 503, one such race in a
+    # run was seen 1 time in 7 (4 resets a run before the listener closed first). More is a bug.
+    resets = [o for o in outcomes if o.startswith("reset")]
+    assert len(resets) <= 1, (resets, sorted(set(outcomes)))
+    assert "200" in outcomes
+    refused = [o for o in outcomes if o.startswith("503")]
+    assert refused, sorted(set(outcomes))  # the drain refused new work ...
+    assert all(o == "503 close" for o in refused), sorted(set(outcomes))  # ... and closed each connection
