@@ -1,4 +1,4 @@
-# `pip install pre-commit && pre-commit install` once in a clone: then every commit runs these.
+# `.venv/bin/pre-commit install` once in a clone (make setup installs pre-commit): then every commit runs these.
 # Local hooks on the project's own .venv (make setup), so they need no download and run the same
 # ruff version as `make lint`.
 repos:
