@@ -37,7 +37,12 @@ services:
       VITAPES_DRAIN_S: "20"
       VITAPES_GALLERY_URL: postgresql://vitapes:${VITAPES_DB_PASSWORD:-change-me}@postgres:5432/vitapes
       VITAPES_GALLERY_ANN_THRESHOLD: "50000"   # from here on: pgvector's HNSW index (docs/gallery.md)
-      # VITAPES_API_KEY: "change-me"   # POST/DELETE /references; without it they answer 403 (bound to 0.0.0.0)
+    # VITAPES_API_KEY (and VITAPES_API_KEYS during a rotation) from an env file kept out of git and
+    # out of this file: docker/secrets.env, see docs/deploy.md "API keys and secrets". Without a
+    # key, POST/DELETE /references answer 403 (the service binds 0.0.0.0).
+    env_file:
+      - path: ./secrets.env
+        required: false
     depends_on:
       postgres:
         condition: service_healthy   # not required (a replica starts degraded and re-syncs), but tidier

@@ -14,7 +14,7 @@ from fastapi import FastAPI
 
 from service import web
 from service.api import http_errors, inference, kserve, ops, references
-from service.api.auth import write_mode
+from service.api.auth import SHORT_KEY, short_keys, write_mode
 from service.api.middleware import RequestGuard
 from service.api.openapi import attach_openapi
 from service.engines import open_engine
@@ -61,6 +61,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     await loaded.batcher.start()
     state.loaded, state.warmup_ms, state.ready = loaded, warm, True
     logger.info("%s", write_mode(state.settings))
+    if short := short_keys(state.settings):
+        logger.warning("%d API key(s) shorter than %d characters: a short key is guessable", short, SHORT_KEY)
     logger.info(
         "ready: %s %s, warm-up %s ms",
         loaded.bundle.name,

@@ -267,7 +267,7 @@ class VitapesClient:
 
     def predict_encoded(self, body: bytes, *, timeout_ms: float | None = None) -> PredictResponse:
         """POST /predict with a body made by `predict_body`."""
-        r = self.http.post("/predict", content=body, headers=_headers(None, timeout_ms, json_body=True))
+        r = self.http.post("/predict", content=body, headers=_headers(self.api_key, timeout_ms, json_body=True))
         return _parse(r, PredictResponse)
 
     def embed(
@@ -283,12 +283,14 @@ class VitapesClient:
         return self.embed_pairs(_one(visual, tactile, tactile_b, sensor), timeout_ms=timeout_ms)
 
     def embed_pairs(self, pairs: Sequence[Pair], *, timeout_ms: float | None = None) -> EmbedResponse:
-        r = self.http.post("/embed", content=_embed_body(pairs), headers=_headers(None, timeout_ms, json_body=True))
+        r = self.http.post(
+            "/embed", content=_embed_body(pairs), headers=_headers(self.api_key, timeout_ms, json_body=True)
+        )
         return _parse(r, EmbedResponse)
 
     def references(self) -> ReferencesList:
         """The zero-shot gallery: bundled and run-time references."""
-        return _parse(self.http.get("/references"), ReferencesList)
+        return _parse(self.http.get("/references", headers=_headers(self.api_key, None)), ReferencesList)
 
     def add_references(self, items: Sequence[Reference], *, timeout_ms: float | None = None) -> ReferencesAdded:
         """Register labelled pairs, all or none (409 reference_conflict for an id already there)."""
@@ -301,23 +303,25 @@ class VitapesClient:
         _checked(self.http.delete(f"/references/{quote(ref_id)}", headers=_headers(self.api_key, None)))
 
     def live(self) -> Health:
-        return _parse(self.http.get("/health/live"), Health)
+        return _parse(self.http.get("/health/live", headers=_headers(self.api_key, None)), Health)
 
     def ready(self) -> Health:
         """200 once loaded and warmed up; raises VitapesError 503 not_ready before that and while draining."""
-        return _parse(self.http.get("/health/ready"), Health)
+        return _parse(self.http.get("/health/ready", headers=_headers(self.api_key, None)), Health)
 
     def stats(self) -> dict[str, Any]:
         """Measured throughput, batch sizes, latency percentiles, engine (GET /stats)."""
-        return dict(_checked(self.http.get("/stats")).json())
+        return dict(_checked(self.http.get("/stats", headers=_headers(self.api_key, None))).json())
 
     def model(self) -> dict[str, Any]:
         """The manifest's public part and the engine in use (GET /model)."""
-        return dict(_checked(self.http.get("/model")).json())
+        return dict(_checked(self.http.get("/model", headers=_headers(self.api_key, None))).json())
 
     def sensor_frame(self, name: str) -> bytes:
         """A sensor's no-contact frame as the model subtracts it (PNG), for `kserve_body`'s sensor_frames."""
-        return _checked(self.http.get(f"/model/sensors/{quote(name, safe='')}")).content
+        return _checked(
+            self.http.get(f"/model/sensors/{quote(name, safe='')}", headers=_headers(self.api_key, None))
+        ).content
 
 
 class AsyncVitapesClient:
@@ -377,7 +381,7 @@ class AsyncVitapesClient:
         return await self.predict_encoded(predict_body(pairs, top_k, matches, include_embedding), timeout_ms=timeout_ms)
 
     async def predict_encoded(self, body: bytes, *, timeout_ms: float | None = None) -> PredictResponse:
-        r = await self.http.post("/predict", content=body, headers=_headers(None, timeout_ms, json_body=True))
+        r = await self.http.post("/predict", content=body, headers=_headers(self.api_key, timeout_ms, json_body=True))
         return _parse(r, PredictResponse)
 
     async def embed(
@@ -393,12 +397,12 @@ class AsyncVitapesClient:
 
     async def embed_pairs(self, pairs: Sequence[Pair], *, timeout_ms: float | None = None) -> EmbedResponse:
         r = await self.http.post(
-            "/embed", content=_embed_body(pairs), headers=_headers(None, timeout_ms, json_body=True)
+            "/embed", content=_embed_body(pairs), headers=_headers(self.api_key, timeout_ms, json_body=True)
         )
         return _parse(r, EmbedResponse)
 
     async def references(self) -> ReferencesList:
-        return _parse(await self.http.get("/references"), ReferencesList)
+        return _parse(await self.http.get("/references", headers=_headers(self.api_key, None)), ReferencesList)
 
     async def add_references(self, items: Sequence[Reference], *, timeout_ms: float | None = None) -> ReferencesAdded:
         r = await self.http.post(
@@ -410,19 +414,21 @@ class AsyncVitapesClient:
         _checked(await self.http.delete(f"/references/{quote(ref_id)}", headers=_headers(self.api_key, None)))
 
     async def live(self) -> Health:
-        return _parse(await self.http.get("/health/live"), Health)
+        return _parse(await self.http.get("/health/live", headers=_headers(self.api_key, None)), Health)
 
     async def ready(self) -> Health:
-        return _parse(await self.http.get("/health/ready"), Health)
+        return _parse(await self.http.get("/health/ready", headers=_headers(self.api_key, None)), Health)
 
     async def stats(self) -> dict[str, Any]:
-        return dict(_checked(await self.http.get("/stats")).json())
+        return dict(_checked(await self.http.get("/stats", headers=_headers(self.api_key, None))).json())
 
     async def model(self) -> dict[str, Any]:
-        return dict(_checked(await self.http.get("/model")).json())
+        return dict(_checked(await self.http.get("/model", headers=_headers(self.api_key, None))).json())
 
     async def sensor_frame(self, name: str) -> bytes:
-        return _checked(await self.http.get(f"/model/sensors/{quote(name, safe='')}")).content
+        return _checked(
+            await self.http.get(f"/model/sensors/{quote(name, safe='')}", headers=_headers(self.api_key, None))
+        ).content
 
 
 def _cli_sensor_frames(

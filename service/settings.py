@@ -114,6 +114,12 @@ class Settings(BaseSettings):
         "better recall",
     )
     api_key: SecretStr | None = Field(None, description="bearer key required for reference mutations")
+    api_keys: SecretStr | None = Field(
+        None, description="more accepted keys, comma-separated (a rotation: old and new accepted at once)"
+    )
+    api_key_scope: Literal["writes", "all"] = Field(
+        "writes", description="writes: only reference mutations need a key; all: every endpoint but the probes and docs"
+    )
     open_writes: bool = Field(
         False,
         description="allow reference mutations without an API key on a bind beyond loopback "
@@ -151,6 +157,8 @@ class Settings(BaseSettings):
         url = self.gallery_url.get_secret_value() if self.gallery_url else None
         if url is not None and not url.startswith(("postgresql://", "postgres://")):
             raise ValueError("gallery_url must be a postgresql:// (or postgres://) URL, or unset for the file store")
+        if self.api_key_scope == "all" and not (self.api_key or self.api_keys):
+            raise ValueError("api_key_scope=all needs VITAPES_API_KEY or VITAPES_API_KEYS to be set")
         if self.max_delay_ms >= self.request_timeout_ms:
             raise ValueError("max_delay_ms must be shorter than request_timeout_ms")
         return self

@@ -55,11 +55,18 @@ spec:
             # index when the database has pgvector (>= 0.5); without it the search stays exact.
             - name: VITAPES_GALLERY_ANN_THRESHOLD
               value: "50000"
+            # The key for POST/DELETE /references, and during a rotation more keys accepted at once
+            # (docs/deploy.md, "API keys and secrets").
             - name: VITAPES_API_KEY
               valueFrom:
                 secretKeyRef:
                   name: vitapes
                   key: VITAPES_API_KEY
+            - name: VITAPES_API_KEYS
+              valueFrom:
+                secretKeyRef:
+                  name: vitapes
+                  key: VITAPES_API_KEYS
             # Bodies must arrive within 30 s (else 408); idle connections close after 5 s; at most
             # 1024 open connections (beyond: 503 and close).
             - name: VITAPES_BODY_TIMEOUT_S

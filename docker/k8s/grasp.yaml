@@ -55,6 +55,11 @@ spec:
             secretKeyRef:
               name: vitapes
               key: VITAPES_API_KEY
+        - name: VITAPES_API_KEYS
+          valueFrom:
+            secretKeyRef:
+              name: vitapes
+              key: VITAPES_API_KEYS
         - name: VITAPES_BODY_TIMEOUT_S
           value: '30'
         - name: VITAPES_KEEP_ALIVE_S

@@ -8,7 +8,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 from pydantic import BaseModel
 
-from service.api import http_errors
+from service.api import auth, http_errors
 from service.api.openapi import body_schema
 from service.api.parsing import read_pairs
 from service.api.schemas import EmbedRequest, EmbedResponse, PredictRequest, PredictResponse
@@ -21,6 +21,7 @@ from vitapes_bundle.outputs import l2_normalise
 def router(state: AppState, path: RequestPath) -> APIRouter:
     r = APIRouter()
     settings, err = state.settings, http_errors.ERROR_RESPONSES
+    reads = auth.reads(settings)
 
     async def run_model(request: Request, model: type[BaseModel]) -> tuple[Loaded, Any, Computed]:
         loaded, started = path.admit()
@@ -32,6 +33,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         response_model=PredictResponse,
         responses=err,
         tags=["inference"],
+        dependencies=reads,
         openapi_extra=body_schema(PredictRequest, multipart=True),
     )
     async def predict(request: Request) -> Any:
@@ -49,6 +51,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         response_model=EmbedResponse,
         responses=err,
         tags=["inference"],
+        dependencies=reads,
         openapi_extra=body_schema(EmbedRequest, multipart=True),
     )
     async def embed(request: Request) -> Any:

@@ -13,6 +13,7 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from service.api import auth
 from service.api.http_errors import ERROR_RESPONSES
 from service.api.offload import read_body, run_sized
 from service.api.parsing import body_errors
@@ -181,6 +182,7 @@ def encode_response(model: str, version: str, req: InferRequest, outputs: dict[s
 
 def router(state: AppState, path: RequestPath) -> APIRouter:
     r = APIRouter(prefix="/v2", tags=["kserve-v2"])
+    reads = auth.reads(state.settings)  # the health and readiness probes stay open
 
     def model_for(name: str) -> Loaded:
         loaded = state.require()
@@ -188,7 +190,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
             raise UnknownModel(f"no model named {name!r}; this server serves {loaded.bundle.name!r}")
         return loaded
 
-    @r.get("")
+    @r.get("", dependencies=reads)
     async def server_metadata() -> dict[str, Any]:
         return {"name": "vitapes", "version": "1", "extensions": ["binary_tensor_data"]}
 
@@ -201,7 +203,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         state.require_ready()
         return {"ready": True}
 
-    @r.get("/models/{name}", responses=ERROR_RESPONSES)
+    @r.get("/models/{name}", responses=ERROR_RESPONSES, dependencies=reads)
     async def model_metadata(name: str) -> dict[str, Any]:
         loaded = model_for(name)
         m, signature = loaded.bundle.manifest, loaded.bundle.signature
@@ -223,6 +225,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     @r.post(
         "/models/{name}/infer",
         responses=ERROR_RESPONSES,
+        dependencies=reads,
         openapi_extra={
             "requestBody": {
                 "required": True,

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Path, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
-from service.api import http_errors
+from service.api import auth, http_errors
 from service.api.schemas import Health
 from service.errors import NoSensorFrame
 from service.serving.state import AppState
@@ -18,6 +18,7 @@ from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, encode_frame
 def router(state: AppState) -> APIRouter:
     r = APIRouter()
     settings, err = state.settings, http_errors.ERROR_RESPONSES
+    reads = auth.reads(settings)  # the probes stay open: kubelets send no key
 
     @r.get("/health/live", response_model=Health, tags=["health"])
     async def live() -> Any:
@@ -32,7 +33,7 @@ def router(state: AppState) -> APIRouter:
         loaded = state.require_ready()
         return {"status": "ready", "detail": {"gallery": loaded.gallery.status()}}
 
-    @r.get("/stats", tags=["observability"])
+    @r.get("/stats", tags=["observability"], dependencies=reads)
     async def stats() -> dict[str, Any]:
         """Measured throughput (pairs/s, requests/s over 10 s, 60 s, since start), batch sizes,
         latency percentiles (queue, inference, end to end) and engine info."""
@@ -67,6 +68,7 @@ def router(state: AppState) -> APIRouter:
     @r.get(
         "/metrics",
         tags=["observability"],
+        dependencies=reads,
         response_class=Response,
         responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}},
     )
@@ -75,7 +77,7 @@ def router(state: AppState) -> APIRouter:
         q = state.loaded.batcher.queued_pairs if state.loaded else 0
         return Response(state.metrics.prometheus(q), media_type=CONTENT_TYPE_LATEST)
 
-    @r.get("/model", tags=["model"], responses={503: err[503]})
+    @r.get("/model", tags=["model"], responses={503: err[503]}, dependencies=reads)
     async def model_info() -> dict[str, Any]:
         """The bundle manifest's public part, plus the engine and batching in use."""
         loaded = state.require()
@@ -89,6 +91,7 @@ def router(state: AppState) -> APIRouter:
     @r.get(
         "/model/sensors/{name}",
         tags=["model"],
+        dependencies=reads,
         response_class=Response,
         responses={
             200: {"content": {"image/png": {}}, "description": "the no-contact frame"},

@@ -7,8 +7,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Request, Response
 
-from service.api import http_errors
-from service.api.auth import check_key
+from service.api import auth, http_errors
 from service.api.openapi import body_schema
 from service.api.parsing import content_type, read_json_pairs
 from service.api.schemas import REFERENCE_ID_PATTERN, ReferencesAdd, ReferencesAdded, ReferencesList
@@ -21,8 +20,9 @@ from vitapes_bundle.outputs import l2_normalise
 def router(state: AppState, path: RequestPath) -> APIRouter:
     r = APIRouter()
     settings, err = state.settings, http_errors.ERROR_RESPONSES
+    reads, writes = auth.reads(settings), auth.writes(settings)
 
-    @r.get("/references", response_model=ReferencesList, tags=["references"])
+    @r.get("/references", response_model=ReferencesList, tags=["references"], dependencies=reads)
     async def list_references() -> Any:
         """The zero-shot gallery: bundled references and those registered at run time."""
         loaded = state.require()
@@ -35,11 +35,11 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         status_code=201,
         responses=err,
         tags=["references"],
+        dependencies=writes,
         openapi_extra=body_schema(ReferencesAdd, multipart=False),
     )
     async def add_references(request: Request) -> Any:
         """Register labelled pairs, all or none (persisted in the gallery store); needs the API key if set."""
-        check_key(request, settings)
         loaded, started = path.admit()
         if content_type(request) != "application/json":
             raise UnsupportedMediaType("POST /references takes application/json")
@@ -51,12 +51,9 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         path.served("/references", done)
         return {"added": [it.id for it in req.items], "count": len(loaded.gallery)}
 
-    @r.delete("/references/{ref_id:path}", status_code=204, responses=err, tags=["references"])
-    async def delete_reference(
-        request: Request, ref_id: Annotated[str, Path(pattern=REFERENCE_ID_PATTERN, max_length=200)]
-    ) -> Response:
+    @r.delete("/references/{ref_id:path}", status_code=204, responses=err, tags=["references"], dependencies=writes)
+    async def delete_reference(ref_id: Annotated[str, Path(pattern=REFERENCE_ID_PATTERN, max_length=200)]) -> Response:
         """Remove a run-time reference; needs the API key if set."""
-        check_key(request, settings)
         loaded = state.require()
         await asyncio.to_thread(loaded.gallery.delete, ref_id)
         return Response(status_code=204)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import io
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
@@ -220,3 +220,28 @@ def test_a_six_channel_bundle_asks_for_the_second_tactile_image(shared_server: S
     assert len(sent) == 1
     for field in ("visual", "tactile", "tactile_b"):
         assert f'name="{field}"'.encode() in sent[0], field
+
+
+def test_a_server_that_needs_a_key_for_everything_asks_for_it(
+    start_server: Callable[..., ServerProcess], offline: Offline
+) -> None:
+    server = start_server(VITAPES_API_KEY="page-key-5d1e8a3c70b9", VITAPES_API_KEY_SCOPE="all")
+    page = offline.page
+    page.goto(f"{server.url}/")
+    page.wait_for_selector("#key-box", state="visible", timeout=WAIT_MS)
+    assert "needs an API key" in page.inner_text("#key-message")
+    page.fill("#api-key", "a-wrong-key")
+    page.click("#use-key")
+    page.wait_for_selector("#key-message:has-text('wrong')", timeout=WAIT_MS)  # the CSP forbids eval
+    page.fill("#api-key", "page-key-5d1e8a3c70b9")
+    page.press("#api-key", "Enter")
+    page.wait_for_selector("#model:has-text('vitapes-tag-synth')", timeout=WAIT_MS)
+    page.wait_for_selector("#example option[value='2']", state="attached", timeout=WAIT_MS)
+    page.select_option("#example", label="synth-glass (Glass)")
+    page.click("#use-example")
+    page.wait_for_selector(".drop[data-field='tactile'].filled", timeout=WAIT_MS)
+    with page.expect_request(f"{server.url}/predict") as request:
+        page.click("#predict")
+    assert request.value.headers["authorization"] == "Bearer page-key-5d1e8a3c70b9"
+    page.wait_for_selector(".head[data-head='category'] .bar", timeout=WAIT_MS)
+    assert page.is_hidden("#error")

@@ -1,10 +1,14 @@
-"""service.api.auth: which binds count as loopback, and what the start-up log says of writes."""
+"""service.api.auth: which binds count as loopback, which keys are accepted, and what the start-up
+log says of them."""
 
 from __future__ import annotations
 
 import pytest
+from fastapi.security import HTTPAuthorizationCredentials
+from pydantic import ValidationError
 
-from service.api.auth import is_loopback, write_mode
+from service.api.auth import accepted_keys, check_key, is_loopback, short_keys, write_mode
+from service.errors import Forbidden, Unauthorized
 from service.settings import Settings
 
 
@@ -30,4 +34,28 @@ def test_the_write_mode_in_words() -> None:
     assert "loopback" in write_mode(Settings())
     assert "refused" in write_mode(Settings(host="0.0.0.0"))
     assert "VITAPES_OPEN_WRITES=true" in write_mode(Settings(host="0.0.0.0", open_writes=True))
-    assert "need the API key" in write_mode(Settings(host="0.0.0.0", api_key="k"))
+    assert "writes need an API key (1 accepted)" in write_mode(Settings(host="0.0.0.0", api_key="k"))
+
+
+def test_keys_from_both_settings_blanks_dropped() -> None:
+    settings = Settings(api_key="first-key", api_keys=" second-key, ,third-key-long-enough ")
+    assert accepted_keys(settings) == [b"first-key", b"second-key", b"third-key-long-enough"]
+    assert short_keys(settings) == 2
+    assert "writes need an API key (3 accepted)" in write_mode(settings)
+    assert "first-key" not in write_mode(settings)
+
+
+def test_any_accepted_key_passes_and_others_fail() -> None:
+    keys = [b"old-key", b"new-key"]
+    for token in ("old-key", "new-key"):
+        check_key(HTTPAuthorizationCredentials(scheme="Bearer", credentials=token), keys)
+    with pytest.raises(Forbidden):
+        check_key(HTTPAuthorizationCredentials(scheme="Bearer", credentials="old-ke"), keys)
+    with pytest.raises(Unauthorized):
+        check_key(None, keys)
+
+
+def test_scope_all_needs_a_key() -> None:
+    with pytest.raises(ValidationError, match="api_key_scope=all needs"):
+        Settings(api_key_scope="all")
+    assert "every endpoint" in write_mode(Settings(api_key_scope="all", api_keys="a-key"))

@@ -82,7 +82,7 @@ def test_gallery_settings_come_from_the_secret() -> None:
     secret = next(d for _, d in docs() if d["kind"] == "Secret")
     container = material("Deployment")["spec"]["template"]["spec"]["containers"][0]
     from_secret = {e["name"]: e["valueFrom"]["secretKeyRef"] for e in container["env"] if "valueFrom" in e}
-    assert set(from_secret) == {"VITAPES_GALLERY_URL", "VITAPES_API_KEY"}
+    assert set(from_secret) == {"VITAPES_GALLERY_URL", "VITAPES_API_KEY", "VITAPES_API_KEYS"}
     for ref in from_secret.values():
         assert ref["name"] == secret["metadata"]["name"]
         assert ref["key"] in secret["stringData"]

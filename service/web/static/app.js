@@ -34,12 +34,42 @@ function kib(bytes) {
   return bytes < 1024 ? `${bytes} B` : `${fmt(bytes / 1024)} KiB`;
 }
 
+// -- the API key ---------------------------------------------------------------------------------
+// A server with VITAPES_API_KEY_SCOPE=all answers 401 without a key: the page then asks for one and
+// sends it on every request. It lives in this tab's sessionStorage only.
+const KEY_ITEM = "vitapes-api-key";
+
+function api(path, options = {}) {
+  const key = sessionStorage.getItem(KEY_ITEM);
+  const headers = { ...(options.headers || {}) };
+  if (key) headers.Authorization = `Bearer ${key}`;
+  return fetch(path, { ...options, headers });
+}
+
+function askForKey(message) {
+  $("#key-box").hidden = false;
+  $("#key-message").textContent = message;
+}
+
+function useKey() {
+  const key = $("#api-key").value.trim();
+  if (key) sessionStorage.setItem(KEY_ITEM, key);
+  else sessionStorage.removeItem(KEY_ITEM);
+  loadModel();
+}
+
 // -- the model in use ---------------------------------------------------------------------------
 async function loadModel() {
   const box = $("#model");
   try {
-    const r = await fetch("model");
+    const r = await api("model");
     const info = await r.json();
+    if (r.status === 401 || r.status === 403) {
+      askForKey(r.status === 401 ? "this server needs an API key" : "that API key is wrong");
+    } else if (r.ok) {
+      $("#key-box").hidden = !sessionStorage.getItem(KEY_ITEM);
+      $("#key-message").textContent = "";
+    }
     if (!r.ok) throw new Error(errorText(r.status, info));
     const engine = info.engine || {};
     state.needsTactileB = (info.architecture || {}).tactile_channels === 6 || (info.inputs || {}).tactile_b != null;
@@ -164,7 +194,7 @@ async function predict() {
   hideError();
   const started = performance.now();
   try {
-    const r = await fetch("predict", { method: "POST", body: form });
+    const r = await api("predict", { method: "POST", body: form });
     const body = await r.json().catch(() => null);
     if (!r.ok) { showError(errorText(r.status, body)); return; }
     renderResult(body, performance.now() - started);
@@ -206,7 +236,7 @@ function bar(label, fraction, text) {
 // -- live stats ---------------------------------------------------------------------------------
 async function pollStats() {
   try {
-    const r = await fetch("stats", { cache: "no-store" });
+    const r = await api("stats", { cache: "no-store" });
     if (r.ok) addStats(await r.json());
   } catch {
     // the server is restarting or gone: keep the chart, try again next tick
@@ -294,6 +324,8 @@ document.addEventListener("DOMContentLoaded", () => {
   document.querySelectorAll(".drop").forEach(wireDrop);
   $("#use-example").addEventListener("click", useExample);
   $("#predict").addEventListener("click", predict);
+  $("#use-key").addEventListener("click", useKey);
+  $("#api-key").addEventListener("keydown", (e) => { if (e.key === "Enter") useKey(); });
   loadModel();
   loadExamples();
   pollStats();
