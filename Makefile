@@ -4,20 +4,39 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: setup setup-runtime serve test test-fast lint format openapi bench container-test clean
+.PHONY: setup setup-runtime lock serve test test-fast lint format openapi bench container-test clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 
+# Every install comes from the hashed locks in requirements/ (pip --require-hashes), then the project
+# itself without dependencies. `make lock` writes the locks from pyproject.toml.
+# torch's CPU build (torch==2.13.0+cpu in the dev lock) is not on the package index under that name: it
+# lies in TORCH_WHEELS on this project's machines (a folder or an index page that holds the wheel).
+TORCH_WHEELS ?= /opt/wheels
+FIND_TORCH := $(if $(wildcard $(TORCH_WHEELS)),--find-links $(TORCH_WHEELS))
+INSTALL_LOCKED = $(PIP) install --require-hashes $(FIND_TORCH) -r $(1) \
+	&& $(PIP) install --no-deps --no-build-isolation -e .
+
 # Runtime only: what `make serve` and the container need (no torch).
-$(VENV)/.setup-runtime: pyproject.toml | $(VENV)/bin/python
-	$(PIP) install -e .
+$(VENV)/.setup-runtime: requirements/runtime.txt pyproject.toml | $(VENV)/bin/python
+	$(call INSTALL_LOCKED,requirements/runtime.txt)
 	touch $@
 
 # Everything: runtime, export (torch==2.13.0, CPU build) and dev tools.
-$(VENV)/.setup-dev: pyproject.toml | $(VENV)/bin/python
-	$(PIP) install -e '.[export,dev]'
+$(VENV)/.setup-dev: requirements/dev.txt pyproject.toml | $(VENV)/bin/python
+	$(call INSTALL_LOCKED,requirements/dev.txt)
 	touch $(VENV)/.setup-runtime $@
+
+# The locks, for CPython 3.11 on x86-64 Linux (the container's and these machines'), with every
+# wheel's hash. Versions already locked are kept while they still fit pyproject.toml; UPGRADE=1 moves
+# every package to its newest release. tests/unit/test_lock.py fails when pyproject and a lock disagree.
+LOCK_FLAGS := --python-version 3.11 --python-platform x86_64-manylinux_2_28 --generate-hashes --quiet \
+	$(FIND_TORCH) $(if $(UPGRADE),--upgrade)
+lock: $(VENV)/.setup-dev
+	$(VENV)/bin/uv pip compile pyproject.toml requirements/build.in $(LOCK_FLAGS) -o requirements/runtime.txt
+	$(VENV)/bin/uv pip compile pyproject.toml requirements/build.in --extra export --extra dev $(LOCK_FLAGS) \
+		-o requirements/dev.txt
 
 setup-runtime: $(VENV)/.setup-runtime
 setup: $(VENV)/.setup-dev

@@ -17,11 +17,15 @@ ENV PATH=/opt/venv/bin:$PATH \
     PIP_NO_CACHE_DIR=1
 
 WORKDIR /app
+# The runtime lock first (its layer stays cached while only the code changes): every package at
+# its locked version, each wheel checked against the lock's sha256; then the project without deps.
+COPY requirements/runtime.txt ./requirements/runtime.txt
+RUN python3 -m venv /opt/venv \
+ && pip install ${PIP_CERT:+--cert "$PIP_CERT"} --require-hashes -r requirements/runtime.txt
 COPY pyproject.toml README.md ./
 COPY vitapes_bundle ./vitapes_bundle
 COPY service ./service
-RUN python3 -m venv /opt/venv \
- && pip install ${PIP_CERT:+--cert "$PIP_CERT"} . \
+RUN pip install --no-deps --no-build-isolation . \
  && find /opt/venv -name "__pycache__" -prune -exec rm -rf {} +
 COPY models ./models
 COPY examples ./examples
