@@ -2,7 +2,8 @@
 # Build the real image (podman/buildah, no Docker engine needed), run its own command, wait for
 # readiness, post a real image pair to /predict, check the answer, stop it with SIGTERM; run it again
 # with VITAPES_MODEL_DIR set to the grasp model (a camera frame and two GelSight jaws per grasp), and
-# with the shared gallery against a real PostgreSQL (register, match, stored); clean up.
+# with the shared gallery against a real PostgreSQL (register, match, stored); every run as the k8s
+# Deployment runs it (no capabilities, nothing written outside /tmp and /data); clean up.
 # See ../shared/CONTAINER.md for why it runs this way on these machines.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -57,16 +58,25 @@ CMD=$(podman image inspect --format '{{join .Config.Cmd " "}}' "$IMAGE")
 free_port() { $PY -c "import socket; s=socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])"; }
 CTR=$(buildah from "$IMAGE")
 MNT=$(buildah mount "$CTR")
+RUN_TMP="$WORK/run-tmp"    # the container's /tmp and /data (start_image)
+RUN_DATA="$WORK/run-data"
 
 start_image() {  # start_image LOG [-e NAME=VALUE ...]: run the image's command, wait for readiness
   local log=$1; shift
   PORT=$(free_port)
   echo "== running '$CMD' on 127.0.0.1:$PORT $*"
-  rm -f "$MNT/tmp/server.pid" "$MNT/tmp/server.rc"
+  # Run as the k8s Deployment does: every capability dropped, and a read-only root with only /tmp
+  # and /data writable. buildah run has no --read-only, so /tmp and /data are fresh folders bound
+  # from here (as emptyDirs are), and stop_image checks that nothing else in the image changed.
+  rm -rf "$RUN_TMP" "$RUN_DATA"
+  mkdir -p "$RUN_TMP" "$RUN_DATA"
+  chmod 1777 "$RUN_TMP"
+  chown "$(awk -F: '$1 == "vitapes" {print $3}' "$MNT/etc/passwd")" "$RUN_DATA"  # the image's user, by uid
+  touch "$WORK/run-started"
   # The server's own exit code goes to a file: buildah itself has exited non-zero (a Go trace)
   # after a clean server exit on these machines, and that is not the image's fault.
-  # All capabilities dropped, as the k8s Deployment runs it (buildah run has no read-only root).
   buildah run --isolation=chroot --network=host --user vitapes --cap-drop=ALL -e VITAPES_HOST=127.0.0.1 -e VITAPES_PORT="$PORT" \
+    -v "$RUN_TMP:/tmp" -v "$RUN_DATA:/data" \
     "$@" "$CTR" -- sh -c "$CMD & echo \$! > /tmp/server.pid; wait \$!; echo \$? > /tmp/server.rc" >"$log" 2>&1 &
   RUNNER=$!
   for _ in $(seq 1 120); do
@@ -75,7 +85,7 @@ start_image() {  # start_image LOG [-e NAME=VALUE ...]: run the image's command,
     sleep 1
   done
   curl -fsS "http://127.0.0.1:$PORT/health/ready" >/dev/null || { echo "not ready:"; tail -20 "$log"; exit 1; }
-  SERVER_PID=$(cat "$MNT/tmp/server.pid")
+  SERVER_PID=$(cat "$RUN_TMP/server.pid")
   [ "$(stat -c %U "/proc/$SERVER_PID")" != root ] || { echo "the server runs as root"; exit 1; }
 }
 
@@ -85,12 +95,22 @@ stop_image() {  # SIGTERM, a clean exit within the drain time, exit code 0
   kill -TERM "$SERVER_PID"
   for _ in $(seq 1 40); do kill -0 "$SERVER_PID" 2>/dev/null || break; sleep 0.5; done
   if kill -0 "$SERVER_PID" 2>/dev/null; then echo "did not stop on SIGTERM"; exit 1; fi
-  for _ in $(seq 1 20); do [ -s "$MNT/tmp/server.rc" ] && break; sleep 0.5; done
-  rc=$(cat "$MNT/tmp/server.rc" 2>/dev/null || echo "unknown (no exit code written)")
+  for _ in $(seq 1 20); do [ -s "$RUN_TMP/server.rc" ] && break; sleep 0.5; done
+  rc=$(cat "$RUN_TMP/server.rc" 2>/dev/null || echo "unknown (no exit code written)")
   [ "$rc" = 0 ] || { echo "the server's exit code after SIGTERM: $rc"; tail -20 "$log"; exit 1; }
   wait "$RUNNER" && runner_rc=0 || runner_rc=$?
   [ "$runner_rc" = 0 ] || echo "note: buildah run exited $runner_rc after the server exited 0"
   SERVER_PID=""
+  read_only_root
+}
+
+read_only_root() {  # nothing in the image's root changed while it ran, but what buildah itself binds
+  local written
+  written=$(cd "$MNT" && find . -xdev -newer "$WORK/run-started" \
+    ! -path ./tmp ! -path ./data ! -path ./etc/hosts ! -path ./etc/resolv.conf ! -path ./etc/hostname \
+    ! -path ./run ! -path './run/.containerenv' ! -path ./etc ! -path . | head -20)
+  [ -z "$written" ] || { echo "the server wrote outside /tmp and /data (a read-only root would refuse):"; echo "$written"; exit 1; }
+  echo "read-only root: nothing written outside /tmp and /data"
 }
 
 start_image "$WORK/server.log"
