@@ -25,6 +25,7 @@ from service.serving.metrics import Metrics
 from service.serving.pipeline import Preprocessor
 from service.serving.request_path import RequestPath
 from service.serving.state import AppState, Loaded
+from service.serving.tracing import Tracing
 from service.settings import Settings, cores_available
 from vitapes_bundle.bundle import load_bundle
 from vitapes_bundle.preprocess import ImageLimits
@@ -76,6 +77,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         await loaded.batcher.stop(state.settings.drain_s)
         loaded.preprocessor.close()
         await asyncio.to_thread(loaded.gallery.close)
+        await asyncio.to_thread(state.tracing.shutdown)  # the last spans go out before the process ends
 
 
 # -- the application --------------------------------------------------------------------------------
@@ -91,7 +93,7 @@ def create_app(settings: Settings) -> FastAPI:
         description="Embeddings, class predictions and zero-shot matches for visual + "
         "tactile image pairs, with dynamic batching and measured throughput.",
     )
-    state = AppState(settings, Metrics(settings.max_batch_size))
+    state = AppState(settings, Metrics(settings.max_batch_size), tracing=Tracing.from_environment())
     app.state.vitapes = state
     http_errors.install(app)
     state.budget = MemoryBudget(settings.inflight_budget())
@@ -103,4 +105,17 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(kserve.router(state, path))
     web.install(app, settings.examples_dir)
     attach_openapi(app, settings)
+    if state.tracing.enabled:
+        _instrument(app, state.tracing)
     return app
+
+
+def _instrument(app: FastAPI, tracing: Tracing) -> None:
+    """A server span per request, continuing the caller's W3C traceparent; the probes and /metrics,
+    which schedulers poll, make none."""
+    from opentelemetry.instrumentation.fastapi import FastAPIInstrumentor
+
+    FastAPIInstrumentor.instrument_app(
+        app, tracer_provider=tracing.provider, excluded_urls="health/live,health/ready,v2/health,metrics"
+    )
+    logger.info("tracing: spans go to the OTLP endpoint (OTEL_EXPORTER_OTLP_ENDPOINT)")

@@ -9,8 +9,9 @@ Without a key, writes are open only where nobody else can reach them: on a loopb
 serve`). A service bound to any other address (the container's 0.0.0.0) refuses them with 403
 until a key is set, or VITAPES_OPEN_WRITES=true says that open writes are meant.
 
-The checks are FastAPI dependencies on the routes (`writes(settings)`, `reads(settings)`), so
-openapi.json carries the Bearer security scheme on exactly the operations that need it.
+The checks are FastAPI dependencies on the routes (`writes(settings)`, `reads(settings)`), so the
+served openapi.json carries the Bearer security scheme on exactly the operations that need a key
+(none while no key is set, as in the committed openapi.json of the default settings).
 """
 
 from __future__ import annotations
@@ -83,20 +84,26 @@ def check_key(credentials: HTTPAuthorizationCredentials | None, keys: list[bytes
 
 
 def writes(settings: Settings) -> list[Any]:
-    """The dependency of an endpoint that changes state."""
+    """The dependency of an endpoint that changes state. Only a service with a key declares the
+    Bearer scheme on it: without one, nothing a client could send opens it (loopback: open to all;
+    beyond: 403 until a key is set)."""
     keys = accepted_keys(settings)
+    if keys:
 
-    async def guard(credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
-        if keys:
+        async def keyed(credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
             check_key(credentials, keys)
-        elif not (settings.open_writes or is_loopback(settings.host)):
+
+        return [Depends(keyed)]
+
+    async def keyless() -> None:
+        if not (settings.open_writes or is_loopback(settings.host)):
             raise Forbidden(
                 f"this service listens on {settings.host}, beyond loopback, and has no API key: writes are "
                 "refused. Set VITAPES_API_KEY and send 'Authorization: Bearer <key>' (or set "
                 "VITAPES_OPEN_WRITES=true to allow anyone who reaches it to change the gallery)"
             )
 
-    return [Depends(guard)]
+    return [Depends(keyless)]
 
 
 def reads(settings: Settings) -> list[Any]:

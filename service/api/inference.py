@@ -25,7 +25,8 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
 
     async def run_model(request: Request, model: type[BaseModel]) -> tuple[Loaded, Any, Computed]:
         loaded, started = path.admit()
-        pairs, req = await read_pairs(request, settings, model)
+        with state.tracing.span("parse"):
+            pairs, req = await read_pairs(request, settings, model)
         return loaded, req, await path.compute(request, loaded, image_work(loaded, pairs), started)
 
     @r.post(
@@ -41,9 +42,10 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         loaded, req, done = await run_model(request, PredictRequest)
         # Off the event loop: the gallery search is a matrix product linear in its size, or a query
         # to the database's index.
-        results = await asyncio.to_thread(
-            postprocess, loaded.bundle, loaded.gallery, done.outputs, req.top_k, req.matches, req.include_embedding
-        )
+        with state.tracing.span("postprocess and gallery search", matches=req.matches, gallery=len(loaded.gallery)):
+            results = await asyncio.to_thread(
+                postprocess, loaded.bundle, loaded.gallery, done.outputs, req.top_k, req.matches, req.include_embedding
+            )
         return {"model": loaded.model_ref(), "results": results, "timing": path.served("/predict", done)}
 
     @r.post(
@@ -57,12 +59,13 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     async def embed(request: Request) -> Any:
         """L2-normalised embeddings of the pairs."""
         loaded, _, done = await run_model(request, EmbedRequest)
-        emb = l2_normalise(done.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
-        return {
-            "model": loaded.model_ref(),
-            "dim": int(emb.shape[1]),
-            "embeddings": emb.tolist(),
-            "timing": path.served("/embed", done),
-        }
+        with state.tracing.span("encode"):
+            emb = l2_normalise(done.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
+            return {
+                "model": loaded.model_ref(),
+                "dim": int(emb.shape[1]),
+                "embeddings": emb.tolist(),
+                "timing": path.served("/embed", done),
+            }
 
     return r

@@ -241,9 +241,10 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         loaded, started = path.admit()
         if name != loaded.bundle.name:
             raise UnknownModel(f"no model named {name!r}; this server serves {loaded.bundle.name!r}")
-        body = await read_body(request)
-        req, offset = await run_sized(len(body), parse_infer_header, body, request.headers.get(BINARY_HEADER))
-        count, sources = plan_inputs(loaded, req, offset, len(body), state.settings.max_pairs_per_request)
+        with state.tracing.span("parse"):
+            body = await read_body(request)
+            req, offset = await run_sized(len(body), parse_infer_header, body, request.headers.get(BINARY_HEADER))
+            count, sources = plan_inputs(loaded, req, offset, len(body), state.settings.max_pairs_per_request)
 
         async def decode(start: int, stop: int) -> dict[str, np.ndarray]:
             arrays = await run_sized(len(body), decode_inputs, body, sources)
@@ -251,6 +252,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
 
         done = await path.compute(request, loaded, Work(count, decode), started)
         path.served("/v2/infer", done)
-        return encode_response(name, loaded.bundle.manifest.version, req, done.outputs)
+        with state.tracing.span("encode"):
+            return encode_response(name, loaded.bundle.manifest.version, req, done.outputs)
 
     return r

@@ -43,7 +43,8 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         loaded, started = path.admit()
         if content_type(request) != "application/json":
             raise UnsupportedMediaType("POST /references takes application/json")
-        pairs, req = await read_json_pairs(request, settings, ReferencesAdd, items="items")
+        with state.tracing.span("parse"):
+            pairs, req = await read_json_pairs(request, settings, ReferencesAdd, items="items")
         loaded.gallery.require_writable()
         done = await path.compute(request, loaded, image_work(loaded, pairs), started, chunk=settings.max_batch_size)
         emb = l2_normalise(done.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])

@@ -53,6 +53,8 @@ class BatchResult:
     queue_ms: float
     inference_ms: float
     batch_size: int
+    batch_id: int = 0  # the engine call's sequence number: requests of one batch share it
+    engine_started: float = 0.0  # time.monotonic() when that call began
 
 
 class Reservation:
@@ -111,6 +113,7 @@ class DynamicBatcher:
         self._queued_pairs = 0
         self._reserved = 0  # pairs admitted by reserve() and not yet queued
         self._in_flight = 0
+        self._batches = 0  # engine calls dispatched (the last batch's id)
         self._wakeup = asyncio.Event()
         self._executor: ThreadPoolExecutor | None = None
         self._tasks: list[asyncio.Task[None]] = []
@@ -277,6 +280,8 @@ class DynamicBatcher:
 
     async def _run(self, batch: list[_Pending]) -> None:
         started = time.monotonic()
+        self._batches += 1
+        batch_id = self._batches
         queue_ms = tuple((started - p.enqueued) * 1000 for p in batch)
         total = sum(p.pairs for p in batch)
         names = list(batch[0].inputs)
@@ -300,7 +305,7 @@ class DynamicBatcher:
             rows = {k: v[offset : offset + p.pairs] for k, v in outputs.items()}
             offset += p.pairs
             if not p.future.done():
-                p.future.set_result(BatchResult(rows, q_ms, inference_ms, total))
+                p.future.set_result(BatchResult(rows, q_ms, inference_ms, total, batch_id, started))
         self._report(BatchStats(total, len(batch), queue_ms, inference_ms, True))
 
     def _new_executor(self) -> ThreadPoolExecutor:

@@ -1,5 +1,6 @@
 """The one path every computing route takes: admit -> read and parse -> reserve -> decode -> submit
--> (the route's own postprocess) -> observe.
+-> (the route's own postprocess) -> observe. Each step after admission is a span when tracing is on
+(service/serving/tracing.py).
 
 /predict, /embed, POST /references and KServe's infer differ only in how a body becomes `Work`
 (how many pairs, and how rows of them become the model's input tensors) and in what they make of
@@ -21,6 +22,7 @@ from service.serving.batcher import BatchResult
 from service.serving.dispatch import request_timeout_s, submit
 from service.serving.pipeline import RawPair
 from service.serving.state import AppState, Loaded
+from service.serving.tracing import Tracing
 
 Decode = Callable[[int, int], Awaitable[dict[str, np.ndarray]]]
 
@@ -70,14 +72,17 @@ class RequestPath:
         step = chunk or work.count
         parts: list[dict[str, np.ndarray]] = []
         result: BatchResult | None = None
+        tracing = self.state.tracing
         for start in range(0, work.count, step):
             stop = min(start + step, work.count)
             reservation = loaded.batcher.reserve(stop - start)
             try:
-                tensors = await work.decode(start, stop)
+                with tracing.span("decode", pairs=stop - start):
+                    tensors = await work.decode(start, stop)
                 result = await submit(request, loaded.batcher, tensors, deadline - time.monotonic(), reservation)
             finally:
                 reservation.release()
+            _trace_batch(tracing, result)
             parts.append(result.outputs)
         assert result is not None, "a request has at least one pair (the schema's minItems)"
         outputs = parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -97,6 +102,19 @@ class RequestPath:
             "total_ms": round(total_ms, 3),
             "batch_size": r.batch_size,
         }
+
+
+def _trace_batch(tracing: Tracing, r: BatchResult) -> None:
+    """The request's wait in the queue and its engine call, the interval its batch shares."""
+    if not tracing.enabled:
+        return
+    queued, started, ended = (
+        r.engine_started - r.queue_ms / 1000,
+        r.engine_started,
+        r.engine_started + r.inference_ms / 1000,
+    )
+    steps = [("queue wait", queued, started), ("engine call", started, ended)]
+    tracing.intervals(steps, batch_id=r.batch_id, batch_size=r.batch_size)
 
 
 def image_work(loaded: Loaded, pairs: list[RawPair]) -> Work:

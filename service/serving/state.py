@@ -12,6 +12,7 @@ from service.serving.admission import MemoryBudget
 from service.serving.batcher import DynamicBatcher
 from service.serving.metrics import Metrics
 from service.serving.pipeline import Preprocessor
+from service.serving.tracing import Tracing
 from service.settings import Settings
 from vitapes_bundle.bundle import Bundle
 
@@ -59,6 +60,7 @@ class AppState:
     warmup_ms: dict[int, float] = field(default_factory=dict)
     budget: MemoryBudget | None = None  # set by create_app; read by /stats
     requests_in_flight: int = 0  # HTTP requests inside the app (RequestGuard counts them)
+    tracing: Tracing = field(default_factory=Tracing)  # off unless an OTLP endpoint is set
 
     def require(self) -> Loaded:
         """The loaded model, or NotReady (503) while starting or draining."""

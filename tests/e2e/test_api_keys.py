@@ -45,6 +45,7 @@ def test_scope_all_and_a_rotation_of_two_keys(
         assert client.model()["name"] == "vitapes-tag-synth"
     assert spec["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
     assert spec["paths"]["/predict"]["post"]["security"] == [{"HTTPBearer": []}]
+    assert spec["paths"]["/references"]["post"]["security"] == [{"HTTPBearer": []}]
     assert "security" not in spec["paths"]["/health/ready"]["get"]
     log = server.log()
     assert "every endpoint but the probes and docs needs an API key (2 accepted)" in log
