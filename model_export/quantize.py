@@ -167,7 +167,7 @@ def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> di
     """Every runtime/precision this machine can run for the bundle (ONNX Runtime fp32 first); one that
     fails to build is logged and left out (so it is never marked verified)."""
     from service.engines.onnxruntime_engine import OnnxRuntimeEngine
-    from service.engines.selection import openvino_installed
+    from service.engines.selection import cpu_cannot_run, cpu_flags, openvino_installed
 
     cpu = ["CPUExecutionProvider"]
     wanted: dict[tuple[str, str], Any] = {
@@ -179,6 +179,9 @@ def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> di
         from service.engines.openvino_engine import OpenVinoEngine
 
         for precision in ("fp32", "bf16"):
+            if why := cpu_cannot_run(precision, cpu_flags()):  # bf16 here would be fp32 again: nothing to verify
+                logger.warning("openvino %s cannot be checked on this CPU, left unverified: %s", precision, why)
+                continue
             wanted[("openvino", precision)] = lambda p=precision: OpenVinoEngine(bundle, bundle.model_path, p, threads)
         if int8_path is not None:
             wanted[("openvino", "int8")] = lambda: OpenVinoEngine(bundle, int8_path, "int8", threads)

@@ -68,7 +68,7 @@ def openvino_installed() -> bool:
     return importlib.util.find_spec("openvino") is not None
 
 
-def _cpu_flags() -> set[str]:
+def cpu_flags() -> set[str]:
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
@@ -118,7 +118,7 @@ def _gpu_available(settings: Settings) -> bool:
 def candidates(settings: Settings, bundle: Bundle) -> tuple[list[tuple[str, str]], list[str], bool]:
     """What `auto` may serve, in ranking order; why each other combination was skipped; whether a
     GPU provider decides."""
-    flags = _cpu_flags()
+    flags = cpu_flags()
     gpu = _gpu_available(settings)
     found: list[tuple[str, str]] = []
     skipped: list[str] = []

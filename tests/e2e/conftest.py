@@ -18,6 +18,8 @@ def start_server(tmp_path: Path, shipped_bundle: Path) -> Iterator[Callable[...,
             "VITAPES_MODEL_DIR": str(shipped_bundle),
             "VITAPES_DATA_DIR": str(tmp_path / "var"),
             "VITAPES_INTRA_OP_THREADS": "2",
+            # No warm-up at each batch size (most of a start here, 6-7 s): a test that needs it sets it.
+            "VITAPES_WARMUP": "false",
             **env,
         }
         server = ServerProcess(env, tmp_path / f"server{len(started)}.log")

@@ -44,7 +44,7 @@ def bundle(tiny_bundle: Path) -> Bundle:
 
 @pytest.fixture(autouse=True)
 def avx2_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(selection, "_cpu_flags", lambda: {"avx2", "fma"})
+    monkeypatch.setattr(selection, "cpu_flags", lambda: {"avx2", "fma"})
     monkeypatch.setattr(selection, "_gpu_available", lambda _: False)
 
 

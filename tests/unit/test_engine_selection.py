@@ -39,7 +39,7 @@ def bundle(tiny_bundle: Path) -> Bundle:
 
 @pytest.fixture(autouse=True)
 def cpu_with_amx(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(selection, "_cpu_flags", lambda: {"avx512f", "avx512_vnni", "amx_int8", "amx_bf16"})
+    monkeypatch.setattr(selection, "cpu_flags", lambda: {"avx512f", "avx512_vnni", "amx_int8", "amx_bf16"})
     monkeypatch.setattr(selection, "_gpu_available", lambda _: False)
 
 
@@ -111,7 +111,7 @@ AVX2_ONLY = {"avx2", "fma"}
 def test_the_ranking_follows_the_cpu_class(
     bundle: Bundle, monkeypatch: pytest.MonkeyPatch, flags: set[str], want: tuple[str, str]
 ) -> None:
-    monkeypatch.setattr(selection, "_cpu_flags", lambda: flags)
+    monkeypatch.setattr(selection, "cpu_flags", lambda: flags)
     b = with_precisions(
         bundle,
         int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[check("openvino"), check("onnxruntime")]),
@@ -123,7 +123,7 @@ def test_the_ranking_follows_the_cpu_class(
 def test_int8_runs_without_vnni_and_bf16_needs_its_instructions(
     bundle: Bundle, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(selection, "_cpu_flags", lambda: AVX2_ONLY)
+    monkeypatch.setattr(selection, "cpu_flags", lambda: AVX2_ONLY)
     b = with_precisions(
         bundle,
         int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[check("openvino")]),

@@ -12,6 +12,7 @@ import pytest
 
 from model_export.quantize import FLOAT_PATTERN, INT8_FILE, quantize_bundle
 from service.engines import open_engine
+from service.engines.selection import cpu_cannot_run, cpu_flags
 from service.errors import BundleError
 from service.settings import Settings
 from vitapes_bundle.bundle import load_bundle, sha256_of
@@ -35,7 +36,10 @@ def test_the_int8_model_is_listed_with_its_sum_and_checks(int8_bundle: tuple[Pat
     assert int8["file"] == INT8_FILE
     assert "calibration pairs" in int8["method"]
     assert {c["runtime"] for c in int8["checks"]} == {"onnxruntime", "openvino"}
-    assert {c["runtime"] for c in manifest["precisions"]["bf16"]["checks"]} == {"openvino"}
+    if cpu_cannot_run("bf16", cpu_flags()):  # OpenVINO would run bf16 as fp32 here: nothing verified
+        assert "bf16" not in manifest["precisions"]
+    else:
+        assert {c["runtime"] for c in manifest["precisions"]["bf16"]["checks"]} == {"openvino"}
     for check in int8["checks"]:
         assert check["pairs"] == 24
         assert set(check["top1_agreement"]) == {"category", "hardness", "texture"}
