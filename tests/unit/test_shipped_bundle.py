@@ -14,11 +14,12 @@ from model_export.evaluate import BundleRunner, top1, zero_shot
 from model_export.synth import generate
 from vitapes_bundle.bundle import load_bundle
 
-# 800 fresh pairs of 200 unseen instances (seed 4244); pairs of one instance are alike, so the
-# instances set the error: about 2 points at 92%, and 7 points is over 3 of them. A set of 200 pairs
-# (50 instances, seed 4242) was too small to tell: 1.0.0 scored 88.5% category there and 1.1.0
-# 85.5%, against 94.4% and 92.1% here (the card's 500 evaluation pairs: 94.8% and 95.2%; 1.1.1:
-# 93.5% here, 95.6% there).
+# 400 fresh pairs of 100 unseen instances (seed 4244); pairs of one instance are alike, so the
+# instances set the error: about 2.7 points at 92%, and 7 points is over 2.5 of them. (800 pairs of
+# 200 instances halved the error and took 140 s of this suite on a 2-core first-generation EPYC.) A set
+# of 200 pairs (50 instances, seed 4242) was too small to tell: 1.0.0 scored 88.5% category there and
+# 1.1.0 85.5%, against 94.4% and 92.1% on the 800 (the card's 500 evaluation pairs: 94.8% and 95.2%;
+# 1.1.1: 93.5% on the 800, 95.6% there).
 MARGIN = 0.07
 # Zero-shot against 200 fresh references (10 per category; the card's figures use 500) finds fewer
 # near neighbours: 1.0.0 measured 80.0% here against the card's 91.2% same-sensor (and 68.5% against
@@ -30,7 +31,7 @@ ZERO_SHOT_MARGIN = 0.15
 def fresh_test_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Unseen instances (a seed used neither for training nor for the model card's evaluation)."""
     out = tmp_path_factory.mktemp("fresh")
-    generate(out, n=800, seed=4244, contacts=4, test_fraction=1.0, workers=2, progress=False)
+    generate(out, n=400, seed=4244, contacts=4, test_fraction=1.0, workers=2, progress=False)
     return out
 
 
