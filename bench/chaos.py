@@ -318,7 +318,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if not pg.running():
             pg.start()
         ready = {r.name: _ready_within(r, 30) for r in replicas}
-        return summarise(record, args, ready)
+        report = summarise(record, args, ready)
+        # The service logs what went wrong on its side; a traceback there is a bug, whatever the clients saw.
+        report["tracebacks_in_log"] = {
+            r.name: r.log_path.read_text(errors="replace").count("Traceback") for r in replicas
+        }
+        return report
     finally:
         for r in replicas:
             r.stop()
@@ -379,6 +384,7 @@ def main(argv: list[str] | None = None) -> int:
     (Path(args.out) / "chaos.json").write_text(json.dumps(report, indent=2))
     print(json.dumps({k: v for k, v in report.items() if k != "counts"}, indent=2))
     ok = not report["legal_failures"] and all(report["ready_at_end"].values())
+    ok = ok and not any(report["tracebacks_in_log"].values())
     return 0 if ok else 1
 
 

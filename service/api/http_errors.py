@@ -14,6 +14,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
 from service import errors
@@ -146,6 +147,7 @@ def _client_gone(_: Request, __: Exception) -> Response:
 
 def install(app: FastAPI) -> None:
     app.add_exception_handler(errors.ClientGone, _client_gone)
+    app.add_exception_handler(ClientDisconnect, _client_gone)  # hung up mid-body: not an error of ours
     app.add_exception_handler(errors.DomainError, _service_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)

@@ -366,6 +366,27 @@ def test_a_storm_of_bad_requests_does_not_flood_the_log(start_server: Callable[.
     assert len(log.splitlines()) < 40
 
 
+def test_clients_that_hang_up_mid_body_leave_no_traceback(
+    start_server: Callable[..., ServerProcess], real_pair: tuple[bytes, bytes]
+) -> None:
+    """A body cut off halfway (the client closes its socket) is the client's business: nothing is
+    computed, nothing is logged as an error, and the service goes on."""
+    server = start_server()
+    v, t = real_pair
+    body = json.dumps({"pairs": [{"visual": base64.b64encode(v).decode(), "tactile": base64.b64encode(t).decode()}]})
+    head = f"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n"
+    for _ in range(20):
+        with socket.create_connection(("127.0.0.1", server.port), timeout=10) as s:
+            s.sendall(head.encode() + body.encode()[: len(body) // 2])
+        time.sleep(0.05)
+    files = {"visual": ("v.jpg", v), "tactile": ("t.png", t)}
+    assert httpx.post(f"{server.url}/predict", files=files, timeout=60).status_code == 200
+    log = server.log()
+    assert "Traceback" not in log, log[-3000:]
+    assert "ERROR" not in log, log[-3000:]
+    assert httpx.get(f"{server.url}/stats").json()["admission"]["in_flight_bytes"] == 0
+
+
 def test_bodies_are_charged_from_their_length_or_as_they_stream(start_server: Callable[..., ServerProcess]) -> None:
     server = start_server(VITAPES_MAX_INFLIGHT_BYTES="3000000")  # room for about 1 MB of body
 
