@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
-import logging
 from typing import Any
 
 from fastapi import Depends
@@ -26,8 +25,6 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.errors import Forbidden, Unauthorized
 from service.settings import Settings
-
-logger = logging.getLogger(__name__)
 
 # A key shorter than this is guessable: it works, with a warning at start-up.
 SHORT_KEY = 16
