@@ -40,6 +40,7 @@ import httpx
 from bench.loadtest import wait_ready
 from bench.payloads import find_pairs
 from bench.peer import free_port
+from tests.support.disk import fill  # the full-disk tests' filler
 
 LEGAL_OK = {200, 201, 503, 504, 507}
 API_KEY = "chaos-run-key-7d2f9a61c3"
@@ -245,7 +246,7 @@ def faults(
         for r in replicas:
             r.flag.unlink(missing_ok=True)
         record.event(t0, "engine normal")
-        filler = _fill(disk)
+        filler = fill(disk)
         record.event(t0, "disk full")
         stop.wait(15)
         filler.unlink()
@@ -256,19 +257,6 @@ def faults(
         pg.start()
         record.event(t0, "postgresql restarted")
         stop.wait(10)
-
-
-def _fill(disk: Path) -> Path:
-    filler = disk / "filler"
-    fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
-    try:
-        while os.write(fd, b"\0" * 65536):
-            pass
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-    return filler
 
 
 def sample_rss(replicas: list[Replica], record: Record, stop: threading.Event, t0: float) -> None:

@@ -28,6 +28,7 @@ import pytest
 import requests
 
 from tests.helpers import ROOT, ServerProcess, big_png, open_fds, proc_status_kib
+from tests.support.disk import fill
 
 
 def b64(data: bytes) -> str:
@@ -303,20 +304,6 @@ def small_disk(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         subprocess.run(["umount", "-l", str(path)], check=False)
 
 
-def _fill(disk: Path) -> Path:
-    """Write zeros until the disk refuses (unbuffered, so the refusal comes from the write)."""
-    filler = disk / "filler"
-    fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
-    try:
-        while os.write(fd, b"\0" * 4096):
-            pass
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-    return filler
-
-
 def test_a_full_disk_answers_507_and_keeps_the_gallery(
     start_server: Callable[..., ServerProcess], small_disk: Path, real_pair: tuple[bytes, bytes]
 ) -> None:
@@ -331,7 +318,7 @@ def test_a_full_disk_answers_507_and_keeps_the_gallery(
     assert add("lab/first").status_code == 201
     store = next(small_disk.rglob("references.npz"))
     before = store.read_bytes()
-    filler = _fill(small_disk)
+    filler = fill(small_disk)
     full = add("lab/second")
     assert full.status_code == 507, full.text
     assert full.json()["error"]["code"] == "insufficient_storage"
