@@ -1,14 +1,14 @@
 """Raw engine comparison on the same weights and threads, interleaved in one run.
 
-Rows, through the service's own engines (service.engines): ONNX Runtime fp32 and int8 (the bundle's
-QDQ model), OpenVINO fp32, bf16 and int8 (static shapes per batch size, as served), and with
---checkpoint (the training checkpoint the bundle was exported from) PyTorch eager fp32 and bf16
-autocast; --torch-random times the same PyTorch architecture with random weights when no checkpoint
-is at hand (speed only: no agreement figures). --explore adds the variants tried for PERF notes:
-OpenVINO with dynamic shapes, OpenVINO THROUGHPUT with 2 streams (two batches in flight), ONNX
-Runtime with spinning threads. For each row and batch size: pairs/s and p50 latency (median of
-interleaved repeats), achieved GFLOP/s, and on real image pairs the top-1 agreement per head and the
-minimum embedding cosine against ONNX Runtime fp32.
+Rows, through the service's own engines (service.engines): ONNX Runtime fp32 and int8 (the file it
+serves: its own dynamic one where the bundle has it), OpenVINO fp32, bf16 and int8 (static shapes
+per batch size, as served), and with --checkpoint (the training checkpoint the bundle was exported
+from) PyTorch eager fp32 and bf16 autocast; --torch-random times the same PyTorch architecture with
+random weights when no checkpoint is at hand (speed only: no agreement figures). --explore adds the
+variants tried for PERF notes: OpenVINO with dynamic shapes, OpenVINO THROUGHPUT with 2 streams (two
+batches in flight), ONNX Runtime with spinning threads. For each row and batch size: pairs/s and p50
+latency (median of interleaved repeats), achieved GFLOP/s, and on real image pairs the top-1
+agreement per head and the minimum embedding cosine against ONNX Runtime fp32.
 
     python -m bench.engine --bundle models/vitapes-tag-synth --out out/bench [--torch-random] [--explore]
 """
@@ -57,10 +57,11 @@ def concurrent_runner(engine: Engine, calls: int) -> Runner:
 
 
 def service_runners(bundle: Bundle, threads: int, max_batch: int, explore: bool) -> dict[str, Runner]:
-    int8 = bundle.file_for("int8") if "int8" in bundle.manifest.precisions else None
+    has_int8 = "int8" in bundle.manifest.precisions
     runners = {"onnxruntime fp32": engine_runner(OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", CPU, threads))}
-    if int8:
-        runners["onnxruntime int8"] = engine_runner(OnnxRuntimeEngine(bundle, int8, "int8", CPU, threads))
+    if has_int8:
+        ort_int8 = bundle.file_for("int8", "onnxruntime")
+        runners["onnxruntime int8"] = engine_runner(OnnxRuntimeEngine(bundle, ort_int8, "int8", CPU, threads))
     if explore:
         spinning = OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", CPU, threads)
         _allow_spinning(spinning, bundle, threads)
@@ -69,17 +70,18 @@ def service_runners(bundle: Bundle, threads: int, max_batch: int, explore: bool)
         from service.engines.openvino_engine import OpenVinoEngine
 
         for precision in ("fp32", "bf16", "int8"):
-            path = int8 if precision == "int8" else bundle.model_path
-            if path is not None:
+            path = bundle.file_for("int8", "openvino") if precision == "int8" else bundle.model_path
+            if precision != "int8" or has_int8:
                 runners[f"openvino {precision}"] = engine_runner(
                     OpenVinoEngine(bundle, path, precision, threads, max_batch)
                 )
-        if explore and int8:
+        if explore and has_int8:
+            ov_int8 = bundle.file_for("int8", "openvino")
             runners["openvino int8, dynamic shapes"] = engine_runner(
-                OpenVinoEngine(bundle, int8, "int8", threads, max_batch, static_shapes=False)
+                OpenVinoEngine(bundle, ov_int8, "int8", threads, max_batch, static_shapes=False)
             )
             runners["openvino int8, THROUGHPUT 2 streams, 2 batches in flight"] = concurrent_runner(
-                OpenVinoEngine(bundle, int8, "int8", threads, max_batch, streams=2), 2
+                OpenVinoEngine(bundle, ov_int8, "int8", threads, max_batch, streams=2), 2
             )
     return runners
 
@@ -161,7 +163,12 @@ def _random_model(bundle: Bundle) -> Any:
 
 
 def real_inputs(bundle: Bundle, images: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """`n` preprocessed pairs from the folder, its pairs repeated in turn where it holds fewer (the
+    examples/ folder holds 6): a batch of 8 must be 8 pairs, or its pairs/s reads a third high."""
     pairs = find_pairs(images, limit=n)
+    if not pairs:
+        raise SystemExit(f"{images}: no image pairs found")
+    pairs = [pairs[i % len(pairs)] for i in range(n)]
     v = np.stack([preprocess_image(a, bundle.visual_spec) for a, _ in pairs])
     t = np.stack([preprocess_image(b, bundle.tactile_spec) for _, b in pairs])
     return v, t

@@ -12,12 +12,14 @@ minimum embedding cosine against fp32 on random inputs (a speed check, not the a
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -26,22 +28,47 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "dynamic s8 reduce_range": {"per_channel": False, "reduce_range": True, "weight": "s8"},
     "dynamic u8": {"per_channel": False, "reduce_range": False, "weight": "u8"},
     "dynamic s8 const-B only": {"per_channel": False, "reduce_range": False, "weight": "s8", "const_b": True},
+    "dynamic s8 const-B only per-channel": {
+        "per_channel": True,
+        "reduce_range": False,
+        "weight": "s8",
+        "const_b": True,
+    },
+    "fused, dynamic s8": {"per_channel": False, "reduce_range": False, "weight": "s8", "fused": True},
+    "fused, dynamic s8 per-channel": {"per_channel": True, "reduce_range": False, "weight": "s8", "fused": True},
 }
 BATCHES = {1: 5, 8: 2}  # batch size -> calls per round
 
 
-def make_variant(source: Path, out: Path, options: dict[str, Any]) -> Path:
+def fuse(source: Path, out: Path, heads: int, width: int) -> Path:
+    """ONNX Runtime's transformer fusions (Attention, SkipLayerNormalization, BiasGelu) on the fp32
+    graph; the dynamic quantiser then turns Attention into QAttention (int8 QKV projection)."""
+    from onnxruntime.transformers.optimizer import optimize_model
+
+    if not out.exists():
+        fused = optimize_model(str(source), model_type="vit", num_heads=heads, hidden_size=width, opt_level=0)
+        print(f"fused {source.name}: {fused.get_fused_operator_statistics()}")
+        fused.save_model_to_file(str(out))
+    return out
+
+
+def make_variant(source: Path, out: Path, options: dict[str, Any], heads: int, width: int) -> Path:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     if not out.exists():
+        if options.get("fused"):
+            source = fuse(source, out.with_name("fused_fp32.onnx"), heads, width)
         quantize_dynamic(
             str(source),
             str(out),
-            op_types_to_quantize=["MatMul"],
+            op_types_to_quantize=["MatMul", "Attention"],
             per_channel=options["per_channel"],
             reduce_range=options["reduce_range"],
             weight_type=QuantType.QInt8 if options["weight"] == "s8" else QuantType.QUInt8,
-            extra_options={"MatMulConstBOnly": bool(options.get("const_b"))},
+            extra_options={
+                "MatMulConstBOnly": bool(options.get("const_b")),
+                "DefaultTensorType": onnx.TensorProto.FLOAT,
+            },
         )
     return out
 
@@ -68,8 +95,13 @@ def main() -> None:
     paths = {"fp32": args.bundle / "model.onnx"}
     if (args.bundle / "model.int8.onnx").exists():
         paths["bundle int8 (NNCF QDQ)"] = args.bundle / "model.int8.onnx"
+    arch = json.loads((args.bundle / "manifest.json").read_text())["architecture"]
+    heads, width = arch["num_heads"], arch["embed_dim"]
+    paths["fused fp32"] = fuse(paths["fp32"], args.out / "fused_fp32.onnx", heads, width)
     for name, options in VARIANTS.items():
-        paths[name] = make_variant(paths["fp32"], args.out / f"{name.replace(' ', '_')}.onnx", options)
+        paths[name] = make_variant(
+            paths["fp32"], args.out / f"{name.replace(' ', '_').replace(',', '')}.onnx", options, heads, width
+        )
     sessions = {name: session(path, args.threads) for name, path in paths.items()}
     rng = np.random.default_rng(0)
     feeds = {

@@ -1,5 +1,5 @@
-"""`python -m model_export {synth,no-contact-frame,examples,train,export,quantize,decode-check,references,
-evaluate,from-onnx,ablate}`:
+"""`python -m model_export {synth,no-contact-frame,examples,train,export,quantize,check-precisions,decode-check,
+references,evaluate,from-onnx,ablate}`:
 see each verb's --help."""
 
 from __future__ import annotations
@@ -310,7 +310,13 @@ def add_quantize_options(p: argparse.ArgumentParser, data_flag: str, required: b
     p.add_argument(
         "--eval-data", help="folder whose test split measures the accuracy gate (default: the calibration folder)"
     )
-    p.add_argument("--method", choices=["nncf", "ort-static"], default="nncf")
+    p.add_argument(
+        "--method",
+        choices=["nncf", "ort-static", "ort-dynamic"],
+        default="nncf",
+        help="nncf/ort-static: model.int8.onnx from calibration pairs, every precision re-measured; "
+        "ort-dynamic: ONNX Runtime's own int8 file added beside it (no calibration), its check re-measured",
+    )
 
 
 def cmd_quantize(args: argparse.Namespace) -> int:
@@ -325,11 +331,47 @@ def add_quantize(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
     p.set_defaults(func=cmd_quantize)
 
 
+def cmd_check_precisions(args: argparse.Namespace) -> int:
+    from model_export.quantize import check_precisions, int8_files
+    from vitapes_bundle.bundle import load_bundle
+
+    bundle = load_bundle(args.bundle)
+    checks = check_precisions(bundle, int8_files(bundle), Path(args.data), args.pairs, args.threads)
+    report = {
+        f"{runtime} {precision}": {
+            **c.model_dump(include={"pairs", "cpu", "top1_agreement", "min_cosine", "accuracy", "fp32_accuracy"}),
+            "file": bundle.file_for(precision, runtime).name,
+            "failures": c.failures(),
+        }
+        for (runtime, precision), c in checks.items()
+    }
+    print(json.dumps(report, indent=2))
+    return 1 if any(r["failures"] for r in report.values()) else 0
+
+
+def add_check_precisions(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "check-precisions",
+        help="measure the bundle's precisions against ONNX Runtime fp32 on another data set (writes nothing)",
+    )
+    p.add_argument("--bundle", required=True)
+    p.add_argument("--data", required=True, help="Touch-and-Go style folder; its test split is measured")
+    p.add_argument("--pairs", type=int, default=500, help="test pairs, spread over the categories")
+    p.add_argument("--threads", type=int, default=0, help="engine threads (0: the runtime's default)")
+    p.set_defaults(func=cmd_check_precisions)
+
+
 def cmd_decode_check(args: argparse.Namespace) -> int:
     from model_export.decode_check import decode_check
 
     report = decode_check(
-        Path(args.bundle), Path(args.data), args.pairs, apply=args.apply, decode=args.decode, resize=args.resize
+        Path(args.bundle),
+        Path(args.data),
+        args.pairs,
+        apply=args.apply,
+        decode=args.decode,
+        resize=args.resize,
+        others=not args.fp32_only,
     )
     print(json.dumps(report, indent=2))
     return 1 if report["failures"] else 0
@@ -351,6 +393,9 @@ def add_decode_check(sub: argparse._SubParsersAction) -> None:  # type: ignore[t
     p.add_argument("--resize", choices=sorted(RESIZES), default="cv2.INTER_AREA", help="the resize to serve")
     p.add_argument(
         "--apply", action="store_true", help="write preprocess.decode, preprocess.resize and the check if it passes"
+    )
+    p.add_argument(
+        "--fp32-only", action="store_true", help="the gate alone: skip reporting the other engines on the new decoding"
     )
     p.set_defaults(func=cmd_decode_check)
 
@@ -534,6 +579,7 @@ VERBS = [
     add_train,
     add_export,
     add_quantize,
+    add_check_precisions,
     add_decode_check,
     add_references,
     add_evaluate,

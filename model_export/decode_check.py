@@ -23,7 +23,7 @@ import numpy as np
 
 from model_export.data.samples import data_sensor, tactile_spec_of
 from model_export.data.tag import TagItem, labels_of, read_split
-from model_export.quantize import INT8_FILE, compare, engines_to_check, run_engine, spread
+from model_export.quantize import compare, engines_to_check, int8_files, run_engine, spread
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
 from vitapes_bundle.bundle import MANIFEST, Bundle, DecodeCheck, PrecisionCheck, load_bundle, write_manifest
 from vitapes_bundle.preprocess import InputSpec, preprocess_image
@@ -92,8 +92,7 @@ def check_decode(
         raise ValueError(f"{data}: the test split has no pairs")
     labels, where = labels_of(items), f"{data} test split"
     scaled_feeds = feeds(bundle, data, items, decode, resize)
-    int8 = bundle.path / INT8_FILE if INT8_FILE in bundle.manifest.files else None
-    engines = engines_to_check(bundle, int8, threads) if others else {}
+    engines = engines_to_check(bundle, int8_files(bundle), threads) if others else {}
     fp32 = engines.pop(("onnxruntime", "fp32"), None) or OnnxRuntimeEngine(
         bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads
     )
@@ -117,16 +116,23 @@ def check_decode(
 
 
 def decode_check(
-    bundle_dir: Path, data: Path, limit: int = 500, apply: bool = False, decode: str = SCALED, resize: str = AREA
+    bundle_dir: Path,
+    data: Path,
+    limit: int = 500,
+    apply: bool = False,
+    decode: str = SCALED,
+    resize: str = AREA,
+    others: bool = True,
 ) -> dict[str, Any]:
-    """Measure the check; with `apply` and a pass, declare `decode` and `resize` in the manifest."""
+    """Measure the check; with `apply` and a pass, declare `decode` and `resize` in the manifest.
+    `others`: also report every other engine fed frames so decoded."""
     bundle = load_bundle(bundle_dir)
     sizes = {name: spec.size for name, spec in (("visual", bundle.visual_spec), ("tactile", bundle.tactile_spec))}
-    check, others = check_decode(bundle, data, limit, decode=decode, resize=resize)
+    check, measured = check_decode(bundle, data, limit, others=others, decode=decode, resize=resize)
     failures = check.failures()
     on_others = {
         k: {**c.model_dump(exclude={"runtime", "data", "pairs"}), "gate": c.failures() or "passes"}
-        for k, c in others.items()
+        for k, c in measured.items()
     }
     report: dict[str, Any] = {
         "bundle": str(bundle_dir),

@@ -31,13 +31,19 @@ import onnx
 from model_export.data.samples import data_sensor, tactile_spec_of
 from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
 from service.engines.base import Engine
+from service.engines.probe import cpu_model
 from vitapes_bundle.bundle import MANIFEST, Bundle, PrecisionCheck, load_bundle, write_manifest
 from vitapes_bundle.preprocess import normalise_batch
 
 logger = logging.getLogger(__name__)
 
 INT8_FILE = "model.int8.onnx"
-METHODS = ("nncf", "ort-static")
+ORT_DYNAMIC_FILE = "model.int8.ort-dynamic.onnx"
+METHODS = ("nncf", "ort-static", "ort-dynamic")
+ORT_DYNAMIC_METHOD = (
+    "onnxruntime dynamic quantisation: weight MatMuls s8 per tensor, activations quantised per call; "
+    "attention MatMuls, patch embeddings and stem in float"
+)
 # Kept in float: the patch-embedding Convs (their input is the normalised image, whose calibrated
 # range clips the brightest and darkest pixels of unseen pairs) and the token-wise stem g (after the
 # LeakyReLU). Quantised, they broke the minimum embedding cosine on the evaluation pairs; in float
@@ -127,6 +133,23 @@ def quantize_ort_static(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]
     )
 
 
+def quantize_ort_dynamic(src: Path, dst: Path) -> None:
+    """Weights int8 ahead of time, activations quantised per call: no calibration data. Only the
+    MatMuls with a constant (weight) operand: the attention's activation x activation MatMuls stay
+    float, which kept the embeddings closest to fp32 and ran fastest on an AVX2-only CPU
+    (bench/int8_variants.py; docs/performance.md)."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    quantize_dynamic(
+        str(src),
+        str(dst),
+        op_types_to_quantize=["MatMul"],
+        per_channel=False,
+        weight_type=QuantType.QInt8,
+        extra_options={"MatMulConstBOnly": True},
+    )
+
+
 def run_engine(engine: Engine, feeds: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """All batches through one engine -> {onnx output name: (N, ...)}."""
     names = {engine.input_names["visual"]: "visual", engine.input_names["tactile"]: "tactile"}
@@ -154,6 +177,7 @@ def compare(
             ref_acc[h.name] = round(float((ref_top == labels[h.name]).mean()), 4)
     return PrecisionCheck(
         runtime=runtime,
+        cpu=cpu_model(),
         pairs=len(a),
         data=data,
         top1_agreement=agree,  # type: ignore[arg-type]
@@ -163,9 +187,17 @@ def compare(
     )
 
 
-def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> dict[tuple[str, str], Engine]:
-    """Every runtime/precision this machine can run for the bundle (ONNX Runtime fp32 first); one that
-    fails to build is logged and left out (so it is never marked verified)."""
+def int8_files(bundle: Bundle) -> dict[str, Path]:
+    """The int8 model file each runtime serves from this bundle (none without an int8 precision)."""
+    if "int8" not in bundle.manifest.precisions:
+        return {}
+    return {runtime: bundle.file_for("int8", runtime) for runtime in ("onnxruntime", "openvino")}
+
+
+def engines_to_check(bundle: Bundle, int8: dict[str, Path], threads: int) -> dict[tuple[str, str], Engine]:
+    """Every runtime/precision this machine can run for the bundle (ONNX Runtime fp32 first), int8
+    from each runtime's file in `int8`; one that fails to build is logged and left out (so it is
+    never marked verified)."""
     from service.engines.onnxruntime_engine import OnnxRuntimeEngine
     from service.engines.selection import cpu_cannot_run, cpu_flags, openvino_installed
 
@@ -173,8 +205,8 @@ def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> di
     wanted: dict[tuple[str, str], Any] = {
         ("onnxruntime", "fp32"): lambda: OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", cpu, threads)
     }
-    if int8_path is not None:
-        wanted[("onnxruntime", "int8")] = lambda: OnnxRuntimeEngine(bundle, int8_path, "int8", cpu, threads)
+    if "onnxruntime" in int8:
+        wanted[("onnxruntime", "int8")] = lambda: OnnxRuntimeEngine(bundle, int8["onnxruntime"], "int8", cpu, threads)
     if openvino_installed():
         from service.engines.openvino_engine import OpenVinoEngine
 
@@ -183,8 +215,8 @@ def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> di
                 logger.warning("openvino %s cannot be checked on this CPU, left unverified: %s", precision, why)
                 continue
             wanted[("openvino", precision)] = lambda p=precision: OpenVinoEngine(bundle, bundle.model_path, p, threads)
-        if int8_path is not None:
-            wanted[("openvino", "int8")] = lambda: OpenVinoEngine(bundle, int8_path, "int8", threads)
+        if "openvino" in int8:
+            wanted[("openvino", "int8")] = lambda: OpenVinoEngine(bundle, int8["openvino"], "int8", threads)
     engines = {}
     for key, build in wanted.items():
         try:
@@ -195,10 +227,10 @@ def engines_to_check(bundle: Bundle, int8_path: Path | None, threads: int) -> di
 
 
 def check_precisions(
-    bundle: Bundle, int8_path: Path | None, eval_data: Path, limit: int, threads: int
+    bundle: Bundle, int8: dict[str, Path], eval_data: Path, limit: int, threads: int
 ) -> dict[tuple[str, str], PrecisionCheck]:
     feeds, labels = feeds_of(bundle, eval_data, "test", limit)
-    engines = engines_to_check(bundle, int8_path, threads)
+    engines = engines_to_check(bundle, int8, threads)
     reference = run_engine(engines.pop(("onnxruntime", "fp32")), feeds)
     checks = {}
     for (runtime, precision), engine in engines.items():
@@ -225,11 +257,14 @@ def quantize_bundle(
     eval_pairs: int = 500,
     threads: int = 0,
 ) -> dict[str, Any]:
-    """Write model.int8.onnx into the bundle and its gate results into manifest.json; returns a report."""
+    """Write model.int8.onnx into the bundle and its gate results into manifest.json; returns a report.
+    `ort-dynamic` instead adds ONNX Runtime's own int8 file beside the others (add_ort_dynamic)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}")
-    bundle = load_bundle(bundle_dir)
     eval_data = eval_data or data
+    if method == "ort-dynamic":
+        return add_ort_dynamic(bundle_dir, eval_data, eval_pairs, threads)
+    bundle = load_bundle(bundle_dir)
     calib, _ = feeds_of(bundle, data, "train", calib_pairs)
     staged = bundle_dir / f".{INT8_FILE}.tmp"
     start = time.perf_counter()
@@ -237,7 +272,7 @@ def quantize_bundle(
     seconds = time.perf_counter() - start
     n_calib = sum(len(next(iter(b.values()))) for b in calib)
     logger.info("quantised with %s from %d calibration pairs in %.1fs", method, n_calib, seconds)
-    checks = check_precisions(bundle, staged, eval_data, eval_pairs, threads)
+    checks = check_precisions(bundle, {"onnxruntime": staged, "openvino": staged}, eval_data, eval_pairs, threads)
     os.replace(staged, bundle_dir / INT8_FILE)
     describe = f"{method} post-training static quantisation (QDQ), {n_calib} calibration pairs from {data} train split"
     manifest = json.loads((bundle_dir / MANIFEST).read_text())
@@ -270,5 +305,48 @@ def quantize_bundle(
                 "failures": c.failures(),
             }
             for (r, p), c in checks.items()
+        },
+    }
+
+
+def add_ort_dynamic(bundle_dir: Path, eval_data: Path, eval_pairs: int = 500, threads: int = 0) -> dict[str, Any]:
+    """ONNX Runtime's int8 from its own dynamically quantised file, the bundle's other precisions
+    kept: the file goes in beside model.int8.onnx (which OpenVINO keeps serving), and the
+    onnxruntime int8 check, measured now on the evaluation pairs, names it. A bundle without int8
+    gets an int8 precision of this file alone. Run it after `quantize --method nncf`, which rewrites
+    every precision."""
+    from service.engines.onnxruntime_engine import OnnxRuntimeEngine
+
+    bundle = load_bundle(bundle_dir)
+    staged = bundle_dir / f".{ORT_DYNAMIC_FILE}.tmp"
+    start = time.perf_counter()
+    quantize_ort_dynamic(bundle.model_path, staged)
+    seconds = time.perf_counter() - start
+    feeds, labels = feeds_of(bundle, eval_data, "test", eval_pairs)
+    cpu = ["CPUExecutionProvider"]
+    reference = run_engine(OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", cpu, threads), feeds)
+    int8 = run_engine(OnnxRuntimeEngine(bundle, staged, "int8", cpu, threads), feeds)
+    check = compare(bundle, reference, int8, labels, "onnxruntime", f"{eval_data} test split")
+    check = check.model_copy(update={"file": ORT_DYNAMIC_FILE, "method": ORT_DYNAMIC_METHOD})
+    logger.info("onnxruntime int8 (%s): %s", ORT_DYNAMIC_FILE, check.failures() or "passes")
+    os.replace(staged, bundle_dir / ORT_DYNAMIC_FILE)
+    manifest = json.loads((bundle_dir / MANIFEST).read_text())
+    precisions = manifest.setdefault("precisions", {})
+    entry = precisions.get("int8") or {"file": ORT_DYNAMIC_FILE, "method": ORT_DYNAMIC_METHOD, "checks": []}
+    entry["checks"] = [c for c in entry["checks"] if c["runtime"] != "onnxruntime"] + [check.model_dump()]
+    precisions["int8"] = entry
+    write_manifest(bundle_dir, manifest)
+    load_bundle(bundle_dir)
+    return {
+        "method": "ort-dynamic",
+        "quantize_seconds": round(seconds, 1),
+        "int8_bytes": (bundle_dir / ORT_DYNAMIC_FILE).stat().st_size,
+        "checks": {
+            "onnxruntime int8": {
+                **check.model_dump(
+                    include={"file", "cpu", "top1_agreement", "min_cosine", "accuracy", "fp32_accuracy"}
+                ),
+                "failures": check.failures(),
+            }
         },
     }

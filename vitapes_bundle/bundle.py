@@ -131,6 +131,12 @@ class PrecisionCheck(_Schema):
     min_cosine: float  # smallest cosine between this engine's embedding and fp32's
     accuracy: dict[str, float]  # per head, top-1 against the labels
     fp32_accuracy: dict[str, float]
+    # The model file this runtime ran and serves, where it is not the precision's own `file`: ONNX
+    # Runtime serves int8 from a dynamically quantised file (its AVX2 kernels run that form faster
+    # than the QDQ file OpenVINO reads). Listed in `files` like every model file.
+    file: str | None = None
+    method: str | None = None  # how `file` was made
+    cpu: str | None = None  # the CPU the check ran on (as lscpu names it); None: not recorded
 
     def failures(self, gate: Gate = GATE) -> list[str]:
         """What misses the gate (empty: passed), judged on the primary (first) head."""
@@ -234,6 +240,10 @@ class PrecisionEntry(_Schema):
     method: str
     checks: list[PrecisionCheck] = []
 
+    def model_files(self) -> list[str]:
+        """The precision's file and every runtime's own file, once each."""
+        return list(dict.fromkeys([self.file, *(c.file for c in self.checks if c.file)]))
+
 
 class Manifest(_Schema):
     format: Literal["vitapes-bundle/1"]
@@ -272,10 +282,19 @@ class Bundle:
     def model_path(self) -> Path:
         return self.path / "model.onnx"
 
-    def file_for(self, precision: str) -> Path:
-        """The model file for a precision: int8 has its own; bf16/fp16 are runtime modes of model.onnx."""
+    def file_for(self, precision: str, runtime: str | None = None) -> Path:
+        """The model file a runtime serves a precision from: int8 has its own (a runtime's check may
+        name another); bf16/fp16 are runtime modes of model.onnx."""
         entry = self.manifest.precisions.get(precision)
-        return self.path / entry.file if entry else self.model_path
+        if entry is None:
+            return self.model_path
+        check = self.check(runtime, precision) if runtime else None
+        return self.path / (check.file if check and check.file else entry.file)
+
+    @property
+    def model_files(self) -> list[str]:
+        """model.onnx and every precision's model files."""
+        return sorted({"model.onnx", *(f for p in self.manifest.precisions.values() for f in p.model_files())})
 
     def check(self, runtime: str, precision: str) -> PrecisionCheck | None:
         entry = self.manifest.precisions.get(precision)
@@ -365,7 +384,10 @@ def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
     files), check the whole against the schema above, and write manifest.json. The exporter, the
     references and the quantize commands all write through this."""
     frames = ((manifest.get("preprocess") or {}).get("tactile_reference") or {}).get("frames", {})
-    names = [*REQUIRED_FILES, *(p["file"] for p in manifest.get("precisions", {}).values()), *frames.values()]
+    models = [
+        f for p in manifest.get("precisions", {}).values() for f in PrecisionEntry.model_validate(p).model_files()
+    ]
+    names = [*REQUIRED_FILES, *models, *frames.values()]
     files = {n: {"sha256": sha256_of(folder / n)} for n in dict.fromkeys(names)}
     checked = Manifest.model_validate({**manifest, "files": files}).model_dump(mode="json")
     (folder / MANIFEST).write_text(json.dumps(checked, indent=2) + "\n")
@@ -401,11 +423,12 @@ def verify_files(folder: Path, manifest: Manifest) -> None:
                 f"{path}: sha256 {actual} does not match manifest.json 'files.{name}.sha256' {entry.sha256}"
             )
     for precision, p in manifest.precisions.items():
-        if p.file not in manifest.files:
-            raise BundleError(
-                f"{folder / MANIFEST}: 'precisions.{precision}.file' {p.file!r} is not listed "
-                "in 'files' (every model file needs its sha256)"
-            )
+        for file in p.model_files():
+            if file not in manifest.files:
+                raise BundleError(
+                    f"{folder / MANIFEST}: model file {file!r} of 'precisions.{precision}' is not listed "
+                    "in 'files' (every model file needs its sha256)"
+                )
     reference = manifest.preprocess.tactile_reference
     for sensor, file in reference.frames.items() if reference else ():
         if file not in manifest.files:
@@ -505,7 +528,7 @@ def load_bundle(folder: str | Path) -> Bundle:
     manifest = read_manifest(folder)
     verify_inputs(folder, manifest)
     verify_files(folder, manifest)
-    for model_file in sorted({"model.onnx", *(p.file for p in manifest.precisions.values())}):
+    for model_file in sorted({"model.onnx", *(f for p in manifest.precisions.values() for f in p.model_files())}):
         verify_onnx(folder / model_file, manifest)
     refs = load_references(folder / "references.npz", manifest.outputs.embedding.dim)
     frames = load_sensor_frames(folder, manifest)

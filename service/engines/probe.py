@@ -44,14 +44,23 @@ class Measurement:
 
 
 def cpu_model() -> str:
-    """The CPU's model name as /proc/cpuinfo (lscpu) says it, else what the platform says."""
+    """The CPU as /proc/cpuinfo (lscpu) names it, with its family, model and stepping: a hypervisor
+    may give two generations one name ("AMD EPYC" has been both a Zen and a Zen 3 here), and their
+    speeds differ threefold. Else what the platform says."""
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        pass
-    return platform.processor() or platform.machine()
+        return platform.processor() or platform.machine()
+    fields: dict[str, str] = {}
+    for line in text.splitlines():
+        if not line.strip():
+            break  # the first processor is enough
+        name, _, value = line.partition(":")
+        fields.setdefault(name.strip(), value.strip())
+    if "model name" not in fields:
+        return platform.processor() or platform.machine()
+    ids = ", ".join(f"{key} {fields[key]}" for key in ("cpu family", "model", "stepping") if key in fields)
+    return f"{fields['model name']} ({ids})" if ids else fields["model name"]
 
 
 def runtime_versions() -> dict[str, str]:
@@ -70,7 +79,7 @@ def runtime_versions() -> dict[str, str]:
 def cache_key(settings: Settings, bundle: Bundle) -> dict[str, Any]:
     """Everything the measured figures depend on; a cached table is used only when all of it matches."""
     files = bundle.manifest.files
-    models = sorted({"model.onnx", *(p.file for p in bundle.manifest.precisions.values())})
+    models = bundle.model_files
     return {
         "cpu": cpu_model(),
         "cores": cores_available(),

@@ -25,7 +25,8 @@ logger = logging.getLogger(__name__)
 
 # The order `auto` serves in where nothing is measured, per CPU class (docs/performance.md has
 # the figures): with int8 or bf16 hardware (AMX, VNNI) OpenVINO's int8 and bf16 led by far; on the
-# AVX2-only CPUs measured, int8 paid little or nothing and ONNX Runtime fp32 leads. openvino fp32
+# AVX2-only CPUs measured, ONNX Runtime's own int8 file (dynamic quantisation) led on a Zen 3 and
+# tied fp32 on a first-generation Zen, and OpenVINO's int8 lost to fp32 on both. openvino fp32
 # comes last where onnxruntime fp32 (the reference, which always runs) is ahead of it: it is then
 # reached only with VITAPES_RUNTIME=openvino. On a GPU onnxruntime's CUDA/TensorRT providers.
 INT8_HARDWARE = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
@@ -38,8 +39,8 @@ ACCELERATED_RANKING = (
     ("openvino", "fp32"),
 )
 AVX2_RANKING = (
-    ("onnxruntime", "fp32"),
     ("onnxruntime", "int8"),
+    ("onnxruntime", "fp32"),
     ("openvino", "fp32"),
     ("openvino", "int8"),
     ("openvino", "bf16"),
@@ -152,7 +153,7 @@ def _auto(settings: Settings, bundle: Bundle, measurements: list[Measurement] | 
     else:
         (runtime, precision), where = found[0], "a GPU provider is present" if gpu else "CPU"
         reason = f"auto: first verified combination of the ranking for this machine ({where}), not measured"
-    return Choice(runtime, precision, bundle.file_for(precision), True, reason + skip, tuple(measured))
+    return Choice(runtime, precision, bundle.file_for(precision, runtime), True, reason + skip, tuple(measured))
 
 
 def choose(settings: Settings, bundle: Bundle, measurements: list[Measurement] | None = None) -> Choice:
@@ -168,12 +169,16 @@ def choose(settings: Settings, bundle: Bundle, measurements: list[Measurement] |
     if not verified:
         logger.warning("serving %s %s although the bundle does not mark it as verified", runtime, precision)
     return Choice(
-        runtime, precision, bundle.file_for(precision), verified, "set by VITAPES_RUNTIME and VITAPES_PRECISION"
+        runtime,
+        precision,
+        bundle.file_for(precision, runtime),
+        verified,
+        "set by VITAPES_RUNTIME and VITAPES_PRECISION",
     )
 
 
 def _open(settings: Settings, bundle: Bundle, runtime: str, precision: str) -> Engine:
-    model_path = bundle.file_for(precision)
+    model_path = bundle.file_for(precision, runtime)
     if runtime == "openvino":
         from service.engines.openvino_engine import OpenVinoEngine
 

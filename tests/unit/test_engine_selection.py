@@ -105,7 +105,7 @@ AVX2_ONLY = {"avx2", "fma"}
     [
         (AMX, ("openvino", "int8")),
         (VNNI_ONLY, ("openvino", "int8")),
-        (AVX2_ONLY, ("onnxruntime", "fp32")),
+        (AVX2_ONLY, ("onnxruntime", "int8")),
     ],
 )
 def test_the_ranking_follows_the_cpu_class(
@@ -167,3 +167,14 @@ def test_a_pinned_openvino_falls_back_to_its_fp32(bundle: Bundle) -> None:
     b = with_precisions(bundle, fp32=PrecisionEntry(file="model.onnx", method="m", checks=[check("openvino")]))
     choice = choose(settings(runtime="openvino"), b)
     assert (choice.runtime, choice.precision, choice.verified) == ("openvino", "fp32", True)
+
+
+def test_a_runtime_serves_int8_from_the_file_its_check_names(bundle: Bundle) -> None:
+    own = check("onnxruntime").model_copy(update={"file": "model.int8.ort-dynamic.onnx"})
+    b = with_precisions(
+        bundle, int8=PrecisionEntry(file="model.int8.onnx", method="m", checks=[check("openvino"), own])
+    )
+    ort = choose(settings(runtime="onnxruntime", precision="int8"), b)
+    assert ort.model_path == b.path / "model.int8.ort-dynamic.onnx"
+    assert choose(settings(runtime="openvino", precision="int8"), b).model_path == b.path / "model.int8.onnx"
+    assert b.model_files == ["model.int8.onnx", "model.int8.ort-dynamic.onnx", "model.onnx"]

@@ -8,9 +8,10 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 
-from model_export.quantize import FLOAT_PATTERN, INT8_FILE, quantize_bundle
+from model_export.quantize import FLOAT_PATTERN, INT8_FILE, ORT_DYNAMIC_FILE, quantize_bundle
 from service.engines import open_engine
 from service.engines.selection import cpu_cannot_run, cpu_flags
 from service.errors import BundleError
@@ -46,6 +47,32 @@ def test_the_int8_model_is_listed_with_its_sum_and_checks(int8_bundle: tuple[Pat
         assert -1.0 <= check["min_cosine"] <= 1.0
     assert report["calibration_pairs"] == 16
     assert set(report["checks"]) >= {"onnxruntime int8", "openvino int8"}
+
+
+def test_ort_dynamic_adds_onnxruntimes_own_int8_file(
+    int8_bundle: tuple[Path, dict], synth_dir: Path, tmp_path: Path
+) -> None:
+    folder = tmp_path / "b"
+    shutil.copytree(int8_bundle[0], folder)
+    before = json.loads((folder / "manifest.json").read_text())["precisions"]["int8"]["checks"]
+    report = quantize_bundle(folder, synth_dir, method="ort-dynamic", eval_pairs=24, threads=2)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["files"][ORT_DYNAMIC_FILE]["sha256"] == sha256_of(folder / ORT_DYNAMIC_FILE)
+    int8 = manifest["precisions"]["int8"]
+    assert int8["file"] == INT8_FILE  # OpenVINO's file stays
+    ort = next(c for c in int8["checks"] if c["runtime"] == "onnxruntime")
+    assert (ort["file"], ort["pairs"]) == (ORT_DYNAMIC_FILE, 24)
+    assert ort["cpu"]
+    assert ort["method"].startswith("onnxruntime dynamic quantisation")
+    assert [c for c in int8["checks"] if c["runtime"] == "openvino"] == [
+        c for c in before if c["runtime"] == "openvino"
+    ]
+    assert report["checks"]["onnxruntime int8"]["file"] == ORT_DYNAMIC_FILE
+    bundle = load_bundle(folder)
+    assert bundle.file_for("int8", "onnxruntime") == folder / ORT_DYNAMIC_FILE
+    assert bundle.file_for("int8", "openvino") == folder / INT8_FILE
+    ops = {n.op_type for n in onnx.load(str(folder / ORT_DYNAMIC_FILE)).graph.node}
+    assert "DynamicQuantizeLinear" in ops or "DynamicQuantizeMatMul" in ops, ops
 
 
 def test_the_float_scope_stays_float(int8_bundle: tuple[Path, dict]) -> None:

@@ -111,12 +111,12 @@ def test_model_card_reports_the_manifest_metrics(shipped_bundle: Path) -> None:
 
 @pytest.mark.slow
 def test_every_verified_precision_meets_the_gate_on_fresh_pairs(shipped_bundle: Path, fresh_test_set: Path) -> None:
-    from model_export.quantize import check_precisions
+    from model_export.quantize import check_precisions, int8_files
     from service.engines.selection import cpu_cannot_run, cpu_flags
 
     bundle = load_bundle(shipped_bundle)
     assert "int8" in bundle.manifest.precisions, "the shipped bundle should carry its int8 model"
-    checks = check_precisions(bundle, bundle.file_for("int8"), fresh_test_set, limit=200, threads=2)
+    checks = check_precisions(bundle, int8_files(bundle), fresh_test_set, limit=200, threads=2)
     expected = {("onnxruntime", "int8"), ("openvino", "fp32"), ("openvino", "int8"), ("openvino", "bf16")}
     if cpu_cannot_run("bf16", cpu_flags()):  # OpenVINO would run bf16 as fp32 here: checked where it runs
         expected.discard(("openvino", "bf16"))
