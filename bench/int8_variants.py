@@ -1,18 +1,23 @@
 """int8 variants of a bundle's model.onnx against ONNX Runtime fp32, in interleaved rounds.
 
 Which int8 form pays on a CPU without VNNI or AMX: ONNX Runtime's dynamic quantisation of the
-MatMuls (s8 or u8 weights, per tensor or per channel, reduce_range, constant-B MatMuls only) and
-the bundle's own int8 model (NNCF's static QDQ), each timed at batch 1 and 8 on 2 threads, with the
-minimum embedding cosine against fp32 on random inputs (a speed check, not the accuracy gate:
-`python -m model_export quantize` measures that on real pairs).
+MatMuls (s8 or u8 weights, per tensor or per channel, reduce_range, constant-B MatMuls only, after
+ONNX Runtime's transformer fusions or not), the bundle's own int8 model (NNCF's static QDQ) and,
+with --calib-data, static forms calibrated here (ONNX Runtime's QDQ u8s8/s8s8, reduce_range; NNCF
+with and without SmoothQuant, the attention MatMuls quantised or in float), each timed at batch 1
+and 8 on 2 threads, with the minimum embedding cosine against fp32 on random inputs, or with
+--calib-data on 8 of its test pairs (a speed check, not the accuracy gate: `python -m model_export
+quantize` measures that on real pairs).
 
-    python -m bench.int8_variants --bundle models/vitapes-tag-synth --out out/int8 [--rounds 3]
+    python -m bench.int8_variants --bundle models/vitapes-tag-synth --out out/int8 [--rounds 3] \
+        [--calib-data data/eval_gelsight]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import time
 from pathlib import Path
@@ -37,6 +42,18 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "fused, dynamic s8": {"per_channel": False, "reduce_range": False, "weight": "s8", "fused": True},
     "fused, dynamic s8 per-channel": {"per_channel": True, "reduce_range": False, "weight": "s8", "fused": True},
 }
+# Static (calibrated) forms, made with --calib-data: ONNX Runtime's quantize_static to QDQ (MatMuls
+# only, the patch embeddings and stem in float as the shipped NNCF file has them) and NNCF with
+# its SmoothQuant on or off and the attention's MatMuls quantised or kept in float.
+STATIC_VARIANTS: dict[str, dict[str, Any]] = {
+    "static QDQ u8s8 per-channel": {"tool": "ort", "activation": "u8", "reduce_range": False},
+    "static QDQ u8s8 per-channel reduce_range": {"tool": "ort", "activation": "u8", "reduce_range": True},
+    "static QDQ s8s8 per-channel": {"tool": "ort", "activation": "s8", "reduce_range": False},
+    "NNCF (shipped recipe)": {"tool": "nncf", "smooth_quant": True, "attention": True},
+    "NNCF without SmoothQuant": {"tool": "nncf", "smooth_quant": False, "attention": True},
+    "NNCF, attention MatMuls in float": {"tool": "nncf", "smooth_quant": True, "attention": False},
+}
+ATTENTION_MATMULS = r".*/attn/MatMul(_1)?$"  # q @ k and attn @ v (model_export/model.py)
 BATCHES = {1: 5, 8: 2}  # batch size -> calls per round
 
 
@@ -73,6 +90,83 @@ def make_variant(source: Path, out: Path, options: dict[str, Any], heads: int, w
     return out
 
 
+def calibration(bundle_dir: Path, data: Path, pairs: int) -> list[dict[str, np.ndarray]]:
+    """Single preprocessed pairs of the data's train split, as the quantize verb calibrates."""
+    from model_export.quantize import feeds_of
+    from vitapes_bundle.bundle import load_bundle
+
+    batches, _ = feeds_of(load_bundle(bundle_dir), data, "train", pairs, batch=1)
+    return batches
+
+
+def make_static(source: Path, out: Path, options: dict[str, Any], calib: list[dict[str, np.ndarray]]) -> Path:
+    if out.exists():
+        return out
+    from model_export.quantize import FLOAT_PATTERN
+
+    graph = onnx.load(str(source), load_external_data=False).graph
+    keep_float = [n.name for n in graph.node if re.fullmatch(FLOAT_PATTERN, n.name)]
+    if options["tool"] == "ort":
+        from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+        class Reader(CalibrationDataReader):  # type: ignore[misc]
+            def __init__(self) -> None:
+                self._it = iter(calib)
+
+            def get_next(self) -> dict[str, np.ndarray] | None:
+                return next(self._it, None)
+
+        quantize_static(
+            str(source),
+            str(out),
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            op_types_to_quantize=["MatMul"],
+            nodes_to_exclude=keep_float,
+            per_channel=True,
+            reduce_range=options["reduce_range"],
+            activation_type=QuantType.QUInt8 if options["activation"] == "u8" else QuantType.QInt8,
+            weight_type=QuantType.QInt8,
+        )
+        return out
+    import nncf
+    from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, AdvancedSmoothQuantParameters
+
+    patterns = [FLOAT_PATTERN] + ([] if options["attention"] else [ATTENTION_MATMULS])
+    smooth = AdvancedSmoothQuantParameters() if options["smooth_quant"] else AdvancedSmoothQuantParameters(matmul=-1)
+    quantized = nncf.quantize(
+        onnx.load(str(source)),
+        nncf.Dataset(calib),
+        model_type=nncf.ModelType.TRANSFORMER,
+        subset_size=len(calib),
+        ignored_scope=nncf.IgnoredScope(patterns=patterns),
+        advanced_parameters=AdvancedQuantizationParameters(smooth_quant_alphas=smooth),
+    )
+    onnx.save(quantized, str(out))
+    return out
+
+
+def random_feeds() -> dict[int, dict[str, np.ndarray]]:
+    rng = np.random.default_rng(0)
+    return {
+        b: {
+            "visual": rng.standard_normal((b, 3, 224, 224), dtype=np.float32),
+            "tactile": 0.3 * rng.standard_normal((b, 3, 224, 224), dtype=np.float32),
+        }
+        for b in BATCHES
+    }
+
+
+def real_feeds(bundle_dir: Path, data: Path) -> dict[int, dict[str, np.ndarray]]:
+    """Test-split pairs, preprocessed as served: a calibrated model fed random inputs would be fed
+    ranges it was never calibrated for, and its cosine would say nothing."""
+    from model_export.quantize import feeds_of
+    from vitapes_bundle.bundle import load_bundle
+
+    batches, _ = feeds_of(load_bundle(bundle_dir), data, "test", max(BATCHES), batch=max(BATCHES))
+    return {b: {k: v[:b] for k, v in batches[0].items()} for b in BATCHES}
+
+
 def session(path: Path, threads: int) -> ort.InferenceSession:
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
@@ -90,6 +184,12 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--calib-data",
+        type=Path,
+        help="Touch-and-Go style folder: also the static forms, calibrated on its train split",
+    )
+    p.add_argument("--calib-pairs", type=int, default=64)
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     paths = {"fp32": args.bundle / "model.onnx"}
@@ -102,15 +202,13 @@ def main() -> None:
         paths[name] = make_variant(
             paths["fp32"], args.out / f"{name.replace(' ', '_').replace(',', '')}.onnx", options, heads, width
         )
+    if args.calib_data:
+        calib = calibration(args.bundle, args.calib_data, args.calib_pairs)
+        for name, options in STATIC_VARIANTS.items():
+            target = args.out / f"{re.sub(r'[^a-z0-9]+', '_', name.lower())}.onnx"
+            paths[name] = make_static(paths["fp32"], target, options, calib)
     sessions = {name: session(path, args.threads) for name, path in paths.items()}
-    rng = np.random.default_rng(0)
-    feeds = {
-        b: {
-            "visual": rng.standard_normal((b, 3, 224, 224), dtype=np.float32),
-            "tactile": 0.3 * rng.standard_normal((b, 3, 224, 224), dtype=np.float32),
-        }
-        for b in BATCHES
-    }
+    feeds = real_feeds(args.bundle, args.calib_data) if args.calib_data else random_feeds()
     reference = sessions["fp32"].run(None, feeds[8])[0]
     cosine = {name: min_cosine(s.run(None, feeds[8])[0], reference) for name, s in sessions.items()}
     times: dict[tuple[str, int], list[float]] = {(n, b): [] for n in sessions for b in BATCHES}
@@ -122,7 +220,8 @@ def main() -> None:
                     s.run(None, feeds[b])
                     times[(name, b)].append(time.perf_counter() - start)
     base = {b: statistics.median(times[("fp32", b)]) for b in BATCHES}
-    print("| variant | b1 pairs/s | b8 pairs/s | b1 vs fp32 | b8 vs fp32 | min cosine (b8, random inputs) | MB |")
+    inputs = "test pairs" if args.calib_data else "random inputs"
+    print(f"| variant | b1 pairs/s | b8 pairs/s | b1 vs fp32 | b8 vs fp32 | min cosine (b8, {inputs}) | MB |")
     print("|---|---|---|---|---|---|---|")
     for name in sessions:
         m1, m8 = statistics.median(times[(name, 1)]), statistics.median(times[(name, 8)])

@@ -1,19 +1,24 @@
 """Running the app under uvicorn with a graceful drain on SIGTERM.
 
 On the first SIGTERM/SIGINT readiness goes 503 and new work is refused at once; requests already
-inside, queued and in-flight work finish (at most VITAPES_DRAIN_S); then uvicorn closes and the
-process exits 0.
+inside, queued and in-flight work finish (at most VITAPES_DRAIN_S); then the listener stops taking
+connections without resetting any queued in the kernel, uvicorn closes and the process exits 0.
 A second signal stops at once.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import ctypes
 import json
 import logging
+import socket
+import struct
 import sys
 import time
 from types import FrameType
+from typing import Any
 
 import uvicorn
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
@@ -28,6 +33,7 @@ from service.settings import Settings
 logger = logging.getLogger(__name__)
 
 LAST_ANSWERS_S = 0.5  # after the listener closes, for the answers of requests already received
+ACCEPT_QUEUE_DRAIN_S = 1.0  # at most, for the connections the kernel had queued to be accepted
 ACCESS_LOG_BURST = 200  # access-log lines per 10 s at most; the rest are counted, as other floods are
 
 
@@ -99,6 +105,56 @@ class IdleTimeoutHttpTools(HttpToolsProtocol):
             )
 
 
+class _SockFilter(ctypes.Structure):
+    _fields_ = [("code", ctypes.c_uint16), ("jt", ctypes.c_uint8), ("jf", ctypes.c_uint8), ("k", ctypes.c_uint32)]
+
+
+class _SockFprog(ctypes.Structure):
+    _fields_ = [("len", ctypes.c_ushort), ("filter", ctypes.POINTER(_SockFilter))]
+
+
+SO_ATTACH_FILTER = 26  # Linux
+# A classic BPF program for a listening TCP socket, which sees each segment from its TCP header on:
+# drop a segment with SYN set (byte 13, bit 0x02), pass the rest, so the handshakes under way finish.
+_DROP_SYN = ((0x30, 0, 0, 13), (0x45, 0, 1, 0x02), (0x06, 0, 0, 0), (0x06, 0, 0, 0xFFFFFFFF))
+
+
+def refuse_new_connections(sock: Any) -> bool:
+    """Make the kernel drop new connection attempts on a listening socket while those it already
+    queued are still accepted (Linux; False where it cannot). A listener closed with connections in
+    its accept queue resets them: each is a client whose request would be lost. A dropped SYN is
+    retried by the client a second later, and by then the closed port refuses it cleanly."""
+    program = (_SockFilter * len(_DROP_SYN))(*(_SockFilter(*op) for op in _DROP_SYN))
+    fprog = _SockFprog(len(_DROP_SYN), program)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, bytes(fprog))  # the kernel copies the program
+    except (OSError, AttributeError):
+        return False
+    return True
+
+
+def accept_queue_length(sock: Any) -> int:
+    """Connections the kernel holds for accept() on a listening socket (Linux: TCP_INFO's `unacked`
+    for a listener is its accept queue); 0 where it cannot be read."""
+    with contextlib.suppress(OSError, AttributeError, struct.error):
+        info = sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_INFO, 104)
+        return int(struct.unpack_from("I", info, 24)[0])
+    return 0
+
+
+async def close_listeners(servers: list[asyncio.Server]) -> None:
+    """Stop taking connections without resetting any: refuse new ones, let the event loop accept
+    what the kernel already queued (each gets its answer and `Connection: close`), then close."""
+    sockets = [sock for server in servers for sock in server.sockets]
+    if all(refuse_new_connections(sock) for sock in sockets):
+        end = time.monotonic() + ACCEPT_QUEUE_DRAIN_S
+        while any(accept_queue_length(sock) for sock in sockets) and time.monotonic() < end:
+            await asyncio.sleep(0.005)
+        await asyncio.sleep(0.02)  # the loop's accept callbacks for the last ones
+    for server in servers:
+        server.close()
+
+
 class DrainingServer(uvicorn.Server):
     def __init__(self, config: uvicorn.Config, state: AppState) -> None:
         super().__init__(config)
@@ -125,8 +181,7 @@ class DrainingServer(uvicorn.Server):
         # Stop accepting before the connections close: a client that was told `Connection: close`
         # and connects again is refused, instead of having its next request reset mid-way when
         # uvicorn closes the connections. Requests already received still get their answers.
-        for listener in self.servers:
-            listener.close()
+        await close_listeners(self.servers)
         grace_end = time.monotonic() + LAST_ANSWERS_S
         while time.monotonic() < grace_end:
             await asyncio.sleep(0.05)  # let the last answers (503 while draining) be written
