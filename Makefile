@@ -15,16 +15,20 @@ $(VENV)/bin/python:
 # lies in TORCH_WHEELS on this project's machines (a folder or an index page that holds the wheel).
 TORCH_WHEELS ?= /opt/wheels
 FIND_TORCH := $(if $(wildcard $(TORCH_WHEELS)),--find-links $(TORCH_WHEELS))
+# The gRPC messages are generated from their .proto by the locked grpcio-tools, so they match the
+# protobuf runtime that lock installs.
+GRPC_STUBS = $(PY) -m grpc_tools.protoc -I . --python_out=. --pyi_out=. service/api/proto/kserve_v2.proto
 INSTALL_LOCKED = $(PIP) install --require-hashes $(FIND_TORCH) -r $(1) \
+	&& $(GRPC_STUBS) \
 	&& $(PIP) install --no-deps --no-build-isolation -e .
 
 # Runtime only: what `make serve` and the container need (no torch).
-$(VENV)/.setup-runtime: requirements/runtime.txt pyproject.toml | $(VENV)/bin/python
+$(VENV)/.setup-runtime: requirements/runtime.txt pyproject.toml service/api/proto/kserve_v2.proto | $(VENV)/bin/python
 	$(call INSTALL_LOCKED,requirements/runtime.txt)
 	touch $@
 
 # Everything: runtime, export (torch==2.13.0, CPU build) and dev tools.
-$(VENV)/.setup-dev: requirements/dev.txt pyproject.toml | $(VENV)/bin/python
+$(VENV)/.setup-dev: requirements/dev.txt pyproject.toml service/api/proto/kserve_v2.proto | $(VENV)/bin/python
 	$(call INSTALL_LOCKED,requirements/dev.txt)
 	touch $(VENV)/.setup-runtime $@
 

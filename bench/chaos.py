@@ -80,6 +80,7 @@ class Replica:
         full = {
             **os.environ,
             "VITAPES_PORT": str(self.port),
+            "VITAPES_GRPC_PORT": "0",  # two replicas: one default gRPC port
             "VITAPES_API_KEY": API_KEY,
             "VITAPES_BODY_TIMEOUT_S": "5",
             "VITAPES_ENGINE_TIMEOUT_S": "4",

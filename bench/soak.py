@@ -236,7 +236,7 @@ def summarise(record: Record, duration: float, warmup_s: float, ready: bool) -> 
 
 def start_server(args: argparse.Namespace) -> tuple[subprocess.Popen[bytes], str]:
     port = args.port
-    env = {**os.environ, "VITAPES_HOST": "127.0.0.1", "VITAPES_PORT": str(port)}
+    env = {**os.environ, "VITAPES_HOST": "127.0.0.1", "VITAPES_PORT": str(port), "VITAPES_GRPC_PORT": "0"}
     log = Path(args.out) / "server.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     proc = subprocess.Popen([sys.executable, "-m", "service"], env=env, stdout=log.open("wb"), stderr=subprocess.STDOUT)

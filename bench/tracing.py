@@ -48,6 +48,7 @@ def start_service(extra_env: dict[str, str], threads: int) -> tuple[subprocess.P
     env = {
         **os.environ,
         "VITAPES_PORT": str(port),
+        "VITAPES_GRPC_PORT": "0",
         "VITAPES_RUNTIME": "onnxruntime",
         "VITAPES_PRECISION": "fp32",
         "VITAPES_INTRA_OP_THREADS": str(threads),

@@ -25,7 +25,9 @@ RUN python3 -m venv /opt/venv \
 COPY pyproject.toml README.md ./
 COPY vitapes_bundle ./vitapes_bundle
 COPY service ./service
-RUN pip install --no-deps --no-build-isolation . \
+# The gRPC messages, generated from their .proto by the locked grpcio-tools (as `make setup` does).
+RUN python3 -m grpc_tools.protoc -I . --python_out=. --pyi_out=. service/api/proto/kserve_v2.proto \
+ && pip install --no-deps --no-build-isolation . \
  && find /opt/venv -name "__pycache__" -prune -exec rm -rf {} +
 COPY models ./models
 COPY examples ./examples
@@ -35,6 +37,7 @@ COPY examples ./examples
 # the container's cgroup memory limit (the limit less 768 MiB for the runtime).
 ENV VITAPES_HOST=0.0.0.0 \
     VITAPES_PORT=8000 \
+    VITAPES_GRPC_PORT=8001 \
     VITAPES_MODEL_DIR=/app/models/vitapes-tag-synth \
     VITAPES_DATA_DIR=/data \
     VITAPES_EXAMPLES_DIR=/app/examples \
@@ -42,7 +45,7 @@ ENV VITAPES_HOST=0.0.0.0 \
     VITAPES_DRAIN_S=20
 
 USER vitapes
-EXPOSE 8000
+EXPOSE 8000 8001
 VOLUME ["/data"]
 STOPSIGNAL SIGTERM
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \

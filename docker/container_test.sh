@@ -64,7 +64,8 @@ RUN_DATA="$WORK/run-data"
 start_image() {  # start_image LOG [-e NAME=VALUE ...]: run the image's command, wait for readiness
   local log=$1; shift
   PORT=$(free_port)
-  echo "== running '$CMD' on 127.0.0.1:$PORT $*"
+  GRPC_PORT=$(free_port)
+  echo "== running '$CMD' on 127.0.0.1:$PORT (gRPC $GRPC_PORT) $*"
   # Run as the k8s Deployment does: every capability dropped, and a read-only root with only /tmp
   # and /data writable. buildah run has no --read-only, so /tmp and /data are fresh folders bound
   # from here (as emptyDirs are), and stop_image checks that nothing else in the image changed.
@@ -76,6 +77,7 @@ start_image() {  # start_image LOG [-e NAME=VALUE ...]: run the image's command,
   # The server's own exit code goes to a file: buildah itself has exited non-zero (a Go trace)
   # after a clean server exit on these machines, and that is not the image's fault.
   buildah run --isolation=chroot --network=host --user vitapes --cap-drop=ALL -e VITAPES_HOST=127.0.0.1 -e VITAPES_PORT="$PORT" \
+    -e VITAPES_GRPC_PORT="$GRPC_PORT" \
     -v "$RUN_TMP:/tmp" -v "$RUN_DATA:/data" \
     "$@" "$CTR" -- sh -c "$CMD & echo \$! > /tmp/server.pid; wait \$!; echo \$? > /tmp/server.rc" >"$log" 2>&1 &
   RUNNER=$!
@@ -127,6 +129,27 @@ assert set(result["predictions"]) == {"category", "hardness", "texture"}, result
 assert len(result["predictions"]["category"]) == 3 and len(result["matches"]) == 3, result
 assert answer["timing"]["batch_size"] == 1
 print("answer:", result["predictions"]["category"][0], "| model", answer["model"])
+PY
+echo "== KServe v2 over gRPC: the same pair's tensors through tritonclient.grpc"
+$PY - "$GRPC_PORT" "$V" "$T" <<'PY'
+import sys
+import numpy as np
+import tritonclient.grpc as tc
+from vitapes_bundle.bundle import load_bundle
+from vitapes_bundle.preprocess import preprocess_image
+
+client = tc.InferenceServerClient(f"127.0.0.1:{sys.argv[1]}")
+assert client.is_server_ready()
+bundle = load_bundle("models/vitapes-tag-synth")
+feeds = {"visual": preprocess_image(open(sys.argv[2], "rb").read(), bundle.visual_spec),
+         "tactile": preprocess_image(open(sys.argv[3], "rb").read(), bundle.tactile_spec)}
+inputs = []
+for name, arr in feeds.items():
+    inputs.append(tc.InferInput(name, [1, *arr.shape], "FP32"))
+    inputs[-1].set_data_from_numpy(arr[None])
+embedding = client.infer(bundle.name, inputs).as_numpy("embedding")
+assert embedding.shape == (1, 384) and np.isfinite(embedding).all(), embedding.shape
+print("gRPC infer: embedding", embedding.shape)
 PY
 curl -fsS "http://127.0.0.1:$PORT/model" >"$WORK/model.json"
 $PY - "$WORK/model.json" <<'PY'

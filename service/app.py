@@ -32,6 +32,7 @@ from vitapes_bundle.preprocess import ImageLimits
 from vitapes_bundle.sensors import with_frames_from
 
 logger = logging.getLogger(__name__)
+GRPC_GRACE_S = 1.0  # for gRPC answers still being written at shutdown
 
 
 # -- lifespan ---------------------------------------------------------------------------------------
@@ -70,10 +71,17 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         loaded.bundle.manifest.version,
         {k: round(v, 1) for k, v in warm.items()},
     )
+    grpc_server = None
+    if state.settings.grpc_port:  # imported only then: its messages are generated at setup
+        from service.api import grpc_v2
+
+        grpc_server = await grpc_v2.start_server(state, app.state.request_path)
     try:
         yield
     finally:
         state.ready = False
+        if grpc_server is not None:
+            await grpc_server.stop(GRPC_GRACE_S)  # calls in flight were drained with the HTTP requests
         await loaded.batcher.stop(state.settings.drain_s)
         loaded.preprocessor.close()
         await asyncio.to_thread(loaded.gallery.close)
@@ -99,6 +107,7 @@ def create_app(settings: Settings) -> FastAPI:
     state.budget = MemoryBudget(settings.inflight_budget())
     app.add_middleware(RequestGuard, state=state)
     path = RequestPath(state)
+    app.state.request_path = path  # the lifespan's gRPC server takes the same path
     app.include_router(inference.router(state, path))
     app.include_router(references.router(state, path))
     app.include_router(ops.router(state))

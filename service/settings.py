@@ -29,6 +29,7 @@ class Settings(BaseSettings):
     model_dir: Path = Field(DEFAULT_MODEL_DIR, description="model bundle folder to serve")
     host: str = Field("127.0.0.1", description="address to bind")
     port: int = Field(8000, ge=0, le=65535, description="port to bind")
+    grpc_port: int = Field(8001, ge=0, le=65535, description="KServe v2 gRPC port on the same host; 0: no gRPC")
     max_batch_size: int = Field(8, ge=1, description="pairs per engine call at most")
     max_delay_ms: float = Field(5.0, ge=0, description="longest a queued request waits for others")
     max_queue_pairs: int = Field(64, ge=1, description="pairs waiting at most; beyond: 503")

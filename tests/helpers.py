@@ -57,7 +57,10 @@ class ServerProcess:
     def __init__(self, env: dict[str, str], log: Path, python: str = sys.executable) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        full_env = {**os.environ, "VITAPES_HOST": "127.0.0.1", "VITAPES_PORT": str(self.port), **env}
+        # gRPC off unless a test asks for it: servers of one run would contend for its one default port.
+        base = {"VITAPES_HOST": "127.0.0.1", "VITAPES_PORT": str(self.port), "VITAPES_GRPC_PORT": "0"}
+        full_env = {**os.environ, **base, **env}
+        self.grpc_target = f"127.0.0.1:{full_env['VITAPES_GRPC_PORT']}"
         self.log_path = log
         self._log = log.open("wb")
         self.proc = subprocess.Popen(

@@ -34,6 +34,8 @@ spec:
           ports:
             - name: http
               containerPort: 8000
+            - name: grpc  # KServe v2 over gRPC (VITAPES_GRPC_PORT, the image's default)
+              containerPort: 8001
           env:
             # The material model (the image's default); grasp.yaml runs the grasp model from the same image.
             - name: VITAPES_MODEL_DIR

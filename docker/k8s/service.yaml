@@ -11,3 +11,6 @@ spec:
     - name: http
       port: 80
       targetPort: http
+    - name: grpc
+      port: 8001
+      targetPort: grpc

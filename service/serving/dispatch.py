@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 
 import numpy as np
 from fastapi import Request
@@ -45,16 +47,29 @@ async def _wait_disconnect(request: Request) -> None:
             return
 
 
+@dataclass(frozen=True)
+class Caller:
+    """Who waits for a request's answer, whatever the transport: how long it may wait, and a
+    coroutine that returns when it has gone (its work is then withdrawn)."""
+
+    timeout_s: float
+    gone: Callable[[], Awaitable[None]]
+
+
+def http_caller(request: Request, settings: Settings) -> Caller:
+    return Caller(request_timeout_s(request, settings), lambda: _wait_disconnect(request))
+
+
 async def submit(
-    request: Request,
+    caller: Caller,
     batcher: DynamicBatcher,
     tensors: dict[str, np.ndarray],
     timeout_s: float,
     reservation: Reservation | None = None,
 ) -> BatchResult:
-    """Submit to the batcher; if the client disconnects first, withdraw the request."""
+    """Submit to the batcher; if the caller leaves first, withdraw the request."""
     job = asyncio.ensure_future(batcher.submit(tensors, timeout_s, reservation))
-    watcher = asyncio.ensure_future(_wait_disconnect(request))
+    watcher = asyncio.ensure_future(caller.gone())
     done, _ = await asyncio.wait({job, watcher}, return_when=asyncio.FIRST_COMPLETED)
     if job in done:
         watcher.cancel()

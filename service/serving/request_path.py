@@ -19,7 +19,7 @@ from fastapi import Request
 
 from service.serving import request_context
 from service.serving.batcher import BatchResult
-from service.serving.dispatch import request_timeout_s, submit
+from service.serving.dispatch import Caller, http_caller, submit
 from service.serving.pipeline import RawPair
 from service.serving.state import AppState, Loaded
 from service.serving.tracing import Tracing
@@ -61,14 +61,16 @@ class RequestPath:
         return loaded, started
 
     async def compute(
-        self, request: Request, loaded: Loaded, work: Work, started: float, chunk: int | None = None
+        self, request: Request | Caller, loaded: Loaded, work: Work, started: float, chunk: int | None = None
     ) -> Computed:
         """Reserve room, decode off the loop, submit, and wait; `chunk` pairs per submission at most
-        (a registration of many references), all within the request's one deadline."""
+        (a registration of many references), all within the request's one deadline. `request`: the
+        HTTP request, or the caller of another transport (gRPC)."""
+        caller = request if isinstance(request, Caller) else http_caller(request, self.state.settings)
         context = request_context.current()
         if context is not None:
             context.model, context.pairs = f"{loaded.bundle.name}:{loaded.bundle.manifest.version}", work.count
-        deadline = started + request_timeout_s(request, self.state.settings)
+        deadline = started + caller.timeout_s
         step = chunk or work.count
         parts: list[dict[str, np.ndarray]] = []
         result: BatchResult | None = None
@@ -79,7 +81,7 @@ class RequestPath:
             try:
                 with tracing.span("decode", pairs=stop - start):
                     tensors = await work.decode(start, stop)
-                result = await submit(request, loaded.batcher, tensors, deadline - time.monotonic(), reservation)
+                result = await submit(caller, loaded.batcher, tensors, deadline - time.monotonic(), reservation)
             finally:
                 reservation.release()
             _trace_batch(tracing, result)

@@ -10,7 +10,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,7 @@ import onnxruntime as ort
 import pytest
 
 from service.client import Pair, Reference, VitapesClient, VitapesError
-from tests.helpers import ROOT, ServerProcess, encode, independent_preprocess, trained_frame
+from tests.helpers import ROOT, ServerProcess, independent_preprocess, trained_frame
 
 
 def b64(data: bytes) -> str:
@@ -31,18 +31,6 @@ def b64(data: bytes) -> str:
 def softmax(x: np.ndarray) -> np.ndarray:
     e = np.exp(x - x.max(axis=-1, keepdims=True))
     return e / e.sum(axis=-1, keepdims=True)
-
-
-@pytest.fixture(scope="module")
-def pairs(synth_dir: Path, gelsight_frames: np.ndarray) -> list[tuple[bytes, bytes]]:
-    """Real files: generator JPEGs, and genuine GelSight frames as JPEG and PNG tactile inputs."""
-    visuals = sorted(synth_dir.glob("*/video_frame/*.jpg"))[:3]
-    tactile = sorted(synth_dir.glob("*/gelsight_frame/*.jpg"))[:1]
-    return [
-        (visuals[0].read_bytes(), tactile[0].read_bytes()),
-        (visuals[1].read_bytes(), encode(gelsight_frames[7], ".png")),
-        (visuals[2].read_bytes(), encode(gelsight_frames[0], ".jpg")),
-    ]
 
 
 def test_predict_json_and_multipart_with_real_files(
@@ -62,24 +50,6 @@ def test_predict_json_and_multipart_with_real_files(
     for head, ranked in among.items():
         assert [p["label"] for p in alone[head]] == [p.label for p in ranked], head
         np.testing.assert_allclose([p["score"] for p in alone[head]], [p.score for p in ranked], atol=2e-3)
-
-
-@pytest.fixture(scope="module")
-def fp32_server(tmp_path_factory: pytest.TempPathFactory, shipped_bundle: Path) -> Iterator[ServerProcess]:
-    """The reference engine (ONNX Runtime fp32), which an independent client reproduces within 1e-4."""
-    tmp = tmp_path_factory.mktemp("fp32")
-    server = ServerProcess(
-        {
-            "VITAPES_MODEL_DIR": str(shipped_bundle),
-            "VITAPES_DATA_DIR": str(tmp / "var"),
-            "VITAPES_RUNTIME": "onnxruntime",
-            "VITAPES_PRECISION": "fp32",
-        },
-        tmp / "server.log",
-    )
-    server.wait_ready()
-    yield server
-    server.stop()
 
 
 def test_default_engine_agrees_with_onnxruntime_run_independently(
@@ -148,10 +118,13 @@ def test_service_equals_onnxruntime_run_independently(
 
 
 def test_tritonclient_matches_predict(
-    shared_server: ServerProcess, shipped_bundle: Path, pairs: list[tuple[bytes, bytes]]
+    fp32_server: ServerProcess, shipped_bundle: Path, pairs: list[tuple[bytes, bytes]]
 ) -> None:
+    """The same tensors through KServe v2 and the pair through /predict: equal within 1e-4 on the
+    fp32 reference engine (an int8 engine quantising activations per call moves them by more)."""
     import tritonclient.http as tc
 
+    shared_server = fp32_server
     manifest = json.loads((shipped_bundle / "manifest.json").read_text())
     name = manifest["name"]
     client = tc.InferenceServerClient(url=shared_server.url.removeprefix("http://"))
@@ -322,11 +295,11 @@ def test_sigterm_under_load_answers_every_client_and_resets_none(
         server.proc.send_signal(signal.SIGTERM)
         outcomes = [o for f in loops for o in f.result()]
     assert server.proc.wait(40) == 0, server.log()
-    # A connection still in the kernel's accept queue when the listener closes is reset by the
-    # kernel, not by the service: with 8 clients reconnecting after each 503, one such race in a
-    # run was seen 1 time in 7 (4 resets a run before the listener closed first). More is a bug.
+    # A connection still in the kernel's accept queue when the listener closes would be reset by
+    # the kernel: with 8 clients reconnecting after each 503 that race was seen 1 run in 7 until
+    # the drain dropped new SYNs and emptied the queue before closing (service/server.py).
     resets = [o for o in outcomes if o.startswith("reset")]
-    assert len(resets) <= 1, (resets, sorted(set(outcomes)))
+    assert not resets, (resets, sorted(set(outcomes)))
     assert "200" in outcomes
     refused = [o for o in outcomes if o.startswith("503")]
     assert refused, sorted(set(outcomes))  # the drain refused new work ...
