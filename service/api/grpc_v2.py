@@ -270,6 +270,9 @@ async def start_server(state: AppState, path: RequestPath) -> grpc.aio.Server | 
         options=[
             ("grpc.max_receive_message_length", limit),
             ("grpc.max_send_message_length", limit),
+            # gRPC's default SO_REUSEPORT would let a second server bind the same port and take a
+            # share of the calls unseen; a port in use must stop the start instead, as HTTP's does.
+            ("grpc.so_reuseport", 0),
         ]
     )
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))

@@ -6,6 +6,8 @@ RESOURCE_EXHAUSTED / NOT_FOUND and a message, never INTERNAL."""
 from __future__ import annotations
 
 import json
+import socket
+from collections.abc import Callable
 from pathlib import Path
 
 import grpc
@@ -138,3 +140,15 @@ def test_bad_input_is_answered_with_a_code_and_a_message(
     assert caught.value.status() == f"StatusCode.{code.name}", caught.value
     assert says in caught.value.message()
     assert client.is_server_ready()  # and it keeps serving
+
+
+def test_a_grpc_port_in_use_stops_the_start(start_server: Callable[..., ServerProcess]) -> None:
+    """Not a second server sharing the port unseen: the port is held by a socket that allows
+    SO_REUSEPORT (as another gRPC server's does by default), and ours still refuses to start."""
+    with socket.socket() as held:
+        held.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        with pytest.raises(RuntimeError, match=f"cannot listen for gRPC on 127.0.0.1:{port}"):
+            start_server(VITAPES_GRPC_PORT=str(port))
