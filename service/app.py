@@ -47,7 +47,7 @@ def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float
         max_batch_size=settings.max_batch_size,
         max_delay_ms=settings.max_delay_ms,
         max_queue_pairs=settings.max_queue_pairs,
-        workers=settings.engine_workers,
+        workers=choice.workers,  # the probe may have chosen OpenVINO streams
         engine_timeout_s=settings.engine_timeout_s,
         on_batch=metrics.observe_batch,
     )

@@ -20,6 +20,9 @@ from tests.support.postgres import PostgresServer, pgvector_bin_dir
 # start dozens of servers with fresh data dirs: they serve the ranking's choice unless a test asks
 # for the probe (tests/e2e/test_engine_probe.py, tests/unit/test_engine_probe.py).
 os.environ.setdefault("VITAPES_ENGINE_PROBE", "off")
+# The apps these tests start in-process, and the servers they spawn, would all take the one default
+# gRPC port: it is off unless a test gives a port (tests/e2e/test_grpc.py).
+os.environ.setdefault("VITAPES_GRPC_PORT", "0")
 
 
 @pytest.fixture(scope="session")

@@ -46,7 +46,7 @@ def router(state: AppState) -> APIRouter:
                     "max_delay_ms": settings.max_delay_ms,
                     "max_queue_pairs": settings.max_queue_pairs,
                     "request_timeout_ms": settings.request_timeout_ms,
-                    "workers": settings.engine_workers,
+                    "workers": loaded.choice.workers,
                     "warmup_ms": state.warmup_ms,
                     "cancelled_requests": loaded.batcher.cancelled,
                     "expired_requests": loaded.batcher.expired,

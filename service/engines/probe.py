@@ -3,7 +3,10 @@
 `auto` opens each combination the selection left standing (runnable here, verified by the bundle),
 times it at batch 1 and at the max batch, and serves the one with the most pairs/s at the max batch
 among those whose batch-1 latency is within LATENCY_SLACK of the best batch-1 latency: a lone
-robot client is not made to wait for throughput it does not need. The table is cached in the data
+robot client is not made to wait for throughput it does not need. OpenVINO is timed twice where
+VITAPES_ENGINE_WORKERS is not set and the process has 2 cores or more: with its LATENCY hint (one
+batch at a time) and with THROUGHPUT streams (THROUGHPUT_STREAMS batches in flight, each on its share
+of the cores); the winner's streams become the batcher's workers. The table is cached in the data
 dir, keyed by what decides the figures (CPU model, cores given to the process, the bundle's model
 sums, runtime versions, batch size, threads), so a restart on the same machine skips the probe.
 """
@@ -17,6 +20,7 @@ import platform
 import statistics
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +34,7 @@ from vitapes_bundle.bundle import Bundle
 logger = logging.getLogger(__name__)
 
 CACHE_FILE = "engine-probe.json"
+THROUGHPUT_STREAMS = 2  # OpenVINO's THROUGHPUT variant in the probe: batches in flight
 LATENCY_SLACK = 1.2  # batch-1 latency may be this much above the best one
 BATCH1_CALLS = 5  # timed calls per size, after one untimed call (allocation, kernel choice)
 MAX_BATCH_CALLS = 3
@@ -39,8 +44,13 @@ MAX_BATCH_CALLS = 3
 class Measurement:
     runtime: str
     precision: str
-    batch1_ms: float  # median latency of one pair
-    max_batch_pairs_per_s: float  # median throughput at the max batch
+    batch1_ms: float  # median latency of one pair, one call at a time (what a lone client waits)
+    max_batch_pairs_per_s: float  # median throughput at the max batch, `streams` calls in flight
+    streams: int = 1  # batches in flight: OpenVINO's THROUGHPUT streams when > 1
+
+    @property
+    def label(self) -> str:
+        return f"{self.runtime} {self.precision}" + (f" ({self.streams} streams)" if self.streams > 1 else "")
 
 
 def cpu_model() -> str:
@@ -129,10 +139,28 @@ def _median_s(engine: Engine, inputs: dict[str, np.ndarray], calls: int) -> floa
     return statistics.median(times)
 
 
-def measure(engine: Engine, runtime: str, precision: str, bundle: Bundle, max_batch: int) -> Measurement:
+def _concurrent_median_s(engine: Engine, inputs: dict[str, np.ndarray], calls: int, streams: int) -> float:
+    """Seconds per round of `streams` calls in flight at once (the batcher's workers), median of `calls`."""
+    with ThreadPoolExecutor(streams) as pool:
+        list(pool.map(lambda _: engine.infer(inputs), range(streams)))  # untimed, as in _median_s
+        times = []
+        for _ in range(calls):
+            start = time.perf_counter()
+            list(pool.map(lambda _: engine.infer(inputs), range(streams)))
+            times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def measure(
+    engine: Engine, runtime: str, precision: str, bundle: Bundle, max_batch: int, streams: int = 1
+) -> Measurement:
     batch1 = _median_s(engine, _inputs(bundle, 1), BATCH1_CALLS)
-    full = _median_s(engine, _inputs(bundle, max_batch), MAX_BATCH_CALLS)
-    return Measurement(runtime, precision, round(batch1 * 1000, 2), round(max_batch / full, 2))
+    inputs = _inputs(bundle, max_batch)
+    if streams == 1:
+        full = _median_s(engine, inputs, MAX_BATCH_CALLS)
+    else:
+        full = _concurrent_median_s(engine, inputs, MAX_BATCH_CALLS, streams)
+    return Measurement(runtime, precision, round(batch1 * 1000, 2), round(streams * max_batch / full, 2), streams)
 
 
 def pick(measurements: list[Measurement]) -> tuple[Measurement, str]:
@@ -140,7 +168,7 @@ def pick(measurements: list[Measurement]) -> tuple[Measurement, str]:
     best_batch1 = min(m.batch1_ms for m in measurements)
     eligible = [m for m in measurements if m.batch1_ms <= LATENCY_SLACK * best_batch1]
     winner = max(eligible, key=lambda m: m.max_batch_pairs_per_s)
-    excluded = [f"{m.runtime} {m.precision}" for m in measurements if m not in eligible]
+    excluded = [m.label for m in measurements if m not in eligible]
     why = (
         f"measured: {winner.max_batch_pairs_per_s} pairs/s at the max batch, the most among those whose "
         f"batch-1 latency is within {LATENCY_SLACK}x of the best ({best_batch1} ms)"
@@ -151,20 +179,23 @@ def pick(measurements: list[Measurement]) -> tuple[Measurement, str]:
 
 
 def probe(
-    candidates: list[tuple[str, str]], open_one: Callable[[str, str], Engine], bundle: Bundle, max_batch: int
+    candidates: list[tuple[str, str, int]],
+    open_one: Callable[[str, str, int], Engine],
+    bundle: Bundle,
+    max_batch: int,
 ) -> list[Measurement]:
-    """Open and time each candidate, one at a time: each engine is dropped before the next opens, so
-    the probe never holds more than one model's memory (the winner is opened again to serve)."""
+    """Open and time each candidate (runtime, precision, streams), one at a time: each engine is
+    dropped before the next opens, so the probe never holds more than one model's memory (the
+    winner is opened again to serve)."""
     measurements = []
-    for runtime, precision in candidates:
+    for runtime, precision, streams in candidates:
         start = time.perf_counter()
-        engine = open_one(runtime, precision)
-        m = measure(engine, runtime, precision, bundle, max_batch)
+        engine = open_one(runtime, precision, streams)
+        m = measure(engine, runtime, precision, bundle, max_batch, streams)
         del engine
         logger.info(
-            "engine probe: %s %s: %.1f ms at batch 1, %.1f pairs/s at batch %d (%.1f s)",
-            runtime,
-            precision,
+            "engine probe: %s: %.1f ms at batch 1, %.1f pairs/s at batch %d (%.1f s)",
+            m.label,
             m.batch1_ms,
             m.max_batch_pairs_per_s,
             max_batch,

@@ -17,8 +17,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from service.engines.base import Engine
-from service.engines.probe import CACHE_FILE, Measurement, cache_key, pick, probe, read_cache, write_cache
-from service.settings import Settings
+from service.engines.probe import (
+    CACHE_FILE,
+    THROUGHPUT_STREAMS,
+    Measurement,
+    cache_key,
+    pick,
+    probe,
+    read_cache,
+    write_cache,
+)
+from service.settings import Settings, cores_available
 from vitapes_bundle.bundle import Bundle
 
 logger = logging.getLogger(__name__)
@@ -63,6 +72,7 @@ class Choice:
     verified: bool
     reason: str
     measurements: tuple[Measurement, ...] = ()  # the probe's table, when auto measured
+    workers: int = 1  # batches in flight (OpenVINO: streams): the probe winner's, else VITAPES_ENGINE_WORKERS
 
 
 def openvino_installed() -> bool:
@@ -147,13 +157,17 @@ def _auto(settings: Settings, bundle: Bundle, measurements: list[Measurement] | 
     found, skipped, gpu = candidates(settings, bundle)
     skip = f"; skipped: {'; '.join(skipped)}" if skipped else ""
     measured = [m for m in measurements or [] if (m.runtime, m.precision) in found]
+    workers = settings.engine_workers
     if measured:
         winner, why = pick(measured)
-        runtime, precision, reason = winner.runtime, winner.precision, f"auto, {why}"
+        runtime, precision, reason, workers = winner.runtime, winner.precision, f"auto, {why}", winner.streams
+        if winner.streams > 1:
+            reason += f"; served with {winner.streams} OpenVINO streams (THROUGHPUT), as many batches in flight"
     else:
         (runtime, precision), where = found[0], "a GPU provider is present" if gpu else "CPU"
         reason = f"auto: first verified combination of the ranking for this machine ({where}), not measured"
-    return Choice(runtime, precision, bundle.file_for(precision, runtime), True, reason + skip, tuple(measured))
+    file = bundle.file_for(precision, runtime)
+    return Choice(runtime, precision, file, True, reason + skip, tuple(measured), workers)
 
 
 def choose(settings: Settings, bundle: Bundle, measurements: list[Measurement] | None = None) -> Choice:
@@ -174,10 +188,11 @@ def choose(settings: Settings, bundle: Bundle, measurements: list[Measurement] |
         bundle.file_for(precision, runtime),
         verified,
         "set by VITAPES_RUNTIME and VITAPES_PRECISION",
+        workers=settings.engine_workers,
     )
 
 
-def _open(settings: Settings, bundle: Bundle, runtime: str, precision: str) -> Engine:
+def _open(settings: Settings, bundle: Bundle, runtime: str, precision: str, streams: int) -> Engine:
     model_path = bundle.file_for(precision, runtime)
     if runtime == "openvino":
         from service.engines.openvino_engine import OpenVinoEngine
@@ -188,13 +203,23 @@ def _open(settings: Settings, bundle: Bundle, runtime: str, precision: str) -> E
             precision,
             settings.intra_op_threads,
             settings.max_batch_size,
-            streams=settings.engine_workers,
+            streams=streams,
         )
     from service.engines.onnxruntime_engine import OnnxRuntimeEngine, resolve_providers
 
     return OnnxRuntimeEngine(
         bundle, model_path, precision, resolve_providers(settings.providers), settings.intra_op_threads
     )
+
+
+def probe_variants(settings: Settings, found: list[tuple[str, str]]) -> list[tuple[str, str, int]]:
+    """What the probe times: each candidate with VITAPES_ENGINE_WORKERS' batches in flight, and
+    OpenVINO's also with THROUGHPUT streams where that setting is left to auto and there are cores
+    for more than one stream."""
+    variants = [(runtime, precision, settings.engine_workers) for runtime, precision in found]
+    if "engine_workers" not in settings.model_fields_set and cores_available() >= THROUGHPUT_STREAMS:
+        variants += [(r, p, THROUGHPUT_STREAMS) for r, p in found if r == "openvino"]
+    return variants
 
 
 def _measurements(settings: Settings, bundle: Bundle) -> list[Measurement] | None:
@@ -208,14 +233,15 @@ def _measurements(settings: Settings, bundle: Bundle) -> list[Measurement] | Non
         return None
     key = cache_key(settings, bundle)
     cached = read_cache(settings, key) if settings.engine_probe != "always" else None
-    if cached is not None and {(m.runtime, m.precision) for m in cached} >= set(found):
+    variants = probe_variants(settings, found)
+    if cached is not None and {(m.runtime, m.precision, m.streams) for m in cached} >= set(variants):
         logger.info("engine probe: the cached measurements of this machine (%s)", settings.data_dir / CACHE_FILE)
         return cached
     if settings.engine_probe == "cached":
         logger.info("engine probe: nothing cached for this machine and VITAPES_ENGINE_PROBE=cached: the ranking")
         return None
-    logger.info("engine probe: timing %d combinations at batch 1 and %d", len(found), settings.max_batch_size)
-    measured = probe(found, lambda r, p: _open(settings, bundle, r, p), bundle, settings.max_batch_size)
+    logger.info("engine probe: timing %d combinations at batch 1 and %d", len(variants), settings.max_batch_size)
+    measured = probe(variants, lambda r, p, n: _open(settings, bundle, r, p, n), bundle, settings.max_batch_size)
     write_cache(settings, key, measured)
     return measured
 
@@ -244,6 +270,6 @@ def open_engine(settings: Settings, bundle: Bundle) -> tuple[Engine, Choice]:
     choice = choose(settings, bundle, _measurements(settings, bundle))
     if settings.runtime != "auto" and settings.precision != "auto":
         _warn_if_measured_slower(settings, bundle, choice)
-    engine = _open(settings, bundle, choice.runtime, choice.precision)
+    engine = _open(settings, bundle, choice.runtime, choice.precision, choice.workers)
     logger.info("engine: %s %s (%s)", choice.runtime, choice.precision, choice.reason)
     return engine, choice

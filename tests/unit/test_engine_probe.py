@@ -89,16 +89,18 @@ def test_the_cache_holds_only_for_the_same_machine_bundle_and_settings(
 def test_open_engine_probes_once_then_reads_the_cache(
     bundle: Bundle, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    timed: list[tuple[str, str]] = []
+    timed: list[tuple[str, str, int]] = []
     speeds = {("onnxruntime", "fp32"): 16.0, ("openvino", "fp32"): 18.0}
 
-    def fake_probe(found: list[tuple[str, str]], *_: Any) -> list[Measurement]:
-        timed.extend(found)
-        return [m(r, p, 80, speeds[(r, p)]) for r, p in found]
+    def fake_probe(variants: list[tuple[str, str, int]], *_: Any) -> list[Measurement]:
+        timed.extend(variants)
+        return [Measurement(r, p, 80 * n, speeds[(r, p)], n) for r, p, n in variants]
 
     monkeypatch.setattr(selection, "probe", fake_probe)
-    monkeypatch.setattr(selection, "_open", lambda _s, _b, r, p: (r, p))
-    for mode, probes in (("auto", 2), ("auto", 0), ("cached", 0), ("always", 2), ("off", 0)):
+    monkeypatch.setattr(selection, "cores_available", lambda: 2)
+    monkeypatch.setattr(selection, "_open", lambda _s, _b, r, p, _n: (r, p))
+    # 3 variants: onnxruntime fp32, openvino fp32, and openvino fp32 with THROUGHPUT streams
+    for mode, probes in (("auto", 3), ("auto", 0), ("cached", 0), ("always", 3), ("off", 0)):
         timed.clear()
         engine, choice = selection.open_engine(Settings(data_dir=tmp_path, engine_probe=mode), bundle)
         assert len(timed) == probes, mode
@@ -116,7 +118,60 @@ def test_an_explicit_choice_measured_slower_is_served_with_a_warning(
     write_cache(
         settings, cache_key(settings, bundle), [m("onnxruntime", "fp32", 80, 16.0), m("openvino", "fp32", 82, 18.0)]
     )
-    monkeypatch.setattr(selection, "_open", lambda _s, _b, r, p: (r, p))
+    monkeypatch.setattr(selection, "_open", lambda _s, _b, r, p, _n: (r, p))
     engine, choice = selection.open_engine(settings, bundle)
     assert engine == ("onnxruntime", "fp32")  # type: ignore[comparison-overlap]
     assert "measured openvino fp32 faster" in caplog.text
+
+
+def test_openvino_is_also_timed_with_throughput_streams_unless_the_workers_are_set(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    found = [("onnxruntime", "fp32"), ("openvino", "int8")]
+    monkeypatch.setattr(selection, "cores_available", lambda: 2)
+    assert selection.probe_variants(Settings(), found) == [
+        ("onnxruntime", "fp32", 1),
+        ("openvino", "int8", 1),
+        ("openvino", "int8", probe.THROUGHPUT_STREAMS),
+    ]
+    assert selection.probe_variants(Settings(engine_workers=1), found) == [
+        ("onnxruntime", "fp32", 1),
+        ("openvino", "int8", 1),
+    ]
+    monkeypatch.setattr(selection, "cores_available", lambda: 1)
+    assert len(selection.probe_variants(Settings(), found)) == 2
+
+
+def test_a_streams_winner_is_served_with_as_many_workers(bundle: Bundle) -> None:
+    table = [
+        m("onnxruntime", "fp32", 80, 16.0),
+        Measurement("openvino", "fp32", 90, 30.0, 2),  # within the slack, and the most pairs/s
+        Measurement("openvino", "fp32", 82, 18.0, 1),
+    ]
+    choice = choose(Settings(), bundle, table)
+    assert (choice.runtime, choice.precision, choice.workers) == ("openvino", "fp32", 2)
+    assert "2 OpenVINO streams" in choice.reason
+    slow = [m("onnxruntime", "fp32", 80, 16.0), Measurement("openvino", "fp32", 160, 30.0, 2)]
+    choice = choose(Settings(), bundle, slow)
+    assert (choice.runtime, choice.workers) == ("onnxruntime", 1)
+    assert "too slow at batch 1: openvino fp32 (2 streams)" in choice.reason
+
+
+class SleepingEngine:
+    """Each call takes 50 ms whatever its batch, and may overlap with another (as streams do)."""
+
+    def infer(self, _inputs: dict[str, Any]) -> dict[str, Any]:
+        import time
+
+        time.sleep(0.05)
+        return {}
+
+
+def test_streams_are_timed_with_that_many_batches_in_flight(bundle: Bundle) -> None:
+    one = probe.measure(SleepingEngine(), "openvino", "fp32", bundle, 4)  # type: ignore[arg-type]
+    two = probe.measure(SleepingEngine(), "openvino", "fp32", bundle, 4, streams=2)  # type: ignore[arg-type]
+    assert one.streams == 1
+    assert two.streams == 2
+    assert 45 < one.batch1_ms < 80
+    assert 45 < two.batch1_ms < 80  # a lone client's call, one at a time
+    assert 1.6 < two.max_batch_pairs_per_s / one.max_batch_pairs_per_s < 2.2  # two calls overlap
