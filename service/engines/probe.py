@@ -4,7 +4,7 @@
 times it at batch 1 and at the max batch, and serves the one with the most pairs/s at the max batch
 among those whose batch-1 latency is within LATENCY_SLACK of the best batch-1 latency: a lone
 robot client is not made to wait for throughput it does not need. OpenVINO is timed twice where
-VITAPES_ENGINE_WORKERS is not set and the process has 2 cores or more: with its LATENCY hint (one
+VITAPES_ENGINE_WORKERS is not set and each stream would have 2 cores: with its LATENCY hint (one
 batch at a time) and with THROUGHPUT streams (THROUGHPUT_STREAMS batches in flight, each on its share
 of the cores); the winner's streams become the batcher's workers. The table is cached in the data
 dir, keyed by what decides the figures (CPU model, cores given to the process, the bundle's model

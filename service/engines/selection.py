@@ -214,10 +214,12 @@ def _open(settings: Settings, bundle: Bundle, runtime: str, precision: str, stre
 
 def probe_variants(settings: Settings, found: list[tuple[str, str]]) -> list[tuple[str, str, int]]:
     """What the probe times: each candidate with VITAPES_ENGINE_WORKERS' batches in flight, and
-    OpenVINO's also with THROUGHPUT streams where that setting is left to auto and there are cores
-    for more than one stream."""
+    OpenVINO's also with THROUGHPUT streams where that setting is left to auto and each stream would
+    have 2 cores or more. With one core a stream, a lone call takes about twice LATENCY's time (on 2
+    cores of a Zen 3: 155 against 96 ms at batch 1), which the batch-1 slack always rules out; timing
+    it there only lengthened the first start (20 s of 39)."""
     variants = [(runtime, precision, settings.engine_workers) for runtime, precision in found]
-    if "engine_workers" not in settings.model_fields_set and cores_available() >= THROUGHPUT_STREAMS:
+    if "engine_workers" not in settings.model_fields_set and cores_available() >= 2 * THROUGHPUT_STREAMS:
         variants += [(r, p, THROUGHPUT_STREAMS) for r, p in found if r == "openvino"]
     return variants
 

@@ -97,7 +97,7 @@ def test_open_engine_probes_once_then_reads_the_cache(
         return [Measurement(r, p, 80 * n, speeds[(r, p)], n) for r, p, n in variants]
 
     monkeypatch.setattr(selection, "probe", fake_probe)
-    monkeypatch.setattr(selection, "cores_available", lambda: 2)
+    monkeypatch.setattr(selection, "cores_available", lambda: 4)
     monkeypatch.setattr(selection, "_open", lambda _s, _b, r, p, _n: (r, p))
     # 3 variants: onnxruntime fp32, openvino fp32, and openvino fp32 with THROUGHPUT streams
     for mode, probes in (("auto", 3), ("auto", 0), ("cached", 0), ("always", 3), ("off", 0)):
@@ -128,7 +128,7 @@ def test_openvino_is_also_timed_with_throughput_streams_unless_the_workers_are_s
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     found = [("onnxruntime", "fp32"), ("openvino", "int8")]
-    monkeypatch.setattr(selection, "cores_available", lambda: 2)
+    monkeypatch.setattr(selection, "cores_available", lambda: 4)
     assert selection.probe_variants(Settings(), found) == [
         ("onnxruntime", "fp32", 1),
         ("openvino", "int8", 1),
@@ -138,7 +138,7 @@ def test_openvino_is_also_timed_with_throughput_streams_unless_the_workers_are_s
         ("onnxruntime", "fp32", 1),
         ("openvino", "int8", 1),
     ]
-    monkeypatch.setattr(selection, "cores_available", lambda: 1)
+    monkeypatch.setattr(selection, "cores_available", lambda: 2)  # a stream would have 1 core
     assert len(selection.probe_variants(Settings(), found)) == 2
 
 
