@@ -12,16 +12,16 @@ VITAPES_GRPC_PORT (0: none).
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
 from collections.abc import Awaitable, Callable
 from typing import Any
 
 import grpc
 import numpy as np
+from fastapi.security import HTTPAuthorizationCredentials
 
 from service import errors
-from service.api.auth import accepted_keys
+from service.api.auth import accepted_keys, check_key
 from service.api.http_errors import STATUS
 from service.api.kserve import PLATFORMS
 from service.api.offload import run_sized
@@ -59,6 +59,7 @@ class InferenceService:
 
     def __init__(self, state: AppState, path: RequestPath) -> None:
         self.state, self.path = state, path
+        self.keys = accepted_keys(state.settings)
 
     async def server_live(self, _request: Any, _context: grpc.aio.ServicerContext) -> Any:
         return pb.ServerLiveResponse(live=True)
@@ -129,13 +130,10 @@ class InferenceService:
         """VITAPES_API_KEY_SCOPE=all: `authorization: Bearer <key>` metadata, as HTTP's header."""
         if self.state.settings.api_key_scope != "all":
             return
-        keys = accepted_keys(self.state.settings)
         metadata = {k.lower(): v for k, v in context.invocation_metadata() or ()}
         scheme, _, token = str(metadata.get("authorization", "")).partition(" ")
-        if scheme.lower() != "bearer" or not token:
-            raise errors.Unauthorized("this call needs 'authorization: Bearer <key>' metadata (VITAPES_API_KEY)")
-        if not sum(hmac.compare_digest(token.encode(), key) for key in keys):
-            raise errors.Forbidden("the API key is wrong")
+        bearer = scheme.lower() == "bearer" and token
+        check_key(HTTPAuthorizationCredentials(scheme=scheme, credentials=token) if bearer else None, self.keys)
 
 
 async def _never() -> None:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from service.client import VitapesClient
-from tests.helpers import ServerProcess, independent_preprocess, trained_frame
+from tests.helpers import ServerProcess, free_port, independent_preprocess, trained_frame
 
 tc = pytest.importorskip("tritonclient.grpc")
 from tritonclient.grpc import service_pb2, service_pb2_grpc  # noqa: E402 - after the skip
@@ -152,3 +152,22 @@ def test_a_grpc_port_in_use_stops_the_start(start_server: Callable[..., ServerPr
         port = held.getsockname()[1]
         with pytest.raises(RuntimeError, match=f"cannot listen for gRPC on 127.0.0.1:{port}"):
             start_server(VITAPES_GRPC_PORT=str(port))
+
+
+def test_with_key_scope_all_inference_needs_the_key(
+    start_server: Callable[..., ServerProcess], shipped_bundle: Path, pairs: list[tuple[bytes, bytes]], name: str
+) -> None:
+    key = "grpc-test-key-0123456789"
+    server = start_server(VITAPES_API_KEY=key, VITAPES_API_KEY_SCOPE="all", VITAPES_GRPC_PORT=str(free_port()))
+    client = tc.InferenceServerClient(server.grpc_target)
+    assert client.is_server_live()  # the probes stay open, as over HTTP
+    assert client.is_server_ready()
+    inputs = _inputs(_feeds(shipped_bundle, pairs[0]))
+    with pytest.raises(tc.InferenceServerException) as missing:
+        client.infer(name, inputs)
+    assert missing.value.status() == "StatusCode.UNAUTHENTICATED"
+    with pytest.raises(tc.InferenceServerException) as wrong:
+        client.infer(name, inputs, headers={"authorization": "Bearer nope"})
+    assert wrong.value.status() == "StatusCode.PERMISSION_DENIED"
+    answer = client.infer(name, inputs, headers={"authorization": f"Bearer {key}"})
+    assert answer.as_numpy("embedding").shape == (1, 384)
