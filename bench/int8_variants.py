@@ -100,49 +100,16 @@ def calibration(bundle_dir: Path, data: Path, pairs: int) -> list[dict[str, np.n
 
 
 def make_static(source: Path, out: Path, options: dict[str, Any], calib: list[dict[str, np.ndarray]]) -> Path:
+    """model_export.quantize's own static quantisers, with this variant's options."""
+    from model_export.quantize import quantize_nncf, quantize_ort_static
+
     if out.exists():
         return out
-    from model_export.quantize import FLOAT_PATTERN
-
-    graph = onnx.load(str(source), load_external_data=False).graph
-    keep_float = [n.name for n in graph.node if re.fullmatch(FLOAT_PATTERN, n.name)]
     if options["tool"] == "ort":
-        from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
-
-        class Reader(CalibrationDataReader):  # type: ignore[misc]
-            def __init__(self) -> None:
-                self._it = iter(calib)
-
-            def get_next(self) -> dict[str, np.ndarray] | None:
-                return next(self._it, None)
-
-        quantize_static(
-            str(source),
-            str(out),
-            Reader(),
-            quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=["MatMul"],
-            nodes_to_exclude=keep_float,
-            per_channel=True,
-            reduce_range=options["reduce_range"],
-            activation_type=QuantType.QUInt8 if options["activation"] == "u8" else QuantType.QInt8,
-            weight_type=QuantType.QInt8,
-        )
-        return out
-    import nncf
-    from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, AdvancedSmoothQuantParameters
-
-    patterns = [FLOAT_PATTERN] + ([] if options["attention"] else [ATTENTION_MATMULS])
-    smooth = AdvancedSmoothQuantParameters() if options["smooth_quant"] else AdvancedSmoothQuantParameters(matmul=-1)
-    quantized = nncf.quantize(
-        onnx.load(str(source)),
-        nncf.Dataset(calib),
-        model_type=nncf.ModelType.TRANSFORMER,
-        subset_size=len(calib),
-        ignored_scope=nncf.IgnoredScope(patterns=patterns),
-        advanced_parameters=AdvancedQuantizationParameters(smooth_quant_alphas=smooth),
-    )
-    onnx.save(quantized, str(out))
+        quantize_ort_static(source, out, calib, activation=options["activation"], reduce_range=options["reduce_range"])
+    else:
+        also_float = () if options["attention"] else (ATTENTION_MATMULS,)
+        quantize_nncf(source, out, calib, smooth_quant=options["smooth_quant"], also_float=also_float)
     return out
 
 

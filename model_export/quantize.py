@@ -91,23 +91,41 @@ def _single_pairs(feeds: list[dict[str, np.ndarray]]) -> Iterator[dict[str, np.n
             yield {k: v[i : i + 1] for k, v in batch.items()}
 
 
-def quantize_nncf(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]) -> None:
+def quantize_nncf(
+    src: Path,
+    dst: Path,
+    calib: list[dict[str, np.ndarray]],
+    smooth_quant: bool = True,
+    also_float: tuple[str, ...] = (),
+) -> None:
+    """The shipped recipe by default; `smooth_quant=False` and more float node patterns
+    (`also_float`) are the variants bench.int8_variants times."""
     import nncf
+    from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, AdvancedSmoothQuantParameters
 
     logging.getLogger("nncf").setLevel(logging.WARNING)  # it logs every node it leaves in float
     samples = list(_single_pairs(calib))
     model = onnx.load(str(src))
+    no_smoothing = AdvancedQuantizationParameters(smooth_quant_alphas=AdvancedSmoothQuantParameters(matmul=-1))
     quantized = nncf.quantize(
         model,
         nncf.Dataset(samples),
         model_type=nncf.ModelType.TRANSFORMER,
         subset_size=len(samples),
-        ignored_scope=nncf.IgnoredScope(patterns=[FLOAT_PATTERN]),
+        ignored_scope=nncf.IgnoredScope(patterns=[FLOAT_PATTERN, *also_float]),
+        **({} if smooth_quant else {"advanced_parameters": no_smoothing}),
     )
     onnx.save(quantized, str(dst))
 
 
-def quantize_ort_static(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]) -> None:
+def quantize_ort_static(
+    src: Path,
+    dst: Path,
+    calib: list[dict[str, np.ndarray]],
+    activation: str = "u8",
+    reduce_range: bool = False,
+) -> None:
+    """MatMuls only, per channel, s8 weights; u8 (default) or s8 activations, reduce_range or not."""
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
     class Reader(CalibrationDataReader):  # type: ignore[misc]
@@ -128,7 +146,8 @@ def quantize_ort_static(src: Path, dst: Path, calib: list[dict[str, np.ndarray]]
         op_types_to_quantize=["MatMul"],
         nodes_to_exclude=keep_float,
         per_channel=True,
-        activation_type=QuantType.QUInt8,
+        reduce_range=reduce_range,
+        activation_type=QuantType.QUInt8 if activation == "u8" else QuantType.QInt8,
         weight_type=QuantType.QInt8,
     )
 
