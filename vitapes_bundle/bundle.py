@@ -257,6 +257,10 @@ class Manifest(_Schema):
     training: Training
     precisions: dict[str, PrecisionEntry] = {}
 
+    def model_files(self) -> list[str]:
+        """model.onnx and every precision's model files, sorted."""
+        return sorted({"model.onnx", *(f for p in self.precisions.values() for f in p.model_files())})
+
 
 @dataclass(frozen=True)
 class References:
@@ -294,7 +298,7 @@ class Bundle:
     @property
     def model_files(self) -> list[str]:
         """model.onnx and every precision's model files."""
-        return sorted({"model.onnx", *(f for p in self.manifest.precisions.values() for f in p.model_files())})
+        return self.manifest.model_files()
 
     def check(self, runtime: str, precision: str) -> PrecisionCheck | None:
         entry = self.manifest.precisions.get(precision)
@@ -528,7 +532,7 @@ def load_bundle(folder: str | Path) -> Bundle:
     manifest = read_manifest(folder)
     verify_inputs(folder, manifest)
     verify_files(folder, manifest)
-    for model_file in sorted({"model.onnx", *(f for p in manifest.precisions.values() for f in p.model_files())}):
+    for model_file in manifest.model_files():
         verify_onnx(folder / model_file, manifest)
     refs = load_references(folder / "references.npz", manifest.outputs.embedding.dim)
     frames = load_sensor_frames(folder, manifest)
