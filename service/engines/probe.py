@@ -50,7 +50,7 @@ class Measurement:
 
     @property
     def label(self) -> str:
-        return f"{self.runtime} {self.precision}" + (f" ({self.streams} streams)" if self.streams > 1 else "")
+        return f"{self.runtime} {self.precision}" + (f" ({self.streams} batches in flight)" if self.streams > 1 else "")
 
 
 def cpu_model() -> str:

@@ -162,7 +162,7 @@ def _auto(settings: Settings, bundle: Bundle, measurements: list[Measurement] | 
         winner, why = pick(measured)
         runtime, precision, reason, workers = winner.runtime, winner.precision, f"auto, {why}", winner.streams
         if winner.streams > 1:
-            reason += f"; served with {winner.streams} OpenVINO streams (THROUGHPUT), as many batches in flight"
+            reason += f"; served with {winner.streams} batches in flight (OpenVINO: THROUGHPUT streams)"
     else:
         (runtime, precision), where = found[0], "a GPU provider is present" if gpu else "CPU"
         reason = f"auto: first verified combination of the ranking for this machine ({where}), not measured"

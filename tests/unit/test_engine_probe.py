@@ -150,11 +150,11 @@ def test_a_streams_winner_is_served_with_as_many_workers(bundle: Bundle) -> None
     ]
     choice = choose(Settings(), bundle, table)
     assert (choice.runtime, choice.precision, choice.workers) == ("openvino", "fp32", 2)
-    assert "2 OpenVINO streams" in choice.reason
+    assert "served with 2 batches in flight" in choice.reason
     slow = [m("onnxruntime", "fp32", 80, 16.0), Measurement("openvino", "fp32", 160, 30.0, 2)]
     choice = choose(Settings(), bundle, slow)
     assert (choice.runtime, choice.workers) == ("onnxruntime", 1)
-    assert "too slow at batch 1: openvino fp32 (2 streams)" in choice.reason
+    assert "too slow at batch 1: openvino fp32 (2 batches in flight)" in choice.reason
 
 
 class SleepingEngine:
