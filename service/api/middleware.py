@@ -7,9 +7,10 @@ are counted by route and status.
 
 An answer sent before the request's body was read (a refusal at admission, a full queue, a limit)
 lingers, as nginx's lingering_close does: its last chunk waits until the rest of the body has been
-read and discarded (at most the body limit, within LINGER_S). A client that writes its whole body
-before it reads (Python's urllib, requests) would otherwise see the connection reset, since a
-socket closed with unread data answers the peer's writes with a reset, and never read the answer.
+read and discarded (at most the body limit, within LINGER_S and LINGER_IDLE_S between chunks). A
+client that writes its whole body before it reads (Python's urllib, requests) would otherwise see
+the connection reset, since a socket closed with unread data answers the peer's writes with a
+reset, and never read the answer.
 """
 
 from __future__ import annotations
@@ -44,7 +45,12 @@ BUSY_RETRY_AFTER_S = 1
 # Set in a request's scope by the server's protocol (service/server.py) when it arrived beyond the
 # connection cap: answered here with the service's JSON 503 rather than uvicorn's plain text.
 OVER_CAPACITY = "vitapes.over_capacity"
-LINGER_S = 5.0  # how long an early answer waits for the rest of a body it does not read
+# How long an early answer waits for the rest of a body it does not read, as nginx's lingering_time
+# and lingering_timeout: at most LINGER_S in all, and LINGER_IDLE_S between two chunks. A total of
+# 5 s alone cut off urllib clients still steadily writing when 40 bodies of 52 MB came at once to
+# these 2 cores (tests/e2e/test_hostile_load.py, once in a full suite): they saw a reset.
+LINGER_S = 30.0
+LINGER_IDLE_S = 5.0
 
 
 def _too_large_message(limit: int) -> str:
@@ -101,13 +107,15 @@ class BodyReader:
             self.charged += cost
 
 
-async def discard_body(receive: Receive, limit_bytes: int, within_s: float = LINGER_S) -> int:
+async def discard_body(
+    receive: Receive, limit_bytes: int, within_s: float = LINGER_S, idle_s: float = LINGER_IDLE_S
+) -> int:
     """Read and drop the rest of a request body: until it ends, the client leaves, `limit_bytes`
-    were read or `within_s` passed. Returns the bytes dropped."""
+    were read, `within_s` passed, or no chunk came for `idle_s`. Returns the bytes dropped."""
     deadline, dropped = time.monotonic() + within_s, 0
     while dropped <= limit_bytes:
         try:
-            message = await asyncio.wait_for(receive(), deadline - time.monotonic())
+            message = await asyncio.wait_for(receive(), min(idle_s, deadline - time.monotonic()))
         except TimeoutError:
             break
         if message["type"] != "http.request":
