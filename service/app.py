@@ -13,7 +13,7 @@ import cv2
 from fastapi import FastAPI
 
 from service import web
-from service.api import http_errors, inference, kserve, ops, references
+from service.api import http_errors, inference, kserve, ops, references, stream
 from service.api.auth import SHORT_KEY, short_keys, write_mode
 from service.api.middleware import RequestGuard
 from service.api.openapi import attach_openapi
@@ -28,7 +28,6 @@ from service.serving.state import AppState, Loaded
 from service.serving.tracing import Tracing
 from service.settings import Settings, cores_available
 from vitapes_bundle.bundle import load_bundle
-from vitapes_bundle.preprocess import ImageLimits
 from vitapes_bundle.sensors import with_frames_from
 
 logger = logging.getLogger(__name__)
@@ -41,7 +40,6 @@ def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float
     engine, choice = open_engine(settings, bundle)
     warm = engine.warm_up(list(range(1, settings.max_batch_size + 1))) if settings.warmup else {}
     gallery = open_gallery(settings, bundle)
-    limits = ImageLimits(settings.max_image_bytes, settings.max_image_pixels)
     batcher = DynamicBatcher(
         engine.infer,
         max_batch_size=settings.max_batch_size,
@@ -49,10 +47,13 @@ def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float
         max_queue_pairs=settings.max_queue_pairs,
         workers=choice.workers,  # the probe may have chosen OpenVINO streams
         engine_timeout_s=settings.engine_timeout_s,
+        max_realtime_pairs=settings.max_realtime_pairs or None,
+        bulk_pairs_under_realtime=settings.bulk_pairs_under_realtime,
         on_batch=metrics.observe_batch,
     )
     decode_threads = settings.decode_threads or cores_available()
-    return Loaded(bundle, engine, choice, batcher, gallery, Preprocessor(bundle, limits, decode_threads)), warm
+    preprocessor = Preprocessor(bundle, settings.image_limits(), decode_threads)
+    return Loaded(bundle, engine, choice, batcher, gallery, preprocessor), warm
 
 
 @contextlib.asynccontextmanager
@@ -112,6 +113,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(references.router(state, path))
     app.include_router(ops.router(state))
     app.include_router(kserve.router(state, path))
+    app.include_router(stream.router(state, path))
     web.install(app, settings.examples_dir)
     attach_openapi(app, settings)
     if state.tracing.enabled:

@@ -10,16 +10,27 @@ Images are file paths or encoded bytes (JPEG, PNG, WebP, BMP); they are sent as 
 several pairs go in one request (computed together). An error answer of the server raises
 `VitapesError` with its HTTP status, error code and message (`{"error": {"code", "message"}}`);
 network failures raise httpx's own `httpx.TransportError`.
+
+A control loop keeps one WebSocket open with `stream(frames)`: an iterator of `StreamAnswer`s, in
+the order of the frames, each with its round trip (`latency_ms`); a frame the server dropped to
+keep up (the newest is kept) says so (`dropped`, `reason`):
+
+    with VitapesClient() as client:
+        for answer in client.stream(camera_and_gelsight_frames(), priority="realtime"):
+            ...
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import base64
 import json
 import os
 import sys
-from collections.abc import Mapping, Sequence
+import threading
+import time
+from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -28,6 +39,8 @@ from urllib.parse import quote
 
 import httpx
 import numpy as np
+import websockets.asyncio.client
+import websockets.sync.client
 from pydantic import BaseModel
 
 from service.api.schemas import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
@@ -38,6 +51,7 @@ __all__ = [
     "Image",
     "Pair",
     "Reference",
+    "StreamAnswer",
     "VitapesClient",
     "VitapesError",
     "kserve_body",
@@ -104,6 +118,54 @@ def predict_body(pairs: Sequence[Pair], top_k: int = 3, matches: int = 5, includ
             "include_embedding": include_embedding,
         }
     ).encode()
+
+
+@dataclass(frozen=True)
+class StreamAnswer:
+    """The answer to one frame of a stream: `response` as /predict's, or `dropped` (with the
+    server's `reason`), or `error`. `latency_ms`: from sending the frame to its answer."""
+
+    id: int
+    latency_ms: float
+    response: PredictResponse | None = None
+    dropped: bool = False
+    reason: str | None = None
+    error: VitapesError | None = None
+
+
+Frame = Pair | Sequence[Pair]  # one stream message: a pair, or several computed together
+
+
+def stream_message(
+    frame_id: int, frame: Frame, top_k: int, matches: int, include_embedding: bool, priority: str | None
+) -> str:
+    """One /stream message: a /predict body with an `id` (and a `priority`, if given)."""
+    pairs = [frame] if isinstance(frame, Pair) else list(frame)
+    body: dict[str, Any] = json.loads(predict_body(pairs, top_k, matches, include_embedding))
+    body["id"] = frame_id
+    if priority is not None:
+        body["priority"] = priority
+    return json.dumps(body)
+
+
+def _stream_answer(text: str | bytes, sent: dict[int, float]) -> StreamAnswer:
+    data = json.loads(text)
+    frame_id = data.get("id")
+    started = sent.pop(frame_id, None) if isinstance(frame_id, int) else None
+    latency = (time.perf_counter() - started) * 1000 if started is not None else float("nan")
+    if data.get("dropped"):
+        return StreamAnswer(frame_id, latency, dropped=True, reason=data.get("reason"))
+    if "error" in data:
+        error = VitapesError(0, data["error"]["code"], data["error"]["message"])
+        return StreamAnswer(frame_id, latency, error=error)
+    data.pop("id")
+    return StreamAnswer(frame_id, latency, response=PredictResponse.model_validate(data))
+
+
+def _stream_url(base_url: httpx.URL, priority: str | None, timeout_ms: float | None) -> str:
+    query = {k: v for k, v in (("priority", priority), ("timeout_ms", timeout_ms)) if v is not None}
+    url = base_url.copy_with(scheme="wss" if base_url.scheme == "https" else "ws").join("/stream")
+    return str(url.copy_merge_params(query))
 
 
 def kserve_body(
@@ -270,6 +332,50 @@ class VitapesClient:
         r = self.http.post("/predict", content=body, headers=_headers(self.api_key, timeout_ms, json_body=True))
         return _parse(r, PredictResponse)
 
+    def stream(
+        self,
+        frames: Iterable[Frame],
+        *,
+        priority: str | None = None,
+        timeout_ms: float | None = None,
+        top_k: int = 3,
+        matches: int = 5,
+        include_embedding: bool = False,
+    ) -> Iterator[StreamAnswer]:
+        """Each item of `frames` (a Pair, or several pairs computed together) goes out on one
+        WebSocket /stream as `frames` yields it (give it at the sensors' rate); the answers come
+        back in order. `priority="realtime"`: the batcher's lane for a control loop. `timeout_ms`:
+        each frame's deadline from its arrival; a frame that would miss it is answered dropped."""
+        sent: dict[int, float] = {}
+        done = threading.Event()
+        failure: list[BaseException] = []
+        headers = _headers(self.api_key, None)
+        url = _stream_url(self.http.base_url, priority, timeout_ms)
+        with websockets.sync.client.connect(url, additional_headers=headers, max_size=None) as ws:
+
+            def send_all() -> None:
+                try:
+                    for i, frame in enumerate(frames):
+                        message = stream_message(i, frame, top_k, matches, include_embedding, None)
+                        sent[i] = time.perf_counter()
+                        ws.send(message)
+                except BaseException as exc:  # handed to the reader, which raises it
+                    failure.append(exc)
+                finally:
+                    done.set()
+
+            sender = threading.Thread(target=send_all, name="vitapes-stream-sender", daemon=True)
+            sender.start()
+            while not (done.is_set() and not sent) and not failure:
+                try:
+                    text = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                yield _stream_answer(text, sent)
+            sender.join()
+            if failure:
+                raise failure[0]
+
     def embed(
         self,
         visual: Image,
@@ -384,6 +490,43 @@ class AsyncVitapesClient:
         r = await self.http.post("/predict", content=body, headers=_headers(self.api_key, timeout_ms, json_body=True))
         return _parse(r, PredictResponse)
 
+    async def stream(
+        self,
+        frames: AsyncIterable[Frame] | Iterable[Frame],
+        *,
+        priority: str | None = None,
+        timeout_ms: float | None = None,
+        top_k: int = 3,
+        matches: int = 5,
+        include_embedding: bool = False,
+    ) -> AsyncIterator[StreamAnswer]:
+        """VitapesClient.stream, awaitable: `frames` may be an async iterable (a sensor's driver)."""
+        sent: dict[int, float] = {}
+        headers = _headers(self.api_key, None)
+        url = _stream_url(self.http.base_url, priority, timeout_ms)
+        async with websockets.asyncio.client.connect(url, additional_headers=headers, max_size=None) as ws:
+
+            async def send_all() -> None:
+                i = 0
+                async for frame in _aiter(frames):
+                    sent[i] = time.perf_counter()
+                    await ws.send(stream_message(i, frame, top_k, matches, include_embedding, None))
+                    i += 1
+
+            sender = asyncio.create_task(send_all())
+            try:
+                while not (sender.done() and not sent):
+                    receiver = asyncio.ensure_future(ws.recv())
+                    await asyncio.wait({receiver, sender}, return_when=asyncio.FIRST_COMPLETED)
+                    if not receiver.done():
+                        receiver.cancel()
+                        sender.result()  # the frames' iterator failed: raise it here
+                        continue
+                    yield _stream_answer(receiver.result(), sent)
+                sender.result()
+            finally:
+                sender.cancel()
+
     async def embed(
         self,
         visual: Image,
@@ -429,6 +572,15 @@ class AsyncVitapesClient:
         return _checked(
             await self.http.get(f"/model/sensors/{quote(name, safe='')}", headers=_headers(self.api_key, None))
         ).content
+
+
+async def _aiter(frames: AsyncIterable[Frame] | Iterable[Frame]) -> AsyncIterator[Frame]:
+    if isinstance(frames, AsyncIterable):
+        async for frame in frames:
+            yield frame
+    else:
+        for frame in frames:
+            yield frame
 
 
 def _cli_sensor_frames(

@@ -76,13 +76,15 @@ class IdleTimeoutHttpTools(HttpToolsProtocol):
     sends half a request head, or stops in the middle of a body nobody reads would hold its
     connection (and a file descriptor) forever."""
 
+    upgraded = False  # to a WebSocket: the transport is another protocol's now
+
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         self._arm_idle_timer()
 
     def data_received(self, data: bytes) -> None:
         super().data_received(data)
-        if self.cycle is None or self.cycle.response_complete:
+        if (self.cycle is None or self.cycle.response_complete) and not self.upgraded:
             self._arm_idle_timer()
 
     def on_headers_complete(self) -> None:
@@ -97,6 +99,13 @@ class IdleTimeoutHttpTools(HttpToolsProtocol):
             super().on_headers_complete()
         finally:
             self.limit_concurrency = limit
+
+    def handle_websocket_upgrade(self) -> None:
+        """The connection becomes a WebSocket (/stream), which has its own pings: the HTTP idle timer
+        armed at connect must not close it."""
+        self.upgraded = True
+        self._unset_keepalive_if_required()
+        super().handle_websocket_upgrade()
 
     def _arm_idle_timer(self) -> None:
         if self.timeout_keep_alive_task is None and not self.transport.is_closing():
@@ -203,6 +212,7 @@ def serve(settings: Settings) -> int:
         access_log=False,
         limit_concurrency=settings.max_connections,
         timeout_keep_alive=settings.keep_alive_s,
+        ws_max_size=settings.max_body_bytes,  # a /stream message is a /predict body
     )
     server = DrainingServer(config, app.state.vitapes)
     server.run()

@@ -15,6 +15,7 @@ from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service.serving.admission import cgroup_memory_limit, default_budget
+from vitapes_bundle.preprocess import ImageLimits
 
 logger = logging.getLogger(__name__)
 
@@ -33,6 +34,18 @@ class Settings(BaseSettings):
     max_batch_size: int = Field(8, ge=1, description="pairs per engine call at most")
     max_delay_ms: float = Field(5.0, ge=0, description="longest a queued request waits for others")
     max_queue_pairs: int = Field(64, ge=1, description="pairs waiting at most; beyond: 503")
+    max_realtime_pairs: int = Field(
+        0, ge=0, description="pairs the realtime lane holds at most, apart from the queue; 0 = 2 x max_batch_size"
+    )
+    bulk_pairs_under_realtime: int = Field(
+        1,
+        ge=1,
+        description="bulk pairs a batch takes at most while a realtime request came within the last second "
+        "(bounds a control loop's wait for the engine call in progress)",
+    )
+    stream_window: int = Field(
+        2, ge=1, description="frames of one stream computed at once; a newer one waits, the newest kept"
+    )
     request_timeout_ms: float = Field(10_000, gt=0, description="default deadline per request")
     max_pairs_per_request: int = Field(8, ge=1, description="pairs in one request at most; beyond: 413")
     max_image_bytes: int = Field(10 * 1024 * 1024, ge=1, description="encoded bytes per image")
@@ -163,6 +176,9 @@ class Settings(BaseSettings):
         if self.max_delay_ms >= self.request_timeout_ms:
             raise ValueError("max_delay_ms must be shorter than request_timeout_ms")
         return self
+
+    def image_limits(self) -> ImageLimits:
+        return ImageLimits(self.max_image_bytes, self.max_image_pixels)
 
 
 def cores_available() -> int:

@@ -85,8 +85,28 @@ _REDUCED_READS = {
 
 @dataclass(frozen=True)
 class ImageLimits:
+    """The size limits of one image (VITAPES_MAX_IMAGE_BYTES, VITAPES_MAX_IMAGE_PIXELS), checked
+    here for every form an image arrives in: encoded bytes, base64, a file part, a raw frame."""
+
     max_bytes: int = 10 * 1024 * 1024
     max_pixels: int = 40_000_000
+
+    def check_bytes(self, nbytes: int, where: str = "", qualifier: str = "") -> None:
+        """ImageTooLarge for an encoded image of `nbytes`; `qualifier` ("about ", "at least ") says
+        when that is an estimate from base64's length or a read that stopped at the limit."""
+        if nbytes > self.max_bytes:
+            raise ImageTooLarge(f"{_at(where)}image is {qualifier}{nbytes} bytes; the limit is {self.max_bytes} bytes")
+
+    def check_pixels(self, width: int, height: int, where: str = "", what: str = "a frame of") -> None:
+        """ImageTooLarge for an image of width x height (declared by its header, or a raw frame's shape)."""
+        if width * height > self.max_pixels:
+            raise ImageTooLarge(
+                f"{_at(where)}{what} {width}x{height} = {width * height} pixels; the limit is {self.max_pixels} pixels"
+            )
+
+
+def _at(where: str) -> str:
+    return f"{where}: " if where else ""
 
 
 def sniff_format(data: bytes) -> str:
@@ -160,16 +180,12 @@ def decode_image(data: bytes, limits: ImageLimits | None = None, fit: tuple[int,
     limits = limits or ImageLimits()
     if not data:
         raise BadImage("the image is empty (0 bytes)")
-    if len(data) > limits.max_bytes:
-        raise ImageTooLarge(f"image is {len(data)} bytes; the limit is {limits.max_bytes} bytes")
+    limits.check_bytes(len(data))
     fmt = sniff_format(data)
     width, height = declared_size(data, fmt)
     if width <= 0 or height <= 0:
         raise BadImage(f"{fmt} header declares an empty image ({width}x{height})")
-    if width * height > limits.max_pixels:
-        raise ImageTooLarge(
-            f"{fmt} declares {width}x{height} = {width * height} pixels; the limit is {limits.max_pixels} pixels"
-        )
+    limits.check_pixels(width, height, what=f"{fmt} declares")
     flags = cv2.IMREAD_UNCHANGED
     if fit is not None and fmt == "jpeg":
         flags = _REDUCED_READS.get(dct_reduction(width, height, fit), flags)
@@ -211,6 +227,12 @@ def load_rgb(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) ->
 def preprocess_image(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:
     """Encoded bytes -> model-ready (3, H, W) float32 tensor, decoded and resized as `spec` says."""
     return normalise(load_rgb(data, spec, limits), spec)
+
+
+def preprocess_frame(rgb: np.ndarray, spec: InputSpec) -> np.ndarray:
+    """A decoded (H, W, 3) uint8 RGB frame (a v2 request's raw input) -> the (3, H, W) float32 tensor
+    that `preprocess_image` makes of an encoded image with the same pixels."""
+    return normalise(resize_rgb(rgb, spec.size, spec.resize), spec)
 
 
 def normalise_batch(imgs: np.ndarray, spec: InputSpec) -> np.ndarray:

@@ -12,8 +12,10 @@ VITAPES_GRPC_PORT (0: none).
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
-from collections.abc import Awaitable, Callable
+import time
+from collections.abc import AsyncIterator
 from typing import Any
 
 import grpc
@@ -21,14 +23,16 @@ import numpy as np
 from fastapi.security import HTTPAuthorizationCredentials
 
 from service import errors
+from service.api import http_errors
 from service.api.auth import accepted_keys, check_key
-from service.api.http_errors import STATUS
-from service.api.kserve import PLATFORMS
+from service.api.kserve import ITEM_BYTES, NUMPY, PLATFORMS
 from service.api.offload import run_sized
 from service.api.proto import kserve_v2_pb2 as pb
+from service.api.v2_inputs import InputTensor, check_count, check_outputs, plan, split_bytes
 from service.serving.dispatch import Caller
-from service.serving.request_path import RequestPath, Work
+from service.serving.request_path import RequestPath, Steps, Work
 from service.serving.state import AppState, Loaded
+from service.serving.stream import Answers, FrameStream
 
 logger = logging.getLogger(__name__)
 
@@ -50,8 +54,7 @@ CODES = {
 
 
 def status_of(exc: errors.DomainError) -> grpc.StatusCode:
-    http = next((s for cls, s in STATUS.items() if isinstance(exc, cls)), 500)
-    return CODES.get(http, grpc.StatusCode.INTERNAL)
+    return CODES.get(http_errors.status_of(exc), grpc.StatusCode.INTERNAL)
 
 
 class InferenceService:
@@ -94,19 +97,94 @@ class InferenceService:
 
     async def model_infer(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         self._check_key(context)
-        loaded, started = self.path.admit()
-        self._model(request.model_name, request.model_version)
-        count, decode = plan_inputs(loaded, request, self.state.settings.max_pairs_per_request)
-        wanted = requested_outputs(loaded, request)
-        size = request.ByteSize()
-        work = Work(count, lambda start, stop: _rows(run_sized(size, decode), start, stop))
         self.state.requests_in_flight += 1  # the drain waits for these as for HTTP requests
         try:
-            done = await self.path.compute(self._caller(context), loaded, work, started)
+            return await self.path.run(self._caller(context), self._infer_steps(request))
         finally:
             self.state.requests_in_flight -= 1
-        self.path.served("grpc ModelInfer", done)
-        return encode_response(loaded, request, wanted, done.outputs)
+
+    def _infer_steps(self, request: Any) -> Steps[Any, dict[str, np.ndarray]]:
+        settings = self.state.settings
+
+        async def parse(_loaded: Loaded) -> tuple[Any, Work]:
+            loaded = self._model(request.model_name, request.model_version)
+            inputs = input_tensors(request)
+            wanted = check_outputs(loaded, [o.name for o in request.outputs])
+            offload = functools.partial(run_sized, request.ByteSize())
+            limits = settings.image_limits()
+            work = plan(loaded, inputs, parameters(request.parameters), settings.max_pairs_per_request, limits, offload)
+            return wanted, work
+
+        async def raw(_loaded: Loaded, _wanted: Any, outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+            return outputs  # v2 answers the model's outputs as they are
+
+        def answer(loaded: Loaded, wanted: list[str], outputs: dict[str, np.ndarray], _timing: Any) -> Any:
+            return encode_response(loaded, request, wanted, outputs)
+
+        return Steps("grpc ModelInfer", parse, raw, answer)
+
+    async def model_stream_infer(self, requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
+        """Triton's bidirectional stream: one answer per request, in order, the newest kept under
+        backpressure (service/serving/stream.py)."""
+        self._check_key(context)
+        out: asyncio.Queue[Any] = asyncio.Queue()
+        window = self.state.settings.stream_window
+        frames: FrameStream[Any, Any] = FrameStream(self._stream_answers(context), out.put, window)
+        reader = asyncio.create_task(self._feed(requests, frames, out))
+        try:
+            while (answer := await out.get()) is not _END:
+                yield answer
+        finally:
+            reader.cancel()
+            await frames.cancel()  # a client gone mid-stream: its queued frames leave the batcher
+
+    @staticmethod
+    async def _feed(requests: AsyncIterator[Any], frames: FrameStream[Any, Any], out: asyncio.Queue[Any]) -> None:
+        """The client's requests into the stream; after its half-close, the last answers, then the end."""
+        try:
+            async for request in requests:
+                frames.put((request, time.monotonic()))
+            await frames.close()
+        finally:
+            out.put_nowait(_END)
+
+    def _stream_answers(self, context: grpc.aio.ServicerContext) -> Answers[Any, Any]:
+        timeout_s = self._caller(context).timeout_s
+
+        async def compute(frame: Any) -> Any:
+            request, received = frame
+            caller = Caller(max(0.0, timeout_s - (time.monotonic() - received)), _never)
+            self.state.requests_in_flight += 1
+            try:
+                answer = await self.path.run(caller, self._infer_steps(request))
+            finally:
+                self.state.requests_in_flight -= 1
+            return pb.ModelStreamInferResponse(infer_response=answer)
+
+        def dropped(frame: Any, reason: str) -> Any:
+            request = frame[0]
+            response = pb.ModelInferResponse(model_name=request.model_name, id=request.id)
+            response.parameters["dropped"].bool_param = True
+            response.parameters["reason"].string_param = reason
+            return pb.ModelStreamInferResponse(infer_response=response)
+
+        def failed(frame: Any, exc: errors.DomainError) -> Any:
+            request = frame[0]
+            response = pb.ModelInferResponse(model_name=request.model_name, id=request.id)
+            return pb.ModelStreamInferResponse(error_message=f"{exc.code}: {exc.message}", infer_response=response)
+
+        return Answers(compute, dropped, failed)
+
+    async def health_check(self, request: Any, _context: grpc.aio.ServicerContext) -> Any:
+        """grpc.health.v1: SERVING when ready (the whole server, service "", or the v2 service)."""
+        status = pb.HealthCheckResponse.ServingStatus
+        if request.service not in ("", SERVICE):
+            return pb.HealthCheckResponse(status=status.SERVICE_UNKNOWN)
+        try:
+            self.state.require_ready()
+        except errors.NotReady:
+            return pb.HealthCheckResponse(status=status.NOT_SERVING)
+        return pb.HealthCheckResponse(status=status.SERVING)
 
     def _model(self, name: str, version: str) -> Loaded:
         loaded = self.state.require()
@@ -136,81 +214,56 @@ class InferenceService:
         check_key(HTTPAuthorizationCredentials(scheme=scheme, credentials=token) if bearer else None, self.keys)
 
 
+_END = object()  # after a stream's last answer
+
+
 async def _never() -> None:
     await asyncio.Event().wait()
 
 
-async def _rows(arrays: Awaitable[dict[str, np.ndarray]], start: int, stop: int) -> dict[str, np.ndarray]:
-    return {k: v[start:stop] for k, v in (await arrays).items()}
+def parameters(params: Any) -> dict[str, Any]:
+    """A v2 `parameters` map -> plain values."""
+    return {
+        k: getattr(v, v.WhichOneof("parameter_choice")) for k, v in params.items() if v.WhichOneof("parameter_choice")
+    }
 
 
-def _check_tensor(t: Any, want: list[int], raw: bytes | None) -> None:
-    """One input's shape against the model's [B, C, H, W], and its values' count against the shape."""
-    shape = list(t.shape)
-    if len(shape) != 4 or shape[1:] != want or shape[0] < 1:
-        raise errors.BadTensor(
-            f"input '{t.name}' has shape {shape}; want [B, {want[0]}, {want[1]}, {want[2]}] "
-            "(preprocessed as /model's manifest says)"
-        )
-    values = int(np.prod(shape))
-    given = len(raw) / 4 if raw is not None else len(t.contents.fp32_contents)
-    if given != values:
-        where = "raw_input_contents" if raw is not None else "contents.fp32_contents"
-        raise errors.BadTensor(f"input '{t.name}': {where} holds {given:g} values; shape {shape} needs {values}")
-
-
-def plan_inputs(loaded: Loaded, request: Any, max_pairs: int) -> tuple[int, Callable[[], dict[str, np.ndarray]]]:
-    """Check names, datatypes, shapes and sizes against the model without reading values -> the
-    batch size and a function that reads the values (off the event loop)."""
-    signature = loaded.bundle.signature
-    by_name = {t.name: (i, t) for i, t in enumerate(request.inputs)}
+def input_tensors(request: Any) -> list[InputTensor]:
+    """Each input and where its values are: `raw_input_contents` (little-endian bytes, one entry per
+    input; BYTES serialised with 4-byte lengths) or the typed `contents`. Counts are checked here,
+    values are read later (after admission, off the event loop)."""
     raw = list(request.raw_input_contents)
     if raw and len(raw) != len(request.inputs):
         raise errors.BadTensor(
             f"raw_input_contents has {len(raw)} entries for {len(request.inputs)} inputs; give one per input"
         )
-    for t in request.inputs:
-        if t.datatype != "FP32":
-            raise errors.BadTensor(f"input '{t.name}' has datatype {t.datatype}; only FP32 is accepted")
-    batch, sources = set(), {}
-    for modality, entry in signature.inputs.items():
-        if entry.name not in by_name:
-            names = " and ".join(f"'{n}'" for n in signature.input_names.values())
-            raise errors.BadTensor(f"input '{entry.name}' is missing; the model takes {names}")
-        index, t = by_name[entry.name]
-        data = raw[index] if raw else None
-        _check_tensor(t, list(entry.shape), data)
-        batch.add(t.shape[0])
-        sources[modality] = (t, data)
-    if len(batch) != 1:
-        raise errors.BadTensor("inputs 'visual' and 'tactile' need the same batch size")
-    count = batch.pop()
-    if count > max_pairs:
-        raise errors.TooManyPairs(f"batch of {count} in one request; the limit is {max_pairs}")
-
-    def decode() -> dict[str, np.ndarray]:
-        out = {}
-        for modality, (t, data) in sources.items():
-            if data is not None:
-                arr = np.frombuffer(data, dtype="<f4").reshape(list(t.shape))
-            else:
-                arr = np.asarray(t.contents.fp32_contents, dtype=np.float32).reshape(list(t.shape))
-            if not np.isfinite(arr).all():
-                raise errors.BadTensor(f"input '{t.name}' contains NaN or infinity")
-            out[modality] = np.ascontiguousarray(arr, dtype=np.float32)
-        return out
-
-    return count, decode
+    out = []
+    for i, t in enumerate(request.inputs):
+        if t.datatype not in TYPED:
+            raise errors.BadTensor(f"input '{t.name}' has datatype {t.datatype}; accepted are FP32, UINT8 and BYTES")
+        shape = tuple(int(d) for d in t.shape)
+        data = raw[i] if raw else None
+        if t.datatype != "BYTES":
+            given = (
+                len(data) // ITEM_BYTES[t.datatype] if data is not None else len(getattr(t.contents, TYPED[t.datatype]))
+            )
+            where = "raw_input_contents" if data is not None else f"contents.{TYPED[t.datatype]}"
+            if data is not None and len(data) % ITEM_BYTES[t.datatype]:
+                raise errors.BadTensor(f"input '{t.name}': {where} is not a whole number of values")
+            check_count(t.name, shape, given, where)
+        out.append(InputTensor(t.name, t.datatype, shape, functools.partial(_values, t, shape, data)))
+    return out
 
 
-def requested_outputs(loaded: Loaded, request: Any) -> list[str]:
-    """The outputs asked for (all, in the model's order, if none), checked before computing."""
-    names = loaded.bundle.signature.output_names
-    wanted = [o.name for o in request.outputs] or list(names)
-    unknown = [n for n in wanted if n not in names]
-    if unknown:
-        raise errors.BadTensor(f"unknown output {unknown[0]!r}; outputs are {sorted(names)}")
-    return wanted
+def _values(t: Any, shape: tuple[int, ...], data: bytes | None) -> Any:
+    if t.datatype == "BYTES":
+        return split_bytes(data, t.name) if data is not None else list(t.contents.bytes_contents)
+    if data is not None:
+        return np.frombuffer(data, dtype=NUMPY[t.datatype]).reshape(shape)
+    values = np.asarray(getattr(t.contents, TYPED[t.datatype]), dtype=np.float32 if t.datatype == "FP32" else np.int64)
+    if t.datatype == "UINT8" and values.size and values.max() > 255:
+        raise errors.BadTensor(f"input '{t.name}': UINT8 values are 0 to 255")
+    return values.astype(NUMPY[t.datatype]).reshape(shape)
 
 
 def encode_response(loaded: Loaded, request: Any, wanted: list[str], outputs: dict[str, np.ndarray]) -> Any:
@@ -232,6 +285,8 @@ RPCS = {  # the protocol's method name -> InferenceService's
     "ModelMetadata": "model_metadata",
     "ModelInfer": "model_infer",
 }
+HEALTH = "grpc.health.v1.Health"
+TYPED = {"FP32": "fp32_contents", "UINT8": "uint_contents", "BYTES": "bytes_contents"}  # typed contents' field
 
 
 def _unary(service: InferenceService, name: str) -> grpc.RpcMethodHandler:
@@ -252,18 +307,46 @@ def _unary(service: InferenceService, name: str) -> grpc.RpcMethodHandler:
     )
 
 
+def _stream(service: InferenceService) -> grpc.RpcMethodHandler:
+    async def handle(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
+        try:
+            async for answer in service.model_stream_infer(requests, context):
+                yield answer
+        except errors.DomainError as exc:  # of the stream itself (its key); a frame's go in its answer
+            await context.abort(status_of(exc), exc.message)
+        except Exception:  # noqa: BLE001 - a client never sees a stack trace; the log has it
+            logger.exception("grpc ModelStreamInfer failed")
+            await context.abort(grpc.StatusCode.INTERNAL, "the server failed on this stream; see its log")
+
+    return grpc.stream_stream_rpc_method_handler(
+        handle,
+        request_deserializer=pb.ModelInferRequest.FromString,
+        response_serializer=pb.ModelStreamInferResponse.SerializeToString,
+    )
+
+
+def _health(service: InferenceService) -> grpc.RpcMethodHandler:
+    return grpc.unary_unary_rpc_method_handler(
+        service.health_check,
+        request_deserializer=pb.HealthCheckRequest.FromString,
+        response_serializer=pb.HealthCheckResponse.SerializeToString,
+    )
+
+
 async def start_server(state: AppState, path: RequestPath) -> grpc.aio.Server | None:
     """The gRPC server on VITAPES_GRPC_PORT, serving; None when the port is 0."""
     settings = state.settings
     if not settings.grpc_port:
         return None
     service = InferenceService(state, path)
-    # Twice the largest legal request (preprocessed pairs are 1.2 MB each at 224 px), so a request a
-    # few pairs over the limit is told the limit (RESOURCE_EXHAUSTED, too_many_pairs); far larger
-    # ones are refused by gRPC itself, also RESOURCE_EXHAUSTED, before they are read whole.
+    # The HTTP body's limit, or twice the largest legal request of preprocessed tensors if that is
+    # more, so a request a few pairs over the limit is told the limit (RESOURCE_EXHAUSTED,
+    # too_many_pairs); far larger ones are refused by gRPC itself, also RESOURCE_EXHAUSTED, before
+    # they are read whole.
     pair_bytes = sum(4 * int(np.prod(t.shape)) for t in state.require().bundle.signature.inputs.values())
-    limit = 2 * settings.max_pairs_per_request * pair_bytes + (1 << 20)
+    limit = max(settings.max_body_bytes, 2 * settings.max_pairs_per_request * pair_bytes + (1 << 20))
     handlers = {name: _unary(service, name) for name in RPCS}
+    handlers["ModelStreamInfer"] = _stream(service)
     server = grpc.aio.server(
         options=[
             ("grpc.max_receive_message_length", limit),
@@ -273,7 +356,12 @@ async def start_server(state: AppState, path: RequestPath) -> grpc.aio.Server | 
             ("grpc.so_reuseport", 0),
         ]
     )
-    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
+    server.add_generic_rpc_handlers(
+        (
+            grpc.method_handlers_generic_handler(SERVICE, handlers),
+            grpc.method_handlers_generic_handler(HEALTH, {"Check": _health(service)}),
+        )
+    )
     host = f"[{settings.host}]" if ":" in settings.host else settings.host  # an IPv6 address
     address = f"{host}:{settings.grpc_port}"
     try:

@@ -81,7 +81,7 @@ def error_response(status: int, code: str, message: str, headers: dict[str, str]
 
 def _service_error(_: Request, exc: Exception) -> Response:
     assert isinstance(exc, errors.DomainError)
-    status = next((s for cls, s in STATUS.items() if isinstance(exc, cls)), 500)
+    status = status_of(exc)
     headers = None
     if isinstance(exc, errors.QueueFull):
         headers = {"Retry-After": str(max(1, round(exc.retry_after_s)))}
@@ -99,13 +99,22 @@ def _service_error(_: Request, exc: Exception) -> Response:
     return error_response(status, exc.code, exc.message, headers)
 
 
-def _validation_error(_: Request, exc: Exception) -> Response:
-    assert isinstance(exc, RequestValidationError)
+def validation_message(exc: RequestValidationError) -> str:
+    """A schema violation in words: where, and what is wrong, for the first few."""
     parts = []
     for err in exc.errors()[:5]:
         loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
         parts.append(f"{loc}: {err.get('msg', 'invalid')}")
-    return error_response(422, "invalid_request", "; ".join(parts) or "the request is invalid")
+    return "; ".join(parts) or "the request is invalid"
+
+
+def status_of(exc: errors.DomainError) -> int:
+    return next((s for cls, s in STATUS.items() if isinstance(exc, cls)), 500)
+
+
+def _validation_error(_: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    return error_response(422, "invalid_request", validation_message(exc))
 
 
 HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS")

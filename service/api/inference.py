@@ -1,10 +1,17 @@
-"""POST /predict and POST /embed: one or more pairs in (JSON or multipart), the model's answer out."""
+"""POST /predict and POST /embed: one or more pairs in (JSON or multipart), the model's answer out.
+
+Their parse, postprocess and answer steps (service/serving/request_path.py) are built here from a
+`read` coroutine that yields the request's pairs, so the frame stream (service/api/stream.py) runs
+/predict's steps on each of its messages."""
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+from collections.abc import Awaitable, Callable
 from typing import Any
 
+import numpy as np
 from fastapi import APIRouter, Request
 from pydantic import BaseModel
 
@@ -12,10 +19,45 @@ from service.api import auth, http_errors
 from service.api.openapi import body_schema
 from service.api.parsing import read_pairs
 from service.api.schemas import EmbedRequest, EmbedResponse, PredictRequest, PredictResponse
-from service.serving.pipeline import postprocess
-from service.serving.request_path import Computed, RequestPath, image_work
+from service.serving.pipeline import RawPair, postprocess
+from service.serving.request_path import RequestPath, Steps, Work, image_work
 from service.serving.state import AppState, Loaded
 from vitapes_bundle.outputs import l2_normalise
+
+Read = Callable[[], Awaitable[tuple[list[RawPair], Any]]]
+
+
+def _parse(read: Read) -> Callable[[Loaded], Awaitable[tuple[Any, Work]]]:
+    async def parse(loaded: Loaded) -> tuple[Any, Work]:
+        pairs, req = await read()
+        # A stream's frame may name its lane (StreamFrame.priority); an HTTP request names it in a header.
+        return req, dataclasses.replace(image_work(loaded, pairs), priority=getattr(req, "priority", None))
+
+    return parse
+
+
+def predict_steps(read: Read) -> Steps[PredictRequest, list[dict[str, Any]]]:
+    async def predictions(loaded: Loaded, req: PredictRequest, outputs: dict[str, np.ndarray]) -> Any:
+        # Off the event loop: the gallery search is a matrix product linear in its size, or a query
+        # to the database's index.
+        return await asyncio.to_thread(
+            postprocess, loaded.bundle, loaded.gallery, outputs, req.top_k, req.matches, req.include_embedding
+        )
+
+    def answer(loaded: Loaded, _req: PredictRequest, results: Any, timing: dict[str, Any]) -> dict[str, Any]:
+        return {"model": loaded.model_ref(), "results": results, "timing": timing}
+
+    return Steps("/predict", _parse(read), predictions, answer)
+
+
+def embed_steps(read: Read) -> Steps[EmbedRequest, np.ndarray]:
+    async def embeddings(loaded: Loaded, _req: EmbedRequest, outputs: dict[str, np.ndarray]) -> np.ndarray:
+        return l2_normalise(outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
+
+    def answer(loaded: Loaded, _req: EmbedRequest, emb: np.ndarray, timing: dict[str, Any]) -> dict[str, Any]:
+        return {"model": loaded.model_ref(), "dim": int(emb.shape[1]), "embeddings": emb.tolist(), "timing": timing}
+
+    return Steps("/embed", _parse(read), embeddings, answer)
 
 
 def router(state: AppState, path: RequestPath) -> APIRouter:
@@ -23,11 +65,8 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     settings, err = state.settings, http_errors.ERROR_RESPONSES
     reads = auth.reads(settings)
 
-    async def run_model(request: Request, model: type[BaseModel]) -> tuple[Loaded, Any, Computed]:
-        loaded, started = path.admit()
-        with state.tracing.span("parse"):
-            pairs, req = await read_pairs(request, settings, model)
-        return loaded, req, await path.compute(request, loaded, image_work(loaded, pairs), started)
+    def reader(request: Request, model: type[BaseModel]) -> Read:
+        return lambda: read_pairs(request, settings, model)
 
     @r.post(
         "/predict",
@@ -39,14 +78,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     )
     async def predict(request: Request) -> Any:
         """Class predictions per head, nearest references, and optionally the embedding."""
-        loaded, req, done = await run_model(request, PredictRequest)
-        # Off the event loop: the gallery search is a matrix product linear in its size, or a query
-        # to the database's index.
-        with state.tracing.span("postprocess and gallery search", matches=req.matches, gallery=len(loaded.gallery)):
-            results = await asyncio.to_thread(
-                postprocess, loaded.bundle, loaded.gallery, done.outputs, req.top_k, req.matches, req.include_embedding
-            )
-        return {"model": loaded.model_ref(), "results": results, "timing": path.served("/predict", done)}
+        return await path.run(request, predict_steps(reader(request, PredictRequest)))
 
     @r.post(
         "/embed",
@@ -58,14 +90,6 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     )
     async def embed(request: Request) -> Any:
         """L2-normalised embeddings of the pairs."""
-        loaded, _, done = await run_model(request, EmbedRequest)
-        with state.tracing.span("encode"):
-            emb = l2_normalise(done.outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
-            return {
-                "model": loaded.model_ref(),
-                "dim": int(emb.shape[1]),
-                "embeddings": emb.tolist(),
-                "timing": path.served("/embed", done),
-            }
+        return await path.run(request, embed_steps(reader(request, EmbedRequest)))
 
     return r

@@ -1,15 +1,17 @@
 """KServe v2 / Open Inference Protocol endpoints, with Triton's binary tensor extension, so the
-official `tritonclient[http]` client works. Tensors are the model's preprocessed inputs; requests
-go through the same batcher as /predict.
+official `tritonclient[http]` client works. Inputs are the model's preprocessed FP32 tensors or the
+sensors' raw frames (service/api/v2_inputs.py); requests go through the same path as /predict.
 """
 
 from __future__ import annotations
 
+import binascii
+import functools
 import json
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import pybase64
 from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -18,14 +20,16 @@ from service.api.http_errors import ERROR_RESPONSES
 from service.api.offload import read_body, run_sized
 from service.api.parsing import body_errors
 from service.api.schemas import JsonInt
-from service.errors import BadTensor, TooManyPairs, UnknownModel
+from service.api.v2_inputs import InputTensor, check_count, check_outputs, plan, split_bytes
+from service.errors import BadTensor, UnknownModel
 from service.serving import request_context
-from service.serving.request_path import RequestPath, Work
+from service.serving.request_path import RequestPath, Steps, Work
 from service.serving.state import AppState, Loaded
 
 BINARY_HEADER = "inference-header-content-length"
 PLATFORMS = {"onnxruntime": "onnxruntime_onnx", "openvino": "openvino"}  # Triton's names of the backends
-DTYPES = {"FP32": np.float32}
+ITEM_BYTES = {"FP32": 4, "UINT8": 1, "BYTES": 0}  # bytes per value in binary data (BYTES: length-prefixed)
+NUMPY: dict[str, Any] = {"FP32": "<f4", "UINT8": np.uint8}
 
 
 class InferTensor(BaseModel):
@@ -51,15 +55,6 @@ class InferRequest(BaseModel):
     outputs: list[RequestedOutput] | None = None
 
 
-@dataclass(frozen=True)
-class TensorSource:
-    """Where an input's values are: binary bytes [start, stop) of the body, or the JSON `data` list."""
-
-    modality: str
-    tensor: InferTensor
-    binary: tuple[int, int] | None
-
-
 def parse_infer_header(body: bytes | bytearray, header_length: str | None) -> tuple[InferRequest, int]:
     """-> the JSON request and where its binary tensor data starts (Inference-Header-Content-Length)."""
     json_len = len(body)
@@ -73,78 +68,57 @@ def parse_infer_header(body: bytes | bytearray, header_length: str | None) -> tu
         raise body_errors(exc) from None
 
 
-def plan_inputs(
-    loaded: Loaded, req: InferRequest, offset: int, body_len: int, max_pairs: int
-) -> tuple[int, list[TensorSource]]:
-    """Check names, datatypes, shapes and binary sizes against the model, without touching values
-    -> the batch size and where each input's values are. Cheap: it runs before admission."""
-    signature = loaded.bundle.signature
-    by_name = {t.name: t for t in req.inputs}
-    sources, batch = [], set()
-    for given in req.inputs:
-        if given.datatype not in DTYPES:
-            raise BadTensor(f"input '{given.name}' has datatype {given.datatype}; only FP32 is accepted")
-    for modality, entry in signature.inputs.items():
-        t = by_name.get(entry.name)
-        if t is None:
-            names = " and ".join(f"'{n}'" for n in signature.input_names.values())
-            raise BadTensor(f"input '{entry.name}' is missing; the model takes {names}")
-        want = list(entry.shape)
-        if len(t.shape) != 4 or t.shape[1:] != want or t.shape[0] < 1:
-            raise BadTensor(
-                f"input '{t.name}' has shape {t.shape}; want [B, {want[0]}, {want[1]}, {want[2]}] "
-                "(preprocessed as /model's manifest says)"
-            )
-        batch.add(t.shape[0])
-        sources.append(TensorSource(modality, t, None))
-    if len(batch) != 1:
-        raise BadTensor("inputs 'visual' and 'tactile' need the same batch size")
-    count = batch.pop()
-    outputs = signature.output_names
-    unknown = [o.name for o in req.outputs or [] if o.name not in outputs]
-    if unknown:  # before computing, not after
-        raise BadTensor(f"unknown output {unknown[0]!r}; outputs are {sorted(outputs)}")
-    if count > max_pairs:
-        raise TooManyPairs(f"batch of {count} in one request; the limit is {max_pairs}")
-    return count, _binary_ranges(req, sources, offset, body_len)
-
-
-def _binary_ranges(req: InferRequest, sources: list[TensorSource], offset: int, body_len: int) -> list[TensorSource]:
-    """Binary tensors follow the JSON header in the order of `inputs`, unused ones included."""
-    ranges = {}
+def input_tensors(req: InferRequest, body: bytes | bytearray, offset: int) -> list[InputTensor]:
+    """Each input and where its values are: binary bytes of the body (Triton's extension; they
+    follow the JSON header in the order of `inputs`), or the JSON `data` list. Sizes are checked
+    here, values are read later (after admission, off the event loop)."""
+    out = []
     for t in req.inputs:
+        if t.datatype not in ITEM_BYTES:
+            raise BadTensor(f"input '{t.name}' has datatype {t.datatype}; accepted are FP32, UINT8 and BYTES")
+        shape = tuple(t.shape)
         size = (t.parameters or {}).get("binary_data_size")
         if size is None:
+            if t.data is None:
+                raise BadTensor(f"input '{t.name}' has neither 'data' nor binary data")
+            out.append(InputTensor(t.name, t.datatype, shape, functools.partial(_json_values, t)))
             continue
-        count = int(np.prod(t.shape)) if t.shape else 0
-        if not isinstance(size, int) or size != count * 4 or offset + size > body_len:
-            raise BadTensor(f"input '{t.name}': binary_data_size {size} does not fit shape {t.shape}")
-        ranges[t.name] = (offset, offset + size)
+        if not isinstance(size, int) or size < 0 or offset + size > len(body):
+            raise BadTensor(f"input '{t.name}': binary_data_size {size} does not fit the body")
+        item = ITEM_BYTES[t.datatype]
+        if item:  # BYTES elements have their own lengths
+            if size % item:
+                raise BadTensor(f"input '{t.name}': binary_data_size {size} is not a whole number of values")
+            check_count(t.name, shape, size // item, "binary_data_size")
+        out.append(InputTensor(t.name, t.datatype, shape, functools.partial(_binary_values, t, body, offset, size)))
         offset += size
-    out = []
-    for s in sources:
-        if s.tensor.name not in ranges and s.tensor.data is None:
-            raise BadTensor(f"input '{s.tensor.name}' has neither 'data' nor binary data")
-        out.append(TensorSource(s.modality, s.tensor, ranges.get(s.tensor.name)))
     return out
 
 
-def decode_inputs(body: bytes | bytearray, sources: list[TensorSource]) -> dict[str, np.ndarray]:
-    """The checked inputs' values -> {"visual", "tactile"} float32 arrays (B, 3, H, W)."""
-    out = {}
-    for s in sources:
-        t = s.tensor
-        if s.binary is not None:
-            arr = np.frombuffer(body[s.binary[0] : s.binary[1]], dtype="<f4").reshape(t.shape)
-        else:
-            try:
-                arr = np.asarray(t.data, dtype=np.float32).reshape(t.shape)
-            except (ValueError, TypeError):
-                raise BadTensor(f"input '{t.name}': data does not match shape {t.shape}") from None
-        if not np.isfinite(arr).all():
-            raise BadTensor(f"input '{t.name}' contains NaN or infinity")
-        out[s.modality] = np.ascontiguousarray(arr, dtype=np.float32)
-    return out
+def _binary_values(t: InferTensor, body: bytes | bytearray, start: int, size: int) -> Any:
+    blob = memoryview(body)[start : start + size]
+    if t.datatype == "BYTES":
+        return split_bytes(blob, t.name)
+    return np.frombuffer(blob, dtype=NUMPY[t.datatype]).reshape(t.shape)
+
+
+def _json_values(t: InferTensor) -> Any:
+    """`data` as the datatype says: numbers for FP32, integers 0-255 for UINT8, base64 strings for BYTES."""
+    data = t.data or []
+    if t.datatype == "BYTES":
+        try:
+            return [pybase64.b64decode(v, validate=True) for v in data]
+        except (binascii.Error, ValueError, TypeError):
+            raise BadTensor(f"input '{t.name}': BYTES data in JSON are base64 strings, one image each") from None
+    try:
+        arr = np.asarray(data, dtype=np.float64 if t.datatype == "FP32" else np.int64).reshape(t.shape)
+    except (ValueError, TypeError, OverflowError):
+        raise BadTensor(f"input '{t.name}': data does not match shape {t.shape}") from None
+    if t.datatype == "UINT8":
+        if arr.size and (arr.min() < 0 or arr.max() > 255):
+            raise BadTensor(f"input '{t.name}': UINT8 values are 0 to 255")
+        return arr.astype(np.uint8)
+    return arr.astype(np.float32)
 
 
 def encode_response(model: str, version: str, req: InferRequest, outputs: dict[str, np.ndarray]) -> Response:
@@ -178,6 +152,31 @@ def encode_response(model: str, version: str, req: InferRequest, outputs: dict[s
         media_type="application/octet-stream",
         headers={"Inference-Header-Content-Length": str(len(header))},
     )
+
+
+def _infer_steps(name: str, request: Request, state: AppState) -> Steps[InferRequest, dict[str, np.ndarray]]:
+    settings = state.settings
+
+    async def parse(loaded: Loaded) -> tuple[InferRequest, Work]:
+        if name != loaded.bundle.name:
+            raise UnknownModel(f"no model named {name!r}; this server serves {loaded.bundle.name!r}")
+        body = await read_body(request)
+        req, offset = await run_sized(len(body), parse_infer_header, body, request.headers.get(BINARY_HEADER))
+        inputs = input_tensors(req, body, offset)
+        check_outputs(loaded, [o.name for o in req.outputs or []])  # before computing, not after
+        offload = functools.partial(run_sized, len(body))
+        work = plan(
+            loaded, inputs, req.parameters or {}, settings.max_pairs_per_request, settings.image_limits(), offload
+        )
+        return req, work
+
+    async def raw(_loaded: Loaded, _req: InferRequest, outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return outputs  # v2 answers the model's outputs as they are
+
+    def answer(loaded: Loaded, req: InferRequest, outputs: dict[str, np.ndarray], _timing: Any) -> Response:
+        return encode_response(name, loaded.bundle.manifest.version, req, outputs)
+
+    return Steps("/v2/infer", parse, raw, answer)
 
 
 def router(state: AppState, path: RequestPath) -> APIRouter:
@@ -234,25 +233,16 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         },
     )
     async def infer(name: str, request: Request) -> Response:
-        """FP32 tensors `visual` and `tactile` [B, 3, H, W], preprocessed as /model says -> the
-        embedding and the logits of each head. Triton's binary tensor extension is accepted too
-        (what `tritonclient[http]` sends): the JSON header, then the raw little-endian tensors,
-        with the header's length in `Inference-Header-Content-Length`."""
-        loaded, started = path.admit()
-        if name != loaded.bundle.name:
-            raise UnknownModel(f"no model named {name!r}; this server serves {loaded.bundle.name!r}")
-        with state.tracing.span("parse"):
-            body = await read_body(request)
-            req, offset = await run_sized(len(body), parse_infer_header, body, request.headers.get(BINARY_HEADER))
-            count, sources = plan_inputs(loaded, req, offset, len(body), state.settings.max_pairs_per_request)
-
-        async def decode(start: int, stop: int) -> dict[str, np.ndarray]:
-            arrays = await run_sized(len(body), decode_inputs, body, sources)
-            return {k: v[start:stop] for k, v in arrays.items()}
-
-        done = await path.compute(request, loaded, Work(count, decode), started)
-        path.served("/v2/infer", done)
-        with state.tracing.span("encode"):
-            return encode_response(name, loaded.bundle.manifest.version, req, done.outputs)
+        """The model's inputs -> the embedding and the logits of each head. Either FP32 tensors
+        `visual` and `tactile` [B, C, H, W], preprocessed as /model says, or the sensors' raw frames
+        `visual_raw` and `tactile_raw` (and `tactile_b_raw` for a 6-channel model): UINT8
+        [B, H, W, 3] RGB of any size within the image limits, or BYTES [B] of encoded JPEG/PNG
+        (base64 strings in JSON `data`), preprocessed by the server as /predict does; the request
+        parameter `sensor` names the tactile sensor, `priority` ("realtime") the batcher's lane.
+        Triton's binary tensor extension is accepted too (what `tritonclient[http]` sends): the
+        JSON header, then the raw little-endian tensors (BYTES: each element a 4-byte length and
+        its bytes), with the header's length in `Inference-Header-Content-Length`."""
+        answer: Response = await path.run(request, _infer_steps(name, request, state))
+        return answer
 
     return r

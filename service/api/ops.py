@@ -11,8 +11,19 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from service.api import auth, http_errors
 from service.api.schemas import Health
 from service.errors import NoSensorFrame
+from service.serving.batcher import DynamicBatcher
 from service.serving.state import AppState
 from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, encode_frame
+
+
+def _lanes(batcher: DynamicBatcher) -> dict[str, Any]:
+    """The batcher's two lanes now, and what the realtime lane has done since start."""
+    return {
+        "lanes": batcher.lane_state(),
+        "realtime_requests": batcher.realtime_served,
+        "overtaken_pairs": batcher.overtaken_pairs,
+        "bulk_pairs_under_realtime": batcher.bulk_pairs_under_realtime,
+    }
 
 
 def router(state: AppState) -> APIRouter:
@@ -63,7 +74,14 @@ def router(state: AppState) -> APIRouter:
         q = loaded.batcher if loaded else None
         snap = state.metrics.snapshot(q.queued_pairs if q else 0, q.queued_requests if q else 0, engine)
         gallery = loaded.gallery.status() if loaded else None
-        return {"ready": state.ready and not state.draining, "admission": admission, **snap, "gallery": gallery}
+        lanes = _lanes(q) if q else None
+        return {
+            "ready": state.ready and not state.draining,
+            "admission": admission,
+            **snap,
+            "batcher": lanes,
+            "gallery": gallery,
+        }
 
     @r.get(
         "/metrics",

@@ -25,9 +25,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.api.json_lift import lift_long_strings
 from service.api.offload import read_body, run_sized
 from service.api.schemas import ImagePair
-from service.errors import ImageTooLarge, InvalidRequest, TooManyPairs, UnsupportedMediaType
+from service.errors import InvalidRequest, TooManyPairs, UnsupportedMediaType
 from service.serving.pipeline import RawPair
 from service.settings import Settings
+from vitapes_bundle.preprocess import ImageLimits
 
 # The image fields of one pair, in the order RawPair takes them; `tactile_b` (the second sensor of
 # a 6-channel bundle) may be absent here, and the Preprocessor checks it against the bundle.
@@ -42,13 +43,12 @@ _PLACEHOLDER = dict.fromkeys(IMAGE_FIELDS, "AAAA")
 Images = dict[str, str | memoryview]
 
 
-def b64_image(text: str | memoryview, where: str, max_bytes: int) -> bytes:
+def b64_image(text: str | memoryview, where: str, limits: ImageLimits) -> bytes:
     """base64 (optionally a data: URL), as text or as a view of the request body's bytes -> bytes;
     the size limit is checked before decoding. Not base64 is a schema violation (422, as the
     schema's pattern says); it gets here only for strings too long for the schema's pass."""
     text = _strip_data_url(text)
-    if len(text) * 3 // 4 > max_bytes + 3:
-        raise ImageTooLarge(f"{where}: image is about {len(text) * 3 // 4} bytes; the limit is {max_bytes}")
+    limits.check_bytes(max(0, len(text) * 3 // 4 - 3), where, qualifier="about ")  # before decoding it
     try:
         # SIMD: far less time with the GIL held than the stdlib's decoder (docs/api.md)
         data = pybase64.b64decode(text, validate=True)
@@ -101,12 +101,12 @@ def _given(item: Any) -> tuple[str, ...]:
 
 
 def decode_items(
-    images: list[Images], items: str, max_bytes: int, sensors: list[str | None] | None = None
+    images: list[Images], items: str, limits: ImageLimits, sensors: list[str | None] | None = None
 ) -> list[RawPair]:
     """base64 -> bytes per image; errors name the item and field (`pairs[1].tactile`)."""
     sensors = sensors or [None] * len(images)
     return [
-        RawPair(**{f: b64_image(s, f"{items}[{i}].{f}", max_bytes) for f, s in it.items()}, sensor=sensor)
+        RawPair(**{f: b64_image(s, f"{items}[{i}].{f}", limits) for f, s in it.items()}, sensor=sensor)
         for i, (it, sensor) in enumerate(zip(images, sensors, strict=True))
     ]
 
@@ -119,7 +119,7 @@ def json_pairs(
     if max_pairs is not None and len(images) > max_pairs:
         raise TooManyPairs(f"{len(images)} pairs in one request; the limit is {max_pairs}")
     sensors = [getattr(it, "sensor", None) for it in getattr(req, items)]
-    return decode_items(images, items, settings.max_image_bytes, sensors), req
+    return decode_items(images, items, settings.image_limits(), sensors), req
 
 
 async def read_json_pairs(
@@ -129,15 +129,14 @@ async def read_json_pairs(
     return await run_sized(len(body), json_pairs, body, model, items, settings, max_pairs)
 
 
-async def _form_file(form: Any, name: str, limit: int) -> bytes:
+async def _form_file(form: Any, name: str, limits: ImageLimits) -> bytes:
     item = form.get(name)
     if not isinstance(item, UploadFile):
         raise RequestValidationError(
             [{"loc": ("body", name), "msg": "Field required (a file part)", "type": "missing"}]
         )
-    data = await item.read(limit + 1)
-    if len(data) > limit:
-        raise ImageTooLarge(f"pairs[0].{name}: image is over the limit of {limit} bytes")
+    data = await item.read(limits.max_bytes + 1)
+    limits.check_bytes(len(data), f"pairs[0].{name}", qualifier="at least ")
     return data
 
 
@@ -203,7 +202,7 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
                     f"multipart field {unknown[0]!r} is not one of this endpoint's: {', '.join(known)}"
                 )
             present = IMAGE_FIELDS + tuple(f for f in OPTIONAL_IMAGE_FIELDS if f in form)
-            files = {f: await _form_file(form, f, settings.max_image_bytes) for f in present}
+            files = {f: await _form_file(form, f, settings.image_limits()) for f in present}
             fields = {k: v for k, v in form.items() if isinstance(v, str)}
         return [RawPair(**files, sensor=form_sensor(fields))], form_request(model, fields)
     raise UnsupportedMediaType(

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 
@@ -69,6 +69,15 @@ class PredictRequest(BaseModel):
     top_k: JsonInt = Field(3, ge=1, le=100, description="labels per head, best first")
     matches: JsonInt = Field(5, ge=0, le=100, description="nearest references per pair (0 = none)")
     include_embedding: bool = Field(False, description="return the L2-normalised embedding too")
+
+
+class StreamFrame(PredictRequest):
+    """One message of the WebSocket /stream: a /predict body with an id, answered with that id."""
+
+    id: str | JsonInt | None = Field(None, description="echoed in the frame's answer")
+    priority: Literal["realtime", "bulk"] | None = Field(
+        None, description="the batcher's lane; left out, the stream's (`?priority=`, else bulk)"
+    )
 
 
 class EmbedRequest(BaseModel):

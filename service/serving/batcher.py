@@ -1,13 +1,21 @@
 """Dynamic batching over an injected `infer(inputs) -> outputs` callable (Triton-like semantics).
 
 Knows asyncio and numpy only: no HTTP, no ONNX Runtime.
-- Requests enter a queue bounded in pairs; a request's pairs stay together in one batch.
+- Requests enter a queue bounded in pairs; a request's pairs stay together in one batch, but for
+  one case below: a bulk request may be split across batches while a control loop streams.
 - A batch is dispatched when the queue holds max_batch_size pairs, when the oldest request has
   waited max_delay_ms, or at once when the engine is idle and that request is alone in the queue.
 - Each request has a deadline: one that expires while queued is dropped before compute
   (DeadlineExceeded). A request whose caller goes away (cancellation) leaves the queue at once.
 - The output-count invariant is checked: every output must have one row per input pair, else every
   request in the batch fails with EngineFailed; so does an exception from infer. The loop goes on.
+- Two lanes: `realtime` (a control loop's frames) and `bulk` (everything else). Queued realtime
+  pairs go into the next batch ahead of bulk pairs and dispatch it as soon as an engine worker is
+  free; the realtime lane has its own bound (max_realtime_pairs), so a queue full of bulk pairs
+  never refuses one. While a realtime request was queued within the last second, a batch takes at
+  most `bulk_pairs_under_realtime` bulk pairs, taking a larger bulk request a part at a time (its
+  answer is put together from the parts in order), which bounds how long the next realtime frame
+  waits for the engine call in progress.
 - infer runs in a thread pool (ONNX Runtime releases the GIL), `workers` batches at a time.
 - A watchdog: an infer call that has not returned after engine_timeout_s fails its batch with
   EngineTimeout. Its thread cannot be stopped, so it is abandoned: later batches run in a fresh pool,
@@ -57,17 +65,8 @@ class BatchResult:
     engine_started: float = 0.0  # time.monotonic() when that call began
 
 
-class Reservation:
-    """Room for a request's pairs in the queue, taken when it arrives, before its images are decoded,
-    so an overloaded service sheds load (503) before spending CPU on work it could not queue."""
-
-    def __init__(self, batcher: DynamicBatcher, pairs: int) -> None:
-        self._batcher, self.pairs, self._held = batcher, pairs, True
-
-    def release(self) -> None:
-        if self._held:
-            self._held = False
-            self._batcher._reserved -= self.pairs
+LANES = ("realtime", "bulk")
+REALTIME_ACTIVE_S = 1.0  # how long after a realtime request bulk batches stay small
 
 
 @dataclass(eq=False)
@@ -75,9 +74,64 @@ class _Pending:
     inputs: Arrays
     pairs: int
     deadline: float  # time.monotonic()
+    lane: _Lane
     enqueued: float = field(default_factory=time.monotonic)
     future: asyncio.Future[BatchResult] = field(default_factory=lambda: asyncio.get_running_loop().create_future())
-    dispatched: bool = False
+    taken: int = 0  # rows handed to batches so far (all of them unless the request is split)
+    parts: list[tuple[int, dict[str, np.ndarray]]] = field(default_factory=list)  # computed (start, outputs)
+
+    @property
+    def dispatched(self) -> bool:
+        return self.taken > 0
+
+    @property
+    def remaining(self) -> int:
+        """Rows still in the queue."""
+        return self.pairs - self.taken
+
+
+@dataclass(frozen=True)
+class _Part:
+    """Rows [start, stop) of a request, in one batch."""
+
+    pending: _Pending
+    start: int
+    stop: int
+
+    @property
+    def pairs(self) -> int:
+        return self.stop - self.start
+
+    def inputs(self, name: str) -> np.ndarray:
+        rows = np.asarray(self.pending.inputs[name])
+        return rows if (self.start, self.stop) == (0, len(rows)) else rows[self.start : self.stop]
+
+
+@dataclass(eq=False)
+class _Lane:
+    """One queue and its bound in pairs: queued, and reserved by requests still decoding."""
+
+    name: str
+    bound: int
+    queue: deque[_Pending] = field(default_factory=deque)
+    queued_pairs: int = 0
+    reserved: int = 0
+
+    def held(self) -> int:
+        return self.queued_pairs + self.reserved
+
+
+class Reservation:
+    """Room for a request's pairs in the queue, taken when it arrives, before its images are decoded,
+    so an overloaded service sheds load (503) before spending CPU on work it could not queue."""
+
+    def __init__(self, lane: _Lane, pairs: int) -> None:
+        self.lane, self.pairs, self._held = lane, pairs, True
+
+    def release(self) -> None:
+        if self._held:
+            self._held = False
+            self.lane.reserved -= self.pairs
 
 
 class DynamicBatcher:
@@ -90,6 +144,8 @@ class DynamicBatcher:
         max_queue_pairs: int = 64,
         workers: int = 1,
         engine_timeout_s: float | None = None,
+        max_realtime_pairs: int | None = None,
+        bulk_pairs_under_realtime: int | None = None,
         on_batch: Callable[[BatchStats], None] | None = None,
     ) -> None:
         if max_batch_size < 1:
@@ -109,9 +165,13 @@ class DynamicBatcher:
         self.workers = workers
         self.engine_timeout_s = engine_timeout_s
         self._on_batch = on_batch
-        self._queue: deque[_Pending] = deque()
-        self._queued_pairs = 0
-        self._reserved = 0  # pairs admitted by reserve() and not yet queued
+        # Realtime first: the order in which a batch takes its pairs.
+        self._lanes = {
+            "realtime": _Lane("realtime", max_realtime_pairs or 2 * max_batch_size),
+            "bulk": _Lane("bulk", max_queue_pairs),
+        }
+        self.bulk_pairs_under_realtime = min(max_batch_size, bulk_pairs_under_realtime or max_batch_size)
+        self._realtime_seen = -REALTIME_ACTIVE_S  # time.monotonic() of the last realtime request queued
         self._in_flight = 0
         self._batches = 0  # engine calls dispatched (the last batch's id)
         self._wakeup = asyncio.Event()
@@ -122,6 +182,8 @@ class DynamicBatcher:
         self.expired = 0  # requests dropped because their deadline passed
         self.watchdog_timeouts = 0  # engine calls that passed engine_timeout_s
         self.abandoned_calls = 0  # of those, the ones still running
+        self.realtime_served = 0  # realtime requests dispatched
+        self.overtaken_pairs = 0  # bulk pairs queued before a realtime request and dispatched after it
 
     # -- life cycle -------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -133,28 +195,36 @@ class DynamicBatcher:
         """Refuse new work, let queued and in-flight work finish within drain_s, then stop."""
         self._accepting = False
         end = time.monotonic() + drain_s
-        while (self._queue or self._in_flight) and time.monotonic() < end:
+        while (self.queued_requests or self._in_flight) and time.monotonic() < end:
             await asyncio.sleep(0.01)
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        while self._queue:
-            self._fail(self._queue.popleft(), NotReady("the service is shutting down"))
-        self._queued_pairs = 0
+        for lane in self._lanes.values():
+            while lane.queue:
+                self._fail(lane.queue.popleft(), NotReady("the service is shutting down"))
+            lane.queued_pairs = 0
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
 
     @property
     def queued_pairs(self) -> int:
-        return self._queued_pairs
+        return sum(lane.queued_pairs for lane in self._lanes.values())
 
     @property
     def queued_requests(self) -> int:
-        return len(self._queue)
+        return sum(len(lane.queue) for lane in self._lanes.values())
 
     @property
     def reserved_pairs(self) -> int:
-        return self._reserved
+        return sum(lane.reserved for lane in self._lanes.values())
+
+    def lane_state(self) -> dict[str, dict[str, int]]:
+        """Per lane: its bound, and the pairs and requests it holds now (for /stats)."""
+        return {
+            name: {"bound": lane.bound, "queued_pairs": lane.queued_pairs, "queued_requests": len(lane.queue)}
+            for name, lane in self._lanes.items()
+        }
 
     @property
     def in_flight(self) -> int:
@@ -165,39 +235,48 @@ class DynamicBatcher:
         return self._accepting
 
     # -- submitting -------------------------------------------------------------------------------
-    def reserve(self, pairs: int) -> Reservation:
-        """Admit a request of `pairs` pairs or refuse it now (QueueFull, NotReady)."""
+    def reserve(self, pairs: int, priority: str = "bulk") -> Reservation:
+        """Admit a request of `pairs` pairs into the lane `priority` (LANES) or refuse it now
+        (QueueFull, NotReady)."""
         if not self._accepting:
             raise NotReady("the service is not accepting work (starting up or shutting down)")
-        if self._queued_pairs + self._reserved + pairs > self.max_queue_pairs:
+        lane = self._lanes[priority]
+        if lane.held() + pairs > lane.bound:
+            which = "queue" if priority == "bulk" else "realtime lane"
             raise QueueFull(
-                f"the queue holds {self._queued_pairs + self._reserved} of {self.max_queue_pairs} pairs; retry shortly",
+                f"the {which} holds {lane.held()} of {lane.bound} pairs; retry shortly",
                 retry_after_s=max(1.0, self.max_delay_s * 4),
             )
-        self._reserved += pairs
-        return Reservation(self, pairs)
+        lane.reserved += pairs
+        return Reservation(lane, pairs)
 
-    def refuse_if_full(self) -> None:
+    def refuse_if_full(self, priority: str = "bulk") -> None:
         """QueueFull/NotReady now if not even one more pair could be queued: lets the caller refuse a
         request before reading and parsing its body, the costliest part of a refusal under overload."""
-        self.reserve(1).release()
+        self.reserve(1, priority).release()
 
-    async def submit(self, inputs: Arrays, timeout_s: float, reservation: Reservation | None = None) -> BatchResult:
+    async def submit(
+        self, inputs: Arrays, timeout_s: float, reservation: Reservation | None = None, priority: str = "bulk"
+    ) -> BatchResult:
         """Queue one request (arrays with a leading pair axis) and wait for its rows of the outputs.
 
-        With a reservation from reserve() the room is already held; without one it is taken here."""
+        With a reservation from reserve() the room (and the lane) is already held; without one it is
+        taken here, in the lane `priority`."""
         pairs = _pair_count(inputs)
         if reservation is None:
-            reservation = self.reserve(pairs)
+            reservation = self.reserve(pairs, priority)
         reservation.release()  # the room passes to the queued request
         if not self._accepting:
             raise NotReady("the service is not accepting work (starting up or shutting down)")
         if timeout_s <= 0:
             self.expired += 1
             raise _expired(0.0)
-        pending = _Pending(inputs, pairs, time.monotonic() + timeout_s)
-        self._queue.append(pending)
-        self._queued_pairs += pairs
+        lane = reservation.lane
+        pending = _Pending(inputs, pairs, time.monotonic() + timeout_s, lane)
+        lane.queue.append(pending)
+        lane.queued_pairs += pairs
+        if lane.name == "realtime":
+            self._realtime_seen = pending.enqueued
         self._wakeup.set()
         try:
             return await asyncio.wait_for(asyncio.shield(pending.future), timeout=max(0.0, timeout_s))
@@ -208,8 +287,7 @@ class DynamicBatcher:
                 self.expired += 1
             raise _expired(timeout_s) from None
         except asyncio.CancelledError:
-            if not pending.dispatched:
-                self._drop(pending, None)
+            if self._drop(pending, None):  # its rows not yet computed are not computed
                 self.cancelled += 1
             raise
 
@@ -218,10 +296,10 @@ class DynamicBatcher:
 
         Returns False when it had already left the queue (dispatched or dropped before)."""
         try:
-            self._queue.remove(pending)
+            pending.lane.queue.remove(pending)
         except ValueError:
             return False
-        self._queued_pairs -= pending.pairs
+        pending.lane.queued_pairs -= pending.remaining
         if exc is not None:
             self._fail(pending, exc)
         elif not pending.future.done():
@@ -241,7 +319,7 @@ class DynamicBatcher:
                 self._in_flight -= 1
                 self._wakeup.set()
 
-    async def _next_batch(self) -> list[_Pending]:
+    async def _next_batch(self) -> list[_Part]:
         while True:
             self._expire_queued()
             wait = self._dispatch_wait()
@@ -253,39 +331,78 @@ class DynamicBatcher:
 
     def _dispatch_wait(self) -> float | None:
         """Seconds until the queue head should be dispatched; <= 0 now; None: queue is empty."""
-        if not self._queue:
+        realtime, bulk = self._lanes["realtime"], self._lanes["bulk"]
+        if realtime.queue:
+            return 0.0  # a free worker asked: a control loop's frame never waits for company
+        if not bulk.queue:
             return None
-        if self._queued_pairs >= self.max_batch_size:
+        if bulk.queued_pairs >= self._bulk_limit():
             return 0.0
-        if self._in_flight == 0 and len(self._queue) == 1:
+        if self._in_flight == 0 and len(bulk.queue) == 1:
             return 0.0  # the engine is idle and the request is alone: waiting only adds latency
-        return self._queue[0].enqueued + self.max_delay_s - time.monotonic()
+        return bulk.queue[0].enqueued + self.max_delay_s - time.monotonic()
+
+    def _bulk_limit(self) -> int:
+        """The bulk pairs a batch may take: fewer while a control loop is streaming."""
+        active = time.monotonic() - self._realtime_seen < REALTIME_ACTIVE_S
+        return self.bulk_pairs_under_realtime if active else self.max_batch_size
 
     def _expire_queued(self) -> None:
         now = time.monotonic()
-        for pending in [p for p in self._queue if p.deadline <= now]:
-            if self._drop(pending, _expired(pending.deadline - pending.enqueued)):
-                self.expired += 1
+        for lane in self._lanes.values():
+            # A request split across batches is computing: the rest of it follows at once.
+            for pending in [p for p in lane.queue if p.deadline <= now and not p.dispatched]:
+                if self._drop(pending, _expired(pending.deadline - pending.enqueued)):
+                    self.expired += 1
 
-    def _take(self) -> list[_Pending]:
-        batch: list[_Pending] = []
+    def _take(self) -> list[_Part]:
+        """The next batch: realtime pairs first, then bulk ones up to the bulk limit. A request's pairs
+        stay together (the first request is taken whatever its size), but for a bulk request larger
+        than a bulk limit below max_batch_size: a part of it is taken, the rest stays at the head."""
+        batch: list[_Part] = []
         pairs = 0
-        while self._queue and (not batch or pairs + self._queue[0].pairs <= self.max_batch_size):
-            pending = self._queue.popleft()
-            self._queued_pairs -= pending.pairs
-            pending.dispatched = True
-            batch.append(pending)
-            pairs += pending.pairs
+        for lane in self._lanes.values():
+            limit = self.max_batch_size if lane.name == "realtime" else self._bulk_limit()
+            split = limit < self.max_batch_size  # the bulk lane while a control loop streams
+            taken = 0
+            while lane.queue:
+                head = lane.queue[0]
+                room = min(self.max_batch_size - pairs, limit - taken)
+                if split:
+                    rows = min(head.remaining, room)  # a part of it, if that is all the room
+                elif head.remaining <= room or not batch:
+                    rows = head.remaining  # whole; the first request whatever its size
+                else:
+                    break
+                if rows <= 0:
+                    break
+                batch.append(_Part(head, head.taken, head.taken + rows))
+                head.taken += rows
+                lane.queued_pairs -= rows
+                if not head.remaining:
+                    lane.queue.popleft()
+                pairs += rows
+                taken += rows
+        self._count_overtaking(batch)
         return batch
 
-    async def _run(self, batch: list[_Pending]) -> None:
+    def _count_overtaking(self, batch: list[_Part]) -> None:
+        """For /stats: the bulk pairs still queued that arrived before a realtime request of this batch."""
+        realtime = [p.pending for p in batch if p.pending.lane.name == "realtime"]
+        if not realtime:
+            return
+        self.realtime_served += len(realtime)
+        first = min(p.enqueued for p in realtime)
+        self.overtaken_pairs += sum(p.remaining for p in self._lanes["bulk"].queue if p.enqueued < first)
+
+    async def _run(self, batch: list[_Part]) -> None:
         started = time.monotonic()
         self._batches += 1
         batch_id = self._batches
-        queue_ms = tuple((started - p.enqueued) * 1000 for p in batch)
+        queue_ms = tuple((started - p.pending.enqueued) * 1000 for p in batch)
         total = sum(p.pairs for p in batch)
-        names = list(batch[0].inputs)
-        inputs = {n: np.concatenate([np.asarray(p.inputs[n]) for p in batch]) for n in names}
+        names = list(batch[0].pending.inputs)
+        inputs = {n: np.concatenate([p.inputs(n) for p in batch]) for n in names}
         try:
             outputs = await self._call_engine(inputs, total)
             _check_rows(outputs, total)
@@ -296,7 +413,8 @@ class DynamicBatcher:
                 logger.exception("inference failed for a batch of %d pairs", total)
             err = exc if isinstance(exc, EngineFailed) else EngineFailed(f"inference failed: {type(exc).__name__}")
             for p in batch:
-                self._fail(p, err)
+                self._drop(p.pending, None)  # the rest of a split request is not computed either
+                self._fail(p.pending, err)
             self._report(BatchStats(total, len(batch), queue_ms, (time.monotonic() - started) * 1000, False))
             return
         inference_ms = (time.monotonic() - started) * 1000
@@ -304,8 +422,9 @@ class DynamicBatcher:
         for p, q_ms in zip(batch, queue_ms, strict=True):
             rows = {k: v[offset : offset + p.pairs] for k, v in outputs.items()}
             offset += p.pairs
-            if not p.future.done():
-                p.future.set_result(BatchResult(rows, q_ms, inference_ms, total, batch_id, started))
+            answer = _assembled(p, rows)
+            if answer is not None and not p.pending.future.done():
+                p.pending.future.set_result(BatchResult(answer, q_ms, inference_ms, total, batch_id, started))
         self._report(BatchStats(total, len(batch), queue_ms, inference_ms, True))
 
     def _new_executor(self) -> ThreadPoolExecutor:
@@ -346,6 +465,18 @@ class DynamicBatcher:
     def _fail(pending: _Pending, exc: Exception) -> None:
         if not pending.future.done():
             pending.future.set_exception(exc)
+
+
+def _assembled(part: _Part, rows: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+    """A request's outputs once its last part is computed (its parts in row order), else None."""
+    pending = part.pending
+    if (part.start, part.stop) == (0, pending.pairs):
+        return rows
+    pending.parts.append((part.start, rows))
+    if sum(len(next(iter(r.values()))) for _, r in pending.parts) < pending.pairs:
+        return None
+    parts = [r for _, r in sorted(pending.parts, key=lambda item: item[0])]
+    return {k: np.concatenate([r[k] for r in parts]) for k in parts[0]}
 
 
 def _expired(timeout_s: float) -> DeadlineExceeded:

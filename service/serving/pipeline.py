@@ -16,14 +16,17 @@ from service.gallery import Gallery
 from service.serving.threads import lower_priority
 from vitapes_bundle.bundle import Bundle
 from vitapes_bundle.outputs import l2_normalise, softmax
-from vitapes_bundle.preprocess import ImageLimits, InputSpec, preprocess_image
+from vitapes_bundle.preprocess import ImageLimits, InputSpec, preprocess_frame, preprocess_image
+
+# One image of a pair: encoded bytes (JPEG, PNG, ...), or a decoded (H, W, 3) uint8 RGB frame.
+Frame = bytes | np.ndarray
 
 
 @dataclass(frozen=True)
 class RawPair:
-    visual: bytes
-    tactile: bytes
-    tactile_b: bytes | None = None  # the second tactile sensor (jaw B): bundles with 6 tactile channels
+    visual: Frame
+    tactile: Frame
+    tactile_b: Frame | None = None  # the second tactile sensor (jaw B): bundles with 6 tactile channels
     sensor: str | None = None  # whose no-contact frame `tactile` is taken against (vitapes_bundle/sensors.py)
 
 
@@ -69,9 +72,11 @@ class Preprocessor:
             raise UnknownSensor(f"{where}.sensor: {exc.message}") from None
         raise AssertionError(f"sensor {sensor!r} has a frame but no spec")  # tactile_specs holds them all
 
-    def _one(self, data: bytes, modality: str, index: int, sensor: str | None) -> np.ndarray:
+    def _one(self, data: Frame, modality: str, index: int, sensor: str | None) -> np.ndarray:
         spec = self._tactile_spec(sensor, f"pairs[{index}]") if modality == "tactile" else self.specs[modality]
         try:
+            if isinstance(data, np.ndarray):
+                return preprocess_frame(data, spec)
             return preprocess_image(data, spec, self.limits)
         except DomainError as exc:
             raise type(exc)(f"pairs[{index}].{modality}: {exc.message}") from None

@@ -1,11 +1,15 @@
-"""The one path every computing route takes: admit -> read and parse -> reserve -> decode -> submit
--> (the route's own postprocess) -> observe. Each step after admission is a span when tracing is on
-(service/serving/tracing.py).
+"""The one path every computing request takes, as six named steps:
 
-/predict, /embed, POST /references and KServe's infer differ only in how a body becomes `Work`
-(how many pairs, and how rows of them become the model's input tensors) and in what they make of
-the outputs. Admission is the same for all: a full queue is refused before the body is read, and
-room for the request's pairs is reserved before anything is decoded.
+    admit -> parse -> decode -> batch -> postprocess -> answer
+
+`admit`, `decode` and `batch` are the same for every endpoint: a full queue is refused before
+the body is read (admit), room for the request's pairs is reserved before anything is decoded, the
+pairs are decoded off the event loop (decode) and computed by the batcher within the request's one
+deadline (batch). `parse`, `postprocess` and `answer` are the endpoint's own, given as `Steps`:
+/predict, /embed, POST /references, KServe's infer over HTTP and gRPC, and the stream's messages
+differ only in how a body becomes `Work` (how many pairs, and how rows of them become the model's
+input tensors) and in what they make of the outputs. Each step after admission is a span when
+tracing is on (service/serving/tracing.py); `batch` is two, `queue wait` and `engine call`.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 from fastapi import Request
@@ -25,15 +30,35 @@ from service.serving.state import AppState, Loaded
 from service.serving.tracing import Tracing
 
 Decode = Callable[[int, int], Awaitable[dict[str, np.ndarray]]]
+Parsed = TypeVar("Parsed")  # what an endpoint's parse step makes of its body
+Outcome = TypeVar("Outcome")  # what its postprocess step makes of the outputs
 
 
 @dataclass(frozen=True)
 class Work:
     """`count` pairs to compute; decode(start, stop) -> the model's inputs for rows [start, stop),
-    each (stop - start, ...) float32. Decoding is where the cost is, so it runs after admission."""
+    each (stop - start, ...) float32. Decoding is where the cost is, so it runs after admission.
+    `priority`: the batcher's lane when the body names one (a v2 parameter), else the caller's."""
 
     count: int
     decode: Decode
+    priority: str | None = None
+
+
+@dataclass(frozen=True)
+class Steps(Generic[Parsed, Outcome]):
+    """An endpoint's own steps.
+
+    parse(loaded) -> (the parsed request, its Work): reads and validates the body, decodes nothing.
+    postprocess(loaded, parsed, outputs) -> the outcome: softmax, gallery search, a store's write.
+    answer(loaded, parsed, outcome, timing) -> the response (`timing` as every answer carries it).
+    `chunk`: pairs per submission at most (a registration of many references), else all at once."""
+
+    endpoint: str  # its name in /stats and /metrics
+    parse: Callable[[Loaded], Awaitable[tuple[Parsed, Work]]]
+    postprocess: Callable[[Loaded, Parsed, dict[str, np.ndarray]], Awaitable[Outcome]]
+    answer: Callable[[Loaded, Parsed, Outcome, dict[str, float | int]], Any]
+    chunk: int | None = None
 
 
 @dataclass(frozen=True)
@@ -47,37 +72,50 @@ class Computed:
 
 
 class RequestPath:
-    """Admission, reservation, decoding and submission for the routes of one app."""
+    """The six steps for the routes of one app, whatever their transport."""
 
     def __init__(self, state: AppState) -> None:
         self.state = state
 
-    def admit(self) -> tuple[Loaded, float]:
+    async def run(self, request: Request | Caller, steps: Steps[Parsed, Outcome]) -> Any:
+        """admit -> parse -> decode -> batch -> postprocess -> answer. `request`: the HTTP request,
+        or the caller of another transport (gRPC, a stream's message)."""
+        caller = request if isinstance(request, Caller) else http_caller(request, self.state.settings)
+        loaded, started = self.admit(caller.priority)
+        tracing = self.state.tracing
+        with tracing.span("parse"):
+            parsed, work = await steps.parse(loaded)
+        done = await self.compute(caller, loaded, work, started, steps.chunk)
+        with tracing.span("postprocess"):
+            outcome = await steps.postprocess(loaded, parsed, done.outputs)
+        with tracing.span("answer"):
+            return steps.answer(loaded, parsed, outcome, self.served(steps.endpoint, done))
+
+    def admit(self, priority: str = "bulk") -> tuple[Loaded, float]:
         """-> the loaded model and the request's start (time.monotonic()), or NotReady/QueueFull now,
         before the body is read: the costliest part of a refusal under overload."""
         started = time.monotonic()
         loaded = self.state.require()
-        loaded.batcher.refuse_if_full()
+        loaded.batcher.refuse_if_full(priority)
         return loaded, started
 
     async def compute(
-        self, request: Request | Caller, loaded: Loaded, work: Work, started: float, chunk: int | None = None
+        self, caller: Caller, loaded: Loaded, work: Work, started: float, chunk: int | None = None
     ) -> Computed:
-        """Reserve room, decode off the loop, submit, and wait; `chunk` pairs per submission at most
-        (a registration of many references), all within the request's one deadline. `request`: the
-        HTTP request, or the caller of another transport (gRPC)."""
-        caller = request if isinstance(request, Caller) else http_caller(request, self.state.settings)
+        """decode and batch: reserve room, decode off the loop, submit, and wait; `chunk` pairs per
+        submission at most, all within the request's one deadline."""
         context = request_context.current()
         if context is not None:
             context.model, context.pairs = f"{loaded.bundle.name}:{loaded.bundle.manifest.version}", work.count
         deadline = started + caller.timeout_s
         step = chunk or work.count
+        priority = work.priority or caller.priority
         parts: list[dict[str, np.ndarray]] = []
         result: BatchResult | None = None
         tracing = self.state.tracing
         for start in range(0, work.count, step):
             stop = min(start + step, work.count)
-            reservation = loaded.batcher.reserve(stop - start)
+            reservation = loaded.batcher.reserve(stop - start, priority)
             try:
                 with tracing.span("decode", pairs=stop - start):
                     tensors = await work.decode(start, stop)

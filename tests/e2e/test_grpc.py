@@ -102,7 +102,7 @@ def test_typed_contents_answer_as_raw(
         ("model", grpc.StatusCode.NOT_FOUND, "no model named"),
         ("output", grpc.StatusCode.INVALID_ARGUMENT, "unknown output"),
         ("too many", grpc.StatusCode.RESOURCE_EXHAUSTED, "the limit is"),
-        ("datatype", grpc.StatusCode.INVALID_ARGUMENT, "only FP32"),
+        ("datatype", grpc.StatusCode.INVALID_ARGUMENT, "accepted are FP32, UINT8 and BYTES"),
     ],
 )
 def test_bad_input_is_answered_with_a_code_and_a_message(

@@ -23,7 +23,7 @@ from tests.helpers import ServerProcess
 
 pytestmark = pytest.mark.slow
 
-STEPS = {"parse", "decode", "queue wait", "engine call", "postprocess and gallery search"}
+STEPS = {"parse", "decode", "queue wait", "engine call", "postprocess", "answer"}
 
 
 class Receiver:

@@ -304,3 +304,77 @@ async def test_refuse_if_full_refuses_before_any_body_is_read() -> None:
         b.refuse_if_full()
     finally:
         await b.stop()
+
+
+# -- the realtime lane ----------------------------------------------------------------------------
+async def _until(predicate: object, timeout_s: float = 5.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not predicate():  # type: ignore[operator]
+        assert time.monotonic() < end, "condition not reached"
+        await asyncio.sleep(0.005)
+
+
+async def test_a_realtime_request_goes_into_the_next_batch_ahead_of_queued_bulk_pairs() -> None:
+    e = FakeEngine()
+    e.gate = threading.Event()  # the engine holds the first batch until the queue is set up
+    b = await make(e, max_batch_size=2, max_delay_ms=0, max_queue_pairs=16, bulk_pairs_under_realtime=2)
+    first = asyncio.ensure_future(b.submit(req(0.0), 5))
+    await _until(lambda: b.in_flight == 1)
+    bulk = [asyncio.ensure_future(b.submit(req(float(i), float(i)), 5)) for i in (1, 2, 3)]
+    await _until(lambda: b.queued_pairs == 6)
+    realtime = asyncio.ensure_future(b.submit(req(9.0), 5, priority="realtime"))
+    await _until(lambda: b.queued_pairs == 7)
+    e.gate.set()
+    await asyncio.gather(first, realtime, *bulk)
+    # The realtime pair went into the batch after the one in progress; it took one bulk pair's room,
+    # so the first bulk request (two pairs) was split.
+    assert e.batches[1][0] == 9.0, e.batches
+    assert all(len(x) <= 2 for x in e.batches)
+    assert b.realtime_served == 1
+    assert b.overtaken_pairs == 6
+    assert [r.outputs["y"][:, 0].tolist() for r in [await f for f in bulk]] == [[2.0 * i] * 2 for i in (1, 2, 3)]
+    await b.stop()
+
+
+async def test_a_full_bulk_queue_never_refuses_a_realtime_request() -> None:
+    b = await make(FakeEngine(), max_batch_size=4, max_queue_pairs=4, max_realtime_pairs=2)
+    held = b.reserve(4)  # the bulk queue is full
+    with pytest.raises(QueueFull, match="the queue holds 4 of 4 pairs"):
+        b.reserve(1)
+    b.refuse_if_full("realtime")  # no exception: its own lane
+    res = await b.submit(req(5.0), 5, priority="realtime")
+    assert res.outputs["y"].tolist() == [[10.0]]
+    b.reserve(2, "realtime").release()
+    with pytest.raises(QueueFull, match="the realtime lane holds"):
+        b.reserve(3, "realtime")
+    held.release()
+    await b.stop()
+
+
+async def test_while_a_control_loop_streams_a_bulk_request_is_computed_a_part_at_a_time() -> None:
+    e = FakeEngine()
+    b = await make(e, max_batch_size=8, max_delay_ms=0, bulk_pairs_under_realtime=1)
+    await b.submit(req(0.5), 5, priority="realtime")  # a control loop is streaming
+    res = await b.submit(req(1.0, 2.0, 3.0, 4.0), 5)
+    assert res.outputs["y"][:, 0].tolist() == [2.0, 4.0, 6.0, 8.0]  # put together in row order
+    assert e.batches[1:] == [[1.0], [2.0], [3.0], [4.0]]
+    await b.stop()
+
+
+async def test_a_split_request_whose_caller_leaves_is_not_computed_further() -> None:
+    e = FakeEngine()
+    e.gate = threading.Event()
+    b = await make(e, max_batch_size=8, max_delay_ms=0, bulk_pairs_under_realtime=1)
+    await_rt = asyncio.ensure_future(b.submit(req(0.5), 5, priority="realtime"))
+    e.gate.set()
+    await await_rt
+    e.gate.clear()
+    job = asyncio.ensure_future(b.submit(req(1.0, 2.0, 3.0), 5))
+    await _until(lambda: b.in_flight == 1 and b.queued_pairs == 2)  # its first row is computing
+    job.cancel()
+    await _until(lambda: b.queued_pairs == 0)
+    e.gate.set()
+    await _until(lambda: b.in_flight == 0)
+    assert b.cancelled == 1
+    assert e.batches[1:] == [[1.0]]
+    await b.stop()

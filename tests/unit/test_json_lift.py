@@ -83,6 +83,7 @@ def test_schema_errors_are_the_same_with_lifted_strings() -> None:
 
 def test_a_data_url_view_is_stripped_before_decoding() -> None:
     from service.api.parsing import b64_image
+    from vitapes_bundle.preprocess import ImageLimits
 
     data = os.urandom(80_000)
     body = json.dumps(
@@ -97,8 +98,8 @@ def test_a_data_url_view_is_stripped_before_decoding() -> None:
     ).encode()
     _, got = _json_images(body, PredictRequest, "pairs")
     assert isinstance(got[0][0], memoryview)
-    assert b64_image(got[0][0], "pairs[0].visual", 10**6) == data
-    assert b64_image(got[0][1], "pairs[0].tactile", 10**6) == data
+    assert b64_image(got[0][0], "pairs[0].visual", ImageLimits(10**6)) == data
+    assert b64_image(got[0][1], "pairs[0].tactile", ImageLimits(10**6)) == data
 
 
 def test_a_body_of_many_strings_is_left_to_the_schema() -> None:
