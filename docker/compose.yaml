@@ -1,6 +1,7 @@
 # docker compose -f docker/compose.yaml up --build
-# Two replicas of the material model share one zero-shot gallery in PostgreSQL, behind one port
-# (nginx, 8000); the grasp model runs beside them from the same image (port 8001), with its own
+# Two replicas of the material model share one zero-shot gallery in PostgreSQL, behind nginx: HTTP
+# and the WebSocket /stream on 8000, KServe v2 gRPC on 8001. The grasp model runs beside them from
+# the same image (HTTP on 8002, gRPC on 8003), with its own
 # VITAPES_MODEL_DIR and its own gallery in the same database (galleries are keyed by model).
 # Set VITAPES_DB_PASSWORD in the environment or in an .env file beside this one.
 services:
@@ -29,7 +30,8 @@ services:
     deploy:
       replicas: 2
     expose:
-      - "8000"
+      - "8000"   # HTTP and the WebSocket /stream
+      - "8001"   # KServe v2 gRPC (VITAPES_GRPC_PORT, the image's default)
     environment:
       VITAPES_MODEL_DIR: /app/models/vitapes-tag-synth   # the material model (the image's default)
       VITAPES_MAX_BATCH_SIZE: "8"
@@ -52,7 +54,8 @@ services:
   vitapes-grasp:
     image: vitapes:latest   # the same image, built by the service above
     ports:
-      - "127.0.0.1:8001:8000"
+      - "127.0.0.1:8002:8000"
+      - "127.0.0.1:8003:8001"
     environment:
       VITAPES_MODEL_DIR: /app/models/vitapes-grasp-synth   # pairs carry tactile and tactile_b (two jaws)
       VITAPES_MAX_BATCH_SIZE: "8"
@@ -71,6 +74,7 @@ services:
     image: docker.io/library/nginx:1.27-bookworm
     ports:
       - "127.0.0.1:8000:8000"
+      - "127.0.0.1:8001:8001"
     volumes:
       - ./proxy/nginx.conf:/etc/nginx/nginx.conf:ro
     depends_on:

@@ -150,6 +150,24 @@ for name, arr in feeds.items():
 embedding = client.infer(bundle.name, inputs).as_numpy("embedding")
 assert embedding.shape == (1, 384) and np.isfinite(embedding).all(), embedding.shape
 print("gRPC infer: embedding", embedding.shape)
+raw = []
+for name, path in (("visual_raw", sys.argv[2]), ("tactile_raw", sys.argv[3])):
+    raw.append(tc.InferInput(name, [1], "BYTES"))
+    raw[-1].set_data_from_numpy(np.array([open(path, "rb").read()], dtype=np.object_))
+from_raw = client.infer(bundle.name, raw).as_numpy("embedding")  # the server preprocesses the files
+assert np.abs(from_raw - embedding).max() < 1e-3, np.abs(from_raw - embedding).max()
+print("gRPC infer of the raw files: the same embedding")
+PY
+echo "== a WebSocket /stream of 10 frames, answered in order"
+$PY - "$PORT" "$V" "$T" <<'PY'
+import sys
+from service.client import Pair, VitapesClient
+
+with VitapesClient(f"http://127.0.0.1:{sys.argv[1]}") as client:
+    answers = list(client.stream([Pair(sys.argv[2], sys.argv[3])] * 10, priority="realtime"))
+assert [a.id for a in answers] == list(range(10)), answers
+assert answers[-1].response is not None and all(a.dropped or a.response for a in answers), answers
+print("stream:", sum(a.response is not None for a in answers), "computed,", sum(a.dropped for a in answers), "dropped")
 PY
 curl -fsS "http://127.0.0.1:$PORT/model" >"$WORK/model.json"
 $PY - "$WORK/model.json" <<'PY'

@@ -104,10 +104,11 @@ spec:
             periodSeconds: 10
             timeoutSeconds: 2
             failureThreshold: 3
+          # Start-up is over when gRPC's health service (grpc.health.v1, as the kubelet's grpc probe
+          # asks it) says SERVING: the model is loaded and warm, and the gRPC port answers.
           startupProbe:
-            httpGet:
-              path: /health/ready
-              port: http
+            grpc:
+              port: 8001
             periodSeconds: 2
             timeoutSeconds: 2
             failureThreshold: 60

@@ -334,3 +334,23 @@ def test_a_client_that_vanishes_mid_stream_frees_its_queued_work(
     assert httpx.get(f"{busy_server.url}/health/ready").status_code == 200
     time.sleep(0.1)
     assert "Traceback" not in busy_server.log()
+
+
+def test_the_control_loop_example_prints_its_percentiles(fp32_server: ServerProcess) -> None:
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT
+
+    out = subprocess.run(
+        [sys.executable, "examples/control_loop.py", "--url", fp32_server.url, "--rate", "5", "--seconds", "2"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
+    last = out.strip().splitlines()[-1]
+    assert last.startswith("all: 10 frames:"), out
+    assert "round trip p50" in last
+    assert "0 failed" in last

@@ -101,6 +101,32 @@ def test_the_example_pair_gives_predictions_and_matches(shared_server: ServerPro
     assert page.is_hidden("#error")
 
 
+def test_the_live_stream_sends_the_examples_and_shows_every_answer_in_order(
+    shared_server: ServerProcess, offline: Offline
+) -> None:
+    page = offline.page
+    page.goto(f"{shared_server.url}/")
+    page.wait_for_selector("#stream-start:not([disabled])", timeout=WAIT_MS)
+    page.select_option("#stream-rate", "10")
+    page.fill("#stream-seconds", "2")
+    page.click("#stream-start")
+    page.wait_for_selector("#stream-summary[data-state='done']", timeout=WAIT_MS)
+    summary = page.inner_text("#stream-summary")
+    answered = int(page.get_attribute("#stream-summary", "data-answered") or 0)
+    dropped = int(page.get_attribute("#stream-summary", "data-dropped") or 0)
+    assert "20 frames sent" in summary, summary
+    assert answered + dropped == 20, summary
+    assert answered >= 1
+    assert "0 failed" in summary
+    ids = page.eval_on_selector_all("#stream-table tbody tr", "rows => rows.map(r => Number(r.dataset.id))")
+    assert ids == list(range(19, 19 - len(ids), -1))  # the newest first, every frame answered in order
+    categories = page.eval_on_selector_all("#stream-table tbody tr td:nth-child(3)", "cs => cs.map(c => c.textContent)")
+    assert any(c.split(" ")[0] in {"Glass", "Concrete", "Plastic"} for c in categories), categories
+    assert page.is_hidden("#error")
+    assert not offline.errors
+    assert not offline.outside
+
+
 def test_an_example_of_another_sensor_selects_it_and_predicts_with_it(
     shared_server: ServerProcess, offline: Offline
 ) -> None:

@@ -62,6 +62,11 @@ def test_deployment_probes_and_grace_period() -> None:
     container = pod["containers"][0]
     assert container["readinessProbe"]["httpGet"]["path"] == "/health/ready"
     assert container["livenessProbe"]["httpGet"]["path"] == "/health/live"
+    # gRPC's health service answers the start-up probe on the container's gRPC port
+    grpc_port = next(p["containerPort"] for p in container["ports"] if p["name"] == "grpc")
+    assert container["startupProbe"]["grpc"]["port"] == grpc_port
+    env = {e["name"]: e.get("value") for e in container["env"]}
+    assert env.get("VITAPES_GRPC_PORT", "8001") == str(grpc_port)
     assert container["resources"]["requests"]["cpu"]
     drain = next(float(e["value"]) for e in container["env"] if e["name"] == "VITAPES_DRAIN_S")
     assert pod["terminationGracePeriodSeconds"] > drain
@@ -97,11 +102,14 @@ def test_compose_runs_two_replicas_on_one_database_behind_one_port() -> None:
     assert app["environment"]["VITAPES_GALLERY_URL"].startswith("postgresql://")
     assert "@postgres:5432/" in app["environment"]["VITAPES_GALLERY_URL"]
     assert compose["postgres"]["healthcheck"]["test"][1] == "pg_isready"
-    assert proxy["ports"] == ["127.0.0.1:8000:8000"]
+    assert proxy["ports"] == ["127.0.0.1:8000:8000", "127.0.0.1:8001:8001"]  # HTTP and gRPC
     conf_mount = next(v for v in proxy["volumes"] if v.endswith(":/etc/nginx/nginx.conf:ro"))
     conf = (ROOT / "docker" / conf_mount.split(":")[0]).resolve().read_text()
     assert "server vitapes:8000" in conf
     assert "listen 8000;" in conf
+    assert "server vitapes:8001" in conf  # gRPC, passed as HTTP/2
+    assert "grpc_pass grpc://vitapes_grpc;" in conf
+    assert "proxy_set_header Upgrade $http_upgrade;" in conf  # the WebSocket /stream
 
 
 def _bytes(quantity: str) -> int:

@@ -136,6 +136,7 @@ async function loadExamples() {
     state.examples = [];
   }
   $("#use-example").disabled = state.examples.length === 0;
+  $("#stream-start").disabled = state.examples.length === 0;
   if (!state.examples.length) return;
   select.replaceChildren(...state.examples.map((ex, i) =>
     el("option", { value: String(i) }, ex.label ? `${ex.name} (${ex.label})` : ex.name)));
@@ -319,6 +320,123 @@ function drawChart(canvas, series, unit) {
   canvas.dataset.last = String(first.length ? first[first.length - 1] : 0);
 }
 
+// -- the live stream ------------------------------------------------------------------------------
+// The examples' pairs as /stream messages (a /predict body with an id), one every 1/rate s. Answers
+// come back in order, each with its frame's id: computed, dropped (the server keeps the newest) or failed.
+const STREAM_ROWS = 12; // the newest answers shown
+const stream = { socket: null, timer: null, sent: {}, names: {}, answered: 0, dropped: 0, failed: 0, rtts: [] };
+
+async function base64Of(path) {
+  const r = await fetch(`examples/${path}`);
+  if (!r.ok) throw new Error(`example file ${path}: HTTP ${r.status}`);
+  const bytes = new Uint8Array(await r.arrayBuffer());
+  let text = "";
+  for (let i = 0; i < bytes.length; i += 0x8000) text += String.fromCharCode(...bytes.subarray(i, i + 0x8000));
+  return btoa(text);
+}
+
+async function streamPairs() {
+  const fields = state.needsTactileB ? ["visual", "tactile", "tactile_b"] : ["visual", "tactile"];
+  const usable = state.examples.filter((ex) => fields.every((f) => ex.files[f]));
+  const pairs = [];
+  for (const ex of usable) {
+    const pair = {};
+    for (const f of fields) pair[f] = await base64Of(ex.files[f]);
+    if (ex.sensor && [...$("#sensor").options].some((o) => o.value === ex.sensor)) pair.sensor = ex.sensor;
+    pairs.push({ name: ex.name, pair });
+  }
+  return pairs;
+}
+
+function percentile(values, q) {
+  const sorted = [...values].sort((a, b) => a - b);
+  return sorted.length ? sorted[Math.min(sorted.length - 1, Math.floor(q * sorted.length))] : 0;
+}
+
+function showStreamSummary(done) {
+  const s = stream;
+  const rtt = s.rtts.length ? `; round trip p50 ${fmt(percentile(s.rtts, 0.5))} ms, p99 ${fmt(percentile(s.rtts, 0.99))} ms` : "";
+  const box = $("#stream-summary");
+  box.classList.remove("muted");
+  box.dataset.answered = String(s.answered);
+  box.dataset.dropped = String(s.dropped);
+  box.dataset.state = done ? "done" : "streaming";
+  box.textContent = `${done ? "done" : "streaming"}: ${Object.keys(s.names).length} frames sent, ` +
+    `${s.answered} answered, ${s.dropped} dropped, ${s.failed} failed${rtt}`;
+}
+
+function onStreamAnswer(event) {
+  const a = JSON.parse(event.data);
+  const rtt = performance.now() - (stream.sent[a.id] || performance.now());
+  delete stream.sent[a.id];
+  let category;
+  if (a.dropped) { stream.dropped += 1; category = "dropped"; }
+  else if (a.error) { stream.failed += 1; category = `${a.error.code}: ${a.error.message}`; }
+  else {
+    stream.answered += 1;
+    stream.rtts.push(rtt);
+    const best = a.results[0].predictions.category;
+    category = best ? `${best[0].label} ${fmt(100 * best[0].score)}%` : "";
+  }
+  const row = el("tr", { "data-id": String(a.id) }, el("td", { class: "num" }, String(a.id)),
+    el("td", {}, stream.names[a.id] || ""), el("td", {}, category), el("td", { class: "num" }, a.dropped ? "" : fmt(rtt)));
+  const body = $("#stream-table tbody");
+  body.prepend(row);
+  while (body.children.length > STREAM_ROWS) body.lastChild.remove();
+  showStreamSummary(false);
+}
+
+async function startStream() {
+  hideError();
+  let pairs;
+  try { pairs = await streamPairs(); } catch (err) { showError(err.message); return; }
+  if (!pairs.length) { showError("no example pairs to stream"); return; }
+  Object.assign(stream, { sent: {}, names: {}, answered: 0, dropped: 0, failed: 0, rtts: [] });
+  $("#stream-table tbody").replaceChildren();
+  const url = new URL("stream?priority=realtime&timeout_ms=1000", location.href);
+  url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
+  const socket = new WebSocket(url);
+  stream.socket = socket;
+  const rate = Number($("#stream-rate").value);
+  const total = Math.round(rate * Number($("#stream-seconds").value));
+  socket.addEventListener("message", onStreamAnswer);
+  socket.addEventListener("close", (e) => {
+    if (e.code !== 1000 && e.code !== 1005) showError(`the stream closed: ${e.code} ${e.reason}`);
+    stopStream();
+  });
+  socket.addEventListener("open", () => {
+    let id = 0;
+    const started = performance.now();
+    const send = () => {
+      if (socket.readyState !== WebSocket.OPEN) return;
+      if (id >= total) {  // every frame sent: close once the last answer is in
+        if (Object.keys(stream.sent).length === 0) { socket.close(1000); return; }
+        stream.timer = setTimeout(send, 50);
+        return;
+      }
+      const { name, pair } = pairs[id % pairs.length];
+      stream.names[id] = name;
+      stream.sent[id] = performance.now();
+      socket.send(JSON.stringify({ id, pairs: [pair], top_k: 1, matches: 0 }));
+      id += 1;
+      stream.timer = setTimeout(send, Math.max(0, started + (id * 1000) / rate - performance.now()));
+    };
+    send();
+  });
+  $("#stream-start").disabled = true;
+  $("#stream-stop").disabled = false;
+  showStreamSummary(false);
+}
+
+function stopStream() {
+  clearTimeout(stream.timer);
+  if (stream.socket && stream.socket.readyState <= WebSocket.OPEN) stream.socket.close(1000);
+  stream.socket = null;
+  $("#stream-start").disabled = state.examples.length === 0;
+  $("#stream-stop").disabled = true;
+  showStreamSummary(true);
+}
+
 // -- start ----------------------------------------------------------------------------------------
 document.addEventListener("DOMContentLoaded", () => {
   document.querySelectorAll(".drop").forEach(wireDrop);
@@ -326,6 +444,8 @@ document.addEventListener("DOMContentLoaded", () => {
   $("#predict").addEventListener("click", predict);
   $("#use-key").addEventListener("click", useKey);
   $("#api-key").addEventListener("keydown", (e) => { if (e.key === "Enter") useKey(); });
+  $("#stream-start").addEventListener("click", startStream);
+  $("#stream-stop").addEventListener("click", stopStream);
   loadModel();
   loadExamples();
   pollStats();
