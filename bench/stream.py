@@ -11,8 +11,8 @@ clients of `--bulk-pairs` pairs each, back to back) saturates the batcher. Four 
 4. the same stream with priority=bulk beside it (the lane off, for comparison).
 
 Each stream phase reports p50/p90/p99 of the frames computed (send to answer, on the client), the
-frames dropped by backpressure, and errors; each bulk phase its pairs/s and refusals (503).
-Only loopback targets; it stops by itself.
+frames dropped by backpressure, and errors; each bulk phase its pairs/s and the statuses of its
+requests (503: refused, 504: its deadline passed). Only loopback targets; it stops by itself.
 
     python -m bench.stream --url http://127.0.0.1:8000 --rate 30 --duration 20 --out out/stream
 """
@@ -67,12 +67,15 @@ def stream_summary(answers: list[StreamAnswer], rate: float, duration: float) ->
 
 
 def bulk_summary(samples: list[Sample], duration: float) -> dict[str, Any]:
+    """The bulk requests' pairs/s (of those answered 200) and every status seen (0: no answer)."""
     ok = [s for s in samples if s.status == 200]
+    statuses: dict[str, int] = {}
+    for s in samples:
+        statuses[str(s.status)] = statuses.get(str(s.status), 0) + 1
     return {
         "requests": len(samples),
         "pairs_per_s": round(sum(s.pairs for s in ok) / duration, 2),
-        "refused_503": sum(s.status == 503 for s in samples),
-        "other_errors": sum(s.status not in (200, 503) for s in samples),
+        "statuses": dict(sorted(statuses.items())),
     }
 
 

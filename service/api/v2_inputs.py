@@ -109,7 +109,7 @@ def _tensor_work(loaded: Loaded, by_name: dict[str, InputTensor], max_pairs: int
             out[modality] = np.ascontiguousarray(arr, dtype=np.float32)
         return out
 
-    async def decode(start: int, stop: int) -> dict[str, np.ndarray]:
+    async def decode(start: int, stop: int, _lane: str) -> dict[str, np.ndarray]:
         arrays = await offload(read_all)
         return {k: v[start:stop] for k, v in arrays.items()}
 
@@ -155,9 +155,9 @@ def _raw_work(
         frames = {f: _frames(by_name[raw_name(f)]) for f in fields}
         return [RawPair(**{f: frames[f][i] for f in fields}, sensor=sensor) for i in range(count)]
 
-    async def decode(start: int, stop: int) -> dict[str, np.ndarray]:
+    async def decode(start: int, stop: int, lane: str) -> dict[str, np.ndarray]:
         pairs = await offload(read_pairs)
-        return await loaded.preprocessor.tensors(pairs[start:stop])
+        return await loaded.preprocessor.tensors(pairs[start:stop], lane)
 
     return Work(count, decode)
 

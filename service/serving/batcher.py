@@ -12,10 +12,10 @@ Knows asyncio and numpy only: no HTTP, no ONNX Runtime.
 - Two lanes: `realtime` (a control loop's frames) and `bulk` (everything else). Queued realtime
   pairs go into the next batch ahead of bulk pairs and dispatch it as soon as an engine worker is
   free; the realtime lane has its own bound (max_realtime_pairs), so a queue full of bulk pairs
-  never refuses one. While a realtime request was queued within the last second, a batch takes at
-  most `bulk_pairs_under_realtime` bulk pairs, taking a larger bulk request a part at a time (its
-  answer is put together from the parts in order), which bounds how long the next realtime frame
-  waits for the engine call in progress.
+  never refuses one. While a realtime request was queued within the last second, bulk pairs fill a
+  batch only up to `bulk_pairs_under_realtime` pairs (its realtime pairs counted), taking a larger
+  bulk request a part at a time (its answer is put together from the parts in order): the engine
+  call a realtime frame waits for, and the one it rides in, stay short.
 - infer runs in a thread pool (ONNX Runtime releases the GIL), `workers` batches at a time.
 - A watchdog: an infer call that has not returned after engine_timeout_s fails its batch with
   EngineTimeout. Its thread cannot be stopped, so it is abandoned: later batches run in a fresh pool,
@@ -362,12 +362,12 @@ class DynamicBatcher:
         batch: list[_Part] = []
         pairs = 0
         for lane in self._lanes.values():
+            # Bulk pairs fill a batch only up to the bulk limit, counting the realtime pairs in it.
             limit = self.max_batch_size if lane.name == "realtime" else self._bulk_limit()
             split = limit < self.max_batch_size  # the bulk lane while a control loop streams
-            taken = 0
             while lane.queue:
                 head = lane.queue[0]
-                room = min(self.max_batch_size - pairs, limit - taken)
+                room = limit - pairs
                 if split:
                     rows = min(head.remaining, room)  # a part of it, if that is all the room
                 elif head.remaining <= room or not batch:
@@ -382,7 +382,6 @@ class DynamicBatcher:
                 if not head.remaining:
                     lane.queue.popleft()
                 pairs += rows
-                taken += rows
         self._count_overtaking(batch)
         return batch
 

@@ -45,6 +45,9 @@ class Preprocessor:
         self.channels = bundle.signature.tactile_channels
         self.limits = limits
         self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="decode", initializer=lower_priority)
+        # A control loop's frames (the realtime lane) do not queue behind a bulk request's images:
+        # their own thread, at the process's priority (the bulk decoders run below it).
+        self.realtime_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode_rt")
 
     def check_fields(self, pairs: list[RawPair], item: str = "pairs") -> None:
         """`tactile_b` exactly when the model declares two tactile sensors (6 channels), and a `sensor`
@@ -83,14 +86,16 @@ class Preprocessor:
         except Exception as exc:  # cv2 can raise on pathological files: still the client's input
             raise BadImage(f"pairs[{index}].{modality}: could not decode the image ({type(exc).__name__})") from None
 
-    async def tensors(self, pairs: list[RawPair]) -> dict[str, np.ndarray]:
+    async def tensors(self, pairs: list[RawPair], lane: str = "bulk") -> dict[str, np.ndarray]:
         """-> {"visual": (B, 3, H, W), "tactile": (B, C, H, W)} float32; C = 6 stacks `tactile`
-        (channels 0-2) and `tactile_b` (3-5), each normalised by its own manifest entry."""
+        (channels 0-2) and `tactile_b` (3-5), each normalised by its own manifest entry. `lane`:
+        the batcher's, whose pool decodes them."""
         self.check_fields(pairs)
         loop = asyncio.get_running_loop()
         n = len(self.fields)
+        pool = self.realtime_pool if lane == "realtime" else self.pool
         jobs = [
-            loop.run_in_executor(self.pool, self._one, getattr(p, m), m, i, p.sensor)
+            loop.run_in_executor(pool, self._one, getattr(p, m), m, i, p.sensor)
             for i, p in enumerate(pairs)
             for m in self.fields
         ]
@@ -102,6 +107,7 @@ class Preprocessor:
 
     def close(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)
+        self.realtime_pool.shutdown(wait=False, cancel_futures=True)
 
 
 def postprocess(

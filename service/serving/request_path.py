@@ -29,15 +29,16 @@ from service.serving.pipeline import RawPair
 from service.serving.state import AppState, Loaded
 from service.serving.tracing import Tracing
 
-Decode = Callable[[int, int], Awaitable[dict[str, np.ndarray]]]
+Decode = Callable[[int, int, str], Awaitable[dict[str, np.ndarray]]]  # (start, stop, the lane)
 Parsed = TypeVar("Parsed")  # what an endpoint's parse step makes of its body
 Outcome = TypeVar("Outcome")  # what its postprocess step makes of the outputs
 
 
 @dataclass(frozen=True)
 class Work:
-    """`count` pairs to compute; decode(start, stop) -> the model's inputs for rows [start, stop),
-    each (stop - start, ...) float32. Decoding is where the cost is, so it runs after admission.
+    """`count` pairs to compute; decode(start, stop, lane) -> the model's inputs for rows [start, stop),
+    each (stop - start, ...) float32 (a realtime request's images are decoded ahead of bulk ones).
+    Decoding is where the cost is, so it runs after admission.
     `priority`: the batcher's lane when the body names one (a v2 parameter), else the caller's."""
 
     count: int
@@ -118,7 +119,7 @@ class RequestPath:
             reservation = loaded.batcher.reserve(stop - start, priority)
             try:
                 with tracing.span("decode", pairs=stop - start):
-                    tensors = await work.decode(start, stop)
+                    tensors = await work.decode(start, stop, priority)
                 result = await submit(caller, loaded.batcher, tensors, deadline - time.monotonic(), reservation)
             finally:
                 reservation.release()
@@ -160,7 +161,7 @@ def _trace_batch(tracing: Tracing, r: BatchResult) -> None:
 def image_work(loaded: Loaded, pairs: list[RawPair]) -> Work:
     """The work of encoded image pairs: decoded (in the decode pool) only once admitted."""
 
-    async def decode(start: int, stop: int) -> dict[str, np.ndarray]:
-        return await loaded.preprocessor.tensors(pairs[start:stop])
+    async def decode(start: int, stop: int, lane: str) -> dict[str, np.ndarray]:
+        return await loaded.preprocessor.tensors(pairs[start:stop], lane)
 
     return Work(len(pairs), decode)
