@@ -38,7 +38,7 @@ COPY examples ./examples
 ENV VITAPES_HOST=0.0.0.0 \
     VITAPES_PORT=8000 \
     VITAPES_GRPC_PORT=8001 \
-    VITAPES_MODEL_DIR=/app/models/vitapes-tag-synth \
+    VITAPES_MODEL_REPOSITORY=/app/models \
     VITAPES_DATA_DIR=/data \
     VITAPES_EXAMPLES_DIR=/app/examples \
     VITAPES_LOG_FORMAT=json \

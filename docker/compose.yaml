@@ -1,8 +1,8 @@
 # docker compose -f docker/compose.yaml up --build
-# Two replicas of the material model share one zero-shot gallery in PostgreSQL, behind nginx: HTTP
-# and the WebSocket /stream on 8000, KServe v2 gRPC on 8001. The grasp model runs beside them from
-# the same image (HTTP on 8002, gRPC on 8003), with its own
-# VITAPES_MODEL_DIR and its own gallery in the same database (galleries are keyed by model).
+# Two replicas, each serving every model of the image's repository (/app/models: the material model,
+# the default, and the grasp model), share one zero-shot gallery database in PostgreSQL (galleries
+# are kept per model and version), behind nginx: HTTP and the WebSocket /stream on 8000, KServe v2
+# gRPC on 8001.
 # Set VITAPES_DB_PASSWORD in the environment or in an .env file beside this one.
 services:
   postgres:
@@ -33,7 +33,8 @@ services:
       - "8000"   # HTTP and the WebSocket /stream
       - "8001"   # KServe v2 gRPC (VITAPES_GRPC_PORT, the image's default)
     environment:
-      VITAPES_MODEL_DIR: /app/models/vitapes-tag-synth   # the material model (the image's default)
+      VITAPES_MODEL_REPOSITORY: /app/models   # every shipped model (the image's default)
+      VITAPES_DEFAULT_MODEL: vitapes-tag-synth   # answers a request that names no model
       VITAPES_MAX_BATCH_SIZE: "8"
       VITAPES_MAX_DELAY_MS: "5"
       VITAPES_DRAIN_S: "20"
@@ -48,25 +49,6 @@ services:
     depends_on:
       postgres:
         condition: service_healthy   # not required (a replica starts degraded and re-syncs), but tidier
-    stop_grace_period: 30s
-    restart: unless-stopped
-
-  vitapes-grasp:
-    image: vitapes:latest   # the same image, built by the service above
-    ports:
-      - "127.0.0.1:8002:8000"
-      - "127.0.0.1:8003:8001"
-    environment:
-      VITAPES_MODEL_DIR: /app/models/vitapes-grasp-synth   # pairs carry tactile and tactile_b (two jaws)
-      VITAPES_MAX_BATCH_SIZE: "8"
-      VITAPES_MAX_DELAY_MS: "5"
-      VITAPES_DRAIN_S: "20"
-      VITAPES_GALLERY_URL: postgresql://vitapes:${VITAPES_DB_PASSWORD:-change-me}@postgres:5432/vitapes
-    depends_on:
-      vitapes:
-        condition: service_started   # its build makes the image
-      postgres:
-        condition: service_healthy
     stop_grace_period: 30s
     restart: unless-stopped
 

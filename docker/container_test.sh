@@ -115,7 +115,7 @@ read_only_root() {  # nothing in the image's root changed while it ran, but what
   echo "read-only root: nothing written outside /tmp and /data"
 }
 
-start_image "$WORK/server.log"
+start_image "$WORK/server.log" -e VITAPES_API_KEY=ct  # the key for the repository's load below
 echo "== posting a real image pair"
 $PY -m model_export synth --out "$WORK/pair" --n 1 --seed 5 --contacts 1 --test-fraction 0 --workers 1 >/dev/null 2>&1
 V=$(ls "$WORK"/pair/*/video_frame/*.jpg | head -1)
@@ -182,11 +182,19 @@ for path in / /static/app.js /static/style.css /examples/index.json /examples/sy
             /docs /redoc /docs-assets/swagger-ui-bundle.js /docs-assets/redoc.standalone.js; do
   curl -fsS -o /dev/null "http://127.0.0.1:$PORT$path" || { echo "GET $path failed"; exit 1; }
 done
-stop_image "$WORK/server.log"
-
-# The same image serving the grasp model: a camera frame and the two gripper jaws' GelSight frames.
-start_image "$WORK/server-grasp.log" -e VITAPES_MODEL_DIR=/app/models/vitapes-grasp-synth
-echo "== posting a real grasp (camera, jaw A, jaw B)"
+# The same server serves the grasp model too (the image's repository holds both): a camera frame and
+# the two gripper jaws' GelSight frames, with `model` naming it.
+echo "== the models it serves"
+curl -fsS "http://127.0.0.1:$PORT/models" >"$WORK/models.json"
+$PY - "$WORK/models.json" <<'PY'
+import json, sys
+listed = json.load(open(sys.argv[1]))
+states = {m["name"]: m["state"] for m in listed["models"]}
+assert states == {"vitapes-tag-synth": "ready", "vitapes-grasp-synth": "ready"}, listed
+assert listed["default"] == "vitapes-tag-synth", listed
+print("models:", states, "| default", listed["default"])
+PY
+echo "== posting a real grasp (camera, jaw A, jaw B) to the grasp model"
 $PY -m model_export synth --task grasp --out "$WORK/grasp" --n 1 --seed 5 --contacts 1 --test-fraction 0 --workers 1 >/dev/null 2>&1
 $PY - "$WORK/grasp" <<'PY'
 import sys
@@ -197,12 +205,16 @@ with h5py.File(next(root.glob("*.h5"))) as f:
     for key, name in (("kinectA_rgb_during", "cam.jpg"), ("gelsightA_during", "a.jpg"), ("gelsightB_during", "b.jpg")):
         (root / name).write_bytes(f["0"][key][()].tobytes())
 PY
-curl -fsS -X POST "http://127.0.0.1:$PORT/predict" -F "visual=@$WORK/grasp/cam.jpg" -F "tactile=@$WORK/grasp/a.jpg" \
-  -F "tactile_b=@$WORK/grasp/b.jpg" -F matches=3 >"$WORK/grasp-answer.json"
-code=$(curl -s -o /dev/null -w '%{http_code}' -X POST "http://127.0.0.1:$PORT/predict" -F "visual=@$WORK/grasp/cam.jpg" \
-  -F "tactile=@$WORK/grasp/a.jpg")
+grasp() {
+  curl -fsS -X POST "http://127.0.0.1:$PORT/predict" -F model=vitapes-grasp-synth -F "visual=@$WORK/grasp/cam.jpg" \
+    -F "tactile=@$WORK/grasp/a.jpg" -F "tactile_b=@$WORK/grasp/b.jpg" -F matches=3 >"$1"
+}
+grasp "$WORK/grasp-answer.json"
+code=$(curl -s -o /dev/null -w '%{http_code}' -X POST "http://127.0.0.1:$PORT/predict" -F model=vitapes-grasp-synth \
+  -F "visual=@$WORK/grasp/cam.jpg" -F "tactile=@$WORK/grasp/a.jpg")
 [ "$code" = 422 ] || { echo "a grasp without tactile_b answered $code, not 422"; exit 1; }
-$PY - "$WORK/grasp-answer.json" <<'PY'
+check_grasp() {
+  $PY - "$1" <<'PY'
 import json, sys
 answer = json.load(open(sys.argv[1]))
 result = answer["results"][0]
@@ -211,7 +223,15 @@ assert {p["label"] for p in result["predictions"]["grasp"]} == {"success", "fail
 assert len(result["matches"]) == 3 and answer["model"]["name"] == "vitapes-grasp-synth", answer
 print("grasp answer:", result["predictions"]["grasp"][0], "| model", answer["model"])
 PY
-stop_image "$WORK/server-grasp.log"
+}
+check_grasp "$WORK/grasp-answer.json"
+echo "== reloading the grasp model while the server serves"
+curl -fsS -X POST "http://127.0.0.1:$PORT/v2/repository/models/vitapes-grasp-synth/load" \
+  -H "Authorization: Bearer ct" >"$WORK/reload.json"
+$PY -c "import json,sys; m=json.load(open(sys.argv[1])); assert m['state']=='ready' and not m['error'], m; print('reloaded:', m['name'], m['version'], m['engine'])" "$WORK/reload.json"
+grasp "$WORK/grasp-answer-2.json"
+check_grasp "$WORK/grasp-answer-2.json"
+stop_image "$WORK/server.log"
 
 # The same image with the shared gallery, against a real PostgreSQL server started here.
 echo "== a PostgreSQL server for the shared gallery"

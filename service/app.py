@@ -13,80 +13,67 @@ import cv2
 from fastapi import FastAPI
 
 from service import web
-from service.api import http_errors, inference, kserve, ops, references, stream
+from service.api import http_errors, inference, kserve, ops, references, repository, stream
 from service.api.auth import SHORT_KEY, short_keys, write_mode
 from service.api.middleware import RequestGuard
 from service.api.openapi import attach_openapi
-from service.engines import open_engine
-from service.gallery import open_gallery
 from service.serving.admission import MemoryBudget
-from service.serving.batcher import DynamicBatcher
 from service.serving.metrics import Metrics
-from service.serving.pipeline import Preprocessor
+from service.serving.registry import Registry
 from service.serving.request_path import RequestPath
-from service.serving.state import AppState, Loaded
+from service.serving.state import AppState
 from service.serving.tracing import Tracing
-from service.settings import Settings, cores_available
-from vitapes_bundle.bundle import load_bundle
-from vitapes_bundle.sensors import with_frames_from
+from service.settings import Settings
 
 logger = logging.getLogger(__name__)
 GRPC_GRACE_S = 1.0  # for gRPC answers still being written at shutdown
 
 
 # -- lifespan ---------------------------------------------------------------------------------------
-def _load(settings: Settings, metrics: Metrics) -> tuple[Loaded, dict[int, float]]:
-    bundle = with_frames_from(load_bundle(settings.model_dir), settings.sensor_frames)
-    engine, choice = open_engine(settings, bundle)
-    warm = engine.warm_up(list(range(1, settings.max_batch_size + 1))) if settings.warmup else {}
-    gallery = open_gallery(settings, bundle)
-    batcher = DynamicBatcher(
-        engine.infer,
-        max_batch_size=settings.max_batch_size,
-        max_delay_ms=settings.max_delay_ms,
-        max_queue_pairs=settings.max_queue_pairs,
-        workers=choice.workers,  # the probe may have chosen OpenVINO streams
-        engine_timeout_s=settings.engine_timeout_s,
-        max_realtime_pairs=settings.max_realtime_pairs or None,
-        bulk_pairs_under_realtime=settings.bulk_pairs_under_realtime,
-        on_batch=metrics.observe_batch,
-    )
-    decode_threads = settings.decode_threads or cores_available()
-    preprocessor = Preprocessor(bundle, settings.image_limits(), decode_threads)
-    return Loaded(bundle, engine, choice, batcher, gallery, preprocessor), warm
-
-
 @contextlib.asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     state: AppState = app.state.vitapes
+    registry: Registry = app.state.registry
     cv2.setNumThreads(1)  # decoding runs in its own small pool; cv2's threads would oversubscribe
-    loaded, warm = await asyncio.to_thread(_load, state.settings, state.metrics)
-    await loaded.batcher.start()
-    state.loaded, state.warmup_ms, state.ready = loaded, warm, True
+    await registry.start()
+    state.models, state.ready = registry, True
     logger.info("%s", write_mode(state.settings))
     if short := short_keys(state.settings):
         logger.warning("%d API key(s) shorter than %d characters: a short key is guessable", short, SHORT_KEY)
-    logger.info(
-        "ready: %s %s, warm-up %s ms",
-        loaded.bundle.name,
-        loaded.bundle.manifest.version,
-        {k: round(v, 1) for k, v in warm.items()},
-    )
+    _log_ready(registry)  # in a function: a loop variable here would hold a version for good
     grpc_server = None
     if state.settings.grpc_port:  # imported only then: its messages are generated at setup
         from service.api import grpc_v2
 
         grpc_server = await grpc_v2.start_server(state, app.state.request_path)
+    poller = asyncio.create_task(_poll(registry, state.settings.repository_poll_s))
     try:
         yield
     finally:
         state.ready = False
+        poller.cancel()
         if grpc_server is not None:
             await grpc_server.stop(GRPC_GRACE_S)  # calls in flight were drained with the HTTP requests
-        await loaded.batcher.stop(state.settings.drain_s)
-        loaded.preprocessor.close()
-        await asyncio.to_thread(loaded.gallery.close)
+        await registry.stop()
         await asyncio.to_thread(state.tracing.shutdown)  # the last spans go out before the process ends
+
+
+def _log_ready(registry: Registry) -> None:
+    for loaded in registry.loaded():
+        warm = {k: round(v, 1) for k, v in loaded.warmup_ms.items()}
+        logger.info("ready: %s %s, warm-up %s ms", loaded.bundle.name, loaded.bundle.manifest.version, warm)
+
+
+async def _poll(registry: Registry, every_s: float) -> None:
+    """VITAPES_REPOSITORY_POLL_S: new versions load and removed models unload by themselves."""
+    if not every_s:
+        return
+    while True:
+        await asyncio.sleep(every_s)
+        try:
+            await registry.poll()
+        except Exception:  # a poll that fails is logged and tried again at the next one
+            logger.exception("polling the model repository failed")
 
 
 # -- the application --------------------------------------------------------------------------------
@@ -104,6 +91,8 @@ def create_app(settings: Settings) -> FastAPI:
     )
     state = AppState(settings, Metrics(settings.max_batch_size), tracing=Tracing.from_environment())
     app.state.vitapes = state
+    registry = Registry(settings, state.metrics)
+    app.state.registry = registry
     http_errors.install(app)
     state.budget = MemoryBudget(settings.inflight_budget())
     app.add_middleware(RequestGuard, state=state)
@@ -114,6 +103,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(ops.router(state))
     app.include_router(kserve.router(state, path))
     app.include_router(stream.router(state, path))
+    app.include_router(repository.router(state, registry))
     web.install(app, settings.examples_dir)
     attach_openapi(app, settings)
     if state.tracing.enabled:

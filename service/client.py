@@ -162,10 +162,11 @@ def _stream_answer(text: str | bytes, sent: dict[int, float]) -> StreamAnswer:
     return StreamAnswer(frame_id, latency, response=PredictResponse.model_validate(data))
 
 
-def _stream_url(base_url: httpx.URL, priority: str | None, timeout_ms: float | None) -> str:
+def _stream_url(http: httpx.Client | httpx.AsyncClient, priority: str | None, timeout_ms: float | None) -> str:
     query = {k: v for k, v in (("priority", priority), ("timeout_ms", timeout_ms)) if v is not None}
-    url = base_url.copy_with(scheme="wss" if base_url.scheme == "https" else "ws").join("/stream")
-    return str(url.copy_merge_params(query))
+    base = http.base_url
+    url = base.copy_with(scheme="wss" if base.scheme == "https" else "ws").join("/stream")
+    return str(url.copy_merge_params(http.params).copy_merge_params(query))  # the client's model too
 
 
 def kserve_body(
@@ -271,19 +272,24 @@ def _one(visual: Image, tactile: Image, tactile_b: Image | None, sensor: str | N
 
 
 class VitapesClient:
-    """Blocking client. `timeout_s` is httpx's per-request timeout; `timeout_ms` on a call asks the
-    server for a shorter deadline (header X-Request-Timeout-Ms; past it: 504 deadline_exceeded)."""
+    """Blocking client. `model`: the model every call names (a server may serve several: `models()`);
+    left out, the server's default. `timeout_s` is httpx's per-request timeout; `timeout_ms` on a
+    call asks the server for a shorter deadline (header X-Request-Timeout-Ms; past it: 504
+    deadline_exceeded)."""
 
     def __init__(
         self,
         url: str = DEFAULT_URL,
         *,
         api_key: str | None = None,
+        model: str | None = None,
         timeout_s: float = 60.0,
         http: httpx.Client | None = None,
     ) -> None:
         self.api_key = api_key
         self.http = http or httpx.Client(base_url=url, timeout=timeout_s)
+        if model is not None:  # every call names it (`?model=`): the server's default otherwise
+            self.http.params = self.http.params.merge({"model": model})
 
     def __enter__(self) -> Self:
         return self
@@ -350,7 +356,7 @@ class VitapesClient:
         done = threading.Event()
         failure: list[BaseException] = []
         headers = _headers(self.api_key, None)
-        url = _stream_url(self.http.base_url, priority, timeout_ms)
+        url = _stream_url(self.http, priority, timeout_ms)
         with websockets.sync.client.connect(url, additional_headers=headers, max_size=None) as ws:
 
             def send_all() -> None:
@@ -423,6 +429,20 @@ class VitapesClient:
         """The manifest's public part and the engine in use (GET /model)."""
         return dict(_checked(self.http.get("/model", headers=_headers(self.api_key, None))).json())
 
+    def models(self) -> dict[str, Any]:
+        """Every model the server offers or serves, with version, state, engine, memory (GET /models)."""
+        return dict(_checked(self.http.get("/models", headers=_headers(self.api_key, None))).json())
+
+    def load_model(self, name: str) -> dict[str, Any]:
+        """Load or reload `name` from the server's repository (needs the API key if set); raises
+        VitapesError 400 load_failed with the reason, the version served before still serving."""
+        r = self.http.post(f"/v2/repository/models/{quote(name, safe='')}/load", headers=_headers(self.api_key, None))
+        return dict(_checked(r).json())
+
+    def unload_model(self, name: str) -> dict[str, Any]:
+        r = self.http.post(f"/v2/repository/models/{quote(name, safe='')}/unload", headers=_headers(self.api_key, None))
+        return dict(_checked(r).json())
+
     def sensor_frame(self, name: str) -> bytes:
         """A sensor's no-contact frame as the model subtracts it (PNG), for `kserve_body`'s sensor_frames."""
         return _checked(
@@ -438,11 +458,14 @@ class AsyncVitapesClient:
         url: str = DEFAULT_URL,
         *,
         api_key: str | None = None,
+        model: str | None = None,
         timeout_s: float = 60.0,
         http: httpx.AsyncClient | None = None,
     ) -> None:
         self.api_key = api_key
         self.http = http or httpx.AsyncClient(base_url=url, timeout=timeout_s)
+        if model is not None:  # every call names it (`?model=`): the server's default otherwise
+            self.http.params = self.http.params.merge({"model": model})
 
     async def __aenter__(self) -> Self:
         return self
@@ -503,7 +526,7 @@ class AsyncVitapesClient:
         """VitapesClient.stream, awaitable: `frames` may be an async iterable (a sensor's driver)."""
         sent: dict[int, float] = {}
         headers = _headers(self.api_key, None)
-        url = _stream_url(self.http.base_url, priority, timeout_ms)
+        url = _stream_url(self.http, priority, timeout_ms)
         async with websockets.asyncio.client.connect(url, additional_headers=headers, max_size=None) as ws:
 
             async def send_all() -> None:
@@ -567,6 +590,17 @@ class AsyncVitapesClient:
 
     async def model(self) -> dict[str, Any]:
         return dict(_checked(await self.http.get("/model", headers=_headers(self.api_key, None))).json())
+
+    async def models(self) -> dict[str, Any]:
+        return dict(_checked(await self.http.get("/models", headers=_headers(self.api_key, None))).json())
+
+    async def load_model(self, name: str) -> dict[str, Any]:
+        path = f"/v2/repository/models/{quote(name, safe='')}/load"
+        return dict(_checked(await self.http.post(path, headers=_headers(self.api_key, None))).json())
+
+    async def unload_model(self, name: str) -> dict[str, Any]:
+        path = f"/v2/repository/models/{quote(name, safe='')}/unload"
+        return dict(_checked(await self.http.post(path, headers=_headers(self.api_key, None))).json())
 
     async def sensor_frame(self, name: str) -> bytes:
         return _checked(

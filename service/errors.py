@@ -26,6 +26,7 @@ __all__ = [
     "GalleryUnavailable",
     "ImageTooLarge",
     "InvalidRequest",
+    "LoadFailed",
     "NoSensorFrame",
     "NotReady",
     "PayloadTooLarge",
@@ -62,6 +63,12 @@ class NoSensorFrame(UnknownSensor):
 
 class BadTensor(DomainError):
     code = "bad_tensor"
+
+
+class LoadFailed(DomainError):
+    """A model's new version could not be loaded; the version served before (if any) still is."""
+
+    code = "load_failed"
 
 
 class QueueFull(DomainError):

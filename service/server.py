@@ -171,7 +171,7 @@ class DrainingServer(uvicorn.Server):
         self._drain_task: asyncio.Task[None] | None = None
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-        if self._drain_task is not None or self.state.loaded is None:
+        if self._drain_task is not None or self.state.models is None:
             super().handle_exit(sig, frame)  # second signal, or nothing to drain: stop now
             return
         logger.info("signal %d: draining (readiness 503, refusing new work)", sig)
@@ -180,13 +180,13 @@ class DrainingServer(uvicorn.Server):
         self._drain_task = loop.create_task(self._drain())
 
     async def _drain(self) -> None:
-        loaded = self.state.loaded
-        assert loaded is not None
+        assert self.state.models is not None
         end = time.monotonic() + self.state.settings.drain_s
         # Requests already inside (reading, parsing, decoding) finish first; new ones get 503.
         while self.state.requests_in_flight and time.monotonic() < end:
             await asyncio.sleep(0.01)
-        await loaded.batcher.stop(max(0.0, end - time.monotonic()))
+        for loaded in self.state.models.loaded():
+            await loaded.batcher.stop(max(0.0, end - time.monotonic()))
         # Stop accepting before the connections close: a client that was told `Connection: close`
         # and connects again is refused, instead of having its next request reset mid-way when
         # uvicorn closes the connections. Requests already received still get their answers.

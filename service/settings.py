@@ -27,7 +27,19 @@ DEFAULT_MODEL_DIR = REPO_ROOT / "models" / DEFAULT_MODEL_NAME
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="VITAPES_", extra="ignore")
 
-    model_dir: Path = Field(DEFAULT_MODEL_DIR, description="model bundle folder to serve")
+    model_dir: Path = Field(
+        DEFAULT_MODEL_DIR, description="one model bundle to serve; when set, the repository is not read"
+    )
+    model_repository: Path = Field(
+        REPO_ROOT / "models", description="folder of model bundles to serve (Triton's layout), unless model_dir is set"
+    )
+    default_model: str | None = Field(
+        None,
+        description="the model that answers a request naming none; unset: vitapes-tag-synth if served, else the first",
+    )
+    repository_poll_s: float = Field(
+        0, ge=0, description="poll the repository this often, loading new versions and unloading removed models; 0: off"
+    )
     host: str = Field("127.0.0.1", description="address to bind")
     port: int = Field(8000, ge=0, le=65535, description="port to bind")
     grpc_port: int = Field(8001, ge=0, le=65535, description="KServe v2 gRPC port on the same host; 0: no gRPC")
@@ -176,6 +188,11 @@ class Settings(BaseSettings):
         if self.max_delay_ms >= self.request_timeout_ms:
             raise ValueError("max_delay_ms must be shorter than request_timeout_ms")
         return self
+
+    @property
+    def single_model(self) -> bool:
+        """VITAPES_MODEL_DIR was given: serve that bundle alone."""
+        return "model_dir" in self.model_fields_set
 
     def image_limits(self) -> ImageLimits:
         return ImageLimits(self.max_image_bytes, self.max_image_pixels)

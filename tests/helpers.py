@@ -54,12 +54,13 @@ def free_port() -> int:
 class ServerProcess:
     """`python -m service` as a real subprocess on a free 127.0.0.1 port."""
 
-    def __init__(self, env: dict[str, str], log: Path, python: str = sys.executable) -> None:
+    def __init__(self, env: dict[str, str | None], log: Path, python: str = sys.executable) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         # gRPC off unless a test asks for it: servers of one run would contend for its one default port.
         base = {"VITAPES_HOST": "127.0.0.1", "VITAPES_PORT": str(self.port), "VITAPES_GRPC_PORT": "0"}
-        full_env = {**os.environ, **base, **env}
+        # A value of None unsets the variable (VITAPES_MODEL_DIR for a server of the repository).
+        full_env = {k: v for k, v in {**os.environ, **base, **env}.items() if v is not None}
         self.grpc_target = f"127.0.0.1:{full_env['VITAPES_GRPC_PORT']}"
         self.log_path = log
         self._log = log.open("wb")

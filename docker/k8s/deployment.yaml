@@ -37,9 +37,12 @@ spec:
             - name: grpc  # KServe v2 over gRPC (VITAPES_GRPC_PORT, the image's default)
               containerPort: 8001
           env:
-            # The material model (the image's default); grasp.yaml runs the grasp model from the same image.
-            - name: VITAPES_MODEL_DIR
-              value: /app/models/vitapes-tag-synth
+            # Every model of the image's repository (the material model and the grasp model); a
+            # request that names none goes to the material model.
+            - name: VITAPES_MODEL_REPOSITORY
+              value: /app/models
+            - name: VITAPES_DEFAULT_MODEL
+              value: vitapes-tag-synth
             - name: VITAPES_DRAIN_S
               value: "20"
             - name: VITAPES_MAX_BATCH_SIZE

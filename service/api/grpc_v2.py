@@ -103,25 +103,27 @@ class InferenceService:
         finally:
             self.state.requests_in_flight -= 1
 
-    def _infer_steps(self, request: Any) -> Steps[Any, dict[str, np.ndarray]]:
+    def _infer_steps(self, request: Any) -> Steps[list[str], dict[str, np.ndarray]]:
         settings = self.state.settings
 
-        async def parse(_loaded: Loaded) -> tuple[Any, Work]:
-            loaded = self._model(request.model_name, request.model_version)
-            inputs = input_tensors(request)
-            wanted = check_outputs(loaded, [o.name for o in request.outputs])
+        async def parse() -> list[str]:
+            return [o.name for o in request.outputs]  # the message arrived parsed
+
+        def work(loaded: Loaded, asked: list[str]) -> Work:
+            check_outputs(loaded, asked)
             offload = functools.partial(run_sized, request.ByteSize())
             limits = settings.image_limits()
-            work = plan(loaded, inputs, parameters(request.parameters), settings.max_pairs_per_request, limits, offload)
-            return wanted, work
+            params = parameters(request.parameters)
+            return plan(loaded, input_tensors(request), params, settings.max_pairs_per_request, limits, offload)
 
-        async def raw(_loaded: Loaded, _wanted: Any, outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        async def raw(_loaded: Loaded, _asked: list[str], outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
             return outputs  # v2 answers the model's outputs as they are
 
-        def answer(loaded: Loaded, wanted: list[str], outputs: dict[str, np.ndarray], _timing: Any) -> Any:
-            return encode_response(loaded, request, wanted, outputs)
+        def answer(loaded: Loaded, asked: list[str], outputs: dict[str, np.ndarray], _timing: Any) -> Any:
+            return encode_response(loaded, request, check_outputs(loaded, asked), outputs)
 
-        return Steps("grpc ModelInfer", parse, raw, answer)
+        model = (request.model_name or None, request.model_version or None)
+        return Steps("grpc ModelInfer", parse, work, raw, answer, model=model)
 
     async def model_stream_infer(self, requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
         """Triton's bidirectional stream: one answer per request, in order, the newest kept under
@@ -187,13 +189,7 @@ class InferenceService:
         return pb.HealthCheckResponse(status=status.SERVING)
 
     def _model(self, name: str, version: str) -> Loaded:
-        loaded = self.state.require()
-        manifest = loaded.bundle.manifest
-        if name != manifest.name:
-            raise errors.UnknownModel(f"no model named {name!r}; this server serves {manifest.name!r}")
-        if version and version != manifest.version:
-            raise errors.UnknownModel(f"{name} has no version {version!r}; it serves {manifest.version!r}")
-        return loaded
+        return self.state.require(name or None, version or None)
 
     def _caller(self, context: grpc.aio.ServicerContext) -> Caller:
         """The call's deadline (the client's, within the server's request timeout). A client that

@@ -25,6 +25,7 @@ logger = logging.getLogger(__name__)
 STATUS: dict[type[errors.DomainError], int] = {
     errors.BadImage: 400,
     errors.BadTensor: 400,
+    errors.LoadFailed: 400,  # as Triton answers a failed load
     errors.UnsupportedImage: 400,
     errors.ImageTooLarge: 413,
     errors.TooManyPairs: 413,
@@ -53,7 +54,7 @@ STATUS: dict[type[errors.DomainError], int] = {
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in {
-        400: "undecodable or unsupported image, or bad tensor",
+        400: "undecodable or unsupported image, bad tensor, or a model that failed to load",
         401: "missing API key",
         403: "wrong API key",
         404: "unknown reference or model",

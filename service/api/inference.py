@@ -1,8 +1,9 @@
 """POST /predict and POST /embed: one or more pairs in (JSON or multipart), the model's answer out.
 
-Their parse, postprocess and answer steps (service/serving/request_path.py) are built here from a
-`read` coroutine that yields the request's pairs, so the frame stream (service/api/stream.py) runs
-/predict's steps on each of its messages."""
+Their steps (service/serving/request_path.py) are built here from a `read` coroutine that yields the
+request's pairs, so the frame stream (service/api/stream.py) runs /predict's steps on each of its
+messages. The model is the one the body names (`model`, `version`), else the query's
+(`?model=`, `?version=`), else the server's default."""
 
 from __future__ import annotations
 
@@ -20,44 +21,53 @@ from service.api.openapi import body_schema
 from service.api.parsing import read_pairs
 from service.api.schemas import EmbedRequest, EmbedResponse, PredictRequest, PredictResponse
 from service.serving.pipeline import RawPair, postprocess
-from service.serving.request_path import RequestPath, Steps, Work, image_work
+from service.serving.request_path import ModelRef, RequestPath, Steps, Work, image_work
 from service.serving.state import AppState, Loaded
 from vitapes_bundle.outputs import l2_normalise
 
 Read = Callable[[], Awaitable[tuple[list[RawPair], Any]]]
+Parsed = tuple[list[RawPair], Any]
 
 
-def _parse(read: Read) -> Callable[[Loaded], Awaitable[tuple[Any, Work]]]:
-    async def parse(loaded: Loaded) -> tuple[Any, Work]:
-        pairs, req = await read()
-        # A stream's frame may name its lane (StreamFrame.priority); an HTTP request names it in a header.
-        return req, dataclasses.replace(image_work(loaded, pairs), priority=getattr(req, "priority", None))
-
-    return parse
+def query_model(request: Request) -> ModelRef:
+    """The model a request's query names (`?model=`, `?version=`)."""
+    return request.query_params.get("model"), request.query_params.get("version")
 
 
-def predict_steps(read: Read) -> Steps[PredictRequest, list[dict[str, Any]]]:
-    async def predictions(loaded: Loaded, req: PredictRequest, outputs: dict[str, np.ndarray]) -> Any:
+def body_model(parsed: Parsed) -> ModelRef | None:
+    req = parsed[1]
+    return (req.model, req.version) if getattr(req, "model", None) or getattr(req, "version", None) else None
+
+
+def pair_work(loaded: Loaded, parsed: Parsed) -> Work:
+    pairs, req = parsed
+    # A stream's frame may name its lane (StreamFrame.priority); an HTTP request names it in a header.
+    return dataclasses.replace(image_work(loaded, pairs), priority=getattr(req, "priority", None))
+
+
+def predict_steps(read: Read, model: ModelRef = (None, None)) -> Steps[Parsed, list[dict[str, Any]]]:
+    async def predictions(loaded: Loaded, parsed: Parsed, outputs: dict[str, np.ndarray]) -> Any:
+        req = parsed[1]
         # Off the event loop: the gallery search is a matrix product linear in its size, or a query
         # to the database's index.
         return await asyncio.to_thread(
             postprocess, loaded.bundle, loaded.gallery, outputs, req.top_k, req.matches, req.include_embedding
         )
 
-    def answer(loaded: Loaded, _req: PredictRequest, results: Any, timing: dict[str, Any]) -> dict[str, Any]:
+    def answer(loaded: Loaded, _parsed: Parsed, results: Any, timing: dict[str, Any]) -> dict[str, Any]:
         return {"model": loaded.model_ref(), "results": results, "timing": timing}
 
-    return Steps("/predict", _parse(read), predictions, answer)
+    return Steps("/predict", read, pair_work, predictions, answer, model=model, model_of=body_model)
 
 
-def embed_steps(read: Read) -> Steps[EmbedRequest, np.ndarray]:
-    async def embeddings(loaded: Loaded, _req: EmbedRequest, outputs: dict[str, np.ndarray]) -> np.ndarray:
+def embed_steps(read: Read, model: ModelRef = (None, None)) -> Steps[Parsed, np.ndarray]:
+    async def embeddings(loaded: Loaded, _parsed: Parsed, outputs: dict[str, np.ndarray]) -> np.ndarray:
         return l2_normalise(outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
 
-    def answer(loaded: Loaded, _req: EmbedRequest, emb: np.ndarray, timing: dict[str, Any]) -> dict[str, Any]:
+    def answer(loaded: Loaded, _parsed: Parsed, emb: np.ndarray, timing: dict[str, Any]) -> dict[str, Any]:
         return {"model": loaded.model_ref(), "dim": int(emb.shape[1]), "embeddings": emb.tolist(), "timing": timing}
 
-    return Steps("/embed", _parse(read), embeddings, answer)
+    return Steps("/embed", read, pair_work, embeddings, answer, model=model, model_of=body_model)
 
 
 def router(state: AppState, path: RequestPath) -> APIRouter:
@@ -78,7 +88,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     )
     async def predict(request: Request) -> Any:
         """Class predictions per head, nearest references, and optionally the embedding."""
-        return await path.run(request, predict_steps(reader(request, PredictRequest)))
+        return await path.run(request, predict_steps(reader(request, PredictRequest), query_model(request)))
 
     @r.post(
         "/embed",
@@ -90,6 +100,6 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     )
     async def embed(request: Request) -> Any:
         """L2-normalised embeddings of the pairs."""
-        return await path.run(request, embed_steps(reader(request, EmbedRequest)))
+        return await path.run(request, embed_steps(reader(request, EmbedRequest), query_model(request)))
 
     return r

@@ -21,7 +21,7 @@ from service.api.offload import read_body, run_sized
 from service.api.parsing import body_errors
 from service.api.schemas import JsonInt
 from service.api.v2_inputs import InputTensor, check_count, check_outputs, plan, split_bytes
-from service.errors import BadTensor, UnknownModel
+from service.errors import BadTensor
 from service.serving import request_context
 from service.serving.request_path import RequestPath, Steps, Work
 from service.serving.state import AppState, Loaded
@@ -154,40 +154,52 @@ def encode_response(model: str, version: str, req: InferRequest, outputs: dict[s
     )
 
 
-def _infer_steps(name: str, request: Request, state: AppState) -> Steps[InferRequest, dict[str, np.ndarray]]:
+Parsed = tuple[InferRequest, bytes | bytearray, int]  # the request, its body, where binary data starts
+
+
+def _infer_steps(
+    name: str, version: str | None, request: Request, state: AppState
+) -> Steps[Parsed, dict[str, np.ndarray]]:
     settings = state.settings
 
-    async def parse(loaded: Loaded) -> tuple[InferRequest, Work]:
-        if name != loaded.bundle.name:
-            raise UnknownModel(f"no model named {name!r}; this server serves {loaded.bundle.name!r}")
+    async def parse() -> Parsed:
         body = await read_body(request)
         req, offset = await run_sized(len(body), parse_infer_header, body, request.headers.get(BINARY_HEADER))
+        return req, body, offset
+
+    def work(loaded: Loaded, parsed: Parsed) -> Work:
+        req, body, offset = parsed
         inputs = input_tensors(req, body, offset)
         check_outputs(loaded, [o.name for o in req.outputs or []])  # before computing, not after
         offload = functools.partial(run_sized, len(body))
-        work = plan(
-            loaded, inputs, req.parameters or {}, settings.max_pairs_per_request, settings.image_limits(), offload
-        )
-        return req, work
+        limits = settings.image_limits()
+        return plan(loaded, inputs, req.parameters or {}, settings.max_pairs_per_request, limits, offload)
 
-    async def raw(_loaded: Loaded, _req: InferRequest, outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    async def raw(_loaded: Loaded, _parsed: Parsed, outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return outputs  # v2 answers the model's outputs as they are
 
-    def answer(loaded: Loaded, req: InferRequest, outputs: dict[str, np.ndarray], _timing: Any) -> Response:
-        return encode_response(name, loaded.bundle.manifest.version, req, outputs)
+    def answer(loaded: Loaded, parsed: Parsed, outputs: dict[str, np.ndarray], _timing: Any) -> Response:
+        return encode_response(name, loaded.bundle.manifest.version, parsed[0], outputs)
 
-    return Steps("/v2/infer", parse, raw, answer)
+    return Steps("/v2/infer", parse, work, raw, answer, model=(name, version))
+
+
+def metadata(loaded: Loaded) -> dict[str, Any]:
+    m, signature = loaded.bundle.manifest, loaded.bundle.signature
+    inputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.inputs.values()]
+    outputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.outputs]
+    return {
+        "name": m.name,
+        "versions": [m.version],
+        "platform": PLATFORMS.get(loaded.choice.runtime, loaded.choice.runtime),  # the runtime serving it
+        "inputs": inputs,
+        "outputs": outputs,
+    }
 
 
 def router(state: AppState, path: RequestPath) -> APIRouter:
     r = APIRouter(prefix="/v2", tags=["kserve-v2"])
     reads = auth.reads(state.settings)  # the health and readiness probes stay open
-
-    def model_for(name: str) -> Loaded:
-        loaded = state.require()
-        if name != loaded.bundle.name:
-            raise UnknownModel(f"no model named {name!r}; this server serves {loaded.bundle.name!r}")
-        return loaded
 
     @r.get("", dependencies=reads)
     async def server_metadata() -> dict[str, Any]:
@@ -203,36 +215,31 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         return {"ready": True}
 
     @r.get("/models/{name}", responses=ERROR_RESPONSES, dependencies=reads)
-    async def model_metadata(name: str) -> dict[str, Any]:
-        loaded = model_for(name)
-        m, signature = loaded.bundle.manifest, loaded.bundle.signature
-        inputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.inputs.values()]
-        outputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.outputs]
-        return {
-            "name": m.name,
-            "versions": [m.version],
-            "platform": PLATFORMS.get(loaded.choice.runtime, loaded.choice.runtime),  # the runtime serving it
-            "inputs": inputs,
-            "outputs": outputs,
-        }
+    @r.get("/models/{name}/versions/{version}", responses=ERROR_RESPONSES, dependencies=reads)
+    async def model_metadata(name: str, version: str | None = None) -> dict[str, Any]:
+        return metadata(state.require(name, version))
 
     @r.get("/models/{name}/ready", responses=ERROR_RESPONSES)
-    async def model_ready(name: str) -> dict[str, Any]:
-        model_for(name)
+    @r.get("/models/{name}/versions/{version}/ready", responses=ERROR_RESPONSES)
+    async def model_ready(name: str, version: str | None = None) -> dict[str, Any]:
+        state.require(name, version)
         return {"name": name, "ready": True}
 
+    infer_body = {
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}}},
+        }
+    }
+
+    @r.post("/models/{name}/infer", responses=ERROR_RESPONSES, dependencies=reads, openapi_extra=infer_body)
     @r.post(
-        "/models/{name}/infer",
+        "/models/{name}/versions/{version}/infer",
         responses=ERROR_RESPONSES,
         dependencies=reads,
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/InferRequest"}}},
-            }
-        },
+        openapi_extra=infer_body,
     )
-    async def infer(name: str, request: Request) -> Response:
+    async def infer(name: str, request: Request, version: str | None = None) -> Response:
         """The model's inputs -> the embedding and the logits of each head. Either FP32 tensors
         `visual` and `tactile` [B, C, H, W], preprocessed as /model says, or the sensors' raw frames
         `visual_raw` and `tactile_raw` (and `tactile_b_raw` for a 6-channel model): UINT8
@@ -242,7 +249,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         Triton's binary tensor extension is accepted too (what `tritonclient[http]` sends): the
         JSON header, then the raw little-endian tensors (BYTES: each element a 4-byte length and
         its bytes), with the header's length in `Inference-Header-Content-Length`."""
-        answer: Response = await path.run(request, _infer_steps(name, request, state))
+        answer: Response = await path.run(request, _infer_steps(name, version, request, state))
         return answer
 
     return r

@@ -13,8 +13,9 @@ from pydantic import BaseModel
 from service.api import kserve
 from service.api.parsing import IMAGE_FIELDS, form_options
 from service.api.schemas import TACTILE_B, EmbedRequest, ImagePair, PredictRequest, ReferencesAdd
+from service.serving.registry import offered
 from service.settings import Settings
-from vitapes_bundle.bundle import read_manifest
+from vitapes_bundle.bundle import Manifest, read_manifest
 from vitapes_bundle.sensors import frame_files
 
 
@@ -74,22 +75,30 @@ def _sensor_field(spec: dict[str, Any], sensors: list[str]) -> None:
         frame["parameters"][0]["schema"]["enum"] = sensors
 
 
-def served_sensors(settings: Settings) -> list[str]:
-    """The sensor names a request may send: the bundle's frames and VITAPES_SENSOR_FRAMES' files
-    (read from the manifest and the folder's file names: the schema is served before any model loads)."""
-    reference = read_manifest(settings.model_dir).preprocess.tactile_reference
-    if reference is None:
+def served_manifests(settings: Settings) -> list[Manifest]:
+    """The manifests of the models the settings offer (VITAPES_MODEL_DIR's, or the repository's):
+    read from the files, as the schema is served before any model loads."""
+    return [read_manifest(entry.path) for entry in offered(settings)[0].values()]
+
+
+def served_sensors(settings: Settings, manifests: list[Manifest]) -> list[str]:
+    """The sensor names a request may send: the bundles' frames and VITAPES_SENSOR_FRAMES' files."""
+    references = [m.preprocess.tactile_reference for m in manifests if m.preprocess.tactile_reference]
+    if not references:
         return []
     folder = settings.sensor_frames
     extra = {f.stem for f in frame_files(folder)} if folder is not None else set()
-    return sorted(set(reference.frames) | extra)
+    return sorted({name for r in references for name in r.frames} | extra)
 
 
-def _second_tactile_frame(spec: dict[str, Any], required: bool) -> None:
+def _second_tactile_frame(spec: dict[str, Any], channels: set[int]) -> None:
     """`tactile_b` is required by a bundle with 6 tactile channels and refused by any other: the
-    served schema says which, for the bundle it serves (the field's description says why)."""
+    served schema says which, for the bundles it serves (the field's description says why); with
+    models of both kinds it stays optional."""
+    if channels == {3, 6}:
+        return
     for body in _json_pair_bodies(spec) + _form_bodies(spec):
-        if required:
+        if channels == {6}:
             prop = body["properties"]["tactile_b"]
             if "anyOf" in prop:  # the model's `str | None`: here a string it must be
                 body["properties"]["tactile_b"] = {**prop["anyOf"][0], "description": prop.get("description", "")}
@@ -115,9 +124,9 @@ def attach_openapi(app: FastAPI, settings: Settings) -> None:
             schemas[model.__name__] = full
         for model in (PredictRequest, EmbedRequest):
             schemas[model.__name__]["properties"]["pairs"]["maxItems"] = settings.max_pairs_per_request
-        manifest = read_manifest(settings.model_dir)
-        _second_tactile_frame(spec, manifest.architecture.tactile_channels == 6)
-        _sensor_field(spec, served_sensors(settings))
+        manifests = served_manifests(settings)
+        _second_tactile_frame(spec, {m.architecture.tactile_channels for m in manifests})
+        _sensor_field(spec, served_sensors(settings, manifests))
         app.openapi_schema = spec
         return spec
 

@@ -9,10 +9,10 @@ from fastapi import APIRouter, Path, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from service.api import auth, http_errors
-from service.api.schemas import Health
+from service.api.schemas import MODEL_QUERY, VERSION_QUERY, Health
 from service.errors import NoSensorFrame
 from service.serving.batcher import DynamicBatcher
-from service.serving.state import AppState
+from service.serving.state import AppState, Loaded
 from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, encode_frame
 
 
@@ -41,46 +41,47 @@ def router(state: AppState) -> APIRouter:
         """200 once the model is loaded and warmed up; 503 before that, while draining, and while an
         engine call that passed the watchdog has not returned. The detail says whether the gallery
         store is ok or degraded (predictions go on with known references)."""
-        loaded = state.require_ready()
-        return {"status": "ready", "detail": {"gallery": loaded.gallery.status()}}
+        state.require_ready()
+        loaded = state.loaded  # the default model's gallery (None if an operator unloaded it)
+        return {"status": "ready", "detail": {"gallery": loaded.gallery.status() if loaded else None}}
+
+    def model_stats(loaded: Loaded) -> dict[str, Any]:
+        """One model's figures: throughput, batches, latencies, its engine, batcher and gallery."""
+        b = loaded.batcher
+        engine = {
+            **loaded.engine_info(),
+            "max_batch_size": settings.max_batch_size,
+            "max_delay_ms": settings.max_delay_ms,
+            "max_queue_pairs": settings.max_queue_pairs,
+            "request_timeout_ms": settings.request_timeout_ms,
+            "workers": loaded.choice.workers,
+            "warmup_ms": loaded.warmup_ms,
+            "cancelled_requests": b.cancelled,
+            "expired_requests": b.expired,
+            "watchdog_timeouts": b.watchdog_timeouts,
+            "abandoned_calls": b.abandoned_calls,
+        }
+        snap = state.metrics.snapshot(loaded.bundle.name, b.queued_pairs, b.queued_requests, engine)
+        return {"model": loaded.model_ref(), **snap, "batcher": _lanes(b), "gallery": loaded.gallery.status()}
 
     @r.get("/stats", tags=["observability"], dependencies=reads)
     async def stats() -> dict[str, Any]:
         """Measured throughput (pairs/s, requests/s over 10 s, 60 s, since start), batch sizes,
-        latency percentiles (queue, inference, end to end) and engine info."""
-        loaded = state.loaded
-        engine = loaded.engine_info() if loaded else {}
-        if loaded:
-            engine.update(
-                {
-                    "max_batch_size": settings.max_batch_size,
-                    "max_delay_ms": settings.max_delay_ms,
-                    "max_queue_pairs": settings.max_queue_pairs,
-                    "request_timeout_ms": settings.request_timeout_ms,
-                    "workers": loaded.choice.workers,
-                    "warmup_ms": state.warmup_ms,
-                    "cancelled_requests": loaded.batcher.cancelled,
-                    "expired_requests": loaded.batcher.expired,
-                    "watchdog_timeouts": loaded.batcher.watchdog_timeouts,
-                    "abandoned_calls": loaded.batcher.abandoned_calls,
-                }
-            )
+        latency percentiles (queue, inference, end to end) and engine info: of the default model at
+        the top level, of every model served under `models`."""
         budget = state.budget
         admission = (
             {"budget_bytes": budget.total, "in_flight_bytes": budget.used, "refused_requests": budget.refused}
             if budget
             else {}
         )
-        q = loaded.batcher if loaded else None
-        snap = state.metrics.snapshot(q.queued_pairs if q else 0, q.queued_requests if q else 0, engine)
-        gallery = loaded.gallery.status() if loaded else None
-        lanes = _lanes(q) if q else None
+        served = state.models.loaded() if state.models else []
+        default = state.loaded
         return {
             "ready": state.ready and not state.draining,
             "admission": admission,
-            **snap,
-            "batcher": lanes,
-            "gallery": gallery,
+            **(model_stats(default) if default else {}),
+            "models": {m.bundle.name: model_stats(m) for m in served},
         }
 
     @r.get(
@@ -91,14 +92,16 @@ def router(state: AppState) -> APIRouter:
         responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}}},
     )
     async def metrics() -> Response:
-        """Prometheus text exposition."""
-        q = state.loaded.batcher.queued_pairs if state.loaded else 0
-        return Response(state.metrics.prometheus(q), media_type=CONTENT_TYPE_LATEST)
+        """Prometheus text exposition; model requests, batches and queues labelled by `model`."""
+        served = state.models.loaded() if state.models else []
+        queued = {m.bundle.name: m.batcher.queued_pairs for m in served}
+        return Response(state.metrics.prometheus(queued), media_type=CONTENT_TYPE_LATEST)
 
-    @r.get("/model", tags=["model"], responses={503: err[503]}, dependencies=reads)
-    async def model_info() -> dict[str, Any]:
-        """The bundle manifest's public part, plus the engine and batching in use."""
-        loaded = state.require()
+    @r.get("/model", tags=["model"], responses={404: err[404], 503: err[503]}, dependencies=reads)
+    async def model_info(model: str | None = MODEL_QUERY, version: str | None = VERSION_QUERY) -> dict[str, Any]:
+        """A model's manifest (its public part), plus the engine and batching in use: the default
+        model's, or the one `?model=` names (GET /models lists them)."""
+        loaded = state.require(model, version)
         return {
             **loaded.bundle.public_info(),
             "engine": loaded.engine_info(),
@@ -118,10 +121,14 @@ def router(state: AppState) -> APIRouter:
             503: err[503],
         },
     )
-    async def sensor_frame(name: Annotated[str, Path(pattern=SENSOR_NAME_PATTERN)]) -> Response:
+    async def sensor_frame(
+        name: Annotated[str, Path(pattern=SENSOR_NAME_PATTERN)],
+        model: str | None = MODEL_QUERY,
+        version: str | None = VERSION_QUERY,
+    ) -> Response:
         """A sensor's no-contact frame as the model subtracts it: PNG at the tactile input size (for
         clients that preprocess themselves, such as KServe v2's)."""
-        bundle = state.require().bundle
+        bundle = state.require(model, version).bundle
         if name not in bundle.sensor_frames:
             known = ", ".join(bundle.sensors) or "none: this model takes tactile frames as they are"
             raise NoSensorFrame(f"no no-contact frame for sensor {name!r}; the model holds {known}")

@@ -35,7 +35,8 @@ from vitapes_bundle.preprocess import ImageLimits
 IMAGE_FIELDS = ("visual", "tactile")
 OPTIONAL_IMAGE_FIELDS = ("tactile_b",)
 # The multipart text fields each request model takes besides its images; `sensor` is the pair's.
-FORM_OPTIONS = ("top_k", "matches", "include_embedding")
+FORM_OPTIONS = ("model", "version", "top_k", "matches", "include_embedding")
+TEXT_OPTIONS = ("model", "version")
 PAIR_TEXT_FIELDS = ("sensor",)
 # A placeholder pair for validating a multipart request's options (its files are checked apart).
 _PLACEHOLDER = dict.fromkeys(IMAGE_FIELDS, "AAAA")
@@ -156,7 +157,8 @@ def form_options(model: type[BaseModel]) -> tuple[str, ...]:
 def form_request(model: type[BaseModel], fields: dict[str, str]) -> Any:
     """The request model from a multipart form's text fields, validated as JSON would be (the
     models are strict: no "0" for false)."""
-    options = {k: _literal(fields[k]) for k in form_options(model) if k in fields}
+    # Names are text whatever they spell (a version "2"); the rest are read as the JSON they spell.
+    options = {k: fields[k] if k in TEXT_OPTIONS else _literal(fields[k]) for k in form_options(model) if k in fields}
     try:
         return model.model_validate({"pairs": [_PLACEHOLDER], **options})
     except ValidationError as exc:

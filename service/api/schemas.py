@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
+from fastapi import Query
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 
 from vitapes_bundle.sensors import SENSOR_NAME_PATTERN
@@ -63,8 +64,29 @@ class ImagePair(BaseModel):
     sensor: str | None = SENSOR_FIELD
 
 
+MODEL_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
+MODEL_FIELD = Field(
+    None,
+    pattern=MODEL_NAME_PATTERN,
+    description="the model to compute with (GET /models lists them); left out, the server's default model",
+    examples=["vitapes-tag-synth"],
+)
+VERSION_FIELD = Field(
+    None,
+    max_length=128,
+    description="the model version that must compute it (else 404 unknown_model); left out, the one served",
+)
+
+
+# The same two as query parameters, for the endpoints that read no body (and for /predict's URL).
+MODEL_QUERY = Query(None, pattern=MODEL_NAME_PATTERN, description="the model; left out, the server's default model")
+VERSION_QUERY = Query(None, max_length=128, description="the model version that must be served (else 404)")
+
+
 class PredictRequest(BaseModel):
     model_config = REQUEST
+    model: str | None = MODEL_FIELD
+    version: str | None = VERSION_FIELD
     pairs: list[ImagePair] = Field(min_length=1, description="visual/tactile pairs, computed together")
     top_k: JsonInt = Field(3, ge=1, le=100, description="labels per head, best first")
     matches: JsonInt = Field(5, ge=0, le=100, description="nearest references per pair (0 = none)")
@@ -82,6 +104,8 @@ class StreamFrame(PredictRequest):
 
 class EmbedRequest(BaseModel):
     model_config = REQUEST
+    model: str | None = MODEL_FIELD
+    version: str | None = VERSION_FIELD
     pairs: list[ImagePair] = Field(min_length=1)
 
 
@@ -139,6 +163,8 @@ class ReferenceIn(BaseModel):
 
 class ReferencesAdd(BaseModel):
     model_config = REQUEST
+    model: str | None = MODEL_FIELD
+    version: str | None = VERSION_FIELD
     items: list[ReferenceIn] = Field(min_length=1)
 
 
@@ -155,6 +181,7 @@ class ReferencesList(BaseModel):
 
 
 class ReferencesAdded(BaseModel):
+    model: ModelRef
     added: list[str]
     count: int
 

@@ -7,7 +7,8 @@ frame (service/serving/stream.py): a frame that cannot be computed in time is an
 `{"id": ..., "error": {"code", "message"}}` and the stream goes on.
 
 Query parameters set the stream's defaults: `priority` (realtime: the batcher's lane for a control
-loop) and `timeout_ms` (each frame's deadline from its arrival, at most VITAPES_REQUEST_TIMEOUT_MS).
+loop), `timeout_ms` (each frame's deadline from its arrival, at most VITAPES_REQUEST_TIMEOUT_MS),
+and `model` / `version` (a message's own `model` and `version` win).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from service.api.offload import run_sized
 from service.api.parsing import json_pairs
 from service.api.schemas import StreamFrame
 from service.serving.dispatch import Caller, priority_of, timeout_s
-from service.serving.request_path import RequestPath
+from service.serving.request_path import ModelRef, RequestPath
 from service.serving.state import AppState
 from service.serving.stream import Answers, FrameStream
 
@@ -61,7 +62,7 @@ async def _never() -> None:
 
 
 def frame_answers(
-    state: AppState, path: RequestPath, deadline_s: float, priority: str
+    state: AppState, path: RequestPath, deadline_s: float, priority: str, model: ModelRef = (None, None)
 ) -> Answers[Message, dict[str, Any]]:
     """A stream's frames through /predict's steps, each within `deadline_s` of its arrival."""
     settings = state.settings
@@ -71,9 +72,10 @@ def frame_answers(
             size, limit = len(message.data), settings.max_pairs_per_request
             return await run_sized(size, json_pairs, message.data, StreamFrame, "pairs", settings, limit)
 
-        steps = predict_steps(read)
+        steps = predict_steps(read, model)
         answer = steps.answer
-        steps = dataclasses.replace(steps, answer=lambda *args: {"id": args[1].id, **answer(*args)})
+        # The answer is /predict's with the frame's id (the parsed request's, StreamFrame.id).
+        steps = dataclasses.replace(steps, answer=lambda *args: {"id": args[1][1].id, **answer(*args)})
         waited = time.monotonic() - message.received  # in the stream's waiting slot
         caller = Caller(max(0.0, deadline_s - waited), _never, priority)
         state.requests_in_flight += 1  # a drain waits for frames being computed
@@ -114,7 +116,11 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
             return
         await ws.accept()
         frames: FrameStream[Message, dict[str, Any]] = FrameStream(
-            frame_answers(state, path, deadline_s, priority), ws.send_json, settings.stream_window
+            frame_answers(
+                state, path, deadline_s, priority, (ws.query_params.get("model"), ws.query_params.get("version"))
+            ),
+            ws.send_json,
+            settings.stream_window,
         )
         await _receive(ws, frames, state)
 

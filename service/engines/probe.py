@@ -101,24 +101,38 @@ def cache_key(settings: Settings, bundle: Bundle) -> dict[str, Any]:
     }
 
 
+MAX_TABLES = 8  # tables kept in the cache: one per bundle (and settings) this data dir has served
+
+
+def _tables(path: Path) -> list[dict[str, Any]]:
+    """The cached tables, one per key; a file of the single-table layout counts as one."""
+    cached = json.loads(path.read_text())
+    return list(cached["tables"]) if "tables" in cached else [cached]
+
+
 def read_cache(settings: Settings, key: dict[str, Any]) -> list[Measurement] | None:
     path = settings.data_dir / CACHE_FILE
     try:
-        cached = json.loads(path.read_text())
-        if cached.get("key") != key:
-            return None
-        return [Measurement(**m) for m in cached["measurements"]]
+        table = next((t for t in _tables(path) if t.get("key") == key), None)
+        return None if table is None else [Measurement(**m) for m in table["measurements"]]
     except (OSError, ValueError, KeyError, TypeError):
         return None
 
 
 def write_cache(settings: Settings, key: dict[str, Any], measurements: list[Measurement]) -> None:
-    """Atomically (a crash leaves the old file or none); a read-only data dir only costs a re-probe."""
+    """Atomically (a crash leaves the old file or none); a read-only data dir only costs a re-probe.
+    The table replaces the one of the same model files (a bundle's earlier figures), and keeps the
+    other bundles' (a server of several models)."""
     path = settings.data_dir / CACHE_FILE
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     try:
+        others = [t for t in _tables(path) if t.get("key", {}).get("models") != key["models"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        others = []
+    tables = [{"key": key, "measurements": [asdict(m) for m in measurements]}, *others][:MAX_TABLES]
+    try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps({"key": key, "measurements": [asdict(m) for m in measurements]}, indent=1))
+        tmp.write_text(json.dumps({"tables": tables}, indent=1))
         os.replace(tmp, path)
     except OSError as exc:
         logger.warning("engine probe: could not cache the measurements in %s (%s)", path, exc)

@@ -24,7 +24,7 @@ __all__ = [
 def open_store(settings: Settings, bundle: Bundle) -> Store:
     dim = int(bundle.references.embeddings.shape[1])
     if settings.gallery_url is None:
-        return FileStore(settings.data_dir, bundle.name, dim)
+        return FileStore(settings.data_dir, bundle.name, dim, bundle.manifest.version)
     from service.gallery.postgres import PostgresStore  # psycopg is needed only for this backend
 
     return PostgresStore(

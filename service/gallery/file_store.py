@@ -6,9 +6,11 @@ of a write leaves the previous file intact.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import logging
 import os
+import re
 import tempfile
 import threading
 from collections.abc import Callable
@@ -30,17 +32,34 @@ logger = logging.getLogger(__name__)
 class FileStore:
     backend = "file"
 
-    def __init__(self, data_dir: Path, model_name: str, dim: int) -> None:
-        self.path = data_dir / model_name / "references.npz"
+    def __init__(self, data_dir: Path, model_name: str, dim: int, version: str | None = None) -> None:
+        """One model's run-time references; with `version`, that version's own: embeddings of
+        one version are never compared with another's (a new version starts with none of them)."""
+        self._model_dir = data_dir / model_name
+        self._legacy = self._model_dir / "references.npz"  # before references were kept per version
+        self.path = self._model_dir / _folder(version) / "references.npz" if version else self._legacy
         self.dim = dim
         self._lock = threading.Lock()
         self._refs = empty_references(dim)
         self._on_change: Callable[[], None] = lambda: None
 
     def start(self, on_change: Callable[[], None]) -> None:
-        self._refs = read_npz(self.path, self.dim)
+        # A data dir from before per-version references: its file is taken as this version's, and
+        # the next change writes it to this version's own place.
+        source = self._legacy if not self.path.exists() and self._legacy.exists() else self.path
+        self._refs = read_npz(source, self.dim)
         self._on_change = on_change
         on_change()
+
+    def stale(self) -> dict[str, int]:
+        """Run-time references registered under other versions of the model, by version: kept on
+        disk, never searched by this one (register them again to use them)."""
+        found = {}
+        for path in sorted(self._model_dir.glob("*/references.npz")):
+            if path != self.path:
+                with contextlib.suppress(Exception):
+                    found[path.parent.name] = len(read_npz(path, self.dim).ids)
+        return found
 
     def runtime(self) -> References:
         return self._refs
@@ -83,11 +102,17 @@ class FileStore:
             "backend": self.backend,
             "status": "ok",
             "runtime_references": len(self._refs.ids),
+            "stale_references": self.stale(),
             "ann": {"available": False, "detail": "the file store searches in memory (exact)"},
         }
 
     def close(self) -> None:
         pass
+
+
+def _folder(version: str) -> str:
+    """A version as a folder name (versions are free text in a manifest)."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", version) or "_"
 
 
 def read_npz(path: Path, dim: int) -> References:

@@ -46,19 +46,32 @@ class Work:
     priority: str | None = None
 
 
+ModelRef = tuple[str | None, str | None]  # a model's name (None: the default model) and version
+
+
+def _named_in_body(_parsed: Any) -> ModelRef | None:
+    return None
+
+
 @dataclass(frozen=True)
 class Steps(Generic[Parsed, Outcome]):
     """An endpoint's own steps.
 
-    parse(loaded) -> (the parsed request, its Work): reads and validates the body, decodes nothing.
+    parse() -> the parsed request: reads and validates the body, decodes nothing.
+    work(loaded, parsed) -> its Work for that model (checked against the model, still decoding nothing).
     postprocess(loaded, parsed, outputs) -> the outcome: softmax, gallery search, a store's write.
     answer(loaded, parsed, outcome, timing) -> the response (`timing` as every answer carries it).
-    `chunk`: pairs per submission at most (a registration of many references), else all at once."""
+    `model`: the model the URL (path or query) names, known before the body is read; `model_of`:
+    the one the parsed body names, if any (it wins). `chunk`: pairs per submission at most (a
+    registration of many references), else all at once."""
 
     endpoint: str  # its name in /stats and /metrics
-    parse: Callable[[Loaded], Awaitable[tuple[Parsed, Work]]]
+    parse: Callable[[], Awaitable[Parsed]]
+    work: Callable[[Loaded, Parsed], Work]
     postprocess: Callable[[Loaded, Parsed, dict[str, np.ndarray]], Awaitable[Outcome]]
     answer: Callable[[Loaded, Parsed, Outcome, dict[str, float | int]], Any]
+    model: ModelRef = (None, None)
+    model_of: Callable[[Parsed], ModelRef | None] = _named_in_body
     chunk: int | None = None
 
 
@@ -80,23 +93,37 @@ class RequestPath:
 
     async def run(self, request: Request | Caller, steps: Steps[Parsed, Outcome]) -> Any:
         """admit -> parse -> decode -> batch -> postprocess -> answer. `request`: the HTTP request,
-        or the caller of another transport (gRPC, a stream's message)."""
+        or the caller of another transport (gRPC, a stream's message). The model version admitted
+        computes the request, even if another is swapped in meanwhile (it counts in `in_flight`)."""
         caller = request if isinstance(request, Caller) else http_caller(request, self.state.settings)
-        loaded, started = self.admit(caller.priority)
-        tracing = self.state.tracing
-        with tracing.span("parse"):
-            parsed, work = await steps.parse(loaded)
-        done = await self.compute(caller, loaded, work, started, steps.chunk)
-        with tracing.span("postprocess"):
-            outcome = await steps.postprocess(loaded, parsed, done.outputs)
-        with tracing.span("answer"):
-            return steps.answer(loaded, parsed, outcome, self.served(steps.endpoint, done))
+        loaded, started = self.admit(caller.priority, steps.model)
+        loaded.in_flight += 1
+        try:
+            tracing = self.state.tracing
+            with tracing.span("parse"):
+                parsed = await steps.parse()
+            named = steps.model_of(parsed)
+            if named is not None:  # the body's fields win over the URL's
+                named = (named[0] or steps.model[0], named[1] or steps.model[1])
+            if named is not None and named != steps.model:
+                chosen = self.state.require(*named)
+                chosen.in_flight += 1
+                loaded.in_flight -= 1
+                loaded = chosen
+            done = await self.compute(caller, loaded, steps.work(loaded, parsed), started, steps.chunk)
+            with tracing.span("postprocess"):
+                outcome = await steps.postprocess(loaded, parsed, done.outputs)
+            with tracing.span("answer"):
+                return steps.answer(loaded, parsed, outcome, self.served(steps.endpoint, loaded, done))
+        finally:
+            loaded.in_flight -= 1
 
-    def admit(self, priority: str = "bulk") -> tuple[Loaded, float]:
-        """-> the loaded model and the request's start (time.monotonic()), or NotReady/QueueFull now,
-        before the body is read: the costliest part of a refusal under overload."""
+    def admit(self, priority: str = "bulk", model: ModelRef = (None, None)) -> tuple[Loaded, float]:
+        """-> the model named (the default one when none is), and the request's start
+        (time.monotonic()); or NotReady/QueueFull now, before the body is read: the costliest part
+        of a refusal under overload."""
         started = time.monotonic()
-        loaded = self.state.require()
+        loaded = self.state.require(*model)
         loaded.batcher.refuse_if_full(priority)
         return loaded, started
 
@@ -129,11 +156,11 @@ class RequestPath:
         outputs = parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         return Computed(outputs, result, work.count, started)
 
-    def served(self, endpoint: str, computed: Computed) -> dict[str, float | int]:
+    def served(self, endpoint: str, loaded: Loaded, computed: Computed) -> dict[str, float | int]:
         """Record a computed request for /stats and /metrics -> the response's `timing`."""
         r = computed.result
         total_ms = (time.monotonic() - computed.started) * 1000
-        self.state.metrics.observe_served(endpoint, computed.pairs, total_ms)
+        self.state.metrics.observe_served(endpoint, computed.pairs, total_ms, loaded.bundle.name)
         context = request_context.current()
         if context is not None:
             context.queue_ms, context.inference_ms = round(r.queue_ms, 3), round(r.inference_ms, 3)

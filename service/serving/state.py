@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from service.engines import Choice, Engine
-from service.errors import NotReady
+from service.errors import DomainError, NotReady
 from service.gallery import Gallery
 from service.serving.admission import MemoryBudget
 from service.serving.batcher import DynamicBatcher
@@ -19,12 +19,16 @@ from vitapes_bundle.bundle import Bundle
 
 @dataclass
 class Loaded:
+    """One version of one model, as served: its engine, batcher, preprocessor and gallery."""
+
     bundle: Bundle
     engine: Engine
     choice: Choice
     batcher: DynamicBatcher
     gallery: Gallery
     preprocessor: Preprocessor
+    warmup_ms: dict[int, float] = field(default_factory=dict)
+    in_flight: int = 0  # requests admitted on this version and not yet answered (a swap waits for them)
 
     def model_ref(self) -> dict[str, str]:
         """The model that computed an answer, as every answer names it."""
@@ -50,32 +54,57 @@ class Loaded:
         }
 
 
+class Models(Protocol):
+    """The served models (service/serving/registry.py), as the request path sees them."""
+
+    default: str
+
+    def get(self, name: str | None = None, version: str | None = None) -> Loaded: ...
+
+    def loaded(self) -> list[Loaded]: ...
+
+
 @dataclass
 class AppState:
     settings: Settings
     metrics: Metrics
-    loaded: Loaded | None = None
+    models: Models | None = None  # set by the lifespan once the default model is loaded
     ready: bool = False
     draining: bool = False
-    warmup_ms: dict[int, float] = field(default_factory=dict)
     budget: MemoryBudget | None = None  # set by create_app; read by /stats
     requests_in_flight: int = 0  # HTTP requests inside the app (RequestGuard counts them)
     tracing: Tracing = field(default_factory=Tracing)  # off unless an OTLP endpoint is set
 
-    def require(self) -> Loaded:
-        """The loaded model, or NotReady (503) while starting or draining."""
+    def require(self, name: str | None = None, version: str | None = None) -> Loaded:
+        """The served version of model `name` (None: the default model), or NotReady (503) while
+        starting or draining, UnknownModel (404) for a model or version not served."""
         if self.draining:
             raise NotReady("the service is draining for shutdown; retry on another replica")
-        if not self.ready or self.loaded is None:
+        if not self.ready or self.models is None:
             raise NotReady("the model is still loading; retry shortly")
-        return self.loaded
+        return self.models.get(name, version)
 
-    def require_ready(self) -> Loaded:
-        """require(), and not while an engine call the watchdog gave up on is still running: an
-        engine that hangs keeps this replica out of rotation until it returns."""
-        loaded = self.require()
-        if loaded.batcher.abandoned_calls:
-            raise NotReady(
-                f"{loaded.batcher.abandoned_calls} engine call(s) passed the watchdog and have not returned yet"
-            )
-        return loaded
+    def require_started(self) -> None:
+        """NotReady (503) until the models are loaded at start-up, and while draining."""
+        if self.draining:
+            raise NotReady("the service is draining for shutdown; retry on another replica")
+        if not self.ready or self.models is None:
+            raise NotReady("the models are still loading; retry shortly")
+
+    @property
+    def loaded(self) -> Loaded | None:
+        """The default model's served version, if any."""
+        if self.models is None:
+            return None
+        try:
+            return self.models.get()
+        except DomainError:
+            return None
+
+    def require_ready(self) -> None:
+        """NotReady unless the models are loaded and no engine call the watchdog gave up on is still
+        running: an engine that hangs keeps this replica out of rotation until it returns."""
+        self.require_started()
+        stuck = sum(m.batcher.abandoned_calls for m in self.models.loaded()) if self.models else 0
+        if stuck:
+            raise NotReady(f"{stuck} engine call(s) passed the watchdog and have not returned yet")

@@ -32,6 +32,12 @@ Answer = TypeVar("Answer")  # what the transport sends back
 DROP_ERRORS = (DeadlineExceeded, QueueFull)  # backpressure: dropped, not failed
 
 
+class InternalError(DomainError):
+    """A frame the server failed on (its log has the traceback), as HTTP's 500 `internal`."""
+
+    code = "internal"
+
+
 @dataclass(frozen=True)
 class Answers(Generic[Frame, Answer]):
     """How a transport answers its frames: computed, dropped (with the reason), or failed."""
@@ -111,7 +117,7 @@ class FrameStream(Generic[Frame, Answer]):
             raise
         except Exception:  # a client never sees a stack trace; the log has it
             logger.exception("a stream's frame failed")
-            answer = self.answers.failed(slot.frame, DomainError("the server failed on this frame; see its log"))
+            answer = self.answers.failed(slot.frame, InternalError("the server failed on this frame; see its log"))
         if not slot.answer.done():
             slot.answer.set_result(answer)
 

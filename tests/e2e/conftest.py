@@ -14,7 +14,7 @@ def start_server(tmp_path: Path, shipped_bundle: Path) -> Iterator[Callable[...,
     """Start real `python -m service` processes (shipped bundle unless overridden); all stopped after."""
     started: list[ServerProcess] = []
 
-    def start(wait: bool = True, **env: str) -> ServerProcess:
+    def start(wait: bool = True, **env: str | None) -> ServerProcess:
         env = {
             "VITAPES_MODEL_DIR": str(shipped_bundle),
             "VITAPES_DATA_DIR": str(tmp_path / "var"),

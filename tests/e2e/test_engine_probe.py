@@ -38,9 +38,10 @@ def test_auto_measures_serves_the_winner_and_caches_the_table(
     with VitapesClient(server.url) as client:
         assert client.predict(*real_pair).results[0].predictions["category"]
     assert server.stop() == 0
-    cache = json.loads((tmp_path / "var" / CACHE_FILE).read_text())
-    assert cache["key"]["max_batch_size"] == 4
-    assert cache["measurements"] == measured
+    cache = json.loads((tmp_path / "var" / CACHE_FILE).read_text())["tables"]
+    assert len(cache) == 1  # one table per bundle served
+    assert cache[0]["key"]["max_batch_size"] == 4
+    assert cache[0]["measurements"] == measured
 
     again = start_server(VITAPES_ENGINE_PROBE="cached", **SMALL)
     assert engine_of(again)["measured"] == measured  # the same figures: read, not measured again

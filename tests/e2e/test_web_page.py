@@ -248,6 +248,30 @@ def test_a_six_channel_bundle_asks_for_the_second_tactile_image(shared_server: S
         assert f'name="{field}"'.encode() in sent[0], field
 
 
+def test_the_page_chooses_among_the_models_served(start_server: Callable[..., ServerProcess], offline: Offline) -> None:
+    """A server of the shipped repository: the page lists its models, and the grasp model asks for
+    the second jaw's image."""
+    server = start_server(
+        VITAPES_MODEL_DIR=None,
+        VITAPES_MODEL_REPOSITORY=str(ROOT / "models"),
+        VITAPES_RUNTIME="onnxruntime",
+        VITAPES_PRECISION="fp32",
+    )
+    page = offline.page
+    page.goto(f"{server.url}/")
+    page.wait_for_selector("#model-select option[value='vitapes-grasp-synth']", state="attached", timeout=WAIT_MS)
+    options = page.eval_on_selector_all("#model-select option", "os => os.map(o => [o.value, o.textContent])")
+    assert options[0][0] == ""
+    assert options[0][1].startswith("vitapes-tag-synth")
+    assert options[0][1].endswith("(default)")
+    assert page.is_hidden(".drop[data-field='tactile_b']")
+    page.select_option("#model-select", "vitapes-grasp-synth")
+    page.wait_for_selector(".drop[data-field='tactile_b']:not([hidden])", timeout=WAIT_MS)
+    assert "vitapes-grasp-synth" in page.inner_text("#model")
+    assert not offline.errors
+    assert not offline.outside
+
+
 def test_a_server_that_needs_a_key_for_everything_asks_for_it(
     start_server: Callable[..., ServerProcess], offline: Offline
 ) -> None:

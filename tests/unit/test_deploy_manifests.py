@@ -31,7 +31,7 @@ def test_manifests_validate_strictly() -> None:
     version = kubernetes_validate.latest_version()
     for path, doc in docs():
         kubernetes_validate.validate(doc, version, strict=True)  # raises with the path to the bad field
-        assert doc["metadata"]["name"] in ("vitapes", "vitapes-grasp"), path
+        assert doc["metadata"]["name"] == "vitapes", path
 
 
 def env_of(deployment: dict) -> dict[str, str]:  # type: ignore[type-arg]
@@ -39,21 +39,27 @@ def env_of(deployment: dict) -> dict[str, str]:  # type: ignore[type-arg]
     return {e["name"]: e["value"] for e in container["env"] if "value" in e}
 
 
-def test_material_and_grasp_models_are_two_deployments_of_one_image() -> None:
+def test_one_deployment_serves_every_shipped_model() -> None:
+    """The grasp model's own Deployment and compose service are gone: one server serves the
+    repository the image holds, the material model by default."""
+    from service.serving.repository import scan
+
     deployments = {d["metadata"]["name"]: d for _, d in docs() if d["kind"] == "Deployment"}
-    assert set(deployments) == {"vitapes", "vitapes-grasp"}
-    images = {d["spec"]["template"]["spec"]["containers"][0]["image"] for d in deployments.values()}
-    assert len(images) == 1
-    dirs = {name: env_of(d)["VITAPES_MODEL_DIR"] for name, d in deployments.items()}
-    assert dirs == {"vitapes": "/app/models/vitapes-tag-synth", "vitapes-grasp": "/app/models/vitapes-grasp-synth"}
-    for folder in dirs.values():  # the image copies models/ to /app/models
-        assert (ROOT / folder.removeprefix("/app/") / "manifest.json").is_file(), folder
-    services = {d["metadata"]["name"]: d for _, d in docs() if d["kind"] == "Service"}
-    for name, deployment in deployments.items():  # each Service selects its own pods only
-        assert services[name]["spec"]["selector"] == deployment["spec"]["template"]["metadata"]["labels"]
+    assert set(deployments) == {"vitapes"}
+    env = env_of(deployments["vitapes"])
+    assert "VITAPES_MODEL_DIR" not in env
+    assert env["VITAPES_MODEL_REPOSITORY"] == "/app/models"  # the image copies models/ there
+    served, problems = scan(ROOT / "models")
+    assert {"vitapes-tag-synth", "vitapes-grasp-synth"} <= set(served), problems
+    assert env["VITAPES_DEFAULT_MODEL"] in served
+    service = next(d for _, d in docs() if d["kind"] == "Service")
+    assert service["spec"]["selector"] == deployments["vitapes"]["spec"]["template"]["metadata"]["labels"]
     compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())["services"]
-    assert compose["vitapes"]["image"] == compose["vitapes-grasp"]["image"]
-    assert {compose[s]["environment"]["VITAPES_MODEL_DIR"] for s in ("vitapes", "vitapes-grasp")} == set(dirs.values())
+    assert "vitapes-grasp" not in compose
+    assert compose["vitapes"]["environment"]["VITAPES_MODEL_REPOSITORY"] == "/app/models"
+    dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
+    assert "VITAPES_MODEL_REPOSITORY=/app/models" in dockerfile
+    assert "VITAPES_MODEL_DIR=" not in dockerfile
 
 
 def test_deployment_probes_and_grace_period() -> None:

@@ -4,6 +4,7 @@ cache is used only for the machine, bundle and settings it was measured with."""
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +85,22 @@ def test_the_cache_holds_only_for_the_same_machine_bundle_and_settings(
     assert read_cache(settings, cache_key(settings, bundle)) is None
     (tmp_path / probe.CACHE_FILE).write_text("{not json")
     assert read_cache(settings, key) is None
+
+
+def test_the_cache_keeps_a_table_per_bundle(bundle: Bundle, tmp_path: Path) -> None:
+    """A server of several models: each bundle's figures stay cached beside the others'."""
+    settings = Settings(data_dir=tmp_path)
+    key = cache_key(settings, bundle)
+    other = {**key, "models": {"model.onnx": "another bundle's sha256"}}
+    mine, theirs = [m("onnxruntime", "fp32", 80, 16.0)], [m("onnxruntime", "fp32", 20, 60.0)]
+    write_cache(settings, key, mine)
+    write_cache(settings, other, theirs)
+    assert read_cache(settings, key) == mine
+    assert read_cache(settings, other) == theirs
+    newer = [m("onnxruntime", "fp32", 70, 17.0)]
+    write_cache(settings, key, newer)  # the same bundle measured again: its table is replaced
+    assert read_cache(settings, key) == newer
+    assert len(json.loads((tmp_path / probe.CACHE_FILE).read_text())["tables"]) == 2
 
 
 def test_open_engine_probes_once_then_reads_the_cache(

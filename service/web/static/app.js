@@ -55,14 +55,45 @@ function useKey() {
   const key = $("#api-key").value.trim();
   if (key) sessionStorage.setItem(KEY_ITEM, key);
   else sessionStorage.removeItem(KEY_ITEM);
-  loadModel();
+  loadModels().then(loadModel);
 }
 
 // -- the model in use ---------------------------------------------------------------------------
+// -- the model ------------------------------------------------------------------------------------
+// A server may serve several models (GET /models); the one chosen here is named in every request
+// (`model`), and empty means the server's default.
+function chosenModel() {
+  return $("#model-select").value;
+}
+
+function withModel(path) {
+  const model = chosenModel();
+  if (!model) return path;
+  return `${path}${path.includes("?") ? "&" : "?"}model=${encodeURIComponent(model)}`;
+}
+
+async function loadModels() {
+  const select = $("#model-select");
+  try {
+    const r = await api("models");
+    if (!r.ok) return;
+    const listed = await r.json();
+    // The default model is the empty choice: requests then name no model, as any client's would.
+    const ready = listed.models.filter((m) => m.state === "ready");
+    const label = (m) => `${m.name} v${m.version}`;
+    const first = ready.filter((m) => m.name === listed.default).map((m) => el("option", { value: "" }, `${label(m)} (default)`));
+    const others = ready.filter((m) => m.name !== listed.default).map((m) => el("option", { value: m.name }, label(m)));
+    select.replaceChildren(...first, ...others);
+    select.value = "";
+  } catch {
+    // an older server without /models: the default model only
+  }
+}
+
 async function loadModel() {
   const box = $("#model");
   try {
-    const r = await api("model");
+    const r = await api(withModel("model"));
     const info = await r.json();
     if (r.status === 401 || r.status === 403) {
       askForKey(r.status === 401 ? "this server needs an API key" : "that API key is wrong");
@@ -187,6 +218,7 @@ async function predict() {
     if (file && (field !== "tactile_b" || state.needsTactileB)) form.append(field, file, file.name);
   }
   if (!$("#sensor-option").hidden) form.append("sensor", $("#sensor").value);
+  if (chosenModel()) form.append("model", chosenModel());
   form.append("top_k", $("#top_k").value);
   form.append("matches", $("#matches").value);
   const button = $("#predict");
@@ -393,7 +425,7 @@ async function startStream() {
   if (!pairs.length) { showError("no example pairs to stream"); return; }
   Object.assign(stream, { sent: {}, names: {}, answered: 0, dropped: 0, failed: 0, rtts: [] });
   $("#stream-table tbody").replaceChildren();
-  const url = new URL("stream?priority=realtime&timeout_ms=1000", location.href);
+  const url = new URL(withModel("stream?priority=realtime&timeout_ms=1000"), location.href);
   url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
   const socket = new WebSocket(url);
   stream.socket = socket;
@@ -446,7 +478,8 @@ document.addEventListener("DOMContentLoaded", () => {
   $("#api-key").addEventListener("keydown", (e) => { if (e.key === "Enter") useKey(); });
   $("#stream-start").addEventListener("click", startStream);
   $("#stream-stop").addEventListener("click", stopStream);
-  loadModel();
+  $("#model-select").addEventListener("change", loadModel);
+  loadModels().then(loadModel);
   loadExamples();
   pollStats();
 });

@@ -1,0 +1,62 @@
+"""The model repository over HTTP (Triton's repository extension) and GET /models.
+
+POST /v2/repository/index lists every model the repository offers or the server serves;
+POST /v2/repository/models/{name}/load loads (or reloads: a new version swaps in while the old
+one finishes its work) and .../unload unloads; both need the API key when one is set, as the
+gallery's writes do. GET /models lists each model with its version, state, engine and memory.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+
+from service.api import auth, http_errors
+from service.serving.registry import Registry
+from service.serving.state import AppState
+
+
+def router(state: AppState, registry: Registry) -> APIRouter:
+    r = APIRouter(tags=["models"])
+    settings, err = state.settings, http_errors.ERROR_RESPONSES
+    reads, writes = auth.reads(settings), auth.writes(settings)
+
+    @r.get("/models", responses={503: err[503]}, dependencies=reads)
+    async def models() -> dict[str, Any]:
+        """Every model offered or served: version, state (ready, loading, failed, unloaded), engine,
+        the memory it took when it loaded, versions being loaded or retired, the last load's error."""
+        state.require_started()
+        return {"default": registry.default, "models": registry.index(), "problems": registry.problems}
+
+    @r.post("/v2/repository/index", responses={503: err[503]}, dependencies=reads)
+    async def repository_index() -> list[dict[str, Any]]:
+        """Triton's repository index: name, version, state and reason of every model."""
+        state.require_started()
+        return [
+            {
+                "name": m["name"],
+                "version": m["version"] or (m["offered"] or {}).get("version"),
+                "state": m["state"].upper(),
+                "reason": m["error"] or "",
+            }
+            for m in registry.index()
+        ]
+
+    @r.post("/v2/repository/models/{name}/load", responses=err, dependencies=writes)
+    async def load(name: str) -> dict[str, Any]:
+        """Load `name` as the repository offers it now, or reload it: the bundle is verified and its
+        engine warmed beside the version served, then swapped in; a load that fails leaves the
+        served version in place and says why (400 load_failed)."""
+        state.require_started()
+        slot = await registry.load(name)
+        return slot.describe()
+
+    @r.post("/v2/repository/models/{name}/unload", responses=err, dependencies=writes)
+    async def unload(name: str) -> dict[str, Any]:
+        """Stop serving `name`: requests admitted on it finish, new ones get 404 unknown_model."""
+        state.require_started()
+        slot = await registry.unload(name)
+        return slot.describe()
+
+    return r
