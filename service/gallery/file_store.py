@@ -21,7 +21,7 @@ import numpy as np
 
 from service.errors import BundleError, StorageFull, UnknownReference
 from service.gallery.search import Match, apply_change, empty_references
-from service.gallery.store import ReferenceConflict
+from service.gallery.store import ReferenceConflict, stale_hint
 from vitapes_bundle.bundle import References
 
 __all__ = ["FileStore", "read_npz", "write_npz_atomic"]
@@ -41,6 +41,7 @@ class FileStore:
         self.dim = dim
         self._lock = threading.Lock()
         self._refs = empty_references(dim)
+        self._stale: dict[str, int] = {}
         self._on_change: Callable[[], None] = lambda: None
 
     def start(self, on_change: Callable[[], None]) -> None:
@@ -48,18 +49,27 @@ class FileStore:
         # the next change writes it to this version's own place.
         source = self._legacy if not self.path.exists() and self._legacy.exists() else self.path
         self._refs = read_npz(source, self.dim)
+        self._stale = self._count_stale()
         self._on_change = on_change
         on_change()
 
-    def stale(self) -> dict[str, int]:
+    def _count_stale(self) -> dict[str, int]:
         """Run-time references registered under other versions of the model, by version: kept on
-        disk, never searched by this one (register them again to use them)."""
+        disk, never searched by this one (register them again to use them). Counted once, at start:
+        in one process the other versions' files do not change while this one is served."""
         found = {}
         for path in sorted(self._model_dir.glob("*/references.npz")):
             if path != self.path:
                 with contextlib.suppress(Exception):
                     found[path.parent.name] = len(read_npz(path, self.dim).ids)
         return found
+
+    def _stale_hint(self, ref_id: str) -> str:
+        """Where an id this version does not hold is registered under another version, say so."""
+        for path in sorted(self._model_dir.glob("*/references.npz")):
+            if path != self.path and ref_id in set(read_npz(path, self.dim).ids.tolist()):
+                return stale_hint(path.parent.name)
+        return ""
 
     def runtime(self) -> References:
         return self._refs
@@ -79,7 +89,7 @@ class FileStore:
     def delete(self, ref_id: str) -> None:
         with self._lock:
             if ref_id not in set(self._refs.ids.tolist()):
-                raise UnknownReference(f"no reference with id {ref_id!r}")
+                raise UnknownReference(f"no reference with id {ref_id!r}{self._stale_hint(ref_id)}")
             self._commit(apply_change(self._refs, [ref_id], empty_references(self.dim)))
 
     def _commit(self, refs: References) -> None:
@@ -102,7 +112,7 @@ class FileStore:
             "backend": self.backend,
             "status": "ok",
             "runtime_references": len(self._refs.ids),
-            "stale_references": self.stale(),
+            "stale_references": dict(self._stale),
             "ann": {"available": False, "detail": "the file store searches in memory (exact)"},
         }
 

@@ -25,7 +25,7 @@ from service.errors import UnknownReference
 from service.gallery import ann
 from service.gallery.schema import ensure_schema
 from service.gallery.search import Match, apply_change, empty_references
-from service.gallery.store import GalleryUnavailable, ReferenceConflict
+from service.gallery.store import GalleryUnavailable, ReferenceConflict, stale_hint
 from vitapes_bundle.bundle import References
 
 __all__ = ["CHANNEL", "PostgresStore", "connect"]
@@ -84,6 +84,7 @@ class PostgresStore:
         self._resync_s, self._retry_s = resync_s, retry_s
         self._refs = empty_references(dim)
         self._version = 0  # the gallery version self._refs reflects
+        self._stale: dict[str, int] = {}  # run-time references of the model's other versions, by version
         self._sync_lock = threading.Lock()  # version and refs move together
         self._write_lock = threading.Lock()
         self._writer: psycopg.Connection[Any] | None = None
@@ -176,6 +177,7 @@ class PostgresStore:
                 if changed:
                     since = self._version if current > self._version else 0
                     added, deleted = self._changes_since(conn, since)
+                self._stale = self._count_stale(conn)
             if changed:
                 base = self._refs if since else empty_references(self.dim)
                 self._refs = apply_change(base, deleted, added)
@@ -200,6 +202,15 @@ class PostgresStore:
             emb.astype(np.float32), np.array([r[0] for r in rows], object), np.array([r[1] for r in rows], object)
         )
         return added, deleted
+
+    def _count_stale(self, conn: psycopg.Connection[Any]) -> dict[str, int]:
+        """Other versions' references: kept, never searched by this version (register them again)."""
+        rows = conn.execute(
+            "SELECT model_version, count(*) FROM vitapes_references WHERE model_name = %s "
+            "AND model_version <> %s GROUP BY model_version ORDER BY model_version",
+            self._key,
+        ).fetchall()
+        return {str(r[0]): int(r[1]) for r in rows}
 
     def _check_dim(self, dim: int) -> None:
         if dim != self.dim:
@@ -274,7 +285,13 @@ class PostgresStore:
                     f"DELETE FROM vitapes_references WHERE {_KEY} AND id = %s RETURNING id", (*self._key, ref_id)
                 ).fetchone()
                 if gone is None:
-                    raise UnknownReference(f"no reference with id {ref_id!r}")
+                    other = conn.execute(
+                        "SELECT model_version FROM vitapes_references WHERE model_name = %s "
+                        "AND model_version <> %s AND id = %s ORDER BY model_version LIMIT 1",
+                        (*self._key, ref_id),
+                    ).fetchone()
+                    hint = stale_hint(str(other[0])) if other else ""
+                    raise UnknownReference(f"no reference with id {ref_id!r}{hint}")
                 conn.execute(
                     "INSERT INTO vitapes_deletions (model_name, model_version, id, version) "
                     "VALUES (%s, %s, %s, %s) ON CONFLICT (model_name, model_version, id) "
@@ -348,6 +365,7 @@ class PostgresStore:
             "error": self._error,
             "version": self._version,
             "runtime_references": len(self._refs.ids),
+            "stale_references": dict(self._stale),
             "last_sync_s_ago": age,
             "ann": self._ann.as_dict(),
         }

@@ -16,7 +16,7 @@ from service.errors import GalleryUnavailable, ReferenceConflict
 from service.gallery.search import Match
 from vitapes_bundle.bundle import References
 
-__all__ = ["GalleryUnavailable", "ReferenceConflict", "Store"]  # the errors live in service.errors
+__all__ = ["GalleryUnavailable", "ReferenceConflict", "Store", "stale_hint"]  # the errors live in service.errors
 
 
 class Store(Protocol):
@@ -43,3 +43,11 @@ class Store(Protocol):
         readiness detail and /stats."""
 
     def close(self) -> None: ...
+
+
+def stale_hint(version: str) -> str:
+    """The end of an unknown-reference message for an id registered under another version."""
+    return (
+        f" in the served version; it is registered under version {version!r}, whose embeddings this "
+        "version does not compare with (stale): register it again to use it"
+    )

@@ -187,3 +187,21 @@ def test_migrate_a_file_gallery_into_postgres(pg_url: str, shipped_bundle: Path,
         assert g.search(store.runtime().embeddings[1:2], 1)[0][0].id == "f/2"
     finally:
         g.close()
+
+
+def test_each_version_keeps_its_own_references_and_lists_the_others(pg_url: str) -> None:
+    old = Gallery(BUNDLED, PostgresStore(pg_url, "versioned", "1.0.0", DIM, resync_s=0.5, retry_s=0.2))
+    try:
+        old.add(["v1", "v2"], ["V", "V"], vectors(2, seed=7))
+    finally:
+        old.close()
+    new = Gallery(BUNDLED, PostgresStore(pg_url, "versioned", "1.1.0", DIM, resync_s=0.5, retry_s=0.2))
+    try:
+        assert runtime_ids(new) == []  # never compared with the old version's embeddings
+        assert new.status()["stale_references"] == {"1.0.0": 2}
+        with pytest.raises(UnknownReference, match="registered under version '1.0.0'.*register it again"):
+            new.delete("v1")
+        new.add(["v1"], ["V"], vectors(1, seed=7))
+        assert runtime_ids(new) == ["v1"]
+    finally:
+        new.close()

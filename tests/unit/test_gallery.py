@@ -161,3 +161,29 @@ def test_a_full_disk_keeps_the_previous_file_and_the_served_gallery(
     assert [p.name for p in store.parent.iterdir()] == ["references.npz"]  # no temporary file left
     assert [i["id"] for i in g.items()] == ["a", "b", "r1"]
     assert g.search(unit([0, 0, 1])[None], 1)[0][0].id == "r1"
+
+
+def test_each_version_keeps_its_own_references_and_lists_the_others(bundled: References, tmp_path: Path) -> None:
+    def gallery(version: str) -> Gallery:
+        store = FileStore(tmp_path, "m", 3, version)
+        return Gallery(bundled, store)
+
+    old = gallery("1.0.0")
+    old.add(["c", "d"], ["C", "D"], np.stack([unit([0, 0, 1]), unit([0, 1, 1])]))
+    new = gallery("1.1.0")
+    # the old version's embeddings are never searched by the new one, but they are listed
+    assert [i["id"] for i in new.items()] == ["a", "b"]
+    assert new.status()["stale_references"] == {"1.0.0": 2}
+    with pytest.raises(UnknownReference, match="registered under version '1.0.0'.*register it again"):
+        new.delete("c")
+    new.add(["c"], ["C"], np.stack([unit([0, 0, 1])]))  # registered again under the new version
+    assert [m.id for m in new.search(np.stack([unit([0, 0, 1])]), 1)[0]] == ["c"]
+    assert [i["id"] for i in gallery("1.0.0").items()] == ["a", "b", "c", "d"]  # the old ones stay as they were
+
+
+def test_a_gallery_from_before_versions_is_taken_as_the_served_versions(bundled: References, tmp_path: Path) -> None:
+    file_gallery(bundled, tmp_path).add(["c"], ["C"], np.stack([unit([0, 0, 1])]))  # <data>/m/references.npz
+    adopted = Gallery(bundled, FileStore(tmp_path, "m", 3, "1.0.0"))
+    assert [i["id"] for i in adopted.items()] == ["a", "b", "c"]
+    adopted.delete("c")  # the next change writes the version's own file
+    assert (tmp_path / "m" / "1.0.0" / "references.npz").exists()
