@@ -161,6 +161,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         tactile_sensors=args.tactile_sensors,
         augment=args.augment,
         init_heads=args.init_heads,
+        init_blocks=[int(b) for b in args.init_blocks.split(",")] if args.init_blocks else None,
         sensor_aug=args.sensor_aug,
         save_every=args.save_every,
         sensor=args.sensor or "",
@@ -234,6 +235,12 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
         choices=[0, 1, 2],
         default=0,
         help="grasp data: 2 stacks both jaws (6 channels), 1 uses jaw A only; 0: the data's own",
+    )
+    p.add_argument(
+        "--init-blocks",
+        metavar="I,J,...",
+        help="which of --init's transformer blocks start the model's (default: the first ones): a "
+        "shallower preset from a deeper model, e.g. 0,2,4 for minimal from a 6-block model",
     )
     p.add_argument(
         "--init-heads",

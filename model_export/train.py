@@ -56,6 +56,9 @@ class TrainOptions:
     tactile_sensors: int = 0  # grasp data: 2 stacks both jaws (6 channels), 1 jaw A only; 0 = the data's own
     augment: float = 1.0  # strength of the augmentations (tactile at half); 0 = none, where scale is the signal
     init_heads: bool = False  # fine-tuning: also take the heads from `init` where names and shapes match
+    # Which of `init`'s transformer blocks become this model's blocks 0, 1, ... (None: the first
+    # ones): a shallower model started from a deeper one, e.g. every other block.
+    init_blocks: list[int] | None = None
     sensor_aug: float = 0.0  # probability per pair of a random sensor look for the tactile frame
     # One crop, flip and rotation per pair for both streams, where a camera location and a tactile
     # location correspond (`synth --located-touch`): independent flips would mirror the contact
@@ -331,7 +334,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
     else:
         module = ViTaPEs(cfg)
         if opts.init is not None:
-            transfer_encoder(module, load_checkpoint(opts.init)[0], heads=opts.init_heads)
+            transfer_encoder(module, load_checkpoint(opts.init)[0], heads=opts.init_heads, blocks=opts.init_blocks)
     params = trainable_parameters(module, opts.mode)
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay, betas=(0.9, 0.95))
     meta = {
@@ -452,16 +455,17 @@ def fit_to_data(cfg: ViTaPEsConfig, data: PairSet) -> ViTaPEsConfig:
     return dataclasses.replace(cfg, heads=heads, tactile_channels=data.tactile_channels)
 
 
-def transfer_encoder(module: ViTaPEs, encoder: ViTaPEs, heads: bool = False) -> None:
+def transfer_encoder(module: ViTaPEs, encoder: ViTaPEs, heads: bool = False, blocks: list[int] | None = None) -> None:
     """Start `module` from a pretrained encoder's weights (the heads stay fresh unless `heads`:
     fine-tuning, then every head whose name and shape match is taken too).
 
     A 3-channel tactile patch embedding is inflated to 6 channels for two stacked sensors: the
-    weights are split over the two frames (halved), so two identical frames embed as one did."""
+    weights are split over the two frames (halved), so two identical frames embed as one did.
+    `blocks` picks the encoder's transformer blocks that become the module's, in order."""
     own = module.state_dict()
     state = {
         k: v
-        for k, v in encoder.state_dict().items()
+        for k, v in picked_blocks(encoder, len(module.blocks), blocks).items()
         if not k.startswith("heads.") or (heads and k in own and own[k].shape == v.shape)
     }
     key = "patch_tactile.proj.weight"
@@ -474,6 +478,23 @@ def transfer_encoder(module: ViTaPEs, encoder: ViTaPEs, heads: bool = False) -> 
     if mismatched:
         raise ValueError(f"--init encoder does not match the model ({mismatched[:3]}): same preset and image size?")
     module.load_state_dict(state, strict=False)
+
+
+def picked_blocks(encoder: ViTaPEs, depth: int, blocks: list[int] | None) -> dict[str, torch.Tensor]:
+    """The encoder's state with its blocks `blocks` renumbered 0, 1, ... (None: as they are, so the
+    module takes the first ones it has)."""
+    if blocks is None:
+        return encoder.state_dict()
+    have = len(encoder.blocks)
+    if len(blocks) != depth or not all(0 <= b < have for b in blocks):
+        raise ValueError(f"--init-blocks must name {depth} of the --init encoder's blocks 0-{have - 1}, got {blocks}")
+    state = {k: v for k, v in encoder.state_dict().items() if not k.startswith("blocks.")}
+    for new, old in enumerate(blocks):
+        prefix = f"blocks.{old}."
+        state.update(
+            {f"blocks.{new}.{k[len(prefix) :]}": v for k, v in encoder.state_dict().items() if k.startswith(prefix)}
+        )
+    return state
 
 
 def trainable_parameters(module: nn.Module, mode: str) -> list[nn.Parameter]:

@@ -188,3 +188,22 @@ def test_init_energy_shows_fixed_tables_swamping_the_tokens() -> None:
     share = {name: float(cells[1].strip(" |")) for name, cells in rows.items()}
     assert share["sinusoidal local and global"] < 0.1 < share["both learned (reference)"]  # amplitude-1 tables
     assert share["sinusoidal scaled (x0.028)"] > 0.1
+
+
+def test_a_shallower_model_starts_from_the_blocks_it_names() -> None:
+    from model_export.config import tiny
+    from model_export.model import ViTaPEs
+    from model_export.train import transfer_encoder
+
+    torch.manual_seed(0)
+    deep = ViTaPEs(tiny(depth=4))
+    shallow = ViTaPEs(tiny(depth=2))
+    transfer_encoder(shallow, deep, heads=True, blocks=[1, 3])
+    for new, old in ((0, 1), (1, 3)):
+        assert torch.equal(shallow.blocks[new].attn.q.weight, deep.blocks[old].attn.q.weight)
+        assert torch.equal(shallow.blocks[new].mlp[3].bias, deep.blocks[old].mlp[3].bias)
+    assert torch.equal(shallow.norm.weight, deep.norm.weight)
+    transfer_encoder(shallow, deep)  # by default the first blocks
+    assert torch.equal(shallow.blocks[1].attn.v.weight, deep.blocks[1].attn.v.weight)
+    with pytest.raises(ValueError, match="must name 2 of the --init encoder's blocks 0-3"):
+        transfer_encoder(shallow, deep, blocks=[0, 4])
