@@ -11,6 +11,11 @@ latency (median of interleaved repeats), achieved GFLOP/s, and on real image pai
 agreement per head and the minimum embedding cosine against ONNX Runtime fp32.
 
     python -m bench.engine --bundle models/vitapes-tag-synth --out out/bench [--torch-random] [--explore]
+
+`--bundle` may be given more than once (model sizes side by side, models/SCALING.md): every
+bundle's rows are timed in the same interleaved loop, each on its own preprocessed pairs, and named
+`<bundle name> <engine>`; agreement and the `x ORT fp32` ratio are against that bundle's own ONNX
+Runtime fp32 row.
 """
 
 from __future__ import annotations
@@ -221,28 +226,40 @@ def flops_per_pair(bundle: Bundle) -> float:
     ).flops_per_pair()
 
 
-def run_all(
+def with_inputs(runner: Runner, v: np.ndarray, t: np.ndarray) -> Runner:
+    """`runner` fed its own bundle's pairs, sliced to the batch asked for: bundles timed in one loop
+    may preprocess the same images differently."""
+
+    def run(batch_v: np.ndarray, batch_t: np.ndarray) -> dict[str, np.ndarray]:
+        return runner(v[: len(batch_v)], t[: len(batch_t)])
+
+    return run
+
+
+def rows_for(
     runners: dict[str, Runner],
     bundle: Bundle,
     v: np.ndarray,
     t: np.ndarray,
     batches: list[int],
-    repeats: int,
+    times: dict[tuple[str, int], list[float]],
     per_call: dict[str, int],
+    prefix: str = "",
 ) -> list[dict[str, Any]]:
+    """One row per engine and batch size of one bundle, from the interleaved `times` (keyed by the
+    prefixed engine name)."""
     flops = flops_per_pair(bundle)
-    times = time_interleaved(runners, v, t, batches, repeats)
     emb = bundle.manifest.outputs.embedding.onnx_name
     reference = _all_outputs(runners["onnxruntime fp32"], v, t)
     rows: list[dict[str, Any]] = []
     for name, runner in runners.items():
         agree = {} if "random weights" in name else agreement(reference, _all_outputs(runner, v, t), emb)
         for b in batches:
-            median = float(np.median(times[(name, b)]))
+            median = float(np.median(times[(prefix + name, b)]))
             pairs = b * per_call.get(name, 1)
             rows.append(
                 {
-                    "engine": name,
+                    "engine": prefix + name,
                     "batch": b,
                     "pairs_per_s": round(pairs / median, 2),
                     "p50_ms": round(median * 1000, 2),
@@ -250,7 +267,7 @@ def run_all(
                     **agree,
                 }
             )
-    base = {int(r["batch"]): float(r["pairs_per_s"]) for r in rows if r["engine"] == "onnxruntime fp32"}
+    base = {int(r["batch"]): float(r["pairs_per_s"]) for r in rows if r["engine"] == prefix + "onnxruntime fp32"}
     for r in rows:
         r["vs_onnxruntime_fp32"] = round(float(r["pairs_per_s"]) / base[int(r["batch"])], 2)
     return rows
@@ -275,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m bench.engine", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--bundle", required=True)
+    p.add_argument("--bundle", required=True, action="append", help="a bundle; give it again to time several")
     p.add_argument("--out", required=True)
     p.add_argument("--checkpoint", help="training checkpoint of the same weights, for the PyTorch rows")
     p.add_argument("--torch-random", action="store_true", help="PyTorch rows with random weights (speed only)")
@@ -287,27 +304,50 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--pairs", type=int, default=32, help="real pairs for the agreement figures")
     args = p.parse_args(argv)
-    bundle = load_bundle(args.bundle)
+    if len(args.bundle) > 1 and (args.checkpoint or args.torch_random or args.gpu):
+        p.error("--checkpoint, --torch-random and --gpu time one bundle: give --bundle once")
     batches = sorted({int(b) for b in args.batches.split(",")})
-    v, t = real_inputs(bundle, Path(args.images), max(args.pairs, max(batches)))
-    runners = gpu_runners(bundle) if args.gpu else service_runners(bundle, args.threads, max(batches), args.explore)
-    if args.checkpoint or args.torch_random:
-        runners.update(torch_runners(bundle, args.threads, Path(args.checkpoint) if args.checkpoint else None))
-    per_call = {name: 2 for name in runners if "2 batches in flight" in name}
-    rows = run_all(runners, bundle, v, t, batches, args.repeats, per_call)
+    timed = [_bundle_runners(path, args, batches, prefixed=len(args.bundle) > 1) for path in args.bundle]
+    everything = {
+        prefix + name: with_inputs(r, v, t) for bundle, runners, v, t, prefix in timed for name, r in runners.items()
+    }
+    per_call = {name: 2 for name in everything if "2 batches in flight" in name}
+    first_v, first_t = timed[0][2], timed[0][3]
+    times = time_interleaved(everything, first_v, first_t, batches, args.repeats)
+    rows = [
+        row
+        for bundle, runners, v, t, prefix in timed
+        for row in rows_for(runners, bundle, v, t, batches, times, _unprefixed(per_call, prefix), prefix)
+    ]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = {
-        "bundle": args.bundle,
+        "bundles": args.bundle,
         "threads": args.threads,
         "repeats": args.repeats,
         "rows": rows,
-        "gflop_per_pair": round(flops_per_pair(bundle) / 1e9, 2),
+        "gflop_per_pair": {b.manifest.name: round(flops_per_pair(b) / 1e9, 2) for b, *_ in timed},
     }
     (out / "engine.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "engine.md").write_text(markdown(rows))
     sys.stdout.write(markdown(rows))
     return 0
+
+
+def _bundle_runners(
+    path: str, args: argparse.Namespace, batches: list[int], prefixed: bool
+) -> tuple[Bundle, dict[str, Runner], np.ndarray, np.ndarray, str]:
+    bundle = load_bundle(path)
+    v, t = real_inputs(bundle, Path(args.images), max(args.pairs, max(batches)))
+    runners = gpu_runners(bundle) if args.gpu else service_runners(bundle, args.threads, max(batches), args.explore)
+    if args.checkpoint or args.torch_random:
+        runners.update(torch_runners(bundle, args.threads, Path(args.checkpoint) if args.checkpoint else None))
+    prefix = f"{bundle.manifest.name} " if prefixed else ""
+    return bundle, runners, v, t, prefix
+
+
+def _unprefixed(per_call: dict[str, int], prefix: str) -> dict[str, int]:
+    return {name[len(prefix) :]: n for name, n in per_call.items() if name.startswith(prefix)}
 
 
 if __name__ == "__main__":
