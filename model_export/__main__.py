@@ -131,6 +131,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from model_export.config import preset
     from model_export.train import TrainOptions, train
 
+    _require_paths(data=args.data, init=args.init, tactile_reference=args.tactile_reference)
     overrides = {
         k: v
         for k, v in {
@@ -172,6 +173,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
     return 0
+
+
+def _require_paths(**paths: str | None) -> None:
+    """Refuse a named input that is not there before any data is read or a model built: minutes
+    later, it would end in a traceback."""
+    for option, value in paths.items():
+        if value is not None and not Path(value).exists():
+            raise SystemExit(f"--{option.replace('_', '-')} {value}: no such file or folder")
 
 
 def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

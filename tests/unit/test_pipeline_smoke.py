@@ -116,3 +116,21 @@ def test_mae_and_linear_probe_modes_run(synth_dir: Path, tmp_path: Path) -> None
     for name, tensor in mae.state_dict().items():  # the encoder did not move during the probe
         if not name.startswith("heads."):
             assert (probe.state_dict()[name] == tensor).all(), name
+
+
+def test_train_names_a_missing_input_instead_of_a_traceback(synth_dir: Path, tmp_path: Path) -> None:
+    missing = tmp_path / "no_contact.png"
+    with pytest.raises(SystemExit, match=rf"--tactile-reference {missing}: no such file"):
+        cli(["train", "--data", str(synth_dir), "--out", str(tmp_path / "run"), "--tactile-reference", str(missing)])
+    with pytest.raises(SystemExit, match="--init .*: no such file"):
+        cli(
+            [
+                "train",
+                "--data",
+                str(synth_dir),
+                "--out",
+                str(tmp_path / "run"),
+                "--init",
+                str(tmp_path / "x.safetensors"),
+            ]
+        )
