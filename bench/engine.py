@@ -308,6 +308,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--checkpoint, --torch-random and --gpu time one bundle: give --bundle once")
     batches = sorted({int(b) for b in args.batches.split(",")})
     timed = [_bundle_runners(path, args, batches, prefixed=len(args.bundle) > 1) for path in args.bundle]
+    names = [bundle.manifest.name for bundle, *_ in timed]
+    if len(set(names)) < len(names):
+        p.error(f"--bundle: each bundle must have its own name to be told apart in one run, got {names}")
     everything = {
         prefix + name: with_inputs(r, v, t) for bundle, runners, v, t, prefix in timed for name, r in runners.items()
     }
