@@ -182,17 +182,29 @@ for path in / /static/app.js /static/style.css /examples/index.json /examples/sy
             /docs /redoc /docs-assets/swagger-ui-bundle.js /docs-assets/redoc.standalone.js; do
   curl -fsS -o /dev/null "http://127.0.0.1:$PORT$path" || { echo "GET $path failed"; exit 1; }
 done
-# The same server serves the grasp model too (the image's repository holds both): a camera frame and
-# the two gripper jaws' GelSight frames, with `model` naming it.
+# The same server serves the Minimal material model and the grasp model too (the image's repository
+# holds all three): for the grasp model a camera frame and the two gripper jaws' GelSight frames,
+# with `model` naming it.
 echo "== the models it serves"
 curl -fsS "http://127.0.0.1:$PORT/models" >"$WORK/models.json"
 $PY - "$WORK/models.json" <<'PY'
 import json, sys
 listed = json.load(open(sys.argv[1]))
 states = {m["name"]: m["state"] for m in listed["models"]}
-assert states == {"vitapes-tag-synth": "ready", "vitapes-grasp-synth": "ready"}, listed
+assert states == {"vitapes-tag-synth": "ready", "vitapes-tag-synth-minimal": "ready", "vitapes-grasp-synth": "ready"}, listed
 assert listed["default"] == "vitapes-tag-synth", listed
 print("models:", states, "| default", listed["default"])
+PY
+echo "== posting the same pair to the Minimal material model"
+curl -fsS -X POST "http://127.0.0.1:$PORT/predict" -F model=vitapes-tag-synth-minimal -F "visual=@$V" -F "tactile=@$T" \
+  -F matches=3 >"$WORK/minimal-answer.json"
+$PY - "$WORK/minimal-answer.json" <<'PY'
+import json, sys
+answer = json.load(open(sys.argv[1]))
+result = answer["results"][0]
+assert answer["model"]["name"] == "vitapes-tag-synth-minimal", answer
+assert set(result["predictions"]) == {"category", "hardness", "texture"} and len(result["matches"]) == 3, result
+print("minimal answer:", result["predictions"]["category"][0], "| model", answer["model"])
 PY
 echo "== posting a real grasp (camera, jaw A, jaw B) to the grasp model"
 $PY -m model_export synth --task grasp --out "$WORK/grasp" --n 1 --seed 5 --contacts 1 --test-fraction 0 --workers 1 >/dev/null 2>&1

@@ -120,6 +120,17 @@ def shipped_bundle() -> Path:
 
 
 @pytest.fixture(scope="session")
+def fresh_test_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """400 pairs of 100 unseen instances (seed 4244: used neither for training nor for the model
+    cards' evaluation), shared by the checks of each shipped material model."""
+    from model_export.synth import generate
+
+    out = tmp_path_factory.mktemp("fresh")
+    generate(out, n=400, seed=4244, contacts=4, test_fraction=1.0, workers=2, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
 def gelsight_frames() -> np.ndarray:
     """Genuine GelSight frames shipped by the taxim package: (K, 480, 640, 3) uint8."""
     from model_export.synth import real_frames

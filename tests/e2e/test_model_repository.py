@@ -1,5 +1,5 @@
 """One server, several models, new versions without downtime, through real server processes: the
-shipped repository served at once (material and grasp), requests naming their model; a new
+shipped repository served at once (material, its Minimal size, and grasp), requests naming their model; a new
 version swapped in five times under 16 clients with no request lost and every answer naming the
 version that computed it; a load that fails leaving the served version; unload and load; polling."""
 
@@ -22,6 +22,7 @@ from tests.helpers import ROOT, ServerProcess, proc_status_kib, wait_for
 
 MATERIAL = ROOT / "models" / "vitapes-tag-synth"
 GRASP = ROOT / "models" / "vitapes-grasp-synth"
+MINIMAL = ROOT / "models" / "vitapes-tag-synth-minimal"
 FAST = {  # no probe, no warm-up: the start takes a second or two
     "VITAPES_RUNTIME": "onnxruntime",
     "VITAPES_PRECISION": "fp32",
@@ -64,9 +65,14 @@ def test_the_shipped_repository_is_served_by_one_server(
         states = {m["name"]: (m["state"], m["version"]) for m in listed["models"]}
         assert states["vitapes-tag-synth"][0] == "ready"
         assert states["vitapes-grasp-synth"][0] == "ready"
+        assert states["vitapes-tag-synth-minimal"][0] == "ready"
         assert all(m["memory_bytes"] for m in listed["models"])
         # no model named: the default one
         assert client.predict(*pairs[0]).model.name == "vitapes-tag-synth"
+    with VitapesClient(server.url, model="vitapes-tag-synth-minimal") as small:
+        answer = small.predict(*pairs[0])
+        assert answer.model.name == "vitapes-tag-synth-minimal"
+        assert set(answer.results[0].predictions) == {"category", "hardness", "texture"}
     camera, jaw_a, jaw_b = grasp_pair(grasp_dir)
     with VitapesClient(server.url, model="vitapes-grasp-synth") as grasp:
         answer = grasp.predict(camera, jaw_a, tactile_b=jaw_b, matches=2)
@@ -93,14 +99,33 @@ def test_the_shipped_repository_is_served_by_one_server(
     assert {(m["name"], m["state"]) for m in index} >= {
         ("vitapes-tag-synth", "READY"),
         ("vitapes-grasp-synth", "READY"),
+        ("vitapes-tag-synth-minimal", "READY"),
     }
     # per model: /stats and /metrics
     stats = httpx.get(f"{server.url}/stats").json()
-    assert set(stats["models"]) == {"vitapes-tag-synth", "vitapes-grasp-synth"}
+    assert set(stats["models"]) == {"vitapes-tag-synth", "vitapes-grasp-synth", "vitapes-tag-synth-minimal"}
     assert stats["models"]["vitapes-grasp-synth"]["totals"]["requests"] == 3  # the three predictions above
     metrics = httpx.get(f"{server.url}/metrics").text
     assert 'vitapes_pairs_total{model="vitapes-grasp-synth"}' in metrics
     assert 'vitapes_queue_depth_pairs{model="vitapes-tag-synth"}' in metrics
+
+
+def test_the_minimal_model_serves_alone(
+    start_server: Callable[..., ServerProcess], pairs: list[tuple[bytes, bytes]]
+) -> None:
+    """`VITAPES_MODEL_DIR=models/vitapes-tag-synth-minimal make serve`: the service's own defaults
+    (engine chosen by `auto`, warm-up), real pairs in, the Minimal model's answers out."""
+    server = start_server(VITAPES_MODEL_DIR=str(MINIMAL))
+    with VitapesClient(server.url) as client:
+        described = client.model()
+        assert described["name"] == "vitapes-tag-synth-minimal"
+        assert described["architecture"]["depth"] == 3
+        for visual, tactile in pairs:
+            answer = client.predict(visual, tactile, matches=3)
+            assert answer.model.name == "vitapes-tag-synth-minimal"
+            result = answer.results[0]
+            assert set(result.predictions) == {"category", "hardness", "texture"}
+            assert len(result.matches) == 3
 
 
 def test_five_swaps_under_16_clients_lose_no_request(

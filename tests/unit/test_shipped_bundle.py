@@ -1,4 +1,5 @@
-"""The committed default bundle: it verifies, and it scores what its model card says on fresh data."""
+"""The committed material bundles (the default and its Minimal size): they verify, and they score
+what their model cards say on fresh data."""
 
 from __future__ import annotations
 
@@ -12,7 +13,11 @@ import pytest
 from model_export.data.tag import labels_of, load_pairs, read_split
 from model_export.evaluate import BundleRunner, top1, zero_shot
 from model_export.synth import generate
+from service.settings import DEFAULT_MODEL_DIR
 from vitapes_bundle.bundle import load_bundle
+
+MINIMAL_DIR = DEFAULT_MODEL_DIR.parent / "vitapes-tag-synth-minimal"
+MATERIAL_BUNDLES = pytest.mark.parametrize("bundle_dir", [DEFAULT_MODEL_DIR, MINIMAL_DIR], ids=lambda p: p.name)
 
 # 400 fresh pairs of 100 unseen instances (seed 4244); pairs of one instance are alike, so the
 # instances set the error: about 2.7 points at 92%, and 7 points is over 2.5 of them. (800 pairs of
@@ -25,14 +30,6 @@ MARGIN = 0.07
 # near neighbours: 1.0.0 measured 80.0% here against the card's 91.2% same-sensor (and 68.5% against
 # 66.2% cross-sensor), so the margin is wider: the gap seen plus about 1.5 standard errors.
 ZERO_SHOT_MARGIN = 0.15
-
-
-@pytest.fixture(scope="module")
-def fresh_test_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Unseen instances (a seed used neither for training nor for the model card's evaluation)."""
-    out = tmp_path_factory.mktemp("fresh")
-    generate(out, n=400, seed=4244, contacts=4, test_fraction=1.0, workers=2, progress=False)
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +79,9 @@ def test_shipped_bundle_holds_its_card_on_each_sensor(
 
 
 @pytest.mark.slow
-def test_shipped_bundle_scores_within_margin_of_its_card(shipped_bundle: Path, fresh_test_set: Path) -> None:
-    bundle = load_bundle(shipped_bundle)
+@MATERIAL_BUNDLES
+def test_shipped_bundle_scores_within_margin_of_its_card(bundle_dir: Path, fresh_test_set: Path) -> None:
+    bundle = load_bundle(bundle_dir)
     claimed = bundle.manifest.training.metrics
     items = read_split(fresh_test_set, "test")
     v, t = load_pairs(fresh_test_set, items, bundle.visual_spec.size, cache=False, progress=False)
@@ -94,9 +92,10 @@ def test_shipped_bundle_scores_within_margin_of_its_card(shipped_bundle: Path, f
         assert measured >= claimed[f"{head.name}_top1"] - MARGIN, (head.name, measured, claimed)
 
 
-def test_model_card_reports_the_manifest_metrics(shipped_bundle: Path) -> None:
-    metrics = json.loads((shipped_bundle / "manifest.json").read_text())["training"]["metrics"]
-    card = (shipped_bundle / "MODEL_CARD.md").read_text()
+@MATERIAL_BUNDLES
+def test_model_card_reports_the_manifest_metrics(bundle_dir: Path) -> None:
+    metrics = json.loads((bundle_dir / "manifest.json").read_text())["training"]["metrics"]
+    card = (bundle_dir / "MODEL_CARD.md").read_text()
     for key in (
         "category_top1",
         "hardness_top1",
@@ -136,3 +135,20 @@ def test_the_declared_decoding_meets_the_gate_on_fresh_pairs(shipped_bundle: Pat
     check, _ = check_decode(bundle, fresh_test_set, limit=200, others=False, decode=SCALED, resize=LINEAR)
     assert check.pairs == 200
     assert not check.failures(), check
+
+
+def test_the_minimal_bundle_is_the_papers_smallest_size_of_the_default() -> None:
+    """Minimal (D 384, L 3, h 3) with the default's heads, labels, inputs and sensors, fp32 only, and
+    at least 90% category on its card's evaluation set (issue 23)."""
+    small, default = load_bundle(MINIMAL_DIR), load_bundle(DEFAULT_MODEL_DIR)
+    arch = small.manifest.architecture
+    assert (arch.embed_dim, arch.depth, arch.num_heads) == (384, 3, 3)
+    assert default.manifest.architecture.depth == 6
+    assert [(h.name, h.labels) for h in small.manifest.outputs.heads] == [
+        (h.name, h.labels) for h in default.manifest.outputs.heads
+    ]
+    assert small.manifest.preprocess.tactile_reference
+    assert set(small.sensors) == set(default.sensors)
+    assert not small.manifest.precisions  # fp32 only: its int8 file paid 1.04x and the tree has no room
+    assert small.manifest.training.metrics["category_top1"] >= 0.90
+    assert (MINIMAL_DIR / "model.onnx").stat().st_size < (DEFAULT_MODEL_DIR / "model.onnx").stat().st_size * 0.6
