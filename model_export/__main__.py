@@ -306,6 +306,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         metrics=metrics,
         card=card,
         sensor_frames=frames,
+        half_weights=args.half_weights,
     )
     if args.calib_data:
         report["quantize"] = _quantize(out, args.calib_data, args.eval_data, args.method)
@@ -434,6 +435,12 @@ def add_export(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
         metavar="NAME=IMAGE",
         help="a model trained on difference frames (train --tactile-reference): another sensor's "
         "no-contact frame for the bundle's sensors/ (repeatable; the training sensor's comes along)",
+    )
+    p.add_argument(
+        "--half-weights",
+        action="store_true",
+        help="round the weights to float16 and store them so: half the model.onnx, computed in float32 at "
+        "the same speed; the rounding changes the model slightly, so evaluate the bundle this writes",
     )
     add_quantize_options(p, "--calib-data", required=False)
     p.set_defaults(func=cmd_export)

@@ -245,13 +245,18 @@ def export_bundle(
     metrics: dict[str, float] | None = None,
     card: str | None = None,
     sensor_frames: dict[str, str] | None = None,
+    half_weights: bool = False,
 ) -> tuple[Bundle, dict[str, Any]]:
     """Export, check, and write a complete bundle to `out`; returns the loaded bundle and a report.
-    sensor_frames: as `copy_sensor_frames` wrote them into `out`."""
+    sensor_frames: as `copy_sensor_frames` wrote them into `out`. half_weights: round the model's
+    weights to float16 (in place) and store them so (model_export.half_weights)."""
+    from model_export.half_weights import round_to_half, store_half
     from model_export.references import build_references, unsealed_bundle
 
     out.mkdir(parents=True, exist_ok=True)
+    rounding = round_to_half(model) if half_weights else None
     seconds = export_onnx(model, out / "model.onnx")
+    stored = store_half(out / "model.onnx") if half_weights else None
     diffs = parity(model, out / "model.onnx")
     check_parity(diffs)
     logger.info("exported %s in %.1fs; parity %s", out / "model.onnx", seconds, diffs)
@@ -276,4 +281,5 @@ def export_bundle(
         "parity_max_abs": diffs,
         "onnx_bytes": (out / "model.onnx").stat().st_size,
         "references": len(ids),
+        **({"half_weights": {"rounding_max_abs": rounding, **(stored or {})}} if half_weights else {}),
     }

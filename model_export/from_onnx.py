@@ -24,6 +24,7 @@ import torch
 from onnx import numpy_helper
 
 from model_export.config import ViTaPEsConfig
+from model_export.half_weights import expand_half
 from model_export.model import ViTaPEs
 
 logger = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ def load_bundle_model(bundle: Path) -> tuple[ViTaPEs, dict[str, Any]]:
     manifest = json.loads((bundle / "manifest.json").read_text())
     cfg = config_of(manifest["architecture"], manifest["outputs"]["heads"])
     model = ViTaPEs(cfg)
-    state = onnx_state_dict(onnx.load(str(bundle / "model.onnx")))
+    state = onnx_state_dict(expand_half(onnx.load(str(bundle / "model.onnx"))))  # weights stored half, if so
     expected = set(model.state_dict())
     if set(state) != expected:
         raise ValueError(
@@ -138,6 +139,7 @@ def checkpoint_from_bundle(bundle: Path, out: Path) -> dict[str, Any]:
         "labels": {h["name"]: h["labels"] for h in manifest["outputs"]["heads"]},
         "inputs": inputs,
         "step": manifest.get("training", {}).get("steps", 0),
+        "elapsed_s": manifest.get("training", {}).get("train_seconds", 0),  # a re-export keeps the record
         "source": {
             "bundle": str(bundle),
             "version": manifest["version"],

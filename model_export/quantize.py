@@ -30,6 +30,7 @@ import onnx
 
 from model_export.data.samples import data_sensor, tactile_spec_of
 from model_export.data.tag import TagItem, labels_of, load_pairs, read_split
+from model_export.half_weights import expand_half, float32_path
 from service.engines.base import Engine
 from service.engines.probe import cpu_model
 from vitapes_bundle.bundle import MANIFEST, Bundle, PrecisionCheck, load_bundle, write_manifest
@@ -105,7 +106,7 @@ def quantize_nncf(
 
     logging.getLogger("nncf").setLevel(logging.WARNING)  # it logs every node it leaves in float
     samples = list(_single_pairs(calib))
-    model = onnx.load(str(src))
+    model = expand_half(onnx.load(str(src)))  # NNCF quantises the MatMuls whose weight is an initializer
     no_smoothing = AdvancedQuantizationParameters(smooth_quant_alphas=AdvancedSmoothQuantParameters(matmul=-1))
     quantized = nncf.quantize(
         model,
@@ -138,18 +139,19 @@ def quantize_ort_static(
     keep_float = [
         n.name for n in onnx.load(str(src), load_external_data=False).graph.node if re.fullmatch(FLOAT_PATTERN, n.name)
     ]
-    quantize_static(
-        str(src),
-        str(dst),
-        Reader(),
-        quant_format=QuantFormat.QDQ,
-        op_types_to_quantize=["MatMul"],
-        nodes_to_exclude=keep_float,
-        per_channel=True,
-        reduce_range=reduce_range,
-        activation_type=QuantType.QUInt8 if activation == "u8" else QuantType.QInt8,
-        weight_type=QuantType.QInt8,
-    )
+    with float32_path(src) as float32:
+        quantize_static(
+            str(float32),
+            str(dst),
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            op_types_to_quantize=["MatMul"],
+            nodes_to_exclude=keep_float,
+            per_channel=True,
+            reduce_range=reduce_range,
+            activation_type=QuantType.QUInt8 if activation == "u8" else QuantType.QInt8,
+            weight_type=QuantType.QInt8,
+        )
 
 
 def quantize_ort_dynamic(src: Path, dst: Path) -> None:
@@ -159,14 +161,15 @@ def quantize_ort_dynamic(src: Path, dst: Path) -> None:
     (bench/int8_variants.py; docs/performance.md)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    quantize_dynamic(
-        str(src),
-        str(dst),
-        op_types_to_quantize=["MatMul"],
-        per_channel=False,
-        weight_type=QuantType.QInt8,
-        extra_options={"MatMulConstBOnly": True},
-    )
+    with float32_path(src) as float32:
+        quantize_dynamic(
+            str(float32),
+            str(dst),
+            op_types_to_quantize=["MatMul"],
+            per_channel=False,
+            weight_type=QuantType.QInt8,
+            extra_options={"MatMulConstBOnly": True},
+        )
 
 
 def run_engine(engine: Engine, feeds: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
