@@ -8,10 +8,12 @@ import re
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 
 from model_export.data.tag import labels_of, load_pairs, read_split
 from model_export.evaluate import BundleRunner, top1, zero_shot
+from model_export.half_weights import has_half_weights
 from model_export.synth import generate
 from service.settings import DEFAULT_MODEL_DIR
 from vitapes_bundle.bundle import load_bundle
@@ -138,8 +140,8 @@ def test_the_declared_decoding_meets_the_gate_on_fresh_pairs(shipped_bundle: Pat
 
 
 def test_the_minimal_bundle_is_the_papers_smallest_size_of_the_default() -> None:
-    """Minimal (D 384, L 3, h 3) with the default's heads, labels, inputs and sensors, fp32 only, and
-    at least 90% category on its card's evaluation set (issue 23)."""
+    """Minimal (D 384, L 3, h 3) with the default's heads, labels, inputs and sensors, a verified
+    int8 file, and at least 90% category on its card's evaluation set (issue 23)."""
     small, default = load_bundle(MINIMAL_DIR), load_bundle(DEFAULT_MODEL_DIR)
     arch = small.manifest.architecture
     assert (arch.embed_dim, arch.depth, arch.num_heads) == (384, 3, 3)
@@ -149,6 +151,11 @@ def test_the_minimal_bundle_is_the_papers_smallest_size_of_the_default() -> None
     ]
     assert small.manifest.preprocess.tactile_reference
     assert set(small.sensors) == set(default.sensors)
-    assert not small.manifest.precisions  # fp32 only: its int8 file paid 1.04x and the tree has no room
+    # ONNX Runtime's dynamic int8 file only (it pays on AVX2 CPUs), checked against ONNX Runtime fp32
+    assert [(c.runtime, c.file) for c in small.manifest.precisions["int8"].checks] == [
+        ("onnxruntime", "model.int8.ort-dynamic.onnx")
+    ]
+    assert small.verified("onnxruntime", "int8")
     assert small.manifest.training.metrics["category_top1"] >= 0.90
     assert (MINIMAL_DIR / "model.onnx").stat().st_size < (DEFAULT_MODEL_DIR / "model.onnx").stat().st_size * 0.6
+    assert has_half_weights(onnx.load(str(MINIMAL_DIR / "model.onnx")))  # stored float16, computed in float32
