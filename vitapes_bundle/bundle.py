@@ -119,6 +119,7 @@ class Gate(_Schema):
 
 
 GATE = Gate()
+FLOAT_SLACK = 1e-9  # what float arithmetic adds to a difference of two ratios of pair counts
 
 
 class PrecisionCheck(_Schema):
@@ -180,7 +181,9 @@ def gate_failures(
     if min_cosine < gate.min_cosine:
         out.append(f"min embedding cosine {min_cosine:.4f} < {gate.min_cosine}")
     drop = reference_accuracy[head] - accuracy[head]
-    if drop > gate.max_accuracy_drop:
+    # A drop of exactly the limit passes: one pair in 200 is 0.5 points, and 0.900 - 0.895 is
+    # 0.0050000000000000044 in floating point.
+    if drop > gate.max_accuracy_drop + FLOAT_SLACK:
         out.append(f"{head} accuracy {drop * 100:.2f} points below {reference} (> {gate.max_accuracy_drop * 100})")
     return out
 

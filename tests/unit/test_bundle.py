@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from service.errors import BundleError
-from vitapes_bundle.bundle import load_bundle, sha256_of
+from vitapes_bundle.bundle import gate_failures, load_bundle, sha256_of
 
 
 @pytest.fixture
@@ -177,3 +177,13 @@ def test_a_checked_bilinear_resize_reaches_the_input_specs(bundle_copy: Path) ->
     edit_manifest(bundle_copy, lambda m: m["preprocess"].update(resize="cv2.INTER_LINEAR", decode_check=check))
     bundle = load_bundle(bundle_copy)
     assert (bundle.tactile_spec.decode, bundle.tactile_spec.resize) == ("full", "cv2.INTER_LINEAR")
+
+
+@pytest.mark.parametrize(
+    ("fp32", "int8", "passes"),
+    [(0.900, 0.895, True), (0.9, 0.89, False), (0.934, 0.932, True), (0.5, 0.4949, False)],
+)
+def test_the_accuracy_gate_takes_a_drop_of_exactly_its_limit(fp32: float, int8: float, passes: bool) -> None:
+    """One pair in 200 is 0.5 points, the gate's limit; in floats 0.900 - 0.895 is a hair more."""
+    agreement, accuracy, reference = {"category": 1.0}, {"category": int8}, {"category": fp32}
+    assert (gate_failures(agreement, 1.0, accuracy, reference, "fp32") == []) is passes

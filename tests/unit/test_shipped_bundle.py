@@ -128,6 +128,16 @@ def test_every_verified_precision_meets_the_gate_on_fresh_pairs(shipped_bundle: 
 
 
 @pytest.mark.slow
+def test_the_minimal_models_int8_meets_the_gate_on_fresh_pairs(fresh_test_set: Path) -> None:
+    from model_export.quantize import check_precisions
+
+    bundle = load_bundle(MINIMAL_DIR)
+    int8 = {"onnxruntime": bundle.file_for("int8", "onnxruntime")}  # the one int8 file it ships
+    checks = check_precisions(bundle, int8, fresh_test_set, limit=200, threads=2)
+    assert not checks[("onnxruntime", "int8")].failures(), checks[("onnxruntime", "int8")]
+
+
+@pytest.mark.slow
 def test_the_declared_decoding_meets_the_gate_on_fresh_pairs(shipped_bundle: Path, fresh_test_set: Path) -> None:
     from model_export.decode_check import LINEAR, SCALED, check_decode
 
