@@ -139,7 +139,7 @@ def checkpoint_from_bundle(bundle: Path, out: Path) -> dict[str, Any]:
         "labels": {h["name"]: h["labels"] for h in manifest["outputs"]["heads"]},
         "inputs": inputs,
         "step": manifest.get("training", {}).get("steps", 0),
-        "elapsed_s": manifest.get("training", {}).get("train_seconds", 0),  # a re-export keeps the record
+        "elapsed_s": manifest.get("training", {}).get("train_seconds") or 0,  # a re-export keeps the record
         "source": {
             "bundle": str(bundle),
             "version": manifest["version"],
