@@ -129,3 +129,15 @@ def test_store_half_keeps_a_tensor_float16_cannot_hold(tmp_path: Path) -> None:
     assert report["tensors_half"] == 0
     assert report["bytes_float32"] > 0
     assert not has_half_weights(onnx.load(str(path)))
+
+
+def test_onnx_runtime_folds_the_casts_when_it_loads(half_bundle: tuple[Path, ViTaPEs, dict], tmp_path: Path) -> None:
+    """Why the half file runs at float32 speed: after loading, no Cast and no float16 weight is left."""
+    bundle, _, _ = half_bundle
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC  # constant folding
+    options.optimized_model_filepath = str(tmp_path / "loaded.onnx")
+    ort.InferenceSession(str(bundle / "model.onnx"), options, providers=["CPUExecutionProvider"])
+    loaded = onnx.load(str(tmp_path / "loaded.onnx"))
+    assert not [n for n in loaded.graph.node if n.op_type == "Cast"]
+    assert all(t.data_type != TensorProto.FLOAT16 for t in loaded.graph.initializer)
