@@ -159,7 +159,13 @@ def main() -> None:
     p.add_argument("--calib-pairs", type=int, default=64)
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    from model_export.half_weights import expand_half, has_half_weights
+
     paths = {"fp32": args.bundle / "model.onnx"}
+    proto = onnx.load(str(paths["fp32"]))
+    if has_half_weights(proto):  # the quantisers look for float32 weight initializers
+        paths["fp32"] = args.out / "float32.onnx"
+        onnx.save(expand_half(proto), str(paths["fp32"]))
     if (args.bundle / "model.int8.onnx").exists():
         paths["bundle int8 (NNCF QDQ)"] = args.bundle / "model.int8.onnx"
     arch = json.loads((args.bundle / "manifest.json").read_text())["architecture"]
