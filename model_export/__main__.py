@@ -349,7 +349,7 @@ def add_quantize(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-
 
 
 def cmd_check_precisions(args: argparse.Namespace) -> int:
-    from model_export.quantize import check_precisions, int8_files
+    from model_export.quantize import check_precisions, int8_files, record_checks
     from vitapes_bundle.bundle import load_bundle
 
     bundle = load_bundle(args.bundle)
@@ -362,6 +362,8 @@ def cmd_check_precisions(args: argparse.Namespace) -> int:
         }
         for (runtime, precision), c in checks.items()
     }
+    if args.write:
+        record_checks(Path(args.bundle), checks)
     print(json.dumps(report, indent=2))
     return 1 if any(r["failures"] for r in report.values()) else 0
 
@@ -369,12 +371,18 @@ def cmd_check_precisions(args: argparse.Namespace) -> int:
 def add_check_precisions(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
         "check-precisions",
-        help="measure the bundle's precisions against ONNX Runtime fp32 on another data set (writes nothing)",
+        help="measure the bundle's precisions against ONNX Runtime fp32 on a data set (writes nothing unless --write)",
     )
     p.add_argument("--bundle", required=True)
     p.add_argument("--data", required=True, help="Touch-and-Go style folder; its test split is measured")
     p.add_argument("--pairs", type=int, default=500, help="test pairs, spread over the categories")
     p.add_argument("--threads", type=int, default=0, help="engine threads (0: the runtime's default)")
+    p.add_argument(
+        "--write",
+        action="store_true",
+        help="record these checks in manifest.json `precisions` (each replaces that runtime's check of its "
+        "precision; a combination that passes becomes verified): e.g. OpenVINO fp32 or bf16 measured on this CPU",
+    )
     p.set_defaults(func=cmd_check_precisions)
 
 

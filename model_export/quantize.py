@@ -270,6 +270,30 @@ def check_precisions(
     return checks
 
 
+def record_checks(bundle_dir: Path, checks: dict[tuple[str, str], PrecisionCheck]) -> None:
+    """Write measured checks into manifest.json `precisions` (check-precisions --write): each
+    replaces that runtime's check of its precision, keeping the model file and method the old one
+    named; fp32 and bf16, runtime modes of model.onnx, are added where the manifest has none. int8
+    needs the bundle's int8 file first (`quantize`)."""
+    manifest = json.loads((bundle_dir / MANIFEST).read_text())
+    precisions = manifest.setdefault("precisions", {})
+    for (runtime, precision), check in checks.items():
+        entry = precisions.get(precision)
+        if entry is None:
+            if precision == "int8":
+                continue
+            entry = precisions[precision] = {
+                "file": "model.onnx",
+                "method": f"{precision} as a runtime mode of model.onnx",
+                "checks": [],
+            }
+        old = next((c for c in entry["checks"] if c["runtime"] == runtime), {})
+        new = check.model_copy(update={"file": old.get("file"), "method": old.get("method")})
+        entry["checks"] = [c for c in entry["checks"] if c["runtime"] != runtime] + [new.model_dump()]
+    write_manifest(bundle_dir, manifest)
+    load_bundle(bundle_dir)
+
+
 def quantize_bundle(
     bundle_dir: Path,
     data: Path,

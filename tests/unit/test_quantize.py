@@ -122,3 +122,30 @@ def test_each_engine_agrees_with_fp32(int8_bundle: tuple[Path, dict], runtime: s
     cos = np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
     assert cos.min() > 0.9, cos  # loose: a random tiny model; the real gate is measured on the shipped one
     assert engine.info()["runtime"] == runtime
+
+
+def test_check_precisions_write_records_what_it_measured(
+    int8_bundle: tuple[Path, dict], tiny_bundle: Path, synth_dir: Path, tmp_path: Path
+) -> None:
+    """`check-precisions --write`: a fp32-only bundle gains the OpenVINO fp32 check it measured
+    (verified where it passes); a bundle with int8 gets each runtime's check replaced, its file kept."""
+    from model_export.__main__ import main
+
+    plain = tmp_path / "plain"
+    shutil.copytree(tiny_bundle, plain)
+    main(["check-precisions", "--bundle", str(plain), "--data", str(synth_dir), "--pairs", "8", "--write"])
+    precisions = json.loads((plain / "manifest.json").read_text())["precisions"]
+    assert set(precisions) == {"fp32"} | ({"bf16"} if not cpu_cannot_run("bf16", cpu_flags()) else set())
+    (check,) = precisions["fp32"]["checks"]
+    assert (check["runtime"], check["pairs"], precisions["fp32"]["file"]) == ("openvino", 8, "model.onnx")
+    bundle = load_bundle(plain)
+    assert bundle.verified("openvino", "fp32") == (not bundle.check("openvino", "fp32").failures())
+
+    quantized = tmp_path / "int8"
+    shutil.copytree(int8_bundle[0], quantized)
+    quantize_bundle(quantized, synth_dir, method="ort-dynamic", eval_pairs=24, threads=2)
+    main(["check-precisions", "--bundle", str(quantized), "--data", str(synth_dir), "--pairs", "8", "--write"])
+    int8 = json.loads((quantized / "manifest.json").read_text())["precisions"]["int8"]
+    assert sorted(c["runtime"] for c in int8["checks"]) == ["onnxruntime", "openvino"]
+    assert all(c["pairs"] == 8 for c in int8["checks"])  # measured now: the 24-pair checks are replaced
+    assert load_bundle(quantized).file_for("int8", "onnxruntime") == quantized / ORT_DYNAMIC_FILE
