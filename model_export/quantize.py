@@ -270,6 +270,11 @@ def check_precisions(
     return checks
 
 
+def _runtime_mode(precision: str) -> dict[str, str]:
+    """The manifest entry of a precision that is a runtime mode of model.onnx (fp32, bf16), checks aside."""
+    return {"file": "model.onnx", "method": f"{precision} as a runtime mode of model.onnx"}
+
+
 def record_checks(bundle_dir: Path, checks: dict[tuple[str, str], PrecisionCheck]) -> None:
     """Write measured checks into manifest.json `precisions` (check-precisions --write): each
     replaces that runtime's check of its precision, keeping the model file and method the old one
@@ -282,11 +287,7 @@ def record_checks(bundle_dir: Path, checks: dict[tuple[str, str], PrecisionCheck
         if entry is None:
             if precision == "int8":
                 continue
-            entry = precisions[precision] = {
-                "file": "model.onnx",
-                "method": f"{precision} as a runtime mode of model.onnx",
-                "checks": [],
-            }
+            entry = precisions[precision] = {**_runtime_mode(precision), "checks": []}
         old = next((c for c in entry["checks"] if c["runtime"] == runtime), {})
         new = check.model_copy(update={"file": old.get("file"), "method": old.get("method")})
         entry["checks"] = [c for c in entry["checks"] if c["runtime"] != runtime] + [new.model_dump()]
@@ -329,11 +330,7 @@ def quantize_bundle(
             "checks": [c.model_dump() for (_, p), c in checks.items() if p == "int8"],
         },
         **{
-            p: {
-                "file": "model.onnx",
-                "method": f"{p} as a runtime mode of model.onnx",
-                "checks": [c.model_dump() for (_, q), c in checks.items() if q == p],
-            }
+            p: {**_runtime_mode(p), "checks": [c.model_dump() for (_, q), c in checks.items() if q == p]}
             for p in ("fp32", "bf16")
             if any(q == p for _, q in checks)
         },
