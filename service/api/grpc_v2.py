@@ -32,7 +32,7 @@ from service.api.v2_inputs import InputTensor, check_count, check_outputs, plan,
 from service.serving.dispatch import Caller
 from service.serving.request_path import RequestPath, Steps, Work
 from service.serving.state import AppState, Loaded
-from service.serving.stream import Answers, FrameStream
+from service.serving.stream import Answers, Charge, FrameStream
 
 logger = logging.getLogger(__name__)
 
@@ -129,9 +129,10 @@ class InferenceService:
         """Triton's bidirectional stream: one answer per request, in order, the newest kept under
         backpressure (service/serving/stream.py)."""
         self._check_key(context)
-        out: asyncio.Queue[Any] = asyncio.Queue()
-        window = self.state.settings.stream_window
-        frames: FrameStream[Any, Any] = FrameStream(self._stream_answers(context), out.put, window)
+        out: asyncio.Queue[Any] = asyncio.Queue(maxsize=1)  # answers wait for the client to read them
+        window, budget = self.state.settings.stream_window, self.state.budget
+        charge = Charge(budget, _request_size) if budget is not None else None
+        frames: FrameStream[Any, Any] = FrameStream(self._stream_answers(context), out.put, window, charge)
         reader = asyncio.create_task(self._feed(requests, frames, out))
         try:
             while (answer := await out.get()) is not _END:
@@ -146,9 +147,12 @@ class InferenceService:
         try:
             async for request in requests:
                 frames.put((request, time.monotonic()))
+                await frames.room()  # a client that does not read its answers is not read either
             await frames.close()
         finally:
-            out.put_nowait(_END)
+            task = asyncio.current_task()
+            if task is None or not task.cancelling():  # cancelled: the handler has stopped waiting
+                await out.put(_END)
 
     def _stream_answers(self, context: grpc.aio.ServicerContext) -> Answers[Any, Any]:
         timeout_s = self._caller(context).timeout_s
@@ -211,6 +215,10 @@ class InferenceService:
 
 
 _END = object()  # after a stream's last answer
+
+
+def _request_size(frame: tuple[Any, float]) -> int:
+    return int(frame[0].ByteSize())
 
 
 async def _never() -> None:

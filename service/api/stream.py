@@ -36,7 +36,7 @@ from service.api.schemas import StreamFrame
 from service.serving.dispatch import Caller, priority_of, timeout_s
 from service.serving.request_path import ModelRef, RequestPath
 from service.serving.state import AppState
-from service.serving.stream import Answers, FrameStream
+from service.serving.stream import Answers, Charge, FrameStream
 
 logger = logging.getLogger(__name__)
 
@@ -121,6 +121,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
             ),
             ws.send_json,
             settings.stream_window,
+            Charge(state.budget, _message_size) if state.budget is not None else None,
         )
         await _receive(ws, frames, state)
 
@@ -132,6 +133,7 @@ async def _receive(ws: WebSocket, frames: FrameStream[Message, dict[str, Any]], 
     (the frames received are answered, then the socket is closed: reconnect elsewhere)."""
     try:
         while True:
+            await frames.room()  # a client that does not read its answers is not read either
             message = await ws.receive()
             if message["type"] == "websocket.disconnect":
                 raise WebSocketDisconnect(message.get("code", 1000))
@@ -146,6 +148,10 @@ async def _receive(ws: WebSocket, frames: FrameStream[Message, dict[str, Any]], 
     except BaseException:
         await frames.cancel()
         raise
+
+
+def _message_size(message: Message) -> int:
+    return len(message.data)
 
 
 def _check_key(ws: WebSocket, keys: list[bytes]) -> None:

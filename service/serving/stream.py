@@ -10,6 +10,13 @@ that frame only; the stream goes on.
 
 When the client goes away, `cancel()` withdraws the stream's queued and waiting work from the
 batcher (service/serving/batcher.py: a cancelled request leaves the queue at once).
+
+Memory: a frame's message is charged to the service's memory budget for request bodies
+(service/serving/admission.py) from put() until it is answered, as an HTTP body is, and a frame
+that does not fit is answered dropped. An answered frame lets go of its message at once, while its
+answer waits for the frames before it. A client that sends but does not read its answers is not
+read either once `max_unsent` answers wait for it (`room()`), so the operating system's buffers
+hold it back instead of the server's memory.
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 from service.errors import DeadlineExceeded, DomainError, QueueFull
+from service.serving.admission import BODY_MEMORY_FACTOR, MemoryBudget
 
 logger = logging.getLogger(__name__)
 
@@ -30,6 +38,7 @@ Frame = TypeVar("Frame")  # a message as the transport parsed it
 Answer = TypeVar("Answer")  # what the transport sends back
 
 DROP_ERRORS = (DeadlineExceeded, QueueFull)  # backpressure: dropped, not failed
+MAX_UNSENT = 32  # answers waiting for a client that does not read, before its frames are not read
 
 
 class InternalError(DomainError):
@@ -47,9 +56,18 @@ class Answers(Generic[Frame, Answer]):
     failed: Callable[[Frame, DomainError], Answer]
 
 
+@dataclass(frozen=True)
+class Charge(Generic[Frame]):
+    """What a stream's frames cost the memory budget: BODY_MEMORY_FACTOR x their `size` in bytes."""
+
+    budget: MemoryBudget
+    size: Callable[[Frame], int]
+
+
 @dataclass(eq=False)
 class _Slot(Generic[Frame, Answer]):
-    frame: Frame
+    frame: Frame | None  # None once answered: its message is not needed any more
+    charged: int = 0  # bytes of the memory budget, released when answered
     answer: asyncio.Future[Answer] = field(default_factory=lambda: asyncio.get_running_loop().create_future())
 
 
@@ -57,17 +75,34 @@ class FrameStream(Generic[Frame, Answer]):
     """Feed frames with put(); answers are sent, in order, through `send`."""
 
     def __init__(
-        self, answers: Answers[Frame, Answer], send: Callable[[Answer], Awaitable[None]], window: int = 2
+        self,
+        answers: Answers[Frame, Answer],
+        send: Callable[[Answer], Awaitable[None]],
+        window: int = 2,
+        charge: Charge[Frame] | None = None,
+        max_unsent: int = MAX_UNSENT,
     ) -> None:
-        self.answers, self.window = answers, window
+        self.answers, self.window, self.charge, self.max_unsent = answers, window, charge, max_unsent
         self._send = send
-        self._order: deque[_Slot[Frame, Answer]] = deque()  # every frame not yet answered, in order
+        self._order: deque[_Slot[Frame, Answer]] = deque()  # every frame not yet sent, in order
         self._running: set[asyncio.Task[None]] = set()
         self._waiting: _Slot[Frame, Answer] | None = None
         self._more = asyncio.Event()
+        self._sent = asyncio.Event()
         self._closing = False
         self._sender = asyncio.create_task(self._send_in_order(), name="stream-sender")
         self.received = self.answered = self.dropped = 0
+
+    async def room(self) -> None:
+        """Return once fewer than `max_unsent` answers wait to be sent (or sending has ended): a
+        transport awaits this before it reads the next frame."""
+        while len(self._order) >= self.max_unsent and not self._sender.done():
+            self._sent.clear()
+            waiter = asyncio.ensure_future(self._sent.wait())
+            try:
+                await asyncio.wait((waiter, self._sender), return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                waiter.cancel()
 
     def put(self, frame: Frame) -> None:
         """A new frame: computed now if the window has room, else it takes the waiting slot."""
@@ -75,6 +110,8 @@ class FrameStream(Generic[Frame, Answer]):
         slot: _Slot[Frame, Answer] = _Slot(frame)
         self._order.append(slot)
         self._more.set()
+        if not self._charge(slot):
+            return
         if len(self._running) < self.window:
             self._start(slot)
             return
@@ -93,6 +130,34 @@ class FrameStream(Generic[Frame, Answer]):
         for task in [*self._running, self._sender]:
             task.cancel()
         await asyncio.gather(*self._running, self._sender, return_exceptions=True)
+        for slot in self._order:
+            self._release(slot)
+
+    def _charge(self, slot: _Slot[Frame, Answer]) -> bool:
+        """Charge the frame's message to the memory budget; answer it dropped if it does not fit."""
+        if self.charge is None or slot.frame is None:
+            return True
+        budget, cost = self.charge.budget, self.charge.size(slot.frame) * BODY_MEMORY_FACTOR
+        if budget.try_charge(cost):
+            slot.charged = cost
+            return True
+        self._drop(
+            slot,
+            f"requests in flight hold {budget.used} of the {budget.total} bytes of memory allowed for "
+            "request bodies; send smaller frames or fewer streams",
+        )
+        return False
+
+    def _settle(self, slot: _Slot[Frame, Answer], answer: Answer) -> None:
+        if not slot.answer.done():
+            slot.answer.set_result(answer)
+        self._release(slot)
+
+    def _release(self, slot: _Slot[Frame, Answer]) -> None:
+        slot.frame = None
+        if self.charge is not None and slot.charged:
+            self.charge.budget.release(slot.charged)
+            slot.charged = 0
 
     def _start(self, slot: _Slot[Frame, Answer]) -> None:
         task = asyncio.create_task(self._compute(slot))
@@ -106,33 +171,36 @@ class FrameStream(Generic[Frame, Answer]):
             self._start(slot)
 
     async def _compute(self, slot: _Slot[Frame, Answer]) -> None:
+        frame = slot.frame
+        assert frame is not None  # a slot is computed before it is answered
         try:
-            answer = await self.answers.compute(slot.frame)
+            answer = await self.answers.compute(frame)
         except DROP_ERRORS as exc:
             self._drop(slot, exc.message)
             return
         except DomainError as exc:
-            answer = self.answers.failed(slot.frame, exc)
+            answer = self.answers.failed(frame, exc)
         except asyncio.CancelledError:
             raise
         except Exception:  # a client never sees a stack trace; the log has it
             logger.exception("a stream's frame failed")
-            answer = self.answers.failed(slot.frame, InternalError("the server failed on this frame; see its log"))
-        if not slot.answer.done():
-            slot.answer.set_result(answer)
+            answer = self.answers.failed(frame, InternalError("the server failed on this frame; see its log"))
+        self._settle(slot, answer)
 
     def _drop(self, slot: _Slot[Frame, Answer], reason: str) -> None:
+        if slot.frame is None or slot.answer.done():
+            return  # answered already
         self.dropped += 1
-        if not slot.answer.done():
-            slot.answer.set_result(self.answers.dropped(slot.frame, reason))
+        self._settle(slot, self.answers.dropped(slot.frame, reason))
 
     async def _send_in_order(self) -> None:
         while True:
             while self._order:
                 answer = await self._order[0].answer
-                self._order.popleft()
                 await self._send(answer)
+                self._order.popleft()  # after the send: an answer being sent still counts as unsent
                 self.answered += 1
+                self._sent.set()
             if self._closing:
                 return
             self._more.clear()

@@ -26,8 +26,11 @@ import httpx
 import numpy as np
 import pytest
 import requests
+from websockets.sync.client import connect as ws_connect
 
-from tests.helpers import ROOT, ServerProcess, big_png, open_fds, proc_status_kib
+from service.client import Pair, stream_message
+from service.serving.admission import BODY_MEMORY_FACTOR
+from tests.helpers import ROOT, ServerProcess, big_png, open_fds, proc_status_kib, wait_for
 from tests.support.disk import fill
 
 
@@ -393,3 +396,25 @@ def test_bodies_are_charged_from_their_length_or_as_they_stream(start_server: Ca
     assert never.status_code == 413  # 2 MB would need 6 MB: it could never be admitted
     assert "allows 3000000 for bodies in flight" in never.json()["error"]["message"]
     assert httpx.get(f"{server.url}/stats").json()["admission"]["in_flight_bytes"] == 0
+
+
+def test_stream_frames_are_charged_to_the_memory_budget_until_answered(
+    start_server: Callable[..., ServerProcess], pairs: list[tuple[bytes, bytes]]
+) -> None:
+    """A /stream message costs what a /predict body of its size does: with room for one frame, a
+    burst's frames beyond it are answered dropped (the stream goes on), and every charge comes back."""
+    message = stream_message(0, Pair(*pairs[0]), 3, 1, False, None)
+    room = int(len(message) * BODY_MEMORY_FACTOR * 1.5)
+    server = start_server(VITAPES_MAX_INFLIGHT_BYTES=str(room))
+    with ws_connect(f"ws://127.0.0.1:{server.port}/stream", max_size=None) as ws:
+        for i in range(5):
+            ws.send(stream_message(i, Pair(*pairs[0]), 3, 1, False, None))
+        burst = [json.loads(ws.recv(timeout=60)) for _ in range(5)]
+        assert [a["id"] for a in burst] == list(range(5))
+        assert "results" in burst[0]
+        memory = [a for a in burst if "bytes of memory allowed for request bodies" in a.get("reason", "")]
+        assert memory, burst  # frame 1 arrived while frame 0 held the room
+        ws.send(stream_message(5, Pair(*pairs[0]), 3, 1, False, None))  # alone: it fits again
+        assert "results" in json.loads(ws.recv(timeout=60))
+    assert wait_for(lambda: httpx.get(f"{server.url}/stats").json()["admission"]["in_flight_bytes"] == 0, 10)
+    assert "Traceback" not in server.log()
