@@ -16,10 +16,13 @@ Knows asyncio and numpy only: no HTTP, no ONNX Runtime.
   batch only up to `bulk_pairs_under_realtime` pairs (its realtime pairs counted), taking a larger
   bulk request a part at a time (its answer is put together from the parts in order): the engine
   call a realtime frame waits for, and the one it rides in, stay short.
-- infer runs in a thread pool (ONNX Runtime releases the GIL), `workers` batches at a time.
-- A watchdog: an infer call that has not returned after engine_timeout_s fails its batch with
-  EngineTimeout. Its thread cannot be stopped, so it is abandoned: later batches run in a fresh pool,
-  and `abandoned_calls` (readiness reads it) counts those still running.
+- infer runs in a thread pool (ONNX Runtime releases the GIL), `workers` batches at a time, each
+  holding a slot of `EngineSlots`, which the batchers of several models share, first come first
+  served; the slot is given back when its engine call returns.
+- A watchdog: an infer call that has not returned engine_timeout_s after it started fails its batch
+  with EngineTimeout (waiting for a slot does not count). Its thread cannot be stopped, so it is
+  abandoned with its slot given back: later batches run in a fresh pool, and `abandoned_calls`
+  (readiness reads it) counts those still running.
 """
 
 from __future__ import annotations
@@ -42,6 +45,32 @@ logger = logging.getLogger(__name__)
 
 Arrays = Mapping[str, np.ndarray]
 InferFn = Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]
+
+
+class EngineSlots:
+    """Engine calls that may run at once, shared by the batchers of every model a server serves:
+    the cores are not the models' to split. FIFO (asyncio.Semaphore is fair). Event loop only."""
+
+    def __init__(self, slots: int = 1) -> None:
+        if slots < 1:
+            raise ValueError("an engine needs at least 1 slot")
+        self.slots = slots
+        self.busy = 0
+        self._semaphore = asyncio.Semaphore(slots)
+
+    def widen(self, slots: int) -> None:
+        """At least `slots` slots from now on (a model served with more workers than the others)."""
+        for _ in range(slots - self.slots):
+            self._semaphore.release()
+        self.slots = max(self.slots, slots)
+
+    async def acquire(self) -> None:
+        await self._semaphore.acquire()
+        self.busy += 1
+
+    def release(self) -> None:
+        self.busy -= 1
+        self._semaphore.release()
 
 
 @dataclass(frozen=True)
@@ -147,6 +176,7 @@ class DynamicBatcher:
         max_realtime_pairs: int | None = None,
         bulk_pairs_under_realtime: int | None = None,
         on_batch: Callable[[BatchStats], None] | None = None,
+        slots: EngineSlots | None = None,
     ) -> None:
         if max_batch_size < 1:
             raise ValueError("max_batch_size must be >= 1")
@@ -165,6 +195,7 @@ class DynamicBatcher:
         self.workers = workers
         self.engine_timeout_s = engine_timeout_s
         self._on_batch = on_batch
+        self._slots = slots or EngineSlots(workers)
         # Realtime first: the order in which a batch takes its pairs.
         self._lanes = {
             "realtime": _Lane("realtime", max_realtime_pairs or 2 * max_batch_size),
@@ -188,6 +219,7 @@ class DynamicBatcher:
     # -- life cycle -------------------------------------------------------------------------------
     async def start(self) -> None:
         self._executor = self._new_executor()
+        self._slots.widen(self.workers)  # on the event loop: the slots' semaphore belongs to it
         self._accepting = True
         self._tasks = [asyncio.create_task(self._worker(i), name=f"batcher-{i}") for i in range(self.workers)]
 
@@ -309,9 +341,14 @@ class DynamicBatcher:
     # -- the loop ---------------------------------------------------------------------------------
     async def _worker(self, index: int) -> None:
         while True:
-            batch = await self._next_batch()
+            await self._batch_due()
+            # Taken before the slot is: taking it after, so that the pairs arriving while another
+            # model computes would join it, left the server 80 MB larger after five hot swaps
+            # under 16 clients (tests/e2e/test_model_repository.py), for a cause not found.
+            batch = self._take()
             self._in_flight += 1
             try:
+                await self._engine_slot(batch)
                 await self._run(batch)
             except Exception:  # never let one batch kill the loop
                 logger.exception("batcher worker %d: unexpected error", index)
@@ -319,12 +356,24 @@ class DynamicBatcher:
                 self._in_flight -= 1
                 self._wakeup.set()
 
-    async def _next_batch(self) -> list[_Part]:
+    async def _engine_slot(self, batch: list[_Part]) -> None:
+        """Wait for an engine slot (another model's batch may hold it); a batch whose worker is
+        stopped meanwhile fails instead of leaving its requests waiting."""
+        try:
+            await self._slots.acquire()
+        except asyncio.CancelledError:
+            for p in batch:
+                self._drop(p.pending, None)
+                self._fail(p.pending, NotReady("the service is shutting down"))
+            raise
+
+    async def _batch_due(self) -> None:
+        """Return when the queue's head should be dispatched."""
         while True:
             self._expire_queued()
             wait = self._dispatch_wait()
             if wait is not None and wait <= 0:
-                return self._take()
+                return
             self._wakeup.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._wakeup.wait(), timeout=wait)
@@ -395,13 +444,18 @@ class DynamicBatcher:
         self.overtaken_pairs += sum(p.remaining for p in self._lanes["bulk"].queue if p.enqueued < first)
 
     async def _run(self, batch: list[_Part]) -> None:
+        """Compute a batch; its worker holds an engine slot, which the engine call gives back."""
         started = time.monotonic()
         self._batches += 1
         batch_id = self._batches
         queue_ms = tuple((started - p.pending.enqueued) * 1000 for p in batch)
         total = sum(p.pairs for p in batch)
         names = list(batch[0].pending.inputs)
-        inputs = {n: np.concatenate([p.inputs(n) for p in batch]) for n in names}
+        try:
+            inputs = {n: np.concatenate([p.inputs(n) for p in batch]) for n in names}
+        except BaseException:
+            self._slots.release()
+            raise
         try:
             outputs = await self._call_engine(inputs, total)
             _check_rows(outputs, total)
@@ -430,11 +484,27 @@ class DynamicBatcher:
         return ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="infer", initializer=name_os_thread)
 
     async def _call_engine(self, inputs: dict[str, np.ndarray], pairs: int) -> dict[str, np.ndarray]:
-        call = asyncio.get_running_loop().run_in_executor(self._executor, self._infer, inputs)
+        """The engine call, under the watchdog; the worker's slot is given back when the call
+        returns or when the watchdog abandons it."""
+        given_back = False
+
+        def give_back(_call: object = None) -> None:
+            nonlocal given_back
+            if not given_back:
+                given_back = True
+                self._slots.release()
+
+        try:
+            call = asyncio.get_running_loop().run_in_executor(self._executor, self._infer, inputs)
+        except BaseException:
+            give_back()
+            raise
+        call.add_done_callback(give_back)
         try:
             return await asyncio.wait_for(asyncio.shield(call), self.engine_timeout_s)
         except TimeoutError:
             pass
+        give_back()  # a hung call must not hold up the batches after it
         self.watchdog_timeouts += 1
         self.abandoned_calls += 1
         call.add_done_callback(self._abandoned_call_returned)

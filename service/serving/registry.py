@@ -8,9 +8,10 @@ version is swapped in at once: requests admitted from then on go to it; those ad
 on the old one, which is then stopped and freed. A load that fails leaves the served version in
 place, and the model's slot says why (`/models`, and the load's answer).
 
-The engines share one budget of engine calls (`EngineBudget`): the cores are not the models'
-to split, so on a 2-core machine one engine call runs at a time, with every core, and the models'
-batchers take turns.
+The engines share one set of engine slots (service/serving/batcher.py `EngineSlots`): the cores
+are not the models' to split, so on a 2-core machine one engine call runs at a time, with every
+core, and the models' batchers take turns. There are VITAPES_ENGINE_WORKERS slots, or as many as
+the model served with the most workers has (the probe may choose OpenVINO streams for one).
 """
 
 from __future__ import annotations
@@ -20,18 +21,14 @@ import contextlib
 import ctypes
 import gc
 import logging
-import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
-
-import numpy as np
 
 from service.engines import open_engine
 from service.errors import BundleError, DomainError, LoadFailed, NotReady, UnknownModel
 from service.gallery import open_gallery
-from service.serving.batcher import DynamicBatcher
+from service.serving.batcher import DynamicBatcher, EngineSlots
 from service.serving.metrics import Metrics
 from service.serving.pipeline import Preprocessor
 from service.serving.repository import Entry, model_entry, scan
@@ -72,21 +69,7 @@ class ModelSlot:
         }
 
 
-class EngineBudget:
-    """The engine calls of every model draw from one pool of slots (VITAPES_ENGINE_WORKERS)."""
-
-    def __init__(self, slots: int) -> None:
-        self._slots = threading.BoundedSemaphore(slots)
-
-    def guard(self, infer: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]) -> Any:
-        def guarded(inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-            with self._slots:
-                return infer(inputs)
-
-        return guarded
-
-
-def build(settings: Settings, metrics: Metrics, entry: Entry, budget: EngineBudget) -> Loaded:
+def build(settings: Settings, metrics: Metrics, entry: Entry, slots: EngineSlots) -> Loaded:
     """Verify the bundle, open and warm its engine, and make its batcher, preprocessor and gallery."""
     bundle = with_frames_from(load_bundle(entry.path), settings.sensor_frames)
     if bundle.name != entry.name:
@@ -96,7 +79,7 @@ def build(settings: Settings, metrics: Metrics, entry: Entry, budget: EngineBudg
     gallery = open_gallery(settings, bundle)
     name = bundle.name
     batcher = DynamicBatcher(
-        budget.guard(engine.infer),
+        engine.infer,
         max_batch_size=settings.max_batch_size,
         max_delay_ms=settings.max_delay_ms,
         max_queue_pairs=settings.max_queue_pairs,
@@ -105,6 +88,7 @@ def build(settings: Settings, metrics: Metrics, entry: Entry, budget: EngineBudg
         max_realtime_pairs=settings.max_realtime_pairs or None,
         bulk_pairs_under_realtime=settings.bulk_pairs_under_realtime,
         on_batch=lambda stats: metrics.observe_batch(stats, name),
+        slots=slots,
     )
     preprocessor = Preprocessor(bundle, settings.image_limits(), settings.decode_threads or cores_available())
     metrics.add_model(name)
@@ -134,7 +118,7 @@ class Registry:
         self.settings, self.metrics = settings, metrics
         self.slots: dict[str, ModelSlot] = {}
         self.default = ""
-        self.budget = EngineBudget(settings.engine_workers)
+        self.engine_slots = EngineSlots(settings.engine_workers)
         self.problems: list[str] = []  # of the last repository scan
         self._locks: dict[str, asyncio.Lock] = {}
         self._retiring: set[asyncio.Task[None]] = set()
@@ -213,7 +197,7 @@ class Registry:
             before = _rss()
             started = time.monotonic()
             try:
-                new = await asyncio.to_thread(build, self.settings, self.metrics, entry, self.budget)
+                new = await asyncio.to_thread(build, self.settings, self.metrics, entry, self.engine_slots)
                 await new.batcher.start()
             except Exception as exc:  # a bad bundle, an engine that cannot open: the old one serves on
                 message = exc.message if isinstance(exc, DomainError) else f"{type(exc).__name__}: {exc}"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from service.errors import DeadlineExceeded, EngineFailed, NotReady, QueueFull
-from service.serving.batcher import BatchStats, DynamicBatcher
+from service.serving.batcher import BatchStats, DynamicBatcher, EngineSlots
 
 
 class FakeEngine:
@@ -284,6 +284,58 @@ async def test_an_abandoned_call_that_returns_is_no_longer_counted() -> None:
         await asyncio.sleep(0.02)
     assert b.abandoned_calls == 0
     await b.stop(1)
+
+
+async def test_models_sharing_the_engine_take_turns_without_the_wait_counting_for_the_watchdog() -> None:
+    """Batcher B waits for the slot A's long call holds: that wait is not B's engine time."""
+    slots = EngineSlots(1)
+    a_engine, b_engine = FakeEngine(delay_s=0.5), FakeEngine()
+    a = DynamicBatcher(a_engine, max_batch_size=4, slots=slots)  # type: ignore[arg-type]
+    b = DynamicBatcher(b_engine, max_batch_size=4, engine_timeout_s=0.3, slots=slots)  # type: ignore[arg-type]
+    await a.start()
+    await b.start()
+    a_call = asyncio.ensure_future(a.submit(req(1.0), timeout_s=5))
+    await asyncio.sleep(0.05)  # A's call holds the only slot
+    assert slots.busy == 1
+    answers = await asyncio.gather(*(b.submit(req(float(i)), timeout_s=5) for i in range(3)))
+    assert [r.outputs["y"].tolist() for r in answers] == [[[0.0]], [[2.0]], [[4.0]]]
+    assert sorted(x for batch in b_engine.batches for x in batch) == [0.0, 1.0, 2.0]
+    assert b.watchdog_timeouts == 0
+    await a_call
+    assert slots.busy == 0
+    await a.stop()
+    await b.stop()
+
+
+async def test_a_batcher_with_more_workers_widens_the_shared_slots() -> None:
+    slots = EngineSlots(1)
+    engine = FakeEngine(delay_s=0.2)
+    b = DynamicBatcher(engine, max_batch_size=1, max_queue_pairs=4, workers=2, slots=slots)  # type: ignore[arg-type]
+    await b.start()
+    assert slots.slots == 2
+    start = time.monotonic()
+    await asyncio.gather(b.submit(req(1.0), timeout_s=5), b.submit(req(2.0), timeout_s=5))
+    assert time.monotonic() - start < 0.35  # the two calls ran at once
+    await b.stop()
+
+
+async def test_a_hung_call_gives_its_shared_slot_back_when_the_watchdog_abandons_it() -> None:
+    slots = EngineSlots(1)
+    hang = threading.Event()
+    e = FakeEngine()
+    e.gate = hang
+    b = DynamicBatcher(e, max_batch_size=4, engine_timeout_s=0.1, slots=slots)  # type: ignore[arg-type]
+    await b.start()
+    with pytest.raises(EngineFailed, match="watchdog"):
+        await b.submit(req(1.0), timeout_s=5)
+    assert slots.busy == 0
+    hang.set()
+    for _ in range(100):
+        if b.abandoned_calls == 0:
+            break
+        await asyncio.sleep(0.02)
+    assert slots.busy == 0  # given back once, not again when the thread returned
+    await b.stop()
 
 
 def test_watchdog_timeout_is_validated() -> None:
