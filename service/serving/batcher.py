@@ -362,9 +362,10 @@ class DynamicBatcher:
         try:
             await self._slots.acquire()
         except asyncio.CancelledError:
+            stopped = NotReady("the service is shutting down")
             for p in batch:
-                self._drop(p.pending, None)
-                self._fail(p.pending, NotReady("the service is shutting down"))
+                self._drop(p.pending, stopped)  # the rest of a split request, if queued
+                self._fail(p.pending, stopped)
             raise
 
     async def _batch_due(self) -> None:
@@ -466,7 +467,7 @@ class DynamicBatcher:
                 logger.exception("inference failed for a batch of %d pairs", total)
             err = exc if isinstance(exc, EngineFailed) else EngineFailed(f"inference failed: {type(exc).__name__}")
             for p in batch:
-                self._drop(p.pending, None)  # the rest of a split request is not computed either
+                self._drop(p.pending, err)  # the rest of a split request is not computed either
                 self._fail(p.pending, err)
             self._report(BatchStats(total, len(batch), queue_ms, (time.monotonic() - started) * 1000, False))
             return

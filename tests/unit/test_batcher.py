@@ -413,6 +413,17 @@ async def test_while_a_control_loop_streams_a_bulk_request_is_computed_a_part_at
     await b.stop()
 
 
+async def test_a_split_request_whose_first_part_fails_fails_with_the_engines_error() -> None:
+    e = FakeEngine()
+    b = await make(e, max_batch_size=8, max_delay_ms=0, bulk_pairs_under_realtime=1)
+    await b.submit(req(0.5), 5, priority="realtime")  # a control loop is streaming
+    e.fail = True
+    with pytest.raises(EngineFailed, match="inference failed"):
+        await b.submit(req(1.0, 2.0, 3.0), 5)  # its rest is not computed, and it is not cancelled
+    assert b.queued_pairs == 0
+    await b.stop()
+
+
 async def test_a_split_request_whose_caller_leaves_is_not_computed_further() -> None:
     e = FakeEngine()
     e.gate = threading.Event()
