@@ -15,8 +15,8 @@ Memory: a frame's message is charged to the service's memory budget for request 
 (service/serving/admission.py) from put() until it is answered, as an HTTP body is, and a frame
 that does not fit is answered dropped. An answered frame lets go of its message at once, while its
 answer waits for the frames before it. A client that sends but does not read its answers is not
-read either once `max_unsent` answers wait for it (`room()`), so the operating system's buffers
-hold it back instead of the server's memory.
+read either once `max_unsent` of its frames wait to be answered or sent (`room()`), so the
+operating system's buffers hold it back instead of the server's memory.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ Frame = TypeVar("Frame")  # a message as the transport parsed it
 Answer = TypeVar("Answer")  # what the transport sends back
 
 DROP_ERRORS = (DeadlineExceeded, QueueFull)  # backpressure: dropped, not failed
-MAX_UNSENT = 32  # answers waiting for a client that does not read, before its frames are not read
+MAX_UNSENT = 32  # frames not yet sent back to a client, before its next frames are not read
 
 
 class InternalError(DomainError):
