@@ -18,7 +18,7 @@ Knows asyncio and numpy only: no HTTP, no ONNX Runtime.
   call a realtime frame waits for, and the one it rides in, stay short.
 - infer runs in a thread pool (ONNX Runtime releases the GIL), `workers` batches at a time, each
   holding a slot of `EngineSlots`, which the batchers of several models share, first come first
-  served; the slot is given back when its engine call returns.
+  served; the slot is held from the engine call until the batch is answered.
 - A watchdog: an infer call that has not returned engine_timeout_s after it started fails its batch
   with EngineTimeout (waiting for a slot does not count). Its thread cannot be stopped, so it is
   abandoned with its slot given back: later batches run in a fresh pool, and `abandoned_calls`
@@ -349,7 +349,10 @@ class DynamicBatcher:
             self._in_flight += 1
             try:
                 await self._engine_slot(batch)
-                await self._run(batch)
+                try:
+                    await self._run(batch)
+                finally:
+                    self._slots.release()  # a call the watchdog abandoned gives it back too
             except Exception:  # never let one batch kill the loop
                 logger.exception("batcher worker %d: unexpected error", index)
             finally:
@@ -445,18 +448,14 @@ class DynamicBatcher:
         self.overtaken_pairs += sum(p.remaining for p in self._lanes["bulk"].queue if p.enqueued < first)
 
     async def _run(self, batch: list[_Part]) -> None:
-        """Compute a batch; its worker holds an engine slot, which the engine call gives back."""
+        """Compute a batch; its worker holds an engine slot meanwhile."""
         started = time.monotonic()
         self._batches += 1
         batch_id = self._batches
         queue_ms = tuple((started - p.pending.enqueued) * 1000 for p in batch)
         total = sum(p.pairs for p in batch)
         names = list(batch[0].pending.inputs)
-        try:
-            inputs = {n: np.concatenate([p.inputs(n) for p in batch]) for n in names}
-        except BaseException:
-            self._slots.release()
-            raise
+        inputs = {n: np.concatenate([p.inputs(n) for p in batch]) for n in names}
         try:
             outputs = await self._call_engine(inputs, total)
             _check_rows(outputs, total)
@@ -485,27 +484,11 @@ class DynamicBatcher:
         return ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="infer", initializer=name_os_thread)
 
     async def _call_engine(self, inputs: dict[str, np.ndarray], pairs: int) -> dict[str, np.ndarray]:
-        """The engine call, under the watchdog; the worker's slot is given back when the call
-        returns or when the watchdog abandons it."""
-        given_back = False
-
-        def give_back(_call: object = None) -> None:
-            nonlocal given_back
-            if not given_back:
-                given_back = True
-                self._slots.release()
-
-        try:
-            call = asyncio.get_running_loop().run_in_executor(self._executor, self._infer, inputs)
-        except BaseException:
-            give_back()
-            raise
-        call.add_done_callback(give_back)
+        call = asyncio.get_running_loop().run_in_executor(self._executor, self._infer, inputs)
         try:
             return await asyncio.wait_for(asyncio.shield(call), self.engine_timeout_s)
         except TimeoutError:
             pass
-        give_back()  # a hung call must not hold up the batches after it
         self.watchdog_timeouts += 1
         self.abandoned_calls += 1
         call.add_done_callback(self._abandoned_call_returned)
