@@ -158,9 +158,15 @@ def quantize_ort_dynamic(src: Path, dst: Path) -> None:
     """Weights int8 ahead of time, activations quantised per call: no calibration data. Only the
     MatMuls with a constant (weight) operand: the attention's activation x activation MatMuls stay
     float, which kept the embeddings closest to fp32 and ran fastest on an AVX2-only CPU
-    (bench/int8_variants.py; docs/performance.md)."""
+    (bench/int8_variants.py; docs/performance.md). The stem's MatMuls stay float too, as in the
+    static files (FLOAT_PATTERN; the patch embeddings are Convs, float here anyway): quantised, they
+    alone took the Minimal 1.2.0's minimum embedding cosine below the gate (0.989; 0.99996 with
+    them in float), and keeping them cost no speed measured at batch 8."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    keep_float = [
+        n.name for n in onnx.load(str(src), load_external_data=False).graph.node if re.fullmatch(FLOAT_PATTERN, n.name)
+    ]
     with float32_path(src) as float32:
         quantize_dynamic(
             str(float32),
@@ -168,6 +174,7 @@ def quantize_ort_dynamic(src: Path, dst: Path) -> None:
             op_types_to_quantize=["MatMul"],
             per_channel=False,
             weight_type=QuantType.QInt8,
+            nodes_to_exclude=keep_float,
             extra_options={"MatMulConstBOnly": True},
         )
 

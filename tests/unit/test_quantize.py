@@ -71,8 +71,13 @@ def test_ort_dynamic_adds_onnxruntimes_own_int8_file(
     bundle = load_bundle(folder)
     assert bundle.file_for("int8", "onnxruntime") == folder / ORT_DYNAMIC_FILE
     assert bundle.file_for("int8", "openvino") == folder / INT8_FILE
-    ops = {n.op_type for n in onnx.load(str(folder / ORT_DYNAMIC_FILE)).graph.node}
+    nodes = onnx.load(str(folder / ORT_DYNAMIC_FILE)).graph.node
+    ops = {n.op_type for n in nodes}
     assert "DynamicQuantizeLinear" in ops or "DynamicQuantizeMatMul" in ops, ops
+    # the stem's MatMuls stay float, as in the static file (FLOAT_PATTERN)
+    stem = {n.name: n.op_type for n in nodes if "/stem/" in n.name and "MatMul" in n.op_type}
+    assert stem, "the tiny model should have a stem"
+    assert set(stem.values()) == {"MatMul"}, stem
 
 
 def test_the_float_scope_stays_float(int8_bundle: tuple[Path, dict]) -> None:
