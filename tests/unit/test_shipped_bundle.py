@@ -138,20 +138,22 @@ def test_the_minimal_models_int8_meets_the_gate_on_fresh_pairs(fresh_test_set: P
 
 
 @pytest.mark.slow
-def test_the_declared_decoding_meets_the_gate_on_fresh_pairs(shipped_bundle: Path, fresh_test_set: Path) -> None:
+@MATERIAL_BUNDLES
+def test_the_declared_decoding_meets_the_gate_on_fresh_pairs(bundle_dir: Path, fresh_test_set: Path) -> None:
     from model_export.decode_check import LINEAR, SCALED, check_decode
 
-    bundle = load_bundle(shipped_bundle)
+    bundle = load_bundle(bundle_dir)
     served = (bundle.manifest.preprocess.decode, bundle.manifest.preprocess.resize)
-    assert served == (SCALED, LINEAR)  # the card's "Decoding" section
+    assert served == (SCALED, LINEAR)  # each card's "Decoding" section
     check, _ = check_decode(bundle, fresh_test_set, limit=200, others=False, decode=SCALED, resize=LINEAR)
     assert check.pairs == 200
     assert not check.failures(), check
 
 
 def test_the_minimal_bundle_is_the_papers_smallest_size_of_the_default() -> None:
-    """Minimal (D 384, L 3, h 3) with the default's heads, labels, inputs and sensors, a verified
-    int8 file, and at least 90% category on its card's evaluation set (issue 23)."""
+    """Minimal (D 384, L 3, h 3), trained from scratch, with the default's heads, labels, inputs
+    and sensors, a verified int8 file, and at least 90% category on its card's evaluation set and
+    85% on GelSight Mini frames (issue 23)."""
     small, default = load_bundle(MINIMAL_DIR), load_bundle(DEFAULT_MODEL_DIR)
     arch = small.manifest.architecture
     assert (arch.embed_dim, arch.depth, arch.num_heads) == (384, 3, 3)
@@ -166,6 +168,11 @@ def test_the_minimal_bundle_is_the_papers_smallest_size_of_the_default() -> None
         ("onnxruntime", "model.int8.ort-dynamic.onnx")
     ]
     assert small.verified("onnxruntime", "int8")
+    # the stem's MatMuls in float: quantised, they missed the gate for 1.2.0 (its card, Precisions)
+    int8 = onnx.load(str(small.file_for("int8", "onnxruntime"))).graph.node
+    assert {n.op_type for n in int8 if n.name.startswith("/model/stem/") and "MatMul" in n.op_type} == {"MatMul"}
     assert small.manifest.training.metrics["category_top1"] >= 0.90
+    assert small.manifest.training.metrics["cross_sensor_category_top1"] >= 0.85
+    assert small.manifest.training.steps == 1500  # from scratch (models/SCALING.md), not a 200-step fine-tune
     assert (MINIMAL_DIR / "model.onnx").stat().st_size < (DEFAULT_MODEL_DIR / "model.onnx").stat().st_size * 0.6
     assert has_half_weights(onnx.load(str(MINIMAL_DIR / "model.onnx")))  # stored float16, computed in float32
