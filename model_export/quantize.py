@@ -161,7 +161,7 @@ def quantize_ort_dynamic(src: Path, dst: Path) -> None:
     (bench/int8_variants.py; docs/performance.md). The stem's MatMuls stay float too, as in the
     static files (FLOAT_PATTERN; the patch embeddings are Convs, float here anyway): quantised, they
     alone took the Minimal 1.2.0's minimum embedding cosine below the gate (0.989; 0.99996 with
-    them in float), and keeping them cost no speed measured at batch 8."""
+    them in float), for 3-10% of its int8 pairs/s at batch 8 on a Zen 3 (its card, Speed)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     keep_float = [
