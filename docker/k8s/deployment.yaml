@@ -80,7 +80,9 @@ spec:
               value: "5"
             - name: VITAPES_MAX_CONNECTIONS
               value: "1024"
-          # Measured (docs/api.md, "Heavy and hostile load"): a warmed-up replica holds about 0.3 GiB;
+          # Measured (docs/api.md, "Heavy and hostile load"): a warmed-up replica of one model held
+          # about 0.3 GiB; with the repository's three models, probed and warmed, 0.45 GiB (464
+          # MiB resident after 16 pairs, 491 MiB at its peak during start-up; 2026-12-22, 2-core Zen 3).
           # 40 concurrent 52 MB bodies peaked at footprint + 0.3 GiB with a 512 MiB budget. The
           # budget for bodies in flight (VITAPES_MAX_INFLIGHT_BYTES, unset) derives from this limit:
           # 2 GiB less 768 MiB for the runtime = 1.25 GiB, so the peak stays under the limit.
