@@ -17,7 +17,6 @@ import json
 import logging
 import os
 import platform
-import statistics
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -38,14 +37,19 @@ THROUGHPUT_STREAMS = 2  # OpenVINO's THROUGHPUT variant in the probe: batches in
 LATENCY_SLACK = 1.2  # batch-1 latency may be this much above the best one
 BATCH1_CALLS = 5  # timed calls per size, after one untimed call (allocation, kernel choice)
 MAX_BATCH_CALLS = 3
+# Each figure is the fastest of its calls, not their median: the combinations are timed one after
+# another, so a burst of other work on the machine (a training run, a test suite) slows whichever
+# is being timed; its fastest call is the one least disturbed. With the median, a probe under load
+# once kept int8 out as "too slow at batch 1", and the cache kept that choice.
+TIMING = "fastest of the calls"  # in the cache key: tables timed otherwise are measured again
 
 
 @dataclass(frozen=True)
 class Measurement:
     runtime: str
     precision: str
-    batch1_ms: float  # median latency of one pair, one call at a time (what a lone client waits)
-    max_batch_pairs_per_s: float  # median throughput at the max batch, `streams` calls in flight
+    batch1_ms: float  # latency of one pair, one call at a time (what a lone client waits), fastest call
+    max_batch_pairs_per_s: float  # throughput at the max batch, `streams` calls in flight, fastest round
     streams: int = 1  # batches in flight: OpenVINO's THROUGHPUT streams when > 1
 
     @property
@@ -98,6 +102,7 @@ def cache_key(settings: Settings, bundle: Bundle) -> dict[str, Any]:
         "max_batch_size": settings.max_batch_size,
         "intra_op_threads": settings.intra_op_threads,
         "engine_workers": settings.engine_workers,
+        "timing": TIMING,
     }
 
 
@@ -143,37 +148,38 @@ def _inputs(bundle: Bundle, batch: int) -> dict[str, np.ndarray]:
     return {k: rng.standard_normal((batch, *t.shape), dtype=np.float32) for k, t in bundle.signature.inputs.items()}
 
 
-def _median_s(engine: Engine, inputs: dict[str, np.ndarray], calls: int) -> float:
+def _fastest_s(engine: Engine, inputs: dict[str, np.ndarray], calls: int) -> float:
+    """Seconds of the fastest of `calls` calls (why the fastest: BATCH1_CALLS's comment)."""
     engine.infer(inputs)  # untimed: first-call allocations and kernel choice
     times = []
     for _ in range(calls):
         start = time.perf_counter()
         engine.infer(inputs)
         times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return min(times)
 
 
-def _concurrent_median_s(engine: Engine, inputs: dict[str, np.ndarray], calls: int, streams: int) -> float:
-    """Seconds per round of `streams` calls in flight at once (the batcher's workers), median of `calls`."""
+def _concurrent_fastest_s(engine: Engine, inputs: dict[str, np.ndarray], calls: int, streams: int) -> float:
+    """Seconds per round of `streams` calls in flight at once (the batcher's workers), fastest of `calls`."""
     with ThreadPoolExecutor(streams) as pool:
-        list(pool.map(lambda _: engine.infer(inputs), range(streams)))  # untimed, as in _median_s
+        list(pool.map(lambda _: engine.infer(inputs), range(streams)))  # untimed, as in _fastest_s
         times = []
         for _ in range(calls):
             start = time.perf_counter()
             list(pool.map(lambda _: engine.infer(inputs), range(streams)))
             times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return min(times)
 
 
 def measure(
     engine: Engine, runtime: str, precision: str, bundle: Bundle, max_batch: int, streams: int = 1
 ) -> Measurement:
-    batch1 = _median_s(engine, _inputs(bundle, 1), BATCH1_CALLS)
+    batch1 = _fastest_s(engine, _inputs(bundle, 1), BATCH1_CALLS)
     inputs = _inputs(bundle, max_batch)
     if streams == 1:
-        full = _median_s(engine, inputs, MAX_BATCH_CALLS)
+        full = _fastest_s(engine, inputs, MAX_BATCH_CALLS)
     else:
-        full = _concurrent_median_s(engine, inputs, MAX_BATCH_CALLS, streams)
+        full = _concurrent_fastest_s(engine, inputs, MAX_BATCH_CALLS, streams)
     return Measurement(runtime, precision, round(batch1 * 1000, 2), round(streams * max_batch / full, 2), streams)
 
 

@@ -192,3 +192,37 @@ def test_streams_are_timed_with_that_many_batches_in_flight(bundle: Bundle) -> N
     assert 45 < one.batch1_ms < 80
     assert 45 < two.batch1_ms < 80  # a lone client's call, one at a time
     assert 1.6 < two.max_batch_pairs_per_s / one.max_batch_pairs_per_s < 2.2  # two calls overlap
+
+
+class ScriptedEngine:
+    """Each call takes the next of `seconds` on a fake clock: a machine busy with other work for
+    most of the probe, and free for one call of each size."""
+
+    def __init__(self, seconds: list[float], clock: list[float]) -> None:
+        self.seconds, self.clock = iter(seconds), clock
+
+    def infer(self, _inputs: dict[str, Any]) -> dict[str, Any]:
+        self.clock[0] += next(self.seconds)
+        return {}
+
+
+def test_a_burst_of_load_during_the_probe_does_not_make_an_engine_look_slow(
+    bundle: Bundle, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    clock = [0.0]
+    monkeypatch.setattr("service.engines.probe.time.perf_counter", lambda: clock[0])
+    batch1 = [0.5, 0.08, 0.01, 0.09, 0.07, 0.08]  # one untimed call, then BATCH1_CALLS timed ones
+    full = [0.9, 0.4, 0.1, 0.3]  # one untimed, then MAX_BATCH_CALLS
+    assert len(batch1) == 1 + probe.BATCH1_CALLS
+    assert len(full) == 1 + probe.MAX_BATCH_CALLS
+    got = probe.measure(ScriptedEngine(batch1 + full, clock), "onnxruntime", "int8", bundle, 4)  # type: ignore[arg-type]
+    assert got.batch1_ms == 10.0  # the undisturbed call, not the median's 80 ms
+    assert got.max_batch_pairs_per_s == 40.0  # 4 pairs in the fastest round, 0.1 s
+
+
+def test_a_table_timed_another_way_is_measured_again(bundle: Bundle, tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path)
+    key = cache_key(settings, bundle)
+    assert key["timing"] == probe.TIMING
+    write_cache(settings, {**key, "timing": "median of the calls"}, [m("onnxruntime", "fp32", 80.0, 10.0)])
+    assert read_cache(settings, key) is None
