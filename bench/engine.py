@@ -15,7 +15,8 @@ agreement per head and the minimum embedding cosine against ONNX Runtime fp32.
 `--bundle` may be given more than once (model sizes side by side, models/SCALING.md): every
 bundle's rows are timed in the same interleaved loop, each on its own preprocessed pairs, and named
 `<bundle name> <engine>`; agreement and the `x ORT fp32` ratio are against that bundle's own ONNX
-Runtime fp32 row.
+Runtime fp32 row. `--runtimes onnxruntime` times ONNX Runtime's rows alone: fewer engines loaded and
+interleaved, for a comparison of what an AVX2 CPU serves.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from vitapes_bundle.preprocess import preprocess_image
 
 Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray]]
 CPU = ["CPUExecutionProvider"]
+RUNTIMES = frozenset({"onnxruntime", "openvino"})
 
 
 def engine_runner(engine: Engine) -> Runner:
@@ -61,17 +63,20 @@ def concurrent_runner(engine: Engine, calls: int) -> Runner:
     return run
 
 
-def service_runners(bundle: Bundle, threads: int, max_batch: int, explore: bool) -> dict[str, Runner]:
+def service_runners(
+    bundle: Bundle, threads: int, max_batch: int, explore: bool, runtimes: frozenset[str] = RUNTIMES
+) -> dict[str, Runner]:
+    """The service's engines of `runtimes`; ONNX Runtime fp32 always, as every ratio's reference."""
     has_int8 = "int8" in bundle.manifest.precisions
     runners = {"onnxruntime fp32": engine_runner(OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", CPU, threads))}
-    if has_int8:
+    if has_int8 and "onnxruntime" in runtimes:
         ort_int8 = bundle.file_for("int8", "onnxruntime")
         runners["onnxruntime int8"] = engine_runner(OnnxRuntimeEngine(bundle, ort_int8, "int8", CPU, threads))
-    if explore:
+    if explore and "onnxruntime" in runtimes:
         spinning = OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", CPU, threads)
         _allow_spinning(spinning, bundle, threads)
         runners["onnxruntime fp32, spinning threads"] = engine_runner(spinning)
-    if openvino_installed():
+    if "openvino" in runtimes and openvino_installed():
         from service.engines.openvino_engine import OpenVinoEngine
 
         for precision in ("fp32", "bf16", "int8"):
@@ -303,10 +308,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=15)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--pairs", type=int, default=32, help="real pairs for the agreement figures")
+    p.add_argument(
+        "--runtimes",
+        default="onnxruntime,openvino",
+        help="the runtimes whose rows are timed (ONNX Runtime fp32 always is): fewer engines, a shorter run",
+    )
     args = p.parse_args(argv)
     if len(args.bundle) > 1 and (args.checkpoint or args.torch_random or args.gpu):
         p.error("--checkpoint, --torch-random and --gpu time one bundle: give --bundle once")
     batches = sorted({int(b) for b in args.batches.split(",")})
+    args.runtimes = frozenset(r.strip() for r in args.runtimes.split(","))
+    if not args.runtimes <= RUNTIMES:
+        p.error(f"--runtimes: each of {sorted(RUNTIMES)}, got {sorted(args.runtimes - RUNTIMES)}")
     timed = [_bundle_runners(path, args, batches, prefixed=len(args.bundle) > 1) for path in args.bundle]
     names = [bundle.manifest.name for bundle, *_ in timed]
     if len(set(names)) < len(names):
@@ -328,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         "bundles": args.bundle,
         "threads": args.threads,
         "repeats": args.repeats,
+        "runtimes": sorted(args.runtimes),
         "rows": rows,
         "gflop_per_pair": {b.manifest.name: round(flops_per_pair(b) / 1e9, 2) for b, *_ in timed},
     }
@@ -342,7 +356,11 @@ def _bundle_runners(
 ) -> tuple[Bundle, dict[str, Runner], np.ndarray, np.ndarray, str]:
     bundle = load_bundle(path)
     v, t = real_inputs(bundle, Path(args.images), max(args.pairs, max(batches)))
-    runners = gpu_runners(bundle) if args.gpu else service_runners(bundle, args.threads, max(batches), args.explore)
+    runners = (
+        gpu_runners(bundle)
+        if args.gpu
+        else service_runners(bundle, args.threads, max(batches), args.explore, args.runtimes)
+    )
     if args.checkpoint or args.torch_random:
         runners.update(torch_runners(bundle, args.threads, Path(args.checkpoint) if args.checkpoint else None))
     prefix = f"{bundle.manifest.name} " if prefixed else ""
