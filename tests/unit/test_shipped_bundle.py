@@ -26,7 +26,7 @@ MATERIAL_BUNDLES = pytest.mark.parametrize("bundle_dir", [DEFAULT_MODEL_DIR, MIN
 # 200 instances halved the error and took 140 s of this suite on a 2-core first-generation EPYC.) A set
 # of 200 pairs (50 instances, seed 4242) was too small to tell: 1.0.0 scored 88.5% category there and
 # 1.1.0 85.5%, against 94.4% and 92.1% on the 800 (the card's 500 evaluation pairs: 94.8% and 95.2%;
-# 1.1.1: 93.5% on the 800, 95.6% there).
+# 1.1.1: 93.5% on the 800, 95.6% there; 1.2.0: 93.9% and 96.2%).
 MARGIN = 0.07
 # Zero-shot against 200 fresh references (10 per category; the card's figures use 500) finds fewer
 # near neighbours: 1.0.0 measured 80.0% here against the card's 91.2% same-sensor (and 68.5% against
