@@ -45,11 +45,16 @@ def test_predict_json_and_multipart_with_real_files(
     m = httpx.post(f"{shared_server.url}/predict", files=files, timeout=60)  # multipart: the client sends JSON
     assert m.status_code == 200, m.text
     # The same pair alone (batch 1) and among three (batch 3): the same labels in the same order; the
-    # scores agree to the engine's batch-size numerics (int8/bf16 kernels differ per shape).
+    # scores agree to the engine's batch-size numerics (int8/bf16 kernels differ per shape). ONNX
+    # Runtime's dynamic int8 file quantises each call's activations with one scale for the whole batch,
+    # so there a pair's scores move with its neighbours (the default's card, Precisions): 7.6e-3 for
+    # this pair, whose top two categories are close (1.2.0, on an AVX2 Zen 3).
     alone, among = m.json()["results"][0]["predictions"], results[1].predictions
+    served_file = httpx.get(f"{shared_server.url}/model").json()["engine"]["model_file"]
+    atol = 2e-2 if served_file.endswith(".ort-dynamic.onnx") else 2e-3
     for head, ranked in among.items():
         assert [p["label"] for p in alone[head]] == [p.label for p in ranked], head
-        np.testing.assert_allclose([p["score"] for p in alone[head]], [p.score for p in ranked], atol=2e-3)
+        np.testing.assert_allclose([p["score"] for p in alone[head]], [p.score for p in ranked], atol=atol)
 
 
 def test_default_engine_agrees_with_onnxruntime_run_independently(
