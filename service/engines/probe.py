@@ -149,7 +149,7 @@ def _inputs(bundle: Bundle, batch: int) -> dict[str, np.ndarray]:
 
 
 def _fastest_s(engine: Engine, inputs: dict[str, np.ndarray], calls: int) -> float:
-    """Seconds of the fastest of `calls` calls (why the fastest: BATCH1_CALLS's comment)."""
+    """Seconds of the fastest of `calls` calls (why the fastest: the comment on TIMING)."""
     engine.infer(inputs)  # untimed: first-call allocations and kernel choice
     times = []
     for _ in range(calls):
