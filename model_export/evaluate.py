@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from model_export.data.samples import DataError, PairSet, load_set, normalise_stacked, tactile_spec_of
+from model_export.data.pairs import DataError, PairSet
+from model_export.data.samples import load_set, normalise_stacked, tactile_spec_of
 from model_export.materials import CATEGORY_NAMES, TWIN_FEEL_IDS
 from service.engines.base import Engine
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine

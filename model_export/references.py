@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from model_export.data.samples import PairSet, load_set, normalise_stacked, tactile_spec_of
+from model_export.data.pairs import PairSet
+from model_export.data.samples import load_set, normalise_stacked, tactile_spec_of
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
 from vitapes_bundle.bundle import Bundle, Manifest, References, load_sensor_frames
 from vitapes_bundle.outputs import l2_normalise

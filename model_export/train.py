@@ -24,7 +24,8 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from model_export.config import ViTaPEsConfig
-from model_export.data.samples import PairSet, data_is_located, load_set, normalise_stacked
+from model_export.data.pairs import PairSet
+from model_export.data.samples import data_is_located, load_set, normalise_stacked
 from model_export.materials import CATEGORY_NAMES, TWIN_FEEL_IDS
 from model_export.model import ViTaPEs
 from vitapes_bundle.preprocess import InputSpec, load_rgb, normalise_batch

@@ -25,8 +25,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from vitapes_bundle.errors import BundleError, UnknownSensor
 from vitapes_bundle.preprocess import InputSpec
-from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, load_frame
-from vitapes_bundle.signature import Signature, signature_of
+from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, frames_in, load_frame
+from vitapes_bundle.signature import Signature, Tensor
 
 logger = logging.getLogger(__name__)
 
@@ -316,7 +316,17 @@ class Bundle:
 
     @property
     def signature(self) -> Signature:
-        return signature_of(self.manifest)
+        m = self.manifest
+        visual, tactile = m.inputs.visual, m.inputs.tactile
+        inputs = {
+            "visual": Tensor(visual.onnx_name, (3, *visual.size)),
+            "tactile": Tensor(tactile.onnx_name, (m.architecture.tactile_channels, *tactile.size)),
+        }
+        outputs = (
+            Tensor(m.outputs.embedding.onnx_name, (m.outputs.embedding.dim,)),
+            *(Tensor(h.onnx_name, (len(h.labels),)) for h in m.outputs.heads),
+        )
+        return Signature(inputs, outputs)
 
     @property
     def visual_spec(self) -> InputSpec:
@@ -352,6 +362,20 @@ class Bundle:
     def sensors(self) -> tuple[str, ...]:
         """The sensors whose no-contact frames the bundle (and VITAPES_SENSOR_FRAMES) holds."""
         return tuple(sorted(self.sensor_frames))
+
+    def with_sensor_frames(self, folder: Path | None) -> Bundle:
+        """This bundle with the frames in `folder` (VITAPES_SENSOR_FRAMES) added or replacing its own."""
+        if folder is None:
+            return self
+        if self.manifest.preprocess.tactile_reference is None:
+            raise BundleError(
+                f"VITAPES_SENSOR_FRAMES={folder}: model {self.name} takes tactile frames as they "
+                "are (no 'preprocess.tactile_reference'); unset it"
+            )
+        extra = frames_in(folder, self.tactile_spec_for(None))
+        for name in sorted(extra.keys() & self.sensor_frames.keys()):
+            logger.info("sensor %s: the no-contact frame in %s replaces the bundled one", name, folder)
+        return dataclasses.replace(self, sensor_frames={**self.sensor_frames, **extra})
 
     @property
     def tactile_b_spec(self) -> InputSpec | None:

@@ -6,27 +6,20 @@ sees only the signal, so a second sensor of the same kind needs only its own no-
 captured with nothing touching the gel, to be served. The bundle holds the frames it was exported
 with (`sensors/<name>.png`, listed in the manifest's `preprocess.tactile_reference`); the folder
 that VITAPES_SENSOR_FRAMES names adds more (`<name>.png` or `.jpg`), or replaces a bundled one with
-that unit's own. A request picks one by the pair's `sensor` field; none picks the training sensor's.
+that unit's own (`Bundle.with_sensor_frames`). A request picks one by the pair's `sensor` field; none
+picks the training sensor's.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import logging
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from vitapes_bundle.errors import BundleError, DomainError
 from vitapes_bundle.preprocess import InputSpec, load_rgb
-
-if TYPE_CHECKING:  # vitapes_bundle.bundle imports this module
-    from vitapes_bundle.bundle import Bundle
-
-logger = logging.getLogger(__name__)
 
 SENSOR_NAME_PATTERN = r"^[A-Za-z0-9._-]{1,64}$"
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -68,18 +61,3 @@ def frames_in(folder: Path, spec: InputSpec) -> dict[str, np.ndarray]:
     if not frames:
         raise BundleError(f"VITAPES_SENSOR_FRAMES={folder}: holds no .png or .jpg no-contact frame")
     return frames
-
-
-def with_frames_from(bundle: Bundle, folder: Path | None) -> Bundle:
-    """The bundle with the frames in `folder` (VITAPES_SENSOR_FRAMES) added or replacing its own."""
-    if folder is None:
-        return bundle
-    if bundle.manifest.preprocess.tactile_reference is None:
-        raise BundleError(
-            f"VITAPES_SENSOR_FRAMES={folder}: model {bundle.name} takes tactile frames as they "
-            "are (no 'preprocess.tactile_reference'); unset it"
-        )
-    extra = frames_in(folder, bundle.tactile_spec_for(None))
-    for name in sorted(extra.keys() & bundle.sensor_frames.keys()):
-        logger.info("sensor %s: the no-contact frame in %s replaces the bundled one", name, folder)
-    return dataclasses.replace(bundle, sensor_frames={**bundle.sensor_frames, **extra})

@@ -1,17 +1,14 @@
-"""The model's signature, derived once from the manifest: the ONNX graph's inputs (which modality
-feeds which input, its shape) and outputs (the embedding first, then one logits tensor per head).
+"""The model's signature: the ONNX graph's inputs (which modality feeds which input, its shape) and
+outputs (the embedding first, then one logits tensor per head), as `Bundle.signature` derives them
+from the manifest.
 
-The engines, KServe v2's metadata and tensor checks, and the request pipeline all read it here,
-so that the names and the tactile channels are worked out in one place.
+The engines, KServe v2's metadata and tensor checks, and the request pipeline all read it, so that
+the names and the tactile channels are worked out in one place.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from vitapes_bundle.bundle import Manifest
 
 
 @dataclass(frozen=True)
@@ -37,16 +34,3 @@ class Signature:
     def tactile_channels(self) -> int:
         """3 for one tactile sensor, 6 for two stacked in one input (`tactile` and `tactile_b`)."""
         return self.inputs["tactile"].shape[0]
-
-
-def signature_of(m: Manifest) -> Signature:
-    visual, tactile = m.inputs.visual, m.inputs.tactile
-    inputs = {
-        "visual": Tensor(visual.onnx_name, (3, *visual.size)),
-        "tactile": Tensor(tactile.onnx_name, (m.architecture.tactile_channels, *tactile.size)),
-    }
-    outputs = (
-        Tensor(m.outputs.embedding.onnx_name, (m.outputs.embedding.dim,)),
-        *(Tensor(h.onnx_name, (len(h.labels),)) for h in m.outputs.heads),
-    )
-    return Signature(inputs, outputs)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from model_export.data.samples import DataError, PairSet, decode_bytes, held_out
+from model_export.data.pairs import DataError, PairSet, decode_bytes, held_out
 
 CAMERA, JAW_A, JAW_B, LABEL = "kinectA_rgb_during", "gelsightA_during", "gelsightB_during", "is_gripping"
 KEYS = (CAMERA, JAW_A, JAW_B, LABEL)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.data.samples import DataError, PairSet, held_out, load_file_image
+from model_export.data.pairs import DataError, PairSet, held_out, load_file_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 

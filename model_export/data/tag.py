@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.data.samples import PairSet
+from model_export.data.pairs import PairSet
 from model_export.materials import HARDNESS_LABELS, TEXTURE_LABELS, hardness_of
 from vitapes_bundle.preprocess import ImageLimits, decode_image, resize_rgb
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.data.samples import DataError, PairSet, load_file_image
+from model_export.data.pairs import DataError, PairSet, load_file_image
 
 TEST_RUN = "dataset_4"
 

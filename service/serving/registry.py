@@ -35,7 +35,6 @@ from service.serving.repository import Entry, model_entry, scan
 from service.serving.state import Loaded
 from service.settings import DEFAULT_MODEL_NAME, Settings, cores_available
 from vitapes_bundle.bundle import load_bundle
-from vitapes_bundle.sensors import with_frames_from
 
 logger = logging.getLogger(__name__)
 
@@ -71,7 +70,7 @@ class ModelSlot:
 
 def build(settings: Settings, metrics: Metrics, entry: Entry, slots: EngineSlots) -> Loaded:
     """Verify the bundle, open and warm its engine, and make its batcher, preprocessor and gallery."""
-    bundle = with_frames_from(load_bundle(entry.path), settings.sensor_frames)
+    bundle = load_bundle(entry.path).with_sensor_frames(settings.sensor_frames)
     if bundle.name != entry.name:
         raise BundleError(f"{entry.path}: its manifest now names {bundle.name!r}, not {entry.name!r}")
     engine, choice = open_engine(settings, bundle)

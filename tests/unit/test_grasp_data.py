@@ -11,7 +11,8 @@ import h5py
 import numpy as np
 import pytest
 
-from model_export.data.samples import DataError, detect, held_out, load_set
+from model_export.data.pairs import DataError, held_out
+from model_export.data.samples import detect, load_set
 from model_export.grasp_synth import draw_grasp, holds, render_camera
 from tests.helpers import encode
 

@@ -15,7 +15,7 @@ from model_export.synth import real_frames, write_no_contact_frame
 from service.errors import BundleError, UnknownSensor
 from vitapes_bundle.bundle import Bundle, load_bundle, sha256_of
 from vitapes_bundle.preprocess import InputSpec, load_rgb, normalise_batch, preprocess_image
-from vitapes_bundle.sensors import frames_in, with_frames_from
+from vitapes_bundle.sensors import frames_in
 
 SPEC = InputSpec((32, 32), (0.01, -0.02, 0.0), (0.05, 0.04, 0.06))
 
@@ -116,11 +116,11 @@ def test_a_frames_folder_adds_and_replaces_sensors(reference_bundle: Path, tmp_p
     write_no_contact_frame("gelsight_mini", folder / "digit-7.png")
     write_no_contact_frame("gelsight_mini", folder / "gelsight.png")  # this unit's own "gelsight" frame
     (folder / "notes.txt").write_text("ignored: not a frame")
-    bundle = with_frames_from(load_bundle(reference_bundle), folder)
+    bundle = load_bundle(reference_bundle).with_sensor_frames(folder)
     assert bundle.sensors == ("digit-7", "gelsight", "gelsight_mini")
     assert np.array_equal(bundle.tactile_spec.reference, bundle.tactile_spec_for("gelsight_mini").reference)  # type: ignore[arg-type]
     with pytest.raises(BundleError, match="takes tactile frames as they are"):
-        with_frames_from(_without_reference(reference_bundle, tmp_path), folder)
+        _without_reference(reference_bundle, tmp_path).with_sensor_frames(folder)
     with pytest.raises(BundleError, match="holds no .png or .jpg"):
         frames_in(tmp_path, SPEC)
 

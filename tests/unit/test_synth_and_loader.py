@@ -224,7 +224,7 @@ def test_twins_only_plans_instances_of_the_twin_feel_categories_round_robin() ->
 
 def test_twins_first_draws_only_the_twin_feel_categories(tmp_path: Path) -> None:
     from model_export.config import preset
-    from model_export.data.samples import PairSet
+    from model_export.data.pairs import PairSet
     from model_export.materials import CATEGORY_NAMES, TWIN_FEEL_IDS
     from model_export.train import TrainOptions, specs_for, twin_pairs
 
