@@ -11,7 +11,7 @@ import warnings
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service.serving.admission import cgroup_memory_limit, default_budget
@@ -76,8 +76,10 @@ class Settings(BaseSettings):
     engine_timeout_s: float = Field(
         30.0, gt=0, description="an engine call that takes longer fails its batch (watchdog)"
     )
-    runtime: Literal["auto", "onnxruntime", "openvino"] = Field(
-        "auto", description="inference runtime; auto: the fastest verified runtime/precision on this machine"
+    runtime: str = Field(
+        "auto",
+        description="inference runtime: auto or a runtime of the engine registry (service/engines/registry.py); "
+        "auto: the fastest verified runtime/precision on this machine",
     )
     precision: Literal["auto", "fp32", "bf16", "int8", "fp16"] = Field(
         "auto",
@@ -155,6 +157,18 @@ class Settings(BaseSettings):
     warmup: bool = Field(True, description="run the engine at every batch size up to the max before ready")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = "text"
+
+    @field_validator("runtime")
+    @classmethod
+    def _known_runtime(cls, value: str) -> str:
+        """The choices are the engine registry's, imported here rather than at import time: the
+        engines package imports these settings."""
+        from service.engines import registry
+
+        accepted = ("auto", *registry.names())
+        if value not in accepted:
+            raise ValueError(f"unknown runtime {value!r}; VITAPES_RUNTIME accepts {' | '.join(accepted)}")
+        return value
 
     def inflight_budget(self) -> int:
         """The memory budget in bytes: the setting, or derived from the cgroup limit."""

@@ -1,4 +1,5 @@
-"""Inference engines behind one small interface (`Engine`): ONNX Runtime and OpenVINO.
+"""Inference engines behind one small interface (`Engine`), one module a runtime, registered in
+service.engines.registry.
 
 The batcher calls `engine.infer`; the app builds the engine with `open_engine`, which `choose`s the
 runtime and precision (service.engines.selection). Nothing outside this package imports a runtime.

@@ -1,4 +1,8 @@
-"""ONNX Runtime: CPU (fp32, or the bundle's int8 QDQ model), CUDA and TensorRT when this build has them."""
+"""ONNX Runtime: CPU (fp32, or the bundle's int8 QDQ model), CUDA and TensorRT when this build has them.
+
+The registry's engine module for the runtime "onnxruntime" (service/engines/registry.py): `build`,
+`version`, and, this being a runtime with GPU builds, `gpu_available` and `cannot_serve`.
+"""
 
 from __future__ import annotations
 
@@ -7,15 +11,21 @@ import os
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import onnxruntime as ort
 
+from service.engines import registry
 from service.engines.base import Engine
 from vitapes_bundle.bundle import Bundle
 
+if TYPE_CHECKING:
+    from service.settings import Settings
+
 logger = logging.getLogger(__name__)
+
+NAME = "onnxruntime"
 
 ALIASES = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider", "tensorrt": "TensorrtExecutionProvider"}
 GPU_ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider")
@@ -59,8 +69,8 @@ class OnnxRuntimeEngine(Engine):
         self, bundle: Bundle, model_path: Path, precision: str, providers: list[str], threads: int = 0
     ) -> None:
         super().__init__(bundle, model_path, precision)
-        if precision == "bf16":
-            raise ValueError("onnxruntime has no bf16 path on the CPU; use VITAPES_RUNTIME=openvino for bf16")
+        if precision not in registry.get(NAME).precisions:
+            raise ValueError(registry.no_path(NAME, precision))
         if precision == "fp16" and "TensorrtExecutionProvider" not in providers:
             raise ValueError("fp16 with onnxruntime needs the TensorRT execution provider (a GPU build)")
         options = ort.SessionOptions()
@@ -88,7 +98,7 @@ class OnnxRuntimeEngine(Engine):
 
     def info(self) -> dict[str, Any]:
         return {
-            "runtime": "onnxruntime",
+            "runtime": NAME,
             "version": ort.__version__,
             "precision": self.precision,
             "device": "GPU" if self.session.get_providers()[0] in GPU_ORDER else "CPU",
@@ -96,3 +106,32 @@ class OnnxRuntimeEngine(Engine):
             "threads": self.threads,
             "model_file": self.model_path.name,
         }
+
+
+def build(
+    settings: Settings,
+    bundle: Bundle,
+    model_path: Path,
+    precision: str,
+    streams: int,  # noqa: ARG001 (the registry's signature)
+) -> Engine:
+    """The registry's factory. `streams` needs nothing here: the batcher's workers call one session
+    concurrently, which ONNX Runtime allows."""
+    providers = resolve_providers(settings.providers)
+    return OnnxRuntimeEngine(bundle, model_path, precision, providers, settings.intra_op_threads)
+
+
+def version() -> str:
+    return str(ort.__version__)
+
+
+def gpu_available(settings: Settings) -> bool:
+    """VITAPES_PROVIDERS=cpu keeps a GPU build on the CPU."""
+    return settings.providers.strip().lower() != "cpu" and bool(gpu_providers())
+
+
+def cannot_serve(precision: str) -> str | None:
+    """fp16 runs only where TensorRT builds its fp16 engines (a GPU build)."""
+    if precision == "fp16" and "TensorrtExecutionProvider" not in gpu_providers():
+        return "fp16 is served by onnxruntime's TensorRT provider (a GPU build of onnxruntime)"
+    return None

@@ -8,6 +8,9 @@ with a dynamic-shape model for the sizes between. Only those two: every static m
 saturation (max batch) are where the speed matters. Each compiled model keeps a small pool of infer
 requests so that several engine workers can run batches at once (with the THROUGHPUT hint, on
 separate streams).
+
+The registry's engine module for the runtime "openvino" (service/engines/registry.py): `build` and
+`version`; imported only when an OpenVINO engine is opened or versioned.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import logging
 import queue
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import openvino as ov
@@ -24,7 +27,12 @@ import openvino as ov
 from service.engines.base import Engine
 from vitapes_bundle.bundle import Bundle
 
+if TYPE_CHECKING:
+    from service.settings import Settings
+
 logger = logging.getLogger(__name__)
+
+NAME = "openvino"
 
 HINT_PRECISION = {"fp32": "f32", "bf16": "bf16", "int8": "bf16"}  # int8's non-quantised ops run in bf16
 
@@ -60,7 +68,7 @@ class OpenVinoEngine(Engine):
     ) -> None:
         super().__init__(bundle, model_path, precision)
         if precision not in HINT_PRECISION:
-            raise ValueError(f"openvino serves fp32, bf16 or int8, not {precision!r}")
+            raise ValueError(f"{NAME} serves fp32, bf16 or int8, not {precision!r}")
         self.threads, self.streams = threads, streams
         self.config: dict[str, Any] = {
             "INFERENCE_PRECISION_HINT": HINT_PRECISION[precision],
@@ -79,7 +87,8 @@ class OpenVinoEngine(Engine):
                 self._static[b] = _Compiled(core.compile_model(self._reshaped(model, b), "CPU", self.config), streams)
         self.load_seconds = time.perf_counter() - start
         logger.info(
-            "openvino: %s (%s, %s) in %.2fs",
+            "%s: %s (%s, %s) in %.2fs",
+            NAME,
             model_path.name,
             precision,
             f"static batch {sorted(self._static)}" if static_shapes else "dynamic batch",
@@ -101,7 +110,7 @@ class OpenVinoEngine(Engine):
 
     def info(self) -> dict[str, Any]:
         return {
-            "runtime": "openvino",
+            "runtime": NAME,
             "version": ov.get_version(),
             "precision": self.precision,
             "device": "CPU",
@@ -113,3 +122,14 @@ class OpenVinoEngine(Engine):
             "model_file": self.model_path.name,
             "load_seconds": round(self.load_seconds, 2),
         }
+
+
+def build(settings: Settings, bundle: Bundle, model_path: Path, precision: str, streams: int) -> Engine:
+    """The registry's factory: static shapes up to VITAPES_MAX_BATCH_SIZE, `streams` streams."""
+    return OpenVinoEngine(
+        bundle, model_path, precision, settings.intra_op_threads, settings.max_batch_size, streams=streams
+    )
+
+
+def version() -> str:
+    return str(ov.get_version())

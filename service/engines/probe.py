@@ -3,10 +3,11 @@
 `auto` opens each combination the selection left standing (runnable here, verified by the bundle),
 times it at batch 1 and at the max batch, and serves the one with the most pairs/s at the max batch
 among those whose batch-1 latency is within LATENCY_SLACK of the best batch-1 latency: a lone
-robot client is not made to wait for throughput it does not need. OpenVINO is timed twice where
-VITAPES_ENGINE_WORKERS is not set and each stream would have 2 cores: with its LATENCY hint (one
-batch at a time) and with THROUGHPUT streams (THROUGHPUT_STREAMS batches in flight, each on its share
-of the cores); the winner's streams become the batcher's workers. The table is cached in the data
+robot client is not made to wait for throughput it does not need. A runtime that runs streams (the
+registry's `Runtime.streams`) is timed twice where VITAPES_ENGINE_WORKERS is not set and each stream
+would have 2 cores: with its LATENCY hint (one batch at a time) and with THROUGHPUT streams
+(THROUGHPUT_STREAMS batches in flight, each on its share of the cores); the winner's streams become
+the batcher's workers. The table is cached in the data
 dir, keyed by what decides the figures (CPU model, cores given to the process, the bundle's model
 sums, runtime versions, batch size, threads), so a restart on the same machine skips the probe.
 """
@@ -26,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from service.engines import registry
 from service.engines.base import Engine
 from service.settings import Settings, cores_available
 from vitapes_bundle.bundle import Bundle
@@ -33,7 +35,7 @@ from vitapes_bundle.bundle import Bundle
 logger = logging.getLogger(__name__)
 
 CACHE_FILE = "engine-probe.json"
-THROUGHPUT_STREAMS = 2  # OpenVINO's THROUGHPUT variant in the probe: batches in flight
+THROUGHPUT_STREAMS = 2  # a streams runtime's THROUGHPUT variant in the probe: batches in flight
 LATENCY_SLACK = 1.2  # batch-1 latency may be this much above the best one
 BATCH1_CALLS = 5  # timed calls per size, after one untimed call (allocation, kernel choice)
 MAX_BATCH_CALLS = 3
@@ -50,7 +52,7 @@ class Measurement:
     precision: str
     batch1_ms: float  # latency of one pair, one call at a time (what a lone client waits), fastest call
     max_batch_pairs_per_s: float  # throughput at the max batch, `streams` calls in flight, fastest round
-    streams: int = 1  # batches in flight: OpenVINO's THROUGHPUT streams when > 1
+    streams: int = 1  # batches in flight: the runtime's THROUGHPUT streams when > 1
 
     @property
     def label(self) -> str:
@@ -78,16 +80,9 @@ def cpu_model() -> str:
 
 
 def runtime_versions() -> dict[str, str]:
-    import onnxruntime
-
-    versions = {"onnxruntime": onnxruntime.__version__}
-    try:
-        import openvino
-
-        versions["openvino"] = openvino.get_version()
-    except ImportError:
-        pass
-    return versions
+    """Each installed runtime's version: a new version is measured again."""
+    versions = {r.name: r.version() for r in registry.runtimes()}
+    return {name: v for name, v in versions.items() if v is not None}
 
 
 def cache_key(settings: Settings, bundle: Bundle) -> dict[str, Any]:

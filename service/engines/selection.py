@@ -3,19 +3,20 @@
 `auto` serves a combination that this process can run and that the bundle marks as verified, i.e.
 whose measured agreement with ONNX Runtime fp32 meets the accuracy gate (vitapes_bundle.bundle.GATE).
 Which of them: the fastest measured on this machine (service.engines.probe; VITAPES_ENGINE_PROBE),
-or, where nothing is measured, the first of a ranking per CPU class. CPU flags only prune what
-cannot run. fp32 on ONNX Runtime is the reference and always allowed. An explicit runtime/precision
-is honoured even when unverified (with a warning); an impossible one is refused with a message that
-says why.
+or, where nothing is measured, the first of a ranking per machine class (the registry's RANKINGS).
+CPU flags only prune what cannot run. fp32 on the reference runtime is always allowed. An explicit
+runtime/precision is honoured even when unverified (with a warning); an impossible one is refused
+with a message that says why. What each runtime can serve, and how it opens, is the registry's
+(service/engines/registry.py): nothing here names a runtime but `openvino_installed`, an old name.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+from service.engines import registry
 from service.engines.base import Engine
 from service.engines.probe import (
     CACHE_FILE,
@@ -32,36 +33,21 @@ from vitapes_bundle.bundle import Bundle
 
 logger = logging.getLogger(__name__)
 
-# The order `auto` serves in where nothing is measured, per CPU class (docs/performance.md has
-# the figures): with int8 or bf16 hardware (AMX, VNNI) OpenVINO's int8 and bf16 led by far; on the
-# AVX2-only CPUs measured, ONNX Runtime's own int8 file (dynamic quantisation) led on a Zen 3 and
-# tied fp32 on a first-generation Zen, and OpenVINO's int8 lost to fp32 on both. openvino fp32
-# comes last where onnxruntime fp32 (the reference, which always runs) is ahead of it: it is then
-# reached only with VITAPES_RUNTIME=openvino. On a GPU onnxruntime's CUDA/TensorRT providers.
+# The CPU flags that make a machine "accelerated" in the registry's RANKINGS (else "avx2").
 INT8_HARDWARE = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 BF16_HARDWARE = frozenset({"amx_bf16", "avx512_bf16"})
-ACCELERATED_RANKING = (
-    ("openvino", "int8"),
-    ("openvino", "bf16"),
-    ("onnxruntime", "int8"),
-    ("onnxruntime", "fp32"),
-    ("openvino", "fp32"),
-)
-AVX2_RANKING = (
-    ("onnxruntime", "int8"),
-    ("onnxruntime", "fp32"),
-    ("openvino", "fp32"),
-    ("openvino", "int8"),
-    ("openvino", "bf16"),
-)
-GPU_RANKING = (("onnxruntime", "fp32"),)
+
+
+def machine_class(flags: set[str], gpu: bool) -> str:
+    """Which of the registry's rankings fits this machine: gpu, accelerated (int8/bf16 hardware) or avx2."""
+    if gpu:
+        return "gpu"
+    return "accelerated" if flags & (INT8_HARDWARE | BF16_HARDWARE) else "avx2"
 
 
 def ranking(flags: set[str], gpu: bool) -> tuple[tuple[str, str], ...]:
     """The order `auto` tries the combinations in, for a GPU or for a CPU with these flags."""
-    if gpu:
-        return GPU_RANKING
-    return ACCELERATED_RANKING if flags & (INT8_HARDWARE | BF16_HARDWARE) else AVX2_RANKING
+    return registry.ranking(machine_class(flags, gpu))
 
 
 @dataclass(frozen=True)
@@ -72,11 +58,12 @@ class Choice:
     verified: bool
     reason: str
     measurements: tuple[Measurement, ...] = ()  # the probe's table, when auto measured
-    workers: int = 1  # batches in flight (OpenVINO: streams): the probe winner's, else VITAPES_ENGINE_WORKERS
+    workers: int = 1  # batches in flight (a runtime's streams): the probe winner's, else VITAPES_ENGINE_WORKERS
 
 
 def openvino_installed() -> bool:
-    return importlib.util.find_spec("openvino") is not None
+    """Kept for bench/ and model_export/, which ask it by this name."""
+    return registry.get("openvino").installed()
 
 
 def cpu_flags() -> set[str]:
@@ -93,25 +80,19 @@ def cpu_flags() -> set[str]:
 def cpu_cannot_run(precision: str, flags: set[str]) -> str | None:
     """Why this CPU cannot run the precision at all, or None. Only impossibility prunes here: int8
     runs on every CPU the runtimes run on (ONNX Runtime's u8s8 kernels need no VNNI); whether it
-    pays is for the ranking and the measurement. bf16 without bf16 instructions would be OpenVINO
-    running fp32 under the bf16 name."""
+    pays is for the ranking and the measurement. bf16 without bf16 instructions would be the
+    runtime running fp32 under the bf16 name."""
     if precision == "bf16" and not flags & BF16_HARDWARE:
-        return "this CPU has no bf16 instructions (OpenVINO would run fp32)"
+        return f"this CPU has no bf16 instructions ({' or '.join(registry.serving(precision))} would run fp32)"
     return None
 
 
 def runnable(runtime: str, precision: str, bundle: Bundle) -> str | None:
-    """None if this process can run the combination, else why not."""
-    if runtime == "openvino" and not openvino_installed():
-        return "the openvino package is not installed"
-    if runtime == "onnxruntime" and precision == "bf16":
-        return "onnxruntime has no bf16 path on the CPU"
-    if precision == "fp16":
-        from service.engines.onnxruntime_engine import gpu_providers
-
-        if runtime != "onnxruntime" or "TensorrtExecutionProvider" not in gpu_providers():
-            return "fp16 is served by onnxruntime's TensorRT provider (a GPU build of onnxruntime)"
-        return None
+    """None if this process can run the combination, else why not: the runtime's reasons (not
+    installed, no such path, not in this build), then the bundle's (int8 needs its own file)."""
+    why = registry.get(runtime).cannot_serve(precision)
+    if why is not None:
+        return why
     if precision == "int8" and precision not in bundle.manifest.precisions:
         return (
             f"the bundle has no {precision} model (make one with: python -m model_export quantize "
@@ -121,9 +102,7 @@ def runnable(runtime: str, precision: str, bundle: Bundle) -> str | None:
 
 
 def _gpu_available(settings: Settings) -> bool:
-    from service.engines.onnxruntime_engine import gpu_providers
-
-    return settings.providers.strip().lower() != "cpu" and bool(gpu_providers())
+    return any(r.gpu_available(settings) for r in registry.runtimes())
 
 
 def candidates(settings: Settings, bundle: Bundle) -> tuple[list[tuple[str, str]], list[str], bool]:
@@ -162,7 +141,7 @@ def _auto(settings: Settings, bundle: Bundle, measurements: list[Measurement] | 
         winner, why = pick(measured)
         runtime, precision, reason, workers = winner.runtime, winner.precision, f"auto, {why}", winner.streams
         if winner.streams > 1:
-            reason += f"; served with {winner.streams} batches in flight (OpenVINO: THROUGHPUT streams)"
+            reason += f"; served with {winner.streams} batches in flight ({runtime}: THROUGHPUT streams)"
     else:
         (runtime, precision), where = found[0], "a GPU provider is present" if gpu else "CPU"
         reason = f"auto: first verified combination of the ranking for this machine ({where}), not measured"
@@ -179,7 +158,7 @@ def choose(settings: Settings, bundle: Bundle, measurements: list[Measurement] |
     why = runnable(runtime, precision, bundle)
     if why is not None:
         raise ValueError(f"cannot serve {runtime} {precision}: {why}")
-    verified = runtime == "onnxruntime" and precision == "fp32" or bundle.verified(runtime, precision)
+    verified = bundle.verified(runtime, precision)  # the reference (fp32) counts as verified
     if not verified:
         logger.warning("serving %s %s although the bundle does not mark it as verified", runtime, precision)
     return Choice(
@@ -193,34 +172,20 @@ def choose(settings: Settings, bundle: Bundle, measurements: list[Measurement] |
 
 
 def _open(settings: Settings, bundle: Bundle, runtime: str, precision: str, streams: int) -> Engine:
+    """The registry's factory, with the file this runtime serves the precision from."""
     model_path = bundle.file_for(precision, runtime)
-    if runtime == "openvino":
-        from service.engines.openvino_engine import OpenVinoEngine
-
-        return OpenVinoEngine(
-            bundle,
-            model_path,
-            precision,
-            settings.intra_op_threads,
-            settings.max_batch_size,
-            streams=streams,
-        )
-    from service.engines.onnxruntime_engine import OnnxRuntimeEngine, resolve_providers
-
-    return OnnxRuntimeEngine(
-        bundle, model_path, precision, resolve_providers(settings.providers), settings.intra_op_threads
-    )
+    return registry.get(runtime).open(settings, bundle, model_path, precision, streams)
 
 
 def probe_variants(settings: Settings, found: list[tuple[str, str]]) -> list[tuple[str, str, int]]:
-    """What the probe times: each candidate with VITAPES_ENGINE_WORKERS' batches in flight, and
-    OpenVINO's also with THROUGHPUT streams where that setting is left to auto and each stream would
-    have 2 cores or more. With one core a stream, a lone call takes about twice LATENCY's time (on 2
+    """What the probe times: each candidate with VITAPES_ENGINE_WORKERS' batches in flight, and those
+    of a streams runtime also with THROUGHPUT streams where that setting is left to auto and each
+    stream would have 2 cores or more. With one core a stream, a lone call takes about twice LATENCY's time (on 2
     cores of a Zen 3: 155 against 96 ms at batch 1), which the batch-1 slack always rules out; timing
     it there only lengthened the first start (20 s of 39)."""
     variants = [(runtime, precision, settings.engine_workers) for runtime, precision in found]
     if "engine_workers" not in settings.model_fields_set and cores_available() >= 2 * THROUGHPUT_STREAMS:
-        variants += [(r, p, THROUGHPUT_STREAMS) for r, p in found if r == "openvino"]
+        variants += [(r, p, THROUGHPUT_STREAMS) for r, p in found if registry.get(r).streams]
     return variants
 
 

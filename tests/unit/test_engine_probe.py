@@ -226,3 +226,45 @@ def test_a_table_timed_another_way_is_measured_again(bundle: Bundle, tmp_path: P
     assert key["timing"] == probe.TIMING
     write_cache(settings, {**key, "timing": "median of the calls"}, [m("onnxruntime", "fp32", 80.0, 10.0)])
     assert read_cache(settings, key) is None
+
+
+def test_the_registry_names_each_runtime_once_with_its_triton_platform() -> None:
+    from service.engines import registry
+
+    assert registry.names() == ("onnxruntime", "openvino")
+    assert registry.platform("onnxruntime") == "onnxruntime_onnx"
+    assert registry.platform("openvino") == "openvino"
+    with pytest.raises(ValueError, match="no runtime named 'tensorflow'; the runtimes are onnxruntime, openvino"):
+        registry.platform("tensorflow")
+    for machine, order in registry.RANKINGS.items():  # every ranked combination is one a runtime lists
+        assert all(p in registry.get(r).precisions for r, p in order), machine
+    assert registry.get("onnxruntime").installed()  # the reference always runs
+
+
+def test_the_settings_accept_the_registry_s_runtimes_and_refuse_others() -> None:
+    from pydantic import ValidationError
+
+    assert Settings(runtime="openvino").runtime == "openvino"
+    assert Settings().runtime == "auto"
+    with pytest.raises(
+        ValidationError, match=r"unknown runtime 'tensorrt'; VITAPES_RUNTIME accepts auto \| onnxruntime"
+    ):
+        Settings(runtime="tensorrt")
+
+
+def test_a_runtime_that_is_not_installed_is_refused_and_never_imported(
+    bundle: Bundle, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sys
+
+    from service.engines import registry
+
+    monkeypatch.setattr(registry.Runtime, "installed", lambda self: self.name != "openvino")
+    monkeypatch.delitem(sys.modules, "service.engines.openvino_engine", raising=False)
+    choice = choose(Settings(), bundle)
+    assert (choice.runtime, choice.precision) == ("onnxruntime", "fp32")
+    assert "openvino fp32: the openvino package is not installed" in choice.reason
+    assert probe.runtime_versions().keys() == {"onnxruntime"}
+    with pytest.raises(ValueError, match="cannot serve openvino fp32: the openvino package is not installed"):
+        choose(Settings(runtime="openvino", precision="fp32"), bundle)
+    assert "service.engines.openvino_engine" not in sys.modules

@@ -178,3 +178,13 @@ def test_a_runtime_serves_int8_from_the_file_its_check_names(bundle: Bundle) -> 
     assert ort.model_path == b.path / "model.int8.ort-dynamic.onnx"
     assert choose(settings(runtime="openvino", precision="int8"), b).model_path == b.path / "model.int8.onnx"
     assert b.model_files == ["model.int8.onnx", "model.int8.ort-dynamic.onnx", "model.onnx"]
+
+
+def test_the_ranking_and_the_refusals_come_from_the_engine_registry(bundle: Bundle) -> None:
+    from service.engines import registry
+
+    assert selection.ranking(AMX, gpu=False) == registry.RANKINGS["accelerated"]
+    assert selection.ranking(AVX2_ONLY, gpu=False) == registry.RANKINGS["avx2"]
+    assert selection.ranking(AVX2_ONLY, gpu=True) == registry.RANKINGS["gpu"]
+    with pytest.raises(ValueError, match=r"openvino has no fp16 path on the CPU \(VITAPES_RUNTIME=onnxruntime"):
+        choose(settings(runtime="openvino", precision="fp16"), bundle)
