@@ -6,7 +6,7 @@ with the server it measures, and httpx with pydantic response models costs about
 request (`python -m bench.wire --compare 200`; docs/performance.md). Every millisecond the generator
 spends is taken from the engine, and under overload an open-loop generator that falls behind its
 schedule counts its own backlog as server latency. This client costs about 0.4 ms per request,
-parsing the answer's JSON included; correctness of the API is the job of service/client.py and the tests, not of this.
+parsing the answer's JSON included; correctness of the API is the job of service/client/ and the tests, not of this.
 """
 
 from __future__ import annotations
