@@ -70,14 +70,24 @@ def short_keys(settings: Settings) -> int:
     return sum(len(k) < SHORT_KEY for k in accepted_keys(settings))
 
 
-def check_key(credentials: HTTPAuthorizationCredentials | None, keys: list[bytes]) -> None:
+def check_key(token: str | None, keys: list[bytes]) -> None:
     """401 without a Bearer key, 403 with a wrong one. Every key is compared, so the time taken
     says nothing about which key came close."""
-    if credentials is None or not credentials.credentials:
+    if not token:
         raise Unauthorized("this endpoint needs 'Authorization: Bearer <key>' (VITAPES_API_KEY)")
-    token = credentials.credentials.encode()
-    if not sum(hmac.compare_digest(token, key) for key in keys):
+    if not sum(hmac.compare_digest(token.encode(), key) for key in keys):
         raise Forbidden("the API key is wrong")
+
+
+def check_authorization(header: str | None, keys: list[bytes]) -> None:
+    """check_key on an `Authorization` value as it came (`Bearer <key>`): the gRPC metadata and the
+    WebSocket handshake, which FastAPI's dependencies do not cover."""
+    scheme, _, token = (header or "").partition(" ")
+    check_key(token if scheme.lower() == "bearer" else None, keys)
+
+
+def _token(credentials: HTTPAuthorizationCredentials | None) -> str | None:
+    return credentials.credentials if credentials is not None else None
 
 
 def writes(settings: Settings) -> list[Any]:
@@ -88,7 +98,7 @@ def writes(settings: Settings) -> list[Any]:
     if keys:
 
         async def keyed(credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
-            check_key(credentials, keys)
+            check_key(_token(credentials), keys)
 
         return [Depends(keyed)]
 
@@ -110,6 +120,6 @@ def reads(settings: Settings) -> list[Any]:
     keys = accepted_keys(settings)
 
     async def guard(credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
-        check_key(credentials, keys)  # Settings refuses scope=all without a key
+        check_key(_token(credentials), keys)  # Settings refuses scope=all without a key
 
     return [Depends(guard)]

@@ -1,9 +1,10 @@
 """KServe v2 over gRPC (the Open Inference Protocol's GRPCInferenceService), so `tritonclient.grpc`
 and other v2 clients work: health, metadata and ModelInfer on the model's preprocessed FP32 inputs,
-typed (`contents.fp32_contents`) or raw (`raw_input_contents`). Inference takes the HTTP path's
-admission, deadline and batcher (service/serving/request_path.py); a domain error answers the
-status code HTTP's would (INVALID_ARGUMENT for 400/422, RESOURCE_EXHAUSTED for 413,
-UNAVAILABLE for 503, DEADLINE_EXCEEDED for 504), with the same message.
+typed (`contents.fp32_contents`) or raw (`raw_input_contents`). The RPCs are a few lines over the
+KServe v2 data plane that HTTP uses too (service/serving/endpoints/v2.py); this module turns the
+protobuf messages into its requests and its answers back. A project error answers the gRPC status
+service/errors.py's table gives it (INVALID_ARGUMENT for a client's mistake, RESOURCE_EXHAUSTED
+for a limit, UNAVAILABLE for an overload, DEADLINE_EXCEEDED), with the same message as HTTP's.
 
 The server runs on the app's event loop, started and stopped by its lifespan, on
 VITAPES_GRPC_PORT (0: none).
@@ -20,41 +21,27 @@ from typing import Any
 
 import grpc
 import numpy as np
-from fastapi.security import HTTPAuthorizationCredentials
 
 from service import errors
-from service.api import http_errors
-from service.api.auth import accepted_keys, check_key
-from service.api.kserve import ITEM_BYTES, NUMPY, PLATFORMS
+from service.api.auth import accepted_keys, check_authorization
+from service.api.kserve import ITEM_BYTES, NUMPY
 from service.api.offload import run_sized
 from service.api.proto import kserve_v2_pb2 as pb
-from service.api.v2_inputs import InputTensor, check_count, check_outputs, plan, split_bytes
-from service.serving.dispatch import Caller
-from service.serving.request_path import RequestPath, Steps, Work
-from service.serving.state import AppState, Loaded
-from service.serving.stream import Answers, Charge, FrameStream
+from service.serving.caller import Caller
+from service.serving.endpoint import Call, ModelRef
+from service.serving.endpoints.v2 import SERVER, DataPlane, Infer, RequestedOutput, V2Answer, V2Request
+from service.serving.endpoints.v2_inputs import InputTensor, check_count, split_bytes
+from service.serving.request_path import RequestPath
+from service.serving.state import AppState
+from service.serving.stream import Answers, Charge, FrameLog, FrameStream, frame_caller
 
 logger = logging.getLogger(__name__)
 
 SERVICE = "inference.GRPCInferenceService"
-CODES = {
-    400: grpc.StatusCode.INVALID_ARGUMENT,
-    401: grpc.StatusCode.UNAUTHENTICATED,
-    403: grpc.StatusCode.PERMISSION_DENIED,
-    404: grpc.StatusCode.NOT_FOUND,
-    408: grpc.StatusCode.DEADLINE_EXCEEDED,
-    409: grpc.StatusCode.ALREADY_EXISTS,
-    413: grpc.StatusCode.RESOURCE_EXHAUSTED,
-    415: grpc.StatusCode.INVALID_ARGUMENT,
-    422: grpc.StatusCode.INVALID_ARGUMENT,
-    503: grpc.StatusCode.UNAVAILABLE,
-    504: grpc.StatusCode.DEADLINE_EXCEEDED,
-    507: grpc.StatusCode.RESOURCE_EXHAUSTED,
-}
 
 
 def status_of(exc: errors.DomainError) -> grpc.StatusCode:
-    return CODES.get(http_errors.status_of(exc), grpc.StatusCode.INTERNAL)
+    return grpc.StatusCode[errors.answer_of(exc).grpc]
 
 
 class InferenceService:
@@ -62,68 +49,43 @@ class InferenceService:
 
     def __init__(self, state: AppState, path: RequestPath) -> None:
         self.state, self.path = state, path
+        self.plane, self.infer = DataPlane(state), Infer(state, "grpc ModelInfer")
         self.keys = accepted_keys(state.settings)
 
     async def server_live(self, _request: Any, _context: grpc.aio.ServicerContext) -> Any:
         return pb.ServerLiveResponse(live=True)
 
     async def server_ready(self, _request: Any, _context: grpc.aio.ServicerContext) -> Any:
-        try:
-            self.state.require_ready()
-        except errors.NotReady:
-            return pb.ServerReadyResponse(ready=False)
-        return pb.ServerReadyResponse(ready=True)
+        return pb.ServerReadyResponse(ready=self.plane.server_ready())
 
     async def model_ready(self, request: Any, _context: grpc.aio.ServicerContext) -> Any:
-        self._model(request.name, request.version)
+        self.plane.model_ready(request.name, request.version)
         return pb.ModelReadyResponse(ready=True)
 
     async def server_metadata(self, _request: Any, context: grpc.aio.ServicerContext) -> Any:
         self._check_key(context)
-        return pb.ServerMetadataResponse(name="vitapes", version="1", extensions=[])
+        return pb.ServerMetadataResponse(**SERVER, extensions=[])
 
     async def model_metadata(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         self._check_key(context)
-        loaded = self._model(request.name, request.version)
-        signature, manifest = loaded.bundle.signature, loaded.bundle.manifest
+        meta = self.plane.model_metadata(request.name, request.version)
         tensor = pb.ModelMetadataResponse.TensorMetadata
         return pb.ModelMetadataResponse(
-            name=manifest.name,
-            versions=[manifest.version],
-            platform=PLATFORMS.get(loaded.choice.runtime, loaded.choice.runtime),
-            inputs=[tensor(name=t.name, datatype="FP32", shape=[-1, *t.shape]) for t in signature.inputs.values()],
-            outputs=[tensor(name=t.name, datatype="FP32", shape=[-1, *t.shape]) for t in signature.outputs],
+            **{k: meta[k] for k in ("name", "versions", "platform")},
+            inputs=[tensor(**t) for t in meta["inputs"]],
+            outputs=[tensor(**t) for t in meta["outputs"]],
         )
 
     async def model_infer(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         self._check_key(context)
-        self.state.requests_in_flight += 1  # the drain waits for these as for HTTP requests
-        try:
-            return await self.path.run(self._caller(context), self._infer_steps(request))
-        finally:
-            self.state.requests_in_flight -= 1
+        with self.state.in_flight():  # the drain waits for these as for HTTP requests
+            return encode_response(await self.path.run(self.infer, self._call(request, self._caller(context))))
 
-    def _infer_steps(self, request: Any) -> Steps[list[str], dict[str, np.ndarray]]:
-        settings = self.state.settings
+    def _call(self, request: Any, caller: Caller) -> Call[V2Request]:
+        async def read() -> V2Request:
+            return v2_request(request)  # the message arrived parsed
 
-        async def parse() -> list[str]:
-            return [o.name for o in request.outputs]  # the message arrived parsed
-
-        def work(loaded: Loaded, asked: list[str]) -> Work:
-            check_outputs(loaded, asked)
-            offload = functools.partial(run_sized, request.ByteSize())
-            limits = settings.image_limits()
-            params = parameters(request.parameters)
-            return plan(loaded, input_tensors(request), params, settings.max_pairs_per_request, limits, offload)
-
-        async def raw(_loaded: Loaded, _asked: list[str], outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-            return outputs  # v2 answers the model's outputs as they are
-
-        def answer(loaded: Loaded, asked: list[str], outputs: dict[str, np.ndarray], _timing: Any) -> Any:
-            return encode_response(loaded, request, check_outputs(loaded, asked), outputs)
-
-        model = (request.model_name or None, request.model_version or None)
-        return Steps("grpc ModelInfer", parse, work, raw, answer, model=model)
+        return Call(caller, read, ModelRef(request.model_name or None, request.model_version or None))
 
     async def model_stream_infer(self, requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
         """Triton's bidirectional stream: one answer per request, in order, the newest kept under
@@ -132,7 +94,8 @@ class InferenceService:
         out: asyncio.Queue[Any] = asyncio.Queue(maxsize=1)  # answers wait for the client to read them
         window, budget = self.state.settings.stream_window, self.state.budget
         charge = Charge(budget, _request_size) if budget is not None else None
-        frames: FrameStream[Any, Any] = FrameStream(self._stream_answers(context), out.put, window, charge)
+        log = FrameLog("GRPC", "ModelStreamInfer", _request_size)
+        frames: FrameStream[Any, Any] = FrameStream(self._stream_answers(context), out.put, window, charge, log=log)
         reader = asyncio.create_task(self._feed(requests, frames, out))
         try:
             while (answer := await out.get()) is not _END:
@@ -159,13 +122,9 @@ class InferenceService:
 
         async def compute(frame: Any) -> Any:
             request, received = frame
-            caller = Caller(max(0.0, timeout_s - (time.monotonic() - received)), _never)
-            self.state.requests_in_flight += 1
-            try:
-                answer = await self.path.run(caller, self._infer_steps(request))
-            finally:
-                self.state.requests_in_flight -= 1
-            return pb.ModelStreamInferResponse(infer_response=answer)
+            with self.state.in_flight():
+                answer = await self.path.run(self.infer, self._call(request, frame_caller(timeout_s, received)))
+            return pb.ModelStreamInferResponse(infer_response=encode_response(answer))
 
         def dropped(frame: Any, reason: str) -> Any:
             request = frame[0]
@@ -192,9 +151,6 @@ class InferenceService:
             return pb.HealthCheckResponse(status=status.NOT_SERVING)
         return pb.HealthCheckResponse(status=status.SERVING)
 
-    def _model(self, name: str, version: str) -> Loaded:
-        return self.state.require(name or None, version or None)
-
     def _caller(self, context: grpc.aio.ServicerContext) -> Caller:
         """The call's deadline (the client's, within the server's request timeout). A client that
         cancels cancels this handler's task, which withdraws its work: nothing else to watch."""
@@ -202,16 +158,14 @@ class InferenceService:
         remaining = context.time_remaining()
         if remaining is not None:
             timeout = min(timeout, max(0.0, remaining))
-        return Caller(timeout, _never)
+        return Caller(timeout)
 
     def _check_key(self, context: grpc.aio.ServicerContext) -> None:
         """VITAPES_API_KEY_SCOPE=all: `authorization: Bearer <key>` metadata, as HTTP's header."""
         if self.state.settings.api_key_scope != "all":
             return
         metadata = {k.lower(): v for k, v in context.invocation_metadata() or ()}
-        scheme, _, token = str(metadata.get("authorization", "")).partition(" ")
-        bearer = scheme.lower() == "bearer" and token
-        check_key(HTTPAuthorizationCredentials(scheme=scheme, credentials=token) if bearer else None, self.keys)
+        check_authorization(str(metadata.get("authorization", "")), self.keys)
 
 
 _END = object()  # after a stream's last answer
@@ -219,10 +173,6 @@ _END = object()  # after a stream's last answer
 
 def _request_size(frame: tuple[Any, float]) -> int:
     return int(frame[0].ByteSize())
-
-
-async def _never() -> None:
-    await asyncio.Event().wait()
 
 
 def parameters(params: Any) -> dict[str, Any]:
@@ -270,12 +220,20 @@ def _values(t: Any, shape: tuple[int, ...], data: bytes | None) -> Any:
     return values.astype(NUMPY[t.datatype]).reshape(shape)
 
 
-def encode_response(loaded: Loaded, request: Any, wanted: list[str], outputs: dict[str, np.ndarray]) -> Any:
+def v2_request(request: Any) -> V2Request:
+    """A ModelInferRequest -> the data plane's request (values read later, off the event loop)."""
+    outputs = [RequestedOutput(o.name) for o in request.outputs]
+    offload = functools.partial(run_sized, request.ByteSize())
+    return V2Request(request.id or None, input_tensors(request), parameters(request.parameters), outputs, offload)
+
+
+def encode_response(answer: V2Answer) -> Any:
     """Raw little-endian FP32 outputs in `raw_output_contents`, in the order of `outputs`, as Triton answers."""
-    manifest = loaded.bundle.manifest
-    response = pb.ModelInferResponse(model_name=manifest.name, model_version=manifest.version, id=request.id)
-    for name in wanted:
-        arr = np.ascontiguousarray(outputs[name], dtype="<f4")
+    response = pb.ModelInferResponse(
+        model_name=answer.model_name, model_version=answer.model_version, id=answer.request.id or ""
+    )
+    for name, values in answer.outputs.items():
+        arr = np.ascontiguousarray(values, dtype="<f4")
         response.outputs.add(name=name, datatype="FP32", shape=list(arr.shape))
         response.raw_output_contents.append(arr.tobytes())
     return response
@@ -303,7 +261,7 @@ def _unary(service: InferenceService, name: str) -> grpc.RpcMethodHandler:
             await context.abort(status_of(exc), exc.message)
         except Exception:  # noqa: BLE001 - a client never sees a stack trace; the log has it
             logger.exception("grpc %s failed", name)
-            await context.abort(grpc.StatusCode.INTERNAL, "the server failed on this request; see its log")
+            await context.abort(grpc.StatusCode.INTERNAL, errors.Internal().message)
 
     request_type, response_type = getattr(pb, name + "Request"), getattr(pb, name + "Response")
     return grpc.unary_unary_rpc_method_handler(
@@ -320,7 +278,7 @@ def _stream(service: InferenceService) -> grpc.RpcMethodHandler:
             await context.abort(status_of(exc), exc.message)
         except Exception:  # noqa: BLE001 - a client never sees a stack trace; the log has it
             logger.exception("grpc ModelStreamInfer failed")
-            await context.abort(grpc.StatusCode.INTERNAL, "the server failed on this stream; see its log")
+            await context.abort(grpc.StatusCode.INTERNAL, errors.Internal().message)
 
     return grpc.stream_stream_rpc_method_handler(
         handle,

@@ -1,7 +1,8 @@
-"""The one place where errors become HTTP responses: {"error": {"code", "message"}}.
+"""Where errors become HTTP responses: {"error": {"code", "message"}}.
 
-Domain exceptions map to their status; FastAPI's validation errors become 422 with a readable
-message; anything unexpected is logged with its traceback and answered with a generic 500.
+Domain exceptions answer the status service/errors.py's table gives them; FastAPI's own validation
+errors (a query or path parameter) become 422 with a readable message; anything unexpected is
+logged with its traceback and answered with a generic 500.
 """
 
 from __future__ import annotations
@@ -21,34 +22,6 @@ from service import errors
 from service.api.schemas import ErrorResponse
 
 logger = logging.getLogger(__name__)
-
-STATUS: dict[type[errors.DomainError], int] = {
-    errors.BadImage: 400,
-    errors.BadTensor: 400,
-    errors.LoadFailed: 400,  # as Triton answers a failed load
-    errors.UnsupportedImage: 400,
-    errors.ImageTooLarge: 413,
-    errors.TooManyPairs: 413,
-    errors.PayloadTooLarge: 413,
-    errors.UnsupportedMediaType: 415,
-    errors.InvalidRequest: 422,
-    errors.Unauthorized: 401,
-    errors.Forbidden: 403,
-    errors.UnknownReference: 404,
-    errors.NoSensorFrame: 404,
-    errors.UnknownSensor: 422,  # after its subclass NoSensorFrame: the first match wins
-    errors.UnknownModel: 404,
-    errors.ReferenceConflict: 409,
-    errors.RequestTimeout: 408,
-    errors.QueueFull: 503,
-    errors.ServerBusy: 503,
-    errors.NotReady: 503,
-    errors.GalleryUnavailable: 503,
-    errors.EngineTimeout: 503,  # before EngineFailed, its base class
-    errors.StorageFull: 507,
-    errors.DeadlineExceeded: 504,
-    errors.EngineFailed: 500,
-}
 
 # Shown in openapi.json for every route that can fail.
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -82,40 +55,29 @@ def error_response(status: int, code: str, message: str, headers: dict[str, str]
 
 def _service_error(_: Request, exc: Exception) -> Response:
     assert isinstance(exc, errors.DomainError)
-    status = status_of(exc)
+    answer = errors.answer_of(exc)
     headers = None
     if isinstance(exc, errors.QueueFull):
         headers = {"Retry-After": str(max(1, round(exc.retry_after_s)))}
-    elif isinstance(exc, errors.NotReady | errors.ServerBusy | errors.EngineTimeout | errors.GalleryUnavailable):
+    elif answer.retry:
         headers = {"Retry-After": "1"}
     elif isinstance(exc, errors.RequestTimeout):
         headers = {"Connection": "close"}  # the rest of the body may still come: this stream is done
     elif isinstance(exc, errors.Unauthorized):
         headers = {"WWW-Authenticate": "Bearer"}
-    if status >= 500 and not isinstance(
-        exc,
-        errors.QueueFull | errors.ServerBusy | errors.NotReady | errors.DeadlineExceeded | errors.GalleryUnavailable,
-    ):
+    if answer.logged:
         logger.error("%s: %s", exc.code, exc.message)
-    return error_response(status, exc.code, exc.message, headers)
-
-
-def validation_message(exc: RequestValidationError) -> str:
-    """A schema violation in words: where, and what is wrong, for the first few."""
-    parts = []
-    for err in exc.errors()[:5]:
-        loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
-        parts.append(f"{loc}: {err.get('msg', 'invalid')}")
-    return "; ".join(parts) or "the request is invalid"
+    return error_response(answer.http, exc.code, exc.message, headers)
 
 
 def status_of(exc: errors.DomainError) -> int:
-    return next((s for cls, s in STATUS.items() if isinstance(exc, cls)), 500)
+    return errors.answer_of(exc).http
 
 
 def _validation_error(_: Request, exc: Exception) -> Response:
     assert isinstance(exc, RequestValidationError)
-    return error_response(422, "invalid_request", validation_message(exc))
+    invalid = errors.invalid(exc.errors())
+    return error_response(422, invalid.code, invalid.message)
 
 
 HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS")
@@ -148,7 +110,8 @@ def _http_error(request: Request, exc: Exception) -> Response:
 
 def _unexpected(request: Request, exc: Exception) -> Response:
     logger.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
-    return error_response(500, "internal", "internal error; the server log has the details")
+    internal = errors.Internal()
+    return error_response(errors.INTERNAL.http, internal.code, internal.message)
 
 
 def _client_gone(_: Request, __: Exception) -> Response:

@@ -1,6 +1,6 @@
-"""KServe v2 / Open Inference Protocol endpoints, with Triton's binary tensor extension, so the
-official `tritonclient[http]` client works. Inputs are the model's preprocessed FP32 tensors or the
-sensors' raw frames (service/api/v2_inputs.py); requests go through the same path as /predict.
+"""KServe v2 / Open Inference Protocol over HTTP, with Triton's binary tensor extension, so the
+official `tritonclient[http]` client works. This module only turns the wire format into the data
+plane's `V2Request` and its `V2Answer` back (service/serving/endpoints/v2.py, shared with gRPC).
 """
 
 from __future__ import annotations
@@ -16,18 +16,20 @@ from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from service.api import auth
+from service.api.caller import http_caller
 from service.api.http_errors import ERROR_RESPONSES
 from service.api.offload import read_body, run_sized
 from service.api.parsing import body_errors
 from service.api.schemas import JsonInt
-from service.api.v2_inputs import InputTensor, check_count, check_outputs, plan, split_bytes
 from service.errors import BadTensor
 from service.serving import request_context
-from service.serving.request_path import RequestPath, Steps, Work
-from service.serving.state import AppState, Loaded
+from service.serving.endpoint import Call, ModelRef
+from service.serving.endpoints import v2
+from service.serving.endpoints.v2_inputs import InputTensor, check_count, split_bytes
+from service.serving.request_path import RequestPath
+from service.serving.state import AppState
 
 BINARY_HEADER = "inference-header-content-length"
-PLATFORMS = {"onnxruntime": "onnxruntime_onnx", "openvino": "openvino"}  # Triton's names of the backends
 ITEM_BYTES = {"FP32": 4, "UINT8": 1, "BYTES": 0}  # bytes per value in binary data (BYTES: length-prefixed)
 NUMPY: dict[str, Any] = {"FP32": "<f4", "UINT8": np.uint8}
 
@@ -121,21 +123,20 @@ def _json_values(t: InferTensor) -> Any:
     return arr.astype(np.float32)
 
 
-def encode_response(model: str, version: str, req: InferRequest, outputs: dict[str, np.ndarray]) -> Response:
-    wanted = [o.name for o in req.outputs] if req.outputs else list(outputs)
-    unknown = [n for n in wanted if n not in outputs]
-    if unknown:
-        raise BadTensor(f"unknown output {unknown[0]!r}; outputs are {sorted(outputs)}")
-    binary_default = bool((req.parameters or {}).get("binary_data_output", False))
-    flags = {o.name: bool((o.parameters or {}).get("binary_data", binary_default)) for o in req.outputs or []}
-    head: dict[str, Any] = {"model_name": model, "model_version": version, "outputs": []}
+def encode_response(answer: v2.V2Answer) -> Response:
+    """JSON `data`, or binary data after the JSON header where the request asked for it
+    (`binary_data` per output, `binary_data_output` for all)."""
+    asked = answer.request
+    binary_default = bool(asked.parameters.get("binary_data_output", False))
+    flags = {o.name: bool(o.parameters.get("binary_data", binary_default)) for o in asked.outputs}
+    head: dict[str, Any] = {"model_name": answer.model_name, "model_version": answer.model_version, "outputs": []}
     context = request_context.current()
-    request_id = req.id if req.id is not None else context.id if context is not None else None
+    request_id = asked.id if asked.id is not None else context.id if context is not None else None
     if request_id is not None:
         head["id"] = request_id  # the client's id, else the request's X-Request-ID
     blobs = []
-    for name in wanted:
-        arr = np.ascontiguousarray(outputs[name], dtype="<f4")
+    for name, values in answer.outputs.items():
+        arr = np.ascontiguousarray(values, dtype="<f4")
         entry: dict[str, Any] = {"name": name, "datatype": "FP32", "shape": list(arr.shape)}
         if flags.get(name, binary_default):
             blob = arr.tobytes()
@@ -154,56 +155,24 @@ def encode_response(model: str, version: str, req: InferRequest, outputs: dict[s
     )
 
 
-Parsed = tuple[InferRequest, bytes | bytearray, int]  # the request, its body, where binary data starts
-
-
-def _infer_steps(
-    name: str, version: str | None, request: Request, state: AppState
-) -> Steps[Parsed, dict[str, np.ndarray]]:
-    settings = state.settings
-
-    async def parse() -> Parsed:
-        body = await read_body(request)
-        req, offset = await run_sized(len(body), parse_infer_header, body, request.headers.get(BINARY_HEADER))
-        return req, body, offset
-
-    def work(loaded: Loaded, parsed: Parsed) -> Work:
-        req, body, offset = parsed
-        inputs = input_tensors(req, body, offset)
-        check_outputs(loaded, [o.name for o in req.outputs or []])  # before computing, not after
-        offload = functools.partial(run_sized, len(body))
-        limits = settings.image_limits()
-        return plan(loaded, inputs, req.parameters or {}, settings.max_pairs_per_request, limits, offload)
-
-    async def raw(_loaded: Loaded, _parsed: Parsed, outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return outputs  # v2 answers the model's outputs as they are
-
-    def answer(loaded: Loaded, parsed: Parsed, outputs: dict[str, np.ndarray], _timing: Any) -> Response:
-        return encode_response(name, loaded.bundle.manifest.version, parsed[0], outputs)
-
-    return Steps("/v2/infer", parse, work, raw, answer, model=(name, version))
-
-
-def metadata(loaded: Loaded) -> dict[str, Any]:
-    m, signature = loaded.bundle.manifest, loaded.bundle.signature
-    inputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.inputs.values()]
-    outputs = [{"name": t.name, "datatype": "FP32", "shape": [-1, *t.shape]} for t in signature.outputs]
-    return {
-        "name": m.name,
-        "versions": [m.version],
-        "platform": PLATFORMS.get(loaded.choice.runtime, loaded.choice.runtime),  # the runtime serving it
-        "inputs": inputs,
-        "outputs": outputs,
-    }
+async def read_infer(request: Request) -> v2.V2Request:
+    """The body: a JSON header, then (Triton's extension) binary tensor data -> the v2 request.
+    Sizes are checked here; values are read later, after admission."""
+    body = await read_body(request)
+    req, offset = await run_sized(len(body), parse_infer_header, body, request.headers.get(BINARY_HEADER))
+    outputs = [v2.RequestedOutput(o.name, o.parameters or {}) for o in req.outputs or []]
+    offload = functools.partial(run_sized, len(body))
+    return v2.V2Request(req.id, input_tensors(req, body, offset), req.parameters or {}, outputs, offload)
 
 
 def router(state: AppState, path: RequestPath) -> APIRouter:
     r = APIRouter(prefix="/v2", tags=["kserve-v2"])
     reads = auth.reads(state.settings)  # the health and readiness probes stay open
+    plane, infer_endpoint = v2.DataPlane(state), v2.Infer(state, "/v2/infer")
 
     @r.get("", dependencies=reads)
     async def server_metadata() -> dict[str, Any]:
-        return {"name": "vitapes", "version": "1", "extensions": ["binary_tensor_data"]}
+        return {**v2.SERVER, "extensions": ["binary_tensor_data"]}
 
     @r.get("/health/live")
     async def v2_live() -> dict[str, Any]:
@@ -217,12 +186,12 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
     @r.get("/models/{name}", responses=ERROR_RESPONSES, dependencies=reads)
     @r.get("/models/{name}/versions/{version}", responses=ERROR_RESPONSES, dependencies=reads)
     async def model_metadata(name: str, version: str | None = None) -> dict[str, Any]:
-        return metadata(state.require(name, version))
+        return plane.model_metadata(name, version)
 
     @r.get("/models/{name}/ready", responses=ERROR_RESPONSES)
     @r.get("/models/{name}/versions/{version}/ready", responses=ERROR_RESPONSES)
     async def model_ready(name: str, version: str | None = None) -> dict[str, Any]:
-        state.require(name, version)
+        plane.model_ready(name, version)
         return {"name": name, "ready": True}
 
     infer_body = {
@@ -249,7 +218,7 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
         Triton's binary tensor extension is accepted too (what `tritonclient[http]` sends): the
         JSON header, then the raw little-endian tensors (BYTES: each element a 4-byte length and
         its bytes), with the header's length in `Inference-Header-Content-Length`."""
-        answer: Response = await path.run(request, _infer_steps(name, version, request, state))
-        return answer
+        call = Call(http_caller(request, state.settings), lambda: read_infer(request), ModelRef(name, version))
+        return encode_response(await path.run(infer_endpoint, call))
 
     return r

@@ -11,22 +11,25 @@ from __future__ import annotations
 
 import binascii
 import contextlib
+import dataclasses
 import json
 from collections.abc import AsyncIterator
 from typing import Any
 
 import pybase64
 from fastapi import Request
-from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import FormData, UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.api.json_lift import lift_long_strings
 from service.api.offload import read_body, run_sized
-from service.api.schemas import ImagePair
-from service.errors import InvalidRequest, TooManyPairs, UnsupportedMediaType
-from service.serving.pipeline import RawPair
+from service.api.schemas import EmbedRequest, ImagePair, PredictRequest, ReferencesAdd, StreamFrame
+from service.errors import InvalidRequest, TooManyPairs, UnsupportedMediaType, invalid
+from service.serving.endpoint import ModelRef
+from service.serving.endpoints.pairs import PairRequest
+from service.serving.endpoints.references import NewReferences
+from service.serving.preprocessor import RawPair
 from service.settings import Settings
 from vitapes_bundle.preprocess import ImageLimits
 
@@ -72,8 +75,9 @@ def content_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
-def body_errors(exc: ValidationError) -> RequestValidationError:
-    return RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()])
+def body_errors(exc: ValidationError) -> InvalidRequest:
+    """A body that does not match its schema, in words (422 on HTTP, INVALID_ARGUMENT on gRPC)."""
+    return invalid(exc.errors())
 
 
 def validate_json(model: type[BaseModel], body: bytes | bytearray) -> Any:
@@ -113,7 +117,7 @@ def decode_items(
 
 
 def json_pairs(
-    body: bytearray, model: type[BaseModel], items: str, settings: Settings, max_pairs: int | None
+    body: bytes | bytearray, model: type[BaseModel], items: str, settings: Settings, max_pairs: int | None
 ) -> tuple[list[RawPair], Any]:
     """Validate, check the pair count, then base64-decode (in the parsing thread for large bodies)."""
     req, images = json_images(body, model, items)
@@ -133,9 +137,7 @@ async def read_json_pairs(
 async def _form_file(form: Any, name: str, limits: ImageLimits) -> bytes:
     item = form.get(name)
     if not isinstance(item, UploadFile):
-        raise RequestValidationError(
-            [{"loc": ("body", name), "msg": "Field required (a file part)", "type": "missing"}]
-        )
+        raise invalid([{"loc": (name,), "msg": "Field required (a file part)"}])
     data = await item.read(limits.max_bytes + 1)
     limits.check_bytes(len(data), f"pairs[0].{name}", qualifier="at least ")
     return data
@@ -172,7 +174,7 @@ def form_sensor(fields: dict[str, str]) -> str | None:
     try:
         return ImagePair.model_validate({**_PLACEHOLDER, "sensor": fields["sensor"]}).sensor
     except ValidationError as exc:
-        raise RequestValidationError([{**e, "loc": ("body", "sensor")} for e in exc.errors()]) from None
+        raise invalid([{**e, "loc": ("sensor",)} for e in exc.errors()]) from None
 
 
 @contextlib.asynccontextmanager
@@ -190,11 +192,14 @@ async def _form(request: Request) -> AsyncIterator[FormData]:
         await form.close()
 
 
-async def read_pairs(request: Request, settings: Settings, model: type[BaseModel]) -> tuple[list[RawPair], Any]:
+async def read_pairs(
+    request: Request, settings: Settings, model: type[PredictRequest] | type[EmbedRequest]
+) -> PairRequest:
     """JSON with base64 images, or multipart with one pair's image files."""
     ctype = content_type(request)
     if ctype == "application/json":
-        return await read_json_pairs(request, settings, model, max_pairs=settings.max_pairs_per_request)
+        pairs, req = await read_json_pairs(request, settings, model, max_pairs=settings.max_pairs_per_request)
+        return pair_request(pairs, req)
     if ctype == "multipart/form-data":
         async with _form(request) as form:
             known = IMAGE_FIELDS + OPTIONAL_IMAGE_FIELDS + PAIR_TEXT_FIELDS + form_options(model)
@@ -206,7 +211,33 @@ async def read_pairs(request: Request, settings: Settings, model: type[BaseModel
             present = IMAGE_FIELDS + tuple(f for f in OPTIONAL_IMAGE_FIELDS if f in form)
             files = {f: await _form_file(form, f, settings.image_limits()) for f in present}
             fields = {k: v for k, v in form.items() if isinstance(v, str)}
-        return [RawPair(**files, sensor=form_sensor(fields))], form_request(model, fields)
+        return pair_request([RawPair(**files, sensor=form_sensor(fields))], form_request(model, fields))
     raise UnsupportedMediaType(
         f"content type {ctype or '(none)'!r} is not supported; send application/json or multipart/form-data"
     )
+
+
+def pair_request(pairs: list[RawPair], req: PredictRequest | EmbedRequest) -> PairRequest:
+    """The typed request the endpoints take, from a validated body (a stream's frame too)."""
+    model = ModelRef(req.model, req.version)
+    if isinstance(req, EmbedRequest):
+        return PairRequest(pairs, model)
+    options = PairRequest(pairs, model, req.top_k, req.matches, req.include_embedding)
+    if isinstance(req, StreamFrame):
+        return dataclasses.replace(options, priority=req.priority, id=req.id)
+    return options
+
+
+def stream_frame(data: bytes, settings: Settings) -> PairRequest:
+    """A stream's message: a /predict JSON body with the frame's `id` (and optionally `priority`)."""
+    pairs, req = json_pairs(data, StreamFrame, "pairs", settings, settings.max_pairs_per_request)
+    return pair_request(pairs, req)
+
+
+async def read_references(request: Request, settings: Settings) -> NewReferences:
+    """POST /references: JSON only (a registration is many pairs, each with its id and label)."""
+    if content_type(request) != "application/json":
+        raise UnsupportedMediaType("POST /references takes application/json")
+    pairs, req = await read_json_pairs(request, settings, ReferencesAdd, items="items")
+    ids, labels = [it.id for it in req.items], [it.label for it in req.items]
+    return NewReferences(pairs, ids, labels, ModelRef(req.model, req.version))

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import Query
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 
+from service.serving.lanes import LaneName
 from vitapes_bundle.sensors import SENSOR_NAME_PATTERN
 
 # Padded standard base64 with at least one quantum, optionally behind a data: URL prefix: what
@@ -97,7 +98,7 @@ class StreamFrame(PredictRequest):
     """One message of the WebSocket /stream: a /predict body with an id, answered with that id."""
 
     id: str | JsonInt | None = Field(None, description="echoed in the frame's answer")
-    priority: Literal["realtime", "bulk"] | None = Field(
+    priority: LaneName | None = Field(
         None, description="the batcher's lane; left out, the stream's (`?priority=`, else bulk)"
     )
 

@@ -13,9 +13,7 @@ and `model` / `version` (a message's own `model` and `version` win).
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
-import dataclasses
 import json
 import logging
 import time
@@ -23,20 +21,17 @@ from dataclasses import dataclass
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
-from fastapi.exceptions import RequestValidationError
-from fastapi.security import HTTPAuthorizationCredentials
 
 from service import errors
-from service.api.auth import accepted_keys, check_key
-from service.api.http_errors import validation_message
-from service.api.inference import predict_steps
+from service.api.auth import accepted_keys, check_authorization
 from service.api.offload import run_sized
-from service.api.parsing import json_pairs
-from service.api.schemas import StreamFrame
-from service.serving.dispatch import Caller, priority_of, timeout_s
-from service.serving.request_path import ModelRef, RequestPath
+from service.api.parsing import stream_frame
+from service.serving.caller import lane_of, timeout_s
+from service.serving.endpoint import Call, ModelRef
+from service.serving.endpoints.predict import FramePredict
+from service.serving.request_path import RequestPath
 from service.serving.state import AppState
-from service.serving.stream import Answers, Charge, FrameStream
+from service.serving.stream import Answers, Charge, FrameLog, FrameStream, frame_caller
 
 logger = logging.getLogger(__name__)
 
@@ -57,35 +52,21 @@ def message_id(data: bytes) -> Any:
     return None
 
 
-async def _never() -> None:
-    await asyncio.Event().wait()
-
-
 def frame_answers(
-    state: AppState, path: RequestPath, deadline_s: float, priority: str, model: ModelRef = (None, None)
+    state: AppState, path: RequestPath, deadline_s: float, priority: str, model: ModelRef
 ) -> Answers[Message, dict[str, Any]]:
     """A stream's frames through /predict's steps, each within `deadline_s` of its arrival."""
-    settings = state.settings
+    settings, endpoint = state.settings, FramePredict()
 
     async def compute(message: Message) -> dict[str, Any]:
         async def read() -> Any:
-            size, limit = len(message.data), settings.max_pairs_per_request
-            return await run_sized(size, json_pairs, message.data, StreamFrame, "pairs", settings, limit)
+            return await run_sized(len(message.data), stream_frame, message.data, settings)
 
-        steps = predict_steps(read, model)
-        answer = steps.answer
-        # The answer is /predict's with the frame's id (the parsed request's, StreamFrame.id).
-        steps = dataclasses.replace(steps, answer=lambda *args: {"id": args[1][1].id, **answer(*args)})
-        waited = time.monotonic() - message.received  # in the stream's waiting slot
-        caller = Caller(max(0.0, deadline_s - waited), _never, priority)
-        state.requests_in_flight += 1  # a drain waits for frames being computed
-        try:
-            result: dict[str, Any] = await path.run(caller, steps)
-        except RequestValidationError as exc:
-            raise errors.InvalidRequest(validation_message(exc)) from None
-        finally:
-            state.requests_in_flight -= 1
-        return result
+        with state.in_flight():  # a drain waits for frames being computed
+            answer: dict[str, Any] = await path.run(
+                endpoint, Call(frame_caller(deadline_s, message.received, priority), read, model)
+            )
+        return answer
 
     def dropped(message: Message, reason: str) -> dict[str, Any]:
         return {"id": message_id(message.data), "dropped": True, "reason": reason}
@@ -103,25 +84,22 @@ def router(state: AppState, path: RequestPath) -> APIRouter:
 
     @r.websocket("/stream")
     async def stream(ws: WebSocket) -> None:
+        query = ws.query_params
         try:
-            priority = priority_of(ws.query_params.get("priority"), ("query", "priority"))
-            deadline_s = timeout_s(
-                ws.query_params.get("timeout_ms"), settings.request_timeout_ms, ("query", "timeout_ms")
-            )
+            priority = lane_of(query.get("priority"), "query.priority")
+            deadline_s = timeout_s(query.get("timeout_ms"), settings.request_timeout_ms, "query.timeout_ms")
             if settings.api_key_scope == "all":
-                _check_key(ws, keys)
-        except (RequestValidationError, errors.DomainError) as exc:
-            reason = validation_message(exc) if isinstance(exc, RequestValidationError) else exc.message
-            await ws.close(POLICY_VIOLATION, reason[:120])  # before accept: answered 403
+                check_authorization(ws.headers.get("authorization"), keys)
+        except errors.DomainError as exc:
+            await ws.close(POLICY_VIOLATION, exc.message[:120])  # before accept: answered 403
             return
         await ws.accept()
         frames: FrameStream[Message, dict[str, Any]] = FrameStream(
-            frame_answers(
-                state, path, deadline_s, priority, (ws.query_params.get("model"), ws.query_params.get("version"))
-            ),
+            frame_answers(state, path, deadline_s, priority, ModelRef(query.get("model"), query.get("version"))),
             ws.send_json,
             settings.stream_window,
             Charge(state.budget, _message_size) if state.budget is not None else None,
+            log=FrameLog("WS", "/stream", _message_size),
         )
         await _receive(ws, frames, state)
 
@@ -152,9 +130,3 @@ async def _receive(ws: WebSocket, frames: FrameStream[Message, dict[str, Any]], 
 
 def _message_size(message: Message) -> int:
     return len(message.data)
-
-
-def _check_key(ws: WebSocket, keys: list[bytes]) -> None:
-    scheme, _, token = ws.headers.get("authorization", "").partition(" ")
-    bearer = scheme.lower() == "bearer" and token
-    check_key(HTTPAuthorizationCredentials(scheme=scheme, credentials=token) if bearer else None, keys)

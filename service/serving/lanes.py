@@ -20,14 +20,16 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 
 from service.errors import QueueFull
 
-REALTIME = "realtime"
-BULK = "bulk"
-LANES = (REALTIME, BULK)  # in the order a batch takes its pairs
+LaneName = Literal["realtime", "bulk"]  # the lanes' names, for the schemas that take one
+REALTIME: LaneName = "realtime"
+BULK: LaneName = "bulk"
+LANES: tuple[LaneName, ...] = get_args(LaneName)  # in the order a batch takes its pairs
 REALTIME_ACTIVE_S = 1.0  # how long after a realtime request bulk batches stay small
 
 Arrays = Mapping[str, np.ndarray]
@@ -150,7 +152,7 @@ class Lanes:
         retry_after_s: float = 1.0,
     ) -> None:
         self.max_batch_size = max_batch_size
-        self.lanes = {REALTIME: Lane(REALTIME, realtime_bound), BULK: Lane(BULK, bulk_bound)}
+        self.lanes: dict[str, Lane] = {REALTIME: Lane(REALTIME, realtime_bound), BULK: Lane(BULK, bulk_bound)}
         self.bulk_pairs_under_realtime = min(max_batch_size, bulk_pairs_under_realtime or max_batch_size)
         self.retry_after_s = retry_after_s
         self.realtime_seen = -REALTIME_ACTIVE_S  # time.monotonic() of the last realtime request queued

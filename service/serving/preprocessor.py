@@ -1,5 +1,6 @@
-"""Request pipeline steps between HTTP and the batcher: decode -> validate -> preprocess, and
-postprocess (softmax, top-k labels, gallery matches). Images are decoded off the event loop.
+"""Image pairs as a request brings them (`RawPair`: encoded bytes or decoded frames) and the
+`Preprocessor` that turns them into the model's input tensors: decode -> validate -> preprocess,
+in a thread pool off the event loop, each error naming the pair and the image.
 """
 
 from __future__ import annotations
@@ -7,15 +8,13 @@ from __future__ import annotations
 import asyncio
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from service.errors import BadImage, DomainError, InvalidRequest, UnknownSensor
-from service.gallery import Gallery
+from service.serving.lanes import BULK, REALTIME
 from service.serving.threads import lower_priority
 from vitapes_bundle.bundle import Bundle
-from vitapes_bundle.outputs import l2_normalise, softmax
 from vitapes_bundle.preprocess import ImageLimits, InputSpec, preprocess_frame, preprocess_image
 
 # One image of a pair: encoded bytes (JPEG, PNG, ...), or a decoded (H, W, 3) uint8 RGB frame.
@@ -86,14 +85,14 @@ class Preprocessor:
         except Exception as exc:  # cv2 can raise on pathological files: still the client's input
             raise BadImage(f"pairs[{index}].{modality}: could not decode the image ({type(exc).__name__})") from None
 
-    async def tensors(self, pairs: list[RawPair], lane: str = "bulk") -> dict[str, np.ndarray]:
+    async def tensors(self, pairs: list[RawPair], lane: str = BULK) -> dict[str, np.ndarray]:
         """-> {"visual": (B, 3, H, W), "tactile": (B, C, H, W)} float32; C = 6 stacks `tactile`
         (channels 0-2) and `tactile_b` (3-5), each normalised by its own manifest entry. `lane`:
         the batcher's, whose pool decodes them."""
         self.check_fields(pairs)
         loop = asyncio.get_running_loop()
         n = len(self.fields)
-        pool = self.realtime_pool if lane == "realtime" else self.pool
+        pool = self.realtime_pool if lane == REALTIME else self.pool
         jobs = [
             loop.run_in_executor(pool, self._one, getattr(p, m), m, i, p.sensor)
             for i, p in enumerate(pairs)
@@ -108,25 +107,3 @@ class Preprocessor:
     def close(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)
         self.realtime_pool.shutdown(wait=False, cancel_futures=True)
-
-
-def postprocess(
-    bundle: Bundle, gallery: Gallery, outputs: dict[str, np.ndarray], top_k: int, matches: int, include_embedding: bool
-) -> list[dict[str, Any]]:
-    """Engine outputs of one request -> per-pair predictions, matches, and the embedding."""
-    m = bundle.manifest
-    emb = l2_normalise(outputs[m.outputs.embedding.onnx_name])
-    found = gallery.search(emb, matches)
-    results: list[dict[str, Any]] = [{"predictions": {}, "matches": [], "embedding": None} for _ in emb]
-    for head in m.outputs.heads:
-        probs = softmax(outputs[head.onnx_name])
-        order = np.argsort(-probs, axis=1)[:, :top_k]
-        for b, row in enumerate(order):
-            results[b]["predictions"][head.name] = [
-                {"label": head.labels[j], "score": round(float(probs[b, j]), 6)} for j in row
-            ]
-    for b, res in enumerate(results):
-        res["matches"] = [{"id": x.id, "label": x.label, "similarity": round(x.similarity, 6)} for x in found[b]]
-        if include_embedding:
-            res["embedding"] = emb[b].astype(float).tolist()
-    return results

@@ -11,7 +11,7 @@ place, and the model's slot says why (`/models`, and the load's answer).
 The engines share one set of engine slots (service/serving/batcher.py `EngineSlots`): the cores
 are not the models' to split, so on a 2-core machine one engine call runs at a time, with every
 core, and the models' batchers take turns. There are VITAPES_ENGINE_WORKERS slots, or as many as
-the model served with the most workers has (the probe may choose OpenVINO streams for one).
+the model served with the most workers has (the probe may choose a runtime's streams for one).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from service.errors import BundleError, DomainError, LoadFailed, NotReady, Unkno
 from service.gallery import open_gallery
 from service.serving.batcher import DynamicBatcher, EngineSlots
 from service.serving.metrics import Metrics
-from service.serving.pipeline import Preprocessor
+from service.serving.preprocessor import Preprocessor
 from service.serving.repository import Entry, model_entry, scan
 from service.serving.state import Loaded
 from service.settings import DEFAULT_MODEL_NAME, Settings, cores_available
@@ -82,7 +82,7 @@ def build(settings: Settings, metrics: Metrics, entry: Entry, slots: EngineSlots
         max_batch_size=settings.max_batch_size,
         max_delay_ms=settings.max_delay_ms,
         max_queue_pairs=settings.max_queue_pairs,
-        workers=choice.workers,  # the probe may have chosen OpenVINO streams
+        workers=choice.workers,  # the probe may have chosen the runtime's streams
         engine_timeout_s=settings.engine_timeout_s,
         max_realtime_pairs=settings.max_realtime_pairs or None,
         bulk_pairs_under_realtime=settings.bulk_pairs_under_realtime,

@@ -5,74 +5,30 @@
 `admit`, `decode` and `batch` are the same for every endpoint: a full queue is refused before
 the body is read (admit), room for the request's pairs is reserved before anything is decoded, the
 pairs are decoded off the event loop (decode) and computed by the batcher within the request's one
-deadline (batch). `parse`, `postprocess` and `answer` are the endpoint's own, given as `Steps`:
-/predict, /embed, POST /references, KServe's infer over HTTP and gRPC, and the stream's messages
-differ only in how a body becomes `Work` (how many pairs, and how rows of them become the model's
-input tensors) and in what they make of the outputs. Each step after admission is a span when
-tracing is on (service/serving/tracing.py); `batch` is two, `queue wait` and `engine call`.
+deadline (batch). `parse`, `postprocess` and `answer` are the endpoint's own
+(service/serving/endpoint.py): /predict, /embed, POST /references, KServe's infer over HTTP and
+gRPC, and the streams' frames differ only in how a body becomes `Work` and in what they make of the
+outputs. Each step after admission is a span when tracing is on (service/serving/tracing.py);
+`batch` is two, `queue wait` and `engine call`.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import time
-from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
+from typing import Any
 
 import numpy as np
-from fastapi import Request
 
+from service.errors import ClientGone
 from service.serving import request_context
-from service.serving.batcher import BatchResult
-from service.serving.dispatch import Caller, http_caller, submit
-from service.serving.pipeline import RawPair
+from service.serving.batcher import BatchResult, DynamicBatcher, Reservation
+from service.serving.caller import Caller
+from service.serving.endpoint import Call, Endpoint, ModelRef, Outcome, Parsed, Timing, Work
 from service.serving.state import AppState, Loaded
 from service.serving.tracing import Tracing
-
-Decode = Callable[[int, int, str], Awaitable[dict[str, np.ndarray]]]  # (start, stop, the lane)
-Parsed = TypeVar("Parsed")  # what an endpoint's parse step makes of its body
-Outcome = TypeVar("Outcome")  # what its postprocess step makes of the outputs
-
-
-@dataclass(frozen=True)
-class Work:
-    """`count` pairs to compute; decode(start, stop, lane) -> the model's inputs for rows [start, stop),
-    each (stop - start, ...) float32 (a realtime request's images are decoded ahead of bulk ones).
-    Decoding is where the cost is, so it runs after admission.
-    `priority`: the batcher's lane when the body names one (a v2 parameter), else the caller's."""
-
-    count: int
-    decode: Decode
-    priority: str | None = None
-
-
-ModelRef = tuple[str | None, str | None]  # a model's name (None: the default model) and version
-
-
-def _named_in_body(_parsed: Any) -> ModelRef | None:
-    return None
-
-
-@dataclass(frozen=True)
-class Steps(Generic[Parsed, Outcome]):
-    """An endpoint's own steps.
-
-    parse() -> the parsed request: reads and validates the body, decodes nothing.
-    work(loaded, parsed) -> its Work for that model (checked against the model, still decoding nothing).
-    postprocess(loaded, parsed, outputs) -> the outcome: softmax, gallery search, a store's write.
-    answer(loaded, parsed, outcome, timing) -> the response (`timing` as every answer carries it).
-    `model`: the model the URL (path or query) names, known before the body is read; `model_of`:
-    the one the parsed body names, if any (it wins). `chunk`: pairs per submission at most (a
-    registration of many references), else all at once."""
-
-    endpoint: str  # its name in /stats and /metrics
-    parse: Callable[[], Awaitable[Parsed]]
-    work: Callable[[Loaded, Parsed], Work]
-    postprocess: Callable[[Loaded, Parsed, dict[str, np.ndarray]], Awaitable[Outcome]]
-    answer: Callable[[Loaded, Parsed, Outcome, dict[str, float | int]], Any]
-    model: ModelRef = (None, None)
-    model_of: Callable[[Parsed], ModelRef | None] = _named_in_body
-    chunk: int | None = None
 
 
 @dataclass(frozen=True)
@@ -86,44 +42,41 @@ class Computed:
 
 
 class RequestPath:
-    """The six steps for the routes of one app, whatever their transport."""
+    """The six steps for the endpoints of one app, whatever their transport."""
 
     def __init__(self, state: AppState) -> None:
         self.state = state
 
-    async def run(self, request: Request | Caller, steps: Steps[Parsed, Outcome]) -> Any:
-        """admit -> parse -> decode -> batch -> postprocess -> answer. `request`: the HTTP request,
-        or the caller of another transport (gRPC, a stream's message). The model version admitted
+    async def run(self, endpoint: Endpoint[Parsed, Outcome], call: Call[Parsed]) -> Any:
+        """admit -> parse -> decode -> batch -> postprocess -> answer. The model version admitted
         computes the request, even if another is swapped in meanwhile (it counts in `in_flight`)."""
-        caller = request if isinstance(request, Caller) else http_caller(request, self.state.settings)
-        loaded, started = self.admit(caller.priority, steps.model)
+        loaded, started = self.admit(call.caller.priority, call.model)
         loaded.in_flight += 1
         try:
             tracing = self.state.tracing
             with tracing.span("parse"):
-                parsed = await steps.parse()
-            named = steps.model_of(parsed)
-            if named is not None:  # the body's fields win over the URL's
-                named = (named[0] or steps.model[0], named[1] or steps.model[1])
-            if named is not None and named != steps.model:
-                chosen = self.state.require(*named)
+                parsed = await endpoint.parse(call)
+            named = endpoint.model_of(parsed).over(call.model)  # the body's fields win over the URL's
+            if named != call.model:
+                chosen = self.state.require(named.name, named.version)
                 chosen.in_flight += 1
                 loaded.in_flight -= 1
                 loaded = chosen
-            done = await self.compute(caller, loaded, steps.work(loaded, parsed), started, steps.chunk)
+            work = endpoint.work(loaded, parsed)
+            done = await self.compute(call.caller, loaded, work, started, endpoint.chunk)
             with tracing.span("postprocess"):
-                outcome = await steps.postprocess(loaded, parsed, done.outputs)
+                outcome = await endpoint.postprocess(loaded, parsed, done.outputs)
             with tracing.span("answer"):
-                return steps.answer(loaded, parsed, outcome, self.served(steps.endpoint, loaded, done))
+                return endpoint.answer(loaded, parsed, outcome, self.served(endpoint.name, loaded, done))
         finally:
             loaded.in_flight -= 1
 
-    def admit(self, priority: str = "bulk", model: ModelRef = (None, None)) -> tuple[Loaded, float]:
+    def admit(self, priority: str, model: ModelRef) -> tuple[Loaded, float]:
         """-> the model named (the default one when none is), and the request's start
         (time.monotonic()); or NotReady/QueueFull now, before the body is read: the costliest part
         of a refusal under overload."""
         started = time.monotonic()
-        loaded = self.state.require(*model)
+        loaded = self.state.require(model.name, model.version)
         loaded.batcher.refuse_if_full(priority)
         return loaded, started
 
@@ -156,8 +109,8 @@ class RequestPath:
         outputs = parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         return Computed(outputs, result, work.count, started)
 
-    def served(self, endpoint: str, loaded: Loaded, computed: Computed) -> dict[str, float | int]:
-        """Record a computed request for /stats and /metrics -> the response's `timing`."""
+    def served(self, endpoint: str, loaded: Loaded, computed: Computed) -> Timing:
+        """Record a computed request for /stats and /metrics -> the answer's `timing`."""
         r = computed.result
         total_ms = (time.monotonic() - computed.started) * 1000
         self.state.metrics.observe_served(endpoint, computed.pairs, total_ms, loaded.bundle.name)
@@ -172,6 +125,29 @@ class RequestPath:
         }
 
 
+async def submit(
+    caller: Caller,
+    batcher: DynamicBatcher,
+    tensors: dict[str, np.ndarray],
+    timeout_s: float,
+    reservation: Reservation | None = None,
+) -> BatchResult:
+    """Submit to the batcher; if the caller leaves first, withdraw the request."""
+    job = asyncio.ensure_future(batcher.submit(tensors, timeout_s, reservation))
+    watcher = asyncio.ensure_future(caller.gone())
+    try:
+        done, _ = await asyncio.wait({job, watcher}, return_when=asyncio.FIRST_COMPLETED)
+    finally:  # also when this task is cancelled (a stream's client gone): nothing left pending
+        watcher.cancel()
+        if not job.done():
+            job.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await job
+    if job in done:
+        return job.result()
+    raise ClientGone
+
+
 def _trace_batch(tracing: Tracing, r: BatchResult) -> None:
     """The request's wait in the queue and its engine call, the interval its batch shares."""
     if not tracing.enabled:
@@ -183,12 +159,3 @@ def _trace_batch(tracing: Tracing, r: BatchResult) -> None:
     )
     steps = [("queue wait", queued, started), ("engine call", started, ended)]
     tracing.intervals(steps, batch_id=r.batch_id, batch_size=r.batch_size)
-
-
-def image_work(loaded: Loaded, pairs: list[RawPair]) -> Work:
-    """The work of encoded image pairs: decoded (in the decode pool) only once admitted."""
-
-    async def decode(start: int, stop: int, lane: str) -> dict[str, np.ndarray]:
-        return await loaded.preprocessor.tensors(pairs[start:stop], lane)
-
-    return Work(len(pairs), decode)

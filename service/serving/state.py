@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
@@ -11,7 +13,7 @@ from service.gallery import Gallery
 from service.serving.admission import MemoryBudget
 from service.serving.batcher import DynamicBatcher
 from service.serving.metrics import Metrics
-from service.serving.pipeline import Preprocessor
+from service.serving.preprocessor import Preprocessor
 from service.serving.tracing import Tracing
 from service.settings import Settings
 from vitapes_bundle.bundle import Bundle
@@ -72,8 +74,18 @@ class AppState:
     ready: bool = False
     draining: bool = False
     budget: MemoryBudget | None = None  # set by create_app; read by /stats
-    requests_in_flight: int = 0  # HTTP requests inside the app (RequestGuard counts them)
+    requests_in_flight: int = 0  # requests inside the app, of every transport (in_flight() counts them)
     tracing: Tracing = field(default_factory=Tracing)  # off unless an OTLP endpoint is set
+
+    @contextlib.contextmanager
+    def in_flight(self) -> Iterator[None]:
+        """Counts a request (HTTP, gRPC, a stream's frame) while it is inside the app: a drain
+        (service/server.py) waits for the count to reach zero."""
+        self.requests_in_flight += 1
+        try:
+            yield
+        finally:
+            self.requests_in_flight -= 1
 
     def require(self, name: str | None = None, version: str | None = None) -> Loaded:
         """The served version of model `name` (None: the default model), or NotReady (503) while

@@ -24,13 +24,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import time
 from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
-from service.errors import DeadlineExceeded, DomainError, QueueFull
+from service.errors import DeadlineExceeded, DomainError, Internal, QueueFull, answer_of
+from service.serving import request_context
+from service.serving.access_log import Exchange, log_access
 from service.serving.admission import BODY_MEMORY_FACTOR, MemoryBudget
+from service.serving.caller import Caller
+from service.serving.lanes import BULK
 
 logger = logging.getLogger(__name__)
 
@@ -41,12 +46,6 @@ DROP_ERRORS = (DeadlineExceeded, QueueFull)  # backpressure: dropped, not failed
 MAX_UNSENT = 32  # frames not yet sent back to a client, before its next frames are not read
 
 
-class InternalError(DomainError):
-    """A frame the server failed on (its log has the traceback), as HTTP's 500 `internal`."""
-
-    code = "internal"
-
-
 @dataclass(frozen=True)
 class Answers(Generic[Frame, Answer]):
     """How a transport answers its frames: computed, dropped (with the reason), or failed."""
@@ -54,6 +53,22 @@ class Answers(Generic[Frame, Answer]):
     compute: Callable[[Frame], Awaitable[Answer]]
     dropped: Callable[[Frame, str], Answer]
     failed: Callable[[Frame, DomainError], Answer]
+
+
+@dataclass(frozen=True)
+class FrameLog(Generic[Frame]):
+    """How a stream's computed frames are logged: each gets a request id (in its log lines) and one
+    access-log line, as an HTTP request does; `method` and `path` name the stream in it."""
+
+    method: str
+    path: str
+    size: Callable[[Frame], int]  # the frame's bytes in
+
+
+def frame_caller(deadline_s: float, received: float, priority: str = BULK) -> Caller:
+    """A frame's caller: its deadline counts from its arrival (`received`, time.monotonic()), so the
+    time it waited in the stream's slot is spent. A client gone cancels the stream's tasks."""
+    return Caller(max(0.0, deadline_s - (time.monotonic() - received)), priority=priority)
 
 
 @dataclass(frozen=True)
@@ -81,8 +96,10 @@ class FrameStream(Generic[Frame, Answer]):
         window: int = 2,
         charge: Charge[Frame] | None = None,
         max_unsent: int = MAX_UNSENT,
+        log: FrameLog[Frame] | None = None,
     ) -> None:
         self.answers, self.window, self.charge, self.max_unsent = answers, window, charge, max_unsent
+        self.log = log
         self._send = send
         self._order: deque[_Slot[Frame, Answer]] = deque()  # every frame not yet sent, in order
         self._running: set[asyncio.Task[None]] = set()
@@ -173,18 +190,31 @@ class FrameStream(Generic[Frame, Answer]):
     async def _compute(self, slot: _Slot[Frame, Answer]) -> None:
         frame = slot.frame
         assert frame is not None  # a slot is computed before it is answered
+        # This task's own request context: the frame's log lines name its id.
+        context, token = request_context.begin(request_context.request_id_from(None))
+        exchange, started = Exchange(status=200), time.monotonic()
         try:
             answer = await self.answers.compute(frame)
         except DROP_ERRORS as exc:
+            exchange.status = answer_of(exc).http
             self._drop(slot, exc.message)
             return
         except DomainError as exc:
+            exchange.status = answer_of(exc).http
             answer = self.answers.failed(frame, exc)
         except asyncio.CancelledError:
+            exchange.status = 499  # the client left (nginx's code): nobody reads the answer
             raise
         except Exception:  # a client never sees a stack trace; the log has it
             logger.exception("a stream's frame failed")
-            answer = self.answers.failed(frame, InternalError("the server failed on this frame; see its log"))
+            internal = Internal()
+            exchange.status = answer_of(internal).http
+            answer = self.answers.failed(frame, internal)
+        finally:
+            if self.log is not None:
+                exchange.bytes_in = self.log.size(frame)
+                log_access(self.log.method, self.log.path, exchange, context, started)
+            request_context.end(token)
         self._settle(slot, answer)
 
     def _drop(self, slot: _Slot[Frame, Answer], reason: str) -> None:

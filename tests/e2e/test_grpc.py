@@ -140,6 +140,27 @@ def test_bad_input_is_answered_with_a_code_and_a_message(
     assert caught.value.status() == f"StatusCode.{code.name}", caught.value
     assert says in caught.value.message()
     assert client.is_server_ready()  # and it keeps serving
+    assert "Traceback" not in fp32_server.log()  # a client's mistake is no failure of the server's
+
+
+@pytest.mark.parametrize("kind", ["string_param", "int64_param"])
+def test_a_bad_priority_is_invalid_argument_not_internal(
+    fp32_server: ServerProcess, shipped_bundle: Path, pairs: list[tuple[bytes, bytes]], name: str, kind: str
+) -> None:
+    """`priority` "urgent" as a string and 5 as an int64 (tritonclient reserves the parameter's
+    name, so the message is built by hand): the client's mistake, with a message, and no traceback
+    in the server's log."""
+    request = service_pb2.ModelInferRequest(model_name=name)
+    for key, arr in _feeds(shipped_bundle, pairs[0]).items():
+        request.inputs.add(name=key, datatype="FP32", shape=list(arr.shape))
+        request.raw_input_contents.append(arr.astype("<f4").tobytes())
+    setattr(request.parameters["priority"], kind, "urgent" if kind == "string_param" else 5)
+    with grpc.insecure_channel(fp32_server.grpc_target) as channel, pytest.raises(grpc.RpcError) as caught:
+        service_pb2_grpc.GRPCInferenceServiceStub(channel).ModelInfer(request, timeout=60)
+    assert caught.value.code() == grpc.StatusCode.INVALID_ARGUMENT, caught.value
+    assert "parameters.priority: must be one of realtime, bulk" in str(caught.value.details())
+    assert "Traceback" not in fp32_server.log()
+    assert tc.InferenceServerClient(fp32_server.grpc_target).is_server_ready()  # and it keeps serving
 
 
 def test_a_grpc_port_in_use_stops_the_start(start_server: Callable[..., ServerProcess]) -> None:

@@ -4,10 +4,13 @@ lines and used as KServe v2's `id` when the request gives none."""
 
 from __future__ import annotations
 
+import base64
+import json
 import re
 import time
 
 import httpx
+from websockets.sync.client import connect
 
 from service.client import Pair, VitapesClient, kserve_body
 from tests.helpers import ServerProcess
@@ -59,3 +62,29 @@ def test_the_access_log_and_kserve_name_the_request(
         r"queue_ms=[\d.]+ engine_ms=[\d.]+ total_ms=[\d.]+",
         access[0],
     ), access[0]
+
+
+def test_each_stream_frame_gets_a_request_id_and_an_access_log_line(
+    shared_server: ServerProcess, real_pair: tuple[bytes, bytes]
+) -> None:
+    """A WebSocket frame is logged as an HTTP request is: its own id in its log lines, one access
+    line with its status (an error frame's too)."""
+    good = json.dumps({"id": "frame-ok", "pairs": [_b64_pair(real_pair)]})
+    bad = json.dumps({"id": "frame-bad", "pairs": [], "top_k": 1})
+    with connect(f"ws://127.0.0.1:{shared_server.port}/stream", max_size=None) as ws:
+        ws.send(good)
+        assert "results" in json.loads(ws.recv(timeout=60))
+        ws.send(bad)
+        assert json.loads(ws.recv(timeout=60))["error"]["code"] == "invalid_request"
+    time.sleep(0.2)
+    access = [line for line in shared_server.log().splitlines() if "vitapes.access" in line and " /stream " in line]
+    ok = [line for line in access if re.search(r"WS /stream 200 model=vitapes-tag-synth:[\w.]+ pairs=1 in=\d+", line)]
+    failed = [line for line in access if "WS /stream 422 " in line]
+    assert len(ok) == 1, access
+    assert len(failed) == 1, access
+    ids = {re.search(r"\[([0-9a-f]{32})\]", line).group(1) for line in ok + failed}  # type: ignore[union-attr]
+    assert len(ids) == 2  # one id a frame
+
+
+def _b64_pair(pair: tuple[bytes, bytes]) -> dict[str, str]:
+    return {"visual": base64.b64encode(pair[0]).decode(), "tactile": base64.b64encode(pair[1]).decode()}

@@ -4,10 +4,9 @@ log says of them."""
 from __future__ import annotations
 
 import pytest
-from fastapi.security import HTTPAuthorizationCredentials
 from pydantic import ValidationError
 
-from service.api.auth import accepted_keys, check_key, is_loopback, short_keys, write_mode
+from service.api.auth import accepted_keys, check_authorization, check_key, is_loopback, short_keys, write_mode
 from service.errors import Forbidden, Unauthorized
 from service.settings import Settings
 
@@ -48,11 +47,16 @@ def test_keys_from_both_settings_blanks_dropped() -> None:
 def test_any_accepted_key_passes_and_others_fail() -> None:
     keys = [b"old-key", b"new-key"]
     for token in ("old-key", "new-key"):
-        check_key(HTTPAuthorizationCredentials(scheme="Bearer", credentials=token), keys)
+        check_key(token, keys)
+        check_authorization(f"Bearer {token}", keys)
+        check_authorization(f"bearer {token}", keys)  # the scheme's name is case-insensitive
     with pytest.raises(Forbidden):
-        check_key(HTTPAuthorizationCredentials(scheme="Bearer", credentials="old-ke"), keys)
+        check_key("old-ke", keys)
     with pytest.raises(Unauthorized):
         check_key(None, keys)
+    for header in (None, "", "Basic old-key", "Bearer", "old-key"):
+        with pytest.raises(Unauthorized):
+            check_authorization(header, keys)
 
 
 def test_scope_all_needs_a_key() -> None:

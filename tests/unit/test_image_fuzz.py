@@ -17,8 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from starlette.testclient import TestClient
 
-from service.api.http_errors import STATUS
-from service.errors import DomainError
+from service.errors import DomainError, answer_of
 from tests.helpers import encode
 from vitapes_bundle.preprocess import ImageLimits, InputSpec, preprocess_image
 
@@ -86,7 +85,7 @@ def test_mutated_images_give_a_tensor_or_a_client_error(seeds: list[bytes], data
     else:
         refused = None
     if refused is not None:
-        status = next((s for cls, s in STATUS.items() if isinstance(refused, cls)), 500)
+        status = answer_of(refused).http
         assert 400 <= status < 500, f"{type(refused).__name__} ({status}) for a bad image: {refused.message}"
         assert refused.message
         return

@@ -8,11 +8,11 @@ import os
 from typing import Any
 
 import pytest
-from fastapi.exceptions import RequestValidationError
 
 from service.api.json_lift import _string_literals, lift_long_strings
 from service.api.parsing import json_images
 from service.api.schemas import PredictRequest, ReferencesAdd
+from service.errors import InvalidRequest
 
 
 def _json_images(body: bytes, model: type, items: str) -> tuple[Any, list[tuple[Any, Any]]]:
@@ -67,18 +67,17 @@ def test_small_bodies_and_escaped_strings_are_parsed_whole() -> None:
 def test_a_long_string_outside_the_image_fields_gets_the_schemas_own_error() -> None:
     v, t = images()
     item = {"id": "x" * 70_000, "label": "Rubber", "visual": v, "tactile": t}
-    with pytest.raises(RequestValidationError) as info:
+    with pytest.raises(InvalidRequest) as info:
         parse({"items": [item]}, ReferencesAdd, "items")
-    errors = info.value.errors()
-    assert [(e["loc"], e["type"]) for e in errors] == [(("body", "items", 0, "id"), "string_too_long")]
+    assert info.value.message == "items.0.id: String should have at most 200 characters"
 
 
 def test_schema_errors_are_the_same_with_lifted_strings() -> None:
     [v] = images(1)
-    with pytest.raises(RequestValidationError) as info:
+    with pytest.raises(InvalidRequest) as info:
         parse({"pairs": [{"visual": v}], "top_k": 0})
-    locs = sorted(tuple(e["loc"]) for e in info.value.errors())
-    assert locs == [("body", "pairs", 0, "tactile"), ("body", "top_k")]
+    locs = sorted(part.split(":")[0] for part in info.value.message.split("; "))
+    assert locs == ["pairs.0.tactile", "top_k"]
 
 
 def test_a_data_url_view_is_stripped_before_decoding() -> None:

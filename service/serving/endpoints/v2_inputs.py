@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 
 from service.errors import BadTensor, TooManyPairs
-from service.serving.dispatch import priority_of
-from service.serving.pipeline import RawPair
-from service.serving.request_path import Work
+from service.serving.caller import lane_of
+from service.serving.endpoint import Work
+from service.serving.preprocessor import RawPair
 from service.serving.state import Loaded
 from vitapes_bundle.preprocess import ImageLimits
 
@@ -62,8 +62,8 @@ def plan(
     the event loop through `offload`; its priority is the request's `priority` parameter, if any).
     Raises BadTensor or TooManyPairs, naming the input."""
     priority = parameters.get("priority")
-    if priority is not None:
-        priority = priority_of(str(priority), ("parameters", "priority"))
+    if priority is not None:  # a string or not: a value outside the lanes is the client's mistake
+        priority = lane_of(priority, "parameters.priority")
     by_name = {t.name: t for t in inputs}
     if len(by_name) != len(inputs):
         raise BadTensor("an input is given twice; give each input once")
