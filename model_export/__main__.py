@@ -10,6 +10,8 @@ import logging
 import sys
 from pathlib import Path
 
+from model_export.synth import SENSORS  # the simulated sensors' names, one home
+
 
 def cmd_synth(args: argparse.Namespace) -> int:
     if args.task == "grasp" and (args.twins_only or args.located_touch):
@@ -59,7 +61,7 @@ def add_synth(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--out", required=True, help="folder to write")
     p.add_argument("--n", type=int, required=True, help="number of visual/tactile pairs")
     p.add_argument("--seed", type=int, default=0, help="seeds instances and contacts; same seed, same files")
-    p.add_argument("--sensor", choices=["gelsight", "gelsight_mini"], default="gelsight")
+    p.add_argument("--sensor", choices=SENSORS, default="gelsight")
     p.add_argument(
         "--task",
         choices=["material", "grasp"],
@@ -108,7 +110,7 @@ def add_no_contact_frame(sub: argparse._SubParsersAction) -> None:  # type: igno
         help="write a sensor's genuine no-contact frame (taxim's), the "
         "reference that --tactile-reference and a bundle's sensors/ subtract",
     )
-    p.add_argument("--sensor", choices=["gelsight", "gelsight_mini"], required=True)
+    p.add_argument("--sensor", choices=SENSORS, required=True)
     p.add_argument("--out", required=True, help="image file to write (.png keeps it lossless)")
     p.set_defaults(func=cmd_no_contact_frame)
 

@@ -17,11 +17,11 @@ from service.api import http_errors, inference, kserve, ops, references, reposit
 from service.api.auth import SHORT_KEY, short_keys, write_mode
 from service.api.middleware import RequestGuard
 from service.api.openapi import attach_openapi
-from service.serving.admission import MemoryBudget
+from service.serving.app_state import AppState
+from service.serving.memory_budget import MemoryBudget
 from service.serving.metrics import Metrics
 from service.serving.registry import Registry
 from service.serving.request_path import RequestPath
-from service.serving.state import AppState
 from service.serving.tracing import Tracing
 from service.settings import Settings
 

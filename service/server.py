@@ -25,9 +25,9 @@ from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from service.api.middleware import OVER_CAPACITY
 from service.app import create_app
+from service.serving.app_state import AppState
 from service.serving.log_limit import RateLimitFilter
 from service.serving.request_context import RequestIdFilter
-from service.serving.state import AppState
 from service.settings import Settings
 
 logger = logging.getLogger(__name__)

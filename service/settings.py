@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.serving.admission import cgroup_memory_limit, default_budget
+from service.serving.memory_budget import cgroup_memory_limit, default_budget
 from vitapes_bundle.preprocess import ImageLimits
 
 logger = logging.getLogger(__name__)

@@ -27,12 +27,12 @@ from service.api.auth import accepted_keys, check_authorization
 from service.api.kserve import ITEM_BYTES, NUMPY
 from service.api.offload import run_sized
 from service.api.proto import kserve_v2_pb2 as pb
+from service.serving.app_state import AppState
 from service.serving.caller import Caller
 from service.serving.endpoint import Call, ModelRef
 from service.serving.endpoints.v2 import SERVER, DataPlane, Infer, RequestedOutput, V2Answer, V2Request
 from service.serving.endpoints.v2_inputs import InputTensor, check_count, split_bytes
 from service.serving.request_path import RequestPath
-from service.serving.state import AppState
 from service.serving.stream import Answers, Charge, FrameLog, FrameStream, frame_caller
 
 logger = logging.getLogger(__name__)

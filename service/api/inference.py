@@ -15,12 +15,12 @@ from service.api.caller import http_caller, query_model
 from service.api.openapi import body_schema
 from service.api.parsing import read_pairs
 from service.api.schemas import EmbedRequest, EmbedResponse, PredictRequest, PredictResponse
+from service.serving.app_state import AppState
 from service.serving.endpoint import Call
 from service.serving.endpoints.embed import Embed
 from service.serving.endpoints.pairs import PairRequest
 from service.serving.endpoints.predict import Predict
 from service.serving.request_path import RequestPath
-from service.serving.state import AppState
 
 
 def router(state: AppState, path: RequestPath) -> APIRouter:

@@ -23,11 +23,11 @@ from service.api.parsing import body_errors
 from service.api.schemas import JsonInt
 from service.errors import BadTensor
 from service.serving import request_context
+from service.serving.app_state import AppState
 from service.serving.endpoint import Call, ModelRef
 from service.serving.endpoints import v2
 from service.serving.endpoints.v2_inputs import InputTensor, check_count, split_bytes
 from service.serving.request_path import RequestPath
-from service.serving.state import AppState
 
 BINARY_HEADER = "inference-header-content-length"
 ITEM_BYTES = {"FP32": 4, "UINT8": 1, "BYTES": 0}  # bytes per value in binary data (BYTES: length-prefixed)

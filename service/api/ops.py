@@ -11,8 +11,9 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from service.api import auth, http_errors
 from service.api.schemas import MODEL_QUERY, VERSION_QUERY, Health
 from service.errors import NoSensorFrame
+from service.serving.app_state import AppState
 from service.serving.batcher import DynamicBatcher
-from service.serving.state import AppState, Loaded
+from service.serving.loaded import Loaded
 from vitapes_bundle.sensors import SENSOR_NAME_PATTERN, encode_frame
 
 

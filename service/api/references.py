@@ -19,10 +19,10 @@ from service.api.schemas import (
     ReferencesAdded,
     ReferencesList,
 )
+from service.serving.app_state import AppState
 from service.serving.endpoint import Call
 from service.serving.endpoints.references import AddReferences
 from service.serving.request_path import RequestPath
-from service.serving.state import AppState
 
 
 def router(state: AppState, path: RequestPath) -> APIRouter:

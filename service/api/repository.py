@@ -13,8 +13,8 @@ from typing import Any
 from fastapi import APIRouter
 
 from service.api import auth, http_errors
+from service.serving.app_state import AppState
 from service.serving.registry import Registry
-from service.serving.state import AppState
 
 
 def router(state: AppState, registry: Registry) -> APIRouter:

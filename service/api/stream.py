@@ -26,11 +26,11 @@ from service import errors
 from service.api.auth import accepted_keys, check_authorization
 from service.api.offload import run_sized
 from service.api.parsing import stream_frame
+from service.serving.app_state import AppState
 from service.serving.caller import lane_of, timeout_s
 from service.serving.endpoint import Call, ModelRef
 from service.serving.endpoints.predict import FramePredict
 from service.serving.request_path import RequestPath
-from service.serving.state import AppState
 from service.serving.stream import Answers, Charge, FrameLog, FrameStream, frame_caller
 
 logger = logging.getLogger(__name__)

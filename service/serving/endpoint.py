@@ -22,7 +22,7 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 
 from service.serving.caller import Caller
-from service.serving.state import Loaded
+from service.serving.loaded import Loaded
 
 Parsed = TypeVar("Parsed")  # what an endpoint's parse step makes of its body
 Outcome = TypeVar("Outcome")  # what its postprocess step makes of the outputs

@@ -29,10 +29,10 @@ from service.engines import open_engine
 from service.errors import BundleError, DomainError, LoadFailed, NotReady, UnknownModel
 from service.gallery import open_gallery
 from service.serving.batcher import DynamicBatcher, EngineSlots
+from service.serving.loaded import Loaded
 from service.serving.metrics import Metrics
 from service.serving.preprocessor import Preprocessor
 from service.serving.repository import Entry, model_entry, scan
-from service.serving.state import Loaded
 from service.settings import DEFAULT_MODEL_NAME, Settings, cores_available
 from vitapes_bundle.bundle import load_bundle
 

@@ -24,10 +24,11 @@ import numpy as np
 
 from service.errors import ClientGone
 from service.serving import request_context
+from service.serving.app_state import AppState
 from service.serving.batcher import BatchResult, DynamicBatcher, Reservation
 from service.serving.caller import Caller
 from service.serving.endpoint import Call, Endpoint, ModelRef, Outcome, Parsed, Timing, Work
-from service.serving.state import AppState, Loaded
+from service.serving.loaded import Loaded
 from service.serving.tracing import Tracing
 
 

@@ -12,7 +12,7 @@ When the client goes away, `cancel()` withdraws the stream's queued and waiting 
 batcher (service/serving/batcher.py: a cancelled request leaves the queue at once).
 
 Memory: a frame's message is charged to the service's memory budget for request bodies
-(service/serving/admission.py) from put() until it is answered, as an HTTP body is, and a frame
+(service/serving/memory_budget.py) from put() until it is answered, as an HTTP body is, and a frame
 that does not fit is answered dropped. An answered frame lets go of its message at once, while its
 answer waits for the frames before it. A client that sends but does not read its answers is not
 read either once `max_unsent` of its frames wait to be answered or sent (`room()`), so the
@@ -33,9 +33,9 @@ from typing import Any, Generic, TypeVar
 from service.errors import DeadlineExceeded, DomainError, Internal, QueueFull, answer_of
 from service.serving import request_context
 from service.serving.access_log import Exchange, log_access
-from service.serving.admission import BODY_MEMORY_FACTOR, MemoryBudget
 from service.serving.caller import Caller
 from service.serving.lanes import BULK
+from service.serving.memory_budget import BODY_MEMORY_FACTOR, MemoryBudget
 
 logger = logging.getLogger(__name__)
 

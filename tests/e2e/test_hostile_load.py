@@ -29,7 +29,7 @@ import requests
 from websockets.sync.client import connect as ws_connect
 
 from service.client import Pair, stream_message
-from service.serving.admission import BODY_MEMORY_FACTOR
+from service.serving.memory_budget import BODY_MEMORY_FACTOR
 from tests.helpers import ROOT, ServerProcess, big_png, open_fds, proc_status_kib, wait_for
 from tests.support.disk import fill
 
@@ -96,6 +96,7 @@ def _post_json(url: str, body: bytes, client: str = "httpx") -> Answer:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)  # 40 bodies of 52 MB decoded, each client allowed 120 s
 def test_forty_52_mb_bodies_stay_within_the_memory_budget_and_health_stays_fast(
     start_server: Callable[..., ServerProcess], gelsight_frames: np.ndarray
 ) -> None:

@@ -9,7 +9,7 @@ import weakref
 from typing import Any
 
 from service.errors import DomainError
-from service.serving.admission import BODY_MEMORY_FACTOR, MemoryBudget
+from service.serving.memory_budget import BODY_MEMORY_FACTOR, MemoryBudget
 from service.serving.stream import Answers, Charge, FrameStream
 
 

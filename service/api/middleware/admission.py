@@ -7,7 +7,7 @@ from __future__ import annotations
 from service.api.http_errors import error_body
 from service.api.middleware.asgi import Exchange, Send
 from service.api.middleware.body import busy_message, too_large_message
-from service.serving.admission import BODY_MEMORY_FACTOR, MemoryBudget
+from service.serving.memory_budget import BODY_MEMORY_FACTOR, MemoryBudget
 
 BUSY_RETRY_AFTER_S = 1
 # Set in a request's scope by the server's protocol (service/server.py) when it arrived beyond the

@@ -8,7 +8,7 @@ import time
 
 from service.api.middleware.asgi import Message, Receive
 from service.errors import PayloadTooLarge, RequestTimeout, ServerBusy
-from service.serving.admission import BODY_MEMORY_FACTOR, MemoryBudget
+from service.serving.memory_budget import BODY_MEMORY_FACTOR, MemoryBudget
 
 
 def too_large_message(limit: int) -> str:

@@ -12,10 +12,10 @@ from service.api.middleware.body import BodyReader, content_length
 from service.api.middleware.draining import closing_while_draining
 from service.api.middleware.lingering import lingering
 from service.serving import request_context
-from service.serving.admission import MemoryBudget
+from service.serving.app_state import AppState
+from service.serving.memory_budget import MemoryBudget
 from service.serving.metrics import Metrics
 from service.serving.request_context import REQUEST_ID_HEADER, request_id_from
-from service.serving.state import AppState
 
 
 class RequestGuard:

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.serving.endpoint import ModelRef, Work
+from service.serving.loaded import Loaded
 from service.serving.preprocessor import RawPair
-from service.serving.state import Loaded
 
 FrameId = str | int | None  # a stream frame's `id`, echoed in its answer
 

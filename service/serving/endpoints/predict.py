@@ -12,7 +12,7 @@ from typing_extensions import override
 from service.gallery import Gallery
 from service.serving.endpoint import Endpoint, ModelRef, Timing, Work
 from service.serving.endpoints.pairs import PairRequest, image_work
-from service.serving.state import Loaded
+from service.serving.loaded import Loaded
 from vitapes_bundle.bundle import Bundle
 from vitapes_bundle.outputs import l2_normalise, softmax
 

@@ -12,8 +12,8 @@ from typing_extensions import override
 
 from service.serving.endpoint import Endpoint, ModelRef, Timing, Work
 from service.serving.endpoints.pairs import image_work
+from service.serving.loaded import Loaded
 from service.serving.preprocessor import RawPair
-from service.serving.state import Loaded
 from vitapes_bundle.outputs import l2_normalise
 
 

@@ -13,9 +13,10 @@ from typing_extensions import override
 
 from service.engines.registry import platform
 from service.errors import NotReady
+from service.serving.app_state import AppState
 from service.serving.endpoint import Endpoint, Timing, Work
 from service.serving.endpoints.v2_inputs import InputTensor, Offload, check_outputs, plan
-from service.serving.state import AppState, Loaded
+from service.serving.loaded import Loaded
 
 SERVER = {"name": "vitapes", "version": "1"}
 

@@ -26,8 +26,8 @@ import numpy as np
 from service.errors import BadTensor, TooManyPairs
 from service.serving.caller import lane_of
 from service.serving.endpoint import Work
+from service.serving.loaded import Loaded
 from service.serving.preprocessor import RawPair
-from service.serving.state import Loaded
 from vitapes_bundle.preprocess import ImageLimits
 
 RAW_SUFFIX = "_raw"

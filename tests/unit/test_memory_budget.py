@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from service.serving.admission import (
+from service.serving.memory_budget import (
     MIN_BUDGET_BYTES,
     NO_CGROUP_BUDGET_BYTES,
     RUNTIME_RESERVE_BYTES,

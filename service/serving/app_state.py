@@ -1,59 +1,19 @@
-"""What the running service holds once the lifespan has loaded the model."""
+"""What the running service holds once the lifespan has loaded the models: the settings, the
+metrics, the served models, readiness and draining, and the requests in flight."""
 
 from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
-from typing import Any, Protocol
+from dataclasses import dataclass, field
+from typing import Protocol
 
-from service.engines import Choice, Engine
 from service.errors import DomainError, NotReady
-from service.gallery import Gallery
-from service.serving.admission import MemoryBudget
-from service.serving.batcher import DynamicBatcher
+from service.serving.loaded import Loaded
+from service.serving.memory_budget import MemoryBudget
 from service.serving.metrics import Metrics
-from service.serving.preprocessor import Preprocessor
 from service.serving.tracing import Tracing
 from service.settings import Settings
-from vitapes_bundle.bundle import Bundle
-
-
-@dataclass
-class Loaded:
-    """One version of one model, as served: its engine, batcher, preprocessor and gallery."""
-
-    bundle: Bundle
-    engine: Engine
-    choice: Choice
-    batcher: DynamicBatcher
-    gallery: Gallery
-    preprocessor: Preprocessor
-    warmup_ms: dict[int, float] = field(default_factory=dict)
-    in_flight: int = 0  # requests admitted on this version and not yet answered (a swap waits for them)
-
-    def model_ref(self) -> dict[str, str]:
-        """The model that computed an answer, as every answer names it."""
-        return {"name": self.bundle.name, "version": self.bundle.manifest.version}
-
-    def engine_info(self) -> dict[str, Any]:
-        """The engine in use and why it was chosen (for /model and /stats)."""
-        check = self.bundle.check(self.choice.runtime, self.choice.precision)
-        gate = (
-            None
-            if check is None
-            else {
-                **check.model_dump(include={"top1_agreement", "min_cosine", "accuracy", "fp32_accuracy", "pairs"}),
-                "failures": check.failures(),
-            }
-        )
-        return {
-            **self.engine.info(),
-            "verified": self.choice.verified,
-            "reason": self.choice.reason,
-            "measured": [asdict(m) for m in self.choice.measurements],
-            "accuracy_gate": gate,
-        }
 
 
 class Models(Protocol):
