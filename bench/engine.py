@@ -33,9 +33,9 @@ from typing import Any
 import numpy as np
 
 from bench.payloads import find_pairs
+from service.engines import registry
 from service.engines.base import Engine
 from service.engines.onnxruntime_engine import OnnxRuntimeEngine
-from service.engines.selection import openvino_installed
 from vitapes_bundle.bundle import Bundle, load_bundle
 from vitapes_bundle.preprocess import preprocess_image
 
@@ -76,7 +76,7 @@ def service_runners(
         spinning = OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", CPU, threads)
         _allow_spinning(spinning, bundle, threads)
         runners["onnxruntime fp32, spinning threads"] = engine_runner(spinning)
-    if "openvino" in runtimes and openvino_installed():
+    if "openvino" in runtimes and registry.get("openvino").installed():
         from service.engines.openvino_engine import OpenVinoEngine
 
         for precision in ("fp32", "bf16", "int8"):

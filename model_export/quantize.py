@@ -227,8 +227,9 @@ def engines_to_check(bundle: Bundle, int8: dict[str, Path], threads: int) -> dic
     """Every runtime/precision this machine can run for the bundle (ONNX Runtime fp32 first), int8
     from each runtime's file in `int8`; one that fails to build is logged and left out (so it is
     never marked verified)."""
+    from service.engines import registry
     from service.engines.onnxruntime_engine import OnnxRuntimeEngine
-    from service.engines.selection import cpu_cannot_run, cpu_flags, openvino_installed
+    from service.engines.selection import cpu_cannot_run, cpu_flags
 
     cpu = ["CPUExecutionProvider"]
     wanted: dict[tuple[str, str], Any] = {
@@ -236,7 +237,7 @@ def engines_to_check(bundle: Bundle, int8: dict[str, Path], threads: int) -> dic
     }
     if "onnxruntime" in int8:
         wanted[("onnxruntime", "int8")] = lambda: OnnxRuntimeEngine(bundle, int8["onnxruntime"], "int8", cpu, threads)
-    if openvino_installed():
+    if registry.get("openvino").installed():
         from service.engines.openvino_engine import OpenVinoEngine
 
         for precision in ("fp32", "bf16"):

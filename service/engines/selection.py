@@ -7,7 +7,7 @@ or, where nothing is measured, the first of a ranking per machine class (the reg
 CPU flags only prune what cannot run. fp32 on the reference runtime is always allowed. An explicit
 runtime/precision is honoured even when unverified (with a warning); an impossible one is refused
 with a message that says why. What each runtime can serve, and how it opens, is the registry's
-(service/engines/registry.py): nothing here names a runtime but `openvino_installed`, an old name.
+(service/engines/registry.py): nothing here names a runtime.
 """
 
 from __future__ import annotations
@@ -59,11 +59,6 @@ class Choice:
     reason: str
     measurements: tuple[Measurement, ...] = ()  # the probe's table, when auto measured
     workers: int = 1  # batches in flight (a runtime's streams): the probe winner's, else VITAPES_ENGINE_WORKERS
-
-
-def openvino_installed() -> bool:
-    """Kept for bench/ and model_export/, which ask it by this name."""
-    return registry.get("openvino").installed()
 
 
 def cpu_flags() -> set[str]:
