@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: setup setup-runtime lock serve test test-fast lint format openapi bench container-test clean
+.PHONY: setup setup-runtime lock serve test test-fast test-unit lint format openapi bench container-test clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -34,7 +34,7 @@ $(VENV)/.setup-dev: requirements/dev.txt pyproject.toml service/api/proto/kserve
 
 # The locks, for CPython 3.11 on x86-64 Linux (the container's and these machines'), with every
 # wheel's hash. Versions already locked are kept while they still fit pyproject.toml; UPGRADE=1 moves
-# every package to its newest release. tests/unit/test_lock.py fails when pyproject and a lock disagree.
+# every package to its newest release. tests/repo/test_lock.py fails when pyproject and a lock disagree.
 LOCK_FLAGS := --python-version 3.11 --python-platform x86_64-manylinux_2_28 --generate-hashes --quiet \
 	$(FIND_TORCH) $(if $(UPGRADE),--upgrade)
 lock: $(VENV)/.setup-dev
@@ -48,11 +48,21 @@ setup: $(VENV)/.setup-dev
 serve: $(VENV)/.setup-runtime
 	$(PY) -m service
 
+# The markers (pyproject.toml, tests/conftest.py; docs/development.md, "Tests"): the kind by folder
+# (unit, integration, e2e, repo) and what a test needs (torch, postgres, browser; slow).
+# Everything: every kind, PostgreSQL servers, chromium, the torch export, the slow evaluations.
 test: $(VENV)/.setup-dev
 	$(PY) -m pytest -q
 
+# Everything but the tests marked slow (training, evaluations on fresh data, the long e2e runs, the browser).
 test-fast: $(VENV)/.setup-dev
 	$(PY) -m pytest -q -m "not slow"
+
+# The quick loop: unit and repository tests that need no torch export, no PostgreSQL, no browser and
+# no server process (tests/unit/ starts none), slow ones left out.
+TEST_UNIT_MARKERS := (unit or repo) and not slow and not torch and not postgres and not browser
+test-unit: $(VENV)/.setup-dev
+	$(PY) -m pytest -q -m "$(TEST_UNIT_MARKERS)"
 
 lint: $(VENV)/.setup-dev
 	$(VENV)/bin/ruff check .

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
@@ -23,6 +24,55 @@ os.environ.setdefault("VITAPES_ENGINE_PROBE", "off")
 # The apps these tests start in-process, and the servers they spawn, would all take the one default
 # gRPC port: it is off unless a test gives a port (tests/e2e/test_grpc.py).
 os.environ.setdefault("VITAPES_GRPC_PORT", "0")
+
+TESTS = Path(__file__).resolve().parent
+# The kind of a test is its folder: tests/unit/, tests/integration/, tests/e2e/, tests/repo/.
+KINDS = ("unit", "integration", "e2e", "repo")
+# What a test needs, from the fixtures it uses (item.fixturenames holds those its fixtures use too).
+NEEDS = {
+    "torch": {"tiny_bundle", "tiny_reference_bundle", "tiny_grasp_bundle"},  # the torch exporter
+    "postgres": {"pg_server", "pg_url", "pgvector_server", "pgvector_url", "own_pg", "own_pgvector"},
+    "browser": {"browser"},  # tests/e2e/test_web_page.py's Playwright chromium
+}
+# pytest-timeout counts a test's fixtures too (pyproject's timeout_func_only = false), so the first test
+# to use a session fixture pays for its setup. The default covers the torch export (tiny_bundle); what
+# it cannot cover is an install: the PostgreSQL and chromium fixtures run install_postgres.sh or
+# install_chromium.sh (apt, up to 900 s each) when the binaries are missing, and then every test that
+# uses them gets this long.
+INSTALL_TIMEOUT = 1200
+
+
+def _install_timeouts() -> dict[str, int]:
+    """The fixtures that will install their server first, here: tests/support/postgres.py's bin_dir()
+    and tests/support/browser.py's chromium_path() do when these are missing."""
+    floors: dict[str, int] = {}
+    if not glob.glob("/usr/lib/postgresql/*/bin/initdb"):
+        floors.update(pg_server=INSTALL_TIMEOUT, own_pg=INSTALL_TIMEOUT)
+    if shutil.which("chromium") is None:
+        floors["browser"] = INSTALL_TIMEOUT
+    return floors
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Marks each test with its kind (by folder) and with what it needs (by fixture), so that
+    `-m "unit and not torch"` and the like select by what a test is and needs (docs/development.md)."""
+    floors = _install_timeouts()
+    for item in items:
+        parts = item.path.resolve().relative_to(TESTS).parts
+        if len(parts) > 1 and parts[0] in KINDS:
+            item.add_marker(parts[0])
+        used = set(getattr(item, "fixturenames", ()))
+        for marker, fixtures in NEEDS.items():
+            if used & fixtures:
+                item.add_marker(marker)
+        floor = max((floors[f] for f in used & floors.keys()), default=0)
+        own = item.get_closest_marker("timeout")
+        if floor and (own is None or _seconds(own) < floor):
+            item.add_marker(pytest.mark.timeout(floor), append=False)  # ahead of its own: the closest
+
+
+def _seconds(marker: pytest.Mark) -> float:
+    return float(marker.args[0] if marker.args else marker.kwargs.get("timeout", 0))
 
 
 @pytest.fixture(scope="session")

@@ -22,6 +22,7 @@ SEED = 2
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # schemathesis's own run is limited to 600 s below
 def test_schemathesis_finds_no_mismatch(start_server: Callable[..., ServerProcess], tmp_path: Path) -> None:
     server = start_server(VITAPES_MAX_DELAY_MS="2")
     junit = tmp_path / "schemathesis.xml"

@@ -13,7 +13,7 @@ from service.client import VitapesClient
 from service.engines.probe import CACHE_FILE, LATENCY_SLACK
 from tests.helpers import ServerProcess
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]  # two starts, the first timing every engine
 
 SMALL = {"VITAPES_MAX_BATCH_SIZE": "4", "VITAPES_MAX_PAIRS_PER_REQUEST": "4"}  # a shorter probe
 

@@ -19,6 +19,7 @@ import pytest
 from tests.helpers import ServerProcess, wait_for
 from tests.support.postgres import PostgresServer
 
+pytestmark = pytest.mark.postgres  # real PostgreSQL servers (tests/support/postgres.py)
 KEY = "k"
 AUTH = {"Authorization": f"Bearer {KEY}"}
 Pair = tuple[bytes, bytes]

@@ -9,6 +9,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
+
 from tests.helpers import ROOT, ServerProcess
 
 
@@ -22,6 +24,7 @@ def readme_curl_block() -> str:
     return (ROOT / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
 
 
+@pytest.mark.timeout(600)  # the doc's script is limited to 300 s below, after a server start
 def test_every_api_command_of_the_api_doc_succeeds(start_server: Callable[..., ServerProcess], tmp_path: Path) -> None:
     server = start_server(VITAPES_API_KEY="readme-key")  # the gallery commands send $VITAPES_API_KEY
     block = api_doc_block()

@@ -15,7 +15,8 @@ from service.settings import Settings
 from tests.helpers import ROOT, ServerProcess
 from vitapes_bundle.bundle import load_bundle
 
-pytestmark = pytest.mark.slow
+# the first test pays runtime_python's `make setup-runtime` (its own limit 900 s), then servers of every combination
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 COMBINATIONS = [
     ("onnxruntime", "fp32"),

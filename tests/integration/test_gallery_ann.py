@@ -26,6 +26,7 @@ from tests.integration.conftest import running_app
 from tests.support.postgres import PostgresServer
 from vitapes_bundle.bundle import References
 
+pytestmark = pytest.mark.postgres  # real PostgreSQL servers (tests/support/postgres.py)
 DIM = 384  # the shipped model's width: the index is built for it
 KEY = ("m", "1")
 

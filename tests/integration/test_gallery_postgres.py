@@ -23,6 +23,7 @@ from tests.helpers import ROOT, wait_for
 from tests.support.postgres import PostgresServer
 from vitapes_bundle.bundle import References, load_bundle
 
+pytestmark = pytest.mark.postgres  # real PostgreSQL servers (tests/support/postgres.py)
 DIM = 8
 
 

@@ -8,11 +8,14 @@ from pathlib import Path
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 import torch
 
 from model_export.config import tiny
 from model_export.export import PARITY_TOLERANCE, export_onnx, parity
 from model_export.model import ViTaPEs
+
+pytestmark = pytest.mark.torch  # imports torch (the model, the exporter)
 
 
 def test_export_is_checked_dynamic_and_matches_torch(tmp_path: Path) -> None:

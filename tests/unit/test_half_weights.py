@@ -21,6 +21,8 @@ from model_export.model import ViTaPEs
 from model_export.quantize import quantize_ort_dynamic
 from model_export.train import specs_for
 
+pytestmark = pytest.mark.torch  # imports torch (the model, the exporter)
+
 
 def _trained_like() -> ViTaPEs:
     """A tiny model whose every parameter is distinct, as after training (test_transfer.py says why)."""

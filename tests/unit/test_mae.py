@@ -1,9 +1,12 @@
 from __future__ import annotations
 
+import pytest
 import torch
 
 from model_export.config import tiny
 from model_export.mae import MaskedAutoencoder, patchify, random_masking
+
+pytestmark = pytest.mark.torch  # imports torch (the model, the exporter)
 
 
 def test_random_masking_keeps_a_quarter_and_restores_order() -> None:

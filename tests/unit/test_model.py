@@ -9,6 +9,8 @@ from torch import nn
 from model_export import config
 from model_export.model import PositionalEncoding, ViTaPEs, encoder_parameters
 
+pytestmark = pytest.mark.torch  # imports torch (the model, the exporter)
+
 SMALL = {"img_size": 32, "patch_size": 8}  # 16 patches per modality keeps tests fast
 
 # Encoder parameters at 224/16 (heads excluded), against the paper's scaling table.

@@ -15,6 +15,7 @@ from vitapes_bundle.bundle import load_bundle
 
 
 @pytest.mark.slow
+@pytest.mark.torch
 def test_tiny_train_export_evaluate(synth_dir: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     common = [
@@ -78,6 +79,7 @@ def test_the_feel_split_names_the_generators_eight_twin_categories() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.torch
 def test_mae_and_linear_probe_modes_run(synth_dir: Path, tmp_path: Path) -> None:
     common = [
         "--data",
@@ -118,6 +120,7 @@ def test_mae_and_linear_probe_modes_run(synth_dir: Path, tmp_path: Path) -> None
             assert (probe.state_dict()[name] == tensor).all(), name
 
 
+@pytest.mark.torch  # the `train` verb loads model_export.train, which imports torch
 def test_train_names_a_missing_input_instead_of_a_traceback(synth_dir: Path, tmp_path: Path) -> None:
     missing = tmp_path / "no_contact.png"
     with pytest.raises(SystemExit, match=rf"--tactile-reference {missing}: no such file"):

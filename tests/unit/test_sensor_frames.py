@@ -17,6 +17,8 @@ from vitapes_bundle.bundle import Bundle, load_bundle, sha256_of
 from vitapes_bundle.preprocess import InputSpec, load_rgb, normalise_batch, preprocess_image
 from vitapes_bundle.sensors import frames_in
 
+pytestmark = pytest.mark.torch  # imports torch (the model, the exporter)
+
 SPEC = InputSpec((32, 32), (0.01, -0.02, 0.0), (0.05, 0.04, 0.06))
 
 

@@ -48,6 +48,7 @@ def fresh_both_sensors(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Pa
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)  # 800 fresh pairs rendered, then every head and zero-shot on both sensors
 def test_shipped_bundle_holds_its_card_on_each_sensor(
     shipped_bundle: Path, fresh_both_sensors: dict[str, Path]
 ) -> None:
@@ -81,6 +82,7 @@ def test_shipped_bundle_holds_its_card_on_each_sensor(
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # fresh_test_set's 400 pairs, then the bundle over them
 @MATERIAL_BUNDLES
 def test_shipped_bundle_scores_within_margin_of_its_card(bundle_dir: Path, fresh_test_set: Path) -> None:
     bundle = load_bundle(bundle_dir)
@@ -111,6 +113,7 @@ def test_model_card_reports_the_manifest_metrics(bundle_dir: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)  # every runtime and precision over 200 fresh pairs
 def test_every_verified_precision_meets_the_gate_on_fresh_pairs(shipped_bundle: Path, fresh_test_set: Path) -> None:
     from model_export.quantize import check_precisions, int8_files
     from service.engines.selection import cpu_cannot_run, cpu_flags
@@ -128,6 +131,7 @@ def test_every_verified_precision_meets_the_gate_on_fresh_pairs(shipped_bundle: 
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_the_minimal_models_int8_meets_the_gate_on_fresh_pairs(fresh_test_set: Path) -> None:
     from model_export.quantize import check_precisions
 
@@ -138,6 +142,7 @@ def test_the_minimal_models_int8_meets_the_gate_on_fresh_pairs(fresh_test_set: P
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 @MATERIAL_BUNDLES
 def test_the_declared_decoding_meets_the_gate_on_fresh_pairs(bundle_dir: Path, fresh_test_set: Path) -> None:
     from model_export.decode_check import LINEAR, SCALED, check_decode

@@ -145,6 +145,7 @@ def test_located_touch_puts_the_contact_where_the_camera_sees_the_touched_surfac
     assert abs(left.mean() - right.mean()) + abs(left.std() - right.std()) > 1  # two surfaces side by side
 
 
+@pytest.mark.torch
 def test_located_data_trains_with_one_warp_for_both_streams(tmp_path: Path) -> None:
     """On located-touch data an independent flip would put the contact on the other side of the
     camera view in half the pairs, and the twin categories could not be learned."""
@@ -222,6 +223,7 @@ def test_twins_only_plans_instances_of_the_twin_feel_categories_round_robin() ->
     assert [s.instance.material for s in samples[::2]] == [*TWIN_FEEL_IDS, *TWIN_FEEL_IDS]
 
 
+@pytest.mark.torch
 def test_twins_first_draws_only_the_twin_feel_categories(tmp_path: Path) -> None:
     from model_export.config import preset
     from model_export.data.pairs import PairSet

@@ -14,6 +14,8 @@ from model_export.from_onnx import checkpoint_from_bundle, load_bundle_model, pa
 from model_export.train import TACTILE_SPEC, background_estimate, load_checkpoint, sensor_augment
 from vitapes_bundle.preprocess import InputSpec, normalise_batch
 
+pytestmark = pytest.mark.torch  # imports torch (the model, the exporter)
+
 
 @pytest.fixture(scope="module")
 def trained_like_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:

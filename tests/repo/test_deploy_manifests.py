@@ -126,7 +126,7 @@ def _bytes(quantity: str) -> int:
 def test_memory_limit_budget_and_probe_timeouts_agree() -> None:
     """The budget derived from the pod's limit admits the largest legal body, and leaves the runtime
     its reserve; probes wait longer than the measured worst answer under load."""
-    from service.serving.admission import BODY_MEMORY_FACTOR, RUNTIME_RESERVE_BYTES, default_budget
+    from service.serving.memory_budget import BODY_MEMORY_FACTOR, RUNTIME_RESERVE_BYTES, default_budget
     from service.settings import Settings
 
     deployment = material("Deployment")

@@ -50,12 +50,13 @@ def test_model_export_uses_of_the_service_only_its_engines() -> None:
 
 
 def test_the_service_layers_do_not_import_upwards() -> None:
-    """serving/, engines/ and gallery/ never import the HTTP layer (api/) or the app that composes them.
-    (serving/ still takes the ASGI request itself, to watch for a client that leaves and read its
-    deadline header: that is the one HTTP type below api/.)"""
+    """serving/, engines/ and gallery/ never import the transports (api/), the app that composes them,
+    or a web framework: the core takes typed requests and raises the project's errors, and each
+    transport adapts them (HTTP, gRPC, the WebSocket)."""
     for layer in ("serving", "engines", "gallery"):
         for path, names in _imports(ROOT / "service" / layer).items():
-            bad = [n for n in names if n.startswith(("service.api", "service.app", "service.server"))]
+            upward = ("service.api", "service.app", "service.server", "fastapi", "starlette", "grpc", "uvicorn")
+            bad = [n for n in names if n.split(".")[0] in upward or n.startswith(upward)]
             assert not bad, f"{path}: {bad}"
 
 
