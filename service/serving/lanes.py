@@ -18,7 +18,7 @@ goes into a batch can be tested without an event loop or an engine; the batcher'
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
@@ -99,8 +99,7 @@ class Part:
         pending.parts.append((self.start, rows))
         if sum(len(next(iter(r.values()))) for _, r in pending.parts) < pending.pairs:
             return None
-        parts = [r for _, r in sorted(pending.parts, key=lambda item: item[0])]
-        return {k: np.concatenate([r[k] for r in parts]) for k in parts[0]}
+        return joined([r for _, r in sorted(pending.parts, key=lambda item: item[0])])
 
 
 class Reservation:
@@ -115,6 +114,14 @@ class Reservation:
             self.lane.reserved -= self.pairs
 
 
+def joined(parts: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Arrays of consecutive row ranges, one mapping a range, joined per name in the order given:
+    the one way a request's rows are put back together, across batches or across submissions."""
+    if len(parts) == 1:
+        return dict(parts[0])
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
 def pair_count(inputs: Arrays) -> int:
     counts = {len(v) for v in inputs.values()}
     if len(counts) != 1 or 0 in counts:
@@ -124,7 +131,7 @@ def pair_count(inputs: Arrays) -> int:
 
 def batch_inputs(batch: list[Part]) -> dict[str, np.ndarray]:
     """The engine's inputs for a batch: its parts' rows, in batch order."""
-    return {n: np.concatenate([p.inputs(n) for p in batch]) for n in batch[0].pending.inputs}
+    return joined([{n: p.inputs(n) for n in p.pending.inputs} for p in batch])
 
 
 def answers(batch: list[Part], outputs: Mapping[str, np.ndarray]) -> Iterator[tuple[Part, dict[str, np.ndarray]]]:

@@ -28,6 +28,7 @@ from service.serving.app_state import AppState
 from service.serving.batcher import BatchResult, DynamicBatcher, Reservation
 from service.serving.caller import Caller
 from service.serving.endpoint import Call, Endpoint, ModelRef, Outcome, Parsed, Timing, Work
+from service.serving.lanes import joined
 from service.serving.loaded import Loaded
 from service.serving.tracing import Tracing
 
@@ -107,8 +108,7 @@ class RequestPath:
             _trace_batch(tracing, result)
             parts.append(result.outputs)
         assert result is not None, "a request has at least one pair (the schema's minItems)"
-        outputs = parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        return Computed(outputs, result, work.count, started)
+        return Computed(joined(parts), result, work.count, started)
 
     def served(self, endpoint: str, loaded: Loaded, computed: Computed) -> Timing:
         """Record a computed request for /stats and /metrics -> the answer's `timing`."""
