@@ -27,11 +27,14 @@ from service.api.auth import accepted_keys, check_authorization
 from service.api.kserve import ITEM_BYTES, NUMPY
 from service.api.offload import run_sized
 from service.api.proto import kserve_v2_pb2 as pb
+from service.serving import request_context
+from service.serving.access_log import Exchange, log_access
 from service.serving.app_state import AppState
 from service.serving.caller import Caller
 from service.serving.endpoint import Call, ModelRef
 from service.serving.endpoints.v2 import SERVER, DataPlane, Infer, RequestedOutput, V2Answer, V2Request
 from service.serving.endpoints.v2_inputs import InputTensor, check_count, split_bytes
+from service.serving.request_context import REQUEST_ID_HEADER, request_id_from
 from service.serving.request_path import RequestPath
 from service.serving.stream import Answers, Charge, FrameLog, FrameStream, frame_caller
 
@@ -255,13 +258,26 @@ def _unary(service: InferenceService, name: str) -> grpc.RpcMethodHandler:
     method = getattr(service, RPCS[name])
 
     async def handle(request: Any, context: grpc.aio.ServicerContext) -> Any:
+        # As an HTTP request: an id (the client's `x-request-id` metadata when valid) in the call's
+        # log lines, and one access-log line with the status HTTP would have answered.
+        given = {k.lower(): v for k, v in context.invocation_metadata() or ()}.get(REQUEST_ID_HEADER)
+        context_, token = request_context.begin(request_id_from(given.encode() if isinstance(given, str) else None))
+        exchange, started = Exchange(status=200, bytes_in=request.ByteSize()), time.monotonic()
         try:
             return await method(request, context)
         except errors.DomainError as exc:
+            exchange.status = errors.answer_of(exc).http
             await context.abort(status_of(exc), exc.message)
+        except asyncio.CancelledError:
+            exchange.status = 499  # the client left (nginx's code): nobody reads the answer
+            raise
         except Exception:  # noqa: BLE001 - a client never sees a stack trace; the log has it
+            exchange.status = errors.INTERNAL.http
             logger.exception("grpc %s failed", name)
             await context.abort(grpc.StatusCode.INTERNAL, errors.Internal().message)
+        finally:
+            log_access("GRPC", name, exchange, context_, started)
+            request_context.end(token)
 
     request_type, response_type = getattr(pb, name + "Request"), getattr(pb, name + "Response")
     return grpc.unary_unary_rpc_method_handler(

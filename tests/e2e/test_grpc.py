@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import socket
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -41,6 +42,15 @@ def _inputs(feeds: dict[str, np.ndarray]) -> list:  # type: ignore[type-arg]
     return inputs
 
 
+def _eventually(check: Callable[[], bool], within_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + within_s
+    while not check():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
 @pytest.fixture(scope="module")
 def name(shipped_bundle: Path) -> str:
     return str(json.loads((shipped_bundle / "manifest.json").read_text())["name"])
@@ -65,8 +75,14 @@ def test_raw_infer_answers_as_predict(
 ) -> None:
     feeds = _feeds(shipped_bundle, pairs[0])
     client = tc.InferenceServerClient(fp32_server.grpc_target)
-    result = client.infer(name, _inputs(feeds), request_id="robot-7")
+    result = client.infer(name, _inputs(feeds), request_id="robot-7", headers={"x-request-id": "grpc-call-7"})
     assert result.get_response().id == "robot-7"
+
+    def access() -> list[str]:
+        return [line for line in fp32_server.log().splitlines() if "[grpc-call-7]" in line and "vitapes.access" in line]
+
+    assert _eventually(lambda: len(access()) == 1), access()
+    assert "GRPC ModelInfer 200 model=" in access()[0]
     emb = result.as_numpy("embedding")[0]
     with VitapesClient(fp32_server.url) as ours:
         pred = ours.predict(*pairs[0], include_embedding=True).results[0]
