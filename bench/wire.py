@@ -7,16 +7,22 @@ request (`python -m bench.wire --compare 200`; docs/performance.md). Every milli
 spends is taken from the engine, and under overload an open-loop generator that falls behind its
 schedule counts its own backlog as server latency. This client costs about 0.4 ms per request,
 parsing the answer's JSON included; correctness of the API is the job of service/client/ and the tests, not of this.
+Its framing is HTTP/1.1's all the same (RFC 9112 section 6.3: Content-Length, chunked, or to the close),
+so that a server or proxy that changes how it frames an answer cannot silently shift every later answer
+on the connection by a few bytes.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import re
 import time
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlparse
+
+_CHUNK_SIZE = re.compile(rb"[0-9A-Fa-f]+")
 
 
 @dataclass(frozen=True)
@@ -86,21 +92,22 @@ class Connection:
         except ConnectionResetError:
             self.close()
             raise _NothingBack from None
-        except (OSError, ValueError, IndexError) as exc:
+        except WireError:
+            self.close()
+            raise
+        except (OSError, ValueError, IndexError, asyncio.LimitOverrunError) as exc:
             self.close()
             raise WireError(f"{type(exc).__name__}: {exc}") from None
 
     async def _read_reply(self, reader: asyncio.StreamReader) -> Reply:
-        head = await reader.readuntil(b"\r\n\r\n")
-        lines = head.decode("latin-1").split("\r\n")
-        status = int(lines[0].split(" ", 2)[1])
-        headers = {}
-        for line in lines[1:]:
-            name, _, value = line.partition(":")
-            if name:
-                headers[name.strip().lower()] = value.strip()
-        body = await reader.readexactly(int(headers.get("content-length", "0")))
-        if headers.get("connection", "").lower() == "close":
+        status, headers = _parse_head(await reader.readuntil(b"\r\n\r\n"))
+        framing = _framing(status, headers)
+        try:
+            body = await _read_body(reader, framing, headers)
+        except asyncio.IncompleteReadError:
+            # After the head: never "nothing back", which would send the request a second time.
+            raise WireError(f"HTTP {status}: the connection closed inside its {framing} body") from None
+        if framing == "close" or headers.get("connection", "").lower() == "close":
             self.close()
         return Reply(status, body, headers.get("retry-after"))
 
@@ -108,6 +115,59 @@ class Connection:
         if self._writer is not None:
             self._writer.close()
         self._reader = self._writer = None
+
+
+def _parse_head(head: bytes) -> tuple[int, dict[str, str]]:
+    lines = head.decode("latin-1").split("\r\n")
+    status = int(lines[0].split(" ", 2)[1])
+    headers = {}
+    for line in lines[1:]:
+        name, _, value = line.partition(":")
+        if name:
+            headers[name.strip().lower()] = value.strip()
+    return status, headers
+
+
+def _framing(status: int, headers: dict[str, str]) -> str:
+    """How the answer's body ends, in RFC 9112's order (section 6.3): none for 1xx, 204 and 304,
+    Transfer-Encoding over Content-Length, and with neither the body runs to the server's close."""
+    if status < 200 or status in (204, 304):
+        return "none"
+    coding = headers.get("transfer-encoding")
+    if coding is not None:
+        if coding.lower() != "chunked":
+            raise WireError(f"HTTP {status} with transfer-encoding {coding!r}: this client reads only chunked")
+        return "chunked"
+    return "length" if "content-length" in headers else "close"
+
+
+async def _read_body(reader: asyncio.StreamReader, framing: str, headers: dict[str, str]) -> bytes:
+    if framing == "length":
+        return await reader.readexactly(int(headers["content-length"]))
+    if framing == "chunked":
+        return await _read_chunked(reader)
+    if framing == "close":
+        return await reader.read()
+    return b""
+
+
+async def _read_chunked(reader: asyncio.StreamReader) -> bytes:
+    """Chunks (hex size, optional extensions, data, CRLF) up to the zero-size one, then the trailer
+    section up to its empty line, so that the next answer on the connection starts where it should."""
+    parts = []
+    while True:
+        size = await reader.readuntil(b"\r\n")
+        digits = size.split(b";", 1)[0].strip()
+        if not _CHUNK_SIZE.fullmatch(digits):
+            raise WireError(f"a chunked body with a bad chunk-size line {size[:40]!r}")
+        if not (n := int(digits, 16)):
+            break
+        parts.append(await reader.readexactly(n))
+        if await reader.readexactly(2) != b"\r\n":
+            raise WireError(f"a chunk of {n} bytes not followed by CRLF")
+    while await reader.readuntil(b"\r\n") != b"\r\n":
+        pass  # a trailer field: nothing here uses one
+    return b"".join(parts)
 
 
 class Pool:

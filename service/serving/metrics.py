@@ -8,7 +8,15 @@ from collections import Counter, deque
 from typing import Any
 
 import numpy as np
-from prometheus_client import CollectorRegistry, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CollectorRegistry,
+    Gauge,
+    GCCollector,
+    Histogram,
+    PlatformCollector,
+    ProcessCollector,
+    generate_latest,
+)
 from prometheus_client import Counter as PromCounter
 
 from service.serving.batcher import BatchStats
@@ -37,7 +45,7 @@ class Metrics:
 
     def __init__(self, max_batch_size: int) -> None:
         self.started = time.monotonic()
-        self.registry = CollectorRegistry()
+        self.registry = _registry()
         self.requests = PromCounter(
             "vitapes_requests", "HTTP requests by endpoint and status", ["endpoint", "status"], registry=self.registry
         )
@@ -160,6 +168,17 @@ class Metrics:
         for model, pairs in queue_pairs.items():
             self.queue_depth.labels(model=model).set(pairs)
         return generate_latest(self.registry)
+
+
+def _registry() -> CollectorRegistry:
+    """A registry of this instance's own (tests build many apps in one process, and the global REGISTRY
+    would refuse the second app's metrics), with the process, platform and GC collectors that the
+    global one gets by default: without them /metrics has no resident memory, CPU or open files."""
+    registry = CollectorRegistry()
+    ProcessCollector(registry=registry)
+    PlatformCollector(registry=registry)
+    GCCollector(registry=registry)
+    return registry
 
 
 def _percentiles(samples: deque[float]) -> dict[str, float | int]:

@@ -4,6 +4,7 @@ tell from a real one at the byte level: keep-alive, a server-side close, an earl
 from __future__ import annotations
 
 import asyncio
+import re
 from collections.abc import Awaitable, Callable
 
 import pytest
@@ -117,3 +118,111 @@ def test_request_bytes_declare_the_body_length() -> None:
     assert raw.startswith(b"POST /predict HTTP/1.1\r\nHost: 127.0.0.1:8000\r\n")
     assert b"Content-Length: 2\r\n" in raw
     assert raw.endswith(b"\r\n\r\n{}")
+
+
+CHUNKED_HEAD = b"HTTP/1.1 200 X\r\ntransfer-encoding: chunked\r\ncontent-type: application/json\r\n\r\n"
+
+
+def _chunked(chunks: list[bytes], trailer: bytes = b"") -> bytes:
+    body = b"".join(b"%x;ext=1\r\n%s\r\n" % (len(c), c) for c in chunks)
+    return CHUNKED_HEAD + body + b"0\r\n" + trailer + b"\r\n"
+
+
+def test_a_chunked_answer_is_read_whole_and_the_next_answer_where_it_starts() -> None:
+    connections = []
+
+    async def handler(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        connections.append(writer)
+        await _read_request(reader)
+        answer = _chunked([b'{"echo": "', b"x" * 20, b'"}'], trailer=b"x-trailer: 1\r\n")
+        for i in range(0, len(answer), 7):
+            writer.write(answer[i : i + 7])  # split across reads, inside sizes and CRLFs too
+            await writer.drain()
+            await asyncio.sleep(0)
+        await _read_request(reader)
+        writer.write(_answer(200, b'{"second": true}'))
+        await writer.drain()
+
+    async def check(url: str) -> None:
+        pool = Pool(url)
+        assert (await pool.send(pool.predict_request(b"a"))).json() == {"echo": "x" * 20}
+        assert (await pool.send(pool.predict_request(b"b"))).json() == {"second": True}
+        pool.close()
+
+    asyncio.run(_serve(handler, check))
+    assert len(connections) == 1
+
+
+def test_an_answer_with_neither_length_nor_chunks_runs_to_the_close() -> None:
+    """RFC 9112 section 6.3: the body ends where the server closes; 204 and 304 have none at all."""
+    served = []
+
+    async def handler(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        body = await _read_request(reader)
+        served.append(body)
+        if body == b"empty":
+            writer.write(b"HTTP/1.1 204 No Content\r\n\r\n")
+            await writer.drain()
+            await _read_request(reader)  # 204 keeps the connection: the next request comes on it
+            served.append(b"kept")
+        writer.write(b'HTTP/1.1 200 OK\r\ncontent-type: application/json\r\n\r\n{"until": "close"}')
+        await writer.drain()
+        writer.close()
+
+    async def check(url: str) -> None:
+        pool = Pool(url)
+        reply = await pool.send(pool.predict_request(b"empty"))
+        assert (reply.status, reply.body) == (204, b"")
+        assert (await pool.send(pool.predict_request(b"next"))).json() == {"until": "close"}
+        assert (await pool.send(pool.predict_request(b"fresh"))).json() == {"until": "close"}
+        pool.close()
+
+    asyncio.run(_serve(handler, check))
+    assert served == [b"empty", b"kept", b"fresh"]
+
+
+def test_a_chunked_answer_cut_off_is_an_error_and_not_sent_again() -> None:
+    served = []
+
+    async def handler(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await _read_request(reader)
+        served.append(1)
+        writer.write(CHUNKED_HEAD + b"20\r\n{}")  # closed inside the first chunk
+        await writer.drain()
+        writer.close()
+
+    async def check(url: str) -> None:
+        pool = Pool(url)
+        with pytest.raises(WireError, match="HTTP 200: the connection closed inside its chunked body"):
+            await pool.send(pool.predict_request(b"a"))
+
+    asyncio.run(_serve(handler, check))
+    assert served == [1]
+
+
+@pytest.mark.parametrize(
+    ("answer", "message"),
+    [
+        (b"HTTP/1.1 200 OK\r\ntransfer-encoding: gzip, chunked\r\n\r\n", "transfer-encoding 'gzip, chunked'"),
+        (b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\nzz\r\n", "bad chunk-size line b'zz"),
+        (b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n2\r\n{}XX", "2 bytes not followed by CRLF"),
+    ],
+)
+def test_framing_that_cannot_be_read_is_an_error_naming_the_answer(answer: bytes, message: str) -> None:
+    client_closed = asyncio.Event()
+
+    async def handler(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await _read_request(reader)
+        writer.write(answer)
+        await writer.drain()
+        await reader.read()  # held open: the client, not a close, must end it
+        client_closed.set()
+        writer.close()
+
+    async def check(url: str) -> None:
+        pool = Pool(url)
+        with pytest.raises(WireError, match=re.escape(message)):
+            await pool.send(pool.predict_request(b"a"))
+        await asyncio.wait_for(client_closed.wait(), 5)
+
+    asyncio.run(_serve(handler, check))
