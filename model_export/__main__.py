@@ -171,6 +171,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         tied_geometry={"auto": None, "yes": True, "no": False}[args.tied_geometry],
         twins_first=args.twins_first,
         tactile_reference=Path(args.tactile_reference) if args.tactile_reference else None,
+        device=args.device,
     )
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
@@ -212,6 +213,12 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-minutes", type=float, default=0.0, help="stop (and save) after this long")
     p.add_argument("--no-bf16", action="store_true", help="train in fp32 instead of bf16 autocast")
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="where the model and the batches go: cpu, cuda or cuda:N (bf16 autocast on that device); "
+        "batches are still prepared and augmented on the CPU, with --threads",
+    )
     p.add_argument(
         "--init",
         help="checkpoint to initialise the encoder from (linear probe, fine-tuning; "

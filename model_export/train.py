@@ -2,8 +2,10 @@
 
 Recipe after the paper (AdamW, weight decay 0.1, cosine schedule with linear warm-up, augmentations
 drawn independently for the two streams, or one geometry for both where positions correspond
-across the two: `tied_geometry`), bf16 autocast on CPU (oneDNN uses AMX), safetensors
-checkpoints with a JSON sidecar, resumable from the last checkpoint in the run folder.
+across the two: `tied_geometry`), bf16 autocast (on CPU oneDNN uses AMX; `device` cuda trains on a
+GPU: batches are drawn on the CPU and augmented on the device, the random draws from one CPU
+generator, so a seed draws the same batches and augmentations on either), safetensors checkpoints
+with a JSON sidecar, resumable from the last checkpoint in the run folder.
 """
 
 from __future__ import annotations
@@ -74,6 +76,7 @@ class TrainOptions:
     tactile_reference: Path | None = None
     sensor: str = ""
     progress: bool = True
+    device: str = "cpu"  # where the model and the batches go: cpu, cuda or cuda:N (bf16 autocast there)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -97,13 +100,14 @@ def augment(
 
     Parameters are drawn per sample; called once per stream, so the two streams get independent
     draws, unless `geometry` (`draw_geometry`'s) is given: then that warp, and only the photometric
-    draws are this call's."""
+    draws are this call's. The draws come from `gen` on the CPU, whatever the device of x, so a
+    seed augments alike on either (the augmentation functions below do the same)."""
     B = x.shape[0]
     theta = geometry if geometry is not None else draw_geometry(B, gen, strength)
-    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    grid = F.affine_grid(theta.to(x.device), list(x.shape), align_corners=False)
     x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
-    gain = 1 + (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength
-    bias = (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength
+    gain = (1 + (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength).to(x.device)
+    bias = ((torch.rand(B, 1, 1, 1, generator=gen) - 0.5) * 0.4 * strength).to(x.device)
     return x * gain + bias
 
 
@@ -142,10 +146,12 @@ def reference_spec(
     return InputSpec(spec.size, mean, std, spec.decode).with_reference(reference)  # type: ignore[arg-type]
 
 
-def smooth_field(batch: int, hw: tuple[int, int], gen: torch.Generator, cells: int = 3) -> torch.Tensor:
-    """Per-sample, per-channel low-frequency noise on about [-1, 1]: (batch, 3, H, W)."""
+def smooth_field(
+    batch: int, hw: tuple[int, int], gen: torch.Generator, cells: int = 3, device: torch.device | str = "cpu"
+) -> torch.Tensor:
+    """Per-sample, per-channel low-frequency noise on about [-1, 1]: (batch, 3, H, W) on `device`."""
     coarse = torch.rand(batch, 3, cells, cells + 1, generator=gen) * 2 - 1
-    return F.interpolate(coarse, size=hw, mode="bicubic", align_corners=True)
+    return F.interpolate(coarse.to(device), size=hw, mode="bicubic", align_corners=True)
 
 
 def sensor_augment(
@@ -159,16 +165,16 @@ def sensor_augment(
     signal; the background gets a random per-channel gain and offset plus a smooth uneven field,
     the signal a random 3x3 colour response (per-channel gains over 0.5-3x, with cross-talk)."""
     B, _, H, W = t.shape
-    mean = torch.tensor(spec.mean, dtype=t.dtype).reshape(1, 3, 1, 1)
-    std = torch.tensor(spec.std, dtype=t.dtype).reshape(1, 3, 1, 1)
-    bg = background * std + mean  # (1, 3, H, W) on [0, 1]
+    mean = torch.tensor(spec.mean, dtype=t.dtype, device=t.device).reshape(1, 3, 1, 1)
+    std = torch.tensor(spec.std, dtype=t.dtype, device=t.device).reshape(1, 3, 1, 1)
+    bg = background.to(t.device) * std + mean  # (1, 3, H, W) on [0, 1]
     signal = random_colour_response((t * std + mean) - bg, gen)  # (B, 3, H, W)
-    u = torch.rand(B, 9, generator=gen)
+    u = torch.rand(B, 9, generator=gen).to(t.device)
     bg_gain = (0.6 + 0.6 * u[:, 3:6]).reshape(B, 3, 1, 1)
     bg_shift = (-0.25 + 0.35 * u[:, 6:9]).reshape(B, 3, 1, 1)
-    uneven = smooth_field(B, (H, W), gen) * 0.15 * torch.rand(B, 1, 1, 1, generator=gen)
+    uneven = smooth_field(B, (H, W), gen, device=t.device) * 0.15 * torch.rand(B, 1, 1, 1, generator=gen).to(t.device)
     new = ((bg * bg_gain + bg_shift + uneven + signal).clamp(0, 1) - mean) / std
-    chosen = (torch.rand(B, 1, 1, 1, generator=gen) < p).to(t.dtype)
+    chosen = (torch.rand(B, 1, 1, 1, generator=gen) < p).to(t.device, t.dtype)
     return chosen * new + (1 - chosen) * t
 
 
@@ -186,7 +192,7 @@ def random_colour_response(
     if permute:
         order = torch.argsort(torch.rand(B, 3, generator=gen), dim=1)
         response = torch.eye(3)[order] @ response
-    return torch.einsum("bij,bjhw->bihw", response.to(signal.dtype), signal)
+    return torch.einsum("bij,bjhw->bihw", response.to(signal.device, signal.dtype), signal)
 
 
 def reference_augment(t: torch.Tensor, spec: InputSpec, gen: torch.Generator, p: float) -> torch.Tensor:
@@ -198,13 +204,13 @@ def reference_augment(t: torch.Tensor, spec: InputSpec, gen: torch.Generator, p:
     differ from one sensor design to another), plus a small per-channel offset and uneven field for
     what the subtraction leaves (illumination drift, the frame's overall gain)."""
     B, _, H, W = t.shape
-    mean = torch.tensor(spec.mean, dtype=t.dtype).reshape(1, 3, 1, 1)
-    std = torch.tensor(spec.std, dtype=t.dtype).reshape(1, 3, 1, 1)
+    mean = torch.tensor(spec.mean, dtype=t.dtype, device=t.device).reshape(1, 3, 1, 1)
+    std = torch.tensor(spec.std, dtype=t.dtype, device=t.device).reshape(1, 3, 1, 1)
     signal = random_colour_response(t * std + mean, gen, cross_talk=0.8, permute=True)
-    offset = (torch.rand(B, 3, 1, 1, generator=gen) - 0.5) * 0.06
-    uneven = smooth_field(B, (H, W), gen) * 0.03 * torch.rand(B, 1, 1, 1, generator=gen)
+    offset = ((torch.rand(B, 3, 1, 1, generator=gen) - 0.5) * 0.06).to(t.device)
+    uneven = smooth_field(B, (H, W), gen, device=t.device) * 0.03 * torch.rand(B, 1, 1, 1, generator=gen).to(t.device)
     new = (signal + offset + uneven - mean) / std
-    chosen = (torch.rand(B, 1, 1, 1, generator=gen) < p).to(t.dtype)
+    chosen = (torch.rand(B, 1, 1, 1, generator=gen) < p).to(t.device, t.dtype)
     return chosen * new + (1 - chosen) * t
 
 
@@ -266,7 +272,7 @@ def save_checkpoint(
 ) -> None:
     """`<path>.safetensors` (weights) + `<path>.json` (config, labels, step) [+ `<path>.optim.pt`]."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(path.with_suffix(".safetensors")))
     path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
     if optimizer is not None:
@@ -336,6 +342,8 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
         module = ViTaPEs(cfg)
         if opts.init is not None:
             transfer_encoder(module, load_checkpoint(opts.init)[0], heads=opts.init_heads, blocks=opts.init_blocks)
+    device = torch.device(opts.device)
+    module.to(device)
     params = trainable_parameters(module, opts.mode)
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay, betas=(0.9, 0.95))
     meta = {
@@ -350,7 +358,7 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
         raise ValueError("--sensor-aug needs one 3-channel tactile frame per pair")
     background = None
     if opts.sensor_aug > 0 and opts.tactile_reference is None:
-        background = background_estimate(data.tactile, specs[1], seed=opts.seed)
+        background = background_estimate(data.tactile, specs[1], seed=opts.seed).to(device)
     start_step, elapsed_before = resume(opts.out / "last", module, optimizer)
     gen = torch.Generator().manual_seed(opts.seed + start_step)
     module.train()
@@ -368,8 +376,9 @@ def train(cfg: ViTaPEsConfig, opts: TrainOptions) -> Path:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, opts)
         v, t, y = (twin_batches if twin_batches is not None and step < opts.twins_first else batches).next()
+        v, t, y = v.to(device), t.to(device), {k: a.to(device) for k, a in y.items()}
         v, t = augment_pair(v, t, background, specs[1], gen, opts)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=opts.bf16):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=opts.bf16):
             if opts.mode == "mae":
                 loss = module(v, t)
                 stats = {"loss": loss.item()}
@@ -513,7 +522,7 @@ def resume(last: Path, module: nn.Module, optimizer: torch.optim.Optimizer) -> t
         return 0, 0.0
     module.load_state_dict(load_file(str(last.with_suffix(".safetensors"))))
     if last.with_suffix(".optim.pt").exists():
-        optimizer.load_state_dict(torch.load(last.with_suffix(".optim.pt"), weights_only=True))
+        optimizer.load_state_dict(torch.load(last.with_suffix(".optim.pt"), map_location="cpu", weights_only=True))
     meta = json.loads(last.with_suffix(".json").read_text())
     logger.info("resuming from %s at step %d", last, meta["step"])
     return int(meta["step"]), float(meta.get("elapsed_s", 0.0))
