@@ -321,13 +321,13 @@ def test_a_client_that_vanishes_mid_stream_frees_its_queued_work(
     """Its frames queue behind the bulk requests (the bulk lane); it goes away; they leave the queue."""
     assert wait_for(lambda: lanes(busy_server)["lanes"]["bulk"]["queued_requests"] >= 2, 60)
     before = httpx.get(f"{busy_server.url}/stats").json()["engine"]["cancelled_requests"]
-    ws = connect(f"ws://127.0.0.1:{busy_server.port}/stream?priority=bulk", max_size=None)
-    for i in range(2):
-        ws.send(stream_message(i, Pair(*pairs[i]), 3, 1, False, None))
-    # The bulk requests hold 8 pairs each, the frames 1: the frames are queued when the count is not a multiple of 8.
-    assert wait_for(lambda: lanes(busy_server)["lanes"]["bulk"]["queued_pairs"] % 8 == 2, 30), lanes(busy_server)
-    ws.socket.close()  # vanishes: no close frame
-    ws.close()
+    with connect(f"ws://127.0.0.1:{busy_server.port}/stream?priority=bulk", max_size=None) as ws:
+        for i in range(2):
+            ws.send(stream_message(i, Pair(*pairs[i]), 3, 1, False, None))
+        # The bulk requests hold 8 pairs each, the frames 1: the frames are queued when the count is not a
+        # multiple of 8.
+        assert wait_for(lambda: lanes(busy_server)["lanes"]["bulk"]["queued_pairs"] % 8 == 2, 30), lanes(busy_server)
+        ws.socket.close()  # vanishes: no close frame
     assert wait_for(
         lambda: httpx.get(f"{busy_server.url}/stats").json()["engine"]["cancelled_requests"] >= before + 1, 30
     ), httpx.get(f"{busy_server.url}/stats").json()["engine"]
