@@ -1,2 +1,4 @@
-"""The request path between HTTP and the engine: admission, dispatch with deadlines, the dynamic
-batcher, decoding and post-processing (pipeline), the loaded state, metrics and the service's threads."""
+"""The core of the service, which knows no web framework: the request path (request_path.py) and its
+vocabulary (endpoint.py), the endpoint families (endpoints/), the dynamic batcher (batcher.py,
+lanes.py, engine_runner.py), preprocessing, the served models, metrics, traces and the access log.
+The transports in service/api/ adapt it to HTTP, gRPC and the WebSocket."""
