@@ -7,22 +7,14 @@ from typing import Any
 import numpy as np
 from typing_extensions import override
 
-from service.serving.endpoint import Endpoint, ModelRef, Timing, Work
-from service.serving.endpoints.pairs import PairRequest, image_work
+from service.serving.endpoint import Timing
+from service.serving.endpoints.pairs import PairEndpoint, PairRequest
 from service.serving.loaded import Loaded
 from vitapes_bundle.outputs import l2_normalise
 
 
-class Embed(Endpoint[PairRequest, np.ndarray]):
+class Embed(PairEndpoint[np.ndarray]):
     name = "/embed"
-
-    @override
-    def model_of(self, parsed: PairRequest) -> ModelRef:
-        return parsed.model
-
-    @override
-    def work(self, loaded: Loaded, parsed: PairRequest) -> Work:
-        return image_work(loaded, parsed.pairs, parsed.priority)
 
     @override
     async def postprocess(self, loaded: Loaded, parsed: PairRequest, outputs: dict[str, np.ndarray]) -> np.ndarray:

@@ -5,8 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from typing_extensions import override
 
-from service.serving.endpoint import ModelRef, Work
+from service.serving.endpoint import Endpoint, ModelRef, Outcome, Work
 from service.serving.loaded import Loaded
 from service.serving.preprocessor import RawPair
 
@@ -35,3 +36,15 @@ def image_work(loaded: Loaded, pairs: list[RawPair], priority: str | None = None
         return await loaded.preprocessor.tensors(pairs[start:stop], lane)
 
     return Work(len(pairs), decode, priority)
+
+
+class PairEndpoint(Endpoint[PairRequest, Outcome]):
+    """What /predict and /embed share: the model the body names, and its pairs' work."""
+
+    @override
+    def model_of(self, parsed: PairRequest) -> ModelRef:
+        return parsed.model
+
+    @override
+    def work(self, loaded: Loaded, parsed: PairRequest) -> Work:
+        return image_work(loaded, parsed.pairs, parsed.priority)

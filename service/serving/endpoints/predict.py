@@ -10,8 +10,8 @@ import numpy as np
 from typing_extensions import override
 
 from service.gallery import Gallery
-from service.serving.endpoint import Endpoint, ModelRef, Timing, Work
-from service.serving.endpoints.pairs import PairRequest, image_work
+from service.serving.endpoint import Timing
+from service.serving.endpoints.pairs import PairEndpoint, PairRequest
 from service.serving.loaded import Loaded
 from vitapes_bundle.bundle import Bundle
 from vitapes_bundle.outputs import l2_normalise, softmax
@@ -19,16 +19,8 @@ from vitapes_bundle.outputs import l2_normalise, softmax
 Results = list[dict[str, Any]]  # one per pair: {"predictions", "matches", "embedding"}
 
 
-class Predict(Endpoint[PairRequest, Results]):
+class Predict(PairEndpoint[Results]):
     name = "/predict"
-
-    @override
-    def model_of(self, parsed: PairRequest) -> ModelRef:
-        return parsed.model
-
-    @override
-    def work(self, loaded: Loaded, parsed: PairRequest) -> Work:
-        return image_work(loaded, parsed.pairs, parsed.priority)
 
     @override
     async def postprocess(self, loaded: Loaded, parsed: PairRequest, outputs: dict[str, np.ndarray]) -> Results:
