@@ -231,6 +231,7 @@ def flops_per_pair(bundle: Bundle) -> float:
         tactile_keep=a.tactile_keep,
         attentive_keep=a.attentive_keep,
         attentive_from=a.attentive_from,
+        merge_tokens=a.merge_tokens,
     ).flops_per_pair()
 
 

@@ -146,6 +146,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             "tactile_keep": args.tactile_keep,
             "attentive_keep": args.attentive_keep,
             "attentive_from": args.attentive_from,
+            "merge_tokens": args.merge_tokens,
         }.items()
         if v is not None
     }
@@ -541,6 +542,7 @@ def cmd_from_onnx(args: argparse.Namespace) -> int:
             "tactile_keep": args.tactile_keep,
             "attentive_keep": args.attentive_keep,
             "attentive_from": args.attentive_from,
+            "merge_tokens": args.merge_tokens,
         }.items()
         if v is not None
     }
@@ -573,6 +575,13 @@ def add_pruning_args(p: argparse.ArgumentParser) -> None:
         "attends to most go on (0: none pruned)",
     )
     p.add_argument("--attentive-from", type=int, metavar="BLOCK", help="the block that prunes (default 1)")
+    p.add_argument(
+        "--merge-tokens",
+        type=int,
+        metavar="R",
+        help="token merging (ToMe): each block averages the R tokens most similar to a partner into "
+        "it, after its attention (0: none; not with --attentive-keep)",
+    )
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:

@@ -56,6 +56,10 @@ class ViTaPEsConfig:
     # (0: none pruned). Static K too.
     attentive_keep: int = 0
     attentive_from: int = 1
+    # Token merging (ToMe, Bolya et al. 2023): in every block, after its attention, the
+    # `merge_tokens` tokens most similar (by their keys) to a partner are averaged into it, so
+    # each block carries r fewer tokens than the one before (0: none merged). Static r too.
+    merge_tokens: int = 0
     heads: tuple[tuple[str, int], ...] = field(default=DEFAULT_HEADS)
 
     def __post_init__(self) -> None:
@@ -73,6 +77,12 @@ class ViTaPEsConfig:
             raise ValueError(f"unknown stem {self.stem!r}")
         if self.modalities not in ("both", "visual", "tactile"):
             raise ValueError(f"unknown modalities {self.modalities!r}")
+        self._check_token_reduction()
+        if self.depth < 1 or not self.heads:
+            raise ValueError("depth must be >= 1 and at least one head is needed")
+
+    def _check_token_reduction(self) -> None:
+        """tactile_keep, attentive_keep and merge_tokens: counts the sequence can afford."""
         if not 0 <= self.tactile_keep <= self.patches_per_modality:
             raise ValueError(f"tactile_keep must be 0 (all) to {self.patches_per_modality}, not {self.tactile_keep}")
         if self.tactile_keep and (self.modalities != "both" or self.stem == "pe_after"):
@@ -84,8 +94,13 @@ class ViTaPEsConfig:
                 f"attentive_keep must be at most the {self.tokens_kept - 1} tokens after CLS and attentive_from "
                 f"a block 0-{self.depth - 1}"
             )
-        if self.depth < 1 or not self.heads:
-            raise ValueError("depth must be >= 1 and at least one head is needed")
+        if self.merge_tokens and self.attentive_keep:
+            raise ValueError("merge_tokens and attentive_keep are two ways to shorten the sequence: choose one")
+        if self.merge_tokens > self.max_merge_tokens():
+            raise ValueError(
+                f"merge_tokens {self.merge_tokens} leaves no token to merge in the last block: at most "
+                f"{self.max_merge_tokens()} for {self.tokens_kept} tokens and {self.depth} blocks"
+            )
 
     @property
     def patches_per_modality(self) -> int:
@@ -102,6 +117,17 @@ class ViTaPEsConfig:
         """Sequence length through the stem and the blocks: num_tokens less the pruned tactile patches."""
         pruned = self.patches_per_modality - self.tactile_keep if self.tactile_keep else 0
         return self.num_tokens - pruned
+
+    @property
+    def tokens_per_block(self) -> list[int]:
+        """Tokens entering each block's attention: token merging takes r from each block's MLP on."""
+        return [self.tokens_kept - i * self.merge_tokens for i in range(self.depth)]
+
+    def max_merge_tokens(self) -> int:
+        """The largest merge_tokens that leaves the last block r tokens to merge besides CLS (the
+        matching pairs every other token, CLS among them, with the rest)."""
+        T, last = self.tokens_kept, self.depth - 1
+        return max(r for r in range(T) if (T - last * r + 1) // 2 - 1 >= r)
 
     def flops_per_pair(self) -> float:
         """Approximate forward FLOPs (2 x multiply-adds) of one pair: patch embeddings, stem, encoder."""
@@ -121,8 +147,10 @@ class ViTaPEsConfig:
             return 2 * t * 2 * D * int(D * self.mlp_ratio)
 
         blocks = 0
-        for i in range(self.depth):
-            if not self.attentive_keep or i < self.attentive_from:
+        for i, t in enumerate(self.tokens_per_block):
+            if self.merge_tokens:
+                blocks += attention(t) + mlp(t - self.merge_tokens)
+            elif not self.attentive_keep or i < self.attentive_from:
                 blocks += attention(T) + mlp(T)
             elif i == self.attentive_from:
                 blocks += attention(T) + mlp(1 + self.attentive_keep)

@@ -105,16 +105,51 @@ class Attention(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.attend(x)[0]
 
-    def attend(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> (the attention's output, (B, h, N, N) attention weights)."""
+    def attend(
+        self, x: torch.Tensor, log_size: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> (the attention's output, (B, h, N, N) attention weights, (B, h, d, N) keys).
+        `log_size` (B, N, 1): ToMe's proportional attention, log of the tokens each merged
+        token stands for, added to the logits so that a merged token weighs as its members did."""
         B, N, D = x.shape
         h, d = self.heads, self.head_dim
         q = self.q(x).reshape(B, N, h, d).transpose(1, 2)  # (B, h, N, d)
         k = self.k(x).reshape(B, N, h, d).permute(0, 2, 3, 1)  # (B, h, d, N)
         v = self.v(x).reshape(B, N, h, d).transpose(1, 2)  # (B, h, N, d)
-        attn = self.drop(((q @ k) / math.sqrt(d)).softmax(dim=-1))  # (B, h, N, N)
+        logits = (q @ k) / math.sqrt(d)  # (B, h, N, N)
+        if log_size is not None:
+            logits = logits + log_size.transpose(1, 2).unsqueeze(1)
+        attn = self.drop(logits.softmax(dim=-1))
         out = (attn @ v).transpose(1, 2).reshape(B, N, D)
-        return self.drop(self.proj(out)), attn
+        return self.drop(self.proj(out)), attn, k
+
+
+def merge_similar(x: torch.Tensor, size: torch.Tensor, keys: torch.Tensor, r: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """ToMe's bipartite soft matching: (B, N, D) tokens -> (B, N - r, D), CLS kept first.
+
+    Tokens alternate into sets A (CLS among them) and B; each A token's most similar B token (key
+    cosine) is its partner, and the r A tokens with the most similar partners are averaged into
+    them, weighted by `size` (B, N, 1), the tokens each one already stands for. Sorts with a
+    constant count (ONNX TopK) and a scatter-add: static shapes.
+    """
+    keys = keys / keys.norm(dim=-1, keepdim=True)
+    a, b = keys[:, ::2], keys[:, 1::2]
+    scores = a @ b.transpose(1, 2)  # (B, Na, Nb)
+    protect = torch.zeros(1, scores.shape[1], 1, dtype=scores.dtype, device=scores.device)
+    protect[:, 0] = -1e4  # CLS is never merged away (cosines lie in [-1, 1])
+    best, partner = (scores + protect).max(dim=-1)  # (B, Na)
+    order = best.argsort(dim=-1, descending=True).unsqueeze(-1)  # (B, Na, 1)
+    merged, kept = order[:, :r], order[:, r:].sort(dim=1).values  # sorted: CLS (A's 0) stays first
+    into = partner.unsqueeze(-1).gather(1, merged)  # (B, r, 1) the partners in B
+
+    def combine(t: torch.Tensor) -> torch.Tensor:
+        ta, tb = t[:, ::2], t[:, 1::2]
+        width = t.shape[2]
+        tb = tb.scatter_add(1, into.expand(-1, -1, width), ta.gather(1, merged.expand(-1, -1, width)))
+        return torch.cat([ta.gather(1, kept.expand(-1, -1, width)), tb], dim=1)
+
+    weighted, size = combine(x * size), combine(size)
+    return weighted / size, size
 
 
 class Block(nn.Module):
@@ -138,11 +173,18 @@ class Block(nn.Module):
         """forward(), but only CLS and the `keep` tokens CLS attends to most (averaged over heads)
         go on to the MLP and the later blocks (EViT's attentive tokens, without its fused token).
         TopK with a constant `keep`: static shapes."""
-        out, attn = self.attn.attend(self.norm1(x))
+        out, attn, _ = self.attn.attend(self.norm1(x))
         x = x + out
         kept = attn[:, :, 0, 1:].mean(dim=1).topk(keep, dim=1).indices + 1  # (B, keep), CLS excluded
         x = torch.cat([x[:, :1], x.gather(1, kept.unsqueeze(-1).expand(-1, -1, x.shape[2]))], dim=1)
         return x + self.mlp(self.norm2(x))
+
+    def forward_merging(self, x: torch.Tensor, size: torch.Tensor, r: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """forward(), with ToMe's merge of r tokens between the attention and the MLP; `size`
+        (B, N, 1) counts the tokens each token stands for (proportional attention)."""
+        out, _, keys = self.attn.attend(self.norm1(x), size.log())
+        x, size = merge_similar(x + out, size, keys.mean(dim=1).transpose(1, 2), r)  # keys (B, N, d)
+        return x + self.mlp(self.norm2(x)), size
 
 
 class ViTaPEs(nn.Module):
@@ -235,6 +277,11 @@ class ViTaPEs(nn.Module):
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """(B, T, D) -> (B, T, D) through the pre-norm encoder and the final LayerNorm."""
         keep, start = self.cfg.attentive_keep, self.cfg.attentive_from
+        if self.cfg.merge_tokens:
+            size = torch.ones_like(x[..., :1])  # (B, T, 1)
+            for block in self.blocks:
+                x, size = block.forward_merging(x, size, self.cfg.merge_tokens)
+            return self.norm(x)
         if not keep:
             return self.norm(self.blocks(x))
         for i, block in enumerate(self.blocks):

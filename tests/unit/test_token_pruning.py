@@ -1,4 +1,5 @@
-"""Contact-aware tactile token pruning (config.tactile_keep) and distillation from a teacher."""
+"""Contact-aware tactile token pruning (config.tactile_keep), pruning in later blocks, token merging
+(ToMe) and distillation from a teacher."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 from model_export.config import minimal, tiny
-from model_export.model import ViTaPEs
+from model_export.model import Block, ViTaPEs, merge_similar
 from model_export.train import distillation_loss
 
 pytestmark = pytest.mark.torch
@@ -101,13 +102,56 @@ def test_the_config_refuses_what_pruning_cannot_do() -> None:
     assert minimal(tactile_keep=49).flops_per_pair() < 0.65 * minimal().flops_per_pair()
 
 
-def test_a_pruned_model_exports_with_static_shapes_and_matches_torch(tmp_path: Path) -> None:
+def test_merging_keeps_cls_first_and_counts_every_token() -> None:
+    torch.manual_seed(4)
+    x, keys = torch.randn(2, 11, 8), torch.randn(2, 11, 4)
+    merged, size = merge_similar(x, torch.ones(2, 11, 1), keys, r=3)
+    assert merged.shape == (2, 8, 8)
+    assert size.shape == (2, 8, 1)
+    torch.testing.assert_close(merged[:, 0], x[:, 0])  # CLS is never merged away
+    assert size[:, 0].eq(1).all()
+    assert size.sum(dim=1).eq(11).all()
+
+
+def test_merging_exact_duplicates_changes_no_answer() -> None:
+    """With proportional attention, two equal tokens merged into one (of size 2) are attended to as
+    the pair was: after a merging block, the next block gives CLS the unmerged model's answer."""
+    torch.manual_seed(5)
+    first, second = Block(16, 2, 2.0, 0.0).eval(), Block(16, 2, 2.0, 0.0).eval()
+    m = 4
+    x = torch.randn(1, 1 + 2 * m, 16)
+    x[:, 2::2] = x[:, 1:-1:2]  # set A's token 2k is set B's token 2k-1
+    with torch.no_grad():
+        full = second(first(x))
+        merged, size = first.forward_merging(x, torch.ones(1, 1 + 2 * m, 1), r=m)
+        after, _ = second.forward_merging(merged, size, r=1)
+    assert merged.shape[1] == 1 + m
+    assert size[0, 1:, 0].eq(2).all()
+    torch.testing.assert_close(after[:, 0], full[:, 0], atol=1e-5, rtol=1e-4)
+
+
+def test_merging_takes_r_tokens_from_each_block_and_is_checked() -> None:
+    cfg = minimal(tactile_keep=49, merge_tokens=32)
+    assert cfg.tokens_per_block == [246, 214, 182]
+    assert cfg.flops_per_pair() < minimal(tactile_keep=49).flops_per_pair()
+    with pytest.raises(ValueError, match="choose one"):
+        tiny(merge_tokens=2, attentive_keep=4, attentive_from=1)
+    with pytest.raises(ValueError, match="at most"):
+        tiny(merge_tokens=tiny().max_merge_tokens() + 1)
+
+
+@pytest.mark.parametrize(
+    "pruning",
+    [{"tactile_keep": 6, "attentive_keep": 8, "attentive_from": 1}, {"tactile_keep": 6, "merge_tokens": 5}],
+    ids=["tactile+attentive", "tactile+merging"],
+)
+def test_a_pruned_model_exports_with_static_shapes_and_matches_torch(tmp_path: Path, pruning: dict) -> None:
     """TopK with a constant K: ONNX Runtime runs batches of any size and agrees with torch."""
     from model_export.export import export_bundle
     from model_export.train import specs_for
 
     torch.manual_seed(2)
-    model = ViTaPEs(tiny(tactile_keep=6, attentive_keep=8, attentive_from=1))
+    model = ViTaPEs(tiny(**pruning))
     with torch.no_grad():
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.05)
