@@ -8,6 +8,7 @@ from a labelled set, embedded with the exported ONNX model itself -> manifest.js
 
 from __future__ import annotations
 
+import copy
 import logging
 import shutil
 import time
@@ -100,8 +101,14 @@ def _fix_output_widths(proto: onnx.ModelProto, model: ViTaPEs) -> None:
 def parity(
     model: ViTaPEs, onnx_path: Path, batches: tuple[int, ...] = PARITY_BATCHES, seed: int = 0
 ) -> dict[str, float]:
-    """Max abs difference between torch and ONNX Runtime per output, over the given batch sizes."""
+    """Max abs difference between torch and ONNX Runtime per output, over the given batch sizes.
+
+    torch runs in float64, the exact answer: a model that chooses tokens (token merging's matching
+    of near-equal similarities) can flip a near tie in torch's own float32 batched kernels, which
+    would say nothing about the export.
+    """
     cfg = model.cfg
+    exact = _OnnxWrapper(copy.deepcopy(model).double().eval())
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     gen = torch.Generator().manual_seed(seed)
     worst: dict[str, float] = {}
@@ -109,7 +116,7 @@ def parity(
         v = torch.randn(b, cfg.visual_channels, cfg.img_size, cfg.img_size, generator=gen)
         t = torch.randn(b, cfg.tactile_channels, cfg.img_size, cfg.img_size, generator=gen)
         with torch.no_grad():
-            ref = _OnnxWrapper(model.eval())(v, t)
+            ref = [r.float() for r in exact(v.double(), t.double())]
         got = session.run(None, {"visual": v.numpy(), "tactile": t.numpy()})
         for name, r, g in zip(output_names(model), ref, got, strict=True):
             worst[name] = max(worst.get(name, 0.0), float(np.abs(r.numpy() - g).max()))
