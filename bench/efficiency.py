@@ -8,9 +8,11 @@ without one, from its manifest's `training.metrics` (written by the same command
         --variant "default 1.2.0=vitapes-tag-synth@1.2.0" \\
         --variant "K49=mod_k49_a0_f1:out/eval_mod_k49_a0_f1.json" --out out/efficiency
 
-`--variant LABEL=ENGINE_NAME[:EVAL_JSON]`: ENGINE_NAME is the bundle's manifest name as engine.json
-names its rows (the part before " onnxruntime"); a name may carry `@VERSION` to read the metrics of
-a bundle folder's manifest, given by `--bundle NAME@VERSION=FOLDER`. Writes OUT.md and OUT.png.
+`--variant LABEL=ENGINE_NAME[:EVAL_JSON[,FRESH_JSON...]]`: ENGINE_NAME is the bundle's manifest
+name as engine.json names its rows (the part before " onnxruntime"); a name may carry `@VERSION` to
+read the metrics of a bundle folder's manifest, given by `--bundle NAME@VERSION=FOLDER` (then leave
+EVAL_JSON empty: `NAME@VERSION:,FRESH_JSON`). FRESH_JSON: evaluate --json files of other sets, a
+second table. Writes OUT.md and OUT.png.
 """
 
 from __future__ import annotations
@@ -50,14 +52,33 @@ def variant_row(spec: str, engine: dict[str, Any], bundles: dict[str, Path]) -> 
     label, sep, rest = spec.partition("=")
     if not sep:
         raise SystemExit(f"--variant {spec!r}: write LABEL=ENGINE_NAME[:EVAL_JSON]")
-    name, _, eval_json = rest.partition(":")
+    name, _, files = rest.partition(":")
+    eval_json, *fresh = files.split(",")
     engine_name = name.partition("@")[0]
     return {
         "label": label,
         "gflop": engine["gflop_per_pair"][engine_name],
         "speed": engine_rows(engine, engine_name),
         "accuracy": accuracy(eval_json or name, bundles),
+        "fresh": [(json.loads(Path(f).read_text())["data"], accuracy(f, bundles)) for f in fresh],
     }
+
+
+def fresh_table(rows: list[dict[str, Any]]) -> str:
+    """Each variant's figures on the other sets: category / hardness / texture and GelSight Mini."""
+    sets = list(dict.fromkeys(data for r in rows for data, _ in r["fresh"]))  # in the order given
+    head = "| variant | " + " | ".join(f"{d}: category / hardness / texture, GelSight Mini" for d in sets)
+    lines = [head + " |", "|---" * (len(sets) + 1) + "|"]
+    for r in rows:
+        found = dict(r["fresh"])
+        cells = [
+            " / ".join(f"{100 * found[d][k]:.1f}" for k in HEADS[:3]) + f", {100 * found[d][HEADS[3]]:.1f}"
+            if d in found
+            else "-"
+            for d in sets
+        ]
+        lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -114,9 +135,10 @@ def main() -> int:
     rows = [variant_row(spec, engine, bundles) for spec in args.variant]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".md").write_text(table(rows))
+    text = table(rows) + ("\n" + fresh_table(rows) if any(r["fresh"] for r in rows) else "")
+    out.with_suffix(".md").write_text(text)
     plot(rows, out.with_suffix(".png"), args.title)
-    print(table(rows))
+    print(text)
     return 0
 
 

@@ -1,0 +1,49 @@
+"""bench/efficiency.py: the study's tables from an engine.json and evaluate --json files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from bench.efficiency import fresh_table, table, variant_row
+
+pytestmark = pytest.mark.unit
+
+
+def _metrics(category: float, data: str) -> dict[str, object]:
+    return {
+        "data": data,
+        "category_top1": category,
+        "hardness_top1": 0.95,
+        "texture_top1": 0.98,
+        "cross_sensor_category_top1": 0.89,
+    }
+
+
+def test_rows_carry_speed_accuracy_and_the_fresh_sets(tmp_path: Path) -> None:
+    engine = {
+        "gflop_per_pair": {"pruned": 3.69},
+        "rows": [
+            {"engine": "pruned onnxruntime fp32", "batch": 1, "pairs_per_s": 29.1},
+            {"engine": "pruned onnxruntime fp32", "batch": 8, "pairs_per_s": 31.56},
+            {"engine": "pruned onnxruntime int8", "batch": 8, "pairs_per_s": 41.98},
+            {"engine": "other onnxruntime fp32", "batch": 8, "pairs_per_s": 10.0},
+        ],
+    }
+    files = {}
+    for name, category, data in (("eval", 0.962, "data/eval"), ("a", 0.952, "data/fresh4244"), ("b", 0.954, "data/f5")):
+        files[name] = tmp_path / f"{name}.json"
+        files[name].write_text(json.dumps(_metrics(category, data)))
+    row = variant_row(f"K49=pruned:{files['eval']},{files['a']},{files['b']}", engine, {})
+    assert row["gflop"] == 3.69
+    assert "| K49 | 3.69 | 29.10 / 31.56 | - / 41.98 | 96.2 | 95.0 | 98.0 | 89.0 |" in table([row])
+    fresh = fresh_table([row, variant_row(f"plain=pruned:{files['eval']}", engine, {})])
+    assert "| K49 | 95.2 / 95.0 / 98.0, 89.0 | 95.4 / 95.0 / 98.0, 89.0 |" in fresh
+    assert "| plain | - | - |" in fresh
+
+
+def test_a_name_the_engine_did_not_time_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="no ONNX Runtime rows"):
+        variant_row("x=missing", {"gflop_per_pair": {"missing": 1.0}, "rows": []}, {})
