@@ -149,9 +149,9 @@ def test_the_declared_decoding_meets_the_gate_on_fresh_pairs(bundle_dir: Path, f
 
     bundle = load_bundle(bundle_dir)
     decode, resize = bundle.manifest.preprocess.decode, bundle.manifest.preprocess.resize
-    # each card's "Decoding" section: the Minimal declares the scaled JPEG decode and a bilinear
-    # resize; the default since 1.3.0 the training's own (its token pruning's choice of patches
-    # moved too much under the others), which must then be declared without a check to carry
+    # each card's "Decoding" section: both declare the training's own decoding since 1.3.0 (their
+    # token pruning's choice of patches moved too much under the faster one), which must then be
+    # declared without a check to carry; another decoding declared must pass its check here
     if (decode, resize) == TRAINED:
         assert bundle.manifest.preprocess.decode_check is None
         return
@@ -161,9 +161,10 @@ def test_the_declared_decoding_meets_the_gate_on_fresh_pairs(bundle_dir: Path, f
 
 
 def test_the_minimal_bundle_is_the_papers_smallest_size_of_the_default() -> None:
-    """Minimal (D 384, L 3, h 3), trained from scratch, with the default's heads, labels, inputs
-    and sensors, a verified int8 file, and at least 90% category on its card's evaluation set and
-    85% on GelSight Mini frames (issue 23)."""
+    """Minimal (D 384, L 3, h 3), trained from scratch (1.2.0), then pruned to 49 tactile patches
+    and distilled from the default (1.3.0), with the default's heads, labels, inputs and sensors, a
+    verified int8 file, and at least 90% category on its card's evaluation set and 85% on GelSight
+    Mini frames (issue 23)."""
     small, default = load_bundle(MINIMAL_DIR), load_bundle(DEFAULT_MODEL_DIR)
     arch = small.manifest.architecture
     assert (arch.embed_dim, arch.depth, arch.num_heads) == (384, 3, 3)
@@ -174,15 +175,17 @@ def test_the_minimal_bundle_is_the_papers_smallest_size_of_the_default() -> None
     assert small.manifest.preprocess.tactile_reference
     assert set(small.sensors) == set(default.sensors)
     # ONNX Runtime's dynamic int8 file only (it pays on AVX2 CPUs), checked against ONNX Runtime fp32
-    assert [(c.runtime, c.file) for c in small.manifest.precisions["int8"].checks] == [
-        ("onnxruntime", "model.int8.ort-dynamic.onnx")
-    ]
+    # (and, since 1.3.0, run by OpenVINO too: check-precisions --write)
+    assert small.file_for("int8", "onnxruntime").name == "model.int8.ort-dynamic.onnx"
+    assert not (MINIMAL_DIR / "model.int8.onnx").exists()
     assert small.verified("onnxruntime", "int8")
     # the stem's MatMuls in float: quantised, they missed the gate for 1.2.0 (its card, Precisions)
     int8 = onnx.load(str(small.file_for("int8", "onnxruntime"))).graph.node
     assert {n.op_type for n in int8 if n.name.startswith("/model/stem/") and "MatMul" in n.op_type} == {"MatMul"}
     assert small.manifest.training.metrics["category_top1"] >= 0.90
     assert small.manifest.training.metrics["cross_sensor_category_top1"] >= 0.85
-    assert small.manifest.training.steps == 1500  # from scratch (models/SCALING.md), not a 200-step fine-tune
+    # 1.3.0: the 1500 steps from scratch of 1.2.0 (models/SCALING.md), then 300 of distillation
+    assert small.manifest.training.steps == 300
+    assert small.manifest.architecture.tactile_keep == 49
     assert (MINIMAL_DIR / "model.onnx").stat().st_size < (DEFAULT_MODEL_DIR / "model.onnx").stat().st_size * 0.6
     assert has_half_weights(onnx.load(str(MINIMAL_DIR / "model.onnx")))  # stored float16, computed in float32
