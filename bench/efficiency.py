@@ -100,21 +100,28 @@ def table(rows: list[dict[str, Any]]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
+def category(row: dict[str, Any]) -> float:
+    """Category top-1 % averaged over the evaluation set and the fresh sets given."""
+    figures = [row["accuracy"], *(acc for _, acc in row["fresh"])]
+    return 100 * sum(f["category_top1"] for f in figures) / len(figures)
+
+
 def plot(rows: list[dict[str, Any]], out: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 5))
+    fig, ax = plt.subplots(figsize=(10, 6))
     for precision, marker in (("fp32", "o"), ("int8", "s")):
-        points = [(r["speed"].get((precision, 8), 0.0), 100 * r["accuracy"]["category_top1"], r["label"]) for r in rows]
+        points = [(r["speed"].get((precision, 8), 0.0), category(r), r["label"]) for r in rows]
         points = [p for p in points if p[0]]
         ax.scatter([p[0] for p in points], [p[1] for p in points], marker=marker, label=f"ONNX Runtime {precision}")
-        for x, y, label in points:
-            ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        for i, (x, y, label) in enumerate(points):  # staggered, so that neighbours' labels stay apart
+            ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, -9 + 8 * (i % 3)), fontsize=7)
     ax.set_xlabel("pairs/s at batch 8 (one interleaved bench.engine run)")
-    ax.set_ylabel("category top-1 %, evaluation set (500 pairs)")
+    sets = "the evaluation set and the fresh sets" if any(r["fresh"] for r in rows) else "the evaluation set"
+    ax.set_ylabel(f"category top-1 %, mean of {sets}", fontsize=8)
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
