@@ -102,7 +102,7 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 def category(row: dict[str, Any]) -> float:
     """Category top-1 % averaged over the evaluation set and the fresh sets given."""
-    figures = [row["accuracy"], *(acc for _, acc in row["fresh"])]
+    figures: list[dict[str, float]] = [row["accuracy"], *(acc for _, acc in row["fresh"])]
     return 100 * sum(f["category_top1"] for f in figures) / len(figures)
 
 
