@@ -378,11 +378,18 @@ def cmd_check_precisions(args: argparse.Namespace) -> int:
     from vitapes_bundle.bundle import load_bundle
 
     bundle = load_bundle(args.bundle)
-    checks = check_precisions(bundle, int8_files(bundle), Path(args.data), args.pairs, args.threads)
+    if args.int8_file and args.write:
+        raise SystemExit("--int8-file measures a file the bundle does not hold: it cannot be written with --write")
+    int8 = {"onnxruntime": Path(args.int8_file)} if args.int8_file else int8_files(bundle)
+    checks = check_precisions(bundle, int8, Path(args.data), args.pairs, args.threads)
+
+    def file_of(runtime: str, precision: str) -> str:
+        return args.int8_file if args.int8_file and precision == "int8" else bundle.file_for(precision, runtime).name
+
     report = {
         f"{runtime} {precision}": {
             **c.model_dump(include={"pairs", "cpu", "top1_agreement", "min_cosine", "accuracy", "fp32_accuracy"}),
-            "file": bundle.file_for(precision, runtime).name,
+            "file": file_of(runtime, precision),
             "failures": c.failures(),
         }
         for (runtime, precision), c in checks.items()
@@ -407,6 +414,12 @@ def add_check_precisions(sub: argparse._SubParsersAction) -> None:  # type: igno
         action="store_true",
         help="record these checks in manifest.json `precisions` (each replaces that runtime's check of its "
         "precision; a combination that passes becomes verified): e.g. OpenVINO fp32 or bf16 measured on this CPU",
+    )
+    p.add_argument(
+        "--int8-file",
+        metavar="ONNX",
+        help="a candidate int8 file to measure as ONNX Runtime's int8 instead of the bundle's files, "
+        "e.g. one of bench.int8_variants' (not with --write)",
     )
     p.set_defaults(func=cmd_check_precisions)
 

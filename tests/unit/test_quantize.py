@@ -154,3 +154,47 @@ def test_check_precisions_write_records_what_it_measured(
     assert sorted(c["runtime"] for c in int8["checks"]) == ["onnxruntime", "openvino"]
     assert all(c["pairs"] == 8 for c in int8["checks"])  # measured now: the 24-pair checks are replaced
     assert load_bundle(quantized).file_for("int8", "onnxruntime") == quantized / ORT_DYNAMIC_FILE
+
+
+def test_check_precisions_measures_a_candidate_int8_file(
+    int8_bundle: tuple[Path, dict], synth_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`check-precisions --int8-file F`: F is measured as ONNX Runtime's int8 (a file the bundle does
+    not hold, so nothing may be written), and the report names it."""
+    from model_export.__main__ import main
+    from model_export.quantize import quantize_ort_dynamic
+
+    bundle_dir = int8_bundle[0]
+    candidate = tmp_path / "candidate.onnx"
+    quantize_ort_dynamic(bundle_dir / "model.onnx", candidate)
+    before = (bundle_dir / "manifest.json").read_text()
+    main(
+        [
+            "check-precisions",
+            "--bundle",
+            str(bundle_dir),
+            "--data",
+            str(synth_dir),
+            "--pairs",
+            "8",
+            "--int8-file",
+            str(candidate),
+        ]
+    )
+    report = json.loads(capsys.readouterr().out)
+    assert report["onnxruntime int8"]["file"] == str(candidate)
+    assert report["onnxruntime int8"]["pairs"] == 8
+    assert (bundle_dir / "manifest.json").read_text() == before
+    with pytest.raises(SystemExit, match="cannot be written"):
+        main(
+            [
+                "check-precisions",
+                "--bundle",
+                str(bundle_dir),
+                "--data",
+                str(synth_dir),
+                "--int8-file",
+                str(candidate),
+                "--write",
+            ]
+        )
