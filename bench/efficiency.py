@@ -12,7 +12,7 @@ without one, from its manifest's `training.metrics` (written by the same command
 name as engine.json names its rows (the part before " onnxruntime"); a name may carry `@VERSION` to
 read the metrics of a bundle folder's manifest, given by `--bundle NAME@VERSION=FOLDER` (then leave
 EVAL_JSON empty: `NAME@VERSION:,FRESH_JSON`). FRESH_JSON: evaluate --json files of other sets, a
-second table. Writes OUT.md and OUT.png.
+second table. Writes OUT.md and OUT.png (or --plot PATH).
 """
 
 from __future__ import annotations
@@ -136,6 +136,7 @@ def main() -> int:
     parser.add_argument("--bundle", action="append", default=[], help="NAME@VERSION=FOLDER: metrics from its manifest")
     parser.add_argument("--title", default="accuracy against speed")
     parser.add_argument("--out", required=True, help="writes OUT.md and OUT.png")
+    parser.add_argument("--plot", help="the plot's path instead of OUT.png")
     args = parser.parse_args()
     engine = json.loads(Path(args.engine).read_text())
     bundles = {k: Path(v) for k, _, v in (b.partition("=") for b in args.bundle)}
@@ -144,7 +145,7 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     text = table(rows) + ("\n" + fresh_table(rows) if any(r["fresh"] for r in rows) else "")
     out.with_suffix(".md").write_text(text)
-    plot(rows, out.with_suffix(".png"), args.title)
+    plot(rows, Path(args.plot) if args.plot else out.with_suffix(".png"), args.title)
     print(text)
     return 0
 
