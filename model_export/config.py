@@ -120,7 +120,7 @@ class ViTaPEsConfig:
 
     @property
     def tokens_per_block(self) -> list[int]:
-        """Tokens entering each block's attention: token merging takes r from each block's MLP on."""
+        """Tokens entering each block's attention: a merging block hands r fewer to the next."""
         return [self.tokens_kept - i * self.merge_tokens for i in range(self.depth)]
 
     def max_merge_tokens(self) -> int:
