@@ -143,14 +143,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             "global_pe": args.global_pe,
             "stem": args.stem,
             "sinusoid_scale": args.sinusoid_scale,
-            "tactile_keep": args.tactile_keep,
-            "attentive_keep": args.attentive_keep,
-            "attentive_from": args.attentive_from,
-            "merge_tokens": args.merge_tokens,
         }.items()
         if v is not None
     }
-    cfg = preset(args.preset, **overrides)
+    cfg = preset(args.preset, **overrides, **pruning_of(args))
     opts = TrainOptions(
         data=Path(args.data),
         out=Path(args.out),
@@ -549,17 +545,7 @@ def cmd_from_onnx(args: argparse.Namespace) -> int:
     from model_export.from_onnx import checkpoint_from_bundle
 
     out = Path(args.out).with_suffix("")
-    pruning = {
-        k: v
-        for k, v in {
-            "tactile_keep": args.tactile_keep,
-            "attentive_keep": args.attentive_keep,
-            "attentive_from": args.attentive_from,
-            "merge_tokens": args.merge_tokens,
-        }.items()
-        if v is not None
-    }
-    print(json.dumps(checkpoint_from_bundle(Path(args.bundle), out, pruning)))
+    print(json.dumps(checkpoint_from_bundle(Path(args.bundle), out, pruning_of(args))))
     return 0
 
 
@@ -569,6 +555,14 @@ def add_from_onnx(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
     p.add_argument("--out", required=True, help="checkpoint path without suffix: writes .safetensors + .json")
     add_pruning_args(p)  # the same weights with token pruning switched on (or off, 0)
     p.set_defaults(func=cmd_from_onnx)
+
+
+PRUNING_FIELDS = ("tactile_keep", "attentive_keep", "attentive_from", "merge_tokens")
+
+
+def pruning_of(args: argparse.Namespace) -> dict[str, int]:
+    """The token pruning and merging flags given (add_pruning_args), as config fields."""
+    return {k: v for k in PRUNING_FIELDS if (v := getattr(args, k)) is not None}
 
 
 def add_pruning_args(p: argparse.ArgumentParser) -> None:
