@@ -11,6 +11,7 @@ was never trained has identical zero biases, which the exporter stores once: it 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import logging
@@ -106,13 +107,14 @@ def with_pruning(model: ViTaPEs, pruning: dict[str, int], tactile_input: dict[st
 
 
 def parity_with_onnx(model: ViTaPEs, onnx_path: Path, batch: int = 3, seed: int = 0) -> float:
-    """Max abs difference between the rebuilt torch model and ONNX Runtime over every output."""
+    """Max abs difference between the rebuilt torch model and ONNX Runtime over every output; torch
+    in float64, the exact answer, as export's parity (a merging model's near ties flip in float32)."""
     cfg = model.cfg
     gen = torch.Generator().manual_seed(seed)
     v = torch.randn(batch, cfg.visual_channels, cfg.img_size, cfg.img_size, generator=gen)
     t = torch.randn(batch, cfg.tactile_channels, cfg.img_size, cfg.img_size, generator=gen)
     with torch.no_grad():
-        out = model(v, t)
+        out = {k: o.float() for k, o in copy.deepcopy(model).double()(v.double(), t.double()).items()}
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     got = dict(
         zip(

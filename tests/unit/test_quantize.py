@@ -168,33 +168,11 @@ def test_check_precisions_measures_a_candidate_int8_file(
     candidate = tmp_path / "candidate.onnx"
     quantize_ort_dynamic(bundle_dir / "model.onnx", candidate)
     before = (bundle_dir / "manifest.json").read_text()
-    main(
-        [
-            "check-precisions",
-            "--bundle",
-            str(bundle_dir),
-            "--data",
-            str(synth_dir),
-            "--pairs",
-            "8",
-            "--int8-file",
-            str(candidate),
-        ]
-    )
+    given = ["check-precisions", "--bundle", str(bundle_dir), "--data", str(synth_dir), "--int8-file", str(candidate)]
+    main([*given, "--pairs", "8"])
     report = json.loads(capsys.readouterr().out)
     assert report["onnxruntime int8"]["file"] == str(candidate)
     assert report["onnxruntime int8"]["pairs"] == 8
     assert (bundle_dir / "manifest.json").read_text() == before
     with pytest.raises(SystemExit, match="cannot be written"):
-        main(
-            [
-                "check-precisions",
-                "--bundle",
-                str(bundle_dir),
-                "--data",
-                str(synth_dir),
-                "--int8-file",
-                str(candidate),
-                "--write",
-            ]
-        )
+        main([*given, "--write"])
