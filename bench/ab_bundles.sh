@@ -3,7 +3,9 @@
 # served alone by the working tree's `python -m service` (VITAPES_MODEL_DIR, runtime `auto`), on
 # 127.0.0.1, one server at a time, at the closed-loop concurrency given (default 8 clients, 8 pairs
 # a request). Every figure lands in OUT/<order>-<A|B>/ and OUT/summary.json (pairs/s per run, B/A).
-#     bash bench/ab_bundles.sh BUNDLE_A BUNDLE_B OUT_DIR [CONCURRENCY] [SECONDS]
+# AB_ENV_A / AB_ENV_B: NAME=VALUE settings (space-separated) for that side's server only, to compare
+# settings on one bundle.
+#     [AB_ENV_A="VITAPES_X=1"] [AB_ENV_B=...] bash bench/ab_bundles.sh BUNDLE_A BUNDLE_B OUT_DIR [CONCURRENCY] [SECONDS]
 set -euo pipefail
 a=${1:?usage: bench/ab_bundles.sh BUNDLE_A BUNDLE_B OUT_DIR [CONCURRENCY] [SECONDS]}
 b=${2:?usage: bench/ab_bundles.sh BUNDLE_A BUNDLE_B OUT_DIR [CONCURRENCY] [SECONDS]}
@@ -16,9 +18,11 @@ port=18433
 mkdir -p "$out"
 
 run() {  # run ORDER A|B BUNDLE
-  local order=$1 which=$2 bundle=$3 data pid
+  local order=$1 which=$2 bundle=$3 data pid side_env
   data=$(mktemp -d /tmp/vitapes-abb-data.XXXXXX)
-  VITAPES_MODEL_DIR="$bundle" VITAPES_PORT=$port VITAPES_GRPC_PORT=0 VITAPES_DATA_DIR="$data" \
+  side_env="AB_ENV_$which"
+  # shellcheck disable=SC2086  # word splitting wanted: one NAME=VALUE a word
+  env ${!side_env:-} VITAPES_MODEL_DIR="$bundle" VITAPES_PORT=$port VITAPES_GRPC_PORT=0 VITAPES_DATA_DIR="$data" \
     "$py" -m service >"$out/$order-$which.server.log" 2>&1 &
   pid=$!
   for _ in $(seq 1 240); do

@@ -27,6 +27,7 @@ from service.api.middleware import OVER_CAPACITY
 from service.app import create_app
 from service.serving.app_state import AppState
 from service.serving.log_limit import RateLimitFilter
+from service.serving.process_memory import limit_arenas
 from service.serving.request_context import RequestIdFilter
 from service.settings import Settings
 
@@ -199,6 +200,7 @@ class DrainingServer(uvicorn.Server):
 
 
 def serve(settings: Settings) -> int:
+    limit_arenas(settings.malloc_arenas)  # first: before any thread of the server makes an arena
     configure_logging(settings)
     app = create_app(settings)
     # limit_concurrency: beyond that many open connections uvicorn answers 503 and closes.

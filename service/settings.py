@@ -102,6 +102,12 @@ class Settings(BaseSettings):
     intra_op_threads: int = Field(0, ge=0, description="engine threads; 0 = the runtime's default (all cores)")
     engine_workers: int = Field(1, ge=1, description="batches computed concurrently (OpenVINO: streams)")
     decode_threads: int = Field(0, ge=0, description="image decoding threads; 0 = the cores given to the process")
+    malloc_arenas: int = Field(
+        2,
+        ge=0,
+        description="glibc malloc arenas at most: few keep the memory from growing as model versions are "
+        "swapped; 0 = glibc's default (8 a core)",
+    )
     sensor_frames: Path | None = Field(
         None,
         description="folder of tactile sensors' no-contact frames "

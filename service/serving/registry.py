@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ctypes
-import gc
 import logging
 import time
 from dataclasses import dataclass, field
@@ -32,6 +30,7 @@ from service.serving.batcher import DynamicBatcher, EngineSlots
 from service.serving.loaded import Loaded
 from service.serving.metrics import Metrics
 from service.serving.preprocessor import Preprocessor
+from service.serving.process_memory import hand_back
 from service.serving.repository import Entry, model_entry, scan
 from service.settings import DEFAULT_MODEL_NAME, Settings, cores_available
 from vitapes_bundle.bundle import load_bundle
@@ -261,7 +260,7 @@ class Registry:
         await old.batcher.stop(max(0.0, end - time.monotonic()))
         await asyncio.to_thread(close_loaded, old)
         del old  # the last reference: the engine's session goes with it
-        await asyncio.to_thread(_collect)
+        await asyncio.to_thread(hand_back)
         slot.retiring.remove(label)
         logger.info("model %s %s retired", slot.name, label)
 
@@ -283,14 +282,6 @@ def close_loaded(loaded: Loaded) -> None:
     """Stop a version's threads and close its store (its engine goes with its last reference)."""
     loaded.preprocessor.close()
     loaded.gallery.close()
-
-
-def _collect() -> None:
-    """Free what a retired version left (reference cycles too), and hand the memory back: glibc
-    keeps freed memory in its arenas, which malloc_trim returns to the system (a no-op elsewhere)."""
-    gc.collect()
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
 def _rss() -> int:

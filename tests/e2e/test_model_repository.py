@@ -170,7 +170,9 @@ def test_five_swaps_under_16_clients_lose_no_request(
     assert {v for _, v in answers[-16:]} == {versions[-1]}  # the last answers: the last version
     assert len({v for _, v in answers}) >= 4  # the swaps happened while the clients were answered
     rss_after = proc_status_kib(server.proc.pid, "VmRSS")
-    assert rss_after < rss_one * 1.25, (rss_one, rss_after)  # the old versions' memory went back
+    # The old versions' memory went back: the server's malloc arena cap (VITAPES_MALLOC_ARENAS) keeps
+    # it so; with glibc's default this bound failed about one run in five (bench.swap_memory).
+    assert rss_after < rss_one * 1.25, (rss_one, rss_after)
 
 
 def test_a_failed_load_leaves_the_served_version_and_says_why(
