@@ -11,8 +11,9 @@ without one, from its manifest's `training.metrics` (written by the same command
 `--variant LABEL=ENGINE_NAME[:EVAL_JSON[,FRESH_JSON...]]`: ENGINE_NAME is the bundle's manifest
 name as engine.json names its rows (the part before " onnxruntime"); a name may carry `@VERSION` to
 read the metrics of a bundle folder's manifest, given by `--bundle NAME@VERSION=FOLDER` (then leave
-EVAL_JSON empty: `NAME@VERSION:,FRESH_JSON`). FRESH_JSON: evaluate --json files of other sets, a
-second table. Writes OUT.md and OUT.png (or --plot PATH).
+EVAL_JSON empty: `NAME@VERSION:,FRESH_JSON`), or `#int8` (or `#fp32`) to take that precision's rows
+alone (a variant that is one model file: its accuracy is that file's). FRESH_JSON: evaluate --json
+files of other sets, a second table. Writes OUT.md and OUT.png (or --plot PATH).
 """
 
 from __future__ import annotations
@@ -25,12 +26,13 @@ from typing import Any
 HEADS = ("category_top1", "hardness_top1", "texture_top1", "cross_sensor_category_top1")
 
 
-def engine_rows(engine: dict[str, Any], name: str) -> dict[tuple[str, int], float]:
-    """(precision, batch) -> pairs/s of ONNX Runtime's rows for the bundle `name`."""
+def engine_rows(engine: dict[str, Any], name: str, only: str = "") -> dict[tuple[str, int], float]:
+    """(precision, batch) -> pairs/s of ONNX Runtime's rows for the bundle `name` (`only`: of that
+    precision alone)."""
     rows = {}
     for row in engine["rows"]:
         bundle, _, rest = row["engine"].partition(" onnxruntime ")
-        if bundle == name and rest in ("fp32", "int8"):
+        if bundle == name and rest in ((only,) if only else ("fp32", "int8")):
             rows[(rest, int(row["batch"]))] = float(row["pairs_per_s"])
     if not rows:
         raise SystemExit(
@@ -54,11 +56,14 @@ def variant_row(spec: str, engine: dict[str, Any], bundles: dict[str, Path]) -> 
         raise SystemExit(f"--variant {spec!r}: write LABEL=ENGINE_NAME[:EVAL_JSON]")
     name, _, files = rest.partition(":")
     eval_json, *fresh = files.split(",")
+    name, _, only = name.partition("#")
+    if only not in ("", "fp32", "int8"):
+        raise SystemExit(f"--variant {spec!r}: #{only}: write #fp32 or #int8")
     engine_name = name.partition("@")[0]
     return {
         "label": label,
         "gflop": engine["gflop_per_pair"][engine_name],
-        "speed": engine_rows(engine, engine_name),
+        "speed": engine_rows(engine, engine_name, only),
         "accuracy": accuracy(eval_json or name, bundles),
         "fresh": [(json.loads(Path(f).read_text())["data"], accuracy(f, bundles)) for f in fresh],
     }
