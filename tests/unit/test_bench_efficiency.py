@@ -43,7 +43,8 @@ def test_rows_carry_speed_accuracy_and_the_fresh_sets(tmp_path: Path) -> None:
     assert "| K49 | 95.2 / 95.0 / 98.0, 89.0 | 95.4 / 95.0 / 98.0, 89.0 |" in fresh
     assert "| plain | - | - |" in fresh
     # one precision alone: a variant that is one model file
-    assert "| int8 only | 3.69 | - / - | - / 41.98 |" in table([variant_row(f"int8 only=pruned#int8:{files['eval']}", engine, {})])
+    int8_only = variant_row(f"int8 only=pruned#int8:{files['eval']}", engine, {})
+    assert "| int8 only | 3.69 | - / - | - / 41.98 |" in table([int8_only])
     with pytest.raises(SystemExit, match="#fp32 or #int8"):
         variant_row(f"x=pruned#fp16:{files['eval']}", engine, {})
 
