@@ -175,6 +175,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         teacher=Path(args.teacher) if args.teacher else None,
         distill_weight=args.distill_weight,
         distill_temperature=args.distill_temperature,
+        distill_embedding_weight=args.distill_embedding_weight,
     )
     final = train(cfg, opts)
     print(json.dumps({"checkpoint": str(final.with_suffix(".safetensors"))}))
@@ -293,6 +294,13 @@ def add_train(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     )
     p.add_argument("--distill-weight", type=float, default=0.5, help="the soft labels' share of the loss")
     p.add_argument("--distill-temperature", type=float, default=2.0, help="the softmax temperature of both")
+    p.add_argument(
+        "--distill-embedding-weight",
+        type=float,
+        default=0.0,
+        help="with --teacher: this weight times 1 - cosine of the student's and the teacher's embeddings joins "
+        "the loss (the same width needed), for a student that answers as its teacher",
+    )
     p.set_defaults(func=cmd_train)
 
 

@@ -81,6 +81,9 @@ class TrainOptions:
     teacher: Path | None = None  # a checkpoint to distil from (supervised mode): its soft labels join the loss
     distill_weight: float = 0.5
     distill_temperature: float = 2.0
+    # The teacher's CLS embedding too: this weight times (1 - cosine) of the two joins the loss, so
+    # that the student answers as its teacher does (zero-shot matching compares embeddings).
+    distill_embedding_weight: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -310,6 +313,7 @@ class Teacher:
     tactile_scale: torch.Tensor
     weight: float  # of the distillation term; the labels' cross-entropy gets 1 - weight
     temperature: float
+    embedding_weight: float = 0.0  # of 1 - cosine(student embedding, teacher embedding), added
 
     def logits(self, v: torch.Tensor, t: torch.Tensor) -> dict[str, torch.Tensor]:
         with torch.no_grad():
@@ -331,6 +335,7 @@ def load_teacher(path: Path, student_tactile: InputSpec, opts: TrainOptions, dev
         scale.reshape(1, -1, 1, 1).to(device),
         opts.distill_weight,
         opts.distill_temperature,
+        opts.distill_embedding_weight,
     )
 
 
@@ -347,6 +352,17 @@ def distillation_loss(
     return total
 
 
+def embedding_loss(student: torch.Tensor, teacher: torch.Tensor) -> torch.Tensor:
+    """Mean of 1 - cosine between the student's and the teacher's embeddings (B, D) (0: the same
+    directions); the two models must have the same width."""
+    if student.shape != teacher.shape:
+        raise ValueError(
+            "embedding distillation needs the teacher's width: "
+            f"student {tuple(student.shape)}, teacher {tuple(teacher.shape)}"
+        )
+    return (1 - F.cosine_similarity(student.float(), teacher.float(), dim=-1)).mean()
+
+
 def supervised_loss(
     model: ViTaPEs, v: torch.Tensor, t: torch.Tensor, y: dict[str, torch.Tensor], teacher: Teacher | None = None
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -354,8 +370,11 @@ def supervised_loss(
     losses = {name: F.cross_entropy(out[name].float(), y[name]) for name in model.heads}
     total = sum(HEAD_WEIGHTS.get(n, 1.0) * loss for n, loss in losses.items())
     if teacher is not None:
-        soft = distillation_loss(out, teacher.logits(v, t), model.heads, teacher.temperature)
+        taught = teacher.logits(v, t)
+        soft = distillation_loss(out, taught, model.heads, teacher.temperature)
         total = (1 - teacher.weight) * total + teacher.weight * soft
+        if teacher.embedding_weight:
+            total = total + teacher.embedding_weight * embedding_loss(out["embedding"], taught["embedding"])
     first = next(iter(model.heads))  # the primary head: category by default, grasp for grasps
     acc = (out[first].argmax(-1) == y[first]).float().mean().item()
     assert isinstance(total, torch.Tensor)

@@ -14,7 +14,7 @@ import torch
 
 from model_export.config import minimal, tiny
 from model_export.model import Block, ViTaPEs, merge_similar
-from model_export.train import distillation_loss
+from model_export.train import Teacher, distillation_loss, embedding_loss, supervised_loss
 
 pytestmark = pytest.mark.torch
 
@@ -179,3 +179,24 @@ def test_distillation_loss_is_zero_against_itself_and_grows_apart() -> None:
     assert abs(float(same)) < 1e-6
     other = {k: v + torch.randn_like(v) for k, v in logits.items()}
     assert float(distillation_loss(logits, other, ["category", "hardness"], temperature=2.0)) > 1e-3
+
+
+def test_embedding_distillation_pulls_the_student_towards_its_teachers_directions() -> None:
+    emb = torch.randn(4, 16)
+    assert abs(float(embedding_loss(emb, 3 * emb))) < 1e-6  # the directions, not the lengths
+    assert abs(float(embedding_loss(emb, -emb)) - 2.0) < 1e-6
+    with pytest.raises(ValueError, match="teacher's width"):
+        embedding_loss(emb, torch.randn(4, 8))
+    # in the loss: the same student and teacher but a weight on the embeddings -> a larger loss
+    torch.manual_seed(0)
+    student, other = ViTaPEs(tiny()).eval(), ViTaPEs(tiny()).eval()
+    v, t = torch.randn(2, 3, 32, 32), torch.randn(2, 3, 32, 32)
+    y = {name: torch.zeros(2, dtype=torch.long) for name in student.heads}
+    shift, scale = torch.zeros(1, 3, 1, 1), torch.ones(1, 3, 1, 1)
+    plain, _ = supervised_loss(student, v, t, y, Teacher(other, shift, scale, 0.5, 2.0))
+    with_emb, _ = supervised_loss(student, v, t, y, Teacher(other, shift, scale, 0.5, 2.0, embedding_weight=1.0))
+    gap = float(with_emb - plain)
+    with torch.no_grad():
+        want = float(embedding_loss(student(v, t)["embedding"], other(v, t)["embedding"]))
+    assert gap > 0
+    assert gap == pytest.approx(want, rel=1e-4)
