@@ -100,16 +100,16 @@ def one_server(args: argparse.Namespace, arenas: int, body: bytes, work: Path) -
             t.start()
         wait_until(lambda: len(answers) >= 2 * args.clients, 120)
         rss = [rss_kib(proc.pid)]
-        admin = httpx.Client(base_url=url, timeout=300, headers={"authorization": f"Bearer {ADMIN_KEY}"})
-        for number in range(2, args.swaps + 2):
-            add_version(repo, args.bundle, number)
-            seen = len(answers)
-            admin.post(f"/v2/repository/models/{model}/load").raise_for_status()
-            wait_until(lambda seen=seen: len(answers) >= seen + args.clients, 120)  # served by the new one
-            shutil.rmtree(repo / args.bundle.name / str(number - 1))
-            wait_until(lambda: not admin.get("/models").json()["models"][0]["retiring"], 120)
-            rss.append(rss_kib(proc.pid))
-            print(f"  arenas {arenas}: swap {number - 1}: {rss[-1] / 1024:.0f} MiB", flush=True)
+        with httpx.Client(base_url=url, timeout=300, headers={"authorization": f"Bearer {ADMIN_KEY}"}) as admin:
+            for number in range(2, args.swaps + 2):
+                add_version(repo, args.bundle, number)
+                seen = len(answers)
+                admin.post(f"/v2/repository/models/{model}/load").raise_for_status()
+                wait_until(lambda seen=seen: len(answers) >= seen + args.clients, 120)  # served by the new one
+                shutil.rmtree(repo / args.bundle.name / str(number - 1))
+                wait_until(lambda: not admin.get("/models").json()["models"][0]["retiring"], 120)
+                rss.append(rss_kib(proc.pid))
+                print(f"  arenas {arenas}: swap {number - 1}: {rss[-1] / 1024:.0f} MiB", flush=True)
     finally:
         stop.set()
         for t in clients:

@@ -200,8 +200,10 @@ class DrainingServer(uvicorn.Server):
 
 
 def serve(settings: Settings) -> int:
-    limit_arenas(settings.malloc_arenas)  # first: before any thread of the server makes an arena
+    capped = limit_arenas(settings.malloc_arenas)  # first: before any thread of the server makes an arena
     configure_logging(settings)
+    if capped:
+        logger.info("malloc arenas: at most %d (VITAPES_MALLOC_ARENAS)", settings.malloc_arenas)
     app = create_app(settings)
     # limit_concurrency: beyond that many open connections uvicorn answers 503 and closes.
     config = uvicorn.Config(

@@ -2,9 +2,10 @@
 
 glibc gives each thread that allocates concurrently an arena of its own, up to 8 a core, and keeps
 what is freed in them. A server that loads and frees model versions from worker threads then grows
-with every swap: measured on a 2-core Zen 3, twelve swaps of the default bundle under 16 clients
-took the RSS from 328 to 430 MiB with glibc's default, and kept it at 299-333 MiB with two arenas.
-Both calls are no-ops where the C library is not glibc (musl, macOS)."""
+with every swap: on a 2-core Zen 3, ten swaps of the default bundle under 16 clients took the RSS
+1.34x and 1.35x up with glibc's default, and 0.86x and 0.95x (1.04x at worst) with two arenas
+(`python -m bench.swap_memory`, docs/api.md). Both calls are no-ops where the C library is not
+glibc (musl, macOS)."""
 
 from __future__ import annotations
 

@@ -173,6 +173,7 @@ def test_five_swaps_under_16_clients_lose_no_request(
     # The old versions' memory went back: the server's malloc arena cap (VITAPES_MALLOC_ARENAS) keeps
     # it so; with glibc's default this bound failed about one run in five (bench.swap_memory).
     assert rss_after < rss_one * 1.25, (rss_one, rss_after)
+    assert "malloc arenas: at most 2" in server.log()
 
 
 def test_a_failed_load_leaves_the_served_version_and_says_why(
