@@ -565,7 +565,7 @@ def add_from_onnx(sub: argparse._SubParsersAction) -> None:  # type: ignore[type
     p.set_defaults(func=cmd_from_onnx)
 
 
-PRUNING_FIELDS = ("tactile_keep", "attentive_keep", "attentive_from", "merge_tokens")
+PRUNING_FIELDS = ("tactile_keep", "attentive_keep", "attentive_from", "attentive_fuse", "merge_tokens")
 
 
 def pruning_of(args: argparse.Namespace) -> dict[str, int]:
@@ -590,6 +590,13 @@ def add_pruning_args(p: argparse.ArgumentParser) -> None:
         "attends to most go on (0: none pruned)",
     )
     p.add_argument("--attentive-from", type=int, metavar="BLOCK", help="the block that prunes (default 1)")
+    p.add_argument(
+        "--attentive-fuse",
+        action="store_true",
+        default=None,
+        help="with --attentive-keep: EViT's fused token, the tokens not kept go on averaged into one "
+        "(weighted by CLS's attention), attended to as the tokens it stands for",
+    )
     p.add_argument(
         "--merge-tokens",
         type=int,

@@ -56,6 +56,9 @@ class ViTaPEsConfig:
     # (0: none pruned). Static K too.
     attentive_keep: int = 0
     attentive_from: int = 1
+    # EViT's fused token: the tokens attentive pruning drops are averaged into one (weighted by
+    # CLS's attention), which the later blocks attend to as to the tokens it stands for.
+    attentive_fuse: bool = False
     # Token merging (ToMe, Bolya et al. 2023): in every block, after its attention, the
     # `merge_tokens` tokens most similar (by their keys) to a partner are averaged into it, so
     # each block carries r fewer tokens than the one before (0: none merged). Static r too.
@@ -93,6 +96,11 @@ class ViTaPEsConfig:
             raise ValueError(
                 f"attentive_keep must be at most the {self.tokens_kept - 1} tokens after CLS and attentive_from "
                 f"a block 0-{self.depth - 1}"
+            )
+        if self.attentive_fuse and not 0 < self.attentive_keep < self.tokens_kept - 1:
+            raise ValueError(
+                f"attentive_fuse needs attentive_keep 1-{self.tokens_kept - 2}: a token to fuse the others into "
+                "and at least one other"
             )
         if self.merge_tokens and self.attentive_keep:
             raise ValueError("merge_tokens and attentive_keep are two ways to shorten the sequence: choose one")
@@ -147,15 +155,16 @@ class ViTaPEsConfig:
             return 2 * t * 2 * D * int(D * self.mlp_ratio)
 
         blocks = 0
+        after = 1 + self.attentive_keep + int(self.attentive_fuse)  # tokens after the pruning block
         for i, t in enumerate(self.tokens_per_block):
             if self.merge_tokens:
                 blocks += attention(t) + mlp(t - self.merge_tokens)
             elif not self.attentive_keep or i < self.attentive_from:
                 blocks += attention(T) + mlp(T)
             elif i == self.attentive_from:
-                blocks += attention(T) + mlp(1 + self.attentive_keep)
+                blocks += attention(T) + mlp(after)
             else:
-                blocks += attention(1 + self.attentive_keep) + mlp(1 + self.attentive_keep)
+                blocks += attention(after) + mlp(after)
         return float(patch + stem + blocks)
 
     def to_dict(self) -> dict[str, Any]:

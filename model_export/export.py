@@ -177,6 +177,7 @@ def manifest_for(
                 "tactile_keep": cfg.tactile_keep,
                 "attentive_keep": cfg.attentive_keep,
                 "attentive_from": cfg.attentive_from,
+                "attentive_fuse": cfg.attentive_fuse,
                 "merge_tokens": cfg.merge_tokens,
             },
             "inputs": inputs,

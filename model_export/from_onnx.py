@@ -74,6 +74,7 @@ def config_of(architecture: dict[str, Any], heads: list[dict[str, Any]]) -> ViTa
         "tactile_keep",
         "attentive_keep",
         "attentive_from",
+        "attentive_fuse",
         "merge_tokens",
     )
     fields = {k: architecture[k] for k in keys if k in architecture}
@@ -98,7 +99,7 @@ def load_bundle_model(bundle: Path) -> tuple[ViTaPEs, dict[str, Any]]:
 
 def with_pruning(model: ViTaPEs, pruning: dict[str, int], tactile_input: dict[str, Any]) -> ViTaPEs:
     """The same weights in a model with other token pruning (config fields tactile_keep,
-    attentive_keep, attentive_from, merge_tokens; 0 keeps every token)."""
+    attentive_keep, attentive_from, attentive_fuse, merge_tokens; 0 keeps every token)."""
     pruned = ViTaPEs(dataclasses.replace(model.cfg, **pruning))
     state = {k: v for k, v in model.state_dict().items() if not k.startswith("tactile_")}
     pruned.load_state_dict(state, strict=False)
@@ -130,8 +131,8 @@ def parity_with_onnx(model: ViTaPEs, onnx_path: Path, batch: int = 3, seed: int 
 def checkpoint_from_bundle(bundle: Path, out: Path, pruning: dict[str, int] | None = None) -> dict[str, Any]:
     """Write `<out>.safetensors` + `<out>.json`, a checkpoint `train --init` and `export` read.
 
-    `pruning` (config fields tactile_keep, attentive_keep, attentive_from, merge_tokens) switches token pruning
-    on or off over the same weights."""
+    `pruning` (config fields tactile_keep, attentive_keep, attentive_from, attentive_fuse, merge_tokens)
+    switches token pruning on or off over the same weights."""
     from model_export.train import save_checkpoint
 
     model, manifest = load_bundle_model(bundle)

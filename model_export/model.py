@@ -165,19 +165,41 @@ class Block(nn.Module):
             nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim), nn.Dropout(dropout)
         )
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x))
+    def forward(self, x: torch.Tensor, log_size: torch.Tensor | None = None) -> torch.Tensor:
+        """`log_size`: proportional attention (Attention.attend), after a block that fused tokens."""
+        x = x + self.attn.attend(self.norm1(x), log_size)[0]
         return x + self.mlp(self.norm2(x))
 
-    def forward_keeping(self, x: torch.Tensor, keep: int) -> torch.Tensor:
+    def forward_keeping(
+        self, x: torch.Tensor, keep: int, fuse: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """forward(), but only CLS and the `keep` tokens CLS attends to most (averaged over heads)
-        go on to the MLP and the later blocks (EViT's attentive tokens, without its fused token).
-        TopK with a constant `keep`: static shapes."""
+        go on to the MLP and the later blocks (EViT's attentive tokens). TopK with a constant
+        `keep`: static shapes.
+
+        fuse: EViT's fused token too. The tokens not kept are averaged into one, weighted by CLS's
+        attention to them, and appended last; the returned (1, keep + 2, 1) log sizes let the later
+        blocks attend to it as to the tokens it stands for (else None: no token stands for more)."""
         out, attn, _ = self.attn.attend(self.norm1(x))
         x = x + out
-        kept = attn[:, :, 0, 1:].mean(dim=1).topk(keep, dim=1).indices + 1  # (B, keep), CLS excluded
-        x = torch.cat([x[:, :1], x.gather(1, kept.unsqueeze(-1).expand(-1, -1, x.shape[2]))], dim=1)
-        return x + self.mlp(self.norm2(x))
+        cls_attention = attn[:, :, 0, 1:].mean(dim=1)  # (B, N - 1)
+        # CLS excluded; to fuse, every token in order (a TopK of all N - 1)
+        order = cls_attention.argsort(dim=1, descending=True) if fuse else cls_attention.topk(keep, dim=1).indices
+        kept = order[:, :keep] + 1  # (B, keep)
+        width = x.shape[2]
+        x_kept = torch.cat([x[:, :1], x.gather(1, kept.unsqueeze(-1).expand(-1, -1, width))], dim=1)
+        log_size = None
+        if fuse:
+            dropped = order[:, keep:]  # (B, rest)
+            weight = cls_attention.gather(1, dropped).unsqueeze(-1)  # (B, rest, 1)
+            members = x.gather(1, (dropped + 1).unsqueeze(-1).expand(-1, -1, width))
+            fused = (members * weight).sum(dim=1, keepdim=True) / weight.sum(dim=1, keepdim=True)
+            x_kept = torch.cat([x_kept, fused], dim=1)
+            # log(1) for CLS and the kept tokens, log(N - 1 - keep) for the fused one (in the graph:
+            # the count is a shape when exported)
+            log_count = torch.ones_like(weight[:1]).sum(dim=1, keepdim=True).log()  # (1, 1, 1)
+            log_size = torch.cat([torch.zeros_like(x_kept[:1, :-1, :1]), log_count], dim=1)
+        return x_kept + self.mlp(self.norm2(x_kept)), log_size
 
     def forward_merging(self, x: torch.Tensor, size: torch.Tensor, r: int) -> tuple[torch.Tensor, torch.Tensor]:
         """forward(), with ToMe's merge of r tokens between the attention and the MLP; `size`
@@ -284,8 +306,12 @@ class ViTaPEs(nn.Module):
             return self.norm(x)
         if not keep:
             return self.norm(self.blocks(x))
+        log_size = None
         for i, block in enumerate(self.blocks):
-            x = block.forward_keeping(x, keep) if i == start else block(x)
+            if i == start:
+                x, log_size = block.forward_keeping(x, keep, self.cfg.attentive_fuse)
+            else:
+                x = block(x, log_size)
         return self.norm(x)
 
     def fuse_kept(self, xv: torch.Tensor, xt: torch.Tensor, kept: torch.Tensor) -> torch.Tensor:

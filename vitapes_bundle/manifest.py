@@ -61,6 +61,8 @@ class ArchitectureSpec(Schema):
     # Pruning of inattentive tokens from block `attentive_from` on: CLS and `attentive_keep` go on (0: off).
     attentive_keep: int = Field(0, ge=0)
     attentive_from: int = Field(1, ge=0)
+    # EViT's fused token: the tokens that pruning drops go on averaged into one.
+    attentive_fuse: bool = False
     # Token merging (ToMe): the tokens merged in each block (0: off).
     merge_tokens: int = Field(0, ge=0)
 

@@ -70,6 +70,43 @@ def test_later_blocks_carry_only_the_kept_tokens() -> None:
     assert out["embedding"].shape == (2, cfg.embed_dim)
 
 
+def test_a_fused_token_of_equal_tokens_changes_no_answer() -> None:
+    """EViT's fused token with proportional attention: when the tokens pruning drops are all equal,
+    their average, attended to as the tokens it stands for, gives CLS the unpruned model's answer;
+    dropping them alone does not."""
+    torch.manual_seed(6)
+    first, second = Block(16, 2, 2.0, 0.0).eval(), Block(16, 2, 2.0, 0.0).eval()
+    x = torch.randn(1, 9, 16)
+    x[:, 2:] = x[:, 1:2]  # every token after CLS is the same token
+    with torch.no_grad():
+        full = second(first(x))
+        fused, log_size = first.forward_keeping(x, keep=3, fuse=True)
+        dropped, none = first.forward_keeping(x, keep=3)
+        after_fused, after_dropped = second(fused, log_size), second(dropped)
+    assert fused.shape[1] == 1 + 3 + 1
+    assert dropped.shape[1] == 1 + 3
+    assert none is None
+    assert log_size is not None
+    torch.testing.assert_close(log_size[0, :, 0].exp(), torch.tensor([1.0, 1, 1, 1, 5]))
+    torch.testing.assert_close(after_fused[:, 0], full[:, 0], atol=1e-5, rtol=1e-4)
+    assert (after_dropped[:, 0] - full[:, 0]).abs().max() > 1e-3
+
+
+def test_the_fused_token_goes_through_the_later_blocks_and_is_checked() -> None:
+    cfg = tiny(attentive_keep=3, attentive_from=0, attentive_fuse=True)
+    assert tiny(attentive_keep=3, attentive_from=0).flops_per_pair() < cfg.flops_per_pair() < tiny().flops_per_pair()
+    model = ViTaPEs(cfg).eval()
+    seen: list[int] = []
+    model.blocks[1].register_forward_pre_hook(lambda _m, args: seen.append(args[0].shape[1]))
+    with torch.no_grad():
+        model(torch.randn(2, 3, 32, 32), torch.randn(2, 3, 32, 32))
+    assert seen == [1 + 3 + 1]
+    with pytest.raises(ValueError, match="attentive_fuse needs"):
+        tiny(attentive_fuse=True)
+    with pytest.raises(ValueError, match="attentive_fuse needs"):
+        tiny(attentive_keep=32, attentive_from=0, attentive_fuse=True)  # 32 of 32: nothing left to fuse
+
+
 def test_the_touched_patches_are_the_ones_kept() -> None:
     model = _pruned(ViTaPEs(tiny()), 2)  # 32 px, 8 px patches: a 4 x 4 grid
     kept = model.contact_patches(_contact_frame(32, 8, [(0, 3), (2, 1)]))
@@ -142,8 +179,12 @@ def test_merging_takes_r_tokens_from_each_block_and_is_checked() -> None:
 
 @pytest.mark.parametrize(
     "pruning",
-    [{"tactile_keep": 6, "attentive_keep": 8, "attentive_from": 1}, {"tactile_keep": 6, "merge_tokens": 5}],
-    ids=["tactile+attentive", "tactile+merging"],
+    [
+        {"tactile_keep": 6, "attentive_keep": 8, "attentive_from": 1},
+        {"tactile_keep": 6, "attentive_keep": 8, "attentive_from": 1, "attentive_fuse": True},
+        {"tactile_keep": 6, "merge_tokens": 5},
+    ],
+    ids=["tactile+attentive", "tactile+attentive+fused", "tactile+merging"],
 )
 def test_a_pruned_model_exports_with_static_shapes_and_matches_torch(tmp_path: Path, pruning: dict) -> None:
     """TopK with a constant K: ONNX Runtime runs batches of any size and agrees with torch."""
