@@ -111,6 +111,23 @@ def category(row: dict[str, Any]) -> float:
     return 100 * sum(f["category_top1"] for f in figures) / len(figures)
 
 
+def place_labels(ax: Any, points: list[tuple[float, float, str]]) -> None:
+    """Annotate each point at the first of a few offsets where its label overlaps no label placed
+    before (greedy), so that the labels of close points stay legible."""
+    ax.figure.canvas.draw()  # fixes the axes' limits: data map to pixels from here on
+    placed: list[tuple[float, float, float, float]] = []  # label boxes, in points
+    for x, y, label in sorted(points):
+        px, py = (v * 72.0 / ax.figure.dpi for v in ax.transData.transform((x, y)))
+        width, height = 3.9 * len(label), 8.0  # a 7-point label, roughly
+        offsets = [(4.0, dy) for dy in (-3.0, 6.0, -12.0, 15.0, -21.0, 24.0)] + [(-4.0 - width, -3.0)]
+        for dx, dy in offsets:
+            box = (px + dx, py + dy, px + dx + width, py + dy + height)
+            if not any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3] for b in placed):
+                break
+        placed.append(box)
+        ax.annotate(label, (x, y), textcoords="offset points", xytext=(dx, dy), fontsize=7)
+
+
 def plot(rows: list[dict[str, Any]], out: Path, title: str) -> None:
     import matplotlib
 
@@ -118,12 +135,13 @@ def plot(rows: list[dict[str, Any]], out: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(10, 6))
+    labelled: list[tuple[float, float, str]] = []
     for precision, marker in (("fp32", "o"), ("int8", "s")):
         points = [(r["speed"].get((precision, 8), 0.0), category(r), r["label"]) for r in rows]
         points = [p for p in points if p[0]]
         ax.scatter([p[0] for p in points], [p[1] for p in points], marker=marker, label=f"ONNX Runtime {precision}")
-        for i, (x, y, label) in enumerate(points):  # staggered, so that neighbours' labels stay apart
-            ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, -9 + 8 * (i % 3)), fontsize=7)
+        labelled += points
+    place_labels(ax, labelled)
     ax.set_xlabel("pairs/s at batch 8 (one interleaved bench.engine run)")
     sets = "the evaluation set and the fresh sets" if any(r["fresh"] for r in rows) else "the evaluation set"
     ax.set_ylabel(f"category top-1 %, mean of {sets}", fontsize=8)

@@ -52,3 +52,28 @@ def test_rows_carry_speed_accuracy_and_the_fresh_sets(tmp_path: Path) -> None:
 def test_a_name_the_engine_did_not_time_is_refused(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="no ONNX Runtime rows"):
         variant_row("x=missing", {"gflop_per_pair": {"missing": 1.0}, "rows": []}, {})
+
+
+def test_labels_of_close_points_do_not_overlap() -> None:
+    """place_labels moves a label off the ones placed before it: five points nearly on top of each
+    other get five label boxes that do not intersect."""
+    matplotlib = pytest.importorskip("matplotlib")
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bench.efficiency import place_labels
+
+    fig, ax = plt.subplots(figsize=(10, 6))
+    points = [(20.0 + 0.1 * i, 95.0 + 0.01 * i, f"variant number {i}") for i in range(5)]
+    ax.scatter([p[0] for p in points], [p[1] for p in points])
+    ax.set_xlim(0, 60)
+    ax.set_ylim(90, 100)
+    place_labels(ax, points)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    boxes = [text.get_window_extent(renderer) for text in ax.texts]
+    plt.close(fig)
+    assert len(boxes) == 5
+    for i, a in enumerate(boxes):
+        for b in boxes[i + 1 :]:
+            assert not a.overlaps(b), (a, b)
