@@ -10,6 +10,7 @@ import logging
 import sys
 from pathlib import Path
 
+from model_export.config import ConfigError
 from model_export.synth import SENSORS  # the simulated sensors' names, one home
 
 
@@ -685,7 +686,10 @@ def main(argv: list[str] | None = None) -> int:
     for add in VERBS:
         add(sub)
     args = parser.parse_args(argv)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:  # e.g. a pruning count the architecture cannot afford
+        parser.exit(2, f"python -m model_export {args.verb}: {exc}\n")
 
 
 VERBS = [

@@ -13,6 +13,10 @@ Modalities = Literal["both", "visual", "tactile"]
 DEFAULT_HEADS: tuple[tuple[str, int], ...] = (("category", 20), ("hardness", 2), ("texture", 2))
 
 
+class ConfigError(ValueError):
+    """A model configuration that cannot be built; the command line prints it as the reason it exits 2."""
+
+
 @dataclass(frozen=True)
 class ViTaPEsConfig:
     """Architecture of a ViTaPEs encoder plus its linear task heads.
@@ -67,45 +71,45 @@ class ViTaPEsConfig:
 
     def __post_init__(self) -> None:
         if self.img_size % self.patch_size:
-            raise ValueError(f"img_size {self.img_size} is not a multiple of patch_size {self.patch_size}")
+            raise ConfigError(f"img_size {self.img_size} is not a multiple of patch_size {self.patch_size}")
         if self.embed_dim % self.num_heads:
-            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
+            raise ConfigError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
         if self.tactile_channels not in (3, 6):
-            raise ValueError("tactile_channels must be 3 (one sensor) or 6 (two stacked GelSight images)")
+            raise ConfigError("tactile_channels must be 3 (one sensor) or 6 (two stacked GelSight images)")
         if self.local_pe not in ("learned", "sinusoidal", "none"):
-            raise ValueError(f"unknown local_pe {self.local_pe!r}")
+            raise ConfigError(f"unknown local_pe {self.local_pe!r}")
         if self.global_pe not in ("learned", "sinusoidal", "none"):
-            raise ValueError(f"unknown global_pe {self.global_pe!r}")
+            raise ConfigError(f"unknown global_pe {self.global_pe!r}")
         if self.stem not in ("nonlinear", "linear", "none", "pe_after"):
-            raise ValueError(f"unknown stem {self.stem!r}")
+            raise ConfigError(f"unknown stem {self.stem!r}")
         if self.modalities not in ("both", "visual", "tactile"):
-            raise ValueError(f"unknown modalities {self.modalities!r}")
+            raise ConfigError(f"unknown modalities {self.modalities!r}")
         self._check_token_reduction()
         if self.depth < 1 or not self.heads:
-            raise ValueError("depth must be >= 1 and at least one head is needed")
+            raise ConfigError("depth must be >= 1 and at least one head is needed")
 
     def _check_token_reduction(self) -> None:
         """tactile_keep, attentive_keep and merge_tokens: counts the sequence can afford."""
         if not 0 <= self.tactile_keep <= self.patches_per_modality:
-            raise ValueError(f"tactile_keep must be 0 (all) to {self.patches_per_modality}, not {self.tactile_keep}")
+            raise ConfigError(f"tactile_keep must be 0 (all) to {self.patches_per_modality}, not {self.tactile_keep}")
         if self.tactile_keep and (self.modalities != "both" or self.stem == "pe_after"):
-            raise ValueError("tactile_keep needs modalities='both' and a stem other than 'pe_after'")
+            raise ConfigError("tactile_keep needs modalities='both' and a stem other than 'pe_after'")
         if self.attentive_keep and not (
             0 < self.attentive_keep <= self.tokens_kept - 1 and 0 <= self.attentive_from < self.depth
         ):
-            raise ValueError(
+            raise ConfigError(
                 f"attentive_keep must be at most the {self.tokens_kept - 1} tokens after CLS and attentive_from "
                 f"a block 0-{self.depth - 1}"
             )
         if self.attentive_fuse and not 0 < self.attentive_keep < self.tokens_kept - 1:
-            raise ValueError(
+            raise ConfigError(
                 f"attentive_fuse needs attentive_keep 1-{self.tokens_kept - 2}: a token to fuse the others into "
                 "and at least one other"
             )
         if self.merge_tokens and self.attentive_keep:
-            raise ValueError("merge_tokens and attentive_keep are two ways to shorten the sequence: choose one")
+            raise ConfigError("merge_tokens and attentive_keep are two ways to shorten the sequence: choose one")
         if self.merge_tokens > self.max_merge_tokens():
-            raise ValueError(
+            raise ConfigError(
                 f"merge_tokens {self.merge_tokens} leaves no token to merge in the last block: at most "
                 f"{self.max_merge_tokens()} for {self.tokens_kept} tokens and {self.depth} blocks"
             )
@@ -227,5 +231,5 @@ PRESETS = {f.__name__: f for f in (minimal, moderate, balanced, extended, superv
 
 def preset(name: str, **kw: Any) -> ViTaPEsConfig:
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     return PRESETS[name](**kw)

@@ -107,6 +107,32 @@ def test_the_fused_token_goes_through_the_later_blocks_and_is_checked() -> None:
         tiny(attentive_keep=32, attentive_from=0, attentive_fuse=True)  # 32 of 32: nothing left to fuse
 
 
+def test_the_command_line_refuses_a_pruning_the_architecture_cannot_afford(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A bad count exits 2 with the reason on stderr, not a traceback (the data is never read: the
+    config is built from the flags first)."""
+    from model_export.__main__ import main
+
+    with pytest.raises(SystemExit) as exited:
+        main(
+            [
+                "train",
+                "--data",
+                str(tmp_path),
+                "--out",
+                str(tmp_path / "out"),
+                "--preset",
+                "minimal",
+                "--attentive-fuse",
+            ]
+        )
+    assert exited.value.code == 2
+    err = capsys.readouterr().err
+    assert "python -m model_export train: attentive_fuse needs attentive_keep" in err
+    assert "Traceback" not in err
+
+
 def test_the_touched_patches_are_the_ones_kept() -> None:
     model = _pruned(ViTaPEs(tiny()), 2)  # 32 px, 8 px patches: a 4 x 4 grid
     kept = model.contact_patches(_contact_frame(32, 8, [(0, 3), (2, 1)]))
