@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.runtime_names import RUNTIME_NAMES, Precision
 from service.serving.memory_budget import cgroup_memory_limit, default_budget
 from vitapes_bundle.preprocess import ImageLimits
 
@@ -81,7 +82,7 @@ class Settings(BaseSettings):
         description="inference runtime: auto or a runtime of the engine registry (service/engines/registry.py); "
         "auto: the fastest verified runtime/precision on this machine",
     )
-    precision: Literal["auto", "fp32", "bf16", "int8", "fp16"] = Field(
+    precision: Literal["auto", Precision] = Field(
         "auto",
         description="model precision; int8 is the bundle's quantised model, bf16 an OpenVINO mode, "
         "fp16 a TensorRT mode; auto: the fastest the bundle marks as verified",
@@ -167,11 +168,9 @@ class Settings(BaseSettings):
     @field_validator("runtime")
     @classmethod
     def _known_runtime(cls, value: str) -> str:
-        """The choices are the engine registry's, imported here rather than at import time: the
-        engines package imports these settings."""
-        from service.engines import registry
-
-        accepted = ("auto", *registry.names())
+        """The choices are the names the engine registry registers under (service.runtime_names, a
+        leaf: the engines package imports these settings)."""
+        accepted = ("auto", *RUNTIME_NAMES)
         if value not in accepted:
             raise ValueError(f"unknown runtime {value!r}; VITAPES_RUNTIME accepts {' | '.join(accepted)}")
         return value

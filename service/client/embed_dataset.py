@@ -24,7 +24,6 @@ refused (embeddings of two models do not compare).
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import os
 import sys
@@ -39,7 +38,7 @@ import httpx
 from service.client.calls import headers
 from service.client.dataset import Dataset, DatasetPair, LayoutError, read_dataset
 from service.client.embed_store import EmbedDatasetError, MissingDependency, PartStore, Row, pyarrow_modules
-from service.client.values import DEFAULT_URL, Pair, Reference, VitapesError
+from service.client.values import Pair, Reference, VitapesError
 
 if TYPE_CHECKING:
     from service.client.async_client import AsyncVitapesClient
@@ -54,12 +53,9 @@ __all__ = [
     "MissingDependency",
     "Plan",
     "PartStore",
-    "add_parser",
     "embed_dataset",
     "plan_requests",
     "read_dataset",
-    "run_blocking",
-    "run_command",
 ]
 
 T = TypeVar("T")
@@ -313,94 +309,3 @@ class Progress:
             self.bar.close()
         elif self.enabled:
             sys.stderr.write("\n")
-
-
-def _async_client(**settings: Any) -> AsyncVitapesClient:
-    from service.client.async_client import AsyncVitapesClient  # imported here: it imports this module
-
-    return AsyncVitapesClient(**settings)
-
-
-def run_blocking(http: httpx.Client, api_key: str | None, **options: Any) -> EmbedSummary:
-    """`embed_dataset` from blocking code, with the settings of a VitapesClient's httpx.Client
-    (its URL, `?model=` and timeout) on an event loop of its own."""
-
-    async def run() -> EmbedSummary:
-        mirror = httpx.AsyncClient(base_url=http.base_url, params=http.params, timeout=http.timeout)
-        async with _async_client(api_key=api_key, http=mirror) as client:
-            return await embed_dataset(client, **options)
-
-    return asyncio.run(run())
-
-
-# -- the command line -------------------------------------------------------------------------------
-def _count(low: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        if not text.isdigit() or int(text) < low:
-            raise argparse.ArgumentTypeError(f"want a whole number >= {low}, got {text!r}")
-        return int(text)
-
-    return parse
-
-
-def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """The `embed-dataset` verb of `python -m service.client`."""
-    e = sub.add_parser(
-        "embed-dataset",
-        help="embed every pair of a data set through the service into a Parquet file (resumable)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    e.add_argument("data", help="the data set's folder (Touch-and-Go layout)")
-    e.add_argument("--url", default=DEFAULT_URL, help="the server")
-    e.add_argument("--out", required=True, metavar="FILE.parquet", help="the Parquet file, created or completed")
-    e.add_argument(
-        "--limit", type=_count(0), metavar="N", help="embed at most N more pairs in this run (a later run goes on)"
-    )
-    e.add_argument("--register", action="store_true", help="put the rows in the gallery (id, category name)")
-    e.add_argument(
-        "--concurrency", type=_count(1), metavar="N", help="requests in flight (default: 2 per engine worker)"
-    )
-    e.add_argument("--pairs-per-request", type=_count(1), metavar="N", help="default: the server's max batch size")
-    e.add_argument("--sensor", help="the pairs' tactile sensor (default: the data set's synth.json)")
-    e.add_argument("--model", help="the model to compute with (default: the server's default model)")
-    e.add_argument("--api-key", default=os.environ.get("VITAPES_API_KEY"), help="default: $VITAPES_API_KEY")
-    e.add_argument("--timeout", type=float, default=120.0, help="seconds one request may take")
-    e.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-
-
-def run_command(args: argparse.Namespace) -> int:
-    """The verb: 0 done, 1 the server failed or cannot be reached, 2 DATA or FILE will not do, 130 interrupted."""
-
-    async def run() -> EmbedSummary:
-        settings = {"api_key": args.api_key, "model": args.model, "timeout_s": args.timeout}
-        async with _async_client(url=args.url, **settings) as client:
-            return await embed_dataset(
-                client,
-                args.data,
-                args.out,
-                limit=args.limit,
-                register=args.register,
-                concurrency=args.concurrency,
-                pairs_per_request=args.pairs_per_request,
-                sensor=args.sensor,
-                progress=not args.no_progress,
-            )
-
-    try:
-        summary = asyncio.run(run())
-    except (LayoutError, EmbedDatasetError) as exc:
-        return _fail(str(exc), 2)
-    except VitapesError as exc:
-        return _fail(f"the server answered {exc}", 1)
-    except httpx.TransportError as exc:
-        return _fail(f"cannot reach {args.url}: {exc!r}", 1)
-    except KeyboardInterrupt:
-        return _fail(f"interrupted; the rows so far are kept beside {args.out}: the same command goes on", 130)
-    sys.stdout.write(summary.line() + "\n")
-    return 0
-
-
-def _fail(message: str, code: int) -> int:
-    sys.stderr.write(f"embed-dataset: {message}\n")
-    return code

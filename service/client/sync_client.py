@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any, Self, TypeVar
@@ -9,9 +10,10 @@ from typing import Any, Self, TypeVar
 import httpx
 
 from service.client import calls
+from service.client.async_client import AsyncVitapesClient
 from service.client.bodies import one_pair
 from service.client.calls import Call
-from service.client.embed_dataset import EmbedSummary, run_blocking
+from service.client.embed_dataset import EmbedSummary, embed_dataset
 from service.client.stream import blocking_stream, stream_url
 from service.client.values import DEFAULT_URL, Frame, Image, Pair, Reference, StreamAnswer
 from service.protocol.answers import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
@@ -179,7 +181,7 @@ class VitapesClient:
         the server's max batch size, two per engine worker in flight unless given
         (service.client.embed_dataset). Runs its own event loop: from async code, use
         AsyncVitapesClient.embed_dataset."""
-        return run_blocking(
+        return _embed_blocking(
             self.http,
             self.api_key,
             data=data,
@@ -191,3 +193,16 @@ class VitapesClient:
             sensor=sensor,
             progress=progress,
         )
+
+
+def _embed_blocking(http: httpx.Client, api_key: str | None, **options: Any) -> EmbedSummary:
+    """`embed_dataset` from blocking code, on an event loop of its own: the run keeps many requests
+    in flight, which takes an AsyncVitapesClient, here with this client's settings (its URL,
+    `?model=` and timeout)."""
+
+    async def run() -> EmbedSummary:
+        mirror = httpx.AsyncClient(base_url=http.base_url, params=http.params, timeout=http.timeout)
+        async with AsyncVitapesClient(api_key=api_key, http=mirror) as client:
+            return await embed_dataset(client, **options)
+
+    return asyncio.run(run())

@@ -1,11 +1,12 @@
 """The inference runtimes, registered in one place (`RUNTIMES`): everything else asks this module.
 
 A runtime is one engine module (service/engines/<name>_engine.py) and one `Runtime` entry here:
-the settings' VITAPES_RUNTIME choices, the selection's checks and ranking, the probe's candidates
-and versions, and Triton's platform name all derive from the entries. The engine module is
+the selection's checks and ranking, the probe's candidates and versions, and Triton's platform name
+all derive from the entries. Its name and precisions are among service.runtime_names', which the
+settings validate VITAPES_RUNTIME and VITAPES_PRECISION against (a leaf, so that the settings need
+not import this package, which imports them); an entry checks that it is. The engine module is
 imported on first use only (opening an engine, reading its version, or for a GPU runtime asking
-what its build serves), so an optional runtime costs nothing where it is not served. This module
-imports nothing heavy: the settings import it to validate VITAPES_RUNTIME.
+what its build serves), so an optional runtime costs nothing where it is not served.
 
 The bundle format (vitapes_bundle) names the runtimes of its precision checks itself: it cannot
 import the service.
@@ -17,6 +18,8 @@ import importlib
 import importlib.util
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, cast
+
+from service.runtime_names import PRECISIONS, RUNTIME_NAMES
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -63,6 +66,14 @@ class Runtime:
     streams: bool = False
     gpu: bool = False
 
+    def __post_init__(self) -> None:
+        # The settings accept only the leaf's names: a runtime missing there could never be asked for.
+        if self.name not in RUNTIME_NAMES or not self.precisions <= set(PRECISIONS):
+            raise ValueError(
+                f"runtime {self.name!r} with {sorted(self.precisions)}: its name and precisions must be "
+                f"among service/runtime_names.py's ({', '.join(RUNTIME_NAMES)}; {', '.join(PRECISIONS)})"
+            )
+
     def installed(self) -> bool:
         """Importable here, found without importing it (an import can take seconds and memory)."""
         return importlib.util.find_spec(self.package) is not None
@@ -93,8 +104,9 @@ class Runtime:
         return cast(GpuEngineModule, importlib.import_module(self.module))
 
 
-# Adding a runtime: its engine module (an EngineModule), its line here, its place in RANKINGS, and
-# where its precision checks need their own files, the bundle format.
+# Adding a runtime: its engine module (an EngineModule), its name in service/runtime_names.py, its
+# line here, its place in RANKINGS, and where its precision checks need their own files, the bundle
+# format.
 RUNTIMES = (
     Runtime(
         "onnxruntime",

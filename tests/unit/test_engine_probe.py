@@ -241,6 +241,19 @@ def test_the_registry_names_each_runtime_once_with_its_triton_platform() -> None
     assert registry.get("onnxruntime").installed()  # the reference always runs
 
 
+def test_the_registry_serves_exactly_the_names_the_settings_accept() -> None:
+    """The settings validate against service.runtime_names (a leaf); the registry's entries agree with it."""
+    from service.engines import registry
+    from service.runtime_names import PRECISIONS, RUNTIME_NAMES
+
+    assert registry.names() == RUNTIME_NAMES
+    assert set().union(*(r.precisions for r in registry.runtimes())) == set(PRECISIONS)
+    with pytest.raises(ValueError, match=r"'tensorrt' with \['fp16'\]: its name and precisions must be among"):
+        registry.Runtime("tensorrt", "tensorrt_plan", frozenset({"fp16"}), "tensorrt", "service.engines.trt")
+    with pytest.raises(ValueError, match="must be among"):
+        registry.Runtime("openvino", "openvino", frozenset({"fp8"}), "openvino", "service.engines.openvino_engine")
+
+
 def test_the_settings_accept_the_registry_s_runtimes_and_refuse_others() -> None:
     from pydantic import ValidationError
 
