@@ -55,6 +55,7 @@ __all__ = [
     "UnknownSensor",
     "UnsupportedImage",
     "UnsupportedMediaType",
+    "UnsupportedRequest",
     "answer_of",
     "invalid",
 ]
@@ -84,6 +85,14 @@ class LoadFailed(DomainError):
     """A model's new version could not be loaded; the version served before (if any) still is."""
 
     code = "load_failed"
+
+
+class UnsupportedRequest(DomainError):
+    """A repository load or unload asked for what this server does not do (a body that is not a
+    JSON object, a Triton parameter such as a config override or an uploaded file): refused rather
+    than ignored, so that a client never believes it was done. Nothing was loaded or unloaded."""
+
+    code = "unsupported_request"
 
 
 class QueueFull(DomainError):
@@ -206,6 +215,7 @@ ANSWERS: dict[type[DomainError], ErrorAnswer] = {
     BadImage: ErrorAnswer(400, "INVALID_ARGUMENT"),
     BadTensor: ErrorAnswer(400, "INVALID_ARGUMENT"),
     LoadFailed: ErrorAnswer(400, "INVALID_ARGUMENT"),  # as Triton answers a failed load
+    UnsupportedRequest: ErrorAnswer(400, "INVALID_ARGUMENT"),
     UnsupportedImage: ErrorAnswer(400, "INVALID_ARGUMENT"),
     ImageTooLarge: ErrorAnswer(413, "RESOURCE_EXHAUSTED"),
     TooManyPairs: ErrorAnswer(413, "RESOURCE_EXHAUSTED"),

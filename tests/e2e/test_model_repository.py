@@ -1,7 +1,8 @@
 """One server, several models, new versions without downtime, through real server processes: the
 shipped repository served at once (material, its Minimal size, and grasp), requests naming their model; a new
 version swapped in five times under 16 clients with no request lost and every answer naming the
-version that computed it; a load that fails leaving the served version; unload and load; polling."""
+version that computed it; a load that fails leaving the served version; a load asking for what the
+server does not do refused; unload and load, tritonclient's too; polling."""
 
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ from typing import Any
 
 import httpx
 import pytest
+import tritonclient.http as thttp
+from tritonclient.utils import InferenceServerException
 
 from service.client import Pair, VitapesClient, VitapesError, predict_body
 from tests.helpers import ROOT, ServerProcess, proc_status_kib, wait_for
@@ -204,6 +207,17 @@ def test_a_failed_load_leaves_the_served_version_and_says_why(
         shutil.rmtree(broken)
         assert client.load_model("vitapes-tag-synth")["version"] == "1.0.0"
         assert client.predict(*pairs[0]).model.version == "1.0.0"
+    # tritonclient: a config override is refused, not loaded from the folder as if unsaid; its
+    # unload (which always sends unload_dependents false) and its plain load go through
+    triton = thttp.InferenceServerClient(server.url.removeprefix("http://"))
+    with pytest.raises(InferenceServerException) as refused:
+        triton.load_model("vitapes-tag-synth", config='{"max_batch_size": 4}')
+    assert "load parameter 'config' is not supported" in str(refused.value.message())
+    assert "VITAPES_MODEL_REPOSITORY" in str(refused.value.message())
+    triton.unload_model("vitapes-tag-synth")
+    assert not triton.is_model_ready("vitapes-tag-synth")
+    triton.load_model("vitapes-tag-synth")
+    assert triton.is_model_ready("vitapes-tag-synth")
 
 
 def test_polling_loads_a_new_version_by_itself(

@@ -109,6 +109,7 @@ async def test_error_table(
         max_image_bytes=1_000_000, max_body_bytes=3_000_000, max_pairs_per_request=2, max_batch_size=2
     )
     files = {"visual": ("v.jpg", jpeg, "image/jpeg"), "tactile": ("t.png", real_pair[1], "image/png")}
+    repo = "/v2/repository/models/tiny-test"
     async with running_app(settings) as (client, _):
         cases: list[tuple[int, str, dict[str, Any]]] = [
             (422, "invalid_request", {"json": _bad_pair(pair_json, visual="***not base64***")}),
@@ -149,6 +150,15 @@ async def test_error_table(
             (404, "unknown_reference", {"method": "DELETE", "url": "/references/nope"}),
             (404, "not_found", {"method": "GET", "url": "/nothing-here"}),
             (404, "unknown_model", {"url": "/v2/models/other/infer", "json": {"inputs": []}}),
+            # the model repository: a body or a Triton parameter the server does not honour
+            (400, "unsupported_request", {"url": f"{repo}/load", "content": b"{not json"}),
+            (400, "unsupported_request", {"url": f"{repo}/load", "json": {"parameters": {"config": "{}"}}}),
+            (400, "unsupported_request", {"url": f"{repo}/load", "json": {"parameters": {"file:1/model.onnx": ""}}}),
+            (
+                400,
+                "unsupported_request",
+                {"url": f"{repo}/unload", "json": {"parameters": {"unload_dependents": True}}},
+            ),
         ]
         for status, code, request in cases:
             await _expect(client, status, code, **request)
