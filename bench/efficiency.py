@@ -23,7 +23,11 @@ import json
 from pathlib import Path
 from typing import Any
 
-HEADS = ("category_top1", "hardness_top1", "texture_top1", "cross_sensor_category_top1")
+from model_export.heads import TAG_HEADS, top1_columns
+
+# The material model's heads (model_export/heads.py), then the transfer figure.
+HEADS = (*top1_columns(), "cross_sensor_category_top1")
+HEAD_NAMES = [head.name for head in TAG_HEADS]
 
 
 def engine_rows(engine: dict[str, Any], name: str, only: str = "") -> dict[tuple[str, int], float]:
@@ -70,14 +74,14 @@ def variant_row(spec: str, engine: dict[str, Any], bundles: dict[str, Path]) -> 
 
 
 def fresh_table(rows: list[dict[str, Any]]) -> str:
-    """Each variant's figures on the other sets: category / hardness / texture and GelSight Mini."""
+    """Each variant's figures on the other sets: each head's top-1 and GelSight Mini's category."""
     sets = list(dict.fromkeys(data for r in rows for data, _ in r["fresh"]))  # in the order given
-    head = "| variant | " + " | ".join(f"{d}: category / hardness / texture, GelSight Mini" for d in sets)
+    head = "| variant | " + " | ".join(f"{d}: {' / '.join(HEAD_NAMES)}, GelSight Mini" for d in sets)
     lines = [head + " |", "|---" * (len(sets) + 1) + "|"]
     for r in rows:
         found = dict(r["fresh"])
         cells = [
-            " / ".join(f"{100 * found[d][k]:.1f}" for k in HEADS[:3]) + f", {100 * found[d][HEADS[3]]:.1f}"
+            " / ".join(f"{100 * found[d][k]:.1f}" for k in HEADS[:-1]) + f", {100 * found[d][HEADS[-1]]:.1f}"
             if d in found
             else "-"
             for d in sets
@@ -87,10 +91,9 @@ def fresh_table(rows: list[dict[str, Any]]) -> str:
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    head = (
-        "| variant | GFLOP a pair | ORT fp32 b1 / b8 pairs/s | ORT int8 b1 / b8 pairs/s "
-        "| category | hardness | texture | category, GelSight Mini |\n|---|---|---|---|---|---|---|---|\n"
-    )
+    columns = ["GFLOP a pair", "ORT fp32 b1 / b8 pairs/s", "ORT int8 b1 / b8 pairs/s", *HEAD_NAMES]
+    columns.append("category, GelSight Mini")
+    head = "| variant | " + " | ".join(columns) + " |\n" + "|---" * (len(columns) + 1) + "|\n"
 
     def speeds(row: dict[str, Any], precision: str) -> str:
         s = row["speed"]

@@ -130,7 +130,7 @@ def torch_runners(bundle: Bundle, threads: int, checkpoint: Path | None) -> dict
 
     torch.set_num_threads(threads)
     if checkpoint is not None:
-        from model_export.train import load_checkpoint
+        from model_export.training.checkpoints import load_checkpoint
 
         model, _ = load_checkpoint(checkpoint)
         tag = ""

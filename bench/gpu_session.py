@@ -44,6 +44,7 @@ import json
 import logging
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import sys
@@ -54,6 +55,11 @@ from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from pydantic import BaseModel
+
+from model_export.cli.data_verbs import NoContactFrameConfig, SynthConfig
+from model_export.training.options import TrainConfig
 
 logger = logging.getLogger("bench.gpu_session")
 
@@ -153,19 +159,19 @@ class Skipped(Exception):
     """A step that did not start: the reason goes into its record."""
 
 
-def cli(argv: list[str]) -> str:
-    """`python -m model_export ARGV` in this process; returns what it printed. Its progress bars
-    (stderr) are dropped, except the tail of them when the command fails."""
-    from model_export.__main__ import main
+def cli(verb: str, config: BaseModel) -> str:
+    """`python -m model_export VERB` with `config`, in this process; returns what it printed. Its
+    progress bars (stderr) are dropped, except the tail of them when the command fails."""
+    from model_export.cli.verbs import verb_named
 
     out, err = io.StringIO(), io.StringIO()
     try:
         with redirect_stdout(out), redirect_stderr(err):
-            code = main(argv)
+            code = verb_named(verb).run(config)
     except (Exception, SystemExit) as exc:
-        raise RuntimeError(f"model_export {argv[0]} failed: {exc!r}; stderr tail: {err.getvalue()[-1500:]}") from exc
+        raise RuntimeError(f"model_export {verb} failed: {exc!r}; stderr tail: {err.getvalue()[-1500:]}") from exc
     if code:
-        raise RuntimeError(f"model_export {argv[0]} exited {code}; stderr tail: {err.getvalue()[-1500:]}")
+        raise RuntimeError(f"model_export {verb} exited {code}; stderr tail: {err.getvalue()[-1500:]}")
     return out.getvalue()
 
 
@@ -179,8 +185,11 @@ def last_json(text: str) -> dict[str, Any]:
     return {}
 
 
-def command_line(argv: list[str]) -> str:
-    return "python -m model_export " + " ".join(argv)
+def command_line(verb: str, config: BaseModel) -> str:
+    """The command that reruns a step: the verb with the flags of its config's values."""
+    from model_export.cli.typed import flags
+
+    return shlex.join(["python", "-m", "model_export", verb, *flags(config)])
 
 
 class Session:
@@ -314,125 +323,121 @@ def timing(session: Session) -> dict[str, Any]:
 
 
 # -- 3. data -----------------------------------------------------------------------------------
-def synth_sets(settings: Settings) -> dict[str, list[str]]:
-    """Folder -> `synth` arguments: the model cards' training set and evaluation sets."""
+def synth_sets(settings: Settings) -> dict[str, SynthConfig]:
+    """Folder name -> `synth` config: the model cards' training set and evaluation sets."""
     s, d = settings.scale, settings.data
-    evaluation = ["--n", str(s.eval_n), "--seed", "1", "--contacts", "4", "--test-fraction", "0.5"]
+    evaluation = {"n": s.eval_n, "seed": 1, "contacts": 4, "test_fraction": 0.5, "workers": s.workers}
     return {
-        "train": ["--out", str(d / "train"), "--n", str(s.train_n), "--seed", "0", "--test-fraction", "0.1"],
-        "eval_gelsight": ["--out", str(d / "eval_gelsight"), *evaluation],
-        "eval_mini": ["--out", str(d / "eval_mini"), *evaluation, "--sensor", "gelsight_mini"],
+        "train": SynthConfig(out=d / "train", n=s.train_n, seed=0, test_fraction=0.1, workers=s.workers),
+        "eval_gelsight": SynthConfig(out=d / "eval_gelsight", **evaluation),
+        "eval_mini": SynthConfig(out=d / "eval_mini", sensor="gelsight_mini", **evaluation),
     }
 
 
-def is_made_by(folder: Path, args: list[str]) -> bool:
-    """Whether `folder` holds a finished `synth` of these arguments (its synth.json, written last)."""
-    meta_file = folder / "synth.json"
+def is_made_by(config: SynthConfig) -> bool:
+    """Whether `config.out` holds a finished `synth` of this config (its synth.json, written last)."""
+    meta_file = config.out / "synth.json"
     if not meta_file.is_file():
         return False
     meta = json.loads(meta_file.read_text())
-    opts = dict(zip(args[::2], args[1::2], strict=True))
-    want = {
-        "n": int(opts["--n"]),
-        "seed": int(opts["--seed"]),
-        "sensor": opts.get("--sensor", "gelsight"),
-        "contacts": int(opts.get("--contacts", "8")),
-        "test_fraction": float(opts["--test-fraction"]),
-    }
+    want = config.model_dump(include={"n", "seed", "sensor", "contacts", "test_fraction"})
     return all(meta.get(k) == v for k, v in want.items()) and not meta.get("located_touch")
 
 
-def make_set(name: str, args: list[str], workers: int) -> dict[str, Any]:
-    folder = Path(args[1])
-    argv = ["synth", *args, "--workers", str(workers)]
-    if is_made_by(folder, args):
-        return {"command": command_line(argv), "reused": True}
-    shutil.rmtree(folder, ignore_errors=True)
-    stats = last_json(cli(argv))
+def make_set(name: str, config: SynthConfig) -> dict[str, Any]:
+    if is_made_by(config):
+        return {"command": command_line("synth", config), "reused": True}
+    shutil.rmtree(config.out, ignore_errors=True)
+    stats = last_json(cli("synth", config.model_copy(update={"progress": False})))
     logger.info("synth %s: %s", name, stats)
-    return {"command": command_line(argv), "reused": False, "stats": stats}
+    return {"command": command_line("synth", config), "reused": False, "stats": stats}
 
 
 def data(settings: Settings) -> dict[str, Any]:
     result: dict[str, Any] = {"frames": {}}
     for sensor, path in settings.frames.items():
-        argv = ["no-contact-frame", "--sensor", sensor, "--out", str(path)]
+        frame = NoContactFrameConfig(sensor=sensor, out=path)
         if not path.is_file():
-            cli(argv)
-        result["frames"][sensor] = command_line(argv)
-    for name, args in synth_sets(settings).items():
-        result[name] = make_set(name, args, settings.scale.workers)
+            cli("no-contact-frame", frame)
+        result["frames"][sensor] = command_line("no-contact-frame", frame)
+    for name, config in synth_sets(settings).items():
+        result[name] = make_set(name, config)
     return result
 
 
 # -- 4. probe and planning ---------------------------------------------------------------------
-def train_argv(
+def train_config(
     settings: Settings, preset: str, seed: int, steps: int, warmup: int, out: Path, max_minutes: float
-) -> list[str]:
+) -> TrainConfig:
     """`train` with models/SCALING.md's recipe, on `settings.device`."""
     s = settings.scale
-    argv = [
-        "train",
-        "--data",
-        str(settings.data / "train"),
-        "--out",
-        str(out),
-        "--preset",
-        preset,
-        "--tactile-reference",
-        str(settings.frames["gelsight"]),
-        "--sensor-aug",
-        str(RECIPE["sensor_aug"]),
-        "--steps",
-        str(steps),
-        "--batch-size",
-        str(s.batch_size),
-        "--lr",
-        str(RECIPE["lr"]),
-        "--warmup-steps",
-        str(warmup),
-        "--seed",
-        str(seed),
-        "--save-every",
-        str(steps),
-        "--threads",
-        str(settings.threads),
-        "--device",
-        settings.device,
-        "--max-minutes",
-        f"{max_minutes:.2f}",
-    ]
-    if s.img_size is not None:
-        argv += ["--img-size", str(s.img_size)]
-    if not s.bf16:
-        argv.append("--no-bf16")
-    return argv
+    return TrainConfig(
+        data=settings.data / "train",
+        out=out,
+        preset=preset,
+        img_size=s.img_size,
+        tactile_reference=settings.frames["gelsight"],
+        sensor_aug=RECIPE["sensor_aug"],
+        steps=steps,
+        batch_size=s.batch_size,
+        lr=RECIPE["lr"],
+        warmup_steps=warmup,
+        seed=seed,
+        save_every=steps,
+        threads=settings.threads,
+        device=settings.device,
+        max_minutes=round(max_minutes, 2),
+        bf16=s.bf16,
+        progress=False,
+    )
 
 
-def train_once(argv: list[str], out: Path, device: str) -> dict[str, Any]:
-    """Train from scratch into `out` (emptied first: `train` would resume from its last.*)."""
+def train_once(config: TrainConfig, device: str) -> dict[str, Any]:
+    """Train from scratch into `config.out` (emptied first: `train` would resume from its last.*)."""
     import torch
 
+    out = config.out
     shutil.rmtree(out, ignore_errors=True)
     cuda = torch.device(device).type == "cuda"
+    gpus = torch.cuda.device_count() if cuda else 0
     if cuda:
         torch.cuda.reset_peak_memory_stats()
     start = time.monotonic()
-    cli(argv)
+    if gpus > 1:  # one process a GPU, the global batch shared (docs/models.md)
+        command = torchrun_train(config, gpus)
+    else:
+        cli("train", config)
+        command = command_line("train", config)
     wall = time.monotonic() - start
     meta = json.loads((out / "final.json").read_text())
     result = {
-        "command": command_line(argv),
+        "command": command,
+        "processes": max(gpus, 1),
         "steps_done": int(meta["step"]),
         "loop_s": round(float(meta["elapsed_s"]), 2),
         "wall_s": round(wall, 2),
         "setup_s": round(wall - float(meta["elapsed_s"]), 2),
         "steps_per_s": round(int(meta["step"]) / max(float(meta["elapsed_s"]), 1e-9), 3),
     }
-    if cuda:
+    if cuda and gpus == 1:  # a torchrun run's memory is its processes', not this one's
         result["max_memory_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 2)
         torch.cuda.empty_cache()
     return result
+
+
+def torchrun_train(config: TrainConfig, processes: int) -> str:
+    """`train` as data-parallel processes under torchrun, its config written beside the run; the
+    command it ran."""
+    from model_export.cli.typed import write_config
+
+    path = write_config(config, config.out.parent / f"{config.out.name}.yaml")
+    argv = ["torchrun", "--standalone", f"--nproc-per-node={processes}", "-m", "model_export", "train"]
+    argv += ["--config", str(path)]
+    launcher = [sys.executable, "-m", "torch.distributed.run", *argv[1:]]  # torchrun, with this Python
+    done = subprocess.run(launcher, capture_output=True, text=True, check=False)
+    if done.returncode:
+        raise RuntimeError(f"{shlex.join(argv)} exited {done.returncode}; stderr tail: {done.stderr[-1500:]}")
+    return shlex.join(argv)
 
 
 def probe(session: Session) -> dict[str, Any]:
@@ -443,8 +448,7 @@ def probe(session: Session) -> dict[str, Any]:
     result: dict[str, Any] = {}
     for preset in dict.fromkeys(p for p, _ in settings.runs):
         out = settings.work / "runs" / f"probe_{preset}"
-        argv = train_argv(settings, preset, 0, steps, 1, out, 0.0)
-        result[preset] = train_once(argv, out, settings.device)
+        result[preset] = train_once(train_config(settings, preset, 0, steps, 1, out, 0.0), settings.device)
         shutil.rmtree(out, ignore_errors=True)
     return result
 
@@ -517,8 +521,8 @@ class Runs:
         name = f"{preset}_s{seed}"
         steps, warmup, max_minutes = self.plan(pending)
         out = self.settings.work / "runs" / name
-        argv = train_argv(self.settings, preset, seed, steps, warmup, out, max_minutes)
-        train = train_once(argv, out, self.settings.device)
+        config = train_config(self.settings, preset, seed, steps, warmup, out, max_minutes)
+        train = train_once(config, self.settings.device)
         self.measured[preset] = train["steps_per_s"]
         self.setup_s = min(self.setup_s, train["setup_s"])
         result = self.describe(preset, seed, steps, warmup, train)

@@ -11,6 +11,12 @@ cd "$(dirname "$0")/.."
 if [[ -z "${PY:-}" ]]; then
     if [[ -x .venv/bin/python ]]; then PY=.venv/bin/python; else PY=python3; fi
 fi
+# The training verbs' configs are pydantic models, which the GPU image lacks: bench/gpu_wheels.sh
+# brings them as wheels (.whl/, carried with the call), installed here outside the image's packages.
+if ! "$PY" -c "import pydantic_settings" >/dev/null 2>&1 && compgen -G ".whl/*.whl" >/dev/null; then
+    "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/vitapes-site .whl/*.whl
+    export PYTHONPATH=/tmp/vitapes-site${PYTHONPATH:+:$PYTHONPATH}
+fi
 OUT=${OUT:-out/gpu_session}
 export PYTHONUNBUFFERED=1
 exec "$PY" -m bench.gpu_session --out "$OUT" "$@"

@@ -27,7 +27,7 @@ import torch
 from model_export.data.pairs import PairSet
 from model_export.data.samples import load_set, normalise_stacked
 from model_export.model import ViTaPEs
-from model_export.train import load_checkpoint
+from model_export.training.checkpoints import load_checkpoint
 from vitapes_bundle.preprocess import InputSpec, normalise_batch
 from vitapes_bundle.sensors import load_frame
 

@@ -14,11 +14,17 @@ import logging
 import re
 import shlex
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from model_export.cli.bundle_verbs import EvaluateConfig, ExportConfig
+from model_export.cli.typed import command
+from model_export.heads import TAG_HEADS
+from model_export.training.options import TrainConfig
 
 logger = logging.getLogger(__name__)
 
@@ -26,35 +32,34 @@ logger = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class Arm:
     name: str
-    flags: tuple[str, ...]  # train flags that make this arm (the rest of the recipe is shared)
+    overrides: dict[str, Any]  # the TrainConfig fields that make this arm (the rest of the recipe is shared)
     paper: str  # what the paper reports for it (TAG category top-1, supervised)
 
 
 ARMS = (
-    Arm("both learned (reference)", ("--local-pe", "learned", "--global-pe", "learned"), "80.1"),
-    Arm("only global", ("--local-pe", "none", "--global-pe", "learned"), "76.9"),
-    Arm("only local", ("--local-pe", "learned", "--global-pe", "none"), "77.2"),
-    Arm("neither", ("--local-pe", "none", "--global-pe", "none"), "-"),
-    Arm("sinusoidal local and global", ("--local-pe", "sinusoidal", "--global-pe", "sinusoidal"), "76.2-76.5"),
-    Arm("PE after g", ("--stem", "pe_after"), "3-5 below"),
-    Arm("linear g", ("--stem", "linear"), "3-5 below"),
-    Arm("no g", ("--stem", "none"), "3-5 below"),
+    Arm("both learned (reference)", {"local_pe": "learned", "global_pe": "learned"}, "80.1"),
+    Arm("only global", {"local_pe": "none", "global_pe": "learned"}, "76.9"),
+    Arm("only local", {"local_pe": "learned", "global_pe": "none"}, "77.2"),
+    Arm("neither", {"local_pe": "none", "global_pe": "none"}, "-"),
+    Arm("sinusoidal local and global", {"local_pe": "sinusoidal", "global_pe": "sinusoidal"}, "76.2-76.5"),
+    Arm("PE after g", {"stem": "pe_after"}, "3-5 below"),
+    Arm("linear g", {"stem": "linear"}, "3-5 below"),
+    Arm("no g", {"stem": "none"}, "3-5 below"),
     # Not one of the paper's arms: the sinusoidal arm at the learned tables' initial scale, to tell
     # a PE's kind from its amplitude (models/ABLATIONS.md).
     Arm(
         "sinusoidal scaled (x0.028)",
-        ("--local-pe", "sinusoidal", "--global-pe", "sinusoidal", "--sinusoid-scale", "0.028"),
+        {"local_pe": "sinusoidal", "global_pe": "sinusoidal", "sinusoid_scale": 0.028},
         "-",
     ),
 )
 
-COLUMNS = (  # (header, key in evaluate's report)
+COLUMNS = (  # (header, key in evaluate's report): every head of the material model (model_export/heads.py)
     ("category", "category_top1"),
     # On located-touch data only where the contact sits tells a twin-feel category (evaluate.top1_by_feel).
     ("category, the 8 twin-feel categories", "twins"),
     ("category, the 12 others", "others"),
-    ("hardness", "hardness_top1"),
-    ("texture", "texture_top1"),
+    *((head.name, f"{head.name}_top1") for head in TAG_HEADS[1:]),
     ("zero-shot same sensor", "zero_shot_top1_same_sensor"),
     ("zero-shot cross sensor", "zero_shot_top1_cross_sensor"),
     ("category, 40% tactile masked", "mask_0.4"),
@@ -62,116 +67,101 @@ COLUMNS = (  # (header, key in evaluate's report)
 )
 
 
-@dataclass(frozen=True)
-class Recipe:
-    data: str
-    eval_data: str
-    cross_data: str
-    out: str
-    preset: str = "compact"  # D128 L3: 1800 steps fit a 2-core CPU, and touch is learned (models/ABLATIONS.md)
+class Recipe(BaseModel):
+    """The `ablate` verb: every arm trained, exported and evaluated with one recipe."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    data: str = Field("data/train", description="training data")
+    eval_data: str = Field("data/eval_gelsight", description="the evaluation set")
+    cross_data: str = Field("data/eval_mini", description="the same contacts through another sensor")
+    out: str = Field("runs/ablate", description="one folder per arm and seed, and table.md")
+    # D128 L3: 1800 steps fit a 2-core CPU, and touch is learned (models/ABLATIONS.md)
+    preset: str = "compact"
     img_size: int = 96
-    steps: int = 1800
-    batch_size: int = 32
-    lr: float = 5e-4
-    warmup_steps: int = 100
-    twins_first: int = 0  # train --twins-first (a curriculum for located data); 0: none
+    steps: int = Field(1800, ge=1)
+    batch_size: int = Field(32, ge=1)
+    lr: float = Field(5e-4, gt=0)
+    warmup_steps: int = Field(100, ge=0)
+    twins_first: int = Field(0, ge=0, description="train's twins_first, every arm (a curriculum for located data)")
     # A two-stage curriculum for located data: first this many steps on `first_stage_data` (e.g.
     # `synth --located-layout halves-left`, where vision with a position code learns the label
     # alone), without augmentation, whose flip would undo that data's fixed side; then the recipe
     # above from those weights (heads included). "" and 0: none.
-    first_stage_data: str = ""
-    first_stage_steps: int = 0
-    threads: int = 2  # train --threads: 1 lets two ablate processes share a 2-core machine
+    first_stage_data: str = Field("", description="a two-stage curriculum: every arm first trains on this data")
+    first_stage_steps: int = Field(0, ge=0, description="the first stage's steps, without augmentation")
+    threads: int = Field(2, ge=1, description="train's threads (1: two ablate processes side by side)")
     seeds: tuple[int, ...] = (0, 1)
+    only: list[str] = Field(default_factory=list, description="arm slugs to run (others are reported if done)")
+    init_energy: bool = Field(
+        False, description="train nothing: each arm's joint-sequence RMS and input-dependent energy at initialisation"
+    )
+    curves: bool = Field(
+        False, description="train nothing: a row per run under out, its training-batch accuracy per stage and top-1"
+    )
+
+    @model_validator(mode="after")
+    def _stages_together(self) -> Recipe:
+        if bool(self.first_stage_data) != (self.first_stage_steps > 0):
+            raise ValueError("ablate: --first-stage-data and --first-stage-steps go together")
+        return self
 
     def slug(self, arm: Arm) -> str:
         return arm.name.split(" (")[0].replace(" ", "-").replace("and-", "")
 
-    def commands(self, arm: Arm, seed: int) -> list[list[str]]:
-        run = Path(self.out) / f"{self.slug(arm)}-s{seed}"
-        py = [sys.executable, "-m", "model_export"]
-        shared = [
-            "--preset",
-            self.preset,
-            "--img-size",
-            str(self.img_size),
-            *arm.flags,
-            "--batch-size",
-            str(self.batch_size),
-            "--lr",
-            str(self.lr),
-            "--warmup-steps",
-            str(self.warmup_steps),
-            "--seed",
-            str(seed),
-            "--threads",
-            str(self.threads),
-        ]
-        first_stage = (
-            [
-                [
-                    *py,
-                    "train",
-                    "--data",
-                    self.first_stage_data,
-                    "--out",
-                    str(run / "stage1"),
-                    *shared,
-                    "--steps",
-                    str(self.first_stage_steps),
-                    "--augment",
-                    "0",
-                ]
-            ]
-            if self.first_stage_steps
-            else []
-        )
-        init = ("--init", str(run / "stage1" / "final.safetensors"), "--init-heads") if first_stage else ()
+    def run_dir(self, arm: Arm, seed: int) -> Path:
+        return Path(self.out) / f"{self.slug(arm)}-s{seed}"
+
+    def plan(self, arm: Arm, seed: int) -> list[tuple[str, BaseModel]]:
+        """The verbs that make one (arm, seed), in order, each with its config."""
+        run = self.run_dir(arm, seed)
+        shared: dict[str, Any] = {
+            "preset": self.preset,
+            "img_size": self.img_size,
+            **arm.overrides,
+            "batch_size": self.batch_size,
+            "lr": self.lr,
+            "warmup_steps": self.warmup_steps,
+            "seed": seed,
+            "threads": self.threads,
+        }
+        first_stage = []
+        if self.first_stage_steps:
+            stage1 = TrainConfig(
+                data=self.first_stage_data, out=run / "stage1", steps=self.first_stage_steps, augment=0, **shared
+            )
+            first_stage = [("train", stage1)]
+            shared.update(init=run / "stage1" / "final.safetensors", init_heads=True)
         return [
             *first_stage,
-            [
-                *py,
-                "train",
-                "--data",
-                self.data,
-                "--out",
-                str(run),
-                *shared,
-                "--steps",
-                str(self.steps),
-                *init,
-                *(("--twins-first", str(self.twins_first)) if self.twins_first else ()),
-            ],
-            [
-                *py,
+            ("train", TrainConfig(data=self.data, out=run, steps=self.steps, twins_first=self.twins_first, **shared)),
+            (
                 "export",
-                "--checkpoint",
-                str(run / "final.safetensors"),
-                "--out",
-                str(run / "bundle"),
-                "--name",
-                f"ablation-{self.slug(arm)}-s{seed}",
-            ],
-            [
-                *py,
+                ExportConfig(
+                    checkpoint=run / "final.safetensors", out=run / "bundle", name=f"ablation-{self.slug(arm)}-s{seed}"
+                ),
+            ),
+            (
                 "evaluate",
-                "--bundle",
-                str(run / "bundle"),
-                "--data",
-                self.eval_data,
-                "--cross-data",
-                self.cross_data,
-                "--json",
-                str(run / "eval.json"),
-                "--mask-fractions",
-                "0,0.4,1.0",
-            ],
+                EvaluateConfig(
+                    bundle=run / "bundle",
+                    data=self.eval_data,
+                    cross_data=self.cross_data,
+                    json=run / "eval.json",
+                    mask_fractions=(0.0, 0.4, 1.0),
+                ),
+            ),
         ]
+
+    def commands(self, arm: Arm, seed: int) -> list[list[str]]:
+        """The plan's command lines, each config written beside the run (`<step>-<verb>.yaml`)."""
+        run = self.run_dir(arm, seed)
+        return [command(verb, cfg, run / f"{i}-{verb}.yaml") for i, (verb, cfg) in enumerate(self.plan(arm, seed))]
 
 
 def run_arm(recipe: Recipe, arm: Arm, seed: int) -> dict[str, Any] | None:
     """Train, export and evaluate one (arm, seed) unless done; returns its report (None on failure)."""
-    run = Path(recipe.out) / f"{recipe.slug(arm)}-s{seed}"
+    run = recipe.run_dir(arm, seed)
     report_path = run / "eval.json"
     if not report_path.exists():
         run.mkdir(parents=True, exist_ok=True)
@@ -217,9 +207,8 @@ def table(recipe: Recipe, results: dict[tuple[str, int], dict[str, float]]) -> s
 
 
 def arm_config(arm: Arm) -> dict[str, Any]:
-    """The arm's train flags as ViTaPEsConfig overrides ("--local-pe none" -> local_pe="none")."""
-    pairs = zip(arm.flags[0::2], arm.flags[1::2], strict=True)
-    return {flag[2:].replace("-", "_"): float(value) if flag == "--sinusoid-scale" else value for flag, value in pairs}
+    """The arm's ViTaPEsConfig overrides."""
+    return dict(arm.overrides)
 
 
 def init_energy(recipe: Recipe, batch: int = 16, seed: int = 0) -> str:
@@ -249,7 +238,7 @@ def training_curves(log_text: str, window: int = 10, reach: float = 0.9) -> list
     accuracy over its last `window` logged steps, the first logged step whose trailing `window`-mean
     reaches `reach`, None if none). `train` logs one batch's accuracy every 20 steps."""
     runs: list[list[tuple[int, float]]] = []
-    for step, acc in re.findall(r"train: step (\d+) loss \S+ acc (\S+)", log_text):
+    for step, acc in re.findall(r"(?:train|loop): step (\d+) loss \S+ acc (\S+)", log_text):
         if not runs or int(step) <= runs[-1][-1][0]:  # the step count restarts: the next training
             runs.append([])
         runs[-1].append((int(step), float(acc)))
@@ -298,7 +287,7 @@ def ablate(recipe: Recipe, only: list[str] | None = None) -> Path:
     `<out>/table.md` after each; returns its path."""
     out = Path(recipe.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "recipe.json").write_text(json.dumps(recipe.__dict__, indent=2))
+    (out / "recipe.json").write_text(recipe.model_dump_json(indent=2))
     results: dict[tuple[str, int], dict[str, float]] = {}
     for seed in recipe.seeds:
         for arm in ARMS:

@@ -6,11 +6,13 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from model_export.heads import TAG_HEADS
+
 PEKind = Literal["learned", "sinusoidal", "none"]
 StemKind = Literal["nonlinear", "linear", "none", "pe_after"]
 Modalities = Literal["both", "visual", "tactile"]
 
-DEFAULT_HEADS: tuple[tuple[str, int], ...] = (("category", 20), ("hardness", 2), ("texture", 2))
+DEFAULT_HEADS: tuple[tuple[str, int], ...] = tuple((head.name, head.classes) for head in TAG_HEADS)
 
 
 class ConfigError(ValueError):

@@ -33,8 +33,8 @@ MASK_FRACTIONS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 
 
 class BundleRunner:
-    def __init__(self, bundle: Bundle, threads: int = 2, engine: Engine | None = None) -> None:
-        self.bundle = bundle
+    def __init__(self, bundle: Bundle, threads: int = 2, engine: Engine | None = None, progress: bool = False) -> None:
+        self.bundle, self.progress = bundle, progress
         self.engine = engine or OnnxRuntimeEngine(bundle, bundle.model_path, "fp32", ["CPUExecutionProvider"], threads)
         self.names = self.engine.output_names
 
@@ -46,13 +46,17 @@ class BundleRunner:
         seed: int = 0,
         batch: int = 16,
         tactile: InputSpec | None = None,
+        desc: str = "evaluate",
     ) -> dict[str, np.ndarray]:
         """uint8 (N, H, W, 3) pairs -> outputs by ONNX name (embedding L2-normalised). tactile: the
         tactile frames' spec (`tactile_spec_of` the data), else the bundle's training sensor's."""
+        from tqdm import tqdm
+
         tactile = tactile or self.bundle.tactile_spec
         rng = np.random.default_rng(seed)
         outs: dict[str, list[np.ndarray]] = {n: [] for n in self.names}
-        for start in range(0, len(visual_u8), batch):
+        starts = range(0, len(visual_u8), batch)
+        for start in tqdm(starts, desc=desc, unit="batch", disable=not self.progress, leave=False):
             v = normalise_batch(visual_u8[start : start + batch], self.bundle.visual_spec)
             t = normalise_stacked(tactile_u8[start : start + batch], tactile)
             if mask_fraction > 0:
@@ -111,18 +115,23 @@ def _load(root: Path, split: str, bundle: Bundle) -> PairSet:
 
 
 def evaluate(
-    bundle_dir: Path, data: Path, cross_data: Path | None = None, mask_fractions: tuple[float, ...] = MASK_FRACTIONS
+    bundle_dir: Path,
+    data: Path,
+    cross_data: Path | None = None,
+    mask_fractions: tuple[float, ...] = MASK_FRACTIONS,
+    progress: bool = False,
 ) -> dict[str, Any]:
-    """Top-1 per head, zero-shot and tactile masking on the primary (first) head of the bundle."""
+    """Top-1 per head, zero-shot and tactile masking on the primary (first) head of the bundle
+    (`progress`: a bar over each pass's batches)."""
     bundle = load_bundle(bundle_dir)
-    runner = BundleRunner(bundle)
+    runner = BundleRunner(bundle, progress=progress)
     emb_name = bundle.manifest.outputs.embedding.onnx_name
     heads = {h.name: h.onnx_name for h in bundle.manifest.outputs.heads}
     primary = next(iter(heads))
     test = _load(data, "test", bundle)
     v = test.visual_or_blank()
     test_tactile = tactile_spec_of(bundle, test.sensor)  # difference frames: the data's sensor's
-    out = runner.run(v, test.tactile, tactile=test_tactile)
+    out = runner.run(v, test.tactile, tactile=test_tactile, desc="evaluate test")
     report: dict[str, Any] = {"bundle": str(bundle_dir), "data": str(data), "test_pairs": len(test)}
     for head, onnx_name in heads.items():
         report[f"{head}_top1"] = top1(out[onnx_name], test.labels[head])

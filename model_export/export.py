@@ -9,11 +9,12 @@ from a labelled set, embedded with the exported ONNX model itself -> manifest.js
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import onnx
@@ -22,7 +23,9 @@ import torch
 
 from model_export.model import ViTaPEs
 from vitapes_bundle.bundle import FORMAT, Bundle, Manifest, load_bundle, write_manifest
-from vitapes_bundle.outputs import l2_normalise
+
+if TYPE_CHECKING:
+    from model_export.cli.bundle_verbs import ExportConfig
 
 logger = logging.getLogger(__name__)
 
@@ -123,10 +126,14 @@ def parity(
     return worst
 
 
+class ParityError(RuntimeError):
+    """The exported model does not compute what the torch model computes (within PARITY_TOLERANCE)."""
+
+
 def check_parity(diffs: dict[str, float]) -> None:
     bad = {k: v for k, v in diffs.items() if v > PARITY_TOLERANCE}
     if bad:
-        raise RuntimeError(f"ONNX Runtime differs from torch by more than {PARITY_TOLERANCE}: {bad}")
+        raise ParityError(f"ONNX Runtime differs from torch by more than {PARITY_TOLERANCE}: {bad}")
 
 
 def manifest_for(
@@ -198,6 +205,7 @@ def manifest_for(
                 "steps": meta.get("step"),
                 "train_seconds": round(float(meta.get("elapsed_s", 0)), 1),
             },
+            **({"provenance": meta["provenance"]} if "provenance" in meta else {}),
         }
     )
     return manifest.model_dump(mode="json")
@@ -240,11 +248,6 @@ def copy_sensor_frames(meta: dict[str, Any], checkpoint_dir: Path, extra: dict[s
     return written
 
 
-def write_references(path: Path, embeddings: np.ndarray, ids: list[str], labels: list[str]) -> None:
-    emb = l2_normalise(embeddings.astype(np.float32))
-    np.savez(path, embeddings=emb, ids=np.array(ids, dtype=str), labels=np.array(labels, dtype=str))
-
-
 def export_bundle(
     model: ViTaPEs,
     meta: dict[str, Any],
@@ -263,7 +266,7 @@ def export_bundle(
     sensor_frames: as `copy_sensor_frames` wrote them into `out`. half_weights: round the model's
     weights to float16 (in place) and store them so (model_export.half_weights)."""
     from model_export.half_weights import round_to_half, store_half
-    from model_export.references import build_references, unsealed_bundle
+    from model_export.references import build_references, unsealed_bundle, write_references
 
     out.mkdir(parents=True, exist_ok=True)
     rounding = round_to_half(model) if half_weights else None
@@ -295,3 +298,40 @@ def export_bundle(
         "references": len(ids),
         **({"half_weights": {"rounding_max_abs": rounding, **(stored or {})}} if half_weights else {}),
     }
+
+
+def export_from_checkpoint(cfg: ExportConfig) -> dict[str, Any]:
+    """The `export` verb: a checkpoint to a bundle at `cfg.out` (int8 added with `calib_data`); the report."""
+    from model_export.quantize import quantize_bundle
+    from model_export.training.checkpoints import load_checkpoint
+
+    model, meta = load_checkpoint(cfg.checkpoint)
+    metrics = json.loads(cfg.metrics.read_text()).get("manifest_metrics", {}) if cfg.metrics else {}
+    frames = copy_sensor_frames(meta, cfg.checkpoint.parent, sensor_frames_of(cfg.sensor_frame), cfg.out)
+    _, report = export_bundle(
+        model,
+        meta,
+        cfg.out,
+        name=cfg.name or cfg.out.name,
+        version=cfg.version,
+        references_data=cfg.references_data,
+        references_split=cfg.references_split,
+        per_class=cfg.per_class,
+        metrics=metrics,
+        card=cfg.card.read_text() if cfg.card else None,
+        sensor_frames=frames,
+        half_weights=cfg.half_weights,
+    )
+    if cfg.calib_data:
+        report["quantize"] = quantize_bundle(cfg.out, cfg.calib_data, cfg.eval_data, method=cfg.method)
+    return report
+
+
+def sensor_frames_of(values: list[str]) -> dict[str, Path]:
+    frames = {}
+    for value in values:
+        name, sep, path = value.partition("=")
+        if not sep or not name or not path:
+            raise SystemExit(f"--sensor-frame {value!r}: write NAME=IMAGE, e.g. gelsight_mini=mini.png")
+        frames[name] = Path(path)
+    return frames

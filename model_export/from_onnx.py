@@ -133,7 +133,7 @@ def checkpoint_from_bundle(bundle: Path, out: Path, pruning: dict[str, int] | No
 
     `pruning` (config fields tactile_keep, attentive_keep, attentive_from, attentive_fuse, merge_tokens)
     switches token pruning on or off over the same weights."""
-    from model_export.train import save_checkpoint
+    from model_export.training.checkpoints import save_checkpoint
 
     model, manifest = load_bundle_model(bundle)
     diff = parity_with_onnx(model, bundle / "model.onnx")

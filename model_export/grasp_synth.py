@@ -47,13 +47,12 @@ import cv2
 import numpy as np
 
 from model_export.materials import CATEGORIES, FEELS
+from model_export.surfaces import pattern_field, pixel_grid
 from model_export.synth import (
     VISUAL_HW,
     WORK_DIV,
     load_calib,
     make_instance,
-    pattern_field,
-    pixel_grid,
     render_visual,
     shade_tactile,
 )
@@ -193,10 +192,10 @@ def jaw_deformation(grasp: Grasp, rng: np.random.Generator, h: int, w: int, pixm
     pix = pixmm * WORK_DIV
     radius_mm = 25.0
     depth = grasp.patch_mm**2 / (2 * radius_mm)
-    texture = pattern_field(feel.pattern, rng, (h, w), feel.period_mm / pix) * feel.amp_mm * 0.6
+    relief = pattern_field(feel.pattern, rng, (h, w), feel.period_mm / pix) * feel.amp_mm * 0.6
     cy, cx = rng.uniform(0.42, 0.58) * h, rng.uniform(0.42, 0.58) * w
     yy, xx = pixel_grid(h, w)
-    surface = -((yy - cy) ** 2 + (xx - cx) ** 2) * pix * pix / (2 * radius_mm) + texture
+    surface = -((yy - cy) ** 2 + (xx - cx) ** 2) * pix * pix / (2 * radius_mm) + relief
     pressed = np.maximum(surface - (surface.max() - depth), 0).astype(np.float32)
     return cv2.GaussianBlur(pressed, (0, 0), 1.5)
 
@@ -276,8 +275,8 @@ def _write_object(args: tuple[ObjectPlan, str, str]) -> list[dict[str, object]]:
         for k in range(plan.grasps):
             grasp = draw_grasp(plan.material, rng)
             g = f.create_group(str(k))
-            texture = render_visual(inst, rng)
-            g["kinectA_rgb_during"] = _encode(render_camera(grasp, texture, int(rng.choice([-1, 1])), rng))
+            look = render_visual(inst, rng)
+            g["kinectA_rgb_during"] = _encode(render_camera(grasp, look, int(rng.choice([-1, 1])), rng))
             g["gelsightA_during"] = _encode(render_jaw(grasp, rng, sensor))
             g["gelsightB_during"] = _encode(render_jaw(grasp, rng, sensor))
             g["is_gripping"] = np.int8(grasp.success)

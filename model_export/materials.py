@@ -94,8 +94,6 @@ CATEGORY_NAMES = tuple(name for name, _, _ in CATEGORIES)
 # The categories whose feel another category shares: touch alone cannot tell them apart (on
 # `synth --located-touch` data only where the contact sits can).
 TWIN_FEEL_IDS = tuple(i for i, (_, _, feel) in enumerate(CATEGORIES) if sum(c[2] == feel for c in CATEGORIES) > 1)
-HARDNESS_LABELS = ("hard", "soft")
-TEXTURE_LABELS = ("smooth", "rough")
 SMOOTH_FEELS = {"flat", "orange", "rubber", "soil", "leaf", "wood", "cells"}
 
 

@@ -401,3 +401,27 @@ def add_ort_dynamic(bundle_dir: Path, eval_data: Path, eval_pairs: int = 500, th
             }
         },
     }
+
+
+def precisions_report(
+    bundle_dir: Path, data: Path, pairs: int, threads: int, int8_file: Path | None, write: bool
+) -> dict[str, dict[str, Any]]:
+    """The `check-precisions` verb: each runtime and precision measured against fp32, by name, with
+    its file and the gate's failures (`write`: recorded in the manifest)."""
+    bundle = load_bundle(bundle_dir)
+    int8 = {"onnxruntime": int8_file} if int8_file else int8_files(bundle)
+    checks = check_precisions(bundle, int8, data, pairs, threads)
+
+    def file_of(runtime: str, precision: str) -> str:
+        return str(int8_file) if int8_file and precision == "int8" else bundle.file_for(precision, runtime).name
+
+    if write:
+        record_checks(bundle_dir, checks)
+    return {
+        f"{runtime} {precision}": {
+            **c.model_dump(include={"pairs", "cpu", "top1_agreement", "min_cosine", "accuracy", "fp32_accuracy"}),
+            "file": file_of(runtime, precision),
+            "failures": c.failures(),
+        }
+        for (runtime, precision), c in checks.items()
+    }

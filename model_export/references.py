@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -16,6 +16,9 @@ from service.engines.onnxruntime_engine import OnnxRuntimeEngine
 from vitapes_bundle.bundle import Bundle, Manifest, References, load_sensor_frames
 from vitapes_bundle.outputs import l2_normalise
 from vitapes_bundle.preprocess import normalise_batch
+
+if TYPE_CHECKING:
+    from model_export.cli.bundle_verbs import ReferencesConfig
 
 
 def pick_references(data: PairSet, head: str, per_class: int) -> list[int]:
@@ -68,3 +71,22 @@ def build_references(bundle: Bundle, root: Path, split: str, per_class: int) -> 
         for label, i in zip(labels, chosen, strict=True)
     ]
     return emb, ids, labels
+
+
+def write_references(path: Path, embeddings: np.ndarray, ids: list[str], labels: list[str]) -> None:
+    emb = l2_normalise(embeddings.astype(np.float32))
+    np.savez(path, embeddings=emb, ids=np.array(ids, dtype=str), labels=np.array(labels, dtype=str))
+
+
+def rebuild_references(cfg: ReferencesConfig) -> int:
+    """The `references` verb: the bundle's references.npz rebuilt from `cfg.data`; returns how many."""
+    import json
+
+    from vitapes_bundle.bundle import load_bundle, write_manifest
+
+    manifest = json.loads((cfg.bundle / "manifest.json").read_text())
+    emb, ids, labels = build_references(unsealed_bundle(cfg.bundle, manifest), cfg.data, cfg.split, cfg.per_class)
+    write_references(cfg.bundle / "references.npz", emb, ids, labels)
+    write_manifest(cfg.bundle, manifest)
+    load_bundle(cfg.bundle)  # the sums and the schema hold
+    return len(ids)

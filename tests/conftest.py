@@ -92,7 +92,7 @@ def tiny_bundle(tmp_path_factory: pytest.TempPathFactory, synth_dir: Path) -> Pa
     from model_export.config import tiny
     from model_export.export import export_bundle
     from model_export.model import ViTaPEs
-    from model_export.train import specs_for
+    from model_export.training.inputs import specs_for
 
     torch.manual_seed(0)
     model = ViTaPEs(tiny())
@@ -148,7 +148,7 @@ def tiny_grasp_bundle(tmp_path_factory: pytest.TempPathFactory, grasp_dir: Path)
     from model_export.config import tiny
     from model_export.export import export_bundle
     from model_export.model import ViTaPEs
-    from model_export.train import specs_for
+    from model_export.training.inputs import specs_for
 
     torch.manual_seed(1)
     model = ViTaPEs(tiny(tactile_channels=6, heads=(("grasp", 2),)))

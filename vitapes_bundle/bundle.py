@@ -223,6 +223,8 @@ class Bundle:
         """What GET /model shows: everything but file sums."""
         info = self.manifest.model_dump(mode="json")
         info.pop("files", None)
+        if info.get("provenance") is None:  # a bundle from before provenance: no empty key
+            info.pop("provenance", None)
         return info
 
 

@@ -39,6 +39,8 @@ def write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
     names = [*REQUIRED_FILES, *models, *frames.values()]
     files = {n: {"sha256": sha256_of(folder / n)} for n in dict.fromkeys(names)}
     checked = Manifest.model_validate({**manifest, "files": files}).model_dump(mode="json")
+    if checked.get("provenance") is None:  # a bundle from before provenance keeps its keys as they were
+        checked.pop("provenance", None)
     (folder / MANIFEST).write_text(json.dumps(checked, indent=2) + "\n")
 
 

@@ -10,7 +10,7 @@ on, are in vitapes_bundle/precisions.py.
 from __future__ import annotations
 
 import re
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -31,6 +31,7 @@ __all__ = [
     "Manifest",
     "Outputs",
     "Preprocess",
+    "Provenance",
     "TactileReference",
     "Training",
 ]
@@ -116,6 +117,18 @@ class Training(Schema):
     train_seconds: float | None = None
 
 
+class Provenance(Schema):
+    """How the model was made (model_export/training/provenance.py): the training run's resolved
+    config, the code's git commit and whether its tree had uncommitted changes, the sha256 of the
+    data's split files, and the library versions. Bundles from before it have none."""
+
+    config: dict[str, Any]
+    commit: str | None
+    dirty: bool | None
+    data_files: dict[str, str]
+    versions: dict[str, str | None]
+
+
 class TactileReference(Schema):
     """Tactile frames are fed minus their sensor's no-contact frame (vitapes_bundle/preprocess.py): the
     frames the bundle holds, by sensor name, and the one training subtracted (the default)."""
@@ -175,6 +188,7 @@ class Manifest(Schema):
     files: dict[str, FileEntry]
     training: Training
     precisions: dict[str, PrecisionEntry] = {}
+    provenance: Provenance | None = None
 
     def model_files(self) -> list[str]:
         """model.onnx and every precision's model files, sorted."""

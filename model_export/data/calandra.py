@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 
 from model_export.data.pairs import DataError, PairSet, decode_bytes, held_out
+from model_export.heads import GRASP
 
 CAMERA, JAW_A, JAW_B, LABEL = "kinectA_rgb_during", "gelsightA_during", "gelsightB_during", "is_gripping"
 KEYS = (CAMERA, JAW_A, JAW_B, LABEL)
-GRASP_LABELS = ["success", "failure"]
 
 
 def _grasps(path: Path, f: Any) -> list[tuple[str, Any]]:
@@ -100,8 +100,8 @@ def load(root: Path, split: str, size: tuple[int, int], sensors: int = 2, cache:
                 d["groups"].tolist(),
                 d["visual"],
                 d["tactile"],
-                {"grasp": d["grasp"]},
-                {"grasp": list(GRASP_LABELS)},
+                {GRASP.name: d[GRASP.name]},
+                {GRASP.name: list(GRASP.labels or ())},
             )
     data = _read(root, files, split, size, sensors)
     if cache:  # written aside and renamed: concurrent readers never see half a file
@@ -112,7 +112,7 @@ def load(root: Path, split: str, size: tuple[int, int], sensors: int = 2, cache:
             groups=np.array(data.groups),
             visual=data.visual,
             tactile=data.tactile,
-            grasp=data.labels["grasp"],
+            grasp=data.labels[GRASP.name],
         )
         os.replace(tmp, cache_file)
     return data
@@ -154,6 +154,6 @@ def _read(root: Path, files: list[Path], split: str, size: tuple[int, int], sens
         groups,
         np.stack(visual),
         np.stack(tactile),
-        {"grasp": np.array(labels, np.int64)},
-        {"grasp": list(GRASP_LABELS)},
+        {GRASP.name: np.array(labels, np.int64)},
+        {GRASP.name: list(GRASP.labels or ())},
     )

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from model_export.data.pairs import PairSet
-from model_export.materials import HARDNESS_LABELS, TEXTURE_LABELS, hardness_of
+from model_export.heads import TAG_HEADS, TagRow
 from vitapes_bundle.preprocess import ImageLimits, decode_image, resize_rgb
 
 logger = logging.getLogger(__name__)
@@ -26,9 +25,11 @@ logger = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class TagItem:
     rel_path: str  # "20220601_182052/0000033833.jpg"
-    category: int
-    hardness: int
-    texture: int
+    labels: dict[str, int]  # head -> label (heads.TAG_HEADS' tag_label)
+
+    @property
+    def category(self) -> int:
+        return self.labels["category"]
 
     @property
     def instance(self) -> str:
@@ -66,8 +67,9 @@ def read_category_names(root: Path) -> list[str]:
     return [name for _, name in sorted(pairs)]
 
 
-def read_split(root: Path, split: str, hardness: Callable[[int], int] = hardness_of) -> list[TagItem]:
-    """Items of `<split>.txt` with rough labels from `<split>_rough.txt` (missing -> error)."""
+def read_split(root: Path, split: str) -> list[TagItem]:
+    """Items of `<split>.txt` with rough labels from `<split>_rough.txt` (missing -> error), labelled
+    for every head of the material model as its declaration says (heads.Head.tag_label)."""
     split_file = root / f"{split}.txt"
     if not split_file.exists():
         raise FileNotFoundError(f"{split_file} not found: is {root} a Touch-and-Go style folder?")
@@ -76,7 +78,10 @@ def read_split(root: Path, split: str, hardness: Callable[[int], int] = hardness
     missing = [rel for rel in categories if rel not in rough]
     if missing:
         raise ValueError(f"{root / f'{split}_rough.txt'} lacks {len(missing)} paths, e.g. {missing[0]}")
-    return [TagItem(rel, cat, hardness(cat), rough[rel]) for rel, cat in categories.items()]
+    return [
+        TagItem(rel, {h.name: h.tag_label(TagRow(cat, rough[rel])) for h in TAG_HEADS if h.tag_label})
+        for rel, cat in categories.items()
+    ]
 
 
 def load_image(path: Path, size: tuple[int, int]) -> np.ndarray:
@@ -119,16 +124,12 @@ def load_pairs(
 
 
 def labels_of(items: list[TagItem]) -> dict[str, np.ndarray]:
-    return {
-        "category": np.array([i.category for i in items], np.int64),
-        "hardness": np.array([i.hardness for i in items], np.int64),
-        "texture": np.array([i.texture for i in items], np.int64),
-    }
+    return {h.name: np.array([i.labels[h.name] for i in items], np.int64) for h in TAG_HEADS}
 
 
 def load(root: Path, split: str, size: tuple[int, int]) -> PairSet:
-    """The split as the `PairSet` the trainer and the evaluator use (heads category, hardness, texture)."""
+    """The split as the `PairSet` the trainer and the evaluator use (the heads of heads.TAG_HEADS)."""
     items = read_split(root, split)
     visual, tactile = load_pairs(root, items, size, progress=False)
-    names = {"category": read_category_names(root), "hardness": list(HARDNESS_LABELS), "texture": list(TEXTURE_LABELS)}
+    names = {h.name: list(h.labels) if h.labels else read_category_names(root) for h in TAG_HEADS}
     return PairSet([i.rel_path for i in items], [i.instance for i in items], visual, tactile, labels_of(items), names)

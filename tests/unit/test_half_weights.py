@@ -19,7 +19,7 @@ from model_export.from_onnx import load_bundle_model, parity_with_onnx
 from model_export.half_weights import expand_half, float32_path, has_half_weights, round_to_half, store_half
 from model_export.model import ViTaPEs
 from model_export.quantize import quantize_ort_dynamic
-from model_export.train import specs_for
+from model_export.training.inputs import specs_for
 
 pytestmark = pytest.mark.torch  # imports torch (the model, the exporter)
 

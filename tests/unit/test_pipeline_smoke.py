@@ -111,7 +111,7 @@ def test_mae_and_linear_probe_modes_run(synth_dir: Path, tmp_path: Path) -> None
             str(tmp_path / "mae" / "final.safetensors"),
         ]
     )
-    from model_export.train import load_checkpoint
+    from model_export.training.checkpoints import load_checkpoint
 
     probe, _ = load_checkpoint(tmp_path / "probe" / "final")
     mae, _ = load_checkpoint(tmp_path / "mae" / "final")

@@ -174,5 +174,7 @@ def test_check_precisions_measures_a_candidate_int8_file(
     assert report["onnxruntime int8"]["file"] == str(candidate)
     assert report["onnxruntime int8"]["pairs"] == 8
     assert (bundle_dir / "manifest.json").read_text() == before
-    with pytest.raises(SystemExit, match="cannot be written"):
+    with pytest.raises(SystemExit) as refused:
         main([*given, "--write"])
+    assert refused.value.code == 2
+    assert "cannot be written with --write" in capsys.readouterr().err

@@ -137,11 +137,13 @@ def _without_reference(bundle_dir: Path, tmp_path: Path) -> Bundle:
 def test_training_on_difference_frames_exports_a_bundle_with_its_frames(synth_dir: Path, tmp_path: Path) -> None:
     from model_export.config import tiny
     from model_export.export import copy_sensor_frames, export_bundle
-    from model_export.train import TrainOptions, load_checkpoint, train
+    from model_export.training.checkpoints import load_checkpoint
+    from model_export.training.loop import train
+    from model_export.training.options import TrainConfig
 
     write_no_contact_frame("gelsight", tmp_path / "gelsight.png")
     write_no_contact_frame("gelsight_mini", tmp_path / "mini.png")
-    opts = TrainOptions(
+    opts = TrainConfig(
         data=synth_dir,
         out=tmp_path / "run",
         steps=2,
@@ -170,7 +172,7 @@ def test_training_on_difference_frames_exports_a_bundle_with_its_frames(synth_di
 
 
 def test_reference_augment_varies_the_colour_response_only_for_chosen_frames() -> None:
-    from model_export.train import reference_augment
+    from model_export.training.augment import reference_augment
 
     t = torch.from_numpy(normalise_batch(np.stack([_frame(i) for i in range(8)]), SPEC.with_reference(_frame(9))))
     gen = torch.Generator().manual_seed(0)

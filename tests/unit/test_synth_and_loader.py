@@ -93,8 +93,8 @@ def test_loader_reads_split_and_labels(synth_dir: Path) -> None:
     labels = labels_of(items)
     assert set(labels) == {"category", "hardness", "texture"}
     for item in items:
-        assert item.hardness == hardness_of(item.category)
-        assert item.texture == texture_of(item.category)
+        assert item.labels["hardness"] == hardness_of(item.category)
+        assert item.labels["texture"] == texture_of(item.category)
     v, t = load_pairs(synth_dir, items[:4], (64, 64), cache=False, progress=False)
     assert v.shape == t.shape == (4, 64, 64, 3)
     assert v.dtype == np.uint8
@@ -110,7 +110,10 @@ def test_loader_on_a_hand_made_tree(tmp_path: Path, gelsight_frames: np.ndarray)
     (tmp_path / "train.txt").write_text("20220601_182052/0000033833.jpg,3\n20220602_101010/0000000007.jpg,9\n")
     (tmp_path / "train_rough.txt").write_text("20220601_182052/0000033833.jpg,1\n20220602_101010/0000000007.jpg,0\n")
     items = read_split(tmp_path, "train")
-    assert [(i.category, i.texture, i.hardness) for i in items] == [(3, 1, hardness_of(3)), (9, 0, hardness_of(9))]
+    assert [i.labels for i in items] == [
+        {"category": 3, "hardness": hardness_of(3), "texture": 1},
+        {"category": 9, "hardness": hardness_of(9), "texture": 0},
+    ]
     v, t = load_pairs(tmp_path, items, (224, 224), cache=False, progress=False)
     assert v.shape == (2, 224, 224, 3)
     (tmp_path / "train_rough.txt").write_text("20220601_182052/0000033833.jpg,1\n")
@@ -154,19 +157,22 @@ def test_located_data_trains_with_one_warp_for_both_streams(tmp_path: Path) -> N
     import torch
 
     from model_export.config import preset
-    from model_export.train import TrainOptions, augment_pair, resolve_tied_geometry, specs_for
+    from model_export.training.augment import augment_pair
+    from model_export.training.inputs import specs_for
+    from model_export.training.loop import resolve_tied_geometry
+    from model_export.training.options import TrainConfig
 
     (tmp_path / "synth.json").write_text(json.dumps({"sensor": "gelsight", "located_touch": True}))
-    assert resolve_tied_geometry(TrainOptions(data=tmp_path, out=tmp_path)).tied_geometry is True
-    assert resolve_tied_geometry(TrainOptions(data=tmp_path / "none", out=tmp_path)).tied_geometry is False
-    assert resolve_tied_geometry(TrainOptions(data=tmp_path, out=tmp_path, tied_geometry=False)).tied_geometry is False
+    assert resolve_tied_geometry(TrainConfig(data=tmp_path, out=tmp_path)).tied_geometry is True
+    assert resolve_tied_geometry(TrainConfig(data=tmp_path / "none", out=tmp_path)).tied_geometry is False
+    assert resolve_tied_geometry(TrainConfig(data=tmp_path, out=tmp_path, tied_geometry=False)).tied_geometry is False
 
     spot = torch.zeros(64, 3, 32, 32)
     spot[:, :, 8:12, 4:8] = 5.0  # a bright patch on the left, in both streams
     specs = specs_for(preset("tiny"))
 
     def sides_agree(tied: bool) -> torch.Tensor:
-        opts = TrainOptions(data=tmp_path, out=tmp_path, tied_geometry=tied)
+        opts = TrainConfig(data=tmp_path, out=tmp_path, tied_geometry=tied)
         v, t = augment_pair(spot.clone(), spot.clone(), None, specs[1], torch.Generator().manual_seed(0), opts)
         return (v[:, 0, :, :16].sum((1, 2)) > v[:, 0, :, 16:].sum((1, 2))) == (
             t[:, 0, :, :16].sum((1, 2)) > t[:, 0, :, 16:].sum((1, 2))
@@ -228,7 +234,9 @@ def test_twins_first_draws_only_the_twin_feel_categories(tmp_path: Path) -> None
     from model_export.config import preset
     from model_export.data.pairs import PairSet
     from model_export.materials import CATEGORY_NAMES, TWIN_FEEL_IDS
-    from model_export.train import TrainOptions, specs_for, twin_pairs
+    from model_export.training.batches import twin_pairs
+    from model_export.training.inputs import specs_for
+    from model_export.training.options import TrainConfig
 
     n = 200
     categories = np.arange(n) % len(CATEGORY_NAMES)
@@ -242,11 +250,11 @@ def test_twins_first_draws_only_the_twin_feel_categories(tmp_path: Path) -> None
         {"category": list(CATEGORY_NAMES)},
     )
     specs = specs_for(preset("tiny"))
-    batches = twin_pairs(data, specs, TrainOptions(data=tmp_path, out=tmp_path, batch_size=16, twins_first=10))
+    batches = twin_pairs(data, specs, TrainConfig(data=tmp_path, out=tmp_path, batch_size=16, twins_first=10))
     drawn = np.concatenate([batches.next()[2]["category"].numpy() for _ in range(20)])
     assert set(drawn) == set(TWIN_FEEL_IDS)  # every twin category, and nothing else
     assert len(TWIN_FEEL_IDS) == 8
 
     renamed = PairSet(data.ids, data.groups, frames, frames, data.labels, {"category": [f"c{i}" for i in range(20)]})
     with pytest.raises(ValueError, match="needs the generator's 20 categories"):
-        twin_pairs(renamed, specs, TrainOptions(data=tmp_path, out=tmp_path, twins_first=10))
+        twin_pairs(renamed, specs, TrainConfig(data=tmp_path, out=tmp_path, twins_first=10))

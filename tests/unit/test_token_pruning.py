@@ -14,7 +14,8 @@ import torch
 
 from model_export.config import minimal, tiny
 from model_export.model import Block, ViTaPEs, merge_similar
-from model_export.train import Teacher, distillation_loss, embedding_loss, supervised_loss
+from model_export.training.distill import Teacher, distillation_loss, embedding_loss
+from model_export.training.loop import supervised_loss
 
 pytestmark = pytest.mark.torch
 
@@ -215,7 +216,7 @@ def test_merging_takes_r_tokens_from_each_block_and_is_checked() -> None:
 def test_a_pruned_model_exports_with_static_shapes_and_matches_torch(tmp_path: Path, pruning: dict) -> None:
     """TopK with a constant K: ONNX Runtime runs batches of any size and agrees with torch."""
     from model_export.export import export_bundle
-    from model_export.train import specs_for
+    from model_export.training.inputs import specs_for
 
     torch.manual_seed(2)
     model = ViTaPEs(tiny(**pruning))

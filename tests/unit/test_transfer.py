@@ -11,7 +11,10 @@ import torch
 
 from model_export.ablate import ARMS, Recipe, arm_config, curves_table, init_energy, row_values, table, training_curves
 from model_export.from_onnx import checkpoint_from_bundle, load_bundle_model, parity_with_onnx
-from model_export.train import TACTILE_SPEC, background_estimate, load_checkpoint, sensor_augment
+from model_export.training.augment import sensor_augment
+from model_export.training.checkpoints import load_checkpoint
+from model_export.training.inputs import TACTILE_SPEC, background_estimate
+from model_export.training.options import TrainConfig
 from vitapes_bundle.preprocess import InputSpec, normalise_batch
 
 pytestmark = pytest.mark.torch  # imports torch (the model, the exporter)
@@ -24,7 +27,7 @@ def trained_like_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from model_export.config import tiny
     from model_export.export import export_bundle
     from model_export.model import ViTaPEs
-    from model_export.train import specs_for
+    from model_export.training.inputs import specs_for
 
     torch.manual_seed(0)
     model = ViTaPEs(tiny())
@@ -117,10 +120,13 @@ def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
     assert "| both learned (reference) | 2/2 | 85.0 (80.0-90.0) | - | - |" in text  # no twin split in row
     assert text.count("not run") == 9 * (len(ARMS) - 1)
     assert len({recipe.slug(a) for a in ARMS}) == len(ARMS)
-    train = recipe.commands(ARMS[5], 1)[0]
-    assert train[train.index("--seed") + 1] == "1"
-    assert "--init" not in train
-    assert train[train.index("--threads") + 1] == "2"
+    verb, train = recipe.plan(ARMS[5], 1)[0]
+    assert verb == "train"
+    assert isinstance(train, TrainConfig)
+    assert train.seed == 1
+    assert train.init is None
+    assert train.threads == 2
+    assert train.stem == "pe_after"  # the arm's
     located = row_values(
         {
             "category_top1": 0.7,
@@ -133,22 +139,42 @@ def test_ablation_table_lists_every_arm_and_what_is_missing() -> None:
 
 def test_a_two_stage_curriculum_trains_the_first_stage_unaugmented_then_starts_from_it() -> None:
     recipe = Recipe(data="d", eval_data="e", cross_data="c", out="o", first_stage_data="left", first_stage_steps=300)
-    first, second, export, _ = recipe.commands(ARMS[3], 0)
-    assert first[first.index("--data") + 1] == "left"
-    assert first[first.index("--out") + 1] == "o/neither-s0/stage1"
-    assert first[first.index("--steps") + 1] == "300"
-    assert first[first.index("--augment") + 1] == "0"
-    assert first[first.index("--local-pe") + 1] == second[second.index("--local-pe") + 1] == "none"  # the arm's
-    assert second[second.index("--init") + 1] == "o/neither-s0/stage1/final.safetensors"
-    assert "--init-heads" in second
-    assert "--augment" not in second
-    assert second[second.index("--data") + 1] == "d"
-    assert export[3] == "export"
+    (_, first), (_, second), (verb, _), _ = recipe.plan(ARMS[3], 0)
+    assert isinstance(first, TrainConfig)
+    assert isinstance(second, TrainConfig)
+    assert first.data == Path("left")
+    assert first.out == Path("o/neither-s0/stage1")
+    assert first.steps == 300
+    assert first.augment == 0
+    assert first.local_pe == second.local_pe == "none"  # the arm's
+    assert second.init == Path("o/neither-s0/stage1/final.safetensors")
+    assert second.init_heads
+    assert second.augment == 1.0
+    assert second.data == Path("d")
+    assert verb == "export"
+
+
+def test_ablate_runs_each_step_as_a_command_over_its_written_config(tmp_path: Path) -> None:
+    """The commands ablate runs and logs are `--config FILE` lines whose files read back as the plan."""
+    from model_export.cli.typed import read_config_file
+
+    recipe = Recipe(data="d", eval_data="e", cross_data="c", out=str(tmp_path))
+    plan = recipe.plan(ARMS[1], 0)
+    commands = recipe.commands(ARMS[1], 0)
+    assert [c[3] for c in commands] == [verb for verb, _ in plan]
+    for (_, config), argv in zip(plan, commands, strict=True):
+        assert argv[4] == "--config"
+        assert type(config).model_validate(read_config_file(Path(argv[5]))) == config
+
+
+def test_ablate_refuses_a_first_stage_without_its_steps() -> None:
+    with pytest.raises(ValueError, match="go together"):
+        Recipe(first_stage_data="left")
 
 
 def train_log_line(step: int, acc: float) -> str:
     """One of the progress lines `train` logs every 20 steps."""
-    return f"2026-12-18 11:24:46,422 INFO model_export.train: step {step} loss 0.1 acc {acc:.3f} lr 1e-04\n"
+    return f"2026-12-18 11:24:46,422 INFO model_export.training.loop: step {step} loss 0.1 acc {acc:.3f} lr 1e-04\n"
 
 
 def test_training_curves_split_a_curriculum_log_into_its_stages() -> None:
@@ -195,7 +221,7 @@ def test_init_energy_shows_fixed_tables_swamping_the_tokens() -> None:
 def test_a_shallower_model_starts_from_the_blocks_it_names() -> None:
     from model_export.config import tiny
     from model_export.model import ViTaPEs
-    from model_export.train import transfer_encoder
+    from model_export.training.checkpoints import transfer_encoder
 
     torch.manual_seed(0)
     deep = ViTaPEs(tiny(depth=4))
