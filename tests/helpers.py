@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import os
 import socket
 import subprocess
@@ -9,12 +11,14 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import cv2
 import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+T = TypeVar("T")
 
 
 def encode(img_bgr: np.ndarray, ext: str = ".jpg", **params: int) -> bytes:
@@ -105,6 +109,48 @@ def wait_for(check: Callable[[], bool], timeout: float) -> bool:
             return True
         time.sleep(0.02)
     return check()
+
+
+def wait_until(condition: Callable[[], T | None | bool], *, timeout: float, what: str, interval: float = 0.05) -> T:
+    """Poll `condition` until it returns something truthy, and return that; AssertionError naming
+    `what` was awaited if `timeout` seconds pass first. A test waits on a condition this way, never
+    with a fixed sleep: it goes on as soon as the condition holds, and fails saying what did not."""
+    end = time.monotonic() + timeout
+    while not (result := condition()):
+        if time.monotonic() >= end:
+            raise AssertionError(f"waited {timeout} s for {what}")
+        time.sleep(interval)
+    return result  # type: ignore[return-value]
+
+
+async def wait_until_async(
+    condition: Callable[[], T | None | bool], *, timeout: float, what: str, interval: float = 0.005
+) -> T:
+    """wait_until for a coroutine: the event loop runs (asyncio.sleep) between two polls."""
+    end = time.monotonic() + timeout
+    while not (result := condition()):
+        if time.monotonic() >= end:
+            raise AssertionError(f"waited {timeout} s for {what}")
+        await asyncio.sleep(interval)
+    return result  # type: ignore[return-value]
+
+
+def peer_ports(pid: int, port: int) -> set[int]:
+    """The remote ports of the TCP connections that process `pid` holds on its local `port` (IPv4):
+    which client connections the server has accepted and not yet closed (Linux /proc)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        with contextlib.suppress(OSError):  # an fd closed meanwhile
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            if target.startswith("socket:["):
+                inodes.add(target[len("socket:[") : -1])
+    peers = set()
+    for line in Path(f"/proc/{pid}/net/tcp").read_text().splitlines()[1:]:
+        fields = line.split()
+        local, remote, inode = fields[1], fields[2], fields[9]
+        if inode in inodes and int(local.rsplit(":", 1)[1], 16) == port:
+            peers.add(int(remote.rsplit(":", 1)[1], 16))
+    return peers
 
 
 def independent_preprocess(

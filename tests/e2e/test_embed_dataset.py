@@ -7,7 +7,6 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import pytest
 
 from service.client import VitapesClient
 from service.client.embed_dataset import read_dataset
-from tests.helpers import ROOT, ServerProcess
+from tests.helpers import ROOT, ServerProcess, wait_until
 
 
 @pytest.fixture(scope="module")
@@ -128,9 +127,12 @@ def test_an_interrupted_run_keeps_its_rows_and_the_next_one_goes_on(
     before = httpx.get(f"{server.url}/stats").json()["totals"]["pairs"]
     slow = ("--pairs-per-request", "1", "--concurrency", "1", "--no-progress")
     proc = subprocess.Popen(command(data_dir, server.url, out, *slow), cwd=ROOT, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while httpx.get(f"{server.url}/stats").json()["totals"]["pairs"] < before + 3 and time.monotonic() < deadline:
-        time.sleep(0.02)
+    wait_until(
+        lambda: httpx.get(f"{server.url}/stats").json()["totals"]["pairs"] >= before + 3,
+        timeout=120,
+        what="the run to embed three pairs",
+        interval=0.02,
+    )
     proc.send_signal(signal.SIGINT)  # Ctrl-C, a few pairs in
     _, stderr = proc.communicate(timeout=60)
     if proc.returncode == 0:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import base64
 import threading
-import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -16,7 +15,7 @@ import httpx
 import psycopg
 import pytest
 
-from tests.helpers import ServerProcess, wait_for
+from tests.helpers import ServerProcess, wait_for, wait_until
 from tests.support.postgres import PostgresServer
 
 pytestmark = pytest.mark.postgres  # real PostgreSQL servers (tests/support/postgres.py)
@@ -145,6 +144,7 @@ def test_kill_9_of_a_replica_inside_a_write_keeps_all_or_nothing(
             daemon=True,
         ).start()
         assert wait_for(lambda: _backend_blocked_in_write(watch) is not None, 60.0), server.log()
+        backend = _backend_blocked_in_write(watch)  # blocked until the rollback below
         server.proc.kill()
         server.proc.wait(10)
         holder.rollback()
@@ -154,7 +154,14 @@ def test_kill_9_of_a_replica_inside_a_write_keeps_all_or_nothing(
             ),
             30.0,
         )
-    time.sleep(0.5)  # the orphaned backend reads EOF from the dead client and aborts
+        # The orphaned backend reads EOF from the dead client, aborts its transaction and exits.
+        wait_until(
+            lambda: (
+                watch.execute("SELECT count(*) FROM pg_stat_activity WHERE pid = %s", (backend,)).fetchone() == (0,)
+            ),
+            timeout=30,
+            what=f"the orphaned backend {backend} to exit",
+        )
     stored = stored_ids(pg_url)
     assert {i for i in stored if i.startswith("whole/")} == {"whole/0", "whole/1", "whole/2"}
     assert not [i for i in stored if i.startswith("torn/")]
@@ -166,10 +173,10 @@ def test_two_replicas_share_one_gallery(
 ) -> None:
     a, b = replica(pg_url), replica(pg_url)
     assert register(a, item("shared/1", pairs[0])).status_code == 201
-    assert wait_for(lambda: "shared/1" in runtime_ids(b), 2.0)  # the bound: within 2 s
+    assert wait_for(lambda: "shared/1" in runtime_ids(b), 2.0), runtime_ids(b)  # the bound: within 2 s
     assert best_match(b, pairs[0]) == "shared/1"
     assert httpx.delete(f"{b.url}/references/shared/1", headers=AUTH, timeout=10).status_code == 204
-    assert wait_for(lambda: "shared/1" not in runtime_ids(a), 2.0)
+    assert wait_for(lambda: "shared/1" not in runtime_ids(a), 2.0), runtime_ids(a)
 
     # 200 registrations over both replicas; 10 ids are sent to each of them at the same time.
     jobs = [(f"c/{n}", (a, b)[n % 2]) for n in range(180)]
@@ -183,4 +190,7 @@ def test_two_replicas_share_one_gallery(
     assert len(created) == len(set(created)) == 190  # every c/ once, and one of the two of each d/
     stored = stored_ids(pg_url)
     assert stored == dict.fromkeys(created, 1)
-    assert wait_for(lambda: sorted(runtime_ids(a)) == sorted(created) and runtime_ids(a) == runtime_ids(b), 2.0)
+    assert wait_for(lambda: sorted(runtime_ids(a)) == sorted(created) and runtime_ids(a) == runtime_ids(b), 2.0), (
+        len(runtime_ids(a)),
+        len(runtime_ids(b)),
+    )

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import socket
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import numpy as np
 import pytest
 
 from service.client import VitapesClient
-from tests.helpers import ServerProcess, free_port, independent_preprocess, trained_frame
+from tests.helpers import ServerProcess, free_port, independent_preprocess, trained_frame, wait_until
 
 tc = pytest.importorskip("tritonclient.grpc")
 from tritonclient.grpc import service_pb2, service_pb2_grpc  # noqa: E402 - after the skip
@@ -40,15 +39,6 @@ def _inputs(feeds: dict[str, np.ndarray]) -> list:  # type: ignore[type-arg]
         inp.set_data_from_numpy(arr)  # raw_input_contents
         inputs.append(inp)
     return inputs
-
-
-def _eventually(check: Callable[[], bool], within_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + within_s
-    while not check():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +71,8 @@ def test_raw_infer_answers_as_predict(
     def access() -> list[str]:
         return [line for line in fp32_server.log().splitlines() if "[grpc-call-7]" in line and "vitapes.access" in line]
 
-    assert _eventually(lambda: len(access()) == 1), access()
+    wait_until(access, timeout=30, what="the access-log line of gRPC call grpc-call-7")
+    assert len(access()) == 1, access()
     assert "GRPC ModelInfer 200 model=" in access()[0]
     emb = result.as_numpy("embedding")[0]
     with VitapesClient(fp32_server.url) as ours:

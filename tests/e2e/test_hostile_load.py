@@ -30,7 +30,7 @@ from websockets.sync.client import connect as ws_connect
 
 from service.client import Pair, stream_message
 from service.serving.memory_budget import BODY_MEMORY_FACTOR
-from tests.helpers import ROOT, ServerProcess, big_png, open_fds, proc_status_kib, wait_for
+from tests.helpers import ROOT, ServerProcess, big_png, open_fds, peer_ports, proc_status_kib, wait_for, wait_until
 from tests.support.disk import fill
 
 
@@ -187,11 +187,14 @@ def test_800_stalled_uploads_are_closed_within_the_body_timeout_and_the_service_
         started = time.monotonic()
         lines = _first_lines_when_closed(socks, within_s=3 + 10)
         closed_after_s = time.monotonic() - started
-        time.sleep(0.5)
+        time.sleep(0.5)  # paces the prober: half a second more of readiness probes after the last close
     for s in socks:
         s.close()
-    time.sleep(0.5)
-    fds_after = open_fds(pid)
+    fds_after = wait_until(
+        lambda: (fds := open_fds(pid)) <= fds_idle + 4 and fds,
+        timeout=30,
+        what=f"the server's open fds to fall back to at most {fds_idle} + 4",
+    )
     answers = {line for line in lines if line is not None}
     print(
         f"\nfds idle {fds_idle}, with 800 stalled {fds_held}, after {fds_after}; all closed after "
@@ -251,7 +254,12 @@ def _whole_answer(sock: socket.socket) -> bytes:
 def test_beyond_the_cap_the_answer_is_the_services_json_503(start_server: Callable[..., ServerProcess]) -> None:
     server = start_server(VITAPES_MAX_CONNECTIONS="4", VITAPES_BODY_TIMEOUT_S="20")
     held = _open_stalled(server.port, 4)  # four requests waiting for bodies: the cap is reached
-    time.sleep(0.5)
+    ports = {s.getsockname()[1] for s in held}
+    wait_until(
+        lambda: ports <= peer_ports(server.proc.pid, server.port),
+        timeout=30,
+        what="the server to accept the four stalled connections",
+    )
     late = socket.create_connection(("127.0.0.1", server.port), timeout=10)
     late.sendall(b"GET /health/live HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
     head, _, body = _whole_answer(late).partition(b"\r\n\r\n")
@@ -283,9 +291,12 @@ def test_a_hung_engine_call_fails_its_batch_clearly_and_the_service_recovers(
     assert error["code"] == "engine_timeout"
     assert "did not return within 0.01 s" in error["message"]
     assert "watchdog" in error["message"]
-    end = time.monotonic() + 60
-    while httpx.get(f"{server.url}/health/ready").status_code != 200 and time.monotonic() < end:
-        time.sleep(0.1)
+    wait_until(
+        lambda: httpx.get(f"{server.url}/health/ready").status_code == 200,
+        timeout=60,
+        what="readiness once the abandoned call returned",
+        interval=0.1,
+    )
     stats = httpx.get(f"{server.url}/stats").json()["engine"]
     assert (stats["watchdog_timeouts"], stats["abandoned_calls"]) == (1, 0)
     assert "abandoned by the watchdog has returned" in server.log()
@@ -369,13 +380,18 @@ def test_clients_that_hang_up_mid_body_leave_no_traceback(
     for _ in range(20):
         with socket.create_connection(("127.0.0.1", server.port), timeout=10) as s:
             s.sendall(head.encode() + body.encode()[: len(body) // 2])
-        time.sleep(0.05)
+        time.sleep(0.05)  # paces the clients: one hang-up after another, not a flood
     files = {"visual": ("v.jpg", v), "tactile": ("t.png", t)}
     assert httpx.post(f"{server.url}/predict", files=files, timeout=60).status_code == 200
+    # Every cut-off body's charge is given back: the server is done with the 20 hang-ups.
+    wait_until(
+        lambda: httpx.get(f"{server.url}/stats").json()["admission"]["in_flight_bytes"] == 0,
+        timeout=30,
+        what="the memory budget to hold no bytes in flight",
+    )
     log = server.log()
     assert "Traceback" not in log, log[-3000:]
     assert "ERROR" not in log, log[-3000:]
-    assert httpx.get(f"{server.url}/stats").json()["admission"]["in_flight_bytes"] == 0
 
 
 def test_bodies_are_charged_from_their_length_or_as_they_stream(start_server: Callable[..., ServerProcess]) -> None:
@@ -417,5 +433,7 @@ def test_stream_frames_are_charged_to_the_memory_budget_until_answered(
         assert memory, burst  # frame 1 arrived while frame 0 held the room
         ws.send(stream_message(5, Pair(*pairs[0]), 3, 1, False, None))  # alone: it fits again
         assert "results" in json.loads(ws.recv(timeout=60))
-    assert wait_for(lambda: httpx.get(f"{server.url}/stats").json()["admission"]["in_flight_bytes"] == 0, 10)
+    assert wait_for(lambda: httpx.get(f"{server.url}/stats").json()["admission"]["in_flight_bytes"] == 0, 10), (
+        httpx.get(f"{server.url}/stats").json()["admission"]
+    )
     assert "Traceback" not in server.log()

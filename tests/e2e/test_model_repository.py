@@ -10,7 +10,6 @@ import json
 import os
 import shutil
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ import tritonclient.http as thttp
 from tritonclient.utils import InferenceServerException
 
 from service.client import Pair, VitapesClient, VitapesError, predict_body
-from tests.helpers import ROOT, ServerProcess, proc_status_kib, wait_for
+from tests.helpers import ROOT, ServerProcess, proc_status_kib, wait_for, wait_until
 
 MATERIAL = ROOT / "models" / "vitapes-tag-synth"
 GRASP = ROOT / "models" / "vitapes-grasp-synth"
@@ -150,7 +149,7 @@ def test_five_swaps_under_16_clients_lose_no_request(
     threads = [threading.Thread(target=client, daemon=True) for _ in range(16)]
     for t in threads:
         t.start()
-    assert wait_for(lambda: len(answers) >= 16, 60)
+    assert wait_for(lambda: len(answers) >= 16, 60), f"{len(answers)} answers"
     rss_one = proc_status_kib(server.proc.pid, "VmRSS")
     versions = ["1.0.0"]
     with VitapesClient(server.url, api_key="k") as admin:
@@ -160,7 +159,8 @@ def test_five_swaps_under_16_clients_lose_no_request(
             seen = len(answers)
             loaded = admin.load_model("vitapes-tag-synth")
             assert (loaded["state"], loaded["version"]) == ("ready", versions[-1]), loaded
-            assert wait_for(lambda seen=seen: len(answers) >= seen + 16, 60)  # served on, by the new version
+            # served on, by the new version
+            assert wait_for(lambda seen=seen: len(answers) >= seen + 16, 60), f"{len(answers) - seen} answers"
             if k > 2:
                 shutil.rmtree(repo / "material" / str(k - 1))  # an old version's files may go once it is retired
             assert wait_for(lambda: not admin.models()["models"][0]["retiring"], 60), admin.models()
@@ -236,5 +236,6 @@ def test_polling_loads_a_new_version_by_itself(
     assert wait_for(lambda: served() == "1.1.0", 60), served()
     with VitapesClient(server.url) as client:
         assert client.predict(*pairs[0]).model.version == "1.1.0"
-    time.sleep(0.1)
+    # The replaced version is stopped and freed after the swap: its traceback, if any, would come then.
+    wait_until(lambda: " 1.0.0 retired" in server.log(), timeout=60, what="version 1.0.0 to be retired")
     assert "Traceback" not in server.log()

@@ -7,13 +7,12 @@ from __future__ import annotations
 import base64
 import json
 import re
-import time
 
 import httpx
 from websockets.sync.client import connect
 
 from service.client import Pair, VitapesClient, kserve_body
-from tests.helpers import ServerProcess
+from tests.helpers import ServerProcess, wait_until
 
 
 def test_ids_are_taken_made_and_echoed_on_every_answer(
@@ -53,8 +52,16 @@ def test_the_access_log_and_kserve_name_the_request(
     assert infer.json()["id"] == "kserve-check-1"
     given = httpx.post(f"{url}/v2/models/vitapes-tag-synth/infer", json={**body, "id": "mine"}, timeout=60)
     assert given.json()["id"] == "mine"
-    time.sleep(0.2)
-    lines = [line for line in shared_server.log().splitlines() if "[access-check-1]" in line]
+
+    def named() -> list[str]:
+        return [line for line in shared_server.log().splitlines() if "[access-check-1]" in line]
+
+    wait_until(
+        lambda: any("vitapes.access" in line for line in named()),
+        timeout=30,
+        what="the access-log line of request access-check-1",
+    )
+    lines = named()
     access = [line for line in lines if "vitapes.access" in line]
     assert len(access) == 1, lines
     assert re.search(
@@ -77,9 +84,19 @@ def test_each_stream_frame_gets_a_request_id_and_an_access_log_line(
         assert "results" in json.loads(ws.recv(timeout=60))
         ws.send(bad)
         assert json.loads(ws.recv(timeout=60))["error"]["code"] == "invalid_request"
-    time.sleep(0.2)
-    access = [line for line in shared_server.log().splitlines() if "vitapes.access" in line and " /stream " in line]
-    ok = [line for line in access if re.search(r"WS /stream 200 model=vitapes-tag-synth:[\w.]+ pairs=1 in=\d+", line)]
+
+    answered = re.compile(r"WS /stream 200 model=vitapes-tag-synth:[\w.]+ pairs=1 in=\d+")
+
+    def stream_lines() -> list[str]:
+        return [line for line in shared_server.log().splitlines() if "vitapes.access" in line and " /stream " in line]
+
+    wait_until(
+        lambda: any(answered.search(line) for line in stream_lines()),
+        timeout=30,
+        what="the access-log line of the stream's answered frame",
+    )
+    access = stream_lines()
+    ok = [line for line in access if answered.search(line)]
     assert len(ok) == 1, access
     assert re.search(r"\[[0-9a-f]{32}\]", ok[0]), ok  # the frame's own request id
 

@@ -10,7 +10,6 @@ import base64
 import json
 import queue
 import threading
-import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -22,7 +21,7 @@ import pytest
 from websockets.sync.client import connect
 
 from service.client import Pair, VitapesClient, stream_message
-from tests.helpers import ServerProcess, wait_for
+from tests.helpers import ServerProcess, peer_ports, wait_for, wait_until
 
 th = pytest.importorskip("tritonclient.http")
 tg = pytest.importorskip("tritonclient.grpc")
@@ -319,7 +318,7 @@ def test_a_client_that_vanishes_mid_stream_frees_its_queued_work(
     busy_server: ServerProcess, bulk_load: dict[str, int], pairs: list[tuple[bytes, bytes]]
 ) -> None:
     """Its frames queue behind the bulk requests (the bulk lane); it goes away; they leave the queue."""
-    assert wait_for(lambda: lanes(busy_server)["lanes"]["bulk"]["queued_requests"] >= 2, 60)
+    assert wait_for(lambda: lanes(busy_server)["lanes"]["bulk"]["queued_requests"] >= 2, 60), lanes(busy_server)
     before = httpx.get(f"{busy_server.url}/stats").json()["engine"]["cancelled_requests"]
     with connect(f"ws://127.0.0.1:{busy_server.port}/stream?priority=bulk", max_size=None) as ws:
         for i in range(2):
@@ -327,12 +326,21 @@ def test_a_client_that_vanishes_mid_stream_frees_its_queued_work(
         # The bulk requests hold 8 pairs each, the frames 1: the frames are queued when the count is not a
         # multiple of 8.
         assert wait_for(lambda: lanes(busy_server)["lanes"]["bulk"]["queued_pairs"] % 8 == 2, 30), lanes(busy_server)
+        port = ws.socket.getsockname()[1]
         ws.socket.close()  # vanishes: no close frame
     assert wait_for(
         lambda: httpx.get(f"{busy_server.url}/stats").json()["engine"]["cancelled_requests"] >= before + 1, 30
     ), httpx.get(f"{busy_server.url}/stats").json()["engine"]
     assert httpx.get(f"{busy_server.url}/health/ready").status_code == 200
-    time.sleep(0.1)
+    # The server is done with the stream: its connection closed, none of its frames left in the queue.
+    wait_until(
+        lambda: (
+            port not in peer_ports(busy_server.proc.pid, busy_server.port)
+            and lanes(busy_server)["lanes"]["bulk"]["queued_pairs"] % 8 == 0
+        ),
+        timeout=30,
+        what="the server to close the vanished stream and withdraw its frames",
+    )
     assert "Traceback" not in busy_server.log()
 
 

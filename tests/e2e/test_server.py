@@ -21,7 +21,7 @@ import onnxruntime as ort
 import pytest
 
 from service.client import Pair, Reference, VitapesClient, VitapesError
-from tests.helpers import ROOT, ServerProcess, independent_preprocess, trained_frame
+from tests.helpers import ROOT, ServerProcess, independent_preprocess, trained_frame, wait_until
 
 
 def b64(data: bytes) -> str:
@@ -173,14 +173,27 @@ def _post_many(url: str, body: dict, n: int) -> list[int]:  # type: ignore[type-
         return [f.result().status_code for f in futures]
 
 
-def _raw_request_then_hang_up(port: int, body: bytes, after_s: float) -> None:
+def _raw_request_then_hang_up(port: int, body: bytes, until: Callable[[], object]) -> None:
+    """Send a /predict request, wait with `until`, then close the connection without reading."""
     with socket.create_connection(("127.0.0.1", port)) as s:
         s.sendall(
             b"POST /predict HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
             + f"Content-Length: {len(body)}\r\n\r\n".encode()
             + body
         )
-        time.sleep(after_s)
+        until()
+
+
+def _stats(server: ServerProcess) -> dict[str, Any]:
+    return dict(httpx.get(f"{server.url}/stats", timeout=30).json())
+
+
+def _all_in_the_batcher(server: ServerProcess, requests: int) -> bool:
+    """Whether `requests` requests of one batch each have reached the batcher, one still queued:
+    a queued request means every worker computes one, and each batch done was one request."""
+    stats = _stats(server)
+    queued = stats["queue"]["requests"]
+    return bool(queued >= 1 and queued + stats["engine"]["workers"] + stats["totals"]["batches"] >= requests)
 
 
 def test_client_that_disconnects_before_dispatch_is_not_computed(
@@ -197,13 +210,22 @@ def test_client_that_disconnects_before_dispatch_is_not_computed(
     eight = {"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}
     blockers = threading.Thread(target=_post_many, args=(server.url, eight, 4))
     blockers.start()
-    time.sleep(0.3)  # the engine is now busy for a while with 32 pairs, one 8-pair batch at a time
+    # The engine busy with 32 pairs, one 8-pair batch at a time: one computing, another queued behind.
+    wait_until(lambda: _stats(server)["queue"]["pairs"] >= 8, timeout=60, what="an 8-pair request queued")
     one = json.dumps({"pairs": [{"visual": b64(v), "tactile": b64(t)}]}).encode()
-    _raw_request_then_hang_up(server.port, one, after_s=0.3)
+
+    def one_queued() -> bool:  # the blockers' requests hold 8 pairs each
+        return bool(_stats(server)["queue"]["pairs"] % 8 == 1)
+
+    _raw_request_then_hang_up(
+        server.port, one, until=lambda: wait_until(one_queued, timeout=60, what="the one-pair request to be queued")
+    )
     blockers.join(120)
-    time.sleep(0.3)
-    with VitapesClient(server.url) as client:
-        stats = client.stats()
+    stats = wait_until(
+        lambda: (now := _stats(server))["engine"]["cancelled_requests"] >= 1 and now,
+        timeout=30,
+        what="the hung-up request to be counted cancelled",
+    )
     assert stats["engine"]["cancelled_requests"] == 1
     assert stats["totals"]["pairs"] == 32  # the hung-up request's pair was never computed
 
@@ -224,9 +246,12 @@ def test_sigterm_drains_in_flight_work_and_exits_0(
     eight = {"pairs": [{"visual": b64(v), "tactile": b64(t)}] * 8}
     with ThreadPoolExecutor(4) as pool:
         in_flight = [pool.submit(httpx.post, f"{server.url}/predict", json=eight, timeout=120) for _ in range(4)]
-        time.sleep(0.5)
+        # All four accepted before the signal (one not yet in would be refused 503), and work left to drain.
+        wait_until(
+            lambda: _all_in_the_batcher(server, 4), timeout=60, what="the four requests in the batcher, one queued"
+        )
         server.proc.send_signal(signal.SIGTERM)
-        time.sleep(0.2)
+        wait_until(lambda: "draining (readiness 503" in server.log(), timeout=30, what="the server to log its drain")
         with VitapesClient(server.url, timeout_s=30) as client:
             with pytest.raises(VitapesError) as ready:
                 client.ready()
@@ -283,7 +308,7 @@ def _client_loop(url: str, body: dict[str, Any], until: float) -> list[str]:
                 continue
             closes = r.headers.get("connection", "").lower() == "close"
             outcomes.append(f"{r.status_code}{' close' if closes else ''}")
-            time.sleep(0.02)  # a robot's loop, not a flood: 50 requests/s at most per client
+            time.sleep(0.02)  # paces a robot's loop, not a flood: 50 requests/s at most per client
     return outcomes
 
 
@@ -296,7 +321,8 @@ def test_sigterm_under_load_answers_every_client_and_resets_none(
     until = time.monotonic() + 60
     with ThreadPoolExecutor(8) as pool:
         loops = [pool.submit(_client_loop, server.url, body, until) for _ in range(8)]
-        time.sleep(3)
+        # Under load when the signal comes: about three answers per client (the loops run 60 s at most).
+        wait_until(lambda: _stats(server)["totals"]["requests"] >= 24, timeout=30, what="24 requests answered")
         server.proc.send_signal(signal.SIGTERM)
         outcomes = [o for f in loops for o in f.result()]
     assert server.proc.wait(40) == 0, server.log()

@@ -25,7 +25,7 @@ async def running_app(settings: Settings, slow_ms: float = 0.0) -> AsyncIterator
             real = engine.infer
 
             def slow(inputs: dict[str, Any]) -> dict[str, Any]:
-                time.sleep(slow_ms / 1000)
+                time.sleep(slow_ms / 1000)  # simulates a slower engine
                 return real(inputs)
 
             state.loaded.batcher._infer = slow

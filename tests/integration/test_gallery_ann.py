@@ -126,7 +126,7 @@ def test_hnsw_agrees_with_exact_search(galleries: Callable[..., Gallery], pgvect
     indexed = galleries(pgvector_url, 1)
     add(indexed, refs)
     exact = galleries(pgvector_url, 10**9)  # a replica of the same gallery that searches in memory
-    assert wait_for(lambda: len(exact) == len(refs) + 2, 5.0)
+    assert wait_for(lambda: len(exact) == len(refs) + 2, 5.0), len(exact)
     status = indexed.status()
     assert (status["search"], status["ann"]["available"]) == ("hnsw", True), status
     assert status["ann"]["detail"].startswith("pgvector 0.")
@@ -316,7 +316,7 @@ def test_a_database_gone_falls_back_to_exact_search(own_pgvector: PostgresServer
         # The first search may still find the database gone; every answer is the exact one.
         for _ in range(3):
             assert [r[0].id for r in g.search(refs[[3, 60]], 1)] == ["r3", "r60"]
-        assert wait_for(lambda: g.status()["status"] == "degraded", 10.0)
+        assert wait_for(lambda: g.status()["status"] == "degraded", 10.0), g.status()
         assert g.status()["search"] == "exact"
         own_pgvector.start()
         assert wait_for(lambda: g.status()["search"] == "hnsw", 10.0), g.status()

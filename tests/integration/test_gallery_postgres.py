@@ -57,12 +57,12 @@ def test_replicas_follow_each_other_within_2_s(replicas: Callable[[], Gallery]) 
     a, b = replicas(), replicas()
     a.add(["x1", "x2"], ["X", "X"], vectors(2, seed=1))
     assert runtime_ids(a) == ["x1", "x2"]  # the writer reads its own write before answering
-    assert wait_for(lambda: runtime_ids(b) == ["x1", "x2"], 2.0)
+    assert wait_for(lambda: runtime_ids(b) == ["x1", "x2"], 2.0), runtime_ids(b)
     found = b.search(vectors(2, seed=1)[:1], 1)[0][0]
     assert (found.id, found.label) == ("x1", "X")
     assert found.similarity == pytest.approx(1.0, abs=1e-5)
     b.delete("x1")
-    assert wait_for(lambda: runtime_ids(a) == ["x2"], 2.0)
+    assert wait_for(lambda: runtime_ids(a) == ["x2"], 2.0), runtime_ids(a)
     with pytest.raises(UnknownReference):
         a.delete("x1")
     c = replicas()  # a replica started later loads everything at start
@@ -117,7 +117,7 @@ def test_a_missed_notification_is_caught_by_the_version_check(replicas: Callable
             "FROM vitapes_references WHERE id = 'x'",
             (version[0],),
         )
-    assert wait_for(lambda: runtime_ids(a) == ["x", "quiet"], 5.0)
+    assert wait_for(lambda: runtime_ids(a) == ["x", "quiet"], 5.0), runtime_ids(a)
 
 
 def test_database_down_at_start_then_back(own_pg: PostgresServer) -> None:

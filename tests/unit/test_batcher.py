@@ -5,12 +5,16 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 
 from service.errors import DeadlineExceeded, EngineFailed, NotReady, QueueFull
 from service.serving.batcher import BatchStats, DynamicBatcher, EngineSlots
+from tests.helpers import wait_until_async
+
+WAIT_S = 30.0  # a wait on a condition returns once it holds: the deadline only bounds a failure
 
 
 class FakeEngine:
@@ -26,7 +30,7 @@ class FakeEngine:
     def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if self.gate is not None:
             self.gate.wait(5)
-        time.sleep(self.delay_s)
+        time.sleep(self.delay_s)  # simulates the engine's compute time
         x = inputs["x"]
         self.batches.append(x[:, 0].tolist())
         if self.fail:
@@ -97,11 +101,11 @@ async def test_max_delay_bounds_the_wait_for_a_partial_batch() -> None:
     e.gate = gate
     b = await make(e, max_batch_size=8, max_delay_ms=100, workers=2)
     first = asyncio.ensure_future(b.submit(req(0), 5))  # occupies worker 1 (engine not idle)
-    await asyncio.sleep(0.05)
+    await wait_until_async(lambda: b.in_flight == 1, timeout=WAIT_S, what="the first request to be dispatched")
     start = time.monotonic()
     second = asyncio.ensure_future(b.submit(req(1), 5))
     third = asyncio.ensure_future(b.submit(req(2), 5))
-    await asyncio.sleep(0.02)
+    await wait_until_async(lambda: b.queued_pairs == 2, timeout=WAIT_S, what="the second and third to be queued")
     gate.set()
     await asyncio.gather(first, second, third)
     waited = time.monotonic() - start
@@ -116,7 +120,7 @@ async def test_full_batch_dispatches_without_waiting_for_the_delay() -> None:
     e.gate = gate
     b = await make(e, max_batch_size=2, max_delay_ms=2000, workers=2)
     blocker = asyncio.ensure_future(b.submit(req(9), 5))
-    await asyncio.sleep(0.05)
+    await wait_until_async(lambda: b.in_flight == 1, timeout=WAIT_S, what="the blocker to be dispatched")
     gate.set()
     start = time.monotonic()
     await asyncio.gather(b.submit(req(1), 5), b.submit(req(2), 5))
@@ -156,10 +160,9 @@ async def test_queue_bound_in_pairs() -> None:
     e.gate = threading.Event()
     b = await make(e, max_batch_size=2, max_delay_ms=1, max_queue_pairs=4)
     running = asyncio.ensure_future(b.submit(req(0, 0), 5))  # dispatched, blocks the engine
-    await asyncio.sleep(0.05)
+    await wait_until_async(lambda: b.in_flight == 1, timeout=WAIT_S, what="the first request to be dispatched")
     queued = [asyncio.ensure_future(b.submit(req(1, 1), 5)), asyncio.ensure_future(b.submit(req(2, 2), 5))]
-    await asyncio.sleep(0.01)
-    assert b.queued_pairs == 4
+    await wait_until_async(lambda: b.queued_pairs == 4, timeout=WAIT_S, what="two 2-pair requests to be queued")
     with pytest.raises(QueueFull) as info:
         await b.submit(req(3), 5)
     assert info.value.retry_after_s >= 1
@@ -173,14 +176,17 @@ async def test_deadline_expired_in_queue_is_not_computed() -> None:
     e.gate = threading.Event()
     b = await make(e, max_batch_size=1, max_delay_ms=1)
     running = asyncio.ensure_future(b.submit(req(0), 5))
-    await asyncio.sleep(0.05)
+    await wait_until_async(lambda: b.in_flight == 1, timeout=WAIT_S, what="the first request to be dispatched")
     start = time.monotonic()
     with pytest.raises(DeadlineExceeded):
         await b.submit(req(7), 0.1)
     assert time.monotonic() - start < 1.0  # answered at its deadline, not when the engine frees up
     e.gate.set()
     await running
-    await asyncio.sleep(0.05)
+    # Idle with nothing queued: had the expired request stayed in the queue, it would be computed by now.
+    await wait_until_async(
+        lambda: b.in_flight == 0 and b.queued_pairs == 0, timeout=WAIT_S, what="the batcher to be idle"
+    )
     assert all(7.0 not in batch for batch in e.batches)
     assert b.expired == 1
     assert b.queued_pairs == 0
@@ -192,12 +198,12 @@ async def test_cancelled_request_leaves_the_queue_and_is_never_computed() -> Non
     e.gate = threading.Event()
     b = await make(e, max_batch_size=1, max_delay_ms=1)
     running = asyncio.ensure_future(b.submit(req(0), 5))
-    await asyncio.sleep(0.05)
+    await wait_until_async(lambda: b.in_flight == 1, timeout=WAIT_S, what="the first request to be dispatched")
     doomed = asyncio.ensure_future(b.submit(req(5), 5))
     kept = asyncio.ensure_future(b.submit(req(6), 5))
-    await asyncio.sleep(0.02)
+    await wait_until_async(lambda: b.queued_pairs == 2, timeout=WAIT_S, what="two requests to be queued")
     doomed.cancel()  # what a client disconnect does
-    await asyncio.sleep(0.02)
+    await wait_until_async(lambda: b.cancelled == 1, timeout=WAIT_S, what="the cancelled request to leave the queue")
     assert b.queued_pairs == 1
     assert b.cancelled == 1
     e.gate.set()
@@ -210,7 +216,11 @@ async def test_stop_drains_queued_work_then_refuses() -> None:
     e = FakeEngine(delay_s=0.05)
     b = await make(e, max_batch_size=1, max_delay_ms=1)
     jobs = [asyncio.ensure_future(b.submit(req(i), 5)) for i in range(3)]
-    await asyncio.sleep(0.01)
+    await wait_until_async(
+        lambda: b.queued_requests + b.in_flight + len(e.batches) >= 3,
+        timeout=WAIT_S,
+        what="the three jobs to reach the batcher (queued, computing or computed)",
+    )
     await b.stop(drain_s=5)
     assert [j.result().outputs["y"][0, 0] for j in jobs] == [0, 2, 4]
     with pytest.raises(NotReady):
@@ -235,7 +245,9 @@ async def test_reservations_count_against_the_queue_bound_until_released() -> No
     with pytest.raises(QueueFull):
         await b.submit(req(1), 5)
     job = asyncio.ensure_future(b.submit(req(1, 2), 5, held))  # its room passes to the queued request
-    await asyncio.sleep(0.02)
+    await wait_until_async(
+        lambda: b.queued_pairs == 2 or b.in_flight == 1, timeout=WAIT_S, what="the request to reach the batcher"
+    )
     assert b.reserved_pairs == 0
     held.release()  # releasing twice is harmless
     assert b.reserved_pairs == 0
@@ -278,11 +290,9 @@ async def test_an_abandoned_call_that_returns_is_no_longer_counted() -> None:
         await b.submit(req(1.0), timeout_s=5)
     assert b.abandoned_calls == 1
     gate.set()
-    for _ in range(100):
-        if b.abandoned_calls == 0:
-            break
-        await asyncio.sleep(0.02)
-    assert b.abandoned_calls == 0
+    await wait_until_async(
+        lambda: b.abandoned_calls == 0, timeout=WAIT_S, what="the released abandoned call to stop being counted"
+    )
     await b.stop(1)
 
 
@@ -295,8 +305,7 @@ async def test_models_sharing_the_engine_take_turns_without_the_wait_counting_fo
     await a.start()
     await b.start()
     a_call = asyncio.ensure_future(a.submit(req(1.0), timeout_s=5))
-    await asyncio.sleep(0.05)  # A's call holds the only slot
-    assert slots.busy == 1
+    await wait_until_async(lambda: slots.busy == 1, timeout=WAIT_S, what="A's call to hold the only slot")
     answers = await asyncio.gather(*(b.submit(req(float(i)), timeout_s=5) for i in range(3)))
     assert [r.outputs["y"].tolist() for r in answers] == [[[0.0]], [[2.0]], [[4.0]]]
     assert sorted(x for batch in b_engine.batches for x in batch) == [0.0, 1.0, 2.0]
@@ -330,10 +339,7 @@ async def test_a_hung_call_gives_its_shared_slot_back_when_the_watchdog_abandons
         await b.submit(req(1.0), timeout_s=5)
     assert slots.busy == 0
     hang.set()
-    for _ in range(100):
-        if b.abandoned_calls == 0:
-            break
-        await asyncio.sleep(0.02)
+    await wait_until_async(lambda: b.abandoned_calls == 0, timeout=WAIT_S, what="the hung call to return")
     assert slots.busy == 0  # given back once, not again when the thread returned
     await b.stop()
 
@@ -359,11 +365,8 @@ async def test_refuse_if_full_refuses_before_any_body_is_read() -> None:
 
 
 # -- the realtime lane ----------------------------------------------------------------------------
-async def _until(predicate: object, timeout_s: float = 5.0) -> None:
-    end = time.monotonic() + timeout_s
-    while not predicate():  # type: ignore[operator]
-        assert time.monotonic() < end, "condition not reached"
-        await asyncio.sleep(0.005)
+async def _until(predicate: Callable[[], bool], what: str) -> None:
+    await wait_until_async(predicate, timeout=WAIT_S, what=what)
 
 
 async def test_a_realtime_request_goes_into_the_next_batch_ahead_of_queued_bulk_pairs() -> None:
@@ -371,11 +374,11 @@ async def test_a_realtime_request_goes_into_the_next_batch_ahead_of_queued_bulk_
     e.gate = threading.Event()  # the engine holds the first batch until the queue is set up
     b = await make(e, max_batch_size=2, max_delay_ms=0, max_queue_pairs=16, bulk_pairs_under_realtime=2)
     first = asyncio.ensure_future(b.submit(req(0.0), 5))
-    await _until(lambda: b.in_flight == 1)
+    await _until(lambda: b.in_flight == 1, "the first request to be dispatched")
     bulk = [asyncio.ensure_future(b.submit(req(float(i), float(i)), 5)) for i in (1, 2, 3)]
-    await _until(lambda: b.queued_pairs == 6)
+    await _until(lambda: b.queued_pairs == 6, "three bulk requests to be queued")
     realtime = asyncio.ensure_future(b.submit(req(9.0), 5, priority="realtime"))
-    await _until(lambda: b.queued_pairs == 7)
+    await _until(lambda: b.queued_pairs == 7, "the realtime request to be queued")
     e.gate.set()
     await asyncio.gather(first, realtime, *bulk)
     # The realtime pair went into the batch after the one in progress; it took one bulk pair's room,
@@ -433,11 +436,11 @@ async def test_a_split_request_whose_caller_leaves_is_not_computed_further() -> 
     await await_rt
     e.gate.clear()
     job = asyncio.ensure_future(b.submit(req(1.0, 2.0, 3.0), 5))
-    await _until(lambda: b.in_flight == 1 and b.queued_pairs == 2)  # its first row is computing
+    await _until(lambda: b.in_flight == 1 and b.queued_pairs == 2, "its first row to be computing")
     job.cancel()
-    await _until(lambda: b.queued_pairs == 0)
+    await _until(lambda: b.queued_pairs == 0, "its rest to leave the queue")
     e.gate.set()
-    await _until(lambda: b.in_flight == 0)
+    await _until(lambda: b.in_flight == 0, "the batcher to be idle")
     assert b.cancelled == 1
     assert e.batches[1:] == [[1.0]]
     await b.stop()

@@ -180,7 +180,7 @@ class SleepingEngine:
     def infer(self, _inputs: dict[str, Any]) -> dict[str, Any]:
         import time
 
-        time.sleep(0.05)
+        time.sleep(0.05)  # simulates an engine call of 50 ms
         return {}
 
 

@@ -37,7 +37,7 @@ def answers() -> Answers[Frame, dict[str, Any]]:
 
 async def settle() -> None:
     for _ in range(5):
-        await asyncio.sleep(0)
+        await asyncio.sleep(0)  # paces the event loop: a turn for the ready tasks, no clock, sure on any CPU
 
 
 def test_frames_are_charged_until_answered_and_a_frame_that_does_not_fit_is_dropped() -> None:

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +15,7 @@ import pytest
 from service.errors import UnknownReference
 from service.gallery import FileStore, Gallery, ReferenceConflict
 from service.gallery.search import Snapshot, apply_change, empty_references
+from tests.helpers import wait_until
 from vitapes_bundle.bundle import References
 
 
@@ -114,12 +115,18 @@ def test_kill_9_during_writes_leaves_a_loadable_gallery(tmp_path: Path) -> None:
     assert proc.stdout is not None
     assert proc.stdout.readline().strip() == b"ready"
     store = tmp_path / "m" / "references.npz"
-    deadline = time.monotonic() + 30
-    while not store.exists() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    time.sleep(0.4)  # now it is in the middle of (large) rewrites
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(10)
+
+    def rewriting_large() -> bool:
+        # The padded store (20 001 rows of 256 bytes) is written, and a rewrite's temporary file is open.
+        with contextlib.suppress(FileNotFoundError):  # before the first write, or renamed meanwhile
+            return store.stat().st_size > 20_000 * 64 * 4 and any(store.parent.glob(".references.npz.*.tmp"))
+        return False
+
+    try:
+        wait_until(rewriting_large, timeout=60, what="the writer inside a large rewrite", interval=0.005)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
     refs = References(np.eye(1, 64, dtype=np.float32), np.array(["seed"]), np.array(["S"]))
     g = Gallery(refs, FileStore(tmp_path, "m", 64))  # loads whatever the last complete write left
     assert len(g) >= 2  # a torn write would have left an unreadable store and only the seed

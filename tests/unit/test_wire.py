@@ -10,6 +10,7 @@ from collections.abc import Awaitable, Callable
 import pytest
 
 from bench.wire import Pool, WireError, request_bytes
+from tests.helpers import wait_until_async
 
 Handler = Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]]
 
@@ -65,6 +66,7 @@ def test_keeps_the_connection_alive_and_parses_the_answer() -> None:
 
 def test_a_kept_alive_connection_closed_by_the_server_is_retried_once_on_a_fresh_one() -> None:
     served = []
+    closed = asyncio.Event()
 
     async def handler(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         await _read_request(reader)
@@ -72,11 +74,13 @@ def test_a_kept_alive_connection_closed_by_the_server_is_retried_once_on_a_fresh
         writer.write(_answer(200, b"{}"))
         await writer.drain()
         writer.close()  # an idle keep-alive timeout, without telling the client
+        await writer.wait_closed()
+        closed.set()
 
     async def check(url: str) -> None:
         pool = Pool(url)
         assert (await pool.send(pool.predict_request(b"a"))).status == 200
-        await asyncio.sleep(0.05)
+        await wait_until_async(closed.is_set, timeout=30, what="the server to close the kept-alive connection")
         assert (await pool.send(pool.predict_request(b"b"))).status == 200
         pool.close()
 
@@ -138,7 +142,7 @@ def test_a_chunked_answer_is_read_whole_and_the_next_answer_where_it_starts() ->
         for i in range(0, len(answer), 7):
             writer.write(answer[i : i + 7])  # split across reads, inside sizes and CRLFs too
             await writer.drain()
-            await asyncio.sleep(0)
+            await asyncio.sleep(0)  # paces the writes: each piece is read on its own
         await _read_request(reader)
         writer.write(_answer(200, b'{"second": true}'))
         await writer.drain()
