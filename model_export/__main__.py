@@ -14,6 +14,7 @@ import sys
 from model_export.cli.typed import PROG, CliConfigError, add_verb, run_verb
 from model_export.cli.verbs import VERBS
 from model_export.config import ConfigError
+from model_export.data.pairs import DataError
 
 
 def parser() -> argparse.ArgumentParser:
@@ -30,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     args = root.parse_args(argv)
     try:
         return run_verb(args)
-    except (CliConfigError, ConfigError) as exc:  # a wrong key or type, or a model the config cannot build
+    except (CliConfigError, ConfigError, DataError) as exc:  # a wrong key or type, a model it cannot build, no data
         root.exit(2, f"{PROG} {args.verb_name}: {exc}\n")
 
 

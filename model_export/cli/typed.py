@@ -13,6 +13,7 @@ import argparse
 import json
 import subprocess
 import sys
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,9 +58,14 @@ def add_verb(sub: argparse._SubParsersAction, verb: Verb) -> None:  # type: igno
         cli_parse_none_str="null",
         cli_avoid_json=True,
     )
-    for name in verb.config.model_fields:
+    for name, field in verb.config.model_fields.items():
         if len(name) == 1:  # pydantic-settings writes `-n`; the verbs have always taken `--n`
             parser.add_argument(f"--{name}", dest=name, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+        if set(typing.get_args(field.annotation)) == {bool, type(None)}:  # `--x true|false|null`, and `--no-x`
+            flag = f"--no-{name.replace('_', '-')}"
+            parser.add_argument(
+                flag, dest=name, action="store_const", const="false", default=argparse.SUPPRESS, help=f"{name}: false"
+            )
     parser.set_defaults(verb=verb, flag_source=source)
 
 

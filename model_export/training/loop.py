@@ -31,6 +31,7 @@ from model_export.training.augment import Draws, augment_pair
 from model_export.training.batches import PairBatches, twin_pairs
 from model_export.training.checkpoints import load_checkpoint, resume, save_checkpoint, transfer_encoder
 from model_export.training.distill import Teacher, distillation_loss, embedding_loss, load_teacher
+from model_export.training.evaluation import top1_by_head
 from model_export.training.inputs import background_estimate, specs_for, with_tactile_reference
 from model_export.training.options import TrainConfig
 from model_export.training.provenance import provenance
@@ -95,7 +96,7 @@ class TrainingRun:
         self.ranks, self.device = distributed.start(opts.device, opts.batch_size)
         torch.set_num_threads(opts.threads)
         torch.manual_seed(opts.seed)  # the same initial weights in every process
-        self.cfg, self.opts = cfg, opts
+        self.cfg, self.opts = cfg, opts.with_(bf16=opts.uses_bf16())  # the config says what ran
 
     def setup(self) -> None:
         from model_export import mae
@@ -108,7 +109,10 @@ class TrainingRun:
             specs, reference = with_tactile_reference(specs, data, opts, write=self.ranks.main)
         self.cfg = cfg = fit_to_data(self.cfg, data)
         self.opts = opts = resolve_tied_geometry(opts)
-        self.tactile_spec = specs[1]
+        self.tactile_spec, self.specs = specs[1], specs
+        self.eval_set = (
+            load_set(opts.eval_data, "test", specs[0].size, opts.tactile_sensors) if opts.eval_data else None
+        )
         self.batches = PairBatches(
             data.visual_or_blank(), data.tactile, data.labels, specs, opts.batch_size, opts.seed, rows=rows
         )
@@ -175,6 +179,10 @@ class TrainingRun:
     def save(self, path: Path, step: int, elapsed: float, with_optimizer: bool = True) -> None:
         if self.ranks.main:
             meta = {**self.meta, "step": step, "elapsed_s": elapsed, "loss": self.last_loss}
+            if self.eval_set is not None and path.name == "last":  # the final save is the same weights
+                meta["eval"] = top1_by_head(self.model, self.eval_set, self.specs, self.device)
+                self.scalars.write(step, meta["eval"], group="eval")
+                logger.info("step %d eval %s", step, " ".join(f"{k} {v:.3f}" for k, v in meta["eval"].items()))
             save_checkpoint(path, self.model, meta, self.optimizer if with_optimizer else None)
 
     def train(self) -> Path:

@@ -16,6 +16,8 @@ from pydantic_settings import CliSuppress
 from model_export.config import Modalities, PEKind, StemKind, ViTaPEsConfig, preset
 
 Mode = Literal["supervised", "mae", "linear_probe"]
+# Where oneDNN runs bf16 matrix products natively; elsewhere autocast converts and loses.
+BF16_FLAGS = {"avx512_bf16", "amx_bf16"}
 
 # The architecture fields a run may override on its preset (None: the preset's own value).
 ARCHITECTURE_FIELDS = (
@@ -83,7 +85,11 @@ class TrainConfig(BaseModel):
     weight_decay: float = 0.1
     warmup_steps: int = Field(100, ge=0)
     seed: int = 0
-    bf16: bool = Field(True, description="bf16 autocast (--no-bf16: fp32)")
+    bf16: bool | None = Field(
+        None,
+        description="bf16 autocast: true, false (--no-bf16: fp32) or null: on CUDA and on a CPU with AVX512_BF16 or "
+        "AMX-BF16, fp32 on other CPUs, where bf16 measured slower (models/SCALING.md)",
+    )
     threads: int = Field(2, ge=1, description="torch's CPU threads per process")
     max_minutes: float = Field(0.0, ge=0, description="stop (and save) after this long; 0: no limit")
     save_every: int = Field(200, ge=1, description="steps between resumable checkpoints")
@@ -93,6 +99,11 @@ class TrainConfig(BaseModel):
         "batches are still prepared and augmented on the CPU",
     )
     progress: bool = Field(True, description="a progress bar on the terminal")
+    eval_data: Path | None = Field(
+        None,
+        description="a data set whose test split is evaluated at each save (top-1 per head, in the log and "
+        "TensorBoard); the same sensor as data",
+    )
     log_dir: Path | None = Field(
         None, description="TensorBoard scalars (loss per head, lr, gradient norm, steps/s); default: out/tensorboard"
     )
@@ -181,6 +192,21 @@ class TrainConfig(BaseModel):
         overrides = {k: v for k in ARCHITECTURE_FIELDS if (v := getattr(self, k)) is not None}
         return preset(self.preset, **overrides)
 
+    def uses_bf16(self) -> bool:
+        """`bf16` as the run takes it: null follows the device and the CPU."""
+        if self.bf16 is not None:
+            return self.bf16
+        return self.device.startswith("cuda") or bool(cpu_flags() & BF16_FLAGS)
+
     def with_(self, **changes: Any) -> TrainConfig:
         """A copy with `changes`, validated like the original."""
         return TrainConfig.model_validate({**self.model_dump(), **changes})
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags as /proc/cpuinfo lists them (empty where there is none)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    return next((set(line.split(":", 1)[1].split()) for line in text.splitlines() if line.startswith("flags")), set())

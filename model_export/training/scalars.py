@@ -25,11 +25,11 @@ class ScalarLog:
             return
         self.writer = SummaryWriter(str(log_dir), purge_step=start_step or None)
 
-    def write(self, step: int, scalars: dict[str, float]) -> None:
+    def write(self, step: int, scalars: dict[str, float], group: str = "train") -> None:
         if self.writer is None:
             return
         for name, value in scalars.items():
-            self.writer.add_scalar(f"train/{name}", value, step)
+            self.writer.add_scalar(f"{group}/{name}", value, step)
 
     def close(self) -> None:
         if self.writer is not None:

@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from bench.gpu_session import plan_steps
+from bench.gpu_training import plan_steps
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = ["environment", "timing", "data", "probe", "moderate_s2", "balanced_s0", "balanced_s1"]

@@ -84,10 +84,11 @@ def test_a_failing_parity_check_leaves_no_bundle_and_says_by_how_much(
 ) -> None:
     import model_export.export
 
-    _, work, _ = shipped
+    shipped_out, work, _ = shipped
     monkeypatch.setattr(model_export.export, "PARITY_TOLERANCE", -1.0)  # any difference fails
     out = work / "models" / "never"
-    argv = ["ship", "--config", str(work / "run.yaml"), "--eval-data", str(work), "--out", str(out)]
+    eval_data = json.loads((shipped_out / "manifest.json").read_text())["training"]["data"]
+    argv = ["ship", "--config", str(work / "run.yaml"), "--eval-data", eval_data, "--out", str(out)]
     argv += ["--run-dir", str(work / "runs" / "tiny-shipped"), "--quantize", "none"]
     assert main(argv) == 1
     err = capsys.readouterr().err
@@ -95,3 +96,15 @@ def test_a_failing_parity_check_leaves_no_bundle_and_says_by_how_much(
     assert "embedding" in err
     assert not out.exists()
     assert not list(out.parent.glob(".never*"))
+
+
+def test_eval_data_that_is_no_data_set_exits_2_naming_it(
+    tmp_path: Path, synth_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["ship", "--data", str(synth_dir), "--eval-data", str(tmp_path), "--out", str(tmp_path / "b")]
+    with pytest.raises(SystemExit) as exit_:
+        main([*argv, "--preset", "tiny", "--img-size", "32", "--steps", "1", "--run-dir", str(tmp_path / "r")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path}: no known layout" in err
+    assert "Traceback" not in err

@@ -28,8 +28,8 @@ RUN = {
 }
 
 
-def train(config: Path, out: Path, processes: int, steps: int) -> subprocess.CompletedProcess[str]:
-    verb = ["-m", "model_export", "train", "--config", str(config), "--out", str(out), "--steps", str(steps)]
+def train(config: Path, out: Path, processes: int, steps: int, *more: str) -> subprocess.CompletedProcess[str]:
+    verb = ["-m", "model_export", "train", "--config", str(config), "--out", str(out), "--steps", str(steps), *more]
     launcher = ["-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={processes}"] if processes > 1 else []
     done = subprocess.run([sys.executable, *launcher, *verb], capture_output=True, text=True, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -80,11 +80,13 @@ def test_a_global_batch_that_does_not_divide_is_refused(run_config: Path, tmp_pa
     assert "batch_size 7 is the global batch: it must divide by the 2 processes" in done.stderr
 
 
-def test_a_run_writes_its_config_and_provenance_beside_its_checkpoints(run_config: Path, tmp_path: Path) -> None:
+def test_a_run_writes_its_config_and_provenance_beside_its_checkpoints(
+    run_config: Path, synth_dir: Path, tmp_path: Path
+) -> None:
     from model_export.training.options import TrainConfig
 
     run = tmp_path / "run"
-    train(run_config, run, 1, 2)
+    train(run_config, run, 1, 2, "--eval-data", str(synth_dir))
     resolved = TrainConfig.model_validate(yaml.safe_load((run / "config.yaml").read_text()))
     assert resolved.steps == 2
     assert resolved.out == run
@@ -97,6 +99,9 @@ def test_a_run_writes_its_config_and_provenance_beside_its_checkpoints(run_confi
         assert {"onnx", "onnxruntime", "python"} <= provenance["versions"].keys()
         assert provenance["commit"] is None or len(provenance["commit"]) == 40
         assert list((run / "tensorboard").glob("events.out.tfevents.*"))  # the scalars
+    evaluated = json.loads((run / "last.json").read_text())["eval"]  # top-1 at the save, per head
+    assert set(evaluated) == {"category_top1", "hardness_top1", "texture_top1"}
+    assert all(0.0 <= v <= 1.0 for v in evaluated.values())
 
 
 def test_the_data_fingerprint_changes_with_the_split(tmp_path: Path) -> None:
