@@ -58,15 +58,22 @@ def add_verb(sub: argparse._SubParsersAction, verb: Verb) -> None:  # type: igno
         cli_parse_none_str="null",
         cli_avoid_json=True,
     )
-    for name, field in verb.config.model_fields.items():
-        if len(name) == 1:  # pydantic-settings writes `-n`; the verbs have always taken `--n`
+    add_old_spellings(parser, verb.config)
+    parser.set_defaults(verb=verb, flag_source=source)
+
+
+def add_old_spellings(parser: argparse.ArgumentParser, model: type[BaseModel]) -> None:
+    """The flags the verbs took before they were generated, where pydantic-settings spells them
+    otherwise: `--n` for a one-letter field (it writes `-n`), and `--no-x` for an optional switch
+    (it writes `--x true|false|null`)."""
+    for name, field in model.model_fields.items():
+        if len(name) == 1:
             parser.add_argument(f"--{name}", dest=name, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-        if set(typing.get_args(field.annotation)) == {bool, type(None)}:  # `--x true|false|null`, and `--no-x`
+        if set(typing.get_args(field.annotation)) == {bool, type(None)}:
             flag = f"--no-{name.replace('_', '-')}"
             parser.add_argument(
                 flag, dest=name, action="store_const", const="false", default=argparse.SUPPRESS, help=f"{name}: false"
             )
-    parser.set_defaults(verb=verb, flag_source=source)
 
 
 def run_verb(args: argparse.Namespace) -> int:
