@@ -6,7 +6,7 @@ import contextlib
 import os
 from collections.abc import AsyncIterable, AsyncIterator, Iterable, Sequence
 from types import TracebackType
-from typing import Any, Self, TypeVar
+from typing import TYPE_CHECKING, Any, Self, TypeVar
 
 import httpx
 
@@ -17,6 +17,9 @@ from service.client.embed_dataset import EmbedSummary, embed_dataset
 from service.client.stream import async_stream, stream_url
 from service.client.values import DEFAULT_URL, Frame, Image, Pair, Reference, StreamAnswer
 from service.protocol.answers import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
+
+if TYPE_CHECKING:
+    from service.client.recordings.run import RecordingSummary
 
 T = TypeVar("T")
 
@@ -172,5 +175,38 @@ class AsyncVitapesClient:
             concurrency=concurrency,
             pairs_per_request=pairs_per_request,
             sensor=sensor,
+            progress=progress,
+        )
+
+    async def predict_recording(
+        self,
+        recording: str | os.PathLike[str],
+        out: str | os.PathLike[str],
+        *,
+        camera: str,
+        tactile: str,
+        slop_ms: float = 50.0,
+        limit: int | None = None,
+        sensor: str | None = None,
+        with_inputs: bool = False,
+        concurrency: int | None = None,
+        pairs_per_request: int | None = None,
+        progress: bool = False,
+    ) -> RecordingSummary:
+        """VitapesClient.predict_recording, awaitable."""
+        from service.client.recordings.run import predict_recording  # rosbags and mcap: the recordings extra
+
+        return await predict_recording(
+            self,
+            recording,
+            out,
+            camera=camera,
+            tactile=tactile,
+            slop_ms=slop_ms,
+            limit=limit,
+            sensor=sensor,
+            with_inputs=with_inputs,
+            concurrency=concurrency,
+            pairs_per_request=pairs_per_request,
             progress=progress,
         )

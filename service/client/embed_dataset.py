@@ -26,19 +26,16 @@ from __future__ import annotations
 
 import asyncio
 import os
-import sys
 import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any
 
-import httpx
-
-from service.client.calls import headers
+from service.client.bulk import Plan, Progress, plan_for, plan_requests, retrying, unknown_sensor
 from service.client.dataset import Dataset, DatasetPair, LayoutError, read_dataset
 from service.client.embed_store import EmbedDatasetError, MissingDependency, PartStore, Row, pyarrow_modules
-from service.client.values import Pair, Reference, VitapesError
+from service.client.values import Pair, Reference
 
 if TYPE_CHECKING:
     from service.client.async_client import AsyncVitapesClient
@@ -57,52 +54,6 @@ __all__ = [
     "plan_requests",
     "read_dataset",
 ]
-
-T = TypeVar("T")
-IN_FLIGHT_PER_WORKER = 2  # requests in flight per engine worker: one computed, one decoded and queued behind it
-RETRY_STATUSES = (503, 504)  # a full queue, a busy server, a deadline passed in the queue: worth another try
-MAX_ATTEMPTS = 6
-
-
-# -- how hard to push the server ------------------------------------------------------------------
-@dataclass(frozen=True)
-class Plan:
-    pairs_per_request: int
-    concurrency: int  # requests in flight
-
-
-def plan_requests(
-    engine: Mapping[str, Any],
-    max_pairs: int | None,
-    concurrency: int | None = None,
-    pairs_per_request: int | None = None,
-) -> Plan:
-    """From the server's batcher (`engine` of GET /stats: max_batch_size, workers, max_queue_pairs)
-    and its pairs-per-request limit (`max_pairs`): requests of a full batch (a request's pairs
-    stay together, so one fills an engine call), IN_FLIGHT_PER_WORKER per engine worker in flight
-    (while a batch is computed the next is already decoded and queued, so the engine never waits
-    for the network), no more than the queue holds (beyond it: 503 queue_full). Given values win."""
-    batch = pairs_per_request or min(int(engine.get("max_batch_size", 8)), max_pairs or 1 << 30)
-    if concurrency is None:
-        concurrency = IN_FLIGHT_PER_WORKER * int(engine.get("workers", 1))
-        queue = engine.get("max_queue_pairs")
-        concurrency = max(1, min(concurrency, int(queue) // batch)) if queue else concurrency
-    return Plan(batch, concurrency)
-
-
-async def _plan(client: AsyncVitapesClient, model: str, concurrency: int | None, batch: int | None) -> Plan:
-    stats = await client.stats()
-    engine = stats.get("models", {}).get(model, stats).get("engine", {})
-    return plan_requests(engine, await _max_pairs(client), concurrency, batch)
-
-
-async def _max_pairs(client: AsyncVitapesClient) -> int | None:
-    """VITAPES_MAX_PAIRS_PER_REQUEST of the server, which its openapi.json gives as `maxItems`."""
-    try:
-        spec = (await client.http.get("/openapi.json", headers=headers(client.api_key, None))).json()
-        return int(spec["components"]["schemas"]["PredictRequest"]["properties"]["pairs"]["maxItems"])
-    except (httpx.HTTPError, ValueError, KeyError, TypeError):
-        return None  # then the max batch size, which it never exceeds
 
 
 # -- the run ----------------------------------------------------------------------------------------
@@ -149,7 +100,7 @@ async def embed_dataset(
     if "category" not in heads:
         raise EmbedDatasetError(f"{info['name']} has no category head (its heads: {', '.join(heads)})")
     model = (str(info["name"]), str(info["version"]))
-    plan = await _plan(client, model[0], concurrency, pairs_per_request)
+    plan = await plan_for(client, model[0], concurrency, pairs_per_request)
     sensor = _sensor_for(info, dataset, sensor)
     store = PartStore(Path(out), model)
     done = store.ids()
@@ -173,12 +124,8 @@ def _sensor_for(info: Mapping[str, Any], dataset: Dataset, sensor: str | None) -
     if not info.get("preprocess", {}).get("tactile_reference"):
         return None
     name = sensor or dataset.sensor
-    known = info.get("sensors", [])
-    if name is not None and name not in known:
-        raise EmbedDatasetError(
-            f"the pairs are of sensor {name!r}, whose no-contact frame the server lacks (it has: "
-            f"{', '.join(known)}); put {name}.png in VITAPES_SENSOR_FRAMES, or pass --sensor"
-        )
+    if (why := unknown_sensor(info, name)) is not None:
+        raise EmbedDatasetError(why)
     return name
 
 
@@ -195,7 +142,7 @@ async def _embed(
 
     async def one(chunk: list[DatasetPair]) -> None:
         pairs = [Pair(p.visual, p.tactile, sensor=sensor) for p in chunk]
-        answer = await _retrying(
+        answer = await retrying(
             lambda: client.predict_pairs(pairs, top_k=1, matches=0, include_embedding=True, timeout_ms=None)
         )
         if (answer.model.name, answer.model.version) != model:
@@ -234,7 +181,7 @@ async def _register(
 
     async def one(chunk: list[DatasetPair]) -> None:
         items = [Reference(p.id, p.label, p.visual, p.tactile, sensor=sensor) for p in chunk]
-        await _retrying(lambda: client.add_references(items))
+        await retrying(lambda: client.add_references(items))
         bar.advance(len(chunk))
 
     try:
@@ -265,47 +212,3 @@ async def _in_flight(
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
-
-
-async def _retrying(send: Callable[[], Awaitable[T]]) -> T:
-    """`send()`, again after a 503 or 504 (after Retry-After, else a growing pause)."""
-    for attempt in range(1, MAX_ATTEMPTS):
-        try:
-            return await send()
-        except VitapesError as err:
-            if err.status not in RETRY_STATUSES:
-                raise
-            await asyncio.sleep(err.retry_after_s or min(attempt, 5))
-    return await send()
-
-
-class Progress:
-    """tqdm's bar on stderr when tqdm is installed, else a line rewritten at most once a second."""
-
-    def __init__(self, total: int, desc: str, enabled: bool) -> None:
-        self.total, self.desc, self.enabled, self.done = total, desc, enabled and total > 0, 0
-        self.start = self.shown = time.perf_counter()
-        self.bar: Any = None
-        if self.enabled:
-            try:
-                from tqdm import tqdm
-
-                self.bar = tqdm(total=total, desc=desc, unit="pair", file=sys.stderr)
-            except ImportError:
-                pass
-
-    def advance(self, n: int) -> None:
-        self.done += n
-        if self.bar is not None:
-            self.bar.update(n)
-        elif self.enabled and (time.perf_counter() - self.shown >= 1 or self.done == self.total):
-            self.shown = time.perf_counter()
-            rate = self.done / max(self.shown - self.start, 1e-9)
-            sys.stderr.write(f"\r{self.desc}: {self.done}/{self.total} pairs, {rate:.1f} pairs/s ")
-            sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-        elif self.enabled:
-            sys.stderr.write("\n")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import os
-from collections.abc import Iterable, Iterator, Sequence
-from typing import Any, Self, TypeVar
+from collections.abc import Awaitable, Callable, Iterable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Self, TypeVar
 
 import httpx
 
@@ -13,10 +13,13 @@ from service.client import calls
 from service.client.async_client import AsyncVitapesClient
 from service.client.bodies import one_pair
 from service.client.calls import Call
-from service.client.embed_dataset import EmbedSummary, embed_dataset
+from service.client.embed_dataset import EmbedSummary
 from service.client.stream import blocking_stream, stream_url
 from service.client.values import DEFAULT_URL, Frame, Image, Pair, Reference, StreamAnswer
 from service.protocol.answers import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
+
+if TYPE_CHECKING:
+    from service.client.recordings.run import RecordingSummary
 
 T = TypeVar("T")
 
@@ -181,28 +184,69 @@ class VitapesClient:
         the server's max batch size, two per engine worker in flight unless given
         (service.client.embed_dataset). Runs its own event loop: from async code, use
         AsyncVitapesClient.embed_dataset."""
-        return _embed_blocking(
+        return _blocking(
             self.http,
             self.api_key,
-            data=data,
-            out=out,
-            limit=limit,
-            register=register,
-            concurrency=concurrency,
-            pairs_per_request=pairs_per_request,
-            sensor=sensor,
-            progress=progress,
+            lambda client: client.embed_dataset(
+                data,
+                out,
+                limit=limit,
+                register=register,
+                concurrency=concurrency,
+                pairs_per_request=pairs_per_request,
+                sensor=sensor,
+                progress=progress,
+            ),
+        )
+
+    def predict_recording(
+        self,
+        recording: str | os.PathLike[str],
+        out: str | os.PathLike[str],
+        *,
+        camera: str,
+        tactile: str,
+        slop_ms: float = 50.0,
+        limit: int | None = None,
+        sensor: str | None = None,
+        with_inputs: bool = False,
+        concurrency: int | None = None,
+        pairs_per_request: int | None = None,
+        progress: bool = False,
+    ) -> RecordingSummary:
+        """Predict every tactile frame of `recording` (a ROS 1 .bag, a ROS 2 bag folder or an .mcap
+        file) with the `camera` frame nearest by header stamp within `slop_ms`, into `out` (.parquet
+        rows or .mcap topics; `with_inputs`: the two topics copied into the .mcap), going on after the
+        last answer `out` holds; at most `limit` more pairs (service.client.recordings). Needs the
+        recordings extra (rosbags, mcap, mcap-ros2-support, pyarrow). Runs its own event loop: from
+        async code, use AsyncVitapesClient.predict_recording."""
+        return _blocking(
+            self.http,
+            self.api_key,
+            lambda client: client.predict_recording(
+                recording,
+                out,
+                camera=camera,
+                tactile=tactile,
+                slop_ms=slop_ms,
+                limit=limit,
+                sensor=sensor,
+                with_inputs=with_inputs,
+                concurrency=concurrency,
+                pairs_per_request=pairs_per_request,
+                progress=progress,
+            ),
         )
 
 
-def _embed_blocking(http: httpx.Client, api_key: str | None, **options: Any) -> EmbedSummary:
-    """`embed_dataset` from blocking code, on an event loop of its own: the run keeps many requests
-    in flight, which takes an AsyncVitapesClient, here with this client's settings (its URL,
-    `?model=` and timeout)."""
+def _blocking(http: httpx.Client, api_key: str | None, work: Callable[[AsyncVitapesClient], Awaitable[T]]) -> T:
+    """`work` from blocking code, on an event loop of its own: a bulk run keeps many requests in
+    flight, which takes an AsyncVitapesClient, here with this client's settings (its URL, `?model=`
+    and timeout)."""
 
-    async def run() -> EmbedSummary:
+    async def run() -> T:
         mirror = httpx.AsyncClient(base_url=http.base_url, params=http.params, timeout=http.timeout)
         async with AsyncVitapesClient(api_key=api_key, http=mirror) as client:
-            return await embed_dataset(client, **options)
+            return await work(client)
 
     return asyncio.run(run())

@@ -97,8 +97,16 @@ def test_the_client_distribution_agrees_with_the_project() -> None:
     server_deps = set(project["dependencies"])
     assert set(client["dependencies"]) <= server_deps, "client/pyproject.toml's ranges differ from pyproject.toml's"
     assert set(client["optional-dependencies"]["stream"]) <= server_deps
+    # predict-recording's libraries: the same extra in both, and in the dev environment the tests run in
+    recordings = project["optional-dependencies"]["recordings"]
+    assert client["optional-dependencies"]["recordings"] == recordings
+    assert set(recordings) <= set(project["optional-dependencies"]["dev"])
     assert client["scripts"] == {"vitapes-client": SCRIPTS["vitapes-client"]}
-    assert sorted(CLIENT["tool"]["setuptools"]["packages"]) == ["service.client", "service.protocol"]
+    assert sorted(CLIENT["tool"]["setuptools"]["packages"]) == [
+        "service.client",
+        "service.client.recordings",
+        "service.protocol",
+    ]
     assert (ROOT / "client" / "LICENSE").read_bytes() == (ROOT / "LICENSE").read_bytes()
 
 
@@ -130,11 +138,16 @@ def test_the_client_wheel_holds_the_client_and_the_answers_only(tmp_path: Path) 
     with zipfile.ZipFile(build_wheel("vitapes-client", tmp_path)) as wheel:
         modules = {n for n in wheel.namelist() if not n.startswith("vitapes_client-")}
         assert "service/client/__init__.py" in modules
+        assert "service/client/recordings/run.py" in modules  # predict-recording, its libraries in the extra
         assert all(n.startswith(("service/client/", "service/protocol/")) for n in modules), sorted(modules)
         metadata = _metadata(wheel, "vitapes_client")
         assert metadata["License-Expression"] == "MIT"
         assert sorted(metadata.get_all("Requires-Dist") or []) == [
             "httpx>=0.27",
+            'mcap-ros2-support>=0.5; extra == "recordings"',
+            'mcap>=1.2; extra == "recordings"',
+            'pyarrow>=15; extra == "recordings"',
             "pydantic>=2.7",
+            'rosbags>=0.10; extra == "recordings"',
             'websockets>=13; extra == "stream"',
-        ]
+        ]  # the recordings extra: predict-recording's libraries, none of them in the light install
