@@ -9,7 +9,7 @@ repository's examples/ pairs: camera frames as JPEG or PNG files (CompressedImag
 
     .venv/bin/python -m tests.support.recordings --kind ros2-mcap --tactile 2000 --out /tmp/long
 
-writes a long one (the memory figure of docs/api.md's predict-recording section)."""
+writes a long one (the memory figures of docs/recordings.md)."""
 
 from __future__ import annotations
 

@@ -58,6 +58,8 @@ def test_the_old_spellings_of_train_flags_still_read(capsys: pytest.CaptureFixtu
     assert config["mode"] == "linear_probe"
     assert config["tied_geometry"] is True
     assert printed(capsys, "synth", "--out", "s", "--n", "12")["n"] == 12  # a one-letter field keeps --n
+    # docker/container_test.sh's one pair, all of it in train.txt
+    assert printed(capsys, "synth", "--out", "s", "--n", "1", "--test-fraction", "0")["test_fraction"] == 0
 
 
 def test_a_wrong_key_in_a_config_file_exits_2_naming_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
