@@ -27,7 +27,9 @@ class SynthConfig(BaseModel):
         "material", description="material: Touch-and-Go pairs; grasp: a camera frame and two GelSight jaws per grasp"
     )
     contacts: int = Field(8, ge=1, description="touches (grasps) per object instance")
-    test_fraction: float = Field(0.2, ge=0, le=1, description="share of instances in test.txt (1: a set of queries only)")
+    test_fraction: float = Field(
+        0.2, ge=0, le=1, description="share of instances in test.txt (1: a set of queries only)"
+    )
     workers: int = Field(2, ge=1, description="processes")
     located_touch: bool = Field(
         False,
