@@ -11,7 +11,10 @@ taken in `--rounds` interleaved rounds, raw engine, then the HTTP levels, then t
 against the mean of the raw figures on either side, and the report gives the median over rounds
 (and every round, with how far its two raw figures are apart). During each saturation level the
 server's CPU time is read per thread group from /proc (bench.threadcpu: engine, decode, event loop,
-parse), which shows where the cores went when the service falls short of its engine.
+parse), and with /stats' `cpu_ms` the CPU milliseconds each pair cost by stage (parse, decode,
+resize, normalise, the engine, postprocess, the event loop), which show where the cores went when
+the service falls short of its engine. `--images` may be any folder of pairs: `python -m
+bench.frames` writes the example pairs at another size (640x480 frames, or the model's input).
 
     python -m bench.saturation --url http://127.0.0.1:8000 --bundle models/vitapes-tag-synth --rounds 3 \
         --out out/saturation
@@ -72,20 +75,57 @@ def _raw_engine(
 
 
 class ServerCpu(threading.Thread):
-    """Per-thread-group CPU of the server (found by its listening port) during a level."""
+    """Per-thread-group CPU of the server (found by its listening port) during a level, and the
+    CPU milliseconds each pair cost by stage (/stats' `cpu_ms` read before and after)."""
 
     def __init__(self, url: str, start_after_s: float, seconds: float) -> None:
         super().__init__(daemon=True)
+        self.url = url
         self.pid = threadcpu.listening_pid(int(urlparse(url).port or 80))
         self.start_after_s, self.seconds = start_after_s, seconds
         self.shares: dict[str, float] | None = None
+        self.per_pair_ms: dict[str, float] | None = None
         self.start()
 
     def run(self) -> None:
-        if self.pid is None:  # another user's process, or not Linux: the figure is left out
-            return
         threading.Event().wait(self.start_after_s)
-        self.shares = threadcpu.measure(self.pid, self.seconds)
+        before = _stage_reading(self.url)
+        if self.pid is None:  # another user's process, or not Linux: the thread shares are left out
+            threading.Event().wait(self.seconds)
+        else:
+            self.shares = threadcpu.measure(self.pid, self.seconds)
+        self.per_pair_ms = per_pair_ms(before, _stage_reading(self.url), self.shares, self.seconds)
+
+
+def _stage_reading(url: str) -> tuple[int, dict[str, float]]:
+    stats = httpx.get(f"{url}/stats", timeout=10).json()
+    return int(stats["totals"]["pairs"]), dict(stats.get("cpu_ms", {}))
+
+
+def per_pair_ms(
+    before: tuple[int, dict[str, float]],
+    after: tuple[int, dict[str, float]],
+    shares: dict[str, float] | None,
+    seconds: float,
+) -> dict[str, float] | None:
+    """CPU milliseconds per pair served between two readings: each timed stage (parse, decode,
+    resize, normalise, postprocess), and from the thread shares the engine (its group less the
+    postprocess, whose thread is unnamed and so counted there), the event loop (body reading,
+    HTTP, the answer) and the decoding threads' total (the stages plus the pool's own overhead)."""
+    pairs = after[0] - before[0]
+    if pairs <= 0:
+        return None
+    figures = {stage: round((after[1][stage] - before[1].get(stage, 0.0)) / pairs, 3) for stage in after[1]}
+    if shares is not None:
+
+        def group_ms(group: str) -> float:
+            return shares.get(group, 0.0) / 100 * seconds * 1000 / pairs
+
+        figures["engine"] = round(group_ms("engine") - figures.get("postprocess", 0.0), 3)
+        figures["event_loop"] = round(group_ms("event loop"), 3)
+        figures["decode_threads"] = round(group_ms("decode"), 3)
+        figures["parse_thread"] = round(group_ms("parse"), 3)
+    return figures
 
 
 def http_level(url: str, images: str, out: Path, extra: list[str]) -> dict[str, Any]:
@@ -102,6 +142,7 @@ def round_figures(
     c1: dict[str, Any],
     sat: dict[str, Any],
     cpu: dict[str, float] | None,
+    cpu_per_pair: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """One round: the HTTP levels against the mean of the raw engine measured just before and after."""
     before, after = raw_before["max_batch_pairs_per_s"], raw_after["max_batch_pairs_per_s"]
@@ -114,6 +155,7 @@ def round_figures(
         "saturation_p50_ms": sat["latency_ms"]["p50"],
         "saturation_p99_ms": sat["latency_ms"]["p99"],
         "server_cpu_core_percent": cpu,
+        "server_cpu_ms_per_pair": cpu_per_pair,
         "raw_batch1_ms": [round(raw_before["batch1_ms"], 2), round(raw_after["batch1_ms"], 2)],
         "service_c1_p50_ms": c1["latency_ms"]["p50"],
         "concurrency_1_gap_ms": round(c1["latency_ms"]["p50"] - raw_b1, 2),
@@ -122,6 +164,13 @@ def round_figures(
 
 def _median(rounds: list[dict[str, Any]], key: str) -> float:
     return round(float(np.median([r[key] for r in rounds])), 3)
+
+
+def _median_per_pair(rounds: list[dict[str, Any]]) -> dict[str, float]:
+    """Each stage's CPU ms per pair, the median over the rounds that measured it."""
+    readings = [r["server_cpu_ms_per_pair"] for r in rounds if r["server_cpu_ms_per_pair"]]
+    stages = {stage for reading in readings for stage in reading}
+    return {s: round(float(np.median([r[s] for r in readings if s in r])), 3) for s in sorted(stages)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -165,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         cpu.join()
         raws.append(raw())
-        rounds.append(round_figures(raws[-2], raws[-1], c1, sat, cpu.shares))
+        rounds.append(round_figures(raws[-2], raws[-1], c1, sat, cpu.shares, cpu.per_pair_ms))
     sat_rate = float(np.median([r["service_pairs_per_s"] for r in rounds]))
     overload_rate = 4 * sat_rate  # one pair per request
     over = http_level(
@@ -184,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         "rounds": rounds,
         "saturation_ratio_median": _median(rounds, "saturation_ratio"),
         "concurrency_1_gap_ms_median": _median(rounds, "concurrency_1_gap_ms"),
+        "server_cpu_ms_per_pair_median": _median_per_pair(rounds),
         "overload": {
             "offered_requests_per_s": round(overload_rate, 2),
             "accepted_p99_ms": over["latency_ms"]["p99"],

@@ -18,6 +18,7 @@ from vitapes_bundle.errors import (
     BundleError,
     DomainError,
     ImageTooLarge,
+    NotPrepared,
     UnknownSensor,
     UnsupportedImage,
 )
@@ -41,6 +42,7 @@ __all__ = [
     "InvalidRequest",
     "LoadFailed",
     "NoSensorFrame",
+    "NotPrepared",
     "NotReady",
     "PayloadTooLarge",
     "QueueFull",
@@ -222,6 +224,7 @@ ANSWERS: dict[type[DomainError], ErrorAnswer] = {
     PayloadTooLarge: ErrorAnswer(413, "RESOURCE_EXHAUSTED"),
     UnsupportedMediaType: ErrorAnswer(415, "INVALID_ARGUMENT"),
     InvalidRequest: ErrorAnswer(422, "INVALID_ARGUMENT"),
+    NotPrepared: ErrorAnswer(422, "INVALID_ARGUMENT"),
     Unauthorized: ErrorAnswer(401, "UNAUTHENTICATED"),
     Forbidden: ErrorAnswer(403, "PERMISSION_DENIED"),
     UnknownReference: ErrorAnswer(404, "NOT_FOUND"),

@@ -27,6 +27,13 @@ class ImageTooLarge(DomainError):
     code = "image_too_large"
 
 
+class NotPrepared(DomainError):
+    """A frame sent as prepared (`"prepared": true`) is not what a preparing client sends: an
+    8-bit PNG at the model's input size (vitapes_bundle/preprocess.py's check_prepared)."""
+
+    code = "not_prepared"
+
+
 class UnknownSensor(DomainError):
     """A request names a tactile sensor the model holds no no-contact frame for."""
 

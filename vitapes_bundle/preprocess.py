@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from vitapes_bundle.errors import BadImage, ImageTooLarge, UnsupportedImage
+from vitapes_bundle.errors import BadImage, ImageTooLarge, NotPrepared, UnsupportedImage
 
 
 @dataclass(frozen=True)
@@ -217,6 +217,35 @@ def normalise(img: np.ndarray, spec: InputSpec) -> np.ndarray:
     """(H, W, 3) uint8 RGB -> (3, H, W) float32: x / 255, then (x - mean) / std per channel."""
     out: np.ndarray = normalise_batch(img[None], spec)[0]
     return out
+
+
+def check_prepared(data: bytes, spec: InputSpec) -> None:
+    """NotPrepared unless `data` is what a client that prepares its frames sends: an 8-bit PNG at
+    `spec.size`, made by `prepare_png`. Read from the header alone, before anything is decoded."""
+    fmt = sniff_format(data)
+    want = f"{spec.size[0]}x{spec.size[1]} (height x width) 8-bit PNG, the model's input size (GET /model: inputs)"
+    if fmt != "png":
+        raise NotPrepared(f"a prepared frame is a {want}; this one is {fmt.upper()}")
+    width, height = declared_size(data, fmt)
+    depth = data[24]  # IHDR: the signature (8), length and type (8), width and height (8), bit depth
+    if (height, width) != spec.size or depth != 8:
+        raise NotPrepared(f"a prepared frame is a {want}; this one is {height}x{width} {depth}-bit")
+
+
+# zlib level 1 with the Sub filter: quick to write, and quick for the server to read back (the
+# filter a decoder undoes cheapest after none; bench.decode's --prepared row measures it).
+_PREPARED_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+
+
+def prepare_png(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> bytes:
+    """Encoded bytes -> the PNG a preparing client sends: decoded and resized as `spec` declares
+    (`load_rgb`, the server's own code), at the model's input size. Lossless, so the server computes
+    on exactly the pixels it would have made itself, without decoding the full frame or resizing."""
+    bgr = cv2.cvtColor(load_rgb(data, spec, limits), cv2.COLOR_RGB2BGR)
+    ok, png = cv2.imencode(".png", bgr, _PREPARED_PNG)
+    if not ok:
+        raise BadImage("could not encode the prepared frame as PNG")
+    return png.tobytes()
 
 
 def load_rgb(data: bytes, spec: InputSpec, limits: ImageLimits | None = None) -> np.ndarray:

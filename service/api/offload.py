@@ -12,12 +12,15 @@ loop, where a thread hop would cost more than the work.
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
 from starlette.requests import Request
 
+from service.serving import request_context
+from service.serving.request_context import RequestContext
 from service.serving.threads import name_os_thread
 
 T = TypeVar("T")
@@ -39,7 +42,18 @@ async def read_body(request: Request) -> bytearray:
 
 
 async def run_sized(nbytes: int, fn: Callable[..., T], *args: object) -> T:
-    """fn(*args), in the parsing thread when the input is over OFF_LOOP_BYTES."""
+    """fn(*args), in the parsing thread when the input is over OFF_LOOP_BYTES; its CPU time goes
+    to the request's `parse_cpu_s` (/stats' `cpu_ms.parse`)."""
+    context = request_context.current()  # read here: an executor's thread does not carry it
     if nbytes > OFF_LOOP_BYTES:
-        return await asyncio.get_running_loop().run_in_executor(_PARSER, fn, *args)
-    return fn(*args)
+        return await asyncio.get_running_loop().run_in_executor(_PARSER, _timed, context, fn, *args)
+    return _timed(context, fn, *args)
+
+
+def _timed(context: RequestContext | None, fn: Callable[..., T], *args: object) -> T:
+    start = time.thread_time()
+    try:
+        return fn(*args)
+    finally:
+        if context is not None:
+            context.parse_cpu_s += time.thread_time() - start

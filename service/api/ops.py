@@ -63,7 +63,13 @@ def router(state: AppState) -> APIRouter:
             "abandoned_calls": b.abandoned_calls,
         }
         snap = state.metrics.snapshot(loaded.bundle.name, b.queued_pairs, b.queued_requests, engine)
-        return {"model": loaded.model_ref(), **snap, "batcher": _lanes(b), "gallery": loaded.gallery.status()}
+        return {
+            "model": loaded.model_ref(),
+            **snap,
+            "cpu_ms": loaded.cpu.snapshot(),
+            "batcher": _lanes(b),
+            "gallery": loaded.gallery.status(),
+        }
 
     @r.get("/stats", tags=["observability"], dependencies=reads)
     async def stats() -> dict[str, Any]:

@@ -38,7 +38,7 @@ from vitapes_bundle.preprocess import ImageLimits
 IMAGE_FIELDS = ("visual", "tactile")
 OPTIONAL_IMAGE_FIELDS = ("tactile_b",)
 # The multipart text fields each request model takes besides its images; `sensor` is the pair's.
-FORM_OPTIONS = ("model", "version", "top_k", "matches", "include_embedding")
+FORM_OPTIONS = ("model", "version", "top_k", "matches", "include_embedding", "prepared")
 TEXT_OPTIONS = ("model", "version")
 PAIR_TEXT_FIELDS = ("sensor",)
 # A placeholder pair for validating a multipart request's options (its files are checked apart).
@@ -221,8 +221,8 @@ def pair_request(pairs: list[RawPair], req: PredictRequest | EmbedRequest) -> Pa
     """The typed request the endpoints take, from a validated body (a stream's frame too)."""
     model = ModelRef(req.model, req.version)
     if isinstance(req, EmbedRequest):
-        return PairRequest(pairs, model)
-    options = PairRequest(pairs, model, req.top_k, req.matches, req.include_embedding)
+        return PairRequest(pairs, model, prepared=req.prepared)
+    options = PairRequest(pairs, model, req.top_k, req.matches, req.include_embedding, prepared=req.prepared)
     if isinstance(req, StreamFrame):
         return dataclasses.replace(options, priority=req.priority, id=req.id)
     return options

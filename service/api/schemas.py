@@ -68,6 +68,13 @@ SENSOR = (
     "names); left out, the sensor the model was trained on. Refused by a model that takes frames as they are"
 )
 SENSOR_FIELD = Field(None, pattern=SENSOR_NAME_PATTERN, description=SENSOR, examples=["gelsight_mini"])
+PREPARED_FIELD = Field(
+    False,
+    description="every image is already at the model's input size, decoded and resized as GET /model's "
+    "preprocess declares and sent as an 8-bit PNG (vitapes_bundle.preprocess.prepare_png; the typed client "
+    "does this where it has OpenCV): the server checks each image's size and depth (422 not_prepared names "
+    "the size it expects) and does not resize",
+)
 
 
 class ImagePair(BaseModel):
@@ -105,6 +112,7 @@ class PredictRequest(BaseModel):
     top_k: JsonInt = Field(3, ge=1, le=100, description="labels per head, best first")
     matches: JsonInt = Field(5, ge=0, le=100, description="nearest references per pair (0 = none)")
     include_embedding: bool = Field(False, description="return the L2-normalised embedding too")
+    prepared: bool = PREPARED_FIELD
 
 
 class StreamFrame(PredictRequest):
@@ -121,6 +129,7 @@ class EmbedRequest(BaseModel):
     model: str | None = MODEL_FIELD
     version: str | None = VERSION_FIELD
     pairs: list[ImagePair] = Field(min_length=1)
+    prepared: bool = PREPARED_FIELD
 
 
 class ReferenceIn(BaseModel):

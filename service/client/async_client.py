@@ -2,20 +2,21 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import os
-from collections.abc import AsyncIterable, AsyncIterator, Iterable, Sequence
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Iterable, Sequence
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, Self, TypeVar
 
 import httpx
 
-from service.client import calls
+from service.client import calls, preparing
 from service.client.bodies import one_pair
 from service.client.calls import Call
 from service.client.embed_dataset import EmbedSummary, embed_dataset
 from service.client.stream import async_stream, stream_url
-from service.client.values import DEFAULT_URL, Frame, Image, Pair, Reference, StreamAnswer
+from service.client.values import DEFAULT_URL, Frame, Image, Pair, Reference, StreamAnswer, VitapesError
 from service.protocol.answers import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
 
 if TYPE_CHECKING:
@@ -35,10 +36,13 @@ class AsyncVitapesClient:
         model: str | None = None,
         timeout_s: float = 60.0,
         http: httpx.AsyncClient | None = None,
+        prepare: bool | None = None,
     ) -> None:
         self.api_key = api_key
         self.http = http or httpx.AsyncClient(base_url=url, timeout=timeout_s)
         calls.bind_model(self.http, model)
+        self.prepare = preparing.wanted(prepare)  # service/client/preparing.py
+        self._preparer: preparing.Preparer | None = None
 
     async def __aenter__(self) -> Self:
         return self
@@ -50,6 +54,24 @@ class AsyncVitapesClient:
 
     async def aclose(self) -> None:
         await self.http.aclose()
+
+    async def _send_pairs(self, pairs: Sequence[Pair], call: Callable[[Sequence[Pair], bool], Call[T]]) -> T:
+        """VitapesClient._send_pairs, awaitable: the pairs are prepared in a thread, off the loop."""
+        if not self.prepare:
+            return await self._send(call(pairs, False))
+        for again in (False, True):
+            if self._preparer is None:
+                self._preparer = preparing.Preparer.of(await self.model())
+            ready = await asyncio.to_thread(self._preparer.pairs, pairs)
+            if ready is None:
+                return await self._send(call(pairs, False))
+            try:
+                return await self._send(call(ready, True))
+            except VitapesError as exc:
+                if exc.code != preparing.NOT_PREPARED or again:
+                    raise
+                self._preparer = None  # another model version is served now: read /model again
+        raise AssertionError("unreachable: the second try returns or raises")
 
     async def _send(self, call: Call[T]) -> T:
         return call.read(await self.http.send(call.request(self.http)))
@@ -83,7 +105,12 @@ class AsyncVitapesClient:
         include_embedding: bool = False,
         timeout_ms: float | None = None,
     ) -> PredictResponse:
-        return await self._send(calls.predict_pairs(self.api_key, pairs, top_k, matches, include_embedding, timeout_ms))
+        return await self._send_pairs(
+            pairs,
+            lambda ready, prepared: calls.predict_pairs(
+                self.api_key, ready, top_k, matches, include_embedding, timeout_ms, prepared
+            ),
+        )
 
     async def predict_encoded(self, body: bytes, *, timeout_ms: float | None = None) -> PredictResponse:
         return await self._send(calls.predict_encoded(self.api_key, body, timeout_ms))
@@ -118,7 +145,9 @@ class AsyncVitapesClient:
         return await self.embed_pairs(one_pair(visual, tactile, tactile_b, sensor), timeout_ms=timeout_ms)
 
     async def embed_pairs(self, pairs: Sequence[Pair], *, timeout_ms: float | None = None) -> EmbedResponse:
-        return await self._send(calls.embed_pairs(self.api_key, pairs, timeout_ms))
+        return await self._send_pairs(
+            pairs, lambda ready, prepared: calls.embed_pairs(self.api_key, ready, timeout_ms, prepared)
+        )
 
     async def references(self) -> ReferencesList:
         return await self._send(calls.references(self.api_key))

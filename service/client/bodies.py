@@ -33,21 +33,28 @@ def one_pair(visual: Image, tactile: Image, tactile_b: Image | None, sensor: str
     return [Pair(visual, tactile, tactile_b, sensor)]
 
 
-def predict_body(pairs: Sequence[Pair], top_k: int = 3, matches: int = 5, include_embedding: bool = False) -> bytes:
-    """The JSON body of POST /predict for `pairs` (encode once, send many times: load generators)."""
-    return json.dumps(
-        {
-            "pairs": [_pair_json(p) for p in pairs],
-            "top_k": top_k,
-            "matches": matches,
-            "include_embedding": include_embedding,
-        }
-    ).encode()
+def predict_body(
+    pairs: Sequence[Pair], top_k: int = 3, matches: int = 5, include_embedding: bool = False, prepared: bool = False
+) -> bytes:
+    """The JSON body of POST /predict for `pairs` (encode once, send many times: load generators).
+    `prepared`: the pairs' images were made by service/client/prepare.py (the field is sent only then)."""
+    body: dict[str, Any] = {
+        "pairs": [_pair_json(p) for p in pairs],
+        "top_k": top_k,
+        "matches": matches,
+        "include_embedding": include_embedding,
+    }
+    if prepared:
+        body["prepared"] = True
+    return json.dumps(body).encode()
 
 
-def embed_body(pairs: Sequence[Pair]) -> bytes:
+def embed_body(pairs: Sequence[Pair], prepared: bool = False) -> bytes:
     """The JSON body of POST /embed."""
-    return json.dumps({"pairs": [_pair_json(p) for p in pairs]}).encode()
+    body: dict[str, Any] = {"pairs": [_pair_json(p) for p in pairs]}
+    if prepared:
+        body["prepared"] = True
+    return json.dumps(body).encode()
 
 
 def references_body(items: Sequence[Reference]) -> bytes:

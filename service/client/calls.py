@@ -107,13 +107,16 @@ def predict_pairs(
     matches: int,
     include_embedding: bool,
     timeout_ms: float | None,
+    prepared: bool = False,
 ) -> Call[PredictResponse]:
-    return predict_encoded(api_key, predict_body(pairs, top_k, matches, include_embedding), timeout_ms)
+    return predict_encoded(api_key, predict_body(pairs, top_k, matches, include_embedding, prepared), timeout_ms)
 
 
-def embed_pairs(api_key: str | None, pairs: Sequence[Pair], timeout_ms: float | None) -> Call[EmbedResponse]:
+def embed_pairs(
+    api_key: str | None, pairs: Sequence[Pair], timeout_ms: float | None, prepared: bool = False
+) -> Call[EmbedResponse]:
     hdrs = headers(api_key, timeout_ms, json_body=True)
-    return Call("POST", "/embed", hdrs, parsed(EmbedResponse), embed_body(pairs))
+    return Call("POST", "/embed", hdrs, parsed(EmbedResponse), embed_body(pairs, prepared))
 
 
 def references(api_key: str | None) -> Call[ReferencesList]:

@@ -17,6 +17,7 @@ import httpx
 
 import service.client.embed_dataset as embedding
 import service.client.recordings as recordings
+from service.client import preparing
 from service.client.async_client import AsyncVitapesClient
 from service.client.kserve import kserve_body
 from service.client.sync_client import VitapesClient
@@ -57,7 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     """`python -m service.client kserve-body VISUAL TACTILE [--url URL]`: print a KServe v2 infer body;
     `embed-dataset DATA --out FILE.parquet`: embed a data set through the service;
     `predict-recording RECORDING --camera TOPIC --tactile TOPIC --out OUT.parquet|OUT.mcap`: a recording."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "prepare", None) and not preparing.available():
+        parser.error("--prepare needs OpenCV and vitapes_bundle: install vitapes-serving, not vitapes-client")
     if args.verb == "embed-dataset":
         return _embed_dataset(args)
     if args.verb == "predict-recording":
@@ -90,6 +94,13 @@ def _add_load(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--api-key", default=os.environ.get("VITAPES_API_KEY"), help="default: $VITAPES_API_KEY")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds one request may take")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    parser.add_argument(
+        "--prepare",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="send the frames decoded and resized at the model's input size, as the server would make them "
+        "(default: where OpenCV and vitapes_bundle are installed; docs/api.md, Frames prepared by the client)",
+    )
 
 
 def _add_embed_dataset(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -115,7 +126,7 @@ def _embed_dataset(args: argparse.Namespace) -> int:
     """embed-dataset: 0 done, 1 the server failed or cannot be reached, 2 DATA or FILE will not do, 130 interrupted."""
 
     async def run() -> embedding.EmbedSummary:
-        settings = {"api_key": args.api_key, "model": args.model, "timeout_s": args.timeout}
+        settings = {"api_key": args.api_key, "model": args.model, "timeout_s": args.timeout, "prepare": args.prepare}
         async with AsyncVitapesClient(url=args.url, **settings) as client:
             return await embedding.embed_dataset(
                 client,
@@ -199,7 +210,7 @@ def _predict_recording(args: argparse.Namespace) -> int:
         )
 
     async def run() -> str:
-        settings = {"api_key": args.api_key, "model": args.model, "timeout_s": args.timeout}
+        settings = {"api_key": args.api_key, "model": args.model, "timeout_s": args.timeout, "prepare": args.prepare}
         async with AsyncVitapesClient(url=args.url, **settings) as client:
             summary = await predict_recording(
                 client,

@@ -9,13 +9,13 @@ from typing import TYPE_CHECKING, Any, Self, TypeVar
 
 import httpx
 
-from service.client import calls
+from service.client import calls, preparing
 from service.client.async_client import AsyncVitapesClient
 from service.client.bodies import one_pair
 from service.client.calls import Call
 from service.client.embed_dataset import EmbedSummary
 from service.client.stream import blocking_stream, stream_url
-from service.client.values import DEFAULT_URL, Frame, Image, Pair, Reference, StreamAnswer
+from service.client.values import DEFAULT_URL, Frame, Image, Pair, Reference, StreamAnswer, VitapesError
 from service.protocol.answers import EmbedResponse, Health, PredictResponse, ReferencesAdded, ReferencesList
 
 if TYPE_CHECKING:
@@ -28,7 +28,10 @@ class VitapesClient:
     """Blocking client. `model`: the model every call names (a server may serve several: `models()`);
     left out, the server's default. `timeout_s` is httpx's per-request timeout; `timeout_ms` on a
     call asks the server for a shorter deadline (header X-Request-Timeout-Ms; past it: 504
-    deadline_exceeded)."""
+    deadline_exceeded). `prepare`: /predict's and /embed's images go decoded and resized as the
+    served model declares, at its input size (service/client/preparing.py: the same answers, less
+    work for the server); None, the default, prepares where OpenCV and vitapes_bundle can be imported
+    (vitapes-serving, not the light vitapes-client)."""
 
     def __init__(
         self,
@@ -38,10 +41,13 @@ class VitapesClient:
         model: str | None = None,
         timeout_s: float = 60.0,
         http: httpx.Client | None = None,
+        prepare: bool | None = None,
     ) -> None:
         self.api_key = api_key
         self.http = http or httpx.Client(base_url=url, timeout=timeout_s)
         calls.bind_model(self.http, model)
+        self.prepare = preparing.wanted(prepare)  # service/client/preparing.py
+        self._preparer: preparing.Preparer | None = None
 
     def __enter__(self) -> Self:
         return self
@@ -54,6 +60,25 @@ class VitapesClient:
 
     def _send(self, call: Call[T]) -> T:
         return call.read(self.http.send(call.request(self.http)))
+
+    def _send_pairs(self, pairs: Sequence[Pair], call: Callable[[Sequence[Pair], bool], Call[T]]) -> T:
+        """call(pairs, prepared) sent: with the pairs prepared for the served model where this
+        client prepares (service/client/preparing.py), else as they are."""
+        if not self.prepare:
+            return self._send(call(pairs, False))
+        for again in (False, True):
+            if self._preparer is None:
+                self._preparer = preparing.Preparer.of(self.model())
+            ready = self._preparer.pairs(pairs)
+            if ready is None:
+                return self._send(call(pairs, False))
+            try:
+                return self._send(call(ready, True))
+            except VitapesError as exc:
+                if exc.code != preparing.NOT_PREPARED or again:
+                    raise
+                self._preparer = None  # another model version is served now: read /model again
+        raise AssertionError("unreachable: the second try returns or raises")
 
     def predict(
         self,
@@ -86,7 +111,12 @@ class VitapesClient:
         timeout_ms: float | None = None,
     ) -> PredictResponse:
         """Several pairs in one request (at most the server's VITAPES_MAX_PAIRS_PER_REQUEST)."""
-        return self._send(calls.predict_pairs(self.api_key, pairs, top_k, matches, include_embedding, timeout_ms))
+        return self._send_pairs(
+            pairs,
+            lambda ready, prepared: calls.predict_pairs(
+                self.api_key, ready, top_k, matches, include_embedding, timeout_ms, prepared
+            ),
+        )
 
     def predict_encoded(self, body: bytes, *, timeout_ms: float | None = None) -> PredictResponse:
         """POST /predict with a body made by `predict_body`."""
@@ -122,7 +152,9 @@ class VitapesClient:
         return self.embed_pairs(one_pair(visual, tactile, tactile_b, sensor), timeout_ms=timeout_ms)
 
     def embed_pairs(self, pairs: Sequence[Pair], *, timeout_ms: float | None = None) -> EmbedResponse:
-        return self._send(calls.embed_pairs(self.api_key, pairs, timeout_ms))
+        return self._send_pairs(
+            pairs, lambda ready, prepared: calls.embed_pairs(self.api_key, ready, timeout_ms, prepared)
+        )
 
     def references(self) -> ReferencesList:
         """The zero-shot gallery: bundled and run-time references."""
@@ -185,8 +217,7 @@ class VitapesClient:
         (service.client.embed_dataset). Runs its own event loop: from async code, use
         AsyncVitapesClient.embed_dataset."""
         return _blocking(
-            self.http,
-            self.api_key,
+            self,
             lambda client: client.embed_dataset(
                 data,
                 out,
@@ -221,8 +252,7 @@ class VitapesClient:
         recordings extra (rosbags, mcap, mcap-ros2-support, pyarrow). Runs its own event loop: from
         async code, use AsyncVitapesClient.predict_recording."""
         return _blocking(
-            self.http,
-            self.api_key,
+            self,
             lambda client: client.predict_recording(
                 recording,
                 out,
@@ -239,14 +269,15 @@ class VitapesClient:
         )
 
 
-def _blocking(http: httpx.Client, api_key: str | None, work: Callable[[AsyncVitapesClient], Awaitable[T]]) -> T:
+def _blocking(sync: VitapesClient, work: Callable[[AsyncVitapesClient], Awaitable[T]]) -> T:
     """`work` from blocking code, on an event loop of its own: a bulk run keeps many requests in
-    flight, which takes an AsyncVitapesClient, here with this client's settings (its URL, `?model=`
-    and timeout)."""
+    flight, which takes an AsyncVitapesClient, here with this client's settings (its URL, `?model=`,
+    timeout and `prepare`)."""
+    http = sync.http
 
     async def run() -> T:
         mirror = httpx.AsyncClient(base_url=http.base_url, params=http.params, timeout=http.timeout)
-        async with AsyncVitapesClient(api_key=api_key, http=mirror) as client:
+        async with AsyncVitapesClient(api_key=sync.api_key, http=mirror, prepare=sync.prepare) as client:
             return await work(client)
 
     return asyncio.run(run())

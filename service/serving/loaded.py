@@ -9,6 +9,7 @@ from service.engines import Choice, Engine
 from service.gallery import Gallery
 from service.serving.batcher import DynamicBatcher
 from service.serving.preprocessor import Preprocessor
+from service.serving.stage_cpu import StageCpu
 from vitapes_bundle.bundle import Bundle
 
 
@@ -24,6 +25,12 @@ class Loaded:
     preprocessor: Preprocessor
     warmup_ms: dict[int, float] = field(default_factory=dict)
     in_flight: int = 0  # requests admitted on this version and not yet answered (a swap waits for them)
+
+    @property
+    def cpu(self) -> StageCpu:
+        """CPU time by stage (/stats' `cpu_ms`): the preprocessor's clock, which the request path's
+        parse and the endpoints' postprocess add to as well."""
+        return self.preprocessor.cpu
 
     def model_ref(self) -> dict[str, str]:
         """The model that computed an answer, as every answer names it."""

@@ -6,6 +6,7 @@ in a thread pool off the event loop, each error naming the pair and the image.
 from __future__ import annotations
 
 import asyncio
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -13,9 +14,10 @@ import numpy as np
 
 from service.errors import BadImage, DomainError, InvalidRequest, UnknownSensor
 from service.serving.lanes import BULK, REALTIME
+from service.serving.stage_cpu import StageCpu
 from service.serving.threads import lower_priority
 from vitapes_bundle.bundle import Bundle
-from vitapes_bundle.preprocess import ImageLimits, InputSpec, preprocess_frame, preprocess_image
+from vitapes_bundle.preprocess import ImageLimits, InputSpec, check_prepared, decode_image, normalise, resize_rgb
 
 # One image of a pair: encoded bytes (JPEG, PNG, ...), or a decoded (H, W, 3) uint8 RGB frame.
 Frame = bytes | np.ndarray
@@ -32,8 +34,9 @@ class RawPair:
 class Preprocessor:
     """Decodes and preprocesses image pairs in a thread pool; errors name the pair and modality."""
 
-    def __init__(self, bundle: Bundle, limits: ImageLimits, threads: int = 2) -> None:
+    def __init__(self, bundle: Bundle, limits: ImageLimits, threads: int = 2, cpu: StageCpu | None = None) -> None:
         self.bundle = bundle
+        self.cpu = cpu or StageCpu()
         # Built once: a request's pair looks its sensor's spec up (None: the training sensor's).
         self.tactile_specs: dict[str | None, InputSpec] = {None: bundle.tactile_spec}
         self.tactile_specs.update({name: bundle.tactile_spec_for(name) for name in bundle.sensors})
@@ -74,27 +77,42 @@ class Preprocessor:
             raise UnknownSensor(f"{where}.sensor: {exc.message}") from None
         raise AssertionError(f"sensor {sensor!r} has a frame but no spec")  # tactile_specs holds them all
 
-    def _one(self, data: Frame, modality: str, index: int, sensor: str | None) -> np.ndarray:
+    def _one(self, data: Frame, modality: str, index: int, sensor: str | None, prepared: bool) -> np.ndarray:
         spec = self._tactile_spec(sensor, f"pairs[{index}]") if modality == "tactile" else self.specs[modality]
         try:
-            if isinstance(data, np.ndarray):
-                return preprocess_frame(data, spec)
-            return preprocess_image(data, spec, self.limits)
+            if prepared and isinstance(data, bytes):
+                check_prepared(data, spec)  # then the resize below is a no-op: the size matches
+            return self._stages(data, spec)
         except DomainError as exc:
             raise type(exc)(f"pairs[{index}].{modality}: {exc.message}") from None
         except Exception as exc:  # cv2 can raise on pathological files: still the client's input
             raise BadImage(f"pairs[{index}].{modality}: could not decode the image ({type(exc).__name__})") from None
 
-    async def tensors(self, pairs: list[RawPair], lane: str = BULK) -> dict[str, np.ndarray]:
+    def _stages(self, data: Frame, spec: InputSpec) -> np.ndarray:
+        """vitapes_bundle.preprocess's preprocess_image (or preprocess_frame for a decoded frame),
+        step by step, each step's CPU time added to its stage (service/serving/stage_cpu.py)."""
+        started = time.thread_time()
+        rgb = data if isinstance(data, np.ndarray) else decode_image(data, self.limits, spec.decode_fit)
+        decoded = time.thread_time()
+        resized = resize_rgb(rgb, spec.size, spec.resize)
+        done_resizing = time.thread_time()
+        tensor = normalise(resized, spec)
+        self.cpu.add("decode", decoded - started)
+        self.cpu.add("resize", done_resizing - decoded)
+        self.cpu.add("normalise", time.thread_time() - done_resizing)
+        return tensor
+
+    async def tensors(self, pairs: list[RawPair], lane: str = BULK, prepared: bool = False) -> dict[str, np.ndarray]:
         """-> {"visual": (B, 3, H, W), "tactile": (B, C, H, W)} float32; C = 6 stacks `tactile`
         (channels 0-2) and `tactile_b` (3-5), each normalised by its own manifest entry. `lane`:
-        the batcher's, whose pool decodes them."""
+        the batcher's, whose pool decodes them. `prepared`: the client sent each image at the model's
+        input size (vitapes_bundle.preprocess.prepare_png), which is checked (NotPrepared, 422)."""
         self.check_fields(pairs)
         loop = asyncio.get_running_loop()
         n = len(self.fields)
         pool = self.realtime_pool if lane == REALTIME else self.pool
         jobs = [
-            loop.run_in_executor(pool, self._one, getattr(p, m), m, i, p.sensor)
+            loop.run_in_executor(pool, self._one, getattr(p, m), m, i, p.sensor, prepared)
             for i, p in enumerate(pairs)
             for m in self.fields
         ]

@@ -25,6 +25,7 @@ class RequestContext:
     pairs: int = 0
     queue_ms: float | None = None
     inference_ms: float | None = None
+    parse_cpu_s: float = 0.0  # the body's JSON and base64 parsing (service/api/offload.py's run_sized)
 
 
 _CURRENT: contextvars.ContextVar[RequestContext | None] = contextvars.ContextVar("vitapes_request", default=None)

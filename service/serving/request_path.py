@@ -64,6 +64,9 @@ class RequestPath:
                 chosen.in_flight += 1
                 loaded.in_flight -= 1
                 loaded = chosen
+            context = request_context.current()
+            if context is not None:
+                loaded.cpu.add("parse", context.parse_cpu_s)
             work = endpoint.work(loaded, parsed)
             done = await self.compute(call.caller, loaded, work, started, endpoint.chunk)
             with tracing.span("postprocess"):

@@ -57,6 +57,23 @@ def test_predict_json_and_multipart_with_real_files(
         np.testing.assert_allclose([p["score"] for p in alone[head]], [p.score for p in ranked], atol=atol)
 
 
+def test_stats_count_each_stages_cpu_time(shared_server: ServerProcess, pairs: list[tuple[bytes, bytes]]) -> None:
+    """/stats' cpu_ms (bench.saturation divides it by the pairs served): every stage of a /predict
+    request adds its own thread's CPU time, and a request refused for a bad image none to postprocess."""
+    before = httpx.get(f"{shared_server.url}/stats").json()["cpu_ms"]
+    with VitapesClient(shared_server.url, prepare=False) as client:  # full frames: the server resizes
+        client.predict_pairs([Pair(v, t) for v, t in pairs], matches=3)
+    after = httpx.get(f"{shared_server.url}/stats").json()["cpu_ms"]
+    assert set(after) == {"parse", "decode", "resize", "normalise", "postprocess"}
+    grew = {stage for stage in after if after[stage] > before[stage]}
+    assert grew == set(after), f"stages that counted nothing: {set(after) - grew}"
+    v, _ = pairs[0]
+    bad = httpx.post(f"{shared_server.url}/predict", json={"pairs": [{"visual": b64(v), "tactile": b64(b"x" * 64)}]})
+    assert bad.status_code == 400, bad.text
+    last = httpx.get(f"{shared_server.url}/stats").json()["cpu_ms"]
+    assert last["postprocess"] == after["postprocess"]  # refused at its decode: never computed
+
+
 def test_default_engine_agrees_with_onnxruntime_run_independently(
     shared_server: ServerProcess, shipped_bundle: Path, pairs: list[tuple[bytes, bytes]]
 ) -> None:

@@ -18,7 +18,7 @@ class Embed(PairEndpoint[np.ndarray]):
 
     @override
     async def postprocess(self, loaded: Loaded, parsed: PairRequest, outputs: dict[str, np.ndarray]) -> np.ndarray:
-        return l2_normalise(outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
+        return loaded.cpu.call("postprocess", l2_normalise, outputs[loaded.bundle.manifest.outputs.embedding.onnx_name])
 
     @override
     def answer(self, loaded: Loaded, parsed: PairRequest, outcome: np.ndarray, timing: Timing) -> dict[str, Any]:

@@ -27,13 +27,14 @@ class PairRequest:
     include_embedding: bool = False
     priority: str | None = None
     id: FrameId = None
+    prepared: bool = False  # the images come at the input size (vitapes_bundle.preprocess.prepare_png)
 
 
-def image_work(loaded: Loaded, pairs: list[RawPair], priority: str | None = None) -> Work:
+def image_work(loaded: Loaded, pairs: list[RawPair], priority: str | None = None, prepared: bool = False) -> Work:
     """The work of encoded image pairs: decoded (in the decode pool) only once admitted."""
 
     async def decode(start: int, stop: int, lane: str) -> dict[str, np.ndarray]:
-        return await loaded.preprocessor.tensors(pairs[start:stop], lane)
+        return await loaded.preprocessor.tensors(pairs[start:stop], lane, prepared)
 
     return Work(len(pairs), decode, priority)
 
@@ -47,4 +48,4 @@ class PairEndpoint(Endpoint[PairRequest, Outcome]):
 
     @override
     def work(self, loaded: Loaded, parsed: PairRequest) -> Work:
-        return image_work(loaded, parsed.pairs, parsed.priority)
+        return image_work(loaded, parsed.pairs, parsed.priority, parsed.prepared)

@@ -27,7 +27,15 @@ class Predict(PairEndpoint[Results]):
         # Off the event loop: the gallery search is a matrix product linear in its size, or a query
         # to the database's index.
         return await asyncio.to_thread(
-            predictions, loaded.bundle, loaded.gallery, outputs, parsed.top_k, parsed.matches, parsed.include_embedding
+            loaded.cpu.call,
+            "postprocess",
+            predictions,
+            loaded.bundle,
+            loaded.gallery,
+            outputs,
+            parsed.top_k,
+            parsed.matches,
+            parsed.include_embedding,
         )
 
     @override
