@@ -216,7 +216,7 @@ def summarise(level: Level) -> dict[str, Any]:
 
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     pairs = find_pairs(Path(args.images) if args.images else EXAMPLES)
-    bodies = predict_bodies(pairs, args.pairs_per_request)
+    bodies = predict_bodies(pairs, args.pairs_per_request, args.prepared)
     pool = Pool(args.url)  # the load: one keep-alive connection per request in flight
     raws = [pool.predict_request(b) for b in bodies]
     levels: list[Level] = []
@@ -357,6 +357,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--warmup", type=float, default=2.0, help="seconds of unmeasured load first")
     p.add_argument("--pause", type=float, default=0.5, help="seconds between levels")
     p.add_argument("--pairs-per-request", type=int, default=1)
+    p.add_argument(
+        "--prepared", action="store_true", help="--images are prepared frames (bench.frames --prepared): say so"
+    )
     p.add_argument(
         "--images",
         default=None,

@@ -33,10 +33,11 @@ def find_pairs(folder: Path, limit: int = 64) -> list[tuple[bytes, bytes]]:
     return pairs
 
 
-def predict_bodies(pairs: list[tuple[bytes, bytes]], pairs_per_request: int) -> list[bytes]:
-    """Pre-encoded JSON bodies for POST /predict, cycling through the files."""
+def predict_bodies(pairs: list[tuple[bytes, bytes]], pairs_per_request: int, prepared: bool = False) -> list[bytes]:
+    """Pre-encoded JSON bodies for POST /predict, cycling through the files; `prepared`: the files
+    are prepared frames (python -m bench.frames --prepared), sent as such (docs/api.md)."""
     bodies = []
     for start in range(len(pairs)):
         chunk = [Pair(*pairs[(start + k) % len(pairs)]) for k in range(pairs_per_request)]
-        bodies.append(predict_body(chunk, matches=5))
+        bodies.append(predict_body(chunk, matches=5, prepared=prepared))
     return bodies

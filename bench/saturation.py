@@ -128,8 +128,9 @@ def per_pair_ms(
     return figures
 
 
-def http_level(url: str, images: str, out: Path, extra: list[str]) -> dict[str, Any]:
-    args = loadtest.parse_args(["--url", url, "--images", images, "--out", str(out), "--quiet", *extra])
+def http_level(url: str, images: str, out: Path, extra: list[str], prepared: bool = False) -> dict[str, Any]:
+    flags = ["--prepared"] if prepared else []
+    args = loadtest.parse_args(["--url", url, "--images", images, "--out", str(out), "--quiet", *flags, *extra])
     report = asyncio.run(loadtest.run(args))
     loadtest.write_outputs(report, out)
     level: dict[str, Any] = report["levels"][0]
@@ -185,6 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=3, help="interleaved rounds of raw engine and HTTP levels")
     p.add_argument("--saturation-concurrency", type=int, default=32)
     p.add_argument("--repeats", type=int, default=20)
+    p.add_argument(
+        "--prepared", action="store_true", help="--images are prepared frames (bench.frames --prepared): say so"
+    )
     p.add_argument("--out", default="out/saturation")
     args = p.parse_args(argv)
     if not loadtest.is_loopback(args.url):
@@ -203,7 +207,11 @@ def main(argv: list[str] | None = None) -> int:
     raws, rounds = [raw()], []
     for r in range(args.rounds):
         c1 = http_level(
-            args.url, args.images, out / f"round{r}" / "c1", ["--concurrency", "1", "--duration", str(args.duration)]
+            args.url,
+            args.images,
+            out / f"round{r}" / "c1",
+            ["--concurrency", "1", "--duration", str(args.duration)],
+            args.prepared,
         )
         cpu = ServerCpu(args.url, start_after_s=3.0, seconds=max(1.0, args.duration - 2.0))
         sat = http_level(
@@ -211,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
             args.images,
             out / f"round{r}" / "saturation",
             ["--concurrency", str(args.saturation_concurrency), "--duration", str(args.duration)],
+            args.prepared,
         )
         cpu.join()
         raws.append(raw())
@@ -222,10 +231,13 @@ def main(argv: list[str] | None = None) -> int:
         args.images,
         out / "overload",
         ["--concurrency", "", "--rates", f"{overload_rate:.2f}", "--duration", str(args.duration), "--warmup", "0"],
+        args.prepared,
     )
     non_503 = {k: v for k, v in over["errors"].items() if k != "503"}
     report = {
         "url": args.url,
+        "images": args.images,
+        "prepared": args.prepared,
         "engine": f"{engine['runtime']} {engine['precision']}",
         "threads": args.threads,
         "max_batch": max_batch,

@@ -232,8 +232,10 @@ def check_prepared(data: bytes, spec: InputSpec) -> None:
         raise NotPrepared(f"a prepared frame is a {want}; this one is {height}x{width} {depth}-bit")
 
 
-# zlib level 1 with the Sub filter: quick to write, and quick for the server to read back (the
-# filter a decoder undoes cheapest after none; bench.decode's --prepared row measures it).
+# zlib level 1 with the Sub filter: about the size of OpenCV's default PNG (72 against 70 kB for a
+# 224x224 frame) and as quick to decode (a prepared pair decodes in 1.9 ms on a Zen 5: `python -m
+# bench.decode --images out/frames-prepared`, docs/performance.md). Stored (level 0) decodes about a
+# third faster but doubles the bytes, which a client across a network pays for.
 _PREPARED_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 
 
