@@ -215,6 +215,7 @@ INTERNAL = ErrorAnswer(500, "INTERNAL", logged=True)
 # The first entry a raised error is an instance of answers it: a subclass before its base.
 ANSWERS: dict[type[DomainError], ErrorAnswer] = {
     BadImage: ErrorAnswer(400, "INVALID_ARGUMENT"),
+    NotPrepared: ErrorAnswer(400, "INVALID_ARGUMENT"),  # as bad_image: the body matched the schema
     BadTensor: ErrorAnswer(400, "INVALID_ARGUMENT"),
     LoadFailed: ErrorAnswer(400, "INVALID_ARGUMENT"),  # as Triton answers a failed load
     UnsupportedRequest: ErrorAnswer(400, "INVALID_ARGUMENT"),
@@ -224,7 +225,6 @@ ANSWERS: dict[type[DomainError], ErrorAnswer] = {
     PayloadTooLarge: ErrorAnswer(413, "RESOURCE_EXHAUSTED"),
     UnsupportedMediaType: ErrorAnswer(415, "INVALID_ARGUMENT"),
     InvalidRequest: ErrorAnswer(422, "INVALID_ARGUMENT"),
-    NotPrepared: ErrorAnswer(422, "INVALID_ARGUMENT"),
     Unauthorized: ErrorAnswer(401, "UNAUTHENTICATED"),
     Forbidden: ErrorAnswer(403, "PERMISSION_DENIED"),
     UnknownReference: ErrorAnswer(404, "NOT_FOUND"),

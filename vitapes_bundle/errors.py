@@ -29,7 +29,8 @@ class ImageTooLarge(DomainError):
 
 class NotPrepared(DomainError):
     """A frame sent as prepared (`"prepared": true`) is not what a preparing client sends: an
-    8-bit PNG at the model's input size (vitapes_bundle/preprocess.py's check_prepared)."""
+    8-bit PNG at the model's input size (vitapes_bundle/preprocess.py's check_prepared). HTTP 400, as a
+    bad image: the body matched the schema, its content is not what it says."""
 
     code = "not_prepared"
 

@@ -72,7 +72,7 @@ PREPARED_FIELD = Field(
     False,
     description="every image is already at the model's input size, decoded and resized as GET /model's "
     "preprocess declares and sent as an 8-bit PNG (vitapes_bundle.preprocess.prepare_png; the typed client "
-    "does this where it has OpenCV): the server checks each image's size and depth (422 not_prepared names "
+    "does this where it has OpenCV): the server checks each image's size and depth (400 not_prepared names "
     "the size it expects) and does not resize",
 )
 

@@ -80,5 +80,5 @@ class Preparer:
 
 
 # A swap between reading GET /model and the request may change the input size: the server answers
-# 422 not_prepared, and the client reads /model again and prepares once more.
+# 400 not_prepared, and the client reads /model again and prepares once more.
 NOT_PREPARED = "not_prepared"

@@ -106,7 +106,7 @@ class Preprocessor:
         """-> {"visual": (B, 3, H, W), "tactile": (B, C, H, W)} float32; C = 6 stacks `tactile`
         (channels 0-2) and `tactile_b` (3-5), each normalised by its own manifest entry. `lane`:
         the batcher's, whose pool decodes them. `prepared`: the client sent each image at the model's
-        input size (vitapes_bundle.preprocess.prepare_png), which is checked (NotPrepared, 422)."""
+        input size (vitapes_bundle.preprocess.prepare_png), which is checked (NotPrepared, 400)."""
         self.check_fields(pairs)
         loop = asyncio.get_running_loop()
         n = len(self.fields)

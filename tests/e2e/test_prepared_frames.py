@@ -74,7 +74,7 @@ def test_a_frame_sent_as_prepared_must_be_an_8_bit_png_at_the_input_size(
     for visual, says in ((v, "this one is JPEG"), (wide, "this one is 224x300 8-bit"), (deep, "224x224 16-bit")):
         body = {"pairs": [{"visual": _b64(visual), "tactile": _b64(tactile)}], "prepared": True}
         r = httpx.post(f"{shared_server.url}/predict", json=body, timeout=60)
-        assert r.status_code == 422, r.text
+        assert r.status_code == 400, r.text
         error = r.json()["error"]
         assert error["code"] == "not_prepared"
         assert "pairs[0].visual" in error["message"]
