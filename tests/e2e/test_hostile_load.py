@@ -272,7 +272,18 @@ def test_beyond_the_cap_the_answer_is_the_services_json_503(start_server: Callab
     error = json.loads(body)["error"]
     assert error["code"] == "too_many_connections"
     assert "VITAPES_MAX_CONNECTIONS" in error["message"]
-    assert httpx.get(f"{server.url}/health/ready").status_code == 200
+    # The four closed connections leave the server's count once it reads their ends: until then a
+    # fifth is still one too many (seen on a busy machine), so wait for that, then for ready.
+    wait_until(
+        lambda: not ports & peer_ports(server.proc.pid, server.port),
+        timeout=30,
+        what="the server to drop the four closed connections",
+    )
+    wait_until(
+        lambda: httpx.get(f"{server.url}/health/ready").status_code == 200,
+        timeout=30,
+        what="/health/ready to answer 200 again",
+    )
 
 
 def test_a_hung_engine_call_fails_its_batch_clearly_and_the_service_recovers(
