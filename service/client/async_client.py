@@ -68,6 +68,9 @@ class AsyncVitapesClient:
             try:
                 return await self._send(call(ready, True))
             except VitapesError as exc:
+                if preparing.unknown_to_server(exc):
+                    self.prepare = False
+                    return await self._send(call(pairs, False))
                 if exc.code != preparing.NOT_PREPARED or again:
                     raise
                 self._preparer = None  # another model version is served now: read /model again

@@ -37,7 +37,7 @@ def predict_body(
     pairs: Sequence[Pair], top_k: int = 3, matches: int = 5, include_embedding: bool = False, prepared: bool = False
 ) -> bytes:
     """The JSON body of POST /predict for `pairs` (encode once, send many times: load generators).
-    `prepared`: the pairs' images were made by service/client/prepare.py (the field is sent only then)."""
+    `prepared`: the pairs' images were made by service/client/preparing.py (the field is sent only then)."""
     body: dict[str, Any] = {
         "pairs": [_pair_json(p) for p in pairs],
         "top_k": top_k,

@@ -82,3 +82,10 @@ class Preparer:
 # A swap between reading GET /model and the request may change the input size: the server answers
 # 400 not_prepared, and the client reads /model again and prepares once more.
 NOT_PREPARED = "not_prepared"
+
+
+def unknown_to_server(exc: Exception) -> bool:
+    """Whether an answer is a server from before `prepared` refusing the field (its schema forbids
+    fields it does not know): the client then sends as it is, to that server from then on."""
+    code, message = getattr(exc, "code", None), str(getattr(exc, "message", ""))
+    return code == "invalid_request" and "prepared" in message

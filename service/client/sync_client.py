@@ -75,6 +75,9 @@ class VitapesClient:
             try:
                 return self._send(call(ready, True))
             except VitapesError as exc:
+                if preparing.unknown_to_server(exc):
+                    self.prepare = False
+                    return self._send(call(pairs, False))
                 if exc.code != preparing.NOT_PREPARED or again:
                     raise
                 self._preparer = None  # another model version is served now: read /model again
