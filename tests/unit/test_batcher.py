@@ -105,11 +105,15 @@ async def test_max_delay_bounds_the_wait_for_a_partial_batch() -> None:
     start = time.monotonic()
     second = asyncio.ensure_future(b.submit(req(1), 5))
     third = asyncio.ensure_future(b.submit(req(2), 5))
-    await wait_until_async(lambda: b.queued_pairs == 2, timeout=WAIT_S, what="the second and third to be queued")
+    # Queued for max_delay, then taken by the second worker together: on a busy machine the poll may
+    # first look after they were taken, so either state counts as having arrived.
+    await wait_until_async(
+        lambda: b.queued_pairs == 2 or b.in_flight == 2, timeout=WAIT_S, what="the second and third to arrive"
+    )
     gate.set()
     await asyncio.gather(first, second, third)
     waited = time.monotonic() - start
-    assert 0.08 <= waited < 1.0  # second and third waited about max_delay, then went together
+    assert 0.08 <= waited < 3.0  # second and third waited about max_delay (not their 5 s deadline)
     assert [1.0, 2.0] in e.batches
     await b.stop()
 
